@@ -1,0 +1,31 @@
+"""The project's exception hierarchy.
+
+Every failure the project reports on purpose is a :class:`DcmgError`. Each subclass also
+inherits the builtin that matches its meaning, so callers that already catch ``ValueError``
+or ``RuntimeError`` keep working. The CLI prints ``error: <message>`` for these and exits
+non-zero; ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+
+class DcmgError(Exception):
+    """Root of every error raised on purpose by dcmg-hil."""
+
+
+class GridConfigError(DcmgError, ValueError):
+    """A microgrid description file is malformed or physically inconsistent.
+
+    ``problems`` lists every problem found (one line each), so a user fixes the file in one
+    pass instead of one error per run.
+    """
+
+    def __init__(self, source: str, problems: list[str]) -> None:
+        self.source = source
+        self.problems = list(problems)
+        head = f"invalid microgrid description {source}"
+        if len(self.problems) == 1:
+            message = f"{head}: {self.problems[0]}"
+        else:
+            message = head + ":\n" + "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(message)

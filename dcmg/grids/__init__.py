@@ -1,0 +1,1 @@
+"""Microgrid descriptions shipped with dcmg-hil (``builtin:NAME`` on the command line)."""

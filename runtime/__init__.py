@@ -1,0 +1,1 @@
+"""The virtual microgrid: plant process, launcher/supervisor, bus adapters and recording."""

@@ -29,3 +29,18 @@ class GridConfigError(DcmgError, ValueError):
         else:
             message = head + ":\n" + "\n".join(f"  - {p}" for p in self.problems)
         super().__init__(message)
+
+
+class InfeasibleDesign(DcmgError, RuntimeError):
+    """The designer found no design that satisfies the requested conditions."""
+
+
+class InfeasibleOperatingPoint(InfeasibleDesign):
+    """No equilibrium satisfies the voltage band, the sharing bound and the VSC limits.
+
+    The message names the binding constraint.
+    """
+
+
+class CertificateError(DcmgError, RuntimeError):
+    """A design failed the independent certificate; it must not be used."""

@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from dcmg.errors import GridConfigError
 
 #: The largest DG id: node ids index per-node CAN frames (see ``dbc/``).
-MAX_DG_ID = 32
+MAX_DG_ID = 64
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
 

@@ -44,3 +44,15 @@ class InfeasibleOperatingPoint(InfeasibleDesign):
 
 class CertificateError(DcmgError, RuntimeError):
     """A design failed the independent certificate; it must not be used."""
+
+
+class GainFileError(DcmgError, ValueError):
+    """A gain file is malformed, corrupted, or meant for another node or grid.
+
+    ``reason`` is one of ``"format"``, ``"schema"``, ``"checksum"``, ``"node_id"``,
+    ``"grid_hash"``: nodes map it to a fault flag, the deploy service to a UDS response.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
+        super().__init__(message)

@@ -461,8 +461,11 @@ def resolve_grid(spec: str | Path | None) -> Grid:
 
 
 def grid_hash(grid: Grid) -> str:
-    """SHA-256 (hex) of the grid's canonical JSON form: identifies the grid in gain files."""
-    canonical = json.dumps(grid.model_dump(mode="json", by_alias=True), sort_keys=True, separators=(",", ":"))
+    """SHA-256 (hex) of the grid's physical content (band, VSC limits, DGs, lines) in canonical
+    JSON: identifies the plant in gain files. Names and design options are left out, so a
+    redesign with other options still matches the same plant."""
+    physical = grid.model_dump(mode="json", by_alias=True, include={"voltage", "vsc", "dg", "line"})
+    canonical = json.dumps(physical, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
 
 

@@ -45,6 +45,8 @@ def test_grid_is_frozen_and_hash_is_stable(default_grid_data):
     with pytest.raises(Exception, match="frozen"):
         grid.name = "other"
     assert grid_hash(grid) == grid_hash(parse_grid(default_grid_data))
+    default_grid_data["design"]["graph"] = "hard"  # design options do not change the plant
+    assert grid_hash(grid) == grid_hash(parse_grid(default_grid_data))
     default_grid_data["dg"][0]["R_t_ohm"] = 0.05
     assert grid_hash(grid) != grid_hash(parse_grid(default_grid_data))
 

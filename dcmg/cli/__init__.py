@@ -11,12 +11,12 @@ import sys
 from collections.abc import Sequence
 
 from dcmg import __version__
-from dcmg.cli import demo, grid
+from dcmg.cli import demo, design, grid
 from dcmg.errors import DcmgError
 
 #: The subcommand modules, in the order ``dcmg --help`` lists them. Each provides
 #: ``register(subparsers)`` which adds its parser and sets ``func``.
-SUBCOMMANDS = (grid, demo)
+SUBCOMMANDS = (grid, design, demo)
 
 EXIT_ERROR = 2
 

@@ -1,0 +1,83 @@
+"""``dcmg design``: design, certify and write one gain file per node plus a report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from dcmg.atomic import write_atomic
+from dcmg.cli.grid import GRID_HELP
+from dcmg.design.certificate import certify, require
+from dcmg.design.export import gain_sets, report_data, report_markdown, topology_png
+from dcmg.design.pipeline import run_design
+from dcmg.gainfile import encode
+from dcmg.grid import Grid, resolve_grid
+
+METHODS = ("dissipative", "paper")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "design", help="design and certify controller gains and the communication topology"
+    )
+    parser.add_argument("grid", nargs="?", help=GRID_HELP)
+    parser.add_argument("--out", default="out/design", help="output folder for gain files and report")
+    parser.add_argument(
+        "--method", choices=METHODS, default="dissipative", help="design method (default: dissipative)"
+    )
+    parser.add_argument(
+        "--graph", choices=("hard", "soft"), help="override the grid's communication graph mode"
+    )
+    parser.add_argument(
+        "--solver", default="CLARABEL", help="cvxpy solver (results are re-checked numerically)"
+    )
+    parser.add_argument("--samples", type=int, default=100_000, help="sampled dissipation checks per DG")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.set_defaults(func=run)
+
+
+def with_graph(grid: Grid, graph: str | None) -> Grid:
+    if graph is None or graph == grid.design.graph:
+        return grid
+    return grid.model_copy(update={"design": grid.design.model_copy(update={"graph": graph})})
+
+
+def run(args: argparse.Namespace) -> int:
+    grid = with_graph(resolve_grid(args.grid), args.graph)
+    out = Path(args.out)
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if not args.quiet:
+            print(f"  {stage}: {done}/{total}", file=sys.stderr, flush=True)
+
+    if args.method == "paper":
+        from dcmg.cli.paper_report import run_paper
+
+        return run_paper(grid, out, args.solver, progress)
+
+    result = run_design(grid, solver=args.solver.upper(), progress=progress)
+    certificate = certify(result, samples=args.samples)
+    require(certificate)  # never write uncertified gains
+    gains = gain_sets(result, certificate)
+    data = report_data(result, certificate, gains)
+    out.mkdir(parents=True, exist_ok=True)
+    for gs in gains:
+        write_atomic(out / f"node{gs.node_id}.json", encode(gs))
+    write_atomic(out / "report.json", (json.dumps(data, indent=2) + "\n").encode())
+    write_atomic(out / "report.md", report_markdown(data).encode())
+    write_atomic(out / "topology.png", topology_png(result))
+    print(summary_line(data, out))
+    return 0
+
+
+def summary_line(data: dict, out: Path) -> str:
+    total = sum(data["stage_seconds"].values())
+    cert = data["certificate"]
+    return (
+        f"design {data['method']} for grid {data['grid']['name']!r}: certified "
+        f"(γ = {data['network']['gamma']:.4g}, slowest pole {cert['slowest_pole_per_s']:.3g} 1/s, "
+        f"{len(data['network']['links'])} links) in {total:.2f} s; "
+        f"{data['grid']['dgs']} gain files and report in {out}/"
+    )

@@ -1,0 +1,228 @@
+"""The independent certificate: numpy/scipy checks that never take the solver's word.
+
+A design is certified only when every check passes:
+
+- every local LMI, assembled at the returned values, is negative definite (both CPL
+  vertices), and every storage matrix is positive definite;
+- every line LMI is positive semidefinite;
+- the network LMI, assembled at the returned values, is positive definite;
+- per DG, the dissipation inequality Ṡ ≤ s(u, y) holds on ≥ 10⁵ random samples with the
+  *true* CPL current and the *true* dead-zone (inside the certified region), and on as
+  many samples with arbitrary members of both sectors;
+- the indices are consistent with the DC gain (at a steady state Ṡ = 0, so s ≥ 0);
+- the linearised networked closed loop is Hurwitz, and its H∞ norm from w to z does not
+  exceed the certified γ;
+- the sampled-data loop (ZOH, one tick of delay) is stable at the control period.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dcmg.design.linear import build_linear_network, hinf_norm, largest_stable_period, sampled_spectral_radius
+from dcmg.design.lines import line_lmi_matrix
+from dcmg.design.local import DGPlant, LocalDesign, local_lmi_violation, output_matrix, plant_matrices
+from dcmg.design.network_lmi import global_lmi_matrix
+from dcmg.design.pipeline import DesignResult
+from dcmg.errors import CertificateError
+from dcmg.model import FloatArray
+
+
+@dataclass(frozen=True)
+class Check:
+    """One check: ``value`` compared with ``threshold`` as ``relation`` says."""
+
+    name: str
+    passed: bool
+    value: float
+    threshold: float
+    relation: str
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class Certificate:
+    checks: tuple[Check, ...]
+    slowest_pole_per_s: float
+    hinf_norm: float
+    gamma: float
+    largest_stable_period_s: float
+    worst_sampled_margin: float
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    def failures(self) -> tuple[Check, ...]:
+        return tuple(c for c in self.checks if not c.passed)
+
+
+def _check(name: str, value: float, threshold: float, relation: str, detail: str = "") -> Check:
+    ok = {"<": value < threshold, "<=": value <= threshold, ">": value > threshold, ">=": value >= threshold}[
+        relation
+    ]
+    return Check(name, bool(ok), float(value), float(threshold), relation, detail)
+
+
+def sampled_dissipation_margin(
+    plant: DGPlant,
+    design: LocalDesign,
+    V_ref_V: float,
+    P_load_W: float,
+    headroom_low_V: float,
+    headroom_high_V: float,
+    samples: int,
+    rng: np.random.Generator,
+    arbitrary_sector_members: bool,
+) -> float:
+    """Worst relative margin (s − Ṡ) / (|x|² + |u|²) over random samples (≥ 0 certifies).
+
+    States are drawn so that V stays in the CPL band and the command stays in the region
+    where the regional dead-zone sector holds; ports are drawn at the scale of the DG.
+    """
+    C, L, R, Y = plant.C_t_F, plant.L_t_H, plant.R_t_ohm, plant.Y_load_S
+    v_lo, v_hi = plant.cpl.band_V
+    Vt = rng.uniform(v_lo - V_ref_V, v_hi - V_ref_V, samples)
+    It = rng.normal(0.0, plant.rated_current_A, samples)
+    vt = rng.normal(0.0, 0.2, samples)
+    iota = rng.normal(0.0, plant.rated_current_A, samples)
+    uG = rng.normal(0.0, 5.0, samples)
+    x = np.vstack([Vt, It, vt])
+    u_cmd = design.K @ x + uG
+    th = design.theta
+    inside = ((1 - th) * u_cmd <= headroom_high_V) & ((1 - th) * u_cmd >= -headroom_low_V)
+    x, iota, uG, u_cmd, Vt = x[:, inside], iota[inside], uG[inside], u_cmd[inside], Vt[inside]
+    if arbitrary_sector_members:
+        gamma = rng.uniform(plant.cpl.low_S, plant.cpl.high_S, Vt.size)
+        cpl_extra = -gamma * Vt  # h = −γ Ṽ
+        frac = rng.uniform(0.0, 1.0, Vt.size)
+        phi = -th * u_cmd * frac  # any φ with φ(φ + θũ) ≤ 0
+    else:
+        cpl_extra = P_load_W / (V_ref_V + Vt) - P_load_W / V_ref_V
+        sat = np.clip(u_cmd, -headroom_low_V, headroom_high_V)
+        phi = sat - u_cmd
+    xdot = np.vstack(
+        [
+            (x[1] - Y * x[0] - cpl_extra + iota) / C,
+            (-x[0] - R * x[1] + u_cmd + phi) / L,
+            x[0] - design.K_aw * phi,
+        ]
+    )
+    Sdot = 2 * np.einsum("in,ij,jn->n", x, design.P, xdot)
+    y = output_matrix(plant) @ x
+    u = np.vstack([iota, uG])
+    supply = (
+        -design.nu[0] * u[0] ** 2
+        - design.nu[1] * u[1] ** 2
+        + u[0] * y[0]
+        + u[1] * y[1]
+        - design.rho[0] * y[0] ** 2
+        - design.rho[1] * y[1] ** 2
+    )
+    scale = np.sum(x**2, axis=0) + np.sum(u**2, axis=0)
+    return float(np.min((supply - Sdot) / scale))
+
+
+def dc_consistency(plant: DGPlant, design: LocalDesign) -> float:
+    """Smallest eigenvalue of the supply's quadratic form on DC steady states (≥ 0 needed)."""
+    worst = np.inf
+    for gamma in (plant.cpl.low_S, plant.cpl.high_S):
+        A, b_iota, B = plant_matrices(plant, gamma)
+        Acl = A + B @ design.K[None, :]
+        Bu = np.hstack([b_iota, B])
+        G0 = -output_matrix(plant) @ np.linalg.solve(Acl, Bu)
+        X11 = -np.diag(design.nu)
+        X22 = -np.diag(design.rho)
+        form = X11 + 0.5 * (G0 + G0.T) + G0.T @ X22 @ G0
+        worst = min(worst, float(np.linalg.eigvalsh(form).min()))
+    return worst
+
+
+def certify(result: DesignResult, samples: int = 100_000, seed: int = 0) -> Certificate:
+    """Run every check on a design result (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    checks: list[Check] = []
+    op = result.operating_point
+    arr = result.arrays
+    for k, (plant, d) in enumerate(zip(result.plants, result.local, strict=True)):
+        checks.append(
+            _check(
+                f"{plant.name}: local LMI λ_max",
+                local_lmi_violation(plant, d, result.local_options),
+                0.0,
+                "<",
+            )
+        )
+        checks.append(_check(f"{plant.name}: storage λ_min", float(np.linalg.eigvalsh(d.P).min()), 0.0, ">"))
+        for arbitrary in (False, True):
+            margin = sampled_dissipation_margin(
+                plant,
+                d,
+                float(op.V_ref_V[k]),
+                float(arr.P_load_W[k]),
+                float(op.headroom_low_V[k]),
+                float(op.headroom_high_V[k]),
+                samples,
+                rng,
+                arbitrary,
+            )
+            what = "arbitrary sector members" if arbitrary else "true CPL and dead-zone"
+            checks.append(_check(f"{plant.name}: sampled dissipation ({what})", margin, -1e-9, ">="))
+        checks.append(
+            _check(f"{plant.name}: DC consistency of the indices", dc_consistency(plant, d), -1e-9, ">=")
+        )
+    for k, (ln, ind) in enumerate(zip(result.grid.line, result.lines, strict=True)):
+        lam = float(np.linalg.eigvalsh(line_lmi_matrix(ln.R_ohm, ln.L_H, ind)).min())
+        checks.append(_check(f"line {k + 1} ({ln.name}): line LMI λ_min", lam, -1e-12, ">="))
+    lam = float(
+        np.linalg.eigvalsh(
+            global_lmi_matrix(result.network, result.global_options, result.global_design)
+        ).min()
+    )
+    checks.append(_check("network LMI λ_min", lam, 0.0, ">"))
+
+    net = linear_network(result)
+    eig = np.linalg.eigvals(net.A)
+    slowest = float(np.max(eig.real))
+    checks.append(_check("linearised closed loop: max Re λ", slowest, 0.0, "<"))
+    gamma = result.global_design.gamma
+    if slowest < 0:
+        peak, _ = hinf_norm(net.A, net.B_w, result.global_options.weight_voltage * net.C_z)
+    else:
+        peak = np.inf
+    checks.append(_check("H∞ norm w → z vs certified γ", peak, gamma * (1 + 1e-6), "<="))
+    Ts = result.grid.design.control_period_s
+    rho_d = sampled_spectral_radius(net, Ts)
+    checks.append(_check(f"sampled-data spectral radius at T_s = {Ts:g} s", rho_d, 1.0, "<"))
+    worst = min(c.value for c in checks if "sampled dissipation" in c.name)
+    return Certificate(
+        checks=tuple(checks),
+        slowest_pole_per_s=slowest,
+        hinf_norm=float(peak),
+        gamma=gamma,
+        largest_stable_period_s=largest_stable_period(net),
+        worst_sampled_margin=worst,
+    )
+
+
+def linear_network(result: DesignResult):
+    """The linearised networked closed loop of a design (CPL at its equilibrium slope)."""
+    arr, op = result.arrays, result.operating_point
+    conductance = arr.Y_load_S - arr.P_load_W / op.V_ref_V**2
+    gains: FloatArray = np.vstack([d.K for d in result.local])
+    return build_linear_network(
+        arr.incidence, arr.R_t_ohm, arr.L_t_H, arr.C_t_F, conductance, arr.R_line_ohm, arr.L_line_H, gains
+    )
+
+
+def require(certificate: Certificate) -> None:
+    """Raise :class:`CertificateError` listing every failed check."""
+    if certificate.passed:
+        return
+    lines = [
+        f"{c.name}: {c.value:.6g} not {c.relation} {c.threshold:.6g} {c.detail}".rstrip()
+        for c in certificate.failures()
+    ]
+    raise CertificateError("the design failed its independent certificate:\n  - " + "\n  - ".join(lines))

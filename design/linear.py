@@ -1,0 +1,153 @@
+"""The linearised networked closed loop, for eigenvalues, H∞ norms and sampled-data checks.
+
+State order: [x̃_1, …, x̃_N, Ĩ_1, …, Ĩ_L] with x̃_i = [Ṽ_i, Ĩ_t,i, ṽ_i]. The CPL is
+linearised at its equilibrium slope −P/V_r² (one member of the certified sector), the
+dead-zone at zero (unsaturated). Inputs w = [w_v (N, A), w̄ (L, V)], outputs z = Ṽ (N, V).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from dcmg.model import FloatArray
+
+
+@dataclass(frozen=True)
+class LinearNetwork:
+    """ẋ = A x + B_u u_cmd + B_w w, z = C_z x; the converter command enters through B_u."""
+
+    A_open: FloatArray
+    """Plant without local feedback (commands held at u_S)."""
+    B_u: FloatArray
+    """N columns: ∂ẋ/∂u_i [1/H]."""
+    K: FloatArray
+    """N × n static feedback of the local controllers (ũ = K x)."""
+    B_w: FloatArray
+    C_z: FloatArray
+
+    @property
+    def A(self) -> FloatArray:
+        """Closed loop with continuous-time local feedback."""
+        return self.A_open + self.B_u @ self.K
+
+
+def build_linear_network(
+    incidence: FloatArray,
+    R_t: FloatArray,
+    L_t: FloatArray,
+    C_t: FloatArray,
+    conductance_S: FloatArray,
+    R_line: FloatArray,
+    L_line: FloatArray,
+    gains: FloatArray,
+) -> LinearNetwork:
+    """Assemble the linear networked model.
+
+    Parameters
+    ----------
+    conductance_S
+        Net small-signal conductance at each PCC: Y_L − P_L/V_r² [S].
+    gains
+        N × 3 local gains [k_V, k_C, k_I] per DG.
+    """
+    N, L = incidence.shape
+    n = 3 * N + L
+    A = np.zeros((n, n))
+    B_u = np.zeros((n, N))
+    K = np.zeros((N, n))
+    B_w = np.zeros((n, N + L))
+    C_z = np.zeros((N, n))
+    for i in range(N):
+        r = 3 * i
+        A[r, r] = -conductance_S[i] / C_t[i]
+        A[r, r + 1] = 1.0 / C_t[i]
+        A[r + 1, r] = -1.0 / L_t[i]
+        A[r + 1, r + 1] = -R_t[i] / L_t[i]
+        A[r + 2, r] = 1.0
+        B_u[r + 1, i] = 1.0 / L_t[i]
+        K[i, r : r + 3] = gains[i]
+        B_w[r, i] = 1.0 / C_t[i]
+        C_z[i, r] = 1.0
+        for k in range(L):
+            A[r, 3 * N + k] = -incidence[i, k] / C_t[i]
+    for k in range(L):
+        for i in range(N):
+            A[3 * N + k, 3 * i] = incidence[i, k] / L_line[k]
+        A[3 * N + k, 3 * N + k] = -R_line[k] / L_line[k]
+        B_w[3 * N + k, N + k] = 1.0 / L_line[k]
+    return LinearNetwork(A_open=A, B_u=B_u, K=K, B_w=B_w, C_z=C_z)
+
+
+def hinf_norm(
+    A: FloatArray, B: FloatArray, C: FloatArray, w_min: float = 1e-3, w_max: float = 1e5
+) -> tuple[float, float]:
+    """max_ω σ_max(C (jωI − A)⁻¹ B) and its frequency [rad/s], by a log sweep refined
+    around the peak (A must be Hurwitz)."""
+    n = A.shape[0]
+    eye = np.eye(n)
+
+    def gain(w: float) -> float:
+        return float(np.linalg.svd(C @ np.linalg.solve(1j * w * eye - A, B), compute_uv=False)[0])
+
+    grid = np.logspace(np.log10(w_min), np.log10(w_max), 600)
+    values = np.array([gain(w) for w in grid])
+    values = np.append(values, float(np.linalg.svd(C @ np.linalg.solve(-A, B), compute_uv=False)[0]))
+    k = int(np.argmax(values[:-1]))
+    best_w, best = (0.0, values[-1]) if values[-1] >= values[k] else (grid[k], values[k])
+    if best_w > 0:
+        lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+        for w in np.linspace(lo, hi, 400):
+            g = gain(w)
+            if g > best:
+                best, best_w = g, w
+    return best, best_w
+
+
+def sampled_spectral_radius(net: LinearNetwork, T_s: float) -> float:
+    """Spectral radius of the loop as the nodes run it.
+
+    The plant (PCC voltages, converter and line currents) is held by a ZOH over each
+    period; each node integrates its voltage error by forward Euler, v_{k+1} = v_k + T_s Ṽ_k,
+    and the command computed from the samples at k is applied over [k+1, k+2) — one tick
+    of computation delay.
+    """
+    n, m = net.B_u.shape
+    N = m
+    integ = np.array([3 * i + 2 for i in range(N)])
+    plant = np.setdiff1d(np.arange(n), integ)
+    Ap = net.A_open[np.ix_(plant, plant)]
+    Bp = net.B_u[plant]
+    np_ = plant.size
+    M = np.zeros((np_ + m, np_ + m))
+    M[:np_, :np_] = Ap
+    M[:np_, np_:] = Bp
+    E = expm(M * T_s)
+    Ad, Bd = E[:np_, :np_], E[:np_, np_:]
+    Kp = net.K[:, plant]
+    Kv = net.K[:, integ]  # N × N diagonal (k_I)
+    volt = np.zeros((N, np_))  # picks Ṽ_i out of the plant state
+    for i in range(N):
+        volt[i, int(np.searchsorted(plant, 3 * i))] = 1.0
+    # z = [x_p, v, u]
+    top = np.hstack([Ad, np.zeros((np_, N)), Bd])
+    mid = np.hstack([T_s * volt, np.eye(N), np.zeros((N, m))])
+    bottom = np.hstack([Kp, Kv, np.zeros((m, m))])
+    return float(np.max(np.abs(np.linalg.eigvals(np.vstack([top, mid, bottom])))))
+
+
+def largest_stable_period(net: LinearNetwork, upper_s: float = 0.05) -> float:
+    """Largest control period [s] for which the sampled-data loop is stable (bisection;
+    the loop is assumed stable for small periods)."""
+    lo, hi = 1e-6, upper_s
+    if sampled_spectral_radius(net, hi) < 1.0:
+        return hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if sampled_spectral_radius(net, mid) < 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return lo

@@ -1,0 +1,326 @@
+"""Local controller of one DG: gains by pole placement, dissipativity certified by an LMI.
+
+The DG error subsystem (converter, controller, PCC capacitor and ZIP load) has state
+x = [Ṽ, Ĩ_t, ṽ] (V, A, V·s) and is seen through *power-conjugate ports*:
+
+    inputs  ι   = current injected into the PCC by the lines, −Σ_l 𝓑_il Ĩ_l     [A]
+            u_G = distributed (consensus) part of the VSC command                [V]
+    outputs Ṽ   = PCC voltage error                                              [V]
+            y_s = Ĩ_t / P_n, per-unit converter current error                    [1]
+
+    ẋ = A(γ) x + b_ι ι + B (ũ + φ),   ũ = K x + u_G,   ṽ̇ = Ṽ − K_aw φ,
+
+with γ ∈ [a, b] the CPL's secant conductance on the voltage band (its two vertices are
+enough: the LMI is affine in γ) and φ the VSC dead-zone around u_S.
+
+Gains. K = [k_V, k_C, k_I] places the three poles of the unsaturated loop (ι = u_G = 0,
+worst CPL slope b) at −ω_i and −ζω_n ± jω_n√(1−ζ²):
+
+    L C s³ + (L g + C c) s² + (g c + a) s + b = 0,   a = 1 − k_V, c = R_t − k_C, b = −k_I,
+
+g = Y_L − b_CPL. Such gains always satisfy k_I L_t ≤ (1 − k_V)(R_t − k_C), the condition
+for the converter branch to be passive, so the DG port (ι → Ṽ) is passive too.
+Choosing gains first and certifying afterwards avoids the conservatism of a common
+Lyapunov matrix for pole region and dissipativity (measured in ``docs/theory.md``: with
+one matrix for both, the best input-feedforward index is ν_V ≈ −0.13 Ω, six times the
+line resistance, and composition fails).
+
+Certificate. With K and K_aw fixed the storage xᵀPx, the per-channel IF-OFP indices
+(ν, ρ) and the dead-zone multiplier enter linearly. The dead-zone is covered by the
+*regional* sector φ(φ + θ ũ) ≤ 0, which holds while |(1 − θ) ũ| ≤ headroom of the VSC
+command; θ = 1 is the global sector, for which no positive output index exists with
+integral action (measured), so the certificate is regional, like the CPL's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from dcmg.design.sectors import CplSector
+from dcmg.errors import InfeasibleDesign
+from dcmg.model import FloatArray
+
+#: Solver statuses that may be used (always followed by the independent check).
+ACCEPTED = ("optimal", "optimal_inaccurate")
+
+
+@dataclass(frozen=True)
+class DGPlant:
+    """What the local design needs to know about one DG (physical units)."""
+
+    name: str
+    R_t_ohm: float
+    L_t_H: float
+    C_t_F: float
+    Y_load_S: float
+    rated_current_A: float
+    cpl: CplSector
+    headroom_V: float
+    """Smallest distance of u_S to a VSC limit [V]."""
+
+
+@dataclass(frozen=True)
+class LocalOptions:
+    """Options of the local design."""
+
+    natural_frequency_per_s: float = 250.0
+    """ω_n of the voltage/current pole pair [rad/s]."""
+    damping: float = 0.7
+    """ζ of that pair."""
+    integral_pole_per_s: float = 50.0
+    """ω_i, the real pole set by the integral action [rad/s]."""
+    saturation_theta: float = 0.75
+    """θ of the regional dead-zone sector: certified while |ũ| ≤ headroom / (1 − θ)."""
+    nu_V_ohm: float = -2e-3
+    """Fixed input-feedforward index of the line port (a tiny shortage) [Ω]."""
+    rho_keep: float = 0.5
+    """Share of the best output index ρ_V kept when the anti-windup gain is enlarged."""
+    time_scale_per_s: float = 100.0
+    """ω_b used to scale the LMI (does not change the problem)."""
+    margin: float = 1e-6
+    """Strictness margin of the LMIs on the state and dead-zone rows (scaled units)."""
+    solver: str = "CLARABEL"
+    """cvxpy solver name; every result is re-checked numerically whatever the solver."""
+
+
+@dataclass(frozen=True)
+class LocalDesign:
+    """Certified local controller of one DG (physical units)."""
+
+    name: str
+    K: FloatArray
+    """[k_V (V/V), k_C (V/A), k_I (V/(V·s))]: ũ = k_V Ṽ + k_C Ĩ_t + k_I ṽ + u_G."""
+    K_aw: float
+    """Anti-windup gain of ṽ̇ = Ṽ − K_aw φ [1]."""
+    P: FloatArray
+    """Storage matrix in physical coordinates, S = xᵀ P x [J-like units]."""
+    nu: FloatArray
+    """[ν_V (Ω), ν_G (1/V·pu)]: input-feedforward indices (negative: shortage)."""
+    rho: FloatArray
+    """[ρ_V (S), ρ_G (V/pu)]: output-feedback indices."""
+    tau: float
+    """S-procedure multiplier of the dead-zone sector."""
+    theta: float
+    """Regional sector parameter θ (see module docstring)."""
+    command_region_V: float
+    """The certificate holds while |ũ| ≤ this [V]."""
+    poles_per_s: FloatArray
+    """Eigenvalues of the unsaturated loop at the worst CPL slope [1/s]."""
+    solve_time_s: float
+
+
+def plant_matrices(dg: DGPlant, gamma_S: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A(γ), b_ι and B of the DG error subsystem in physical units."""
+    C, L, R, Y = dg.C_t_F, dg.L_t_H, dg.R_t_ohm, dg.Y_load_S
+    A = np.array([[(-Y + gamma_S) / C, 1.0 / C, 0.0], [-1.0 / L, -R / L, 0.0], [1.0, 0.0, 0.0]])
+    b_iota = np.array([[1.0 / C], [0.0], [0.0]])
+    B = np.array([[0.0], [1.0 / L], [0.0]])
+    return A, b_iota, B
+
+
+def output_matrix(dg: DGPlant) -> FloatArray:
+    """C_y with y = [Ṽ, Ĩ_t / P_n] = C_y x."""
+    return np.array([[1.0, 0.0, 0.0], [0.0, 1.0 / dg.rated_current_A, 0.0]])
+
+
+def place_gains(dg: DGPlant, options: LocalOptions) -> FloatArray:
+    """K = [k_V, k_C, k_I] placing the unsaturated loop's poles (worst CPL slope).
+
+    Raises
+    ------
+    InfeasibleDesign
+        When the requested poles need k_C > R_t or k_V > 1 (a non-passive converter) —
+        the load conductance is then too small for that bandwidth.
+    """
+    C, L, R = dg.C_t_F, dg.L_t_H, dg.R_t_ohm
+    g = dg.Y_load_S - dg.cpl.high_S
+    wn, z, wi = options.natural_frequency_per_s, options.damping, options.integral_pole_per_s
+    c = (L * C * (wi + 2 * z * wn) - L * g) / C
+    a = L * C * (wn**2 + 2 * z * wi * wn) - g * c
+    b = L * C * wi * wn**2
+    if c <= 0 or a <= 0:
+        raise InfeasibleDesign(
+            f"{dg.name}: poles at ω_n = {wn:g} rad/s, ω_i = {wi:g} rad/s need R_t − k_C = {c:.4g} Ω and "
+            f"1 − k_V = {a:.4g}; both must be positive"
+        )
+    return np.array([1.0 - a, R - c, -b])
+
+
+def default_anti_windup(K: FloatArray, options: LocalOptions) -> float:
+    """Back-calculation gain: the saturated integrator relaxes at ω_i (K_aw |k_I| = ω_i)."""
+    return options.integral_pole_per_s / abs(K[2])
+
+
+#: Scaling of the port rows in the LMI (ι in units of 10 A, u_G in volts): a congruence,
+#: so it changes only the conditioning seen by the solver.
+PORT_SCALE = np.array([10.0, 1.0])
+
+
+def _lmi(
+    dg: DGPlant, K: FloatArray, K_aw: float, gamma_S: float, options: LocalOptions, P, nu, rho, tau, lib
+):
+    """The local dissipativity LMI (scaled), built with ``lib`` = cvxpy or numpy.
+
+    Rows: scaled state (3), ports ι and u_G (2, scaled by ``PORT_SCALE``), dead-zone (1).
+    The quadratic form is  Ṡ − s(u, y) + 2τ·(−φ (φ + θ ũ))  in scaled time.
+    """
+    w = options.time_scale_per_s
+    T = np.diag([1.0, 1.0, w])
+    Ti = np.linalg.inv(T)
+    D = np.diag(PORT_SCALE)
+    K_s = K[None, :] @ Ti
+    Cy_s = output_matrix(dg) @ Ti
+    A, b_iota, B = plant_matrices(dg, gamma_S)
+    A_s = T @ (A + B @ K[None, :]) @ Ti / w
+    Bu_s = T @ np.hstack([b_iota, B]) / w @ D
+    Baw_s = np.array([[0.0], [1.0 / (dg.L_t_H * w)], [-K_aw]])
+    eG = D @ np.array([[0.0], [1.0]])
+    theta = options.saturation_theta
+    diag = cp.diag if lib is cp else np.diag
+    xx = P @ A_s + A_s.T @ P + Cy_s.T @ diag(rho) @ Cy_s / w
+    xu = P @ Bu_s - 0.5 * Cy_s.T @ D / w
+    uu = D @ diag(nu) @ D / w
+    xphi = P @ Baw_s - tau * theta * K_s.T
+    phiphi = -2 * tau * np.ones((1, 1))
+    if lib is cp:
+        phiphi = cp.reshape(-2 * tau, (1, 1), order="C")
+        return cp.bmat([[xx, xu, xphi], [xu.T, uu, -tau * theta * eG], [xphi.T, -tau * theta * eG.T, phiphi]])
+    return np.block([[xx, xu, xphi], [xu.T, uu, -tau * theta * eG], [xphi.T, -tau * theta * eG.T, phiphi]])
+
+
+def _certify(
+    dg: DGPlant,
+    K: FloatArray,
+    K_aw: float,
+    options: LocalOptions,
+    rho_V_min: float | None,
+    saturation: bool = True,
+):
+    """Constraints of the local LMI for fixed gains, and its variables (P scaled)."""
+    P = cp.Variable((3, 3), symmetric=True, name="P")
+    nu_G = cp.Variable(name="nu_G")
+    rho = cp.Variable(2, name="rho")
+    tau = cp.Variable(name="tau")
+    cons = [P >> 1e-4 * np.eye(3), P << 1e4 * np.eye(3), tau >= 0, tau <= 1e4, nu_G <= -1e-6, nu_G >= -1e3]
+    cons += [rho >= -1e3, rho <= 1e3]
+    if rho_V_min is not None:
+        cons.append(rho[0] >= rho_V_min)
+    nu = cp.hstack([options.nu_V_ohm, nu_G])
+    for gamma in (dg.cpl.low_S, dg.cpl.high_S):
+        lmi = _lmi(
+            dg, K, K_aw if saturation else 0.0, gamma, options, P, nu, rho, tau if saturation else 0.0, cp
+        )
+        if not saturation:
+            lmi = lmi[:5, :5]
+        cons.append((lmi + lmi.T) / 2 << -np.diag(_margins(options, lmi.shape[0])))
+    return cons, P, nu_G, rho, tau
+
+
+def _margins(options: LocalOptions, size: int) -> FloatArray:
+    """Strictness margins per row: ε on the state and dead-zone rows, a tenth of the fixed
+    line-port shortage on the port rows (strictness must not fight the shortage itself)."""
+    eps = options.margin
+    port = 0.1 * abs(options.nu_V_ohm) * PORT_SCALE[0] ** 2 / options.time_scale_per_s
+    m = np.full(size, eps)
+    m[3:5] = min(eps, port)
+    return m
+
+
+def local_lmi_matrix(dg: DGPlant, design: LocalDesign, gamma_S: float, options: LocalOptions) -> FloatArray:
+    """The assembled local LMI at the design's values (numpy), for the independent check.
+
+    A certified design has ``max eig(M + diag(margins)/2) < 0``.
+    """
+    w = options.time_scale_per_s
+    Ti = np.linalg.inv(np.diag([1.0, 1.0, w]))
+    P_s = Ti.T @ design.P @ Ti
+    return _lmi(dg, design.K, design.K_aw, gamma_S, options, P_s, design.nu, design.rho, design.tau, np)
+
+
+def local_lmi_violation(dg: DGPlant, design: LocalDesign, options: LocalOptions) -> float:
+    """max over both CPL vertices of λ_max(M + ½·diag(margins)); negative means certified."""
+    half = 0.5 * np.diag(_margins(options, 6))
+    return max(
+        float(np.linalg.eigvalsh(local_lmi_matrix(dg, design, g, options) + half).max())
+        for g in (dg.cpl.low_S, dg.cpl.high_S)
+    )
+
+
+def _solve(cons, objective, solver: str = "CLARABEL") -> tuple[str, float]:
+    """Solve; returns the status and the solver's own time [s]."""
+    problem = cp.Problem(objective, cons)
+    settings = {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10} if solver == "CLARABEL" else {}
+    try:
+        with warnings.catch_warnings():  # "may be inaccurate": every result is re-checked
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=solver, **settings)
+    except cp.SolverError:
+        return "solver_error", 0.0
+    return problem.status, float(problem.solver_stats.solve_time or 0.0)
+
+
+def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDesign:
+    """Place the gains, choose the anti-windup gain and certify the DG's dissipativity.
+
+    The anti-windup gain starts from back-calculation (:func:`default_anti_windup`) and is
+    halved until the certified ρ_V keeps ``rho_keep`` of its value without saturation.
+
+    Raises
+    ------
+    InfeasibleDesign
+        When no anti-windup gain gives a certified positive ρ_V.
+    """
+    K = place_gains(dg, options)
+    A, _, B = plant_matrices(dg, dg.cpl.high_S)
+    poles = np.linalg.eigvals(A + B @ K[None, :])
+    elapsed = 0.0
+
+    # Best ρ_V of the unsaturated loop: the reference for the anti-windup trade-off.
+    cons, P, nu_G, rho, tau = _certify(dg, K, 0.0, options, None, saturation=False)
+    status, dt = _solve(cons, cp.Maximize(rho[0]), options.solver)
+    elapsed += dt
+    if status not in ACCEPTED or rho.value is None or rho.value[0] <= 0:
+        raise InfeasibleDesign(
+            f"{dg.name}: no positive output index ρ_V even without saturation (status {status!r}); "
+            f"the load conductance {dg.Y_load_S:.4g} S minus the CPL's {dg.cpl.high_S:.4g} S is too small"
+        )
+    rho_target = options.rho_keep * float(rho.value[0])
+
+    K_aw = default_anti_windup(K, options)
+    status = "not solved"
+    for _ in range(12):
+        for strictness in (1.0, 10.0, 100.0):
+            opts = dataclasses.replace(options, margin=options.margin * strictness)
+            cons, P, nu_G, rho, tau = _certify(dg, K, K_aw, opts, rho_target)
+            status, dt = _solve(cons, cp.Maximize(rho[1] + nu_G), options.solver)
+            elapsed += dt
+            if status not in ACCEPTED or P.value is None:
+                break  # more strictness will not help; try a smaller anti-windup gain
+            w = options.time_scale_per_s
+            T = np.diag([1.0, 1.0, w])
+            design = LocalDesign(
+                name=dg.name,
+                K=K,
+                K_aw=K_aw,
+                P=T.T @ P.value @ T,
+                nu=np.array([options.nu_V_ohm, float(nu_G.value)]),
+                rho=np.asarray(rho.value, dtype=float),
+                tau=float(tau.value),
+                theta=options.saturation_theta,
+                command_region_V=dg.headroom_V / (1.0 - options.saturation_theta),
+                poles_per_s=poles,
+                solve_time_s=elapsed,
+            )
+            # Accept only what the numerical check confirms strictly (half the margin).
+            if local_lmi_violation(dg, design, options) < 0:
+                return dataclasses.replace(design, solve_time_s=elapsed)
+        K_aw *= 0.5
+    raise InfeasibleDesign(
+        f"{dg.name}: no anti-windup gain down to {K_aw:.3g} keeps ρ_V ≥ {rho_target:.4g} S under the "
+        f"regional dead-zone sector θ = {options.saturation_theta:g} (last status {status!r})"
+    )

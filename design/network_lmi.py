@@ -1,0 +1,264 @@
+"""Global consensus and communication-topology co-design (corrected Th. "CentralizedTopologyDesign").
+
+Subsystems: N DG error subsystems with ports (ι, u_G) → (Ṽ, y_s) and IF-OFP indices
+(ν_V, ν_G, ρ_V, ρ_G) from :mod:`dcmg.design.local`, and L lines ū → Ĩ with (ν̄, ρ̄) from
+:mod:`dcmg.design.lines`. The interconnection is
+
+    ι = −𝓑 Ĩ + w_v,   ū = 𝓑ᵀ Ṽ + w̄,   u_G = M y_s,   M_ij = −k_ij (i ≠ j), M_ii = Σ_j k_ij,
+
+i.e. u_G,i = Σ_j k_ij (y_s,i − y_s,j): the paper's consensus on per-unit currents, with
+k_ij the gain DG i applies to what it hears from DG j [V/pu]. Performance outputs are the
+voltage errors and the sharing deviations y_s − mean(y_s); disturbances are the PCC
+current w_v [A] and the line voltage w̄ [V].
+
+With v = [Ṽ, y_s, Ĩ, w_v, w̄] the network is L2-stable with gain γ from w to z if
+Σ p_k s_k + zᵀz − γ² wᵀw ≤ 0 for every v (Prop. "synthesizeM"). Only the u_G rows depend
+on the unknown M; with Q = diag(p |ν_G|) M (zero row sums, the sparsity of the links) and
+a Schur complement on those rows alone, the condition is the LMI
+
+    [[diag(p |ν_G|), Q S_s], [S_sᵀ Qᵀ, −Φ(p, p̄, Q, γ²)]] ≻ 0,
+
+of size 4N + 2L (the paper's W is 6N + 3L + more). Every other row is fixed, so no
+subsystem other than the consensus inputs needs ν < 0, and no slack matrix is used: a
+solver "success" must pass the eigenvalue check of :func:`global_lmi_matrix`.
+
+Topology: the objective adds Σ c_ij |Q_ij| (link costs from distance, halved for physical
+neighbours) to c_γ γ², with iteratively re-weighted ℓ1 to reach true zeros; links below a
+threshold are pruned and the gains re-optimised on the remaining support.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from dcmg.design.lines import LineIndices
+from dcmg.design.local import LocalDesign
+from dcmg.errors import InfeasibleDesign
+from dcmg.model import FloatArray
+
+ACCEPTED = ("optimal", "optimal_inaccurate")
+
+
+@dataclass(frozen=True)
+class GlobalOptions:
+    """Options of the global co-design."""
+
+    weight_voltage: float = 1.0
+    """z_V = q_V Ṽ [1/V · V]."""
+    weight_sharing: float = 1.0
+    """z_s = q_s (y_s − mean y_s)."""
+    cost_gamma: float = 1.0
+    """c_γ: weight of γ² in the objective."""
+    gamma_sq_max: float = 1e3
+    """γ̄: upper bound on γ²."""
+    consensus: bool = False
+    """Co-design the consensus channel u_G ← y_s. Off by default: with per-channel
+    (diagonal) supply rates the DG's consensus output has no positive index (ρ_G ≈ −7 …
+    −24 V/pu measured, because injected line current reaches the converter current 1:1 at
+    DC), so the LMI is infeasible with it; without it the network is certified."""
+    reweight_iterations: int = 3
+    prune_relative: float = 1e-3
+    """Links with |k_ij| below this share of the largest |k| are removed."""
+    margin: float = 1e-7
+    solver: str = "CLARABEL"
+
+
+@dataclass(frozen=True)
+class GlobalDesign:
+    """Consensus gains, topology and the certified L2 gain."""
+
+    consensus_gain: FloatArray
+    """k (N × N): k[i, j] is DG i's gain on DG j's per-unit current [V/pu]; diagonal 0."""
+    links: tuple[tuple[int, int], ...]
+    """(i, j): DG i listens to DG j (0-based matrix indices)."""
+    gamma: float
+    """Certified L2 gain from w to z."""
+    p: FloatArray
+    p_bar: FloatArray
+    Q: FloatArray
+    communication_cost: float
+    status: str
+    solve_time_s: float
+
+
+@dataclass(frozen=True)
+class NetworkData:
+    """What the global LMI needs, gathered from the local designs and the grid."""
+
+    incidence: FloatArray
+    dg: tuple[LocalDesign, ...]
+    lines: tuple[LineIndices, ...]
+    allowed: FloatArray
+    """N × N 0/1 mask of allowed links (diagonal 0)."""
+    link_cost: FloatArray
+    """N × N communication cost c_ij of each link."""
+
+
+def _selectors(N: int, L: int):
+    n = 2 * N + L + N + L
+    eye = np.eye(n)
+    S_V = eye[0:N]
+    S_s = eye[N : 2 * N]
+    S_I = eye[2 * N : 2 * N + L]
+    S_wv = eye[2 * N + L : 3 * N + L]
+    S_wl = eye[3 * N + L : n]
+    return S_V, S_s, S_I, S_wv, S_wl
+
+
+def _he(X):
+    return X + X.T
+
+
+def _phi(net: NetworkData, options: GlobalOptions, p, p_bar, Q, gamma_sq, lib):
+    """Φ: the quadratic form Σ p s + zᵀz − γ² wᵀw without the Schur-complemented part.
+
+    Without the consensus channel the y_s rows and columns are dropped by the caller.
+    """
+    B = net.incidence
+    N, L = B.shape
+    S_V, S_s, S_I, S_wv, S_wl = _selectors(N, L)
+    F_iota = -B @ S_I + S_wv
+    F_ubar = B.T @ S_V + S_wl
+    nu_V = np.array([-d.nu[0] for d in net.dg])  # |ν_V|
+    nu_G = np.array([-d.nu[1] for d in net.dg])  # |ν_G|
+    rho_V = np.array([d.rho[0] for d in net.dg])
+    rho_G = np.array([d.rho[1] for d in net.dg])
+    nu_l = np.array([-ln.nu_S for ln in net.lines])
+    rho_l = np.array([ln.rho_ohm for ln in net.lines])
+    diag = cp.diag if lib is cp else np.diag
+    mul = cp.multiply if lib is cp else np.multiply
+    phi = (
+        F_iota.T @ diag(mul(p, nu_V)) @ F_iota
+        + 0.5 * _he(F_iota.T @ diag(p) @ S_V)
+        - S_V.T @ diag(mul(p, rho_V)) @ S_V
+        - (S_s.T @ diag(mul(p, rho_G)) @ S_s if options.consensus else 0)
+        + F_ubar.T @ diag(mul(p_bar, nu_l)) @ F_ubar
+        + 0.5 * _he(F_ubar.T @ diag(p_bar) @ S_I)
+        - S_I.T @ diag(mul(p_bar, rho_l)) @ S_I
+        + (0.5 * _he(S_s.T @ Q.T @ np.diag(1.0 / nu_G) @ S_s) if options.consensus else 0)
+    )
+    center = np.eye(N) - np.ones((N, N)) / N
+    H = options.weight_voltage * S_V
+    if options.consensus:
+        H = np.vstack([H, options.weight_sharing * center @ S_s])
+    S_w = np.vstack([S_wv, S_wl])
+    return phi + H.T @ H - gamma_sq * (S_w.T @ S_w)
+
+
+def global_lmi_matrix(net: NetworkData, options: GlobalOptions, design: GlobalDesign) -> FloatArray:
+    """The assembled global LMI at the design's values (numpy); certified iff ≻ 0."""
+    N, L = net.incidence.shape
+    _, S_s, *_ = _selectors(N, L)
+    nu_G = np.array([-d.nu[1] for d in net.dg])
+    phi = _phi(net, options, design.p, design.p_bar, design.Q, design.gamma**2, np)
+    if not options.consensus:
+        keep = _kept_rows(N, L)
+        return -phi[np.ix_(keep, keep)]
+    top = np.hstack([np.diag(design.p * nu_G), design.Q @ S_s])
+    return np.vstack([top, np.hstack([(design.Q @ S_s).T, -phi])])
+
+
+def _kept_rows(N: int, L: int) -> np.ndarray:
+    """Rows of v without the y_s block (used when there is no consensus channel)."""
+    return np.r_[0:N, 2 * N : 4 * N + 2 * L - N]
+
+
+def _solve_once(net: NetworkData, options: GlobalOptions, weights: FloatArray, support: FloatArray):
+    N, L = net.incidence.shape
+    _, S_s, *_ = _selectors(N, L)
+    nu_G = np.array([-d.nu[1] for d in net.dg])
+    p = cp.Variable(N, name="p")
+    p_bar = cp.Variable(L, name="p_bar")
+    gamma_sq = cp.Variable(name="gamma_sq")
+    off = cp.Variable((N, N), name="Q_offdiag")
+    Q = off - cp.diag(cp.sum(off, axis=1))  # zero row sums: consensus vanishes at equal sharing
+    cons = [p >= 1e-3, p_bar >= 1e-3, cp.sum(p) + cp.sum(p_bar) <= 1e3, gamma_sq >= 0]
+    cons += [gamma_sq <= options.gamma_sq_max, cp.multiply(1 - support, off) == 0]
+    phi = _phi(net, options, p, p_bar, Q, gamma_sq, cp)
+    if options.consensus:
+        W = cp.bmat([[cp.diag(cp.multiply(p, nu_G)), Q @ S_s], [(Q @ S_s).T, -phi]])
+    else:
+        keep = _kept_rows(N, L)
+        W = -phi[keep][:, keep]
+        cons.append(off == 0)
+    cons.append((W + W.T) / 2 >> options.margin * np.eye(W.shape[0]))
+    objective = options.cost_gamma * gamma_sq + cp.sum(cp.multiply(weights * net.link_cost, cp.abs(off)))
+    problem = cp.Problem(cp.Minimize(objective), cons)
+    try:
+        with warnings.catch_warnings():  # "may be inaccurate": every result is re-checked
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=options.solver)
+    except cp.SolverError:
+        return "solver_error", None, 0.0
+    elapsed = float(problem.solver_stats.solve_time or 0.0)
+    if problem.status not in ACCEPTED or p.value is None:
+        return problem.status, None, elapsed
+    Qv = off.value - np.diag(off.value.sum(axis=1))
+    return problem.status, (p.value, p_bar.value, Qv, float(gamma_sq.value)), elapsed
+
+
+def design_global(net: NetworkData, options: GlobalOptions = GlobalOptions()) -> GlobalDesign:
+    """Co-design consensus gains and topology; returns a design that the numerical check
+    of :func:`global_lmi_matrix` confirms (λ_min > 0).
+
+    Raises
+    ------
+    InfeasibleDesign
+        When the LMI has no certified solution even with every allowed link.
+    """
+    N = net.incidence.shape[0]
+    support = net.allowed.copy()
+    weights = np.ones((N, N))
+    elapsed = 0.0
+    result = None
+    status = "not solved"
+    for _ in range(max(1, options.reweight_iterations)):
+        status, result, dt = _solve_once(net, options, weights, support)
+        elapsed += dt
+        if result is None:
+            break
+        off = np.abs(result[2] - np.diag(np.diag(result[2])))
+        weights = 1.0 / (off / (off.max() + 1e-12) + 1e-3)
+    if result is None:
+        raise InfeasibleDesign(f"global LMI: solver status {status!r} with every allowed link available")
+    # Prune weak links, re-optimise γ on the remaining support (no ℓ1 cost).
+    p, p_bar, Q, _ = result
+    nu_G = np.array([-d.nu[1] for d in net.dg])
+    k = -(Q / (p * nu_G)[:, None])
+    np.fill_diagonal(k, 0.0)
+    kmax = np.abs(k).max()
+    keep = (np.abs(k) > options.prune_relative * kmax) if kmax > 1e-9 else np.zeros_like(k, dtype=bool)
+    polish = GlobalOptions(**{**options.__dict__, "reweight_iterations": 1})
+    status, polished, dt = _solve_once(net, polish, np.zeros((N, N)), keep.astype(float))
+    elapsed += dt
+    if polished is not None:
+        result = polished
+        support = keep.astype(float)
+    p, p_bar, Q, gamma_sq = result
+    k = -(Q / (p * nu_G)[:, None])
+    np.fill_diagonal(k, 0.0)
+    k[support == 0] = 0.0
+    if not options.consensus:
+        k[:] = 0.0
+    links = tuple((i, j) for i in range(N) for j in range(N) if i != j and k[i, j] != 0.0)
+    design = GlobalDesign(
+        consensus_gain=k,
+        links=links,
+        gamma=float(np.sqrt(max(gamma_sq, 0.0))),
+        p=np.asarray(p),
+        p_bar=np.asarray(p_bar),
+        Q=Q,
+        communication_cost=float(sum(net.link_cost[i, j] for i, j in links)),
+        status=status,
+        solve_time_s=elapsed,
+    )
+    lam = float(np.linalg.eigvalsh(global_lmi_matrix(net, options, design)).min())
+    if lam <= 0:
+        raise InfeasibleDesign(
+            f"global LMI: the solver reported {status!r} but the assembled matrix has λ_min = {lam:.3g} ≤ 0"
+        )
+    return design

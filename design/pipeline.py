@@ -1,0 +1,162 @@
+"""The default design pipeline: operating point → local designs → lines → network LMI.
+
+Pure: the pipeline takes a grid and options and returns a frozen :class:`DesignResult`.
+Progress is reported through an optional callback and stage times through an injected
+clock, so the CLI decides what is printed and measured.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dcmg.design.lines import LineIndices, line_indices
+from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
+from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
+from dcmg.design.operating_point import OperatingPoint, solve_operating_point
+from dcmg.design.sectors import cpl_sector
+from dcmg.errors import InfeasibleDesign
+from dcmg.grid import Grid, distance, grid_hash
+from dcmg.model import GridArrays, grid_arrays
+
+Progress = Callable[[str, int, int], None]
+"""progress(stage, done, total)"""
+
+METHOD = "dissipative"
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """Everything the designer decided, and how long each stage took."""
+
+    method: str
+    grid: Grid
+    grid_hash: str
+    arrays: GridArrays
+    operating_point: OperatingPoint
+    plants: tuple[DGPlant, ...]
+    local: tuple[LocalDesign, ...]
+    lines: tuple[LineIndices, ...]
+    network: NetworkData
+    global_design: GlobalDesign
+    local_options: LocalOptions
+    global_options: GlobalOptions
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+
+
+def local_options_for(grid: Grid, solver: str = "CLARABEL") -> LocalOptions:
+    """Local-design options from the grid's design section: the voltage-loop bandwidth
+    follows the control period (ω_n T_s = 0.25 rad, ω_i = ω_n / 5)."""
+    wn = 0.25 / grid.design.control_period_s
+    return LocalOptions(natural_frequency_per_s=wn, integral_pole_per_s=wn / 5.0, solver=solver)
+
+
+def global_options_for(grid: Grid, solver: str = "CLARABEL") -> GlobalOptions:
+    """Network-LMI options from the grid's design section."""
+    return GlobalOptions(cost_gamma=grid.design.cost_gamma, gamma_sq_max=grid.design.gamma_bar, solver=solver)
+
+
+def link_costs(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """(allowed, cost) N × N: which links the graph mode allows and what each costs."""
+    N = grid.n_dg
+    adjacent = np.zeros((N, N), dtype=bool)
+    for ln in grid.line:
+        a, b = grid.index_of(ln.from_dg), grid.index_of(ln.to_dg)
+        adjacent[a, b] = adjacent[b, a] = True
+    cost = np.zeros((N, N))
+    for i in range(N):
+        for j in range(N):
+            if i != j:
+                c = grid.design.cost_distance * distance(grid.dg[i], grid.dg[j])
+                cost[i, j] = c * (grid.design.physical_link_factor if adjacent[i, j] else 1.0)
+    allowed = adjacent.astype(float) if grid.design.graph == "hard" else 1.0 - np.eye(N)
+    return allowed, cost
+
+
+def dg_plants(grid: Grid, arrays: GridArrays, op: OperatingPoint) -> tuple[DGPlant, ...]:
+    band = (grid.voltage.min_V, grid.voltage.max_V)
+    return tuple(
+        DGPlant(
+            name=d.name,
+            R_t_ohm=float(arrays.R_t_ohm[k]),
+            L_t_H=float(arrays.L_t_H[k]),
+            C_t_F=float(arrays.C_t_F[k]),
+            Y_load_S=float(arrays.Y_load_S[k]),
+            rated_current_A=float(arrays.rated_current_A[k]),
+            cpl=cpl_sector(float(arrays.P_load_W[k]), float(op.V_ref_V[k]), *band),
+            headroom_V=float(min(op.headroom_low_V[k], op.headroom_high_V[k])),
+        )
+        for k, d in enumerate(grid.dg)
+    )
+
+
+def run_design(
+    grid: Grid,
+    *,
+    local_options: LocalOptions | None = None,
+    global_options: GlobalOptions | None = None,
+    solver: str = "CLARABEL",
+    progress: Progress | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> DesignResult:
+    """Design and certify (by the LMIs; the independent check is :func:`certify`).
+
+    Raises
+    ------
+    InfeasibleOperatingPoint, InfeasibleDesign
+        Naming the stage and the reason.
+    """
+    report = progress or (lambda stage, done, total: None)
+    seconds: dict[str, float] = {}
+    lopts = local_options or local_options_for(grid, solver)
+    gopts = global_options or global_options_for(grid, solver)
+
+    t = clock()
+    arrays = grid_arrays(grid)
+    names = tuple(d.name for d in grid.dg)
+    op = solve_operating_point(arrays, grid.voltage.min_V, grid.voltage.max_V, dg_names=names)
+    seconds["operating point"] = clock() - t
+    report("operating point", 1, 1)
+
+    plants = dg_plants(grid, arrays, op)
+    t = clock()
+    local: list[LocalDesign] = []
+    for k, plant in enumerate(plants):
+        local.append(design_local(plant, lopts))
+        report("local LMIs", k + 1, len(plants))
+    seconds["local LMIs"] = clock() - t
+
+    t = clock()
+    lines = tuple(line_indices(ln.R_ohm, ln.L_H) for ln in grid.line)
+    seconds["line indices"] = clock() - t
+    report("line indices", 1, 1)
+
+    allowed, cost = link_costs(grid)
+    net = NetworkData(
+        incidence=arrays.incidence, dg=tuple(local), lines=lines, allowed=allowed, link_cost=cost
+    )
+    t = clock()
+    try:
+        glob = design_global(net, gopts)
+    except InfeasibleDesign as exc:
+        raise InfeasibleDesign(f"global LMI: {exc}") from exc
+    seconds["global LMI"] = clock() - t
+    report("global LMI", 1, 1)
+    return DesignResult(
+        method=METHOD,
+        grid=grid,
+        grid_hash=grid_hash(grid),
+        arrays=arrays,
+        operating_point=op,
+        plants=plants,
+        local=tuple(local),
+        lines=lines,
+        network=net,
+        global_design=glob,
+        local_options=lopts,
+        global_options=gopts,
+        stage_seconds=seconds,
+    )

@@ -1,0 +1,112 @@
+"""The default designer: certified on real grids, and the certificate catches broken designs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from dcmg.design.certificate import certify, require
+from dcmg.design.linear import sampled_spectral_radius
+from dcmg.design.lines import line_indices, line_lmi_matrix
+from dcmg.design.local import place_gains, plant_matrices
+from dcmg.design.pipeline import run_design
+from dcmg.errors import CertificateError
+from dcmg.generate import random_grid
+from dcmg.grid import builtin_grid
+
+SAMPLES = 20_000
+
+
+@pytest.fixture(scope="module")
+def default_design():
+    result = run_design(builtin_grid())
+    return result, certify(result, samples=SAMPLES)
+
+
+def test_default_grid_is_certified(default_design):
+    result, cert = default_design
+    assert cert.passed, [c.name for c in cert.failures()]
+    assert cert.slowest_pole_per_s < 0
+    assert cert.hinf_norm <= cert.gamma
+    assert cert.largest_stable_period_s > result.grid.design.control_period_s
+    # Every DG: positive output index on the line port, small shortage on it.
+    for d in result.local:
+        assert d.rho[0] > 0.05
+        assert -0.01 < d.nu[0] < 0
+        assert d.K_aw > 0
+
+
+def test_poles_are_where_they_were_placed(default_design):
+    result, _ = default_design
+    opts = result.local_options
+    wn, z, wi = opts.natural_frequency_per_s, opts.damping, opts.integral_pole_per_s
+    wanted = np.sort_complex(
+        np.array([-wi, -z * wn + 1j * wn * np.sqrt(1 - z**2), -z * wn - 1j * wn * np.sqrt(1 - z**2)])
+    )
+    for plant, d in zip(result.plants, result.local, strict=True):
+        A, _, B = plant_matrices(plant, plant.cpl.high_S)
+        got = np.sort_complex(np.linalg.eigvals(A + B @ d.K[None, :]))
+        np.testing.assert_allclose(got, wanted, rtol=1e-8)
+        assert np.array_equal(place_gains(plant, opts), d.K)
+
+
+def test_certificate_rejects_sign_flipped_gains(default_design):
+    result, _ = default_design
+    flipped = tuple(dataclasses.replace(d, K=-d.K) for d in result.local)
+    broken = dataclasses.replace(result, local=flipped)
+    cert = certify(broken, samples=SAMPLES)
+    assert not cert.passed
+    names = " ".join(c.name for c in cert.failures())
+    assert "local LMI" in names and "closed loop" in names
+    with pytest.raises(CertificateError, match="failed its independent certificate"):
+        require(cert)
+
+
+def test_certificate_rejects_optimistic_indices(default_design):
+    result, _ = default_design
+    optimistic = tuple(dataclasses.replace(d, rho=d.rho * np.array([5.0, 1.0])) for d in result.local)
+    cert = certify(dataclasses.replace(result, local=optimistic), samples=SAMPLES)
+    failed = [c.name for c in cert.failures()]
+    assert any("local LMI" in n for n in failed)
+    assert any("sampled dissipation" in n for n in failed)
+    assert any("DC consistency" in n for n in failed) or any("sampled" in n for n in failed)
+
+
+def test_certificate_rejects_an_optimistic_gamma(default_design):
+    result, _ = default_design
+    glob = dataclasses.replace(result.global_design, gamma=result.global_design.gamma / 10)
+    cert = certify(dataclasses.replace(result, global_design=glob), samples=SAMPLES)
+    assert any("network LMI" in c.name for c in cert.failures())
+
+
+@pytest.mark.parametrize("nu", [0.0, -0.01, -1.0, -30.0])
+def test_line_indices_are_the_front_of_the_lemma(nu):
+    R, L = 0.0210746, 0.00925598
+    ind = line_indices(R, L, nu)
+    assert ind.rho_ohm == pytest.approx(R + R**2 * abs(nu))
+    assert np.linalg.eigvalsh(line_lmi_matrix(R, L, ind)).min() >= -1e-12
+    # Oracle: maximise ρ̄ over the storage P̄ with an SDP solver.
+    P = cp.Variable()
+    rho = cp.Variable()
+    M = cp.bmat([[2 * P * R / L - rho, 0.5 - P / L], [0.5 - P / L, -nu]])
+    prob = cp.Problem(cp.Maximize(rho), [(M + M.T) / 2 >> 0, P >= 0])
+    prob.solve(solver="CLARABEL")
+    assert rho.value == pytest.approx(ind.rho_ohm, rel=1e-5, abs=1e-7)
+
+
+def test_sampled_data_loop_loses_stability_at_long_periods(default_design):
+    from dcmg.design.certificate import linear_network
+
+    result, cert = default_design
+    net = linear_network(result)
+    assert sampled_spectral_radius(net, result.grid.design.control_period_s) < 1
+    assert sampled_spectral_radius(net, 3 * cert.largest_stable_period_s) > 1
+
+
+def test_generated_8dg_grid_is_certified():
+    result = run_design(random_grid(8, seed=2))
+    cert = certify(result, samples=5_000)
+    assert cert.passed, [c.name for c in cert.failures()]

@@ -1,0 +1,90 @@
+"""Gain files: round trip, checksum, and every named refusal; the CLI writes certified files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from dcmg.atomic import write_atomic
+from dcmg.cli import main
+from dcmg.errors import GainFileError
+from dcmg.gainfile import SCHEMA, checksum, decode, encode, short_checksum
+from dcmg.grid import builtin_grid, grid_hash
+
+
+@pytest.fixture(scope="module")
+def design_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("design")
+    assert main(["design", "--out", str(out), "--samples", "5000", "--quiet"]) == 0
+    return out
+
+
+def test_cli_writes_one_file_per_node_and_a_report(design_dir):
+    names = sorted(p.name for p in design_dir.iterdir())
+    assert names == [
+        "node1.json",
+        "node2.json",
+        "node3.json",
+        "node4.json",
+        "report.json",
+        "report.md",
+        "topology.png",
+    ]
+    report = json.loads((design_dir / "report.json").read_text())
+    assert report["certificate"]["passed"] is True
+    assert {g["node_id"] for g in report["gain_files"]} == {1, 2, 3, 4}
+    assert (design_dir / "topology.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_round_trip(design_dir):
+    data = (design_dir / "node2.json").read_bytes()
+    gains = decode(data, node_id=2, grid_hash=grid_hash(builtin_grid()))
+    assert gains.node_id == 2 and gains.schema_version == SCHEMA
+    assert encode(gains) == data
+    assert json.loads(data)["sha256"] == checksum(gains)
+    assert 0 <= short_checksum(gains) < 2**32
+
+
+def test_corrupted_file_is_refused(design_dir):
+    data = (design_dir / "node1.json").read_bytes().replace(b'"k_V":-0.', b'"k_V":-1.')
+    with pytest.raises(GainFileError, match="checksum mismatch") as info:
+        decode(data)
+    assert info.value.reason == "checksum"
+
+
+def test_truncated_file_is_refused(design_dir):
+    data = (design_dir / "node1.json").read_bytes()[:-40]
+    with pytest.raises(GainFileError, match="not valid JSON") as info:
+        decode(data)
+    assert info.value.reason == "format"
+
+
+def test_foreign_node_is_refused(design_dir):
+    with pytest.raises(GainFileError, match="gain file is for node 3, expected node 1") as info:
+        decode((design_dir / "node3.json").read_bytes(), node_id=1)
+    assert info.value.reason == "node_id"
+
+
+def test_foreign_grid_is_refused(design_dir):
+    with pytest.raises(GainFileError, match="expected grid") as info:
+        decode((design_dir / "node3.json").read_bytes(), grid_hash=grid_hash(builtin_grid("meshed_6dg")))
+    assert info.value.reason == "grid_hash"
+
+
+def test_unknown_schema_is_refused(design_dir):
+    raw = json.loads((design_dir / "node1.json").read_bytes())
+    raw["schema"] = "dcmg-gains/99"
+    with pytest.raises(GainFileError, match="expected schema 'dcmg-gains/1', found 'dcmg-gains/99'") as info:
+        decode(json.dumps(raw).encode())
+    assert info.value.reason == "schema"
+
+
+def test_atomic_write_never_leaves_a_partial_file(tmp_path):
+    target = tmp_path / "g.json"
+    write_atomic(target, b"old")
+
+    with pytest.raises(TypeError):
+        write_atomic(target, 12345)  # type: ignore[arg-type]
+    assert target.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["g.json"]

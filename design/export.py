@@ -233,6 +233,7 @@ def topology_png(result: DesignResult) -> bytes:
         ax.set_title(title)
         ax.set_aspect("equal")
         ax.axis("off")
+        ax.margins(0.15)
         ax.scatter(pos[:, 0], pos[:, 1], s=500, c="#4c72b0", zorder=3)
         for k, d in enumerate(g.dg):
             ax.annotate(d.name, pos[k], ha="center", va="center", color="white", fontsize=8, zorder=4)

@@ -130,11 +130,85 @@ def run_paper(grid: Grid, solvers: tuple[str, ...] = ("CLARABEL", "SCS"), k_aw: 
                 f"ν̄ = 0, ρ̄ = R = {ln.R_ohm:g} Ω",
             )
         )
+    outcomes.append(_unified(grid, solvers[0], k_aw))
+    outcomes += _xi_is_unbounded(solvers[0])
     gamma, lam, status, strict = _global_with_slack(grid, arr)
     outcomes.append(StageOutcome("global", "W + S > 0 (with slack)", "CLARABEL", status, lam))
     outcomes.append(StageOutcome("global", "W > 0 (no slack)", "CLARABEL", strict, None))
     explanation = _explain(grid, outcomes, lam)
     return PaperReport(tuple(outcomes), gamma, lam, explanation)
+
+
+def _unified(grid: Grid, solver: str, k_aw: float, mu: float = 1.0) -> StageOutcome:
+    """Th. LocalControllerDesign in full: local LMIs, line LMIs, the 3 × 3 "Schur" and the
+    6 × 6 necessary conditions (read with the scalar first components of C̄_il, C_il, since
+    the printed blocks do not fit), with p_i, p̄_l prespecified as in the paper."""
+    p, pb = grid.design.p_dg, grid.design.p_line
+    vmin, vmax = grid.voltage.min_V, grid.voltage.max_V
+    cons = []
+    gts = []
+    dgvars = []
+    for dg in grid.dg:
+        m = dg_matrices(dg, k_aw)
+        P = dg.load.P_W
+        c, _M, variables = local_lmi_as_printed(m.A, m.B, m.B_aw, P / vmax**2, P / vmin**2, mu)
+        cons += c
+        dgvars.append(variables)
+    linevars = []
+    for ln in grid.line:
+        Pb, nub, rhob = cp.Variable(), cp.Variable(), cp.Variable()
+        Ml = cp.bmat([[2 * Pb * ln.R_ohm / ln.L_H - rhob, 0.5 - Pb / ln.L_H], [0.5 - Pb / ln.L_H, -nub]])
+        cons += [Pb >= 1e-9, (Ml + Ml.T) / 2 >> 0]
+        linevars.append((nub, rhob))
+    for k, ln in enumerate(grid.line):
+        for dg_id in (ln.from_dg, ln.to_dg):
+            i = grid.index_of(dg_id)
+            _Pt, _Kt, _sigma, _delta, nu, rho_t = dgvars[i]
+            nub, rhob = linevars[k]
+            B_il = 1.0 if dg_id == ln.from_dg else -1.0
+            cb, cl = -B_il / grid.dg[i].C_t_F, B_il
+            xi, s1, s2, gt = cp.Variable(), cp.Variable(), cp.Variable(), cp.Variable()
+            gts.append(gt)
+            S3 = cp.bmat([[1.0, nub, rho_t], [nub, s1, xi], [rho_t, xi, s2]])
+            a = -p * nu
+            W6 = cp.bmat(
+                [
+                    [a, 0, 0, 0, a * cb, a],
+                    [0, -pb * nub, 0, -pb * xi * cl, 0, -pb * nub],
+                    [0, 0, 1, rho_t, 1, 0],
+                    [
+                        0,
+                        -cl * xi * pb,
+                        rho_t,
+                        p * rho_t,
+                        -0.5 * p * cb * rho_t - 0.5 * cl * pb * rho_t,
+                        -0.5 * p * rho_t,
+                    ],
+                    [a * cb, 0, 1, -0.5 * cb * p * rho_t - 0.5 * pb * cl * rho_t, pb * rhob, -0.5 * pb],
+                    [a, -pb * nub, 0, -0.5 * p * rho_t, -0.5 * pb, gt],
+                ]
+            )
+            cons += [
+                (S3 + S3.T) / 2 >> 0,
+                (W6 + W6.T) / 2 >> 1e-9 * np.eye(6),
+                gt >= 0,
+                gt <= grid.design.gamma_bar,
+            ]
+    status = _solve(cp.Problem(cp.Minimize(cp.sum(cp.hstack(gts))), cons), solver)
+    return StageOutcome(
+        "unified", "Th. LocalControllerDesign", solver, status, None, f"μ = {mu:g}, all DGs and lines"
+    )
+
+
+def _xi_is_unbounded(solver: str) -> list[StageOutcome]:
+    """The 3 × 3 "Schur" constraint meant to enforce ξ ≥ ν̄ρ̃: minimise and maximise ξ."""
+    out = []
+    for sense, name in ((cp.Minimize, "min ξ"), (cp.Maximize, "max ξ")):
+        xi, s1, s2 = cp.Variable(), cp.Variable(), cp.Variable()
+        S3 = cp.bmat([[1.0, -0.01, 1.0], [-0.01, s1, xi], [1.0, xi, s2]])
+        status = _solve(cp.Problem(sense(xi), [(S3 + S3.T) / 2 >> 0]), solver)
+        out.append(StageOutcome("schur", f"{name} (ν̄ = −0.01, ρ̃ = 1)", solver, status, None))
+    return out
 
 
 def _global_with_slack(grid: Grid, arr) -> tuple[float | None, float | None, str, str]:
@@ -205,6 +279,15 @@ def _global_with_slack(grid: Grid, arr) -> tuple[float | None, float | None, str
 
 def _explain(grid: Grid, outcomes: list[StageOutcome], lam: float | None) -> tuple[str, ...]:
     notes = []
+    for o in outcomes:
+        if o.stage == "schur" and o.status.startswith("unbounded"):
+            notes.append(
+                f"stage schur: {o.item} is {o.status}: the 3 × 3 constraint does not bound ξ (erratum E10)"
+            )
+        if o.stage == "unified" and o.status != "optimal":
+            notes.append(
+                f"stage unified: Th. LocalControllerDesign with its necessary conditions: {o.status}"
+            )
     local = [o for o in outcomes if o.stage == "local"]
     ok = [o for o in local if o.min_eig is not None and o.min_eig >= -1e-9 and o.status == "optimal"]
     if not ok:

@@ -42,3 +42,10 @@ def test_cli_reports_failure_and_writes_no_gains(tmp_path, capsys):
     assert [p.name for p in tmp_path.iterdir()] == ["paper_report.json"]
     data = json.loads((tmp_path / "paper_report.json").read_text())
     assert data["certified"] is False
+
+
+def test_schur_constraint_bounds_nothing_and_unified_lmi_fails(report):
+    schur = [o for o in report.outcomes if o.stage == "schur"]
+    assert [o.status for o in schur] == ["unbounded", "unbounded"]
+    unified = [o for o in report.outcomes if o.stage == "unified"]
+    assert len(unified) == 1 and unified[0].status != "optimal"

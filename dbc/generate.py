@@ -1,0 +1,442 @@
+"""Build ``microgrid.dbc`` from message templates (run: ``python -m dcmg.dbc.generate``).
+
+One template per message kind; per-DG kinds are instantiated for DG1 … DG{MAX_NODES} at
+``base_id + node id``. Arbitration IDs are ordered by priority (a lower ID wins
+arbitration), from the lockstep sync down to diagnostics:
+
+    0x080        PlantSync        the tick every node waits for (HIL bus)
+    0x101…0x110  DGn_Measurement  plant → node, every control period (HIL bus)
+    0x181…0x190  DGn_Command      node → plant, every control period (HIL bus)
+    0x201…0x210  DGn_Consensus    node → peers, every consensus period (microgrid bus)
+    0x301…0x310  DGn_Status       node heartbeat (microgrid bus)
+    0x400        PlantStatus      simulated time and grid identity
+    0x601…0x610  DGn_DiagRequest  tester → node, ISO-TP (gain transfer, UDS)
+    0x681…0x690  DGn_DiagResponse node → tester, ISO-TP
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from cantools.database import Message, Signal
+from cantools.database.can import Database, Node
+from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
+from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
+from cantools.database.can.formats.dbc.dbc_specifics import DbcSpecifics
+from cantools.database.conversion import BaseConversion
+
+from dcmg.firmware_sim.faults import FAULT_INFO
+
+MAX_NODES = 16
+
+STATES = {0: "Boot", 1: "WaitingForGains", 2: "Ready", 3: "Running", 4: "Fault", 5: "Stopped"}
+MODES = {0: "Lockstep", 1: "RealTime"}
+#: Fault bits of DGn_Status, in bit order, with their cause and remedy (one definition,
+#: in the firmware: dcmg.firmware_sim.faults).
+FAULTS = tuple((sig, f"{cause}; remedy: {remedy}") for sig, cause, remedy in FAULT_INFO.values())
+
+
+@dataclass(frozen=True)
+class Sig:
+    name: str
+    start: int
+    length: int
+    signed: bool = False
+    scale: float = 1.0
+    minimum: float | None = None
+    maximum: float | None = None
+    unit: str = ""
+    comment: str = ""
+    choices: dict[int, str] | None = None
+
+
+#: GenMsgSendType (Vector's attribute): Cyclic messages carry GenMsgCycleTime, Event ones
+#: (the ISO-TP diagnostics) are sent on request.
+SEND_TYPE = DbcAttributeDefinition(
+    "GenMsgSendType", default_value="Cyclic", kind="BO_", type_name="ENUM", choices=["Cyclic", "Event"]
+)
+
+
+def _send_type(kind: str) -> DbcSpecifics:
+    # DBC writes ENUM attribute values as the index into the choices.
+    return DbcSpecifics(attributes={"GenMsgSendType": DbcAttribute(SEND_TYPE.choices.index(kind), SEND_TYPE)})
+
+
+def _signal(s: Sig, receivers: list[str]) -> Signal:
+    lo = s.minimum if s.minimum is not None else (-(2 ** (s.length - 1)) if s.signed else 0) * s.scale
+    hi = (
+        s.maximum
+        if s.maximum is not None
+        else ((2 ** (s.length - 1) - 1) if s.signed else 2**s.length - 1) * s.scale
+    )
+    return Signal(
+        s.name,
+        start=s.start,
+        length=s.length,
+        byte_order="little_endian",
+        is_signed=s.signed,
+        conversion=BaseConversion.factory(scale=s.scale, offset=0, choices=s.choices, is_float=False),
+        minimum=lo,
+        maximum=hi,
+        unit=s.unit or None,
+        comment=s.comment,
+        receivers=receivers,
+    )
+
+
+def _dg_messages(n: int, all_dgs: list[str]) -> list[Message]:
+    me = f"DG{n}"
+    peers = [d for d in all_dgs if d != me]
+    meas = Message(
+        frame_id=0x100 + n,
+        name=f"{me}_Measurement",
+        length=6,
+        senders=["Plant"],
+        cycle_time=1,
+        comment=f"Plant → {me}: PCC voltage and converter current sampled at the tick (HIL I/O bus).",
+        signals=[
+            _signal(
+                Sig(
+                    "Voltage",
+                    0,
+                    16,
+                    scale=0.001,
+                    minimum=0,
+                    maximum=65.0,
+                    unit="V",
+                    comment="PCC voltage V_i; 1 mV resolution, valid 0 to 65 V",
+                ),
+                [me],
+            ),
+            _signal(
+                Sig(
+                    "Current",
+                    16,
+                    16,
+                    signed=True,
+                    scale=0.002,
+                    minimum=-60.0,
+                    maximum=60.0,
+                    unit="A",
+                    comment="converter current I_t,i; 2 mA resolution, valid ±60 A",
+                ),
+                [me],
+            ),
+            _signal(
+                Sig(
+                    "Tick",
+                    32,
+                    16,
+                    minimum=0,
+                    maximum=65535,
+                    unit="tick",
+                    comment="control tick the sample belongs to (wraps)",
+                ),
+                [me],
+            ),
+        ],
+    )
+    cmd = Message(
+        frame_id=0x180 + n,
+        name=f"{me}_Command",
+        length=5,
+        senders=[me],
+        cycle_time=1,
+        comment=f"{me} → Plant: VSC voltage command for the tick of the measurement it answers (HIL I/O bus).",
+        signals=[
+            _signal(
+                Sig(
+                    "Command",
+                    0,
+                    16,
+                    scale=0.001,
+                    minimum=0,
+                    maximum=65.0,
+                    unit="V",
+                    comment="VSC command after the node's limits; 1 mV resolution, valid 0 to 65 V",
+                ),
+                ["Plant"],
+            ),
+            _signal(
+                Sig(
+                    "Tick",
+                    16,
+                    16,
+                    minimum=0,
+                    maximum=65535,
+                    unit="tick",
+                    comment="tick of the measurement this command answers",
+                ),
+                ["Plant"],
+            ),
+            _signal(
+                Sig(
+                    "Saturated",
+                    32,
+                    1,
+                    minimum=0,
+                    maximum=1,
+                    unit="flag",
+                    comment="1: the unlimited command was outside the VSC limits",
+                ),
+                ["Plant"],
+            ),
+            _signal(
+                Sig(
+                    "Safe",
+                    33,
+                    1,
+                    minimum=0,
+                    maximum=1,
+                    unit="flag",
+                    comment="1: safe command (node in fault)",
+                ),
+                ["Plant"],
+            ),
+        ],
+    )
+    cons = Message(
+        frame_id=0x200 + n,
+        name=f"{me}_Consensus",
+        length=3,
+        senders=[me],
+        cycle_time=10,
+        comment=f"{me} → peers: per-unit converter current for consensus (microgrid bus, every consensus period).",
+        signals=[
+            _signal(
+                Sig(
+                    "PerUnitCurrent",
+                    0,
+                    16,
+                    signed=True,
+                    scale=1 / 16384,
+                    minimum=-1.5,
+                    maximum=1.5,
+                    unit="pu",
+                    comment="I_t,i / P_n,i; 6.1e-5 pu resolution, valid ±1.5 pu",
+                ),
+                peers,
+            ),
+            _signal(
+                Sig("Seq", 16, 8, minimum=0, maximum=255, unit="count", comment="sequence counter (wraps)"),
+                peers,
+            ),
+        ],
+    )
+    status = Message(
+        frame_id=0x300 + n,
+        name=f"{me}_Status",
+        length=8,
+        senders=[me],
+        cycle_time=100,
+        comment=f"{me} heartbeat: state, fault flags, saturation and the active gain set (microgrid bus).",
+        signals=[
+            _signal(
+                Sig(
+                    "State",
+                    0,
+                    4,
+                    minimum=0,
+                    maximum=5,
+                    unit="enum",
+                    comment="node state machine",
+                    choices=STATES,
+                ),
+                ["Plant", "Tester"],
+            ),
+            _signal(
+                Sig(
+                    "SatActive",
+                    4,
+                    1,
+                    minimum=0,
+                    maximum=1,
+                    unit="flag",
+                    comment="1: the VSC command is saturated",
+                ),
+                ["Plant", "Tester"],
+            ),
+            *[
+                _signal(
+                    Sig(
+                        f"Fault{name}",
+                        5 + k,
+                        1,
+                        minimum=0,
+                        maximum=1,
+                        unit="flag",
+                        comment=f"fault flag: {text}",
+                    ),
+                    ["Plant", "Tester"],
+                )
+                for k, (name, text) in enumerate(FAULTS)
+            ],
+            _signal(
+                Sig(
+                    "GainVersion",
+                    16,
+                    16,
+                    minimum=0,
+                    maximum=65535,
+                    unit="version",
+                    comment="version of the active gain set (0: none)",
+                ),
+                ["Plant", "Tester"],
+            ),
+            _signal(
+                Sig(
+                    "GainChecksum",
+                    32,
+                    32,
+                    minimum=0,
+                    maximum=2**32 - 1,
+                    unit="hash",
+                    comment="first 32 bits of the active gain set's SHA-256",
+                ),
+                ["Plant", "Tester"],
+            ),
+        ],
+    )
+    req = Message(
+        frame_id=0x600 + n,
+        name=f"{me}_DiagRequest",
+        length=8,
+        senders=["Tester"],
+        cycle_time=0,
+        dbc_specifics=_send_type("Event"),
+        comment=f"Tester → {me}: ISO-TP (ISO 15765-2) frames carrying UDS requests; event-driven, decoded by can-isotp, not by signal.",
+        signals=[
+            _signal(
+                Sig(
+                    "IsoTpFrame",
+                    0,
+                    64,
+                    minimum=0,
+                    maximum=2**64 - 1,
+                    unit="raw",
+                    comment="raw ISO-TP frame bytes",
+                ),
+                [me],
+            )
+        ],
+    )
+    resp = Message(
+        frame_id=0x680 + n,
+        name=f"{me}_DiagResponse",
+        length=8,
+        senders=[me],
+        cycle_time=0,
+        dbc_specifics=_send_type("Event"),
+        comment=f"{me} → Tester: ISO-TP frames carrying UDS responses; event-driven.",
+        signals=[
+            _signal(
+                Sig(
+                    "IsoTpFrame",
+                    0,
+                    64,
+                    minimum=0,
+                    maximum=2**64 - 1,
+                    unit="raw",
+                    comment="raw ISO-TP frame bytes",
+                ),
+                ["Tester"],
+            )
+        ],
+    )
+    return [meas, cmd, cons, status, req, resp]
+
+
+def build() -> Database:
+    dgs = [f"DG{n}" for n in range(1, MAX_NODES + 1)]
+    sync = Message(
+        frame_id=0x080,
+        name="PlantSync",
+        length=5,
+        senders=["Plant"],
+        cycle_time=1,
+        comment="Plant → all nodes: start of a control tick; highest priority (HIL I/O bus).",
+        signals=[
+            _signal(
+                Sig("Tick", 0, 32, minimum=0, maximum=2**32 - 1, unit="tick", comment="control tick number"),
+                dgs,
+            ),
+            _signal(
+                Sig("Mode", 32, 2, minimum=0, maximum=1, unit="enum", comment="timing mode", choices=MODES),
+                dgs,
+            ),
+            _signal(
+                Sig(
+                    "Running", 34, 1, minimum=0, maximum=1, unit="flag", comment="1: the scenario is running"
+                ),
+                dgs,
+            ),
+        ],
+    )
+    status = Message(
+        frame_id=0x400,
+        name="PlantStatus",
+        length=8,
+        senders=["Plant"],
+        cycle_time=100,
+        comment="Plant → all: simulated time and the identity of the grid it emulates (microgrid bus).",
+        signals=[
+            _signal(
+                Sig(
+                    "SimTime",
+                    0,
+                    32,
+                    scale=0.001,
+                    minimum=0,
+                    maximum=4294967.295,
+                    unit="s",
+                    comment="simulated time; 1 ms resolution",
+                ),
+                dgs,
+            ),
+            _signal(
+                Sig(
+                    "GridHash",
+                    32,
+                    32,
+                    minimum=0,
+                    maximum=2**32 - 1,
+                    unit="hash",
+                    comment="first 32 bits of the grid hash (nodes refuse gains for another grid)",
+                ),
+                dgs,
+            ),
+        ],
+    )
+    messages = [sync]
+    for n in range(1, MAX_NODES + 1):
+        messages += _dg_messages(n, dgs)
+    messages.append(status)
+    messages.sort(key=lambda m: m.frame_id)
+    for m in messages:
+        if m.dbc is None:
+            m.dbc = _send_type("Cyclic")
+    nodes = [
+        Node("Plant", comment="plant process: emulates VSCs, lines and loads"),
+        Node("Tester", comment="diagnostic tester (dcmg deploy)"),
+    ]
+    nodes += [Node(d, comment=f"controller node of {d}") for d in dgs]
+    specifics = DbcSpecifics(attribute_definitions={"GenMsgSendType": SEND_TYPE})
+    return Database(messages=messages, nodes=nodes, version="dcmg-hil 1", dbc_specifics=specifics)
+
+
+def dbc_text() -> str:
+    """The DBC file's content (LF line ends)."""
+    return build().as_dbc_string().replace("\r\n", "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    target = Path(argv[0]) if argv else Path(__file__).with_name("microgrid.dbc")
+    target.write_text(dbc_text(), encoding="utf-8")
+    print(f"wrote {target}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,100 @@
+"""``dcmg node``: run one DG controller node as its own process until SIGTERM/SIGINT."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+import can
+
+from dcmg.errors import DcmgError
+from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
+from dcmg.firmware_sim.node import Node, NodeConfig
+from dcmg.wire import Wire
+
+
+class BusOpenError(DcmgError, RuntimeError):
+    """A CAN bus could not be opened with the given python-can configuration."""
+
+
+def add_bus_options(parser: argparse.ArgumentParser) -> None:
+    """Bus options shared by every process. Anything not given is resolved by python-can
+    (``CAN_INTERFACE``/``CAN_CHANNEL`` environment, ``~/.canrc``)."""
+    parser.add_argument(
+        "--interface", help="python-can interface of the microgrid bus (e.g. socketcan, dcmg-loopback)"
+    )
+    parser.add_argument("--channel", help="channel of the microgrid bus (e.g. vcan1)")
+    parser.add_argument("--bitrate", type=int, help="bitrate of the microgrid bus [bit/s]")
+    parser.add_argument("--hil-interface", help="interface of the HIL I/O bus (default: the microgrid bus's)")
+    parser.add_argument(
+        "--hil-channel", help="channel of the HIL I/O bus (default: the same bus as --channel)"
+    )
+
+
+def open_bus(interface: str | None, channel: str | None, bitrate: int | None = None, **extra) -> can.BusABC:
+    kwargs = {
+        k: v
+        for k, v in {"interface": interface, "channel": channel, "bitrate": bitrate, **extra}.items()
+        if v is not None
+    }
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, ValueError, OSError, ImportError) as exc:
+        raise BusOpenError(f"cannot open CAN bus {kwargs or '(python-can defaults)'}: {exc}") from exc
+
+
+def open_buses(args: argparse.Namespace) -> tuple[can.BusABC, can.BusABC]:
+    net = open_bus(args.interface, args.channel, args.bitrate)
+    if args.hil_channel is None and args.hil_interface is None:
+        return net, net
+    return open_bus(args.hil_interface or args.interface, args.hil_channel or args.channel), net
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("node", help="run one embedded-style DG controller node")
+    parser.add_argument("--id", type=int, required=True, help="node id (the DG's id in the grid file)")
+    parser.add_argument("--gains", required=True, help="gain file; the node's parameter store")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    add_bus_options(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    wire = Wire()
+    if not 1 <= args.id <= wire.max_nodes():
+        raise DcmgError(f"node id: expected 1 … {wire.max_nodes()} (the DBC's DG frames), found {args.id}")
+    hil, net = open_buses(args)
+    store = FileParameterStore(args.gains)
+    clock = TickClock(1e-3) if args.mode == "lockstep" else MonotonicClock()
+    node = Node(NodeConfig(node_id=args.id, mode=args.mode), wire, hil, net, clock, store)
+    stopping = False
+
+    def on_signal(signum, _frame):
+        nonlocal stopping
+        stopping = True
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        node.boot()
+        print(f"node {args.id}: {node.state.name} {node.gain_refusal}".rstrip(), flush=True)
+        deadline = clock.now() + node.period_s
+        while not stopping:
+            if args.mode == "lockstep":
+                node.poll(0.05)
+            else:
+                deadline = node.run_realtime_step(deadline)
+        node.stop()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for bus in {id(hil): hil, id(net): net}.values():
+            bus.shutdown()
+    c = node.counters
+    print(
+        f"node {args.id}: stopped after {c.ticks} ticks, {c.commands_sent} commands, "
+        f"{c.meas_rejected + c.consensus_rejected} rejected frames, {c.deadline_misses} late ticks",
+        file=sys.stderr,
+        flush=True,
+    )
+    return 0

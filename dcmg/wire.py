@@ -1,0 +1,120 @@
+"""Encode and decode CAN frames by message and signal name, from the DBC only.
+
+The DBC (``dbc/microgrid.dbc``) is loaded once with ``strict=True``. Decoding does not
+check ranges, so :meth:`Wire.decode` validates every decoded value against the signal's
+minimum and maximum and refuses the whole frame if one is out of range; refusals and
+unknown frame IDs are counted in :class:`RejectCounters`, never silently used.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+from cantools.database.can import Database, Message
+
+from dcmg.dbc import dbc_path
+from dcmg.errors import DcmgError
+
+
+class WireError(DcmgError, ValueError):
+    """A frame could not be encoded (unknown message or signal, or a value out of range)."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A decoded frame: message name, physical signal values, and the bus timestamp [s]."""
+
+    name: str
+    signals: dict[str, float]
+    timestamp: float
+
+
+@dataclass
+class RejectCounters:
+    """Counts of frames that were not used, by reason and message name."""
+
+    unknown_id: int = 0
+    out_of_range: Counter = field(default_factory=Counter)
+    malformed: Counter = field(default_factory=Counter)
+
+    @property
+    def total(self) -> int:
+        return self.unknown_id + sum(self.out_of_range.values()) + sum(self.malformed.values())
+
+
+class Wire:
+    """The project's CAN codec. One per process; share it between bus users."""
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        self.db: Database = _load(str(path or dbc_path()))
+        self.rejects = RejectCounters()
+        self._by_id = {m.frame_id: m for m in self.db.messages}
+
+    # --- names ---------------------------------------------------------------------------
+    @staticmethod
+    def dg_message(kind: str, node_id: int) -> str:
+        """Name of a per-DG message, e.g. ``dg_message("Measurement", 3) == "DG3_Measurement"``."""
+        return f"DG{node_id}_{kind}"
+
+    def message(self, name: str) -> Message:
+        try:
+            return self.db.get_message_by_name(name)
+        except KeyError as exc:
+            raise WireError(f"the DBC defines no message {name!r}") from exc
+
+    def frame_id(self, name: str) -> int:
+        return self.message(name).frame_id
+
+    def max_nodes(self) -> int:
+        """Highest DG number the DBC has frames for."""
+        n = 0
+        while f"DG{n + 1}_Measurement" in {m.name for m in self.db.messages}:
+            n += 1
+        return n
+
+    # --- encode / decode -----------------------------------------------------------------
+    def encode(self, name: str, signals: dict[str, Any], timestamp: float = 0.0) -> can.Message:
+        """A python-can message for ``name`` with the given physical signal values.
+
+        Raises
+        ------
+        WireError
+            Unknown message or signal, missing signal, or a value outside the signal's range.
+        """
+        msg = self.message(name)
+        try:
+            data = msg.encode(signals, scaling=True, strict=True)
+        except (cantools.database.EncodeError, KeyError, ValueError) as exc:
+            raise WireError(f"cannot encode {name}: {exc}") from exc
+        return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, timestamp=timestamp)
+
+    def decode(self, raw: can.Message) -> Frame | None:
+        """Decode and range-check a frame; ``None`` (and a count) for unknown IDs and rejects."""
+        msg = self._by_id.get(raw.arbitration_id)
+        if msg is None or raw.is_extended_id:
+            self.rejects.unknown_id += 1
+            return None
+        try:
+            values = msg.decode(bytes(raw.data), decode_choices=False, scaling=True, allow_truncated=False)
+        except (cantools.database.DecodeError, ValueError):
+            self.rejects.malformed[msg.name] += 1
+            return None
+        for sig in msg.signals:
+            v = values[sig.name]
+            if (sig.minimum is not None and v < sig.minimum - 1e-9) or (
+                sig.maximum is not None and v > sig.maximum + 1e-9
+            ):
+                self.rejects.out_of_range[msg.name] += 1
+                return None
+        return Frame(name=msg.name, signals={k: float(v) for k, v in values.items()}, timestamp=raw.timestamp)
+
+
+@lru_cache(maxsize=4)
+def _load(path: str) -> Database:
+    return cantools.database.load_file(path, strict=True)

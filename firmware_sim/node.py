@@ -1,0 +1,411 @@
+"""One DG controller node as firmware: tick order, state machine, gain store, CAN I/O.
+
+Every control tick runs in a fixed order:
+
+1. expire stale inputs — neighbour values older than ``stale_consensus_periods`` consensus
+   periods are dropped from the consensus term (flag NeighbourStale);
+2. safety checks and watchdog — measurement age, gain and grid identity;
+3. state machine;
+4. control law (:func:`dcmg.firmware_sim.control_law.step`) or the safe command;
+5. command limits (inside the law);
+6. publish — the consensus frame *before* the command frame (the ordering rule that makes
+   lockstep runs deterministic), then the command, then the heartbeat when due.
+
+In lockstep the tick is the arrival of this node's measurement frame and time is the
+tick count; in real time the node keeps its own absolute-deadline timer and uses the
+latest measurement with its age.
+"""
+
+from __future__ import annotations
+
+import select
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import can
+
+from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, safe_command, step
+from dcmg.firmware_sim.faults import FAULT_INFO, Fault
+from dcmg.firmware_sim.gain_store import grid_matches, load_gains
+from dcmg.firmware_sim.hal import BusPort, Clock, ParameterStore
+from dcmg.firmware_sim.states import NodeState, next_state
+from dcmg.gainfile import GainSet, short_checksum
+from dcmg.wire import Frame, Wire
+
+Telemetry = Callable[[int, dict], None]
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    node_id: int
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    stale_consensus_periods: int = 3
+    """A neighbour value older than this many consensus periods is stale."""
+    meas_timeout_periods: int = 5
+    """Real time: no measurement for this many control periods is a fatal fault."""
+    status_period_s: float = 0.1
+    default_period_s: float = 1e-3
+    """Control period used before a gain set is loaded."""
+
+
+@dataclass
+class NodeCounters:
+    ticks: int = 0
+    commands_sent: int = 0
+    consensus_sent: int = 0
+    status_sent: int = 0
+    meas_rejected: int = 0
+    consensus_rejected: int = 0
+    deadline_misses: int = 0
+
+
+@dataclass
+class _Input:
+    value: float
+    received_s: float
+
+
+@dataclass
+class _Measurement:
+    V_V: float
+    I_A: float
+    tick16: int
+    received_s: float
+
+
+@dataclass
+class NodeView:
+    """What a test or a recorder may look at after a tick (read-only by convention)."""
+
+    state: NodeState
+    faults: Fault
+    output: LawOutput | None
+    law_state: LawState
+    neighbour_ages_s: dict[int, float] = field(default_factory=dict)
+
+
+class Node:
+    """A DG controller node. All I/O goes through the injected HAL ports."""
+
+    def __init__(
+        self,
+        config: NodeConfig,
+        wire: Wire,
+        hil_bus: BusPort,
+        net_bus: BusPort,
+        clock: Clock,
+        store: ParameterStore,
+        telemetry: Telemetry | None = None,
+    ) -> None:
+        self.config = config
+        self.wire = wire
+        self.hil = hil_bus
+        self.net = net_bus
+        self.clock = clock
+        self.store = store
+        self.telemetry = telemetry
+        self.counters = NodeCounters()
+        self.state = NodeState.BOOT
+        self.faults = Fault.NONE
+        self.gains: GainSet | None = None
+        self.params: LawParams | None = None
+        self.gain_refusal = ""
+        self.law_state = LawState()
+        self.output: LawOutput | None = None
+        self._meas: _Measurement | None = None
+        self._neighbours: dict[int, _Input] = {}
+        self._announced_grid: int | None = None
+        self._plant_running = True
+        self._stop = False
+        self._seq = 0
+        self._last_status_s = -1e9
+        self._tick_unwrapped = 0
+        self._last_tick16: int | None = None
+        me = config.node_id
+        self._names = {
+            "meas": wire.dg_message("Measurement", me),
+            "cmd": wire.dg_message("Command", me),
+            "cons": wire.dg_message("Consensus", me),
+            "status": wire.dg_message("Status", me),
+        }
+
+    # --- boot and gains ------------------------------------------------------------------
+    @property
+    def period_s(self) -> float:
+        return self.params.control_period_s if self.params else self.config.default_period_s
+
+    @property
+    def consensus_ticks(self) -> int:
+        if not self.gains:
+            return 10
+        return max(1, round(self.gains.timing.consensus_period_s / self.gains.timing.control_period_s))
+
+    def boot(self) -> None:
+        """Load the gain set from the parameter store and enter WaitingForGains or Ready."""
+        result = load_gains(self.store, self.config.node_id)
+        self.gains = result.gains
+        self.params = LawParams.from_gains(result.gains) if result.gains else None
+        self.gain_refusal = result.reason
+        self.faults = (self.faults & ~(Fault.NO_GAINS | Fault.BAD_GAINS | Fault.FOREIGN_NODE)) | result.fault
+        self.law_state = LawState()
+        self._update_state()
+
+    def _update_state(self) -> None:
+        previous = self.state
+        self.state = next_state(
+            self.state, self.faults, self.gains is not None, self._plant_running, self._stop
+        )
+        if self.state != previous:
+            self._publish_status()
+
+    # --- inputs ----------------------------------------------------------------------------
+    def on_raw(self, raw: can.Message) -> None:
+        """Handle one received frame (any bus)."""
+        frame = self.wire.decode(raw)
+        if frame is None:
+            if raw.arbitration_id == self.wire.frame_id(self._names["meas"]):
+                self.counters.meas_rejected += 1
+                self.faults |= Fault.MEAS_REJECTED
+            elif self._is_neighbour_consensus_id(raw.arbitration_id):
+                self.counters.consensus_rejected += 1
+                self.faults |= Fault.NEIGHBOUR_REJECTED
+            return
+        self.on_frame(frame)
+
+    def _is_neighbour_consensus_id(self, frame_id: int) -> bool:
+        if not self.params:
+            return False
+        return any(
+            frame_id == self.wire.frame_id(self.wire.dg_message("Consensus", j))
+            for j, _ in self.params.neighbour_gains
+        )
+
+    def on_frame(self, frame: Frame) -> None:
+        name = frame.name
+        if name == self._names["meas"]:
+            self._on_measurement(frame)
+        elif name.endswith("_Consensus"):
+            sender = int(name[2 : name.index("_")])
+            if self.params and any(sender == j for j, _ in self.params.neighbour_gains):
+                self._neighbours[sender] = _Input(frame.signals["PerUnitCurrent"], self.clock.now())
+        elif name == "PlantStatus":
+            self._announced_grid = int(frame.signals["GridHash"])
+        elif name == "PlantSync":
+            self._plant_running = bool(frame.signals["Running"])
+
+    def _on_measurement(self, frame: Frame) -> None:
+        tick16 = int(frame.signals["Tick"])
+        if self._last_tick16 is not None:
+            self._tick_unwrapped += (tick16 - self._last_tick16) % 65536
+        else:
+            self._tick_unwrapped = tick16
+        self._last_tick16 = tick16
+        if self.config.mode == "lockstep" and hasattr(self.clock, "tick"):
+            self.clock.tick = self._tick_unwrapped  # type: ignore[attr-defined]
+        self._meas = _Measurement(
+            frame.signals["Voltage"], frame.signals["Current"], tick16, self.clock.now()
+        )
+        if self.config.mode == "lockstep":
+            self.control_tick()
+
+    # --- the tick ----------------------------------------------------------------------------
+    def control_tick(self) -> None:
+        """One control tick in the fixed order of the module docstring."""
+        now = self.clock.now()
+        self.counters.ticks += 1
+        # 1. expire stale inputs
+        ages: dict[int, float] = {}
+        fresh: dict[int, float] = {}
+        stale = False
+        if self.params and self.gains:
+            limit = self.config.stale_consensus_periods * self.gains.timing.consensus_period_s
+            for j, _k in self.params.neighbour_gains:
+                inp = self._neighbours.get(j)
+                age = now - inp.received_s if inp else float("inf")
+                ages[j] = age
+                if age <= limit + 1e-12:
+                    fresh[j] = inp.value  # type: ignore[union-attr]
+                else:
+                    stale = True
+        self.faults = (
+            (self.faults | Fault.NEIGHBOUR_STALE) if stale else (self.faults & ~Fault.NEIGHBOUR_STALE)
+        )
+        # 2. safety checks and watchdog
+        meas = self._meas
+        if meas is None or now - meas.received_s > self.config.meas_timeout_periods * self.period_s + 1e-12:
+            self.faults |= Fault.MEAS_TIMEOUT
+        else:
+            self.faults &= ~Fault.MEAS_TIMEOUT
+        if (
+            self.gains is not None
+            and self._announced_grid is not None
+            and not grid_matches(self.gains, self._announced_grid)
+        ):
+            self.faults |= Fault.FOREIGN_GRID
+        # 3. state machine
+        self._update_state()
+        if meas is None:
+            return
+        # 4.–5. control law with its limits, or the safe command
+        if self.state == NodeState.RUNNING and self.params is not None:
+            self.output, self.law_state = step(self.params, self.law_state, meas.V_V, meas.I_A, fresh)
+            self._check_region(meas.V_V)
+            command, saturated, safe = self.output.command_V, self.output.saturated, False
+        else:
+            self.output = None
+            lim = self.gains.limits if self.gains else None
+            command = safe_command(meas.V_V, lim.vsc_min_V, lim.vsc_max_V) if lim else safe_command(meas.V_V)
+            saturated, safe = False, True
+        # 6. publish: consensus before command
+        if (
+            self.state == NodeState.RUNNING
+            and self.params is not None
+            and self.counters.ticks % self.consensus_ticks == 0
+        ):
+            self._send(
+                self.net,
+                self._names["cons"],
+                {"PerUnitCurrent": _clip_pu(self.output.per_unit_current), "Seq": self._seq},
+            )
+            self._seq = (self._seq + 1) % 256
+            self.counters.consensus_sent += 1
+        self._send(
+            self.hil,
+            self._names["cmd"],
+            {
+                "Command": round(command, 3),
+                "Tick": meas.tick16,
+                "Saturated": int(saturated),
+                "Safe": int(safe),
+            },
+        )
+        self.counters.commands_sent += 1
+        if now - self._last_status_s >= self.config.status_period_s - 1e-12:
+            self._publish_status()
+        if self.telemetry is not None:
+            self.telemetry(self._tick_unwrapped, self._telemetry_row(ages))
+
+    def _check_region(self, V: float) -> None:
+        g = self.gains
+        assert g is not None and self.output is not None
+        lo, hi = g.certificate.voltage_band_V
+        u_tilde = self.output.unlimited_V - g.operating_point.u_S_V
+        outside = not (lo <= V <= hi) or abs(u_tilde) > g.certificate.command_region_V
+        self.faults = (
+            (self.faults | Fault.OUTSIDE_CERTIFIED_REGION)
+            if outside
+            else (self.faults & ~Fault.OUTSIDE_CERTIFIED_REGION)
+        )
+
+    def _telemetry_row(self, ages: dict[int, float]) -> dict:
+        o = self.output
+        return {
+            "state": int(self.state),
+            "faults": int(self.faults),
+            "integrator_Vs": self.law_state.integrator_Vs,
+            "u_L": o.u_L_V if o else 0.0,
+            "u_G": o.u_G_V if o else 0.0,
+            "u_S": self.gains.operating_point.u_S_V if self.gains else 0.0,
+            "saturated": bool(o.saturated) if o else False,
+            "neighbour_ages_s": ages,
+            "rejected": self.counters.meas_rejected + self.counters.consensus_rejected,
+        }
+
+    # --- outputs -------------------------------------------------------------------------------
+    def _send(self, bus: BusPort, name: str, signals: dict) -> None:
+        bus.send(self.wire.encode(name, signals))
+
+    def _publish_status(self) -> None:
+        signals = {"State": int(self.state), "SatActive": int(bool(self.output and self.output.saturated))}
+        for flag, (suffix, _cause, _remedy) in FAULT_INFO.items():
+            signals[f"Fault{suffix}"] = int(bool(self.faults & flag))
+        signals["GainVersion"] = self.gains.version if self.gains else 0
+        signals["GainChecksum"] = short_checksum(self.gains) if self.gains else 0
+        self._send(self.net, self._names["status"], signals)
+        self.counters.status_sent += 1
+        self._last_status_s = self.clock.now()
+
+    def view(self) -> NodeView:
+        now = self.clock.now()
+        return NodeView(
+            state=self.state,
+            faults=self.faults,
+            output=self.output,
+            law_state=self.law_state,
+            neighbour_ages_s={j: now - inp.received_s for j, inp in self._neighbours.items()},
+        )
+
+    # --- run loops -------------------------------------------------------------------------------
+    def stop(self) -> None:
+        """Enter Stopped and say so on the bus (called on SIGTERM/SIGINT)."""
+        self._stop = True
+        self._update_state()
+
+    def poll(self, timeout: float) -> int:
+        """Receive and handle every frame available within ``timeout`` seconds; returns the
+        number handled. Reads both buses (once if they are the same object)."""
+        buses = [self.hil] if self.hil is self.net else [self.hil, self.net]
+        handled = 0
+        for raw in _recv_any(buses, timeout):
+            self.on_raw(raw)
+            handled += 1
+        return handled
+
+    def run_realtime_step(self, deadline_s: float) -> float:
+        """Real time: handle frames until ``deadline_s``, run one tick, return the next deadline
+        (absolute deadlines, so jitter does not accumulate into drift)."""
+        while True:
+            remaining = deadline_s - self.clock.now()
+            if remaining <= 0:
+                break
+            self.poll(min(remaining, 0.01))
+        late = self.clock.now() - deadline_s
+        if late > 0.5 * self.period_s:
+            self.counters.deadline_misses += 1
+            self.faults |= Fault.DEADLINE_MISSED
+        self.control_tick()
+        return deadline_s + self.period_s
+
+
+def _clip_pu(value: float) -> float:
+    return min(max(value, -1.5), 1.5)
+
+
+def _recv_any(buses: list[BusPort], timeout: float) -> list[can.Message]:
+    """Frames waiting on any of ``buses``: waits up to ``timeout`` for the first one, then
+    drains without waiting. Uses ``select`` on the buses' file descriptors when they have
+    them (SocketCAN, the loopback transport), otherwise polls."""
+    out: list[can.Message] = []
+    fds = []
+    for bus in buses:
+        try:
+            fd = bus.fileno()  # type: ignore[attr-defined]
+        except (AttributeError, NotImplementedError):
+            fd = -1
+        fds.append(fd)
+    if len(buses) > 1 and all(fd >= 0 for fd in fds):
+        ready, _, _ = select.select(fds, [], [], timeout)
+        for bus, fd in zip(buses, fds, strict=True):
+            if fd in ready:
+                _drain(bus, out)
+        return out
+    first = buses[0].recv(timeout if len(buses) == 1 else 0.0)
+    if first is not None:
+        out.append(first)
+    for bus in buses:
+        _drain(bus, out)
+    if not out and len(buses) > 1:
+        msg = buses[1].recv(timeout)
+        if msg is not None:
+            out.append(msg)
+            _drain(buses[1], out)
+    return out
+
+
+def _drain(bus: BusPort, out: list[can.Message]) -> None:
+    while True:
+        msg = bus.recv(0.0)
+        if msg is None:
+            return
+        out.append(msg)

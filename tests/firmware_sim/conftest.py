@@ -1,0 +1,94 @@
+"""Fixtures: a hand-made gain set, an in-process CAN channel, a node and a tester."""
+
+from __future__ import annotations
+
+import itertools
+
+import can
+import pytest
+
+from dcmg.firmware_sim.hal import MemoryParameterStore, TickClock
+from dcmg.firmware_sim.node import Node, NodeConfig
+from dcmg.gainfile import (
+    CertificateSummary,
+    ControllerGains,
+    GainSet,
+    InNeighbour,
+    Limits,
+    OperatingPointGains,
+    Timing,
+    encode,
+)
+from dcmg.wire import Wire
+from tests.harness import Tester
+
+GRID_HASH = "ab" * 32
+_channels = itertools.count()
+
+
+def make_gains(node_id: int = 1, neighbours=((2, 0.5),), grid_hash: str = GRID_HASH) -> GainSet:
+    return GainSet(
+        node_id=node_id,
+        name=f"DG{node_id}",
+        grid_name="test",
+        grid_hash=grid_hash,
+        version=7,
+        operating_point=OperatingPointGains(
+            V_ref_V=48.0, sharing_ratio=0.8, rated_current_A=16.0, I_t_ref_A=12.8, u_S_V=48.64
+        ),
+        controller=ControllerGains(k_V=-0.5, k_C_ohm=-3.5, k_I_per_s=-80.0, K_aw=0.6),
+        limits=Limits(vsc_min_V=0.0, vsc_max_V=60.0, voltage_min_V=45.6, voltage_max_V=50.4),
+        timing=Timing(control_period_s=0.001, consensus_period_s=0.01),
+        in_neighbours=tuple(InNeighbour(node_id=j, gain_V_per_pu=k) for j, k in neighbours),
+        certificate=CertificateSummary(
+            method="dissipative", gamma=15.0, command_region_V=45.0, voltage_band_V=(45.6, 50.4)
+        ),
+    )
+
+
+@pytest.fixture
+def wire():
+    return Wire()
+
+
+@pytest.fixture
+def channel():
+    name = f"test{next(_channels)}"
+    buses = []
+
+    def open_bus():
+        bus = can.Bus(interface="virtual", channel=name, receive_own_messages=False)
+        buses.append(bus)
+        return bus
+
+    yield open_bus
+    for bus in buses:
+        bus.shutdown()
+
+
+@pytest.fixture
+def make_node(wire, channel):
+    def build(gain_bytes: bytes | None, node_id: int = 1, mode: str = "lockstep", clock=None):
+        bus = channel()
+        node = Node(
+            NodeConfig(node_id=node_id, mode=mode),
+            wire,
+            bus,
+            bus,
+            clock or TickClock(0.001),
+            MemoryParameterStore(gain_bytes),
+        )
+        node.boot()
+        return node
+
+    return build
+
+
+@pytest.fixture
+def tester(wire, channel):
+    return Tester(wire, channel())
+
+
+@pytest.fixture
+def gains_bytes():
+    return encode(make_gains())

@@ -1,0 +1,178 @@
+"""The embedded-style node, driven by message and signal names in lockstep."""
+
+from __future__ import annotations
+
+import pytest
+
+from dcmg.firmware_sim.control_law import LawParams, LawState, step
+from dcmg.firmware_sim.faults import Fault
+from dcmg.firmware_sim.states import NodeState
+from dcmg.gainfile import encode
+from tests.firmware_sim.conftest import GRID_HASH, make_gains
+
+HASH32 = int(GRID_HASH[:8], 16)
+
+
+def _measure(tester, node, tick, V, I):
+    tester.send("DG1_Measurement", {"Voltage": V, "Current": I, "Tick": tick})
+    node.poll(0.0)
+
+
+def test_boot_with_gains_is_ready_and_reports_its_gain_set(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes)
+    assert node.state == NodeState.READY
+    status = tester.expect("DG1_Status")
+    assert status["State"] == NodeState.READY and status["GainVersion"] == 7
+    assert status["GainChecksum"] != 0 and status["FaultNoGains"] == 0
+
+
+def test_commands_equal_the_control_law(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes)
+    tester.send("PlantStatus", {"SimTime": 0.0, "GridHash": HASH32})
+    tester.send("DG2_Consensus", {"PerUnitCurrent": 0.75, "Seq": 0})
+    node.poll(0.0)
+    params = LawParams.from_gains(make_gains())
+    state = LawState()
+    samples = [(47.9, 13.0), (47.95, 13.2), (48.02, 12.9), (48.1, 12.5), (47.99, 12.8)]
+    for tick, (V, I) in enumerate(samples, start=1):
+        _measure(tester, node, tick, V, I)
+        expected, state = step(params, state, V, I, {2: 0.75})
+        cmd = tester.expect("DG1_Command")
+        assert cmd["Tick"] == tick and cmd["Safe"] == 0
+        assert cmd["Command"] == pytest.approx(expected.command_V, abs=0.00051)  # 1 mV quantisation
+    assert node.state == NodeState.RUNNING
+    assert node.law_state.integrator_Vs == pytest.approx(state.integrator_Vs, rel=1e-12)
+
+
+def test_consensus_frame_precedes_the_command_every_consensus_period(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes)
+    tester.collect()
+    order = []
+    for tick in range(1, 21):
+        _measure(tester, node, tick, 48.0, 12.8)
+        order += [f.name for f in tester.collect() if f.name in ("DG1_Consensus", "DG1_Command")]
+    cons = [i for i, n in enumerate(order) if n == "DG1_Consensus"]
+    assert len(cons) == 2  # ticks 10 and 20 with T_c = 10 T_s
+    assert all(order[i + 1] == "DG1_Command" for i in cons)
+    value = next(f for f in tester.seen if f.name == "DG1_Consensus").signals["PerUnitCurrent"]
+    assert value == pytest.approx(12.8 / 16.0, abs=1e-4)
+
+
+def test_stale_neighbour_is_dropped_and_flagged(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes)
+    tester.send("DG2_Consensus", {"PerUnitCurrent": 0.9, "Seq": 0})
+    node.poll(0.0)
+    params = LawParams.from_gains(make_gains())
+    _measure(tester, node, 1, 48.0, 12.8)
+    assert node.output.neighbours_used == 1
+    assert not node.faults & Fault.NEIGHBOUR_STALE
+    # silence for more than 3 consensus periods (30 ticks)
+    state = node.law_state
+    for tick in range(2, 40):
+        _measure(tester, node, tick, 48.0, 12.8)
+        if tick < 31:
+            state = node.law_state
+    assert node.faults & Fault.NEIGHBOUR_STALE
+    assert node.output.neighbours_used == 0 and node.output.u_G_V == 0.0
+    assert node.state == NodeState.RUNNING  # not fatal
+    expected, _ = step(params, state, 48.0, 12.8, {})
+    assert expected.u_G_V == 0.0
+
+
+def test_missing_measurements_give_the_safe_command_and_a_fault(make_node, tester, gains_bytes):
+    class Manual:
+        t = 0.0
+
+        def now(self):
+            return self.t
+
+    clock = Manual()
+    node = make_node(gains_bytes, mode="realtime", clock=clock)
+    tester.send("DG1_Measurement", {"Voltage": 47.5, "Current": 12.0, "Tick": 1})
+    node.poll(0.0)
+    node.control_tick()
+    assert node.state == NodeState.RUNNING
+    clock.t = 0.010  # 10 control periods later, no new measurement (timeout is 5)
+    node.control_tick()
+    assert node.faults & Fault.MEAS_TIMEOUT and node.state == NodeState.FAULT
+    frames = tester.collect()
+    cmds = [f for f in frames if f.name == "DG1_Command"]
+    assert cmds[-1].signals["Safe"] == 1 and cmds[-1].signals["Command"] == pytest.approx(47.5)
+    status = [f for f in frames if f.name == "DG1_Status"][-1].signals
+    assert status["State"] == NodeState.FAULT and status["FaultMeasTimeout"] == 1
+    # measurements return: the fault clears and control resumes
+    tester.send("DG1_Measurement", {"Voltage": 47.6, "Current": 12.0, "Tick": 11})
+    node.poll(0.0)
+    node.control_tick()
+    assert node.state == NodeState.RUNNING and not node.faults & Fault.MEAS_TIMEOUT
+
+
+def test_gains_for_another_node_are_refused(make_node, tester):
+    node = make_node(encode(make_gains(node_id=3)))
+    assert node.state == NodeState.WAITING_FOR_GAINS
+    assert node.faults & Fault.FOREIGN_NODE
+    assert "gain file is for node 3, expected node 1" in node.gain_refusal
+    status = tester.expect("DG1_Status")
+    assert status["FaultForeignNode"] == 1 and status["GainVersion"] == 0
+    _measure(tester, node, 1, 48.0, 0.0)
+    assert tester.expect("DG1_Command")["Safe"] == 1
+
+
+def test_corrupted_gain_file_is_refused(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes.replace(b'"k_V":-0.5', b'"k_V":-5.5'))
+    assert node.state == NodeState.WAITING_FOR_GAINS and node.faults & Fault.BAD_GAINS
+    assert "checksum mismatch" in node.gain_refusal
+    assert tester.expect("DG1_Status")["FaultBadGains"] == 1
+
+
+def test_missing_gain_file(make_node, tester):
+    node = make_node(None)
+    assert node.state == NodeState.WAITING_FOR_GAINS and node.faults & Fault.NO_GAINS
+
+
+def test_foreign_grid_stops_control(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes)
+    tester.send("PlantStatus", {"SimTime": 0.0, "GridHash": 0x12345678})
+    node.poll(0.0)
+    _measure(tester, node, 1, 48.0, 12.8)
+    assert node.faults & Fault.FOREIGN_GRID and node.state == NodeState.FAULT
+    assert tester.expect("DG1_Command")["Safe"] == 1
+
+
+def test_out_of_range_measurement_is_rejected_and_counted(make_node, tester, wire, gains_bytes):
+    node = make_node(gains_bytes)
+    msg = wire.message("DG1_Measurement")
+    data = msg.encode({"Voltage": 65.5, "Current": 0.0, "Tick": 1}, strict=False)  # above the 65 V range
+    tester.collect()
+    tester.send_raw(msg.frame_id, data)
+    node.poll(0.0)
+    assert node.counters.meas_rejected == 1 and node.faults & Fault.MEAS_REJECTED
+    assert wire.rejects.out_of_range["DG1_Measurement"] == 1
+    assert not [f for f in tester.collect() if f.name == "DG1_Command"]  # nothing computed from it
+
+
+def test_out_of_range_consensus_is_rejected(make_node, tester, wire, gains_bytes):
+    node = make_node(gains_bytes)
+    msg = wire.message("DG2_Consensus")
+    tester.send_raw(msg.frame_id, msg.encode({"PerUnitCurrent": 1.9, "Seq": 0}, strict=False))
+    node.poll(0.0)
+    assert node.counters.consensus_rejected == 1 and node.faults & Fault.NEIGHBOUR_REJECTED
+
+
+def test_unknown_frames_are_ignored_and_counted(make_node, tester, wire, gains_bytes):
+    node = make_node(gains_bytes)
+    before = wire.rejects.unknown_id
+    tester.send_raw(0x7FF, b"\x01\x02")
+    tester.send_raw(0x123, b"")
+    node.poll(0.0)
+    assert wire.rejects.unknown_id == before + 2
+    assert node.state == NodeState.READY
+    _measure(tester, node, 1, 48.0, 12.8)
+    assert tester.expect("DG1_Command")["Safe"] == 0
+
+
+def test_stop_reports_stopped(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes)
+    node.stop()
+    statuses = [f for f in tester.collect() if f.name == "DG1_Status"]
+    assert statuses[-1].signals["State"] == NodeState.STOPPED

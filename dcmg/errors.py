@@ -56,3 +56,7 @@ class GainFileError(DcmgError, ValueError):
     def __init__(self, reason: str, message: str) -> None:
         self.reason = reason
         super().__init__(message)
+
+
+class ScenarioError(DcmgError, ValueError):
+    """A scenario file is malformed or does not fit the grid it is run on."""

@@ -188,17 +188,41 @@ def _solve_once(net: NetworkData, options: GlobalOptions, weights: FloatArray, s
     cons.append((W + W.T) / 2 >> options.margin * np.eye(W.shape[0]))
     objective = options.cost_gamma * gamma_sq + cp.sum(cp.multiply(weights * net.link_cost, cp.abs(off)))
     problem = cp.Problem(cp.Minimize(objective), cons)
-    try:
-        with warnings.catch_warnings():  # "may be inaccurate": every result is re-checked
-            warnings.simplefilter("ignore", UserWarning)
-            problem.solve(solver=options.solver)
-    except cp.SolverError:
-        return "solver_error", None, 0.0
+    status = _solve_robustly(problem, options.solver)
+    if status == "solver_error":
+        return status, None, 0.0
     elapsed = float(problem.solver_stats.solve_time or 0.0)
     if problem.status not in ACCEPTED or p.value is None:
         return problem.status, None, elapsed
     Qv = off.value - np.diag(off.value.sum(axis=1))
     return problem.status, (p.value, p_bar.value, Qv, float(gamma_sq.value)), elapsed
+
+
+#: Clarabel settings tried in turn. Its default clique-graph merge of the chordal
+#: decomposition was measured to panic (index out of bounds, Clarabel 0.11) on the 64-DG
+#: benchmark grid, so the parent-child merge comes first.
+_CLARABEL_FALLBACKS = (
+    {"chordal_decomposition_merge_method": "parent_child"},
+    {},
+    {"chordal_decomposition_enable": False},
+)
+
+
+def _solve_robustly(problem: cp.Problem, solver: str) -> str:
+    """Solve; on a solver failure or a Rust panic inside Clarabel, retry with safer settings."""
+    attempts = _CLARABEL_FALLBACKS if solver == "CLARABEL" else ({},)
+    for settings in attempts:
+        try:
+            with warnings.catch_warnings():  # "may be inaccurate": every result is re-checked
+                warnings.simplefilter("ignore", UserWarning)
+                problem.solve(solver=solver, **settings)
+            return problem.status
+        except cp.SolverError:
+            continue
+        except BaseException as exc:  # pyo3's PanicException derives from BaseException
+            if type(exc).__name__ != "PanicException":
+                raise
+    return "solver_error"
 
 
 def design_global(net: NetworkData, options: GlobalOptions = GlobalOptions()) -> GlobalDesign:

@@ -142,7 +142,7 @@ def run_design(
     try:
         glob = design_global(net, gopts)
     except InfeasibleDesign as exc:
-        raise InfeasibleDesign(f"global LMI: {exc}") from exc
+        raise InfeasibleDesign(str(exc)) from exc
     seconds["global LMI"] = clock() - t
     report("global LMI", 1, 1)
     return DesignResult(

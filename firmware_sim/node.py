@@ -274,7 +274,7 @@ class Node:
             self.hil,
             self._names["cmd"],
             {
-                "Command": round(command, 3),
+                "Command": command,
                 "Tick": meas.tick16,
                 "Saturated": int(saturated),
                 "Safe": int(safe),

@@ -1,0 +1,163 @@
+"""The plant side of a lockstep run, shared by the reference simulation and the plant process.
+
+Discrete-time semantics (the same everywhere, so a lockstep run over CAN and the reference
+simulation agree to rounding):
+
+- at tick k (t_k = k T_s) the scenario events with t_event ≤ t_k are applied, then the
+  plant state is sampled and quantised exactly as the DBC encodes it (1 mV, 2 mA);
+- the nodes answer with commands c_k (quantised to 1 mV);
+- the plant integrates [t_k, t_{k+1}] with the command of the *previous* tick, c_{k−1}
+  (one tick of computation delay; c_{−1} is each DG's u_S).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dcmg.grid import Grid
+from dcmg.model import FloatArray, GridArrays, grid_arrays
+from dcmg.plant import Loads, Plant, PlantState, Topology
+from dcmg.scenario import Scenario, check_against
+from dcmg.wire import Wire
+
+
+@dataclass(frozen=True)
+class Quantiser:
+    """Round values as the DBC's encode/decode does (Python/NumPy round-half-to-even)."""
+
+    voltage_scale: float
+    current_scale: float
+    command_scale: float
+
+    @classmethod
+    def from_dbc(cls, wire: Wire) -> Quantiser:
+        meas = wire.message("DG1_Measurement")
+        cmd = wire.message("DG1_Command")
+        return cls(
+            voltage_scale=meas.get_signal_by_name("Voltage").scale,
+            current_scale=meas.get_signal_by_name("Current").scale,
+            command_scale=cmd.get_signal_by_name("Command").scale,
+        )
+
+    @staticmethod
+    def _q(x: FloatArray, scale: float) -> FloatArray:
+        return np.rint(np.asarray(x, dtype=float) / scale) * scale
+
+    def voltage(self, x: FloatArray) -> FloatArray:
+        return self._q(x, self.voltage_scale)
+
+    def current(self, x: FloatArray) -> FloatArray:
+        return self._q(x, self.current_scale)
+
+    def command(self, x: FloatArray) -> FloatArray:
+        return self._q(x, self.command_scale)
+
+
+@dataclass
+class LockstepPlant:
+    """The plant with its scenario, advanced one control tick at a time."""
+
+    grid: Grid
+    scenario: Scenario
+    period_s: float
+    u_S_V: FloatArray
+    """Initial command of every DG (the one applied during the first tick) [V]."""
+    V_start_V: FloatArray
+    """PCC voltages of the initial steady state [V]."""
+    substeps: int = 4
+    quantiser: Quantiser | None = None
+    tick: int = 0
+    arrays: GridArrays = field(init=False)
+    plant: Plant = field(init=False)
+    loads: Loads = field(init=False)
+    topology: Topology = field(init=False)
+    state: PlantState = field(init=False)
+    pending: FloatArray = field(init=False)
+    applied: FloatArray = field(init=False)
+    _next_event: int = 0
+    _disturbance_until: FloatArray = field(init=False)
+    _disturbance_A: FloatArray = field(init=False)
+
+    def __post_init__(self) -> None:
+        check_against(self.scenario, self.grid)
+        self.arrays = grid_arrays(self.grid)
+        self.plant = Plant(self.arrays, self.period_s, self.substeps)
+        nominal = self.plant.nominal_loads()
+        s = self.scenario.initial
+        self.loads = Loads(nominal.Y_S * s.Z, nominal.I_A * s.I, nominal.P_W * s.P)
+        self.topology = self.plant.full_topology()
+        V = np.asarray(self.V_start_V, dtype=float)
+        lap = self.arrays.laplacian_S()
+        I_t = lap @ V + self.loads.Y_S * V + self.loads.I_A + self.loads.P_W / V
+        self.state = self.plant.steady_state(V, I_t, self.topology)
+        self.pending = np.asarray(self.u_S_V, dtype=float).copy()
+        self.applied = self.pending.copy()
+        N = self.arrays.n_dg
+        self._disturbance_until = np.full(N, -1.0)
+        self._disturbance_A = np.zeros(N)
+        self._order = sorted(range(len(self.scenario.event)), key=lambda k: self.scenario.event[k].t_s)
+
+    @property
+    def time_s(self) -> float:
+        return self.tick * self.period_s
+
+    def _apply_events(self) -> list[int]:
+        """Apply every event due at the current tick; returns their indices."""
+        done = []
+        t = self.time_s
+        nominal = self.plant.nominal_loads()
+        while self._next_event < len(self._order):
+            k = self._order[self._next_event]
+            ev = self.scenario.event[k]
+            if ev.t_s > t + 1e-9:
+                break
+            sel = (
+                np.ones(self.arrays.n_dg, dtype=bool)
+                if ev.dgs == "all"
+                else np.isin(self.grid.dg_ids, ev.dgs)
+            )
+            Y, I, P = self.loads.Y_S.copy(), self.loads.I_A.copy(), self.loads.P_W.copy()
+            if ev.Z is not None:
+                Y[sel] = nominal.Y_S[sel] * ev.Z
+            if ev.I is not None:
+                I[sel] = nominal.I_A[sel] * ev.I
+            if ev.P is not None:
+                P[sel] = nominal.P_W[sel] * ev.P
+            self.loads = Loads(Y, I, P)
+            if ev.converter is not None:
+                service = list(self.topology.dg_in_service)
+                for i in np.flatnonzero(sel):
+                    service[i] = ev.converter == "restart"
+                self.topology = Topology(self.topology.line_in_service, tuple(service))
+            if ev.line is not None:
+                service = list(self.topology.line_in_service)
+                service[ev.line - 1] = ev.line_action == "restore"
+                self.topology = Topology(tuple(service), self.topology.dg_in_service)
+                if ev.line_action == "trip":
+                    self.state.I_line_A[ev.line - 1] = 0.0
+            if ev.disturbance_A is not None:
+                self._disturbance_A[sel] = ev.disturbance_A
+                self._disturbance_until[sel] = t + ev.disturbance_s
+            done.append(k)
+            self._next_event += 1
+        return done
+
+    def sample(self) -> tuple[FloatArray, FloatArray, list[int]]:
+        """Apply due events, then return the (quantised) PCC voltages and converter currents
+        at the current tick and the indices of the events applied."""
+        events = self._apply_events()
+        V, I = self.state.V_V, self.state.I_t_A
+        if self.quantiser is not None:
+            V, I = self.quantiser.voltage(V), self.quantiser.current(I)
+        return V.copy(), I.copy(), events
+
+    def advance(self, commands_V: FloatArray) -> None:
+        """Store this tick's commands and integrate one period with the previous ones."""
+        t = self.time_s
+        w = np.where(self._disturbance_until > t + 1e-12, -self._disturbance_A, 0.0)
+        self.state, self.applied = self.plant.advance(self.state, self.pending, self.loads, self.topology, w)
+        c = np.asarray(commands_V, dtype=float)
+        self.pending = self.quantiser.command(c) if self.quantiser is not None else c.copy()
+        self.tick += 1

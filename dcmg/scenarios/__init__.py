@@ -1,0 +1,1 @@
+"""Scenarios shipped with dcmg-hil (``builtin:NAME``)."""

@@ -1,0 +1,152 @@
+"""The reference simulation: the lockstep plant and one control law per DG, in one process.
+
+It runs the very code the nodes run (:func:`dcmg.firmware_sim.control_law.step`) with the
+node's discrete-time semantics (quantised samples, one tick of computation delay,
+consensus values used one consensus period after they were sent), so a lockstep run over
+CAN must reproduce it. Controllers:
+
+- ``proposed``: the designed gains;
+- ``no-aw``: the same with K_aw = 0, to show what windup does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from dcmg.firmware_sim.control_law import LawParams, LawState, step
+from dcmg.gainfile import GainSet
+from dcmg.grid import Grid
+from dcmg.lockstep import LockstepPlant, Quantiser
+from dcmg.model import FloatArray
+from dcmg.scenario import Scenario
+from dcmg.wire import Wire
+
+Controller = Literal["proposed", "no-aw"]
+CONTROLLERS: tuple[str, ...] = ("proposed", "no-aw")
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    controller: Controller = "proposed"
+    substeps: int = 4
+    """Exponential-Euler sub-steps per control period."""
+    quantise: bool = True
+    """Apply the DBC's quantisation to samples and commands (as over CAN)."""
+
+
+@dataclass(frozen=True)
+class Traces:
+    """Per tick k (rows) and DG / line (columns)."""
+
+    t_s: FloatArray
+    V_V: FloatArray
+    """Sampled (quantised) PCC voltage."""
+    I_t_A: FloatArray
+    I_line_A: FloatArray
+    command_V: FloatArray
+    """Node command after its limits."""
+    unlimited_V: FloatArray
+    applied_V: FloatArray
+    """VSC voltage the plant applied during [t_k, t_{k+1}] (saturated, delayed)."""
+    saturated: np.ndarray
+    integrator_Vs: FloatArray
+    u_L_V: FloatArray
+    u_G_V: FloatArray
+    per_unit: FloatArray
+    event_ticks: tuple[tuple[int, int], ...]
+    """(tick, event index) of every applied scenario event."""
+
+
+@dataclass(frozen=True)
+class SimResult:
+    grid: Grid
+    scenario: Scenario
+    options: SimOptions
+    gains: tuple[GainSet, ...]
+    traces: Traces
+    integrator: str
+    """How the plant was integrated (method, step)."""
+
+
+def _params(gains: GainSet, controller: Controller) -> LawParams:
+    p = LawParams.from_gains(gains)
+    if controller == "no-aw":
+        p = dataclasses.replace(p, K_aw=0.0)
+    return p
+
+
+def simulate(
+    grid: Grid,
+    gains: Sequence[GainSet],
+    scenario: Scenario,
+    options: SimOptions = SimOptions(),
+    progress: Callable[[int, int], None] | None = None,
+) -> SimResult:
+    """Run ``scenario`` on ``grid`` with one gain set per DG (in grid order)."""
+    gains = tuple(sorted(gains, key=lambda g: grid.index_of(g.node_id)))
+    params = [_params(g, options.controller) for g in gains]
+    Ts = gains[0].timing.control_period_s
+    n_c = max(1, round(gains[0].timing.consensus_period_s / Ts))
+    q = Quantiser.from_dbc(Wire()) if options.quantise else None
+    plant = LockstepPlant(
+        grid=grid,
+        scenario=scenario,
+        period_s=Ts,
+        u_S_V=np.array([g.operating_point.u_S_V for g in gains]),
+        V_start_V=np.array([g.operating_point.V_ref_V for g in gains]),
+        substeps=options.substeps,
+        quantiser=q,
+    )
+    N, L = grid.n_dg, grid.n_line
+    K = int(round(scenario.duration_s / Ts))
+    out = {name: np.zeros((K, N)) for name in ("V", "I", "cmd", "unl", "app", "integ", "uL", "uG", "pu")}
+    out["Il"] = np.zeros((K, L))
+    sat = np.zeros((K, N), dtype=bool)
+    states = [LawState() for _ in range(N)]
+    ids = [g.node_id for g in gains]
+    published: dict[int, float] = {}  # node id → value sent at the last consensus tick
+    usable: dict[int, float] = {}  # values a neighbour may use (one consensus period old)
+    events: list[tuple[int, int]] = []
+    for k in range(K):
+        V, I, applied_events = plant.sample()
+        events += [(k, e) for e in applied_events]
+        if k % n_c == 0:
+            usable = dict(published)
+        cmds = np.zeros(N)
+        for i in range(N):
+            o, states[i] = step(params[i], states[i], float(V[i]), float(I[i]), usable)
+            cmds[i] = o.command_V
+            out["unl"][k, i], out["uL"][k, i], out["uG"][k, i] = o.unlimited_V, o.u_L_V, o.u_G_V
+            out["pu"][k, i] = o.per_unit_current
+            out["integ"][k, i] = states[i].integrator_Vs
+            sat[k, i] = o.saturated
+            if k % n_c == 0:
+                published[ids[i]] = o.per_unit_current
+        out["V"][k], out["I"][k], out["cmd"][k] = V, I, cmds
+        out["Il"][k] = plant.state.I_line_A
+        plant.advance(cmds)
+        out["app"][k] = plant.applied
+        if progress is not None and k % 1000 == 0:
+            progress(k, K)
+    traces = Traces(
+        t_s=np.arange(K) * Ts,
+        V_V=out["V"],
+        I_t_A=out["I"],
+        I_line_A=out["Il"],
+        command_V=out["cmd"],
+        unlimited_V=out["unl"],
+        applied_V=out["app"],
+        saturated=sat,
+        integrator_Vs=out["integ"],
+        u_L_V=out["uL"],
+        u_G_V=out["uG"],
+        per_unit=out["pu"],
+        event_ticks=tuple(events),
+    )
+    how = f"exponential Euler, {options.substeps} sub-steps of {Ts / options.substeps * 1e3:g} ms per {Ts * 1e3:g} ms tick"
+    return SimResult(grid, scenario, options, gains, traces, how)

@@ -71,6 +71,12 @@ class Scenario(BaseModel):
     initial: Scales = Field(default_factory=Scales)
     event: tuple[Event, ...] = ()
 
+    def truncated(self, duration_s: float) -> Scenario:
+        """The first ``duration_s`` seconds of the scenario (later events dropped)."""
+        return self.model_copy(
+            update={"duration_s": duration_s, "event": tuple(e for e in self.event if e.t_s <= duration_s)}
+        )
+
 
 def parse_scenario(data: dict, source: str = "<data>") -> Scenario:
     try:

@@ -49,7 +49,7 @@ class Traces:
     I_t_A: FloatArray
     I_line_A: FloatArray
     command_V: FloatArray
-    """Node command after its limits."""
+    """Node command after its limits, quantised as sent on the wire."""
     unlimited_V: FloatArray
     applied_V: FloatArray
     """VSC voltage the plant applied during [t_k, t_{k+1}] (saturated, delayed)."""
@@ -103,7 +103,7 @@ def simulate(
         quantiser=q,
     )
     N, L = grid.n_dg, grid.n_line
-    K = int(round(scenario.duration_s / Ts))
+    K = round(scenario.duration_s / Ts)
     out = {name: np.zeros((K, N)) for name in ("V", "I", "cmd", "unl", "app", "integ", "uL", "uG", "pu")}
     out["Il"] = np.zeros((K, L))
     sat = np.zeros((K, N), dtype=bool)
@@ -127,7 +127,8 @@ def simulate(
             sat[k, i] = o.saturated
             if k % n_c == 0:
                 published[ids[i]] = o.per_unit_current
-        out["V"][k], out["I"][k], out["cmd"][k] = V, I, cmds
+        out["V"][k], out["I"][k] = V, I
+        out["cmd"][k] = q.command(cmds) if q is not None else cmds  # as sent on the wire
         out["Il"][k] = plant.state.I_line_A
         plant.advance(cmds)
         out["app"][k] = plant.applied

@@ -326,6 +326,11 @@ class Node:
         self.counters.status_sent += 1
         self._last_status_s = self.clock.now()
 
+    def heartbeat(self) -> None:
+        """Publish the status frame now (the process calls this while idle, before the
+        first tick, so supervisors see the node before the plant starts)."""
+        self._publish_status()
+
     def view(self) -> NodeView:
         now = self.clock.now()
         return NodeView(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import time
 
 import can
 
@@ -79,9 +80,13 @@ def run(args: argparse.Namespace) -> int:
         node.boot()
         print(f"node {args.id}: {node.state.name} {node.gain_refusal}".rstrip(), flush=True)
         deadline = clock.now() + node.period_s
+        last_beat = 0.0
         while not stopping:
             if args.mode == "lockstep":
                 node.poll(0.05)
+                if node.counters.ticks == 0 and time.monotonic() - last_beat > 0.1:
+                    node.heartbeat()  # until the plant starts ticking
+                    last_beat = time.monotonic()
             else:
                 deadline = node.run_realtime_step(deadline)
         node.stop()

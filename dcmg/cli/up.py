@@ -1,0 +1,171 @@
+"""``dcmg up``: bring a virtual microgrid up — hub, plant and one process per DG — run a
+scenario over CAN, and write the CAN log, the metrics and a summary."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from collections import Counter
+from pathlib import Path
+
+import can
+import numpy as np
+
+from dcmg.atomic import write_atomic
+from dcmg.busload import bus_load
+from dcmg.cli.grid import GRID_HELP
+from dcmg.cli.simulate import load_gain_dir
+from dcmg.grid import Grid, resolve_grid
+from dcmg.metrics import compute_metrics, metrics_table
+from dcmg.plots import run_figure
+from dcmg.runtime.launcher import BusSetup, run_microgrid
+from dcmg.scenario import load_scenario
+from dcmg.simulation import SimOptions, SimResult, Traces
+from dcmg.wire import Wire
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("up", help="run a virtual microgrid over CAN (plant + one process per DG)")
+    parser.add_argument("grid", nargs="?", help=GRID_HELP)
+    parser.add_argument("--gains", required=True, help="folder with node<N>.json")
+    parser.add_argument("--scenario", default="builtin:paper_10s")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--time-scale", type=float, default=1.0, help="real time: simulated s per wall s")
+    parser.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    parser.add_argument("--out", default="out/run", help="run folder")
+    parser.add_argument(
+        "--interface", default="dcmg-loopback", help="python-can interface (default: the loopback hub)"
+    )
+    parser.add_argument("--channel", help="microgrid bus channel (default: a loopback socket)")
+    parser.add_argument("--hil-channel", help="HIL I/O bus channel (default: a second loopback socket)")
+    parser.add_argument(
+        "--bitrate", type=int, default=500_000, help="nominal bitrate for the bus-load figures [bit/s]"
+    )
+    parser.set_defaults(func=run)
+
+
+def plant_result(grid: Grid, gains, scenario, run_dir: Path) -> SimResult:
+    """The plant's recorded traces as a result the metrics understand."""
+    data = np.load(run_dir / "plant_trace.npz")
+    V, I = data["V_V"], data["I_t_A"]
+    Pn = np.array([g.operating_point.rated_current_A for g in gains])
+    nan = np.full_like(V, np.nan)
+    traces = Traces(
+        t_s=data["t_s"],
+        V_V=V,
+        I_t_A=I,
+        I_line_A=data["I_line_A"],
+        command_V=data["command_V"],
+        unlimited_V=nan,
+        applied_V=data["applied_V"],
+        saturated=data["saturated"],
+        integrator_Vs=np.zeros_like(V),
+        u_L_V=nan,
+        u_G_V=nan,
+        per_unit=I / Pn,
+        event_ticks=tuple(tuple(int(x) for x in row) for row in data["events"]),
+    )
+    return SimResult(grid, scenario, SimOptions(), tuple(gains), traces, "plant process (exponential Euler)")
+
+
+def log_statistics(run_dir: Path, duration_s: float, bitrate: int) -> dict:
+    wire = Wire()
+    frames: dict[str, Counter] = {}
+    dlc: dict[str, int] = {}
+    total = 0
+    for msg in can.LogReader(str(run_dir / "can.log")):
+        total += 1
+        try:
+            name = wire.db.get_message_by_frame_id(msg.arbitration_id).name
+        except KeyError:
+            name = f"0x{msg.arbitration_id:X}"
+        frames.setdefault(msg.channel or "?", Counter())[name] += 1
+        dlc[name] = msg.dlc
+    out = {"frames": total}
+    for channel, counts in frames.items():
+        load = bus_load(counts, dlc, duration_s, bitrate)
+        out[channel] = {"frames_per_s": load.frames_per_s, "load": load.load}
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    grid = resolve_grid(args.grid)
+    gains = load_gain_dir(grid, args.gains)
+    scenario = load_scenario(args.scenario)
+    run_dir = Path(args.out)
+    buses = None
+    if args.channel or args.interface != "dcmg-loopback":
+        buses = BusSetup(args.interface, args.channel, args.hil_channel or args.channel)
+    info = run_microgrid(
+        grid_spec=args.grid,
+        gains_dir=Path(args.gains),
+        scenario=args.scenario,
+        run_dir=run_dir,
+        node_ids=list(grid.dg_ids),
+        buses=buses,
+        mode=args.mode,
+        time_scale=args.time_scale,
+        duration_s=args.duration,
+    )
+    result = plant_result(grid, gains, scenario, run_dir)
+    metrics = compute_metrics(result)
+    plant = json.loads((run_dir / "plant.json").read_text())
+    duration = plant["ticks"] * grid.design.control_period_s
+    stats = log_statistics(run_dir, duration, args.bitrate)
+    summary = {
+        "grid": grid.name,
+        "scenario": scenario.name,
+        "mode": args.mode,
+        "ticks": plant["ticks"],
+        "run_wall_s": plant["wall_s"],
+        "node_steps_per_s": plant["ticks"] * grid.n_dg / plant["wall_s"],
+        "missed_commands": plant["missed_commands"],
+        "worst_steady_voltage_error_V": metrics.worst_steady_error_V(),
+        "final_sharing_spread_pu": metrics.final_sharing_spread(),
+        "stayed_in_certified_band": metrics.region.stayed_inside,
+        "bus": stats,
+        "metrics": dataclasses.asdict(metrics),
+    }
+    write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    write_atomic(
+        run_dir / "metrics.md", metrics_table(metrics, f"{scenario.name} over CAN ({args.mode})").encode()
+    )
+    write_atomic(
+        run_dir / "run.png", run_figure(result, f"{grid.name}: {scenario.name} over CAN ({args.mode})")
+    )
+    print(render_summary(summary, run_dir, info))
+    return 0
+
+
+def render_summary(s: dict, run_dir: Path, info: dict) -> str:
+    bus_lines = []
+    for ch, st in s["bus"].items():
+        if not isinstance(st, dict):
+            continue
+        if ch == "hil":
+            bus_lines.append(
+                f"  HIL I/O link: {st['frames_per_s']:.0f} frames/s (sensor/PWM link, not a shared CAN bus)"
+            )
+        else:
+            bus_lines.append(
+                f"  microgrid bus {ch}: {st['frames_per_s']:.0f} frames/s, {100 * st['load']:.1f} % of 500 kbit/s"
+            )
+    region = (
+        "stayed inside the certified band"
+        if s["stayed_in_certified_band"]
+        else "left the certified band during transients"
+    )
+    return "\n".join(
+        [
+            f"virtual microgrid {s['grid']!r}, scenario {s['scenario']!r}, {s['mode']}:",
+            f"  {s['ticks']} ticks in {s['run_wall_s']:.2f} s wall ({s['node_steps_per_s']:.0f} node-steps/s), "
+            f"{s['missed_commands']} missed commands",
+            f"  worst steady-state voltage error {s['worst_steady_voltage_error_V'] * 1e3:.1f} mV; "
+            f"final sharing spread {100 * s['final_sharing_spread_pu']:.2f} %; {region}",
+            *bus_lines,
+            f"  CAN log {run_dir / 'can.log'} ({s['bus']['frames']} frames; decode with: "
+            f"cantools decode dbc/microgrid.dbc < {run_dir / 'can.log'})",
+            f"  metrics {run_dir / 'metrics.md'}, plot {run_dir / 'run.png'}, summary {run_dir / 'summary.json'}",
+        ]
+    )

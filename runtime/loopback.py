@@ -1,0 +1,313 @@
+"""A multi-process CAN bus for hosts without SocketCAN: a hub and a python-can interface.
+
+The hub listens on a unix socket (or 127.0.0.1:PORT) and forwards every frame it receives
+to every other client in the order it received them: one total order for all receivers,
+as on a real bus. Each client has a bounded queue in the hub; when a slow client's queue
+is full, frames for it are dropped and counted (SocketCAN drops on a full receive queue
+the same way). The client side is a python-can ``BusABC`` registered as the interface
+``dcmg-loopback`` (entry point ``can.interface``), so every python-can tool works on it:
+
+    python -m dcmg.runtime.loopback /tmp/dcmg/can.sock          # the hub
+    python -m can.logger -i dcmg-loopback -c /tmp/dcmg/can.sock  # any client
+
+Timestamps are taken by the receiving client (like SocketCAN's receive timestamps); own
+frames are echoed only with ``receive_own_messages=True``, with ``is_rx`` False. A lost
+hub raises ``can.CanOperationError``. This is a development stand-in: real deployments use
+SocketCAN or a real adapter.
+
+Transport record (not a CAN layout): u32 arbitration id | u8 flags | u8 dlc | 8 data bytes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import selectors
+import socket
+import struct
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import can
+
+RECORD = struct.Struct("<IBB8s")
+FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
+DEFAULT_QUEUE = 20_000
+
+
+def _address(channel: str):
+    if channel.startswith("tcp:"):
+        host, port = channel[4:].rsplit(":", 1)
+        if host not in ("127.0.0.1", "localhost"):
+            raise can.CanInitializationError(f"loopback hub: only 127.0.0.1 is allowed, found {host!r}")
+        return socket.AF_INET, ("127.0.0.1", int(port))
+    return socket.AF_UNIX, channel
+
+
+def encode_record(msg: can.Message) -> bytes:
+    flags = (FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
+    flags |= FLAG_ERROR if msg.is_error_frame else 0
+    data = bytes(msg.data)
+    if len(data) > 8:
+        raise can.CanOperationError(f"loopback bus: classic CAN carries ≤ 8 data bytes, found {len(data)}")
+    return RECORD.pack(msg.arbitration_id, flags, len(data), data.ljust(8, b"\0"))
+
+
+def decode_record(raw: bytes, channel: str) -> can.Message:
+    arb, flags, dlc, data = RECORD.unpack(raw)
+    return can.Message(
+        arbitration_id=arb,
+        is_extended_id=bool(flags & FLAG_EXTENDED),
+        is_remote_frame=bool(flags & FLAG_REMOTE),
+        is_error_frame=bool(flags & FLAG_ERROR),
+        dlc=dlc,
+        data=data[:dlc],
+        timestamp=time.time(),
+        channel=channel,
+    )
+
+
+class Hub:
+    """The bus itself: forwards frames from each client to all the others, in order."""
+
+    def __init__(self, channel: str, queue_frames: int = DEFAULT_QUEUE) -> None:
+        self.channel = channel
+        self.queue_bytes = queue_frames * RECORD.size
+        family, address = _address(channel)
+        if family == socket.AF_UNIX:
+            Path(address).parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(address)
+        self.server = socket.socket(family, socket.SOCK_STREAM)
+        if family == socket.AF_INET:
+            self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.server.bind(address)
+        self.server.listen(64)
+        self.server.setblocking(False)
+        self.selector = selectors.DefaultSelector()
+        self.selector.register(self.server, selectors.EVENT_READ)
+        self.clients: dict[socket.socket, dict] = {}
+        self.frames = 0
+        self.dropped = 0
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def serve(self, duration_s: float | None = None) -> None:
+        end = None if duration_s is None else time.monotonic() + duration_s
+        while not self._stop.is_set() and (end is None or time.monotonic() < end):
+            for key, events in self.selector.select(timeout=0.05):
+                sock = key.fileobj
+                if sock is self.server:
+                    self._accept()
+                elif events & selectors.EVENT_READ:
+                    self._read(sock)
+            self._flush()
+        self.close()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self.server.accept()
+            except BlockingIOError:
+                return
+            conn.setblocking(False)
+            if conn.family == socket.AF_INET:
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.clients[conn] = {"inbuf": b"", "out": bytearray(), "echo": False, "hello": False}
+            self.selector.register(conn, selectors.EVENT_READ)
+
+    def _read(self, sock: socket.socket) -> None:
+        state = self.clients.get(sock)
+        if state is None:
+            return
+        try:
+            chunk = sock.recv(1 << 16)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            chunk = b""
+        if not chunk:
+            self._drop_client(sock)
+            return
+        buf = state["inbuf"] + chunk
+        if not state["hello"]:
+            state["echo"] = buf[:1] == b"E"
+            state["hello"] = True
+            buf = buf[1:]
+        n = len(buf) // RECORD.size * RECORD.size
+        records, state["inbuf"] = buf[:n], buf[n:]
+        if not records:
+            return
+        self.frames += n // RECORD.size
+        for other, ostate in self.clients.items():
+            if other is sock and not ostate["echo"]:
+                continue
+            payload = records if other is not sock else _mark_echo(records)
+            out = ostate["out"]
+            room = max(0, (self.queue_bytes - len(out)) // RECORD.size * RECORD.size)
+            if room < n:
+                self.dropped += (n - room) // RECORD.size
+                payload = payload[:room]
+            out += payload
+
+    def _flush(self) -> None:
+        for sock, state in list(self.clients.items()):
+            out = state["out"]
+            if not out:
+                continue
+            try:
+                sent = sock.send(out)
+                del out[:sent]
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                self._drop_client(sock)
+
+    def _drop_client(self, sock: socket.socket) -> None:
+        with contextlib.suppress(KeyError, ValueError):
+            self.selector.unregister(sock)
+        self.clients.pop(sock, None)
+        sock.close()
+
+    def close(self) -> None:
+        for sock in list(self.clients):
+            self._drop_client(sock)
+        with contextlib.suppress(KeyError, ValueError):
+            self.selector.unregister(self.server)
+        self.server.close()
+        family, address = _address(self.channel)
+        if family == socket.AF_UNIX:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(address)
+
+
+def _mark_echo(records: bytes) -> bytes:
+    """Mark echoed own frames (bit 7 of the flags byte) so the client sets is_rx False."""
+    out = bytearray(records)
+    for k in range(0, len(out), RECORD.size):
+        out[k + 4] |= 0x80
+    return bytes(out)
+
+
+class LoopbackBus(can.BusABC):
+    """python-can interface ``dcmg-loopback``: ``can.Bus(interface="dcmg-loopback", channel=PATH)``."""
+
+    def __init__(
+        self,
+        channel: str,
+        receive_own_messages: bool = False,
+        connect_timeout: float = 5.0,
+        **kwargs,
+    ) -> None:
+        self.channel_info = f"dcmg-loopback hub at {channel}"
+        self._channel = str(channel)
+        # Frames are labelled like an interface name (the socket's stem: "can", "hil").
+        self._label = (
+            Path(self._channel).stem
+            if not self._channel.startswith("tcp:")
+            else self._channel.replace(":", "")
+        )
+        family, address = _address(self._channel)
+        deadline = time.monotonic() + connect_timeout
+        while True:
+            sock = socket.socket(family, socket.SOCK_STREAM)
+            try:
+                sock.connect(address)
+                break
+            except (FileNotFoundError, ConnectionRefusedError) as exc:
+                sock.close()
+                if time.monotonic() > deadline:
+                    raise can.CanInitializationError(f"no loopback hub at {channel}: {exc}") from exc
+                time.sleep(0.02)
+        if family == socket.AF_INET:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.sendall(b"E" if receive_own_messages else b"N")
+        self._sock = sock
+        self._buf = b""
+        self._pending: deque[can.Message] = deque()
+        self._closed = False
+        super().__init__(channel=channel, **kwargs)
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._closed:
+            raise can.CanOperationError("loopback bus is shut down")
+        try:
+            self._sock.sendall(encode_record(msg))
+        except OSError as exc:
+            raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+
+    def _fill(self, timeout: float | None) -> None:
+        self._sock.settimeout(timeout)
+        try:
+            chunk = self._sock.recv(1 << 16)
+        except (TimeoutError, BlockingIOError):
+            return
+        except OSError as exc:
+            raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+        if not chunk:
+            raise can.CanOperationError(f"loopback hub at {self._channel} closed the connection")
+        buf = self._buf + chunk
+        n = len(buf) // RECORD.size * RECORD.size
+        for k in range(0, n, RECORD.size):
+            rec = buf[k : k + RECORD.size]
+            own = bool(rec[4] & 0x80)
+            msg = decode_record(rec[:4] + bytes([rec[4] & 0x7F]) + rec[5:], self._label)
+            msg.is_rx = not own
+            self._pending.append(msg)
+        self._buf = buf[n:]
+
+    def _recv_internal(self, timeout: float | None):
+        if not self._pending:
+            self._fill(timeout)
+            while not self._pending and self._buf:
+                self._fill(timeout)
+        if self._pending:
+            return self._pending.popleft(), False
+        return None, False
+
+    def shutdown(self) -> None:
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(OSError):
+                self._sock.close()
+        super().shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if not args:
+        print(
+            "usage: python -m dcmg.runtime.loopback CHANNEL [CHANNEL …]  (unix socket path or tcp:127.0.0.1:PORT)"
+        )
+        return 2
+    hubs = [Hub(c) for c in args]
+    threads = [threading.Thread(target=h.serve, daemon=True) for h in hubs]
+    for t in threads:
+        t.start()
+    print("loopback hub ready: " + ", ".join(args), flush=True)
+    import signal
+
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    done.wait()
+    for h in hubs:
+        h.stop()
+    for t in threads:
+        t.join(timeout=2)
+    total = sum(h.frames for h in hubs)
+    dropped = sum(h.dropped for h in hubs)
+    print(f"loopback hub stopped: {total} frames forwarded, {dropped} dropped", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""The plant process: emulates every VSC, line and load, and talks only DBC frames.
+
+Per control tick: apply due scenario events, send PlantSync and one DGn_Measurement per
+DG (HIL bus), collect one DGn_Command per DG, integrate one period (lockstep semantics of
+:mod:`dcmg.lockstep`). In lockstep the plant waits for every command of the tick; in real
+time it paces itself by the wall clock (time-scale factor) and takes what has arrived by
+the deadline. A node that misses its deadline is counted and its last command is held
+(or zeroed, by policy). PlantStatus (simulated time, grid hash) goes out every 100 ms.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from dcmg.design.operating_point import solve_operating_point
+from dcmg.firmware_sim.hal import BusPort
+from dcmg.firmware_sim.node import _recv_any
+from dcmg.grid import Grid, grid_hash
+from dcmg.lockstep import LockstepPlant, Quantiser
+from dcmg.model import grid_arrays
+from dcmg.scenario import Scenario
+from dcmg.wire import Wire
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    time_scale: float = 1.0
+    """Real time: simulated seconds per wall second (0.1 = ten times slower than real time)."""
+    control_period_s: float = 1e-3
+    substeps: int = 4
+    missing_policy: Literal["hold", "zero"] = "hold"
+    lockstep_timeout_s: float = 5.0
+    """Lockstep: wall time to wait for a tick's commands before counting them missing."""
+    status_period_s: float = 0.1
+
+
+@dataclass
+class PlantRecord:
+    """What the plant saw, per tick."""
+
+    V_V: list = field(default_factory=list)
+    I_t_A: list = field(default_factory=list)
+    I_line_A: list = field(default_factory=list)
+    command_V: list = field(default_factory=list)
+    applied_V: list = field(default_factory=list)
+    saturated: list = field(default_factory=list)
+    events: list = field(default_factory=list)
+    missed: int = 0
+    late: int = 0
+    wall_s: float = 0.0
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "V_V": np.array(self.V_V),
+            "I_t_A": np.array(self.I_t_A),
+            "I_line_A": np.array(self.I_line_A),
+            "command_V": np.array(self.command_V),
+            "applied_V": np.array(self.applied_V),
+            "saturated": np.array(self.saturated, dtype=bool),
+            "events": np.array(self.events, dtype=int).reshape(-1, 2),
+        }
+
+
+def initial_commands(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """(V_r, u_S) of the grid's operating point: the plant's initial state and command."""
+    op = solve_operating_point(grid_arrays(grid), grid.voltage.min_V, grid.voltage.max_V)
+    return op.V_ref_V, op.u_S_V
+
+
+class PlantProcess:
+    def __init__(
+        self, grid: Grid, scenario: Scenario, wire: Wire, hil: BusPort, net: BusPort, config: PlantConfig
+    ) -> None:
+        self.grid, self.scenario, self.wire, self.hil, self.net, self.config = (
+            grid,
+            scenario,
+            wire,
+            hil,
+            net,
+            config,
+        )
+        V_r, u_S = initial_commands(grid)
+        self.lockstep = LockstepPlant(
+            grid=grid,
+            scenario=scenario,
+            period_s=config.control_period_s,
+            u_S_V=u_S,
+            V_start_V=V_r,
+            substeps=config.substeps,
+            quantiser=Quantiser.from_dbc(wire),
+        )
+        self.ids = list(grid.dg_ids)
+        self.cmd_names = {wire.dg_message("Command", i): k for k, i in enumerate(self.ids)}
+        self.meas_names = [wire.dg_message("Measurement", i) for i in self.ids]
+        self.status_names = {wire.dg_message("Status", i): i for i in self.ids}
+        self.hash32 = int(grid_hash(grid)[:8], 16)
+        self.record = PlantRecord()
+        self.node_states: dict[int, int] = {}
+        self.last_cmd = u_S.copy()
+        self._buses = [hil] if hil is net else [hil, net]
+
+    # --- frames ---------------------------------------------------------------------------
+    def _announce(self) -> None:
+        self.net.send(
+            self.wire.encode("PlantStatus", {"SimTime": self.lockstep.time_s, "GridHash": self.hash32})
+        )
+
+    def _drain(self, timeout: float, tick16: int, got: dict[int, tuple[float, bool]]) -> None:
+        for raw in _recv_any(self._buses, timeout):
+            frame = self.wire.decode(raw)
+            if frame is None:
+                continue
+            k = self.cmd_names.get(frame.name)
+            if k is not None:
+                if int(frame.signals["Tick"]) == tick16:
+                    got[k] = (frame.signals["Command"], bool(frame.signals["Saturated"]))
+                else:
+                    self.record.late += 1
+            elif frame.name in self.status_names:
+                self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
+
+    def wait_for_nodes(self, timeout_s: float = 30.0) -> None:
+        """Announce the grid and wait until every node has reported a status."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and len(self.node_states) < len(self.ids):
+            self._announce()
+            self._drain(0.1, -1, {})
+        missing = sorted(set(self.ids) - set(self.node_states))
+        if missing:
+            raise TimeoutError(f"plant: no status from node(s) {missing} within {timeout_s:g} s")
+
+    # --- the run ---------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> PlantRecord:
+        cfg = self.config
+        ticks = round((duration_s or self.scenario.duration_s) / cfg.control_period_s)
+        status_every = max(1, round(cfg.status_period_s / cfg.control_period_s))
+        mode = 0 if cfg.mode == "lockstep" else 1
+        t0 = time.monotonic()
+        for k in range(ticks):
+            tick16 = k % 65536
+            V, I, events = self.lockstep.sample()
+            self.record.events += [(k, e) for e in events]
+            if k % status_every == 0:
+                self._announce()
+            self.hil.send(self.wire.encode("PlantSync", {"Tick": k, "Mode": mode, "Running": 1}))
+            for name, v, i in zip(self.meas_names, V, I, strict=True):
+                self.hil.send(
+                    self.wire.encode(name, {"Voltage": float(v), "Current": float(i), "Tick": tick16})
+                )
+            got: dict[int, tuple[float, bool]] = {}
+            if cfg.mode == "lockstep":
+                end = time.monotonic() + cfg.lockstep_timeout_s
+                while len(got) < len(self.ids) and time.monotonic() < end:
+                    self._drain(0.05, tick16, got)
+            else:
+                deadline = t0 + (k + 1) * cfg.control_period_s / cfg.time_scale
+                while len(got) < len(self.ids) and (rest := deadline - time.monotonic()) > 0:
+                    self._drain(min(rest, 0.05), tick16, got)
+                while (rest := deadline - time.monotonic()) > 0:
+                    time.sleep(rest)
+            cmds = self.last_cmd.copy() if cfg.missing_policy == "hold" else np.zeros(len(self.ids))
+            sat = np.zeros(len(self.ids), dtype=bool)
+            for idx, (c, s) in got.items():
+                cmds[idx], sat[idx] = c, s
+            self.record.missed += len(self.ids) - len(got)
+            self.last_cmd = cmds
+            self.record.V_V.append(V)
+            self.record.I_t_A.append(I)
+            self.record.I_line_A.append(self.lockstep.state.I_line_A.copy())
+            self.record.command_V.append(cmds.copy())
+            self.record.saturated.append(sat)
+            self.lockstep.advance(cmds)
+            self.record.applied_V.append(self.lockstep.applied.copy())
+        self.record.wall_s = time.monotonic() - t0
+        self.hil.send(self.wire.encode("PlantSync", {"Tick": ticks, "Mode": mode, "Running": 0}))
+        return self.record

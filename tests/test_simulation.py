@@ -1,0 +1,80 @@
+"""Reference simulation: quantisation as on the wire, scenario validation, metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dcmg.design.certificate import certify
+from dcmg.design.export import gain_sets
+from dcmg.design.pipeline import run_design
+from dcmg.errors import ScenarioError
+from dcmg.grid import builtin_grid
+from dcmg.lockstep import Quantiser
+from dcmg.metrics import compute_metrics
+from dcmg.scenario import check_against, load_scenario, parse_scenario
+from dcmg.simulation import simulate
+from dcmg.wire import Wire
+
+
+@pytest.fixture(scope="module")
+def gains():
+    result = run_design(builtin_grid())
+    return gain_sets(result, certify(result, samples=2000))
+
+
+def test_quantiser_rounds_exactly_like_the_dbc_codec():
+    wire = Wire()
+    q = Quantiser.from_dbc(wire)
+    rng = np.random.default_rng(0)
+    V = rng.uniform(40, 56, 400)
+    I = rng.uniform(-30, 30, 400)
+    V[:4] = [47.0005, 47.0015, 48.0025, 45.0035]  # exact half-steps
+    for v, i in zip(V, I, strict=True):
+        frame = wire.decode(wire.encode("DG1_Measurement", {"Voltage": v, "Current": i, "Tick": 0}))
+        assert frame.signals["Voltage"] == q.voltage(v)
+        assert frame.signals["Current"] == q.current(i)
+
+
+def test_scenario_errors_name_the_problem():
+    grid = builtin_grid()
+    sc = parse_scenario(
+        {
+            "name": "x",
+            "duration_s": 2.0,
+            "event": [{"t_s": 3.0, "dgs": [9]}, {"t_s": 1.0, "line": 7, "line_action": "trip"}],
+        }
+    )
+    with pytest.raises(ScenarioError) as info:
+        check_against(sc, grid)
+    text = str(info.value)
+    assert "event #1 (t = 3 s): expected t_s ≤ duration_s = 2 s, found 3 s" in text
+    assert "event #1 (t = 3 s): unknown DG id 9; expected one of [1, 2, 3, 4]" in text
+    assert "event #2 (t = 1 s): unknown line 7; the grid has lines 1 … 4" in text
+    with pytest.raises(ScenarioError, match=r"event.0.P: Input should be greater than or equal to 0"):
+        parse_scenario({"name": "x", "duration_s": 1.0, "event": [{"t_s": 0.5, "P": -1.0}]})
+    with pytest.raises(ScenarioError, match="no built-in scenario 'mars'"):
+        load_scenario("builtin:mars")
+
+
+def test_paper_scenario_voltages_return_to_their_references(gains):
+    grid = builtin_grid()
+    result = simulate(grid, gains, load_scenario("builtin:paper_10s"))
+    metrics = compute_metrics(result)
+    assert len(metrics.windows) == 5  # start + 4 events
+    for w in metrics.windows:
+        for d in w.dgs:
+            assert d.steady_error_V < 0.05, (w.label, d)
+    # The 1 kHz loop cannot hold the PCC through 10 A steps: the run leaves the band.
+    assert not metrics.region.stayed_inside and metrics.region.first_exit_dg is not None
+    # Saturation is entered around the Z-load disconnection and left again.
+    sat = result.traces.saturated.any(axis=1)
+    t = result.traces.t_s
+    assert sat[(t > 3.99) & (t < 4.2)].any() and not sat[t > 4.5].any()
+
+
+def test_sharing_is_lost_after_load_changes_without_a_remedy(gains):
+    """With fixed V_r and integral voltage action the loads and lines set the currents."""
+    grid = builtin_grid()
+    metrics = compute_metrics(simulate(grid, gains, load_scenario("builtin:paper_10s")))
+    assert metrics.windows[2].sharing_spread > 0.05  # after the Z loads go at 4 s

@@ -469,6 +469,14 @@ def grid_hash(grid: Grid) -> str:
     return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
 
 
+def grid_to_toml(grid: Grid) -> str:
+    """A description file for ``grid`` (round-trips through :func:`parse_grid_text`)."""
+    import tomli_w
+
+    data = grid.model_dump(mode="json", by_alias=True, exclude_none=True)
+    return tomli_w.dumps(data)
+
+
 def distance(a: DG, b: DG) -> float:
     """Euclidean distance between two DG positions (1.0 when either has none)."""
     if a.position is None or b.position is None:

@@ -41,10 +41,14 @@ class ParameterStore(Protocol):
 
 
 class MonotonicClock:
-    """Wall-clock time base for real-time nodes."""
+    """Wall-clock time base for real-time nodes; ``scale`` simulated seconds per wall second
+    (0.1 runs the node ten times slower than real time, with the plant)."""
+
+    def __init__(self, scale: float = 1.0) -> None:
+        self.scale = scale
 
     def now(self) -> float:
-        return time.monotonic()
+        return time.monotonic() * self.scale
 
 
 class TickClock:

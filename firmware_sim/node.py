@@ -246,6 +246,8 @@ class Node:
         # 3. state machine
         self._update_state()
         if meas is None:
+            if now - self._last_status_s >= self.config.status_period_s - 1e-12:
+                self._publish_status()
             return
         # 4.–5. control law with its limits, or the safe command
         if self.state == NodeState.RUNNING and self.params is not None:
@@ -360,11 +362,12 @@ class Node:
     def run_realtime_step(self, deadline_s: float) -> float:
         """Real time: handle frames until ``deadline_s``, run one tick, return the next deadline
         (absolute deadlines, so jitter does not accumulate into drift)."""
+        scale = getattr(self.clock, "scale", 1.0)
         while True:
             remaining = deadline_s - self.clock.now()
             if remaining <= 0:
                 break
-            self.poll(min(remaining, 0.01))
+            self.poll(min(remaining / scale, 0.01))
         late = self.clock.now() - deadline_s
         if late > 0.5 * self.period_s:
             self.counters.deadline_misses += 1

@@ -244,6 +244,15 @@ class LoopbackBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
 
+    def send_many(self, msgs: list[can.Message]) -> None:
+        """Send several frames in one write (they keep their order on the bus)."""
+        if self._closed:
+            raise can.CanOperationError("loopback bus is shut down")
+        try:
+            self._sock.sendall(b"".join(encode_record(m) for m in msgs))
+        except OSError as exc:
+            raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+
     def _fill(self, timeout: float | None) -> None:
         self._sock.settimeout(timeout)
         try:

@@ -66,6 +66,16 @@ class PlantRecord:
         }
 
 
+def send_all(bus: BusPort, frames: list) -> None:
+    """Send frames in order, in one write when the bus can (the loopback transport)."""
+    many = getattr(bus, "send_many", None)
+    if many is not None:
+        many(frames)
+    else:
+        for frame in frames:
+            bus.send(frame)
+
+
 def initial_commands(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     """(V_r, u_S) of the grid's operating point: the plant's initial state and command."""
     op = solve_operating_point(grid_arrays(grid), grid.voltage.min_V, grid.voltage.max_V)

@@ -25,6 +25,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     listing = actions.add_parser("list", help="list the grids shipped with dcmg-hil")
     listing.set_defaults(func=run_list)
 
+    gen = actions.add_parser(
+        "generate", help="write a reproducible synthetic grid (meshed, realistic values)"
+    )
+    gen.add_argument("--dgs", type=int, required=True, help="number of DGs")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--out", help="file to write (default: standard output)")
+    gen.set_defaults(func=run_generate)
+
 
 def run_check(args: argparse.Namespace) -> int:
     grid = resolve_grid(args.file)
@@ -41,6 +49,19 @@ def run_list(args: argparse.Namespace) -> int:
     for name in builtin_grid_names():
         grid = resolve_grid(f"builtin:{name}")
         print(f"builtin:{name:<14} {grid.n_dg:>2} DGs {grid.n_line:>2} lines  {grid.description}")
+    return 0
+
+
+def run_generate(args: argparse.Namespace) -> int:
+    from dcmg.atomic import write_atomic
+    from dcmg.generate import random_grid
+    from dcmg.grid import grid_to_toml
+
+    text = grid_to_toml(random_grid(args.dgs, seed=args.seed))
+    if args.out:
+        write_atomic(args.out, text.encode())
+    else:
+        print(text, end="")
     return 0
 
 

@@ -57,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--id", type=int, required=True, help="node id (the DG's id in the grid file)")
     parser.add_argument("--gains", required=True, help="gain file; the node's parameter store")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument(
+        "--time-scale", type=float, default=1.0, help="real time: simulated s per wall s (as the plant's)"
+    )
     add_bus_options(parser)
     parser.set_defaults(func=run)
 
@@ -67,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         raise DcmgError(f"node id: expected 1 … {wire.max_nodes()} (the DBC's DG frames), found {args.id}")
     hil, net = open_buses(args)
     store = FileParameterStore(args.gains)
-    clock = TickClock(1e-3) if args.mode == "lockstep" else MonotonicClock()
+    clock = TickClock(1e-3) if args.mode == "lockstep" else MonotonicClock(args.time_scale)
     node = Node(NodeConfig(node_id=args.id, mode=args.mode), wire, hil, net, clock, store)
     stopping = False
 

@@ -25,20 +25,26 @@ from dcmg.wire import Wire
 
 @dataclass(frozen=True)
 class Quantiser:
-    """Round values as the DBC's encode/decode does (Python/NumPy round-half-to-even)."""
+    """The plant's sensors: clip to the DBC's valid range (an ADC saturates), then round as
+    the DBC's encode/decode does (Python/NumPy round-half-to-even)."""
 
     voltage_scale: float
     current_scale: float
     command_scale: float
+    voltage_range_V: tuple[float, float] = (0.0, 65.0)
+    current_range_A: tuple[float, float] = (-60.0, 60.0)
 
     @classmethod
     def from_dbc(cls, wire: Wire) -> Quantiser:
         meas = wire.message("DG1_Measurement")
         cmd = wire.message("DG1_Command")
+        v, i = meas.get_signal_by_name("Voltage"), meas.get_signal_by_name("Current")
         return cls(
-            voltage_scale=meas.get_signal_by_name("Voltage").scale,
-            current_scale=meas.get_signal_by_name("Current").scale,
+            voltage_scale=v.scale,
+            current_scale=i.scale,
             command_scale=cmd.get_signal_by_name("Command").scale,
+            voltage_range_V=(v.minimum, v.maximum),
+            current_range_A=(i.minimum, i.maximum),
         )
 
     @staticmethod
@@ -46,10 +52,10 @@ class Quantiser:
         return np.rint(np.asarray(x, dtype=float) / scale) * scale
 
     def voltage(self, x: FloatArray) -> FloatArray:
-        return self._q(x, self.voltage_scale)
+        return self._q(np.clip(x, *self.voltage_range_V), self.voltage_scale)
 
     def current(self, x: FloatArray) -> FloatArray:
-        return self._q(x, self.current_scale)
+        return self._q(np.clip(x, *self.current_range_A), self.current_scale)
 
     def command(self, x: FloatArray) -> FloatArray:
         return self._q(x, self.command_scale)

@@ -78,3 +78,9 @@ def test_sharing_is_lost_after_load_changes_without_a_remedy(gains):
     grid = builtin_grid()
     metrics = compute_metrics(simulate(grid, gains, load_scenario("builtin:paper_10s")))
     assert metrics.windows[2].sharing_spread > 0.05  # after the Z loads go at 4 s
+
+
+def test_sensors_saturate_at_the_dbc_range_instead_of_failing():
+    q = Quantiser.from_dbc(Wire())
+    assert q.voltage(72.3) == 65.0 and q.voltage(-1.0) == 0.0
+    assert q.current(-80.0) == -60.0

@@ -115,3 +115,20 @@ def test_the_can_log_decodes_with_cantools(two_runs, gains_dir, tmp_path):
     assert frames > 5000 and decoded == frames
     assert "DG1_Measurement(" in out and "DG1_Command(" in out and "PlantStatus(" in out
     assert "Unknown frame id" not in out
+
+
+def test_demo_runs_design_and_the_grid_over_can(tmp_path, capsys):
+    assert main(["demo", "--duration", "0.3", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "design dissipative for grid 'paper_4dg': certified" in out
+    assert "virtual microgrid 'paper_4dg', scenario 'paper_10s', lockstep:" in out
+    assert "node-steps/s" in out and "worst steady-state voltage error" in out
+    for name in (
+        "design/node1.json",
+        "design/report.md",
+        "run/can.log",
+        "run/summary.json",
+        "run/run.png",
+        "run/metrics.md",
+    ):
+        assert (tmp_path / name).exists(), name

@@ -308,6 +308,7 @@ class Node:
             "integrator_Vs": self.law_state.integrator_Vs,
             "u_L": o.u_L_V if o else 0.0,
             "u_G": o.u_G_V if o else 0.0,
+            "u_unlimited": o.unlimited_V if o else float("nan"),
             "u_S": self.gains.operating_point.u_S_V if self.gains else 0.0,
             "saturated": bool(o.saturated) if o else False,
             "neighbour_ages_s": ages,

@@ -112,6 +112,7 @@ def run_microgrid(
     time_scale: float = 1.0,
     duration_s: float | None = None,
     kill_node_after_s: tuple[int, float] | None = None,
+    recording_id: str | None = None,
 ) -> dict:
     """Run one virtual microgrid to completion; returns what the plant reported.
 
@@ -124,6 +125,9 @@ def run_microgrid(
         Naming the process that died and its exit code.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
+    parts = run_dir / "rrd_parts"
+    parts.mkdir(exist_ok=True)
+    rec_args = ["--recording-id", recording_id] if recording_id else []
     sock_dir = None
     if buses is None:
         buses, sock_dir = default_loopback(run_dir)
@@ -155,7 +159,10 @@ def run_microgrid(
                     str(gains_dir / f"node{i}.json"),
                     "--mode",
                     mode,
+                    "--time-scale",
+                    str(time_scale),
                     *buses.args(),
+                    *([*rec_args, "--rrd", str(parts / f"node{i}.rrd")] if recording_id else []),
                 ],
             )
         plant_argv = [
@@ -175,6 +182,8 @@ def run_microgrid(
         ]
         if duration_s is not None:
             plant_argv += ["--duration", str(duration_s)]
+        if recording_id:
+            plant_argv += [*rec_args, "--rrd", str(parts / "plant.rrd")]
         plant = sup.start("plant", plant_argv)
         t0 = time.monotonic()
         killed = False

@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
             channel=None,
             hil_channel=None,
             bitrate=500_000,
+            viewer=False,
         )
     )
     return 0

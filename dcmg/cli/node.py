@@ -60,8 +60,41 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--time-scale", type=float, default=1.0, help="real time: simulated s per wall s (as the plant's)"
     )
+    parser.add_argument("--rrd", help="write this node's rerun recording here at exit")
+    parser.add_argument(
+        "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
+    )
     add_bus_options(parser)
     parser.set_defaults(func=run)
+
+
+def record_node(
+    path: str, recording_id: str, node_id: int, period_s: float, rows: list[tuple[int, dict]]
+) -> None:
+    """The node's internals as rerun columns (written once, at exit)."""
+    import numpy as np
+
+    from dcmg.runtime.recording import ProcessRecorder
+
+    rec = ProcessRecorder(path, recording_id, period_s)
+    if rows:
+        ticks = np.array([t for t, _ in rows])
+        base = f"/node/dg{node_id}"
+        for key, entity in (
+            ("integrator_Vs", "integrator"),
+            ("u_L", "u_L"),
+            ("u_G", "u_G"),
+            ("u_unlimited", "u_unlimited"),
+            ("state", "state"),
+            ("rejected", "rejected"),
+        ):
+            rec.scalars(f"{base}/{entity}", ticks, np.array([float(r[key]) for _, r in rows]))
+        rec.scalars(f"{base}/saturated", ticks, np.array([float(r["saturated"]) for _, r in rows]))
+        neighbours = sorted({j for _, r in rows for j in r["neighbour_ages_s"]})
+        for j in neighbours:
+            ages = np.array([r["neighbour_ages_s"].get(j, np.nan) for _, r in rows], dtype=float)
+            rec.scalars(f"{base}/neighbour_age/dg{j}", ticks, np.where(np.isinf(ages), np.nan, ages))
+    rec.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,7 +104,9 @@ def run(args: argparse.Namespace) -> int:
     hil, net = open_buses(args)
     store = FileParameterStore(args.gains)
     clock = TickClock(1e-3) if args.mode == "lockstep" else MonotonicClock(args.time_scale)
-    node = Node(NodeConfig(node_id=args.id, mode=args.mode), wire, hil, net, clock, store)
+    rows: list[tuple[int, dict]] = []
+    telemetry = (lambda tick, row: rows.append((tick, row))) if args.rrd else None
+    node = Node(NodeConfig(node_id=args.id, mode=args.mode), wire, hil, net, clock, store, telemetry)
     stopping = False
 
     def on_signal(signum, _frame):
@@ -98,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(s, handler)
         for bus in {id(hil): hil, id(net): net}.values():
             bus.shutdown()
+    if args.rrd:
+        record_node(args.rrd, args.recording_id, args.id, node.period_s, rows)
     c = node.counters
     print(
         f"node {args.id}: stopped after {c.ticks} ticks, {c.commands_sent} commands, "

@@ -31,8 +31,43 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--missing", choices=("hold", "zero"), default="hold", help="policy for a missing command"
     )
     parser.add_argument("--out", default="out/run", help="folder for plant_trace.npz and plant.json")
+    parser.add_argument("--rrd", help="write this process's rerun recording here")
+    parser.add_argument(
+        "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
+    )
     add_bus_options(parser)
     parser.set_defaults(func=run)
+
+
+def record_plant(path, recording_id, grid, scenario, period_s, record) -> None:
+    """The plant's traces as rerun columns (see :mod:`dcmg.runtime.recording`)."""
+    from dcmg.runtime.recording import ProcessRecorder
+
+    rec = ProcessRecorder(path, recording_id, period_s)
+    a = record.arrays()
+    ticks = np.arange(a["V_V"].shape[0])
+    Pn = np.array(grid.rated_current_A())
+    for i, dg in enumerate(grid.dg):
+        name = f"dg{dg.id}"
+        rec.scalars(f"/voltage/{name}", ticks, a["V_V"][:, i])
+        rec.scalars(f"/current/{name}", ticks, a["I_t_A"][:, i])
+        rec.scalars(f"/per_unit/{name}", ticks, a["I_t_A"][:, i] / Pn[i])
+        rec.scalars(f"/command/{name}", ticks, a["command_V"][:, i])
+        rec.scalars(f"/applied/{name}", ticks, a["applied_V"][:, i])
+    ends = np.array([0, ticks[-1]]) if ticks.size else np.array([0])
+    rec.scalars("/limits/vsc_min", ends, np.full(ends.size, min(d.vsc_min_V for d in grid.dg)))
+    rec.scalars("/limits/vsc_max", ends, np.full(ends.size, max(d.vsc_max_V for d in grid.dg)))
+    for k in range(a["I_line_A"].shape[1] if a["I_line_A"].ndim == 2 else 0):
+        rec.scalars(f"/line_current/line{k + 1}", ticks, a["I_line_A"][:, k])
+    ev = a["events"]
+    if ev.size:
+        texts = []
+        for _tick, idx in ev:
+            e = scenario.event[int(idx)]
+            parts = [f"{c}×{getattr(e, c):g}" for c in ("Z", "I", "P") if getattr(e, c) is not None]
+            texts.append(f"t = {e.t_s:g} s: " + (" ".join(parts) or "event"))
+        rec.texts("/events", ev[:, 0], texts)
+    rec.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
     buf = io.BytesIO()
     np.savez(buf, t_s=np.arange(len(record.V_V)) * config.control_period_s, **record.arrays())
     write_atomic(out / "plant_trace.npz", buf.getvalue())
+    if args.rrd:
+        record_plant(args.rrd, args.recording_id, grid, scenario, config.control_period_s, record)
     info = {
         "ticks": len(record.V_V),
         "wall_s": record.wall_s,

@@ -6,6 +6,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import subprocess
+import sys
+import uuid
 from collections import Counter
 from pathlib import Path
 
@@ -13,13 +17,14 @@ import can
 import numpy as np
 
 from dcmg.atomic import write_atomic
-from dcmg.busload import bus_load
+from dcmg.busload import bus_load, frame_bits
 from dcmg.cli.grid import GRID_HELP
 from dcmg.cli.simulate import load_gain_dir
 from dcmg.grid import Grid, resolve_grid
 from dcmg.metrics import compute_metrics, metrics_table
 from dcmg.plots import run_figure
 from dcmg.runtime.launcher import BusSetup, run_microgrid
+from dcmg.runtime.recording import ProcessRecorder, merge, record_topology
 from dcmg.scenario import load_scenario
 from dcmg.simulation import SimOptions, SimResult, Traces
 from dcmg.wire import Wire
@@ -42,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--bitrate", type=int, default=500_000, help="nominal bitrate for the bus-load figures [bit/s]"
     )
+    parser.add_argument("--viewer", action="store_true", help="open the rerun viewer on the run's recording")
     parser.set_defaults(func=run)
 
 
@@ -89,6 +95,53 @@ def log_statistics(run_dir: Path, duration_s: float, bitrate: int) -> dict:
     return out
 
 
+def record_bus_and_topology(
+    run_dir: Path, recording_id: str, grid: Grid, gains, bitrate: int, window_s: float = 0.1
+) -> None:
+    """Bus load per 100 ms window of the CAN log (per channel and per message kind) and
+    the two topologies, as the launcher's own rerun stream."""
+    wire = Wire()
+    rec = ProcessRecorder(run_dir / "rrd_parts" / "bus.rrd", recording_id, grid.design.control_period_s)
+    names = [d.name for d in grid.dg]
+    positions = [d.position or (np.cos(k), np.sin(k)) for k, d in enumerate(grid.dg)]
+    lines = [(grid.index_of(ln.from_dg), grid.index_of(ln.to_dg)) for ln in grid.line]
+    links = [(grid.index_of(n.node_id), grid.index_of(g.node_id)) for g in gains for n in g.in_neighbours]
+    record_topology(rec, names, positions, lines, links)
+    windows: dict[str, dict[int, Counter]] = {}
+    t0 = None
+    for msg in can.LogReader(str(run_dir / "can.log")):
+        t0 = msg.timestamp if t0 is None else t0
+        w = int((msg.timestamp - t0) / window_s)
+        try:
+            kind = wire.db.get_message_by_frame_id(msg.arbitration_id).name.split("_")[-1]
+        except KeyError:
+            kind = "unknown"
+        windows.setdefault(msg.channel or "bus", {}).setdefault(w, Counter())[(kind, msg.dlc)] += 1
+    ticks_per_window = round(window_s / grid.design.control_period_s)
+    for channel, per in windows.items():
+        idx = np.array(sorted(per))
+        ticks = idx * ticks_per_window
+        frames = np.array([sum(per[w].values()) for w in idx]) / window_s
+        load = (
+            np.array([sum(c * frame_bits(dlc) for (_, dlc), c in per[w].items()) for w in idx])
+            / window_s
+            / bitrate
+        )
+        rec.scalars(f"/bus/{channel}/frames_per_s", ticks, frames)
+        rec.scalars(f"/bus/{channel}/load", ticks, load)
+        kinds = sorted({k for w in idx for (k, _) in per[w]})
+        for kind in kinds:
+            share = (
+                np.array(
+                    [sum(c * frame_bits(dlc) for (k, dlc), c in per[w].items() if k == kind) for w in idx]
+                )
+                / window_s
+                / bitrate
+            )
+            rec.scalars(f"/bus/{channel}/load_by_message/{kind}", ticks, share)
+    rec.close()
+
+
 def run(args: argparse.Namespace) -> int:
     grid = resolve_grid(args.grid)
     gains = load_gain_dir(grid, args.gains)
@@ -97,7 +150,9 @@ def run(args: argparse.Namespace) -> int:
     buses = None
     if args.channel or args.interface != "dcmg-loopback":
         buses = BusSetup(args.interface, args.channel, args.hil_channel or args.channel)
+    recording_id = f"{grid.name}-{scenario.name}-{uuid.uuid4().hex[:8]}"
     info = run_microgrid(
+        recording_id=recording_id,
         grid_spec=args.grid,
         gains_dir=Path(args.gains),
         scenario=args.scenario,
@@ -113,6 +168,13 @@ def run(args: argparse.Namespace) -> int:
     plant = json.loads((run_dir / "plant.json").read_text())
     duration = plant["ticks"] * grid.design.control_period_s
     stats = log_statistics(run_dir, duration, args.bitrate)
+    record_bus_and_topology(run_dir, recording_id, grid, gains, args.bitrate)
+    rrd = run_dir / "run.rrd"
+    merge(sorted((run_dir / "rrd_parts").glob("*.rrd")), rrd, recording_id)
+    if args.viewer and not os.environ.get("DCMG_NO_VIEWER"):
+        subprocess.Popen(
+            [str(Path(sys.executable).with_name("rerun")), str(rrd), str(rrd.with_suffix(".rbl"))]
+        )
     summary = {
         "grid": grid.name,
         "scenario": scenario.name,
@@ -167,5 +229,6 @@ def render_summary(s: dict, run_dir: Path, info: dict) -> str:
             f"  CAN log {run_dir / 'can.log'} ({s['bus']['frames']} frames; decode with: "
             f"cantools decode dbc/microgrid.dbc < {run_dir / 'can.log'})",
             f"  metrics {run_dir / 'metrics.md'}, plot {run_dir / 'run.png'}, summary {run_dir / 'summary.json'}",
+            f"  rerun recording {run_dir / 'run.rrd'} with blueprint {run_dir / 'run.rbl'} (rerun {run_dir / 'run.rrd'} {run_dir / 'run.rbl'})",
         ]
     )

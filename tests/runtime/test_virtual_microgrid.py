@@ -132,3 +132,27 @@ def test_demo_runs_design_and_the_grid_over_can(tmp_path, capsys):
         "run/metrics.md",
     ):
         assert (tmp_path / name).exists(), name
+
+
+def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, capsys):
+    from dcmg.runtime.recording import BLUEPRINT_ORIGINS, entity_rows
+
+    run = tmp_path / "up"
+    assert main(["up", "--gains", str(gains_dir), "--duration", str(DURATION), "--out", str(run)]) == 0
+    rows = entity_rows(run / "run.rrd")
+    ticks = round(DURATION / 1e-3)
+    for i in range(1, 5):
+        for base in ("/voltage", "/per_unit", "/current", "/command", "/applied"):
+            assert rows[f"{base}/dg{i}"] == ticks, (base, i)
+        for inner in ("integrator", "u_L", "u_G", "u_unlimited", "saturated", "state", "rejected"):
+            assert rows[f"/node/dg{i}/{inner}"] == ticks, (inner, i)
+    for k in range(1, 5):
+        assert rows[f"/line_current/line{k}"] == ticks
+    assert rows["/events"] == 1  # the 1 s event of the paper scenario
+    assert rows["/bus/can/load"] > 5 and rows["/bus/hil/frames_per_s"] > 5
+    assert rows["/topology/physical"] >= 1 and rows["/topology/communication"] >= 1
+    # The blueprint only references entity paths that exist.
+    for origin, _title in BLUEPRINT_ORIGINS:
+        assert any(path == origin or path.startswith(origin + "/") for path in rows), origin
+    assert (run / "run.rbl").stat().st_size > 0
+    assert "rerun recording" in capsys.readouterr().out

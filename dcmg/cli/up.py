@@ -95,6 +95,14 @@ def log_statistics(run_dir: Path, duration_s: float, bitrate: int) -> dict:
     return out
 
 
+def export_vector_logs(run_dir: Path) -> None:
+    """The candump log again as Vector ASC and BLF (python-can's writers)."""
+    for ext in (".asc", ".blf"):
+        with can.Logger(str(run_dir / f"can{ext}")) as writer:
+            for msg in can.LogReader(str(run_dir / "can.log")):
+                writer.on_message_received(msg)
+
+
 def record_bus_and_topology(
     run_dir: Path, recording_id: str, grid: Grid, gains, bitrate: int, window_s: float = 0.1
 ) -> None:
@@ -168,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
     plant = json.loads((run_dir / "plant.json").read_text())
     duration = plant["ticks"] * grid.design.control_period_s
     stats = log_statistics(run_dir, duration, args.bitrate)
+    export_vector_logs(run_dir)
     record_bus_and_topology(run_dir, recording_id, grid, gains, args.bitrate)
     rrd = run_dir / "run.rrd"
     merge(sorted((run_dir / "rrd_parts").glob("*.rrd")), rrd, recording_id)
@@ -226,7 +235,7 @@ def render_summary(s: dict, run_dir: Path, info: dict) -> str:
             f"  worst steady-state voltage error {s['worst_steady_voltage_error_V'] * 1e3:.1f} mV; "
             f"final sharing spread {100 * s['final_sharing_spread_pu']:.2f} %; {region}",
             *bus_lines,
-            f"  CAN log {run_dir / 'can.log'} ({s['bus']['frames']} frames; decode with: "
+            f"  CAN log {run_dir / 'can.log'} (also can.asc, can.blf; {s['bus']['frames']} frames; decode with: "
             f"cantools decode dbc/microgrid.dbc < {run_dir / 'can.log'})",
             f"  metrics {run_dir / 'metrics.md'}, plot {run_dir / 'run.png'}, summary {run_dir / 'summary.json'}",
             f"  rerun recording {run_dir / 'run.rrd'} with blueprint {run_dir / 'run.rbl'} (rerun {run_dir / 'run.rrd'} {run_dir / 'run.rbl'})",

@@ -155,4 +155,9 @@ def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, caps
     for origin, _title in BLUEPRINT_ORIGINS:
         assert any(path == origin or path.startswith(origin + "/") for path in rows), origin
     assert (run / "run.rbl").stat().st_size > 0
+    import can
+
+    n_log = sum(1 for _ in can.LogReader(str(run / "can.log")))
+    assert sum(1 for _ in can.LogReader(str(run / "can.asc"))) == n_log
+    assert sum(1 for _ in can.LogReader(str(run / "can.blf"))) == n_log
     assert "rerun recording" in capsys.readouterr().out

@@ -31,6 +31,14 @@ class InNeighbour(BaseModel):
     gain_V_per_pu: float
 
 
+class SecondaryLink(BaseModel):
+    """One link of the secondary (reference) layer: δ̇ −= k (y_self − y_node)."""
+
+    model_config = _FROZEN
+    node_id: int = Field(ge=1)
+    gain_V_per_pu_s: float
+
+
 class OperatingPointGains(BaseModel):
     model_config = _FROZEN
     V_ref_V: float = Field(gt=0, description="voltage reference V_r [V]")
@@ -89,6 +97,7 @@ class GainSet(BaseModel):
     limits: Limits
     timing: Timing
     in_neighbours: tuple[InNeighbour, ...] = ()
+    secondary_neighbours: tuple[SecondaryLink, ...] = ()
     certificate: CertificateSummary
 
     def payload(self) -> dict[str, Any]:

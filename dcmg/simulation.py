@@ -18,6 +18,7 @@ from typing import Literal
 
 import numpy as np
 
+from dcmg.design.operating_point import solve_operating_point
 from dcmg.firmware_sim.control_law import LawParams, LawState, step
 from dcmg.gainfile import GainSet
 from dcmg.grid import Grid
@@ -30,9 +31,18 @@ Controller = Literal["proposed", "no-aw"]
 CONTROLLERS: tuple[str, ...] = ("proposed", "no-aw")
 
 
+Sharing = Literal["none", "redispatch", "secondary"]
+
+
 @dataclass(frozen=True)
 class SimOptions:
     controller: Controller = "proposed"
+    sharing: Sharing = "none"
+    """Remedy for proportional sharing after load changes: ``redispatch`` re-solves the
+    operating point at every event and sends the new V_r, u_S, I_t,ref to all nodes
+    (centralised); ``secondary`` adds the distributed reference layer of the control law
+    on the physical neighbours with gain ``secondary_gain``."""
+    secondary_gain_V_per_pu_s: float = 20.0
     substeps: int = 4
     """Exponential-Euler sub-steps per control period."""
     quantise: bool = True
@@ -80,6 +90,32 @@ def _params(gains: GainSet, controller: Controller) -> LawParams:
     return p
 
 
+def _with_secondary(grid: Grid, params: list[LawParams], gain: float) -> list[LawParams]:
+    """Hand-set secondary links between physical neighbours (symmetric gains)."""
+    out = []
+    for k, p in enumerate(params):
+        me = grid.dg[k].id
+        peers = sorted(
+            {ln.to_dg if ln.from_dg == me else ln.from_dg for ln in grid.line if me in (ln.from_dg, ln.to_dg)}
+        )
+        out.append(dataclasses.replace(p, secondary_gains=tuple((j, gain) for j in peers)))
+    return out
+
+
+def _redispatch(grid: Grid, plant: LockstepPlant, params: list[LawParams]) -> list[LawParams]:
+    """Re-solve the operating point for the loads now on the grid (the supervisor's job)."""
+    arrays = dataclasses.replace(
+        plant.arrays, Y_load_S=plant.loads.Y_S, I_load_A=plant.loads.I_A, P_load_W=plant.loads.P_W
+    )
+    op = solve_operating_point(arrays, grid.voltage.min_V, grid.voltage.max_V)
+    return [
+        dataclasses.replace(
+            p, V_ref_V=float(op.V_ref_V[k]), u_S_V=float(op.u_S_V[k]), I_t_ref_A=float(op.I_t_A[k])
+        )
+        for k, p in enumerate(params)
+    ]
+
+
 def simulate(
     grid: Grid,
     gains: Sequence[GainSet],
@@ -90,6 +126,8 @@ def simulate(
     """Run ``scenario`` on ``grid`` with one gain set per DG (in grid order)."""
     gains = tuple(sorted(gains, key=lambda g: grid.index_of(g.node_id)))
     params = [_params(g, options.controller) for g in gains]
+    if options.sharing == "secondary":
+        params = _with_secondary(grid, params, options.secondary_gain_V_per_pu_s)
     Ts = gains[0].timing.control_period_s
     n_c = max(1, round(gains[0].timing.consensus_period_s / Ts))
     q = Quantiser.from_dbc(Wire()) if options.quantise else None
@@ -115,6 +153,8 @@ def simulate(
     for k in range(K):
         V, I, applied_events = plant.sample()
         events += [(k, e) for e in applied_events]
+        if applied_events and options.sharing == "redispatch":
+            params = _redispatch(grid, plant, params)
         if k % n_c == 0:
             usable = dict(published)
         cmds = np.zeros(N)

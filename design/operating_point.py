@@ -70,14 +70,18 @@ def solve_voltages(grid: GridArrays, sharing_ratio: float, v_guess: FloatArray |
     G = lap + np.diag(grid.Y_load_S)
     inject = grid.rated_current_A * sharing_ratio - grid.I_load_A
     if v_guess is None:
+        steps = _HOMOTOPY_STEPS if np.any(grid.P_load_W > 0) else (1.0,)
         try:
             v = np.linalg.solve(G, inject)  # CPL-free solution (P_L = 0)
-        except np.linalg.LinAlgError as exc:
-            raise InfeasibleOperatingPoint(
-                "the grid has no constant-impedance load and no line losses to fix the voltage level "
-                "without a CPL term"
-            ) from exc
-        steps = _HOMOTOPY_STEPS if np.any(grid.P_load_W > 0) else (1.0,)
+        except np.linalg.LinAlgError:
+            # No impedance load: the CPL-free problem leaves the voltage level free, so
+            # Newton starts at the reference level with the CPLs in full.
+            if not np.any(grid.P_load_W > 0):
+                raise InfeasibleOperatingPoint(
+                    "with neither impedance nor constant-power loads KCL does not fix the voltages"
+                ) from None
+            v = np.full(grid.n_dg, float(np.mean(grid.V_ref_V)))
+            steps = (1.0,)
     else:
         v = np.asarray(v_guess, dtype=float).copy()
         steps = (1.0,)
@@ -202,6 +206,12 @@ def solve_operating_point(
         Naming the binding constraint(s) when no I_s satisfies every bound.
     """
     names = dg_names or tuple(f"DG at index {k + 1}" for k in range(grid.n_dg))
+    if not np.any(grid.Y_load_S > 0) and not np.any(grid.P_load_W > 0):
+        return _current_loads_only(grid, v_min_V, v_max_V, weight_voltage, weight_sharing, names)
+    if np.any(grid.Y_load_S < grid.P_load_W / v_min_V**2):
+        # Some CPL outweighs its impedance load: the load-flow Jacobian is no longer an
+        # M-matrix, voltages need not rise with I_s, and the bracketing argument fails.
+        return _generic(grid, v_min_V, v_max_V, weight_voltage, weight_sharing)
     curve = _VoltageCurve(grid)
     Rt_Pn = grid.R_t_ohm * grid.rated_current_A
 
@@ -275,14 +285,96 @@ def solve_operating_point(
     return _finish(grid, s_opt, objective(s_opt), (lo, hi), (lo_why, hi_why))
 
 
+def _generic(
+    grid: GridArrays, v_min_V: float, v_max_V: float, weight_voltage: float, weight_sharing: float
+) -> OperatingPoint:
+    """The NLP of Th. Equilibrium solved directly (SLSQP over V_r and I_s) — the fallback
+    when CPLs dominate the impedance loads."""
+    from scipy.optimize import minimize
+
+    N = grid.n_dg
+    G = grid.laplacian_S() + np.diag(grid.Y_load_S)
+    Rt_Pn = grid.R_t_ohm * grid.rated_current_A
+
+    def eq(z):
+        v, s = z[:N], z[N]
+        return grid.rated_current_A * s - G @ v - grid.I_load_A - grid.P_load_W / v
+
+    def eq_jac(z):
+        v = z[:N]
+        return np.hstack([-(G - np.diag(grid.P_load_W / v**2)), grid.rated_current_A[:, None]])
+
+    def ineq(z):
+        v, s = z[:N], z[N]
+        u = v + Rt_Pn * s
+        return np.concatenate([u - grid.vsc_min_V, grid.vsc_max_V - u])
+
+    def obj(z):
+        return float(weight_voltage * np.sum((z[:N] - grid.V_ref_V) ** 2) + weight_sharing * z[N])
+
+    s0 = float((np.sum(grid.I_load_A) + np.sum(grid.P_load_W / grid.V_ref_V)) / np.sum(grid.rated_current_A))
+    z0 = np.r_[grid.V_ref_V, min(max(s0, 0.0), 1.0)]
+    res = minimize(
+        obj,
+        z0,
+        method="SLSQP",
+        constraints=[{"type": "eq", "fun": eq, "jac": eq_jac}, {"type": "ineq", "fun": ineq}],
+        bounds=[(v_min_V, v_max_V)] * N + [(0.0, 1.0)],
+        options={"ftol": 1e-12, "maxiter": 500},
+    )
+    residual = float(np.max(np.abs(eq(res.x))))
+    if residual > 1e-6:
+        raise InfeasibleOperatingPoint(
+            f"no operating point found (CPL-dominated loads; SLSQP: {res.message}; KCL residual {residual:.3g} A)"
+        )
+    v, s = res.x[:N], float(res.x[N])
+    return _finish(grid, s, obj(res.x), (s, s), ("generic NLP", "generic NLP"), v)
+
+
+def _current_loads_only(
+    grid: GridArrays, v_min_V: float, v_max_V: float, weight_voltage: float, weight_sharing: float, names
+) -> OperatingPoint:
+    """Only constant-current loads: KCL fixes I_s = Σ Ī_L / Σ P_n but not the voltage level,
+    which the objective then sets: the voltages closest to V̄_r (the Laplacian's
+    pseudo-inverse solution, shifted along 1)."""
+    s_balance = float(np.sum(grid.I_load_A) / np.sum(grid.rated_current_A))
+    if not 0.0 <= s_balance <= 1.0:
+        raise InfeasibleOperatingPoint(
+            f"the constant-current loads need I_s = {s_balance:.4f}, outside [0, 1] (DG ratings too small)"
+        )
+    lap = grid.laplacian_S()
+    rhs = grid.rated_current_A * s_balance - grid.I_load_A
+    x = np.linalg.lstsq(lap, rhs, rcond=None)[0]
+    x -= x.mean()
+    V = x + np.mean(grid.V_ref_V)
+    u = V + grid.R_t_ohm * grid.rated_current_A * s_balance
+    for k in range(grid.n_dg):
+        if not v_min_V <= V[k] <= v_max_V:
+            raise InfeasibleOperatingPoint(
+                f"{names[k]}: V_r = {V[k]:.4g} V outside [{v_min_V:g}, {v_max_V:g}] V"
+            )
+        if not grid.vsc_min_V[k] <= u[k] <= grid.vsc_max_V[k]:
+            raise InfeasibleOperatingPoint(f"{names[k]}: VSC command {u[k]:.4g} V outside its limits")
+    objective = float(weight_voltage * np.sum((V - grid.V_ref_V) ** 2) + weight_sharing * s_balance)
+    return _finish(
+        grid,
+        s_balance,
+        objective,
+        (s_balance, s_balance),
+        ("KCL with current loads only", "KCL with current loads only"),
+        V,
+    )
+
+
 def _finish(
     grid: GridArrays,
     s: float,
     objective: float,
     interval: tuple[float, float],
     binding: tuple[str, str],
+    voltages: FloatArray | None = None,
 ) -> OperatingPoint:
-    v = solve_voltages(grid, s)
+    v = solve_voltages(grid, s) if voltages is None else voltages
     G = grid.laplacian_S() + np.diag(grid.Y_load_S)
     residual = G @ v + grid.I_load_A + grid.P_load_W / v - grid.rated_current_A * s
     I_t = grid.rated_current_A * s

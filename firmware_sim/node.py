@@ -187,7 +187,7 @@ class Node:
             self._on_measurement(frame)
         elif name.endswith("_Consensus"):
             sender = int(name[2 : name.index("_")])
-            if self.params and any(sender == j for j, _ in self.params.neighbour_gains):
+            if self.params and sender in self.params.listen_ids:
                 self._neighbours[sender] = _Input(frame.signals["PerUnitCurrent"], self.clock.now())
         elif name == "PlantStatus":
             self._announced_grid = int(frame.signals["GridHash"])
@@ -220,7 +220,7 @@ class Node:
         stale = False
         if self.params and self.gains:
             limit = self.config.stale_consensus_periods * self.gains.timing.consensus_period_s
-            for j, _k in self.params.neighbour_gains:
+            for j in self.params.listen_ids:
                 inp = self._neighbours.get(j)
                 age = now - inp.received_s if inp else float("inf")
                 ages[j] = age

@@ -106,3 +106,20 @@ def test_voltage_collapse_is_reported():
     collapsing = dataclasses.replace(arr, P_load_W=arr.P_load_W * 400)
     with pytest.raises(InfeasibleOperatingPoint):
         solve_voltages(collapsing, 0.5)
+
+
+def test_cpl_dominated_loads_fall_back_to_the_generic_nlp():
+    """Without impedance loads the CPLs dominate; voltages no longer rise with I_s."""
+    arr = grid_arrays(builtin_grid())
+    cpl_only = dataclasses.replace(arr, Y_load_S=np.zeros(4), P_load_W=2 * arr.P_load_W)
+    op = solve_operating_point(cpl_only, *BAND)
+    _check_point(cpl_only, op)
+    assert op.interval_limits == ("generic NLP", "generic NLP")
+
+
+def test_current_loads_only_fix_the_sharing_ratio_by_kcl():
+    arr = grid_arrays(builtin_grid())
+    only_i = dataclasses.replace(arr, Y_load_S=np.zeros(4), P_load_W=np.zeros(4))
+    op = solve_operating_point(only_i, *BAND)
+    assert op.sharing_ratio == pytest.approx(arr.I_load_A.sum() / arr.rated_current_A.sum())
+    assert op.residual_A < 1e-9

@@ -84,3 +84,35 @@ def test_sensors_saturate_at_the_dbc_range_instead_of_failing():
     q = Quantiser.from_dbc(Wire())
     assert q.voltage(72.3) == 65.0 and q.voltage(-1.0) == 0.0
     assert q.current(-80.0) == -60.0
+
+
+def test_redispatch_restores_most_of_the_sharing(gains):
+    """Remedy (a): re-solving the operating point at each event; the slow inter-DG mode
+    (about −0.1 1/s) keeps the spread from reaching zero within the 1 s windows."""
+    from dcmg.simulation import SimOptions
+
+    grid = builtin_grid()
+    scenario = load_scenario("builtin:paper_10s")
+    plain = compute_metrics(simulate(grid, gains, scenario))
+    fixed = compute_metrics(simulate(grid, gains, scenario, SimOptions(sharing="redispatch")))
+    assert fixed.windows[2].sharing_spread < 0.5 * plain.windows[2].sharing_spread
+    assert all(w.mean_voltage_error < 0.048 for w in fixed.windows)  # 0.1 % of 48 V
+
+
+def test_secondary_layer_keeps_the_sum_of_reference_shifts():
+    """Symmetric secondary links compare the same (one-period-old) snapshots at both ends."""
+    import dataclasses as dc
+
+    from dcmg.firmware_sim.control_law import LawParams, LawState, step
+    from tests.firmware_sim.conftest import make_gains
+
+    base = LawParams.from_gains(make_gains(neighbours=()))
+    p1 = dc.replace(base, node_id=1, secondary_gains=((2, 5.0),))
+    p2 = dc.replace(base, node_id=2, secondary_gains=((1, 5.0),))
+    s1 = s2 = LawState()
+    sent = {1: 0.9, 2: 0.6}
+    for _ in range(50):
+        _, s1 = step(p1, s1, 48.0, 14.0, sent)
+        _, s2 = step(p2, s2, 48.0, 10.0, sent)
+    assert s1.delta_V < 0 < s2.delta_V  # the over-loaded DG lowers its reference
+    assert s1.delta_V + s2.delta_V == pytest.approx(0.0, abs=1e-12)

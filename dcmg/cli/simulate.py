@@ -41,6 +41,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--gains", required=True, help="folder with node<N>.json gain files")
     sim.add_argument("--scenario", default="builtin:paper_10s", help="scenario file or builtin:NAME")
     sim.add_argument("--controller", choices=CONTROLLERS, default="proposed")
+    sim.add_argument(
+        "--sharing",
+        choices=("none", "redispatch", "secondary"),
+        default="none",
+        help="remedy for sharing after load changes (redispatch: re-solve the operating point; secondary: reference layer)",
+    )
     sim.add_argument("--out", default="out/sim", help="output folder")
     sim.set_defaults(func=run_simulate)
     cmp_ = sub.add_parser("compare", help="run every controller on a scenario and compare")
@@ -51,13 +57,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.set_defaults(func=run_compare)
 
 
-def _run_one(grid, gains, scenario, controller, out: Path) -> dict:
+def _run_one(grid, gains, scenario, controller, out: Path, sharing: str = "none") -> dict:
     t0 = time.perf_counter()
 
     def progress(k, total):
         print(f"\r  {controller}: {100 * k // total:3d} %", end="", file=sys.stderr, flush=True)
 
-    result = simulate(grid, gains, scenario, SimOptions(controller=controller), progress=progress)
+    result = simulate(
+        grid, gains, scenario, SimOptions(controller=controller, sharing=sharing), progress=progress
+    )
     wall = time.perf_counter() - t0
     print(
         f"\r  {controller}: done in {wall:.2f} s ({scenario.duration_s / wall:.0f}× real time)",
@@ -86,7 +94,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     grid = resolve_grid(args.grid)
     gains = load_gain_dir(grid, args.gains)
     scenario = load_scenario(args.scenario)
-    res = _run_one(grid, gains, scenario, args.controller, Path(args.out))
+    res = _run_one(grid, gains, scenario, args.controller, Path(args.out), args.sharing)
     m = res["metrics"]
     print(
         f"{scenario.name} / {args.controller}: worst steady-state voltage error {m.worst_steady_error_V():.4f} V, "

@@ -7,6 +7,7 @@ import argparse
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import uuid
@@ -93,6 +94,17 @@ def log_statistics(run_dir: Path, duration_s: float, bitrate: int) -> dict:
         load = bus_load(counts, dlc, duration_s, bitrate)
         out[channel] = {"frames_per_s": load.frames_per_s, "load": load.load}
     return out
+
+
+def process_counters(run_dir: Path) -> dict:
+    """Rejected frames counted by the nodes and frames dropped by the hub (from their logs)."""
+    rejected = 0
+    for log in sorted(run_dir.glob("node*.log")):
+        m = re.search(r"(\d+) rejected frames", log.read_text(errors="replace"))
+        rejected += int(m.group(1)) if m else 0
+    hub = run_dir / "hub.log"
+    m = re.search(r"(\d+) dropped", hub.read_text(errors="replace")) if hub.exists() else None
+    return {"rejected_frames": rejected, "hub_dropped_frames": int(m.group(1)) if m else 0}
 
 
 def export_vector_logs(run_dir: Path) -> None:
@@ -192,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
         "run_wall_s": plant["wall_s"],
         "node_steps_per_s": plant["ticks"] * grid.n_dg / plant["wall_s"],
         "missed_commands": plant["missed_commands"],
+        "late_commands": plant["late_commands"],
+        **process_counters(run_dir),
         "worst_steady_voltage_error_V": metrics.worst_steady_error_V(),
         "final_sharing_spread_pu": metrics.final_sharing_spread(),
         "stayed_in_certified_band": metrics.region.stayed_inside,
@@ -231,7 +245,8 @@ def render_summary(s: dict, run_dir: Path, info: dict) -> str:
         [
             f"virtual microgrid {s['grid']!r}, scenario {s['scenario']!r}, {s['mode']}:",
             f"  {s['ticks']} ticks in {s['run_wall_s']:.2f} s wall ({s['node_steps_per_s']:.0f} node-steps/s), "
-            f"{s['missed_commands']} missed commands",
+            f"{s['missed_commands']} missed and {s['late_commands']} late commands, "
+            f"{s['rejected_frames']} frames rejected by nodes, {s['hub_dropped_frames']} dropped by the hub",
             f"  worst steady-state voltage error {s['worst_steady_voltage_error_V'] * 1e3:.1f} mV; "
             f"final sharing spread {100 * s['final_sharing_spread_pu']:.2f} %; {region}",
             *bus_lines,

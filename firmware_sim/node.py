@@ -26,6 +26,7 @@ from typing import Literal
 import can
 
 from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, safe_command, step
+from dcmg.firmware_sim.diagnostics import Activation, DiagServer
 from dcmg.firmware_sim.faults import FAULT_INFO, Fault
 from dcmg.firmware_sim.gain_store import grid_matches, load_gains
 from dcmg.firmware_sim.hal import BusPort, Clock, ParameterStore
@@ -47,6 +48,8 @@ class NodeConfig:
     status_period_s: float = 0.1
     default_period_s: float = 1e-3
     """Control period used before a gain set is loaded."""
+    uds_secret: bytes | None = None
+    """Deployment secret for UDS security access; None disables the diagnostic server."""
 
 
 @dataclass
@@ -123,6 +126,19 @@ class Node:
         self._tick_unwrapped = 0
         self._last_tick16: int | None = None
         me = config.node_id
+        self.diag: DiagServer | None = None
+        if config.uds_secret is not None:
+            self.diag = DiagServer(
+                node_id=me,
+                request_id=wire.frame_id(wire.dg_message("DiagRequest", me)),
+                response_id=wire.frame_id(wire.dg_message("DiagResponse", me)),
+                bus=net_bus,
+                clock=clock,
+                secret=lambda: config.uds_secret,
+                activate=self.activate,
+                active=lambda: self.gains,
+            )
+            self._diag_id = wire.frame_id(wire.dg_message("DiagRequest", me))
         self._names = {
             "meas": wire.dg_message("Measurement", me),
             "cmd": wire.dg_message("Command", me),
@@ -162,6 +178,9 @@ class Node:
     # --- inputs ----------------------------------------------------------------------------
     def on_raw(self, raw: can.Message) -> None:
         """Handle one received frame (any bus)."""
+        if self.diag is not None and raw.arbitration_id == self._diag_id:
+            self.diag.feed(raw)
+            return
         frame = self.wire.decode(raw)
         if frame is None:
             if raw.arbitration_id == self.wire.frame_id(self._names["meas"]):
@@ -358,7 +377,35 @@ class Node:
         for raw in _recv_any(buses, timeout):
             self.on_raw(raw)
             handled += 1
+        if self.diag is not None:
+            self.diag.process()
         return handled
+
+    # --- gain activation (from the diagnostic server) ------------------------------------------
+    def activate(self, request: Activation) -> str:
+        """Take a verified gain set: refuse while running unless a hot swap is asked for, in
+        which case the integrator is re-initialised so the command does not jump; store the
+        blob atomically first, so a crash leaves the old or the new set."""
+        running = self.state == NodeState.RUNNING
+        if running and not request.hot_swap:
+            return "converter running: activation refused (request a bumpless hot swap)"
+        new = LawParams.from_gains(request.gains)
+        if self._announced_grid is not None and not grid_matches(request.gains, self._announced_grid):
+            return "gain set is for another grid than the plant announces"
+        self.store.write(request.blob)
+        if running and self.output is not None and self._meas is not None and new.k_I_per_s != 0.0:
+            meas = self._meas
+            u_keep = self.output.unlimited_V - self.output.u_G_V
+            e = meas.V_V - (new.V_ref_V + self.law_state.delta_V)
+            v = (u_keep - new.u_S_V - new.k_V * e - new.k_C_ohm * (meas.I_A - new.I_t_ref_A)) / new.k_I_per_s
+            self.law_state = LawState(integrator_Vs=v, delta_V=self.law_state.delta_V)
+        else:
+            self.law_state = LawState()
+        self.gains, self.params, self.gain_refusal = request.gains, new, ""
+        self.faults &= ~(Fault.NO_GAINS | Fault.BAD_GAINS | Fault.FOREIGN_NODE | Fault.FOREIGN_GRID)
+        self._update_state()
+        self._publish_status()
+        return ""
 
     def run_realtime_step(self, deadline_s: float) -> float:
         """Real time: handle frames until ``deadline_s``, run one tick, return the next deadline

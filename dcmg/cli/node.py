@@ -10,6 +10,7 @@ import time
 import can
 
 from dcmg.errors import DcmgError
+from dcmg.firmware_sim.diagnostics import deployment_secret
 from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
 from dcmg.wire import Wire
@@ -62,6 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--rrd", help="write this node's rerun recording here at exit")
     parser.add_argument(
+        "--uds-secret", help="deployment passphrase for UDS security access (default: DCMG_UDS_SECRET)"
+    )
+    parser.add_argument(
         "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
     )
     add_bus_options(parser)
@@ -106,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     clock = TickClock(1e-3) if args.mode == "lockstep" else MonotonicClock(args.time_scale)
     rows: list[tuple[int, dict]] = []
     telemetry = (lambda tick, row: rows.append((tick, row))) if args.rrd else None
-    node = Node(NodeConfig(node_id=args.id, mode=args.mode), wire, hil, net, clock, store, telemetry)
+    config = NodeConfig(node_id=args.id, mode=args.mode, uds_secret=deployment_secret(args.uds_secret))
+    node = Node(config, wire, hil, net, clock, store, telemetry)
     stopping = False
 
     def on_signal(signum, _frame):

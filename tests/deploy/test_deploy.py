@@ -14,7 +14,6 @@ from dcmg.firmware_sim.hal import MemoryParameterStore, MonotonicClock
 from dcmg.firmware_sim.node import Node, NodeConfig
 from dcmg.firmware_sim.states import NodeState
 from dcmg.gainfile import encode
-from dcmg.runtime.loopback import Hub
 from dcmg.wire import Wire
 from tests.firmware_sim.conftest import make_gains
 
@@ -42,16 +41,6 @@ class NodeThread:
         self._stop.set()
         self.thread.join(timeout=5)
         self.bus.shutdown()
-
-
-@pytest.fixture
-def hub(tmp_path):
-    h = Hub(str(tmp_path / "can.sock"))
-    t = threading.Thread(target=h.serve, daemon=True)
-    t.start()
-    yield h
-    h.stop()
-    t.join(timeout=5)
 
 
 @pytest.fixture

@@ -5,23 +5,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
-
-import pytest
 
 from dcmg.cli import main
 from dcmg.gainfile import decode, short_checksum
-from dcmg.runtime.loopback import Hub
-
-
-@pytest.fixture
-def hub(tmp_path):
-    h = Hub(str(tmp_path / "can.sock"))
-    t = threading.Thread(target=h.serve, daemon=True)
-    t.start()
-    yield h
-    h.stop()
-    t.join(timeout=5)
 
 
 def test_deploy_to_node_processes_booted_without_gains(hub, tmp_path, capsys):

@@ -21,14 +21,18 @@ def main() -> None:
     result = run_design(grid)
     gains = gain_sets(result, certify(result, samples=2000))
     scenario = load_scenario("builtin:paper_10s")
-    print(f"reference simulation, {grid.name}, {scenario.name}, T_s = {grid.design.control_period_s * 1e3:g} ms")
+    print(
+        f"reference simulation, {grid.name}, {scenario.name}, T_s = {grid.design.control_period_s * 1e3:g} ms"
+    )
     for substeps in (1, 2, 4):
         best = float("inf")
         for _ in range(3):
             t0 = time.perf_counter()
             simulate(grid, gains, scenario, SimOptions(substeps=substeps))
             best = min(best, time.perf_counter() - t0)
-        print(f"  {substeps} sub-step(s) per tick: {best:.2f} s wall, {scenario.duration_s / best:.1f}× real time")
+        print(
+            f"  {substeps} sub-step(s) per tick: {best:.2f} s wall, {scenario.duration_s / best:.1f}× real time"
+        )
 
 
 if __name__ == "__main__":

@@ -161,3 +161,35 @@ def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, caps
     assert sum(1 for _ in can.LogReader(str(run / "can.asc"))) == n_log
     assert sum(1 for _ in can.LogReader(str(run / "can.blf"))) == n_log
     assert "rerun recording" in capsys.readouterr().out
+
+
+def test_realtime_mode_paces_by_the_wall_clock(gains_dir, tmp_path, capsys):
+    import json
+    import time as _time
+
+    run = tmp_path / "rt"
+    t0 = _time.monotonic()
+    assert (
+        main(
+            [
+                "up",
+                "--gains",
+                str(gains_dir),
+                "--mode",
+                "realtime",
+                "--time-scale",
+                "0.2",
+                "--duration",
+                "0.2",
+                "--out",
+                str(run),
+            ]
+        )
+        == 0
+    )
+    plant = json.loads((run / "plant.json").read_text())
+    assert plant["ticks"] == 200
+    assert plant["wall_s"] >= 0.2 / 0.2 * 0.95  # 0.2 s simulated at 1/5 speed takes ~1 s
+    assert plant["missed_commands"] < 200  # nodes keep up with most ticks
+    assert _time.monotonic() - t0 < 60
+    assert "realtime" in capsys.readouterr().out

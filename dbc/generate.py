@@ -86,6 +86,33 @@ def _signal(s: Sig, receivers: list[str]) -> Signal:
     )
 
 
+def _diag_message(frame_id: int, name: str, sender: str, receiver: str, comment: str) -> Message:
+    """An event-driven ISO-TP message: one raw 64-bit signal, decoded by can-isotp."""
+    return Message(
+        frame_id=frame_id,
+        name=name,
+        length=8,
+        senders=[sender],
+        cycle_time=0,
+        dbc_specifics=_send_type("Event"),
+        comment=comment,
+        signals=[
+            _signal(
+                Sig(
+                    "IsoTpFrame",
+                    0,
+                    64,
+                    minimum=0,
+                    maximum=2**64 - 1,
+                    unit="raw",
+                    comment="raw ISO-TP frame bytes",
+                ),
+                [receiver],
+            )
+        ],
+    )
+
+
 def _dg_messages(n: int, all_dgs: list[str]) -> list[Message]:
     me = f"DG{n}"
     peers = [d for d in all_dgs if d != me]
@@ -299,51 +326,19 @@ def _dg_messages(n: int, all_dgs: list[str]) -> list[Message]:
             ),
         ],
     )
-    req = Message(
-        frame_id=0x600 + n,
-        name=f"{me}_DiagRequest",
-        length=8,
-        senders=["Tester"],
-        cycle_time=0,
-        dbc_specifics=_send_type("Event"),
-        comment=f"Tester → {me}: ISO-TP (ISO 15765-2) frames carrying UDS requests; event-driven, decoded by can-isotp, not by signal.",
-        signals=[
-            _signal(
-                Sig(
-                    "IsoTpFrame",
-                    0,
-                    64,
-                    minimum=0,
-                    maximum=2**64 - 1,
-                    unit="raw",
-                    comment="raw ISO-TP frame bytes",
-                ),
-                [me],
-            )
-        ],
+    req = _diag_message(
+        0x600 + n,
+        f"{me}_DiagRequest",
+        "Tester",
+        me,
+        f"Tester → {me}: ISO-TP (ISO 15765-2) frames carrying UDS requests; event-driven, decoded by can-isotp, not by signal.",
     )
-    resp = Message(
-        frame_id=0x680 + n,
-        name=f"{me}_DiagResponse",
-        length=8,
-        senders=[me],
-        cycle_time=0,
-        dbc_specifics=_send_type("Event"),
-        comment=f"{me} → Tester: ISO-TP frames carrying UDS responses; event-driven.",
-        signals=[
-            _signal(
-                Sig(
-                    "IsoTpFrame",
-                    0,
-                    64,
-                    minimum=0,
-                    maximum=2**64 - 1,
-                    unit="raw",
-                    comment="raw ISO-TP frame bytes",
-                ),
-                ["Tester"],
-            )
-        ],
+    resp = _diag_message(
+        0x680 + n,
+        f"{me}_DiagResponse",
+        me,
+        "Tester",
+        f"{me} → Tester: ISO-TP frames carrying UDS responses; event-driven.",
     )
     return [meas, cmd, cons, status, req, resp]
 

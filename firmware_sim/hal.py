@@ -7,6 +7,7 @@ real time (python-can bus, monotonic clock, gain file).
 
 from __future__ import annotations
 
+import select
 import time
 from pathlib import Path
 from typing import Protocol
@@ -87,3 +88,42 @@ class MemoryParameterStore:
 
     def write(self, data: bytes) -> None:
         self.data = bytes(data)
+
+
+def recv_any(buses: list[BusPort], timeout: float) -> list[can.Message]:
+    """Frames waiting on any of ``buses``: waits up to ``timeout`` for the first one, then
+    drains without waiting. Uses ``select`` on the buses' file descriptors when they have
+    them (SocketCAN, the loopback transport), otherwise polls."""
+    out: list[can.Message] = []
+    fds = []
+    for bus in buses:
+        try:
+            fd = bus.fileno()  # type: ignore[attr-defined]
+        except (AttributeError, NotImplementedError):
+            fd = -1
+        fds.append(fd)
+    if len(buses) > 1 and all(fd >= 0 for fd in fds):
+        ready, _, _ = select.select(fds, [], [], timeout)
+        for bus, fd in zip(buses, fds, strict=True):
+            if fd in ready:
+                _drain_into(bus, out)
+        return out
+    first = buses[0].recv(timeout if len(buses) == 1 else 0.0)
+    if first is not None:
+        out.append(first)
+    for bus in buses:
+        _drain_into(bus, out)
+    if not out and len(buses) > 1:
+        msg = buses[1].recv(timeout)
+        if msg is not None:
+            out.append(msg)
+            _drain_into(buses[1], out)
+    return out
+
+
+def _drain_into(bus: BusPort, out: list[can.Message]) -> None:
+    while True:
+        msg = bus.recv(0.0)
+        if msg is None:
+            return
+        out.append(msg)

@@ -18,7 +18,6 @@ latest measurement with its age.
 
 from __future__ import annotations
 
-import select
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -29,7 +28,7 @@ from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, safe_c
 from dcmg.firmware_sim.diagnostics import Activation, DiagServer
 from dcmg.firmware_sim.faults import FAULT_INFO, Fault
 from dcmg.firmware_sim.gain_store import grid_matches, load_gains
-from dcmg.firmware_sim.hal import BusPort, Clock, ParameterStore
+from dcmg.firmware_sim.hal import BusPort, Clock, ParameterStore, recv_any
 from dcmg.firmware_sim.states import NodeState, next_state
 from dcmg.gainfile import GainSet, short_checksum
 from dcmg.wire import Frame, Wire
@@ -374,7 +373,7 @@ class Node:
         number handled. Reads both buses (once if they are the same object)."""
         buses = [self.hil] if self.hil is self.net else [self.hil, self.net]
         handled = 0
-        for raw in _recv_any(buses, timeout):
+        for raw in recv_any(buses, timeout):
             self.on_raw(raw)
             handled += 1
         if self.diag is not None:
@@ -426,42 +425,3 @@ class Node:
 
 def _clip_pu(value: float) -> float:
     return min(max(value, -1.5), 1.5)
-
-
-def _recv_any(buses: list[BusPort], timeout: float) -> list[can.Message]:
-    """Frames waiting on any of ``buses``: waits up to ``timeout`` for the first one, then
-    drains without waiting. Uses ``select`` on the buses' file descriptors when they have
-    them (SocketCAN, the loopback transport), otherwise polls."""
-    out: list[can.Message] = []
-    fds = []
-    for bus in buses:
-        try:
-            fd = bus.fileno()  # type: ignore[attr-defined]
-        except (AttributeError, NotImplementedError):
-            fd = -1
-        fds.append(fd)
-    if len(buses) > 1 and all(fd >= 0 for fd in fds):
-        ready, _, _ = select.select(fds, [], [], timeout)
-        for bus, fd in zip(buses, fds, strict=True):
-            if fd in ready:
-                _drain(bus, out)
-        return out
-    first = buses[0].recv(timeout if len(buses) == 1 else 0.0)
-    if first is not None:
-        out.append(first)
-    for bus in buses:
-        _drain(bus, out)
-    if not out and len(buses) > 1:
-        msg = buses[1].recv(timeout)
-        if msg is not None:
-            out.append(msg)
-            _drain(buses[1], out)
-    return out
-
-
-def _drain(bus: BusPort, out: list[can.Message]) -> None:
-    while True:
-        msg = bus.recv(0.0)
-        if msg is None:
-            return
-        out.append(msg)

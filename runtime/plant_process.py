@@ -17,8 +17,7 @@ from typing import Literal
 import numpy as np
 
 from dcmg.design.operating_point import solve_operating_point
-from dcmg.firmware_sim.hal import BusPort
-from dcmg.firmware_sim.node import _recv_any
+from dcmg.firmware_sim.hal import BusPort, recv_any
 from dcmg.grid import Grid, grid_hash
 from dcmg.lockstep import LockstepPlant, Quantiser
 from dcmg.model import grid_arrays
@@ -121,7 +120,7 @@ class PlantProcess:
         )
 
     def _drain(self, timeout: float, tick16: int, got: dict[int, tuple[float, bool]]) -> None:
-        for raw in _recv_any(self._buses, timeout):
+        for raw in recv_any(self._buses, timeout):
             frame = self.wire.decode(raw)
             if frame is None:
                 continue

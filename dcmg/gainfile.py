@@ -32,11 +32,13 @@ class InNeighbour(BaseModel):
 
 
 class SecondaryLink(BaseModel):
-    """One link of the secondary (reference) layer: δ̇ −= k (y_self − y_node)."""
+    """One link of the secondary (reference) layer on e_s = y_self − y_node [pu]:
+    ξ̇ −= k_I e_s and δ = ξ − k_P e_s (a PI on the sharing error)."""
 
     model_config = _FROZEN
     node_id: int = Field(ge=1)
-    gain_V_per_pu_s: float
+    gain_V_per_pu_s: float = Field(description="integral gain k_I [V/(pu·s)]")
+    gain_V_per_pu: float = Field(default=0.0, description="proportional gain k_P [V/pu]")
 
 
 class OperatingPointGains(BaseModel):

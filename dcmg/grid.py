@@ -152,6 +152,14 @@ class DesignOptions(BaseModel):
     )
     control_period_s: float = Field(1e-3, gt=0, description="local control period T_s [s]")
     consensus_period_s: float = Field(1e-2, gt=0, description="consensus broadcast period T_c [s]")
+    sharing_layer: bool = Field(
+        True, description="design the distributed secondary (sharing) layer and its topology"
+    )
+    link_cost_weight: float = Field(
+        0.01,
+        ge=0,
+        description="weight w_c of the communication cost against the sharing H2² in the sharing layer's topology",
+    )
 
 
 class Grid(BaseModel):

@@ -33,13 +33,18 @@ class Quantiser:
     command_scale: float
     voltage_range_V: tuple[float, float] = (0.0, 65.0)
     current_range_A: tuple[float, float] = (-60.0, 60.0)
+    per_unit_scale: float = 1 / 16384
+    per_unit_range: tuple[float, float] = (-1.5, 1.5)
 
     @classmethod
     def from_dbc(cls, wire: Wire) -> Quantiser:
         meas = wire.message("DG1_Measurement")
         cmd = wire.message("DG1_Command")
         v, i = meas.get_signal_by_name("Voltage"), meas.get_signal_by_name("Current")
+        pu = wire.message("DG1_Consensus").get_signal_by_name("PerUnitCurrent")
         return cls(
+            per_unit_scale=pu.scale,
+            per_unit_range=(pu.minimum, pu.maximum),
             voltage_scale=v.scale,
             current_scale=i.scale,
             command_scale=cmd.get_signal_by_name("Command").scale,
@@ -56,6 +61,10 @@ class Quantiser:
 
     def current(self, x: FloatArray) -> FloatArray:
         return self._q(np.clip(x, *self.current_range_A), self.current_scale)
+
+    def per_unit(self, x: float) -> float:
+        """A per-unit current as the consensus frame carries it."""
+        return float(self._q(np.clip(x, *self.per_unit_range), self.per_unit_scale))
 
     def command(self, x: FloatArray) -> FloatArray:
         return self._q(x, self.command_scale)

@@ -31,17 +31,19 @@ Controller = Literal["proposed", "no-aw"]
 CONTROLLERS: tuple[str, ...] = ("proposed", "no-aw")
 
 
-Sharing = Literal["none", "redispatch", "secondary"]
+Sharing = Literal["design", "none", "redispatch", "hand-set"]
+SHARING: tuple[str, ...] = ("design", "none", "redispatch", "hand-set")
 
 
 @dataclass(frozen=True)
 class SimOptions:
     controller: Controller = "proposed"
-    sharing: Sharing = "none"
-    """Remedy for proportional sharing after load changes: ``redispatch`` re-solves the
-    operating point at every event and sends the new V_r, u_S, I_t,ref to all nodes
-    (centralised); ``secondary`` adds the distributed reference layer of the control law
-    on the physical neighbours with gain ``secondary_gain``."""
+    sharing: Sharing = "design"
+    """Proportional sharing after load changes: ``design`` runs the secondary layer the gain
+    files carry (designed by ``dcmg design``); ``none`` turns it off; ``redispatch`` turns
+    it off and re-solves the operating point at every event, sending the new V_r, u_S,
+    I_t,ref to all nodes (centralised); ``hand-set`` replaces it by a pure integral layer on
+    the physical neighbours with gain ``secondary_gain``."""
     secondary_gain_V_per_pu_s: float = 20.0
     substeps: int = 4
     """Exponential-Euler sub-steps per control period."""
@@ -98,7 +100,7 @@ def _with_secondary(grid: Grid, params: list[LawParams], gain: float) -> list[La
         peers = sorted(
             {ln.to_dg if ln.from_dg == me else ln.from_dg for ln in grid.line if me in (ln.from_dg, ln.to_dg)}
         )
-        out.append(dataclasses.replace(p, secondary_gains=tuple((j, gain) for j in peers)))
+        out.append(dataclasses.replace(p, secondary_gains=tuple((j, 0.0, gain) for j in peers)))
     return out
 
 
@@ -126,8 +128,10 @@ def simulate(
     """Run ``scenario`` on ``grid`` with one gain set per DG (in grid order)."""
     gains = tuple(sorted(gains, key=lambda g: grid.index_of(g.node_id)))
     params = [_params(g, options.controller) for g in gains]
-    if options.sharing == "secondary":
+    if options.sharing == "hand-set":
         params = _with_secondary(grid, params, options.secondary_gain_V_per_pu_s)
+    elif options.sharing != "design":
+        params = [dataclasses.replace(p, secondary_gains=()) for p in params]
     Ts = gains[0].timing.control_period_s
     n_c = max(1, round(gains[0].timing.consensus_period_s / Ts))
     q = Quantiser.from_dbc(Wire()) if options.quantise else None
@@ -165,8 +169,8 @@ def simulate(
             out["pu"][k, i] = o.per_unit_current
             out["integ"][k, i] = states[i].integrator_Vs
             sat[k, i] = o.saturated
-            if k % n_c == 0:
-                published[ids[i]] = o.per_unit_current
+            if k % n_c == 0:  # as the consensus frame carries it
+                published[ids[i]] = q.per_unit(o.per_unit_current) if q is not None else o.per_unit_current
         out["V"][k], out["I"][k] = V, I
         out["cmd"][k] = q.command(cmds) if q is not None else cmds  # as sent on the wire
         out["Il"][k] = plant.state.I_line_A

@@ -12,7 +12,13 @@ A design is certified only when every check passes:
 - the indices are consistent with the DC gain (at a steady state Ṡ = 0, so s ≥ 0);
 - the linearised networked closed loop is Hurwitz, and its H∞ norm from w to z does not
   exceed the certified γ;
-- the sampled-data loop (ZOH, one tick of delay) is stable at the control period.
+- the sampled-data loop (ZOH, one tick of delay) is stable at the control period;
+- with the sharing layer: its network LMI is negative definite and its storage positive
+  definite at the returned values; V̇ + zᵀz − γ²|w|² ≤ 0 on 10⁵ random samples with the
+  true CPL secant and the true dead-zone inside the certified region (computed from the
+  dynamics, not from the S-procedure form); the linearised loop with the layer is Hurwitz
+  and its H∞ norm does not exceed the layer's γ; the sampled loop with the layer (one
+  consensus period of delay) decays.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from dcmg.design.lines import line_lmi_matrix
 from dcmg.design.local import DGPlant, LocalDesign, local_lmi_violation, output_matrix, plant_matrices
 from dcmg.design.network_lmi import global_lmi_matrix
 from dcmg.design.pipeline import DesignResult
+from dcmg.design.secondary import certificate_matrix
 from dcmg.errors import CertificateError
 from dcmg.model import FloatArray
 
@@ -50,6 +57,12 @@ class Certificate:
     gamma: float
     largest_stable_period_s: float
     worst_sampled_margin: float
+    slowest_controllable_pole_per_s: float = float("nan")
+    """Slowest pole with the sharing layer, line-network mesh modes apart [1/s]."""
+    mesh_modes_per_s: tuple[float, ...] = ()
+    """Eigenvalues of the circulating line-current modes, which no node controller moves [1/s]."""
+    sharing_gamma: float = float("nan")
+    sharing_sampled_decay_per_s: float = float("nan")
 
     @property
     def passed(self) -> bool:
@@ -197,6 +210,11 @@ def certify(result: DesignResult, samples: int = 100_000, seed: int = 0) -> Cert
     rho_d = sampled_spectral_radius(net, Ts)
     checks.append(_check(f"sampled-data spectral radius at T_s = {Ts:g} s", rho_d, 1.0, "<"))
     worst = min(c.value for c in checks if "sampled dissipation" in c.name)
+    extra: dict[str, object] = {}
+    if result.secondary is not None:
+        sec_checks, extra = sharing_layer_checks(result, samples, rng)
+        checks += sec_checks
+        slowest = float(extra.pop("slowest_per_s"))  # the loop as deployed, with the layer
     return Certificate(
         checks=tuple(checks),
         slowest_pole_per_s=slowest,
@@ -204,7 +222,90 @@ def certify(result: DesignResult, samples: int = 100_000, seed: int = 0) -> Cert
         gamma=gamma,
         largest_stable_period_s=largest_stable_period(net),
         worst_sampled_margin=worst,
+        **extra,  # type: ignore[arg-type]
     )
+
+
+def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Generator):
+    """The checks of the sharing layer (see the module docstring) and its figures."""
+    sec = result.secondary
+    assert sec is not None
+    theta = result.local_options.saturation_theta
+    net, a = sec.network, sec.weights
+    checks = []
+    M = certificate_matrix(sec, theta)
+    checks.append(
+        _check("sharing layer: network LMI λ_max", float(np.linalg.eigvalsh((M + M.T) / 2).max()), 0.0, "<")
+    )
+    checks.append(_check("sharing layer: storage λ_min", float(np.linalg.eigvalsh(sec.P).min()), 0.0, ">"))
+    checks.append(
+        _check(
+            "sharing layer: sampled dissipation (true CPL and dead-zone)",
+            sharing_dissipation_margin(result, samples, rng),
+            -1e-9,
+            ">=",
+        )
+    )
+    A = net.A_linear(a)
+    slowest = float(np.max(np.linalg.eigvals(A).real))
+    checks.append(_check("sharing layer: linearised loop max Re λ", slowest, 0.0, "<"))
+    s = np.sqrt(net.cpl_low_S * net.cpl_high_S)
+    A_full = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
+    peak = hinf_norm(A_full, net.B_w, net.C_z)[0] if slowest < 0 else np.inf
+    checks.append(_check("sharing layer: H∞ norm w → z vs its γ", peak, sec.gamma * (1 + 1e-6), "<="))
+    checks.append(
+        _check(
+            f"sharing layer: sampled-data decay at T_c = {result.grid.design.consensus_period_s:g} s",
+            sec.sampled_decay_per_s,
+            0.0,
+            "<",
+        )
+    )
+    extra = {
+        "slowest_per_s": slowest,
+        "slowest_controllable_pole_per_s": sec.modes.slowest_controllable_per_s,
+        "mesh_modes_per_s": sec.modes.mesh_modes_per_s,
+        "sharing_gamma": sec.gamma,
+        "sharing_sampled_decay_per_s": sec.sampled_decay_controllable_per_s,
+    }
+    return checks, extra
+
+
+def sharing_dissipation_margin(result: DesignResult, samples: int, rng: np.random.Generator) -> float:
+    """min over samples of −(V̇ + zᵀz − γ²|w|²) / |ζ|², from the dynamics of the scaled
+    model with the true CPL secant and the true dead-zone, inside the certified region."""
+    sec = result.secondary
+    assert sec is not None
+    net, a = sec.network, sec.weights
+    op, arr, grid = result.operating_point, result.arrays, result.grid
+    A, Ku = net.A(a), net.Ku(a)
+    theta = result.local_options.saturation_theta
+    V_e = op.V_ref_V
+    lo_h, hi_h = op.headroom_low_V, op.headroom_high_V
+    region = np.minimum(lo_h, hi_h) / (1.0 - theta)
+    worst = np.inf
+    batch = 10_000
+    for _ in range(max(1, samples // batch)):
+        x = rng.standard_normal((batch, net.n)) * rng.uniform(0.0, 3.0, (batch, 1))
+        w = rng.standard_normal((batch, net.B_w.shape[1])) * rng.uniform(0.0, 3.0, (batch, 1))
+        dV = x @ net.C_V.T
+        u = x @ Ku.T
+        inside = np.all(
+            (V_e + dV >= grid.voltage.min_V) & (V_e + dV <= grid.voltage.max_V) & (np.abs(u) <= region),
+            axis=1,
+        )
+        x, w, dV, u = x[inside], w[inside], dV[inside], u[inside]
+        if x.shape[0] == 0:
+            continue
+        q = -(arr.P_load_W / (V_e + dV) - arr.P_load_W / V_e)  # CPL's negative-conductance current
+        phi = np.clip(u, -lo_h, hi_h) - u
+        dx = x @ A.T + q @ net.B_q.T + phi @ net.B_phi.T + w @ net.B_w.T
+        Vdot = 2 * np.einsum("bi,ij,bj->b", x, sec.P, dx)
+        z = x @ net.C_z.T
+        total = Vdot + np.sum(z**2, axis=1) - sec.gamma**2 * np.sum(w**2, axis=1)
+        size = np.sum(x**2, axis=1) + np.sum(w**2, axis=1) + np.sum(q**2, axis=1) + np.sum(phi**2, axis=1)
+        worst = min(worst, float(np.min(-total / np.maximum(size, 1e-300))))
+    return worst
 
 
 def linear_network(result: DesignResult):

@@ -17,6 +17,7 @@ from dcmg.gainfile import (
     InNeighbour,
     Limits,
     OperatingPointGains,
+    SecondaryLink,
     Timing,
     checksum,
 )
@@ -66,6 +67,7 @@ def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) 
                     consensus_period_s=grid.design.consensus_period_s,
                 ),
                 in_neighbours=neighbours,
+                secondary_neighbours=secondary_links(result, i),
                 certificate=CertificateSummary(
                     method=result.method,
                     gamma=certificate.gamma,
@@ -75,6 +77,26 @@ def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) 
             )
         )
     return tuple(out)
+
+
+def secondary_links(result: DesignResult, i: int) -> tuple[SecondaryLink, ...]:
+    """DG i's links of the designed sharing layer (symmetric: both ends carry the link)."""
+    sec = result.secondary
+    if sec is None:
+        return ()
+    grid = result.grid
+    out = []
+    for (a, b), w in zip(sec.links, sec.weights, strict=True):
+        if i in (a, b):
+            other = b if i == a else a
+            out.append(
+                SecondaryLink(
+                    node_id=grid.dg[other].id,
+                    gain_V_per_pu=float(w * sec.gains.k_P_V_per_pu),
+                    gain_V_per_pu_s=float(w * sec.gains.k_I_V_per_pu_s),
+                )
+            )
+    return tuple(sorted(out, key=lambda s: s.node_id))
 
 
 def _f(x: float) -> float:

@@ -13,10 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dcmg.design.extended import DGLoop
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
 from dcmg.design.operating_point import OperatingPoint, solve_operating_point
+from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
 from dcmg.design.sectors import cpl_sector
 from dcmg.errors import InfeasibleDesign
 from dcmg.grid import Grid, distance, grid_hash
@@ -44,6 +46,8 @@ class DesignResult:
     global_design: GlobalDesign
     local_options: LocalOptions
     global_options: GlobalOptions
+    secondary: SecondaryDesign | None = None
+    """The distributed sharing layer (None when the grid turns it off)."""
     stage_seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -145,6 +149,12 @@ def run_design(
         raise InfeasibleDesign(str(exc)) from exc
     seconds["global LMI"] = clock() - t
     report("global LMI", 1, 1)
+    secondary = None
+    if grid.design.sharing_layer and grid.n_dg > 1:
+        t = clock()
+        secondary = sharing_layer(grid, arrays, plants, tuple(local), lopts.saturation_theta, solver)
+        seconds["sharing layer"] = clock() - t
+        report("sharing layer", 1, 1)
     return DesignResult(
         method=METHOD,
         grid=grid,
@@ -158,5 +168,57 @@ def run_design(
         global_design=glob,
         local_options=lopts,
         global_options=gopts,
+        secondary=secondary,
         stage_seconds=seconds,
+    )
+
+
+def dg_loops(
+    arrays: GridArrays, plants: tuple[DGPlant, ...], local: tuple[LocalDesign, ...]
+) -> tuple[DGLoop, ...]:
+    return tuple(
+        DGLoop(
+            R_t_ohm=p.R_t_ohm,
+            L_t_H=p.L_t_H,
+            C_t_F=p.C_t_F,
+            Y_load_S=p.Y_load_S,
+            rated_current_A=p.rated_current_A,
+            K=d.K,
+            K_aw=d.K_aw,
+            cpl_low_S=p.cpl.low_S,
+            cpl_high_S=p.cpl.high_S,
+        )
+        for p, d in zip(plants, local, strict=True)
+    )
+
+
+def sharing_layer(
+    grid: Grid,
+    arrays: GridArrays,
+    plants: tuple[DGPlant, ...],
+    local: tuple[LocalDesign, ...],
+    theta: float,
+    solver: str = "CLARABEL",
+    cost_weight: float | None = None,
+) -> SecondaryDesign:
+    """Gains, links and certificate of the secondary layer over the links the graph mode allows."""
+    allowed, cost = link_costs(grid)
+    N = grid.n_dg
+    candidates = tuple((i, j) for i in range(N) for j in range(i + 1, N) if allowed[i, j])
+    options = SecondaryOptions(
+        control_period_s=grid.design.control_period_s,
+        consensus_period_s=grid.design.consensus_period_s,
+        theta=theta,
+        cost_gamma=grid.design.cost_gamma,
+        cost_weight=grid.design.link_cost_weight if cost_weight is None else cost_weight,
+        solver=solver,
+    )
+    return design_secondary(
+        dg_loops(arrays, plants, local),
+        arrays.incidence,
+        arrays.R_line_ohm,
+        arrays.L_line_H,
+        candidates,
+        cost,
+        options,
     )

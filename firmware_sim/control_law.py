@@ -5,15 +5,19 @@ tick with the sampled PCC voltage and converter current and the neighbours' per-
 currents, returning the VSC command and the next state. The reference simulation and the
 node firmware both call :func:`step`, so there is one implementation of the maths.
 
+    e_s = Σ_j (y_i − y_j) over the secondary links, per link weighted (k_P | k_I) [pu]
+    δ   = clip(ξ − Σ_j k_P,ij (y_i − y_j), ±δ_max)           [V]    (secondary layer)
     e   = V − (V_r + δ)                                  [V]
     u_L = k_V e + k_C (I_t − I_t,ref) + k_I v             [V]
     u_G = Σ_j k_ij (y_i − y_j),  y = I_t / P_n            [V]
     u   = u_S + u_L + u_G,  u_sat = clip(u, V_t^min, V_t^max),  φ = u_sat − u
     v  ← v + T_s (e − K_aw φ)                             [V·s]  (forward Euler)
-    δ  ← clip(δ − T_s Σ_j k_s,ij (y_i − y_j), ±δ_max)       [V]    (secondary layer)
+    ξ  ← clip(ξ − T_s Σ_j k_I,ij (y_i − y_j), ±δ_max)       [V]    (secondary integral)
 
-The secondary layer shifts the voltage reference by the integral of the sharing error;
-with symmetric gains Σ_i δ_i stays zero, so the average reference is kept.
+The secondary layer shifts the voltage reference by a PI of the sharing error, computed
+from the snapshots of one consensus period ago (this node's own included, so both ends of
+a link see the same difference); with symmetric gains Σ_i δ_i stays zero, so the average
+reference is kept (``dcmg.design.secondary`` designs the gains and links).
 """
 
 from __future__ import annotations
@@ -41,8 +45,8 @@ class LawParams:
     control_period_s: float
     neighbour_gains: tuple[tuple[int, float], ...] = ()
     """(node id, k_ij [V/pu]) of each in-neighbour of the consensus on the command."""
-    secondary_gains: tuple[tuple[int, float], ...] = ()
-    """(node id, k_s,ij [V/(pu·s)]) of each in-neighbour of the secondary (reference) layer."""
+    secondary_gains: tuple[tuple[int, float, float], ...] = ()
+    """(node id, k_P,ij [V/pu], k_I,ij [V/(pu·s)]) of each link of the secondary layer."""
     node_id: int = 0
     """This node's id: ``neighbour_pu[node_id]``, when present, is the value this node sent
     one consensus period ago, used so that both ends of a secondary link compare the same
@@ -53,7 +57,7 @@ class LawParams:
     @property
     def listen_ids(self) -> tuple[int, ...]:
         """Every node whose per-unit current this node uses."""
-        return tuple(sorted({j for j, _ in self.neighbour_gains} | {j for j, _ in self.secondary_gains}))
+        return tuple(sorted({j for j, _ in self.neighbour_gains} | {j for j, *_ in self.secondary_gains}))
 
     @classmethod
     def from_gains(cls, gains: GainSet) -> LawParams:
@@ -71,7 +75,9 @@ class LawParams:
             vsc_max_V=lim.vsc_max_V,
             control_period_s=gains.timing.control_period_s,
             neighbour_gains=tuple((n.node_id, n.gain_V_per_pu) for n in gains.in_neighbours),
-            secondary_gains=tuple((n.node_id, n.gain_V_per_pu_s) for n in gains.secondary_neighbours),
+            secondary_gains=tuple(
+                (n.node_id, n.gain_V_per_pu, n.gain_V_per_pu_s) for n in gains.secondary_neighbours
+            ),
             node_id=gains.node_id,
         )
 
@@ -81,7 +87,7 @@ class LawState:
     integrator_Vs: float = 0.0
     """v: integral of the voltage error, corrected by the anti-windup term [V·s]."""
     delta_V: float = 0.0
-    """δ: the secondary layer's shift of the voltage reference [V]."""
+    """ξ: the secondary layer's integral shift of the voltage reference [V]."""
 
 
 @dataclass(frozen=True)
@@ -104,13 +110,29 @@ def per_unit(params: LawParams, I_t_A: float) -> float:
     return I_t_A / params.rated_current_A
 
 
+def secondary_errors(params: LawParams, y: float, neighbour_pu: Mapping[int, float]) -> tuple[float, float]:
+    """(Σ k_P,ij (y_i − y_j) [V], Σ k_I,ij (y_i − y_j) [V/s]) over the fresh secondary links;
+    y_i is this node's snapshot of the same consensus tick when it has one."""
+    y_sent = neighbour_pu.get(params.node_id, y)
+    e_P = e_I = 0.0
+    for node_id, k_P, k_I in params.secondary_gains:
+        if node_id in neighbour_pu:
+            d = y_sent - neighbour_pu[node_id]
+            e_P += k_P * d
+            e_I += k_I * d
+    return e_P, e_I
+
+
 def step(
     params: LawParams, state: LawState, V_V: float, I_t_A: float, neighbour_pu: Mapping[int, float]
 ) -> tuple[LawOutput, LawState]:
     """One control tick. ``neighbour_pu`` holds only *fresh* neighbour values; a missing
     neighbour contributes nothing (the caller has already expired stale inputs)."""
-    e = V_V - (params.V_ref_V + state.delta_V)
     y = per_unit(params, I_t_A)
+    e_P, e_I = secondary_errors(params, y, neighbour_pu)
+    lim = params.secondary_limit_V
+    delta = min(max(state.delta_V - e_P, -lim), lim)
+    e = V_V - (params.V_ref_V + delta)
     u_L = (
         params.k_V * e + params.k_C_ohm * (I_t_A - params.I_t_ref_A) + params.k_I_per_s * state.integrator_Vs
     )
@@ -124,13 +146,7 @@ def step(
     u_sat = min(max(u, params.vsc_min_V), params.vsc_max_V)
     phi = u_sat - u
     v_next = state.integrator_Vs + params.control_period_s * (e - params.K_aw * phi)
-    d_delta = 0.0
-    y_sent = neighbour_pu.get(params.node_id, y)
-    for node_id, k in params.secondary_gains:
-        if node_id in neighbour_pu:
-            d_delta -= k * (y_sent - neighbour_pu[node_id])
-    lim = params.secondary_limit_V
-    delta_next = min(max(state.delta_V + params.control_period_s * d_delta, -lim), lim)
+    delta_next = min(max(state.delta_V - params.control_period_s * e_I, -lim), lim)
     out = LawOutput(
         command_V=u_sat,
         unlimited_V=u,

@@ -2,8 +2,14 @@
 
 Every control tick runs in a fixed order:
 
-1. expire stale inputs — neighbour values older than ``stale_consensus_periods`` consensus
-   periods are dropped from the consensus term (flag NeighbourStale);
+1. consensus inputs — in lockstep, a consensus tick uses the values every neighbour (and
+   this node) published at the *previous* consensus round, identified by the frame's Seq
+   (the round number mod 256); the tick waits for them (``consensus_wait_s``), because the
+   consensus bus and the HIL bus are not ordered with each other. So every node works on
+   the same snapshot one consensus period old, whatever the arrival order — deterministic,
+   and the reference simulation's semantics. In real time the latest values are used and
+   those older than ``stale_consensus_periods`` consensus periods are dropped (flag
+   NeighbourStale);
 2. safety checks and watchdog — measurement age, gain and grid identity;
 3. state machine;
 4. control law (:func:`dcmg.firmware_sim.control_law.step`) or the safe command;
@@ -18,11 +24,13 @@ latest measurement with its age.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
 import can
+import numpy as np
 
 from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, safe_command, step
 from dcmg.firmware_sim.diagnostics import Activation, DiagServer
@@ -49,6 +57,9 @@ class NodeConfig:
     """Control period used before a gain set is loaded."""
     uds_secret: bytes | None = None
     """Deployment secret for UDS security access; None disables the diagnostic server."""
+    consensus_wait_s: float = 0.5
+    """Lockstep: how long (wall clock) a consensus tick waits for the neighbour values of
+    the previous consensus round before it runs without the missing ones."""
 
 
 @dataclass
@@ -117,6 +128,12 @@ class Node:
         self.output: LawOutput | None = None
         self._meas: _Measurement | None = None
         self._neighbours: dict[int, _Input] = {}
+        self._rounds: dict[int, dict[int, _Input]] = {}
+        """sender → Seq → value (the last few rounds)."""
+        self._usable: dict[int, _Input] = {}
+        self._pending_since: float | None = None
+        """Lockstep: wall time at which a measurement arrived whose tick has not run yet."""
+        self.wall_clock: Callable[[], float] = time.monotonic
         self._announced_grid: int | None = None
         self._plant_running = True
         self._stop = False
@@ -196,8 +213,15 @@ class Node:
             return False
         return any(
             frame_id == self.wire.frame_id(self.wire.dg_message("Consensus", j))
-            for j, _ in self.params.neighbour_gains
+            for j in self.params.listen_ids
         )
+
+    def _pu_on_wire(self, y_pu: float) -> float:
+        """The per-unit current as the consensus frame carries it (clipped to the DBC's
+        range and rounded to its resolution), so this node's own snapshot equals what its
+        neighbours decode."""
+        sig = self.wire.message(self._names["cons"]).get_signal_by_name("PerUnitCurrent")
+        return float(np.rint(_clip_pu(y_pu, sig) / sig.scale) * sig.scale)
 
     def on_frame(self, frame: Frame) -> None:
         name = frame.name
@@ -206,7 +230,9 @@ class Node:
         elif name.endswith("_Consensus"):
             sender = int(name[2 : name.index("_")])
             if self.params and sender in self.params.listen_ids:
-                self._neighbours[sender] = _Input(frame.signals["PerUnitCurrent"], self.clock.now())
+                inp = _Input(frame.signals["PerUnitCurrent"], self.clock.now())
+                self._neighbours[sender] = inp
+                self._remember(sender, int(frame.signals["Seq"]), inp)
         elif name == "PlantStatus":
             self._announced_grid = int(frame.signals["GridHash"])
         elif name == "PlantSync":
@@ -225,27 +251,77 @@ class Node:
             frame.signals["Voltage"], frame.signals["Current"], tick16, self.clock.now()
         )
         if self.config.mode == "lockstep":
-            self.control_tick()
+            self._pending_since = self.wall_clock()
+            self.try_tick()
+
+    def _remember(self, sender: int, seq: int, inp: _Input) -> None:
+        rounds = self._rounds.setdefault(sender, {})
+        rounds[seq] = inp
+        for old in [q for q in rounds if (seq - q) % 256 > 4]:
+            del rounds[old]
+
+    def _previous_round(self) -> int | None:
+        """Seq of the round a lockstep consensus tick uses, or None if this tick is not one."""
+        if not self.gains:
+            return None
+        n_c = self.consensus_ticks
+        k = self._tick_unwrapped
+        return (k // n_c - 1) % 256 if k % n_c == 0 else None
+
+    def _missing_inputs(self) -> list[int]:
+        """Live neighbours (heard within the stale limit) whose previous-round value is not in."""
+        seq = self._previous_round()
+        if seq is None or self.params is None or self.gains is None or self._tick_unwrapped == 0:
+            return []
+        limit = self.config.stale_consensus_periods * self.gains.timing.consensus_period_s
+        now = self.clock.now()
+        return [
+            j
+            for j in self.params.listen_ids
+            if j in self._neighbours
+            and now - self._neighbours[j].received_s <= limit + 1e-12
+            and seq not in self._rounds.get(j, {})
+        ]
+
+    def try_tick(self) -> None:
+        """Lockstep: run the pending tick once its consensus inputs are in (or waited for)."""
+        if self._pending_since is None:
+            return
+        if self._missing_inputs() and self.wall_clock() - self._pending_since < self.config.consensus_wait_s:
+            return
+        self._pending_since = None
+        self.control_tick()
 
     # --- the tick ----------------------------------------------------------------------------
     def control_tick(self) -> None:
         """One control tick in the fixed order of the module docstring."""
         now = self.clock.now()
         self.counters.ticks += 1
-        # 1. expire stale inputs
+        lockstep = self.config.mode == "lockstep"
+        k = self._tick_unwrapped if lockstep else self.counters.ticks
+        n_c = self.consensus_ticks if self.gains else 1
+        # 1. consensus inputs, then expire stale ones
+        seq = self._previous_round()
+        if lockstep and seq is not None:
+            self._usable = {j: r[seq] for j, r in self._rounds.items() if seq in r}
+        elif not lockstep:
+            self._usable = dict(self._neighbours)
         ages: dict[int, float] = {}
         fresh: dict[int, float] = {}
         stale = False
         if self.params and self.gains:
             limit = self.config.stale_consensus_periods * self.gains.timing.consensus_period_s
+            own = self._usable.get(self.config.node_id)
+            if own is not None:
+                fresh[self.config.node_id] = own.value
             for j in self.params.listen_ids:
-                inp = self._neighbours.get(j)
-                age = now - inp.received_s if inp else float("inf")
+                heard = self._neighbours.get(j)  # staleness: when this neighbour was last heard
+                age = now - heard.received_s if heard else float("inf")
                 ages[j] = age
-                if age <= limit + 1e-12:
-                    fresh[j] = inp.value  # type: ignore[union-attr]
-                else:
+                if age > limit + 1e-12:
                     stale = True
+                elif j in self._usable:
+                    fresh[j] = self._usable[j].value
         self.faults = (
             (self.faults | Fault.NEIGHBOUR_STALE) if stale else (self.faults & ~Fault.NEIGHBOUR_STALE)
         )
@@ -278,16 +354,12 @@ class Node:
             command = safe_command(meas.V_V, lim.vsc_min_V, lim.vsc_max_V) if lim else safe_command(meas.V_V)
             saturated, safe = False, True
         # 6. publish: consensus before command
-        if (
-            self.state == NodeState.RUNNING
-            and self.params is not None
-            and self.counters.ticks % self.consensus_ticks == 0
-        ):
-            self._send(
-                self.net,
-                self._names["cons"],
-                {"PerUnitCurrent": _clip_pu(self.output.per_unit_current), "Seq": self._seq},
-            )
+        if self.state == NodeState.RUNNING and self.params is not None and k % n_c == 0:
+            sent = self._pu_on_wire(self.output.per_unit_current)
+            if lockstep:
+                self._seq = (k // n_c) % 256
+                self._remember(self.config.node_id, self._seq, _Input(sent, now))
+            self._send(self.net, self._names["cons"], {"PerUnitCurrent": sent, "Seq": self._seq})
             self._seq = (self._seq + 1) % 256
             self.counters.consensus_sent += 1
         self._send(
@@ -373,9 +445,10 @@ class Node:
         number handled. Reads both buses (once if they are the same object)."""
         buses = [self.hil] if self.hil is self.net else [self.hil, self.net]
         handled = 0
-        for raw in recv_any(buses, timeout):
+        for raw in recv_any(buses, timeout if self._pending_since is None else min(timeout, 1e-3)):
             self.on_raw(raw)
             handled += 1
+        self.try_tick()
         if self.diag is not None:
             self.diag.process()
         return handled
@@ -423,5 +496,5 @@ class Node:
         return deadline_s + self.period_s
 
 
-def _clip_pu(value: float) -> float:
-    return min(max(value, -1.5), 1.5)
+def _clip_pu(value: float, signal) -> float:
+    return min(max(value, signal.minimum), signal.maximum)

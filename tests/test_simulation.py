@@ -75,9 +75,25 @@ def test_paper_scenario_voltages_return_to_their_references(gains):
 
 def test_sharing_is_lost_after_load_changes_without_a_remedy(gains):
     """With fixed V_r and integral voltage action the loads and lines set the currents."""
+    from dcmg.simulation import SimOptions
+
     grid = builtin_grid()
-    metrics = compute_metrics(simulate(grid, gains, load_scenario("builtin:paper_10s")))
+    options = SimOptions(sharing="none")
+    metrics = compute_metrics(simulate(grid, gains, load_scenario("builtin:paper_10s"), options))
     assert metrics.windows[2].sharing_spread > 0.05  # after the Z loads go at 4 s
+
+
+@pytest.mark.parametrize("scenario", ["paper_10s", "cpl_double"])
+def test_designed_sharing_layer_shares_within_one_percent_after_every_event(gains, scenario):
+    """The designed secondary layer: per-unit spread < 1 % and mean voltage within 0.1 %
+    at the end of every window; voltages back within 0.05 V of their references."""
+    grid = builtin_grid()
+    result = simulate(grid, gains, load_scenario(f"builtin:{scenario}"))
+    metrics = compute_metrics(result)
+    for w in metrics.windows:
+        assert w.sharing_spread < 0.01, w.label
+        assert w.mean_voltage_error < 0.048, w.label
+        assert all(d.steady_error_V < 0.05 for d in w.dgs), w.label
 
 
 def test_sensors_saturate_at_the_dbc_range_instead_of_failing():
@@ -93,7 +109,7 @@ def test_redispatch_restores_most_of_the_sharing(gains):
 
     grid = builtin_grid()
     scenario = load_scenario("builtin:paper_10s")
-    plain = compute_metrics(simulate(grid, gains, scenario))
+    plain = compute_metrics(simulate(grid, gains, scenario, SimOptions(sharing="none")))
     fixed = compute_metrics(simulate(grid, gains, scenario, SimOptions(sharing="redispatch")))
     assert fixed.windows[2].sharing_spread < 0.5 * plain.windows[2].sharing_spread
     assert all(w.mean_voltage_error < 0.048 for w in fixed.windows)  # 0.1 % of 48 V
@@ -107,8 +123,8 @@ def test_secondary_layer_keeps_the_sum_of_reference_shifts():
     from tests.firmware_sim.conftest import make_gains
 
     base = LawParams.from_gains(make_gains(neighbours=()))
-    p1 = dc.replace(base, node_id=1, secondary_gains=((2, 5.0),))
-    p2 = dc.replace(base, node_id=2, secondary_gains=((1, 5.0),))
+    p1 = dc.replace(base, node_id=1, secondary_gains=((2, 2.0, 5.0),))
+    p2 = dc.replace(base, node_id=2, secondary_gains=((1, 2.0, 5.0),))
     s1 = s2 = LawState()
     sent = {1: 0.9, 2: 0.6}
     for _ in range(50):

@@ -17,7 +17,7 @@ from dcmg.grid import Grid, grid_hash, resolve_grid
 from dcmg.metrics import compute_metrics, metrics_table
 from dcmg.plots import run_figure
 from dcmg.scenario import load_scenario
-from dcmg.simulation import CONTROLLERS, SimOptions, simulate
+from dcmg.simulation import CONTROLLERS, SHARING, SimOptions, simulate
 
 
 def load_gain_dir(grid: Grid, folder: str | Path) -> list[GainSet]:
@@ -43,9 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--controller", choices=CONTROLLERS, default="proposed")
     sim.add_argument(
         "--sharing",
-        choices=("none", "redispatch", "secondary"),
-        default="none",
-        help="remedy for sharing after load changes (redispatch: re-solve the operating point; secondary: reference layer)",
+        choices=SHARING,
+        default="design",
+        help="sharing after load changes (design: the designed secondary layer in the gain files, default; none: off; redispatch: re-solve the operating point centrally; hand-set: integral layer on physical neighbours)",
     )
     sim.add_argument("--out", default="out/sim", help="output folder")
     sim.set_defaults(func=run_simulate)
@@ -57,7 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.set_defaults(func=run_compare)
 
 
-def _run_one(grid, gains, scenario, controller, out: Path, sharing: str = "none") -> dict:
+def _run_one(grid, gains, scenario, controller, out: Path, sharing: str = "design") -> dict:
     t0 = time.perf_counter()
 
     def progress(k, total):

@@ -32,9 +32,11 @@ def test_commands_equal_the_control_law(make_node, tester, gains_bytes):
     tester.send("DG2_Consensus", {"PerUnitCurrent": 0.75, "Seq": 0})
     node.poll(0.0)
     params = LawParams.from_gains(make_gains())
+    n_c = node.consensus_ticks
     state = LawState()
     samples = [(47.9, 13.0), (47.95, 13.2), (48.02, 12.9), (48.1, 12.5), (47.99, 12.8)]
-    for tick, (V, I) in enumerate(samples, start=1):
+    # lockstep: from consensus tick n_c on, the values of round 0 (Seq 0) are used
+    for tick, (V, I) in enumerate(samples, start=n_c):
         _measure(tester, node, tick, V, I)
         expected, state = step(params, state, V, I, {2: 0.75})
         cmd = tester.expect("DG1_Command")
@@ -63,12 +65,13 @@ def test_stale_neighbour_is_dropped_and_flagged(make_node, tester, gains_bytes):
     tester.send("DG2_Consensus", {"PerUnitCurrent": 0.9, "Seq": 0})
     node.poll(0.0)
     params = LawParams.from_gains(make_gains())
-    _measure(tester, node, 1, 48.0, 12.8)
+    n_c = node.consensus_ticks
+    _measure(tester, node, n_c, 48.0, 12.8)  # the first consensus tick uses round 0
     assert node.output.neighbours_used == 1
     assert not node.faults & Fault.NEIGHBOUR_STALE
     # silence for more than 3 consensus periods (30 ticks)
     state = node.law_state
-    for tick in range(2, 40):
+    for tick in range(n_c + 1, 40):
         _measure(tester, node, tick, 48.0, 12.8)
         if tick < 31:
             state = node.law_state

@@ -1,0 +1,329 @@
+"""The networked loop with the distributed secondary (sharing) layer, linear in its link weights.
+
+Secondary layer of DG i, over symmetric links with weights a_ij ∈ [0, 1]:
+
+    e_s,i = Σ_j a_ij (y_i − y_j),   y = Ĩ_t / P_n                   [pu]
+    ξ̇_i  = −k_I e_s,i                                               [V/s]
+    δ_i  = ξ_i − k_P e_s,i        (shift of the voltage reference)   [V]
+
+With symmetric weights Σ_i ξ_i is conserved (zero when the layer starts from rest), so the
+average reference stays at V_r; the model therefore uses ξ = U η with U an orthonormal basis
+of 1⊥ (η ∈ ℝ^{N−1}), which removes that exact zero eigenvalue without changing anything.
+
+State x = [x̃_1 … x̃_N, Ĩ_1 … Ĩ_L, η, f], x̃_i = [Ṽ_i, Ĩ_t,i, ṽ_i]. Nonlinear inputs: q_i, the
+CPL's extra current (sector q_i = s Ṽ_i, s ∈ [s_lo, s_hi] S, see :mod:`dcmg.design.sectors`)
+and φ_i, the VSC dead-zone. Disturbances w = [w_v (N, A), w̄ (L, V)]; performance outputs
+z = [q_V Ṽ, f] with f the sharing error q_s (y − mean y) through a first-order low-pass
+(the topology decides how fast sharing settles, not the fast current transients). Every matrix is affine in the link weights:
+A(a) = A_0 + Σ_l a_l A_l, and the same for the unsaturated command ũ = K_u(a) x.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm, null_space
+
+from dcmg.model import FloatArray
+
+
+@dataclass(frozen=True)
+class DGLoop:
+    """One DG's plant and local controller in physical units."""
+
+    R_t_ohm: float
+    L_t_H: float
+    C_t_F: float
+    Y_load_S: float
+    rated_current_A: float
+    K: FloatArray
+    """[k_V, k_C (V/A), k_I (1/s)]."""
+    K_aw: float
+    cpl_low_S: float
+    cpl_high_S: float
+
+
+@dataclass(frozen=True)
+class SecondaryGains:
+    """Scalar gains of the layer; link l contributes a_l times them."""
+
+    k_P_V_per_pu: float
+    k_I_V_per_pu_s: float
+
+
+@dataclass(frozen=True)
+class ExtendedNetwork:
+    """ẋ = A(a) x + B_q q + B_φ φ + B_w w, ũ = K_u(a) x, z = C_z x."""
+
+    N: int
+    L: int
+    n_phys: int
+    """States of the loop itself; the last N states are the performance filter."""
+    links: tuple[tuple[int, int], ...]
+    """Candidate links (i < j, matrix indices); a_l multiplies link l."""
+    A0: FloatArray
+    A_link: tuple[FloatArray, ...]
+    Ku0: FloatArray
+    Ku_link: tuple[FloatArray, ...]
+    B_q: FloatArray
+    B_phi: FloatArray
+    B_w: FloatArray
+    C_z: FloatArray
+    C_V: FloatArray
+    """Rows picking Ṽ_i out of x."""
+    C_y: FloatArray
+    """Rows giving y_i = Ĩ_t,i / P_n,i [pu]."""
+    U: FloatArray
+    """ξ = U η."""
+    cpl_low_S: FloatArray
+    cpl_high_S: FloatArray
+    cycle_basis: FloatArray
+    """Columns span the line currents that inject nothing at any node (B i = 0)."""
+
+    @property
+    def n(self) -> int:
+        return self.A0.shape[0]
+
+    def A(self, a: FloatArray) -> FloatArray:
+        return self.A0 + sum((w * Al for w, Al in zip(a, self.A_link, strict=True)), np.zeros_like(self.A0))
+
+    def Ku(self, a: FloatArray) -> FloatArray:
+        return self.Ku0 + sum((w * K for w, K in zip(a, self.Ku_link, strict=True)), np.zeros_like(self.Ku0))
+
+    def A_linear(self, a: FloatArray, cpl_slope_S: FloatArray | None = None) -> FloatArray:
+        """Unsaturated loop (performance filter excluded) with the CPL at a fixed slope
+        (default: its equilibrium slope, the geometric mean of the sector bounds)."""
+        s = np.sqrt(self.cpl_low_S * self.cpl_high_S) if cpl_slope_S is None else cpl_slope_S
+        full = self.A(a) + self.B_q @ np.diag(s) @ self.C_V
+        return full[: self.n_phys, : self.n_phys]
+
+
+def link_laplacian(N: int, i: int, j: int) -> FloatArray:
+    e = np.zeros(N)
+    e[i], e[j] = 1.0, -1.0
+    return np.outer(e, e)
+
+
+def build_extended(
+    dgs: tuple[DGLoop, ...],
+    incidence: FloatArray,
+    R_line_ohm: FloatArray,
+    L_line_H: FloatArray,
+    links: tuple[tuple[int, int], ...],
+    gains: SecondaryGains,
+    weight_voltage: float = 0.01,
+    weight_sharing_V_per_pu: float = 10.0,
+    filter_per_s: float = 20.0,
+) -> ExtendedNetwork:
+    N, L = incidence.shape
+    nx = 3 * N + L
+    U = null_space(np.ones((1, N)))
+    n_phys = nx + N - 1
+    n = n_phys + N
+    A0 = np.zeros((n, n))
+    Bq, Bphi = np.zeros((n, N)), np.zeros((n, N))
+    Bw = np.zeros((n, N + L))
+    Bdelta = np.zeros((n, N))
+    C_V, C_y = np.zeros((N, n)), np.zeros((N, n))
+    Ku0 = np.zeros((N, n))
+    for i, d in enumerate(dgs):
+        r = 3 * i
+        A0[r, r] = -d.Y_load_S / d.C_t_F
+        A0[r, r + 1] = 1.0 / d.C_t_F
+        A0[r + 1, r] = -1.0 / d.L_t_H
+        A0[r + 1, r + 1] = -d.R_t_ohm / d.L_t_H
+        A0[r + 2, r] = 1.0
+        A0[r + 1, r : r + 3] += d.K / d.L_t_H
+        A0[r, 3 * N : nx] = -incidence[i] / d.C_t_F
+        Bq[r, i] = 1.0 / d.C_t_F
+        Bw[r, i] = 1.0 / d.C_t_F
+        Bphi[r + 1, i] = 1.0 / d.L_t_H
+        Bphi[r + 2, i] = -d.K_aw
+        Bdelta[r + 1, i] = -d.K[0] / d.L_t_H
+        Bdelta[r + 2, i] = -1.0
+        C_V[i, r] = 1.0
+        C_y[i, r + 1] = 1.0 / d.rated_current_A
+        Ku0[i, r : r + 3] = d.K
+    for k in range(L):
+        A0[3 * N + k, 0 : 3 * N : 3] = incidence[:, k] / L_line_H[k]
+        A0[3 * N + k, 3 * N + k] = -R_line_ohm[k] / L_line_H[k]
+        Bw[3 * N + k, N + k] = 1.0 / L_line_H[k]
+    k_V = np.array([d.K[0] for d in dgs])
+    A0[:, nx:n_phys] = Bdelta @ U
+    Ku0[:, nx:n_phys] = -np.diag(k_V) @ U
+    A_link, Ku_link = [], []
+    for i, j in links:
+        Lij = link_laplacian(N, i, j)
+        Al = np.zeros((n, n))
+        Al += -gains.k_P_V_per_pu * Bdelta @ Lij @ C_y
+        Al[nx:n_phys] += -gains.k_I_V_per_pu_s * U.T @ Lij @ C_y
+        A_link.append(Al)  # the filter rows read y only, which the layer does not change
+        Ku_link.append(gains.k_P_V_per_pu * np.diag(k_V) @ Lij @ C_y)
+    centre = np.eye(N) - np.ones((N, N)) / N
+    # performance filter f' = ω_f (q_s (y − ȳ) − f): the sharing error that matters is the
+    # slow one (the fast part is the local loops' business, not the topology's)
+    fil = slice(n_phys, n)
+    A0[fil, :] += filter_per_s * weight_sharing_V_per_pu * centre @ C_y
+    A0[fil, fil] = -filter_per_s * np.eye(N)
+    C_f = np.zeros((N, n))
+    C_f[:, fil] = np.eye(N)
+    C_z = np.vstack([weight_voltage * C_V, C_f])
+    cycles = null_space(incidence) if L > 0 else np.zeros((0, 0))
+    return ExtendedNetwork(
+        N=N,
+        L=L,
+        n_phys=n_phys,
+        links=links,
+        A0=A0,
+        A_link=tuple(A_link),
+        Ku0=Ku0,
+        Ku_link=tuple(Ku_link),
+        B_q=Bq,
+        B_phi=Bphi,
+        B_w=Bw,
+        C_z=C_z,
+        C_V=C_V,
+        C_y=C_y,
+        U=U,
+        cpl_low_S=np.array([d.cpl_low_S for d in dgs]),
+        cpl_high_S=np.array([d.cpl_high_S for d in dgs]),
+        cycle_basis=cycles,
+    )
+
+
+def mesh_fraction(net: ExtendedNetwork, eigenvector: FloatArray) -> float:
+    """Share of an eigenvector's norm that is circulating line current (in the cycle space
+    of the line graph). A mesh mode injects nothing at any node, so no node controller sees
+    or moves it; its eigenvalue is set by the lines' R/L alone."""
+    if net.cycle_basis.size == 0:
+        return 0.0
+    v = np.asarray(eigenvector)
+    lines = v[3 * net.N : 3 * net.N + net.L]
+    circ = net.cycle_basis @ (net.cycle_basis.T @ lines)
+    return float(np.linalg.norm(circ) ** 2 / max(np.linalg.norm(v) ** 2, 1e-300))
+
+
+@dataclass(frozen=True)
+class Modes:
+    slowest_per_s: float
+    """Largest real part of all eigenvalues [1/s]."""
+    slowest_controllable_per_s: float
+    """Largest real part among the modes that are not line-network mesh modes [1/s]."""
+    mesh_modes_per_s: tuple[float, ...]
+
+
+def classify_modes(net: ExtendedNetwork, A: FloatArray, threshold: float = 0.9) -> Modes:
+    """Eigenvalues of a continuous-time loop, with the mesh modes (see :func:`mesh_fraction`) apart."""
+    w, V = np.linalg.eig(A)
+    mesh = np.array([mesh_fraction(net, V[:, k]) > threshold for k in range(w.size)])
+    rest = w[~mesh]
+    return Modes(
+        slowest_per_s=float(np.max(w.real)),
+        slowest_controllable_per_s=float(np.max(rest.real)) if rest.size else float("-inf"),
+        mesh_modes_per_s=tuple(sorted(float(x) for x in w[mesh].real)),
+    )
+
+
+def sampled_monodromy(
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+) -> FloatArray:
+    """The loop as the nodes run it, over one consensus period (n_c control ticks).
+
+    Plant (PCC voltages, converter and line currents) under ZOH; each node integrates its
+    voltage error by forward Euler; the command computed at tick k is applied over
+    [k+1, k+2). The secondary layer works on the per-unit currents published at the last
+    consensus tick and used one consensus period later (``dcmg.simulation``): at each
+    consensus tick the published snapshot becomes usable and a new one is taken; between
+    them ξ integrates the fixed snapshot error every tick and δ is held. The CPL is at its
+    equilibrium slope and the dead-zone at zero (unsaturated).
+
+    Lifted state: [x_p, v (N), u_pending (N), ξ (N), y_published (N), y_usable (N)].
+    """
+    N, L = net.N, net.L
+    nx = 3 * N + L
+    A_lin = net.A_linear(np.zeros(len(net.links)))[:nx, :nx]
+    integ = np.array([3 * i + 2 for i in range(N)])
+    plant = np.setdiff1d(np.arange(nx), integ)
+    K_full = net.Ku0[:, :nx]
+    Bu = net.B_phi[:nx].copy()  # the command enters the converter-current rows (1/L_t)
+    Bu[integ] = 0.0
+    A_open = A_lin - Bu @ K_full  # the plant without its local feedback
+    Ap, Bp = A_open[np.ix_(plant, plant)], Bu[plant]
+    npl = plant.size
+    M = np.zeros((npl + N, npl + N))
+    M[:npl, :npl], M[:npl, npl:] = Ap, Bp
+    E = expm(M * T_s)
+    Ad, Bd = E[:npl, :npl], E[:npl, npl:]
+    pick_V = np.zeros((N, npl))
+    pick_I = np.zeros((N, npl))
+    for i in range(N):
+        pick_V[i, int(np.searchsorted(plant, 3 * i))] = 1.0
+        pick_I[i, int(np.searchsorted(plant, 3 * i + 1))] = 1.0
+    Pn_inv = np.array([net.C_y[i, 3 * i + 1] for i in range(N)])
+    Lap = sum((w * link_laplacian(N, i, j) for w, (i, j) in zip(a, net.links, strict=True)), np.zeros((N, N)))
+    k_V = np.array([K_full[i, 3 * i] for i in range(N)])
+    Kp = K_full[:, plant]
+    k_I_loc = np.diag([K_full[i, 3 * i + 2] for i in range(N)])
+    sizes = [npl, N, N, N, N, N]
+    off = np.cumsum([0, *sizes])
+    nz = int(off[-1])
+    Z = np.eye(N)
+
+    def blk(T: FloatArray, r: int, c: int, X: FloatArray) -> None:
+        T[off[r] : off[r + 1], off[c] : off[c + 1]] = X
+
+    def tick(consensus: bool) -> FloatArray:
+        # S: at a consensus tick the published snapshot becomes usable
+        S = np.eye(nz)
+        if consensus:
+            blk(S, 5, 5, 0 * Z)
+            blk(S, 5, 4, Z)
+        # T: one tick with ũ = K_p x_p + k_I v − k_V δ, δ = ξ − k_P Lap y_usable
+        T = np.zeros((nz, nz))
+        blk(T, 0, 0, Ad)
+        blk(T, 0, 2, Bd)
+        blk(T, 1, 0, T_s * pick_V)
+        blk(T, 1, 1, Z)
+        blk(T, 1, 3, -T_s * Z)
+        blk(T, 1, 5, T_s * gains.k_P_V_per_pu * Lap)
+        blk(T, 2, 0, Kp)
+        blk(T, 2, 1, k_I_loc)
+        blk(T, 2, 3, -np.diag(k_V))
+        blk(T, 2, 5, gains.k_P_V_per_pu * np.diag(k_V) @ Lap)
+        blk(T, 3, 3, Z)
+        blk(T, 3, 5, -T_s * gains.k_I_V_per_pu_s * Lap)
+        if consensus:  # a new snapshot of this tick's per-unit currents is published
+            blk(T, 4, 0, np.diag(Pn_inv) @ pick_I)
+        else:
+            blk(T, 4, 4, Z)
+        blk(T, 5, 5, Z)
+        return T @ S
+
+    Mono = np.eye(nz)
+    for k in range(n_c):
+        Mono = tick(k == 0) @ Mono
+    return Mono
+
+
+def sampled_decay_per_s(
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+) -> tuple[float, float]:
+    """(decay of all modes, decay excluding mesh modes) of the sampled loop [1/s], as
+    log(spectral radius)/T_c; the conserved Σξ (eigenvalue 1) and the lifting's structural
+    zeros are excluded."""
+    Mono = sampled_monodromy(net, a, gains, T_s, n_c)
+    # remove Σξ: it is conserved exactly (its row is the identity on the sum)
+    w = np.linalg.eigvals(Mono)
+    T_c = n_c * T_s
+    one = np.argmin(np.abs(w - 1.0))
+    w = np.delete(w, one)
+    w = w[np.abs(w) > 1e-12]
+    mesh = np.exp(np.array(classify_modes(net, net.A_linear(np.asarray(a))).mesh_modes_per_s) * T_c)
+    keep = np.ones(w.size, dtype=bool)
+    for m in mesh:
+        k = int(np.argmin(np.abs(w - m) + (~keep) * 1e9))
+        keep[k] = False
+    total = float(np.log(np.max(np.abs(w))) / T_c)
+    rest = w[keep]
+    return total, float(np.log(np.max(np.abs(rest))) / T_c) if rest.size else float("-inf")

@@ -1,0 +1,340 @@
+"""Co-design of the distributed secondary (sharing) layer and its communication topology.
+
+Why this layer (docs/theory.md §6): with fixed references and integral voltage action the
+steady-state currents are set by the references and the loads, so consensus inside the
+current loop cannot change sharing; shifting the references can. The layer of
+:mod:`dcmg.design.extended` (a PI on the per-unit sharing error over symmetric links) makes
+sharing exact at steady state on every connected topology and keeps the average reference.
+
+Certificate: one network LMI with a quadratic storage xᵀPx of the whole linear part and
+S-procedure multipliers for every DG's CPL sector (λ_i) and regional dead-zone sector (τ_i):
+
+    V̇ + zᵀz − γ² wᵀw + Σ λ_i σ_i + Σ 2 τ_i ζ_i ≤ −ε|·|²,
+    σ_i = −(q_i − s_lo Ṽ_i)(q_i − s_hi Ṽ_i) ≥ 0,   ζ_i = −φ_i(φ_i + θ ũ_i) ≥ 0,
+
+a quadratic form in (x, q, φ, w). It holds for every slope of every CPL in its band and
+every dead-zone state inside the regional sector, so it certifies the nonlinear loop in that
+region with L2 gain γ from w to z. It is not compositional (P is full), which is what lets
+the sharing layer be certified at all (the per-channel indices of the local design cannot,
+§4.4).
+
+Topology: the LMI is affine in the link weights a for fixed (P, τ). Alternating
+P-steps (P, λ, τ, γ² free; a fixed) and a-steps (a, λ, γ² free; P, τ fixed) minimises
+c_γ γ² + w_c Σ c_l a_l; links whose weight ends below ``prune`` are removed and the final
+topology is certified by a last P-step. The graph must stay connected (a disconnected layer
+has a conserved sharing error per component, so the strict LMI excludes it by itself).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+from scipy.linalg import solve_continuous_lyapunov
+
+from dcmg.design.extended import (
+    DGLoop,
+    ExtendedNetwork,
+    Modes,
+    SecondaryGains,
+    build_extended,
+    classify_modes,
+    sampled_decay_per_s,
+)
+from dcmg.errors import InfeasibleDesign
+from dcmg.model import FloatArray
+
+ACCEPTED = ("optimal", "optimal_inaccurate")
+
+
+@dataclass(frozen=True)
+class SecondaryOptions:
+    control_period_s: float
+    consensus_period_s: float
+    theta: float = 0.75
+    """Regional dead-zone sector parameter (the local design's)."""
+    cost_gamma: float = 1.0
+    cost_weight: float = 1.0
+    """w_c: weight of the communication cost Σ c_l a_l against c_γ γ²."""
+    weight_sharing_V_per_pu: float = 10.0
+    """z_s = q_s (y − mean y): 1 % sharing error weighs like 0.1 V."""
+    gain_candidates: tuple[tuple[float, float], ...] = (
+        (5.0, 50.0),
+        (5.0, 100.0),
+        (10.0, 100.0),
+        (10.0, 200.0),
+        (15.0, 100.0),
+        (15.0, 200.0),
+        (20.0, 200.0),
+    )
+    """(k_P [V/pu], k_I [V/(pu·s)]) tried on the full candidate graph; the one with the
+    fastest sampled-data decay (mesh modes apart) is kept."""
+    margin: float = 1e-6
+    solver: str = "CLARABEL"
+
+
+@dataclass(frozen=True)
+class SecondaryDesign:
+    gains: SecondaryGains
+    links: tuple[tuple[int, int], ...]
+    """Kept links (i < j, matrix indices)."""
+    weights: FloatArray
+    """a_l ∈ (0, 1] of each kept link."""
+    gamma: float
+    communication_cost: float
+    P: FloatArray
+    lam: FloatArray
+    tau: FloatArray
+    modes: Modes
+    """Continuous-time loop at the equilibrium CPL slope."""
+    sampled_decay_per_s: float
+    sampled_decay_controllable_per_s: float
+    network: ExtendedNetwork
+    solve_time_s: float
+
+
+def lmi_blocks(net: ExtendedNetwork, a: FloatArray, P, lam, tau, g, theta: float, lib=np):
+    """The quadratic form of the dissipation inequality in ζ = [x, q, φ, w]."""
+    A, Ku = net.A(a), net.Ku(a)
+    N, m = net.N, net.B_w.shape[1]
+    lo, hi = net.cpl_low_S, net.cpl_high_S
+    if lib is cp:
+        diag = cp.diag
+        xx = P @ A + A.T @ P + net.C_z.T @ net.C_z - net.C_V.T @ cp.diag(cp.multiply(lam, lo * hi)) @ net.C_V
+        xq = P @ net.B_q + net.C_V.T @ cp.diag(cp.multiply(lam, (lo + hi) / 2))
+        xphi = P @ net.B_phi - theta * Ku.T @ cp.diag(tau)
+        blocks = [
+            [xx, xq, xphi, P @ net.B_w],
+            [xq.T, -diag(lam), np.zeros((N, N)), np.zeros((N, m))],
+            [xphi.T, np.zeros((N, N)), -2 * diag(tau), np.zeros((N, m))],
+            [(P @ net.B_w).T, np.zeros((m, N)), np.zeros((m, N)), -g * np.eye(m)],
+        ]
+        return cp.bmat(blocks)
+    xx = P @ A + A.T @ P + net.C_z.T @ net.C_z - net.C_V.T @ np.diag(lam * lo * hi) @ net.C_V
+    xq = P @ net.B_q + net.C_V.T @ np.diag(lam * (lo + hi) / 2)
+    xphi = P @ net.B_phi - theta * Ku.T @ np.diag(tau)
+    return np.block(
+        [
+            [xx, xq, xphi, P @ net.B_w],
+            [xq.T, -np.diag(lam), np.zeros((N, N)), np.zeros((N, m))],
+            [xphi.T, np.zeros((N, N)), -2 * np.diag(tau), np.zeros((N, m))],
+            [(P @ net.B_w).T, np.zeros((m, N)), np.zeros((m, N)), -g * np.eye(m)],
+        ]
+    )
+
+
+def _scaling(net: ExtendedNetwork) -> FloatArray:
+    """Diagonal state scaling x = T x̂ that brings the integrator states (V·s) to volts."""
+    t = np.ones(net.n)
+    for i in range(net.N):
+        t[3 * i + 2] = 1e-2
+    return t
+
+
+def _solve(problem: cp.Problem, solver: str) -> str:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            problem.solve(solver=solver)
+        except cp.error.SolverError:
+            return "solver_error"
+    return str(problem.status)
+
+
+def _scaled(net: ExtendedNetwork) -> ExtendedNetwork:
+    from dataclasses import replace
+
+    t = _scaling(net)
+    T, Ti = np.diag(t), np.diag(1.0 / t)
+    return replace(
+        net,
+        A0=Ti @ net.A0 @ T,
+        A_link=tuple(Ti @ A @ T for A in net.A_link),
+        Ku0=net.Ku0 @ T,
+        Ku_link=tuple(K @ T for K in net.Ku_link),
+        B_q=Ti @ net.B_q,
+        B_phi=Ti @ net.B_phi,
+        B_w=Ti @ net.B_w,
+        C_z=net.C_z @ T,
+        C_V=net.C_V @ T,
+        C_y=net.C_y @ T,
+    )
+
+
+def p_step(net: ExtendedNetwork, a: FloatArray, options: SecondaryOptions):
+    """Storage, multipliers and γ² for fixed link weights (scaled coordinates)."""
+    n, N = net.n, net.N
+    P = cp.Variable((n, n), symmetric=True)
+    lam, tau = cp.Variable(N, nonneg=True), cp.Variable(N, nonneg=True)
+    g = cp.Variable(nonneg=True)
+    M = lmi_blocks(net, a, P, lam, tau, g, options.theta, lib=cp)
+    size = M.shape[0]
+    eps = options.margin
+    cons = [P >> eps * np.eye(n), (M + M.T) / 2 << -eps * np.eye(size)]
+    status = _solve(cp.Problem(cp.Minimize(g), cons), options.solver)
+    if status not in ACCEPTED or P.value is None:
+        return None, status
+    return (P.value, lam.value, tau.value, float(g.value)), status
+
+
+def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
+    """H2 norm from the PCC current disturbances w_v [A] to the filtered sharing error
+    (CPL at its equilibrium slope; inf when the loop is not stable)."""
+    s = np.sqrt(net.cpl_low_S * net.cpl_high_S)
+    A = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
+    if np.max(np.linalg.eigvals(A).real) >= 0.0:
+        return float("inf")
+    B = net.B_w[:, : net.N]
+    C = net.C_z[net.N :]
+    X = solve_continuous_lyapunov(A, -B @ B.T)
+    return float(np.sqrt(max(np.trace(C @ X @ C.T), 0.0)))
+
+
+def select_topology(
+    net: ExtendedNetwork,
+    costs: FloatArray,
+    gains: SecondaryGains,
+    options: SecondaryOptions,
+    n_c: int,
+) -> FloatArray:
+    """Greedy backward elimination on J = c_γ H2² + w_c Σ c_l a_l over 0/1 link weights.
+
+    Starts from every candidate link and removes, one at a time, the link whose removal
+    lowers J most, keeping the graph connected and the sampled loop stable; stops when no
+    removal lowers J."""
+    a = np.ones(len(net.links))
+
+    def score(weights: FloatArray) -> float:
+        return options.cost_gamma * sharing_h2(net, weights) ** 2 + options.cost_weight * float(
+            costs @ weights
+        )
+
+    best = score(a)
+    while True:
+        trials = []
+        for k in np.flatnonzero(a):
+            b = a.copy()
+            b[k] = 0.0
+            if not _connected(net.N, tuple(c for c, w in zip(net.links, b, strict=True) if w > 0)):
+                continue
+            trials.append((score(b), int(k), b))
+        trials.sort(key=lambda t: t[0])
+        chosen = None
+        for J, _, b in trials:
+            if best <= J:
+                break
+            _, decay = sampled_decay_per_s(net, b, gains, options.control_period_s, n_c)
+            if decay < 0.0:
+                chosen = (J, b)
+                break
+        if chosen is None:
+            return a
+        best, a = chosen
+
+
+def choose_gains(
+    build, n_links: int, control_period_s: float, n_c: int, candidates: tuple[tuple[float, float], ...]
+) -> tuple[SecondaryGains, float]:
+    """The candidate (k_P, k_I) with the fastest sampled-data decay on all candidate links."""
+    best: tuple[float, SecondaryGains] | None = None
+    ones = np.ones(n_links)
+    for k_P, k_I in candidates:
+        gains = SecondaryGains(k_P, k_I)
+        _, decay = sampled_decay_per_s(build(gains), ones, gains, control_period_s, n_c)
+        if best is None or decay < best[0]:
+            best = (decay, gains)
+    assert best is not None
+    return best[1], best[0]
+
+
+def design_secondary(
+    dgs: tuple[DGLoop, ...],
+    incidence: FloatArray,
+    R_line_ohm: FloatArray,
+    L_line_H: FloatArray,
+    candidates: tuple[tuple[int, int], ...],
+    link_cost: FloatArray,
+    options: SecondaryOptions,
+    clock=time.perf_counter,
+) -> SecondaryDesign:
+    """Gains, topology and certificate of the secondary layer.
+
+    Raises
+    ------
+    InfeasibleDesign
+        When the candidate graph is not connected, or no certificate is found.
+    """
+    t0 = clock()
+    N = len(dgs)
+    if not _connected(N, candidates):
+        raise InfeasibleDesign(
+            f"secondary layer: the allowed links {list(candidates)} do not connect all {N} DGs; "
+            "sharing needs a connected communication graph (use graph = 'soft' or add lines)"
+        )
+    n_c = max(1, round(options.consensus_period_s / options.control_period_s))
+
+    def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
+        return build_extended(
+            dgs,
+            incidence,
+            R_line_ohm,
+            L_line_H,
+            links,
+            gains,
+            weight_sharing_V_per_pu=options.weight_sharing_V_per_pu,
+        )
+
+    gains, _ = choose_gains(build, len(candidates), options.control_period_s, n_c, options.gain_candidates)
+    costs = np.array([link_cost[i, j] + link_cost[j, i] for i, j in candidates])
+    a = select_topology(build(gains), costs, gains, options, n_c)
+    keep = a > 0
+    links = tuple(c for c, k in zip(candidates, keep, strict=True) if k)
+    weights = a[keep]
+    final_net = _scaled(build(gains, links))
+    sol, status = p_step(final_net, weights, options)
+    if sol is None:
+        raise InfeasibleDesign(
+            f"secondary layer: the selected topology {links} is not certified (status {status!r})"
+        )
+    P, lam, tau, g = sol
+    phys = build(gains, links)
+    total, controllable = sampled_decay_per_s(phys, weights, gains, options.control_period_s, n_c)
+    return SecondaryDesign(
+        gains=gains,
+        links=links,
+        weights=weights,
+        gamma=float(np.sqrt(g)),
+        communication_cost=float(costs[keep] @ weights),
+        P=P,
+        lam=lam,
+        tau=tau,
+        modes=classify_modes(phys, phys.A_linear(weights)),
+        sampled_decay_per_s=total,
+        sampled_decay_controllable_per_s=controllable,
+        network=final_net,
+        solve_time_s=clock() - t0,
+    )
+
+
+def certificate_matrix(design: SecondaryDesign, theta: float) -> FloatArray:
+    """The assembled LMI of the final P-step (scaled coordinates); must be negative definite."""
+    return lmi_blocks(
+        design.network, design.weights, design.P, design.lam, design.tau, design.gamma**2, theta
+    )
+
+
+def _connected(N: int, links: tuple[tuple[int, int], ...]) -> bool:
+    seen, stack = {0}, [0]
+    adj: dict[int, set[int]] = {i: set() for i in range(N)}
+    for i, j in links:
+        adj[i].add(j)
+        adj[j].add(i)
+    while stack:
+        for j in adj[stack.pop()]:
+            if j not in seen:
+                seen.add(j)
+                stack.append(j)
+    return len(seen) == N

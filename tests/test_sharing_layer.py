@@ -1,0 +1,76 @@
+"""The co-designed secondary (sharing) layer: certificate, poles, topology trade-off."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+
+from dcmg.design.certificate import certify
+from dcmg.design.extended import SecondaryGains, build_extended, classify_modes
+from dcmg.design.pipeline import dg_loops, run_design, sharing_layer
+from dcmg.grid import builtin_grid
+
+
+@pytest.fixture(scope="module")
+def result():
+    return run_design(builtin_grid())
+
+
+def test_default_design_certifies_the_sharing_layer(result):
+    cert = certify(result, samples=20_000)
+    assert cert.passed, cert.failures()
+    names = [c.name for c in cert.checks if c.name.startswith("sharing layer")]
+    assert len(names) == 6
+    assert result.secondary is not None and len(result.secondary.links) >= 3
+    # every mode the nodes can move is faster than −20 1/s, in continuous time and sampled
+    assert cert.slowest_controllable_pole_per_s <= -20.0
+    assert cert.sharing_sampled_decay_per_s <= -20.0
+
+
+def test_the_mesh_mode_is_set_by_the_lines_whatever_the_controller(result):
+    """The circulating current of the 2–3–4 cycle injects nothing at any node: its eigenvalue
+    stays at the loop's −R/L for no links, every link, and gains scaled ×0.2 … ×5."""
+    arr = result.arrays
+    loops = dg_loops(arr, result.plants, result.local)
+    cycle_r_over_l = [2.105, 2.229, 2.176]  # lines 2–3, 2–4, 3–4 of the default grid [1/s]
+    full = tuple((i, j) for i in range(4) for j in range(i + 1, 4))
+    seen = []
+    for scale in (0.2, 1.0, 5.0):
+        scaled = tuple(dataclasses.replace(d, K=d.K * scale) for d in loops)
+        for links in ((), full):
+            gains = SecondaryGains(10.0, 200.0)
+            net = build_extended(scaled, arr.incidence, arr.R_line_ohm, arr.L_line_H, links, gains)
+            modes = classify_modes(net, net.A_linear(np.ones(len(links))))
+            assert len(modes.mesh_modes_per_s) == 1
+            seen.append(modes.mesh_modes_per_s[0])
+    assert max(seen) - min(seen) < 1e-3
+    assert -max(cycle_r_over_l) < seen[0] < -min(cycle_r_over_l)
+
+
+def test_topology_trade_off_is_not_flat(result):
+    grid = result.grid
+    theta = result.local_options.saturation_theta
+    designs = [
+        sharing_layer(grid, result.arrays, result.plants, result.local, theta, cost_weight=w)
+        for w in (0.0, 0.01, 0.1, 1.0, 10.0)
+    ]
+    counts = [len(d.links) for d in designs]
+    costs = [d.communication_cost for d in designs]
+    gammas = [d.gamma for d in designs]
+    assert counts[0] == 6 and 3 <= counts[-1] < 6  # all links at no cost; a spanning tree at high cost
+    assert all(a >= b - 1e-9 for a, b in itertools.pairwise(costs))  # cost falls
+    assert gammas[-1] > 2 * gammas[0]  # and the certified sharing bound grows
+    assert len(set(counts)) >= 2
+
+
+def test_the_certificate_rejects_a_wrong_sharing_gain(result):
+    sec = result.secondary
+    assert sec is not None
+    wrong = dataclasses.replace(sec, gamma=sec.gamma / 10)
+    cert = certify(dataclasses.replace(result, secondary=wrong), samples=10_000)
+    failed = {c.name for c in cert.failures()}
+    assert "sharing layer: H∞ norm w → z vs its γ" in failed
+    assert "sharing layer: network LMI λ_max" in failed

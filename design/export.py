@@ -147,9 +147,12 @@ def report_data(result: DesignResult, certificate: Certificate, gains: tuple[Gai
             "consensus_channel": result.global_options.consensus,
             "graph_mode": g.design.graph,
         },
+        "sharing_layer": _sharing_data(result),
         "certificate": {
             "passed": certificate.passed,
             "slowest_pole_per_s": certificate.slowest_pole_per_s,
+            "slowest_controllable_pole_per_s": certificate.slowest_controllable_pole_per_s,
+            "mesh_modes_per_s": list(certificate.mesh_modes_per_s),
             "hinf_norm": certificate.hinf_norm,
             "largest_stable_period_s": certificate.largest_stable_period_s,
             "worst_sampled_margin": certificate.worst_sampled_margin,
@@ -166,6 +169,39 @@ def report_data(result: DesignResult, certificate: Certificate, gains: tuple[Gai
         },
         "gain_files": [{"node_id": gs.node_id, "sha256": checksum(gs)} for gs in gains],
     }
+
+
+def _sharing_data(result: DesignResult) -> dict[str, Any] | None:
+    sec, g = result.secondary, result.grid
+    if sec is None:
+        return None
+    return {
+        "k_P_V_per_pu": sec.gains.k_P_V_per_pu,
+        "k_I_V_per_pu_s": sec.gains.k_I_V_per_pu_s,
+        "links": [
+            [g.dg[i].id, g.dg[j].id, float(w)] for (i, j), w in zip(sec.links, sec.weights, strict=True)
+        ],
+        "gamma": sec.gamma,
+        "communication_cost": sec.communication_cost,
+        "cost_weight": g.design.link_cost_weight,
+        "graph_mode": g.design.graph,
+        "sampled_decay_per_s": sec.sampled_decay_controllable_per_s,
+    }
+
+
+def _sharing_lines(sh: dict[str, Any] | None) -> list[str]:
+    if sh is None:
+        return ["", "## Sharing layer", "", "Off (grid design option `sharing_layer = false`)."]
+    links = ", ".join(f"DG{a}–DG{b}" for a, b, _ in sh["links"])
+    return [
+        "",
+        "## Sharing layer",
+        "",
+        f"PI on the per-unit sharing error, k_P = {sh['k_P_V_per_pu']:g} V/pu, k_I = {sh['k_I_V_per_pu_s']:g} V/(pu·s) "
+        f"per link; links ({sh['graph_mode']} graph, cost weight {sh['cost_weight']:g}): {links}; "
+        f"communication cost {sh['communication_cost']:.4g}; certified L2 gain to the filtered sharing error "
+        f"γ = {sh['gamma']:.4g}; sampled-data decay (mesh modes apart) {sh['sampled_decay_per_s']:.3g} 1/s.",
+    ]
 
 
 def report_markdown(data: dict[str, Any]) -> str:
@@ -215,10 +251,13 @@ def report_markdown(data: dict[str, Any]) -> str:
         f"Certified L2 gain γ = {net['gamma']:.4g} (w = PCC current and line voltage disturbances → z = voltage errors). "
         f"Consensus channel {'co-designed' if net['consensus_channel'] else 'not used'}; links: {links}; "
         f"communication cost {net['communication_cost']:.4g}; graph mode {net['graph_mode']}.",
+        *_sharing_lines(data.get("sharing_layer")),
         "",
         "## Certificate",
         "",
-        f"Slowest pole of the linearised loop {cert['slowest_pole_per_s']:.4g} 1/s; H∞ norm {cert['hinf_norm']:.4g} ≤ γ; "
+        f"Slowest pole of the linearised loop {cert['slowest_pole_per_s']:.4g} 1/s "
+        f"(line-network mesh modes {', '.join(f'{m:.3g}' for m in cert['mesh_modes_per_s']) or 'none'}; "
+        f"slowest mode the nodes can move {cert['slowest_controllable_pole_per_s']:.4g} 1/s); H∞ norm {cert['hinf_norm']:.4g} ≤ γ; "
         f"largest stable control period {cert['largest_stable_period_s'] * 1e3:.3g} ms; worst sampled dissipation "
         f"margin {cert['worst_sampled_margin']:.3g}.",
         "",

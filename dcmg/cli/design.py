@@ -78,6 +78,6 @@ def summary_line(data: dict, out: Path) -> str:
     return (
         f"design {data['method']} for grid {data['grid']['name']!r}: certified "
         f"(γ = {data['network']['gamma']:.4g}, slowest pole {cert['slowest_pole_per_s']:.3g} 1/s, "
-        f"{len(data['network']['links'])} links) in {total:.2f} s; "
+        f"{len(data['sharing_layer']['links']) if data.get('sharing_layer') else 0} sharing links) in {total:.2f} s; "
         f"{data['grid']['dgs']} gain files and report in {out}/"
     )

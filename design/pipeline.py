@@ -28,6 +28,7 @@ Progress = Callable[[str, int, int], None]
 """progress(stage, done, total)"""
 
 METHOD = "dissipative"
+MAX_SOFT_CANDIDATES = 28
 
 
 @dataclass(frozen=True)
@@ -201,10 +202,17 @@ def sharing_layer(
     solver: str = "CLARABEL",
     cost_weight: float | None = None,
 ) -> SecondaryDesign:
-    """Gains, links and certificate of the secondary layer over the links the graph mode allows."""
+    """Gains, links and certificate of the secondary layer over the links the graph mode allows.
+
+    The greedy topology search costs O(links²) H2 evaluations: beyond
+    ``MAX_SOFT_CANDIDATES`` candidate links (soft graphs of more than 8 DGs) the candidates
+    are the physical neighbours only (measured: 8 DGs / 28 candidates take about 65 s)."""
     allowed, cost = link_costs(grid)
     N = grid.n_dg
     candidates = tuple((i, j) for i in range(N) for j in range(i + 1, N) if allowed[i, j])
+    if len(candidates) > MAX_SOFT_CANDIDATES:
+        physical = {tuple(sorted((grid.index_of(ln.from_dg), grid.index_of(ln.to_dg)))) for ln in grid.line}
+        candidates = tuple(c for c in candidates if c in physical)
     options = SecondaryOptions(
         control_period_s=grid.design.control_period_s,
         consensus_period_s=grid.design.consensus_period_s,

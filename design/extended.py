@@ -25,23 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm, null_space
 
+from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.model import FloatArray
-
-
-@dataclass(frozen=True)
-class DGLoop:
-    """One DG's plant and local controller in physical units."""
-
-    R_t_ohm: float
-    L_t_H: float
-    C_t_F: float
-    Y_load_S: float
-    rated_current_A: float
-    K: FloatArray
-    """[k_V, k_C (V/A), k_I (1/s)]."""
-    K_aw: float
-    cpl_low_S: float
-    cpl_high_S: float
 
 
 @dataclass(frozen=True)
@@ -106,7 +91,8 @@ def link_laplacian(N: int, i: int, j: int) -> FloatArray:
 
 
 def build_extended(
-    dgs: tuple[DGLoop, ...],
+    plants: tuple[DGPlant, ...],
+    local: tuple[LocalDesign, ...],
     incidence: FloatArray,
     R_line_ohm: FloatArray,
     L_line_H: FloatArray,
@@ -127,29 +113,29 @@ def build_extended(
     Bdelta = np.zeros((n, N))
     C_V, C_y = np.zeros((N, n)), np.zeros((N, n))
     Ku0 = np.zeros((N, n))
-    for i, d in enumerate(dgs):
+    for i, (d, c) in enumerate(zip(plants, local, strict=True)):
         r = 3 * i
         A0[r, r] = -d.Y_load_S / d.C_t_F
         A0[r, r + 1] = 1.0 / d.C_t_F
         A0[r + 1, r] = -1.0 / d.L_t_H
         A0[r + 1, r + 1] = -d.R_t_ohm / d.L_t_H
         A0[r + 2, r] = 1.0
-        A0[r + 1, r : r + 3] += d.K / d.L_t_H
+        A0[r + 1, r : r + 3] += c.K / d.L_t_H
         A0[r, 3 * N : nx] = -incidence[i] / d.C_t_F
         Bq[r, i] = 1.0 / d.C_t_F
         Bw[r, i] = 1.0 / d.C_t_F
         Bphi[r + 1, i] = 1.0 / d.L_t_H
-        Bphi[r + 2, i] = -d.K_aw
-        Bdelta[r + 1, i] = -d.K[0] / d.L_t_H
+        Bphi[r + 2, i] = -c.K_aw
+        Bdelta[r + 1, i] = -c.K[0] / d.L_t_H
         Bdelta[r + 2, i] = -1.0
         C_V[i, r] = 1.0
         C_y[i, r + 1] = 1.0 / d.rated_current_A
-        Ku0[i, r : r + 3] = d.K
+        Ku0[i, r : r + 3] = c.K
     for k in range(L):
         A0[3 * N + k, 0 : 3 * N : 3] = incidence[:, k] / L_line_H[k]
         A0[3 * N + k, 3 * N + k] = -R_line_ohm[k] / L_line_H[k]
         Bw[3 * N + k, N + k] = 1.0 / L_line_H[k]
-    k_V = np.array([d.K[0] for d in dgs])
+    k_V = np.array([c.K[0] for c in local])
     A0[:, nx:n_phys] = Bdelta @ U
     Ku0[:, nx:n_phys] = -np.diag(k_V) @ U
     A_link, Ku_link = [], []
@@ -186,8 +172,8 @@ def build_extended(
         C_V=C_V,
         C_y=C_y,
         U=U,
-        cpl_low_S=np.array([d.cpl_low_S for d in dgs]),
-        cpl_high_S=np.array([d.cpl_high_S for d in dgs]),
+        cpl_low_S=np.array([d.cpl.low_S for d in plants]),
+        cpl_high_S=np.array([d.cpl.high_S for d in plants]),
         cycle_basis=cycles,
     )
 

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dcmg.design.extended import DGLoop
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
@@ -174,25 +173,6 @@ def run_design(
     )
 
 
-def dg_loops(
-    arrays: GridArrays, plants: tuple[DGPlant, ...], local: tuple[LocalDesign, ...]
-) -> tuple[DGLoop, ...]:
-    return tuple(
-        DGLoop(
-            R_t_ohm=p.R_t_ohm,
-            L_t_H=p.L_t_H,
-            C_t_F=p.C_t_F,
-            Y_load_S=p.Y_load_S,
-            rated_current_A=p.rated_current_A,
-            K=d.K,
-            K_aw=d.K_aw,
-            cpl_low_S=p.cpl.low_S,
-            cpl_high_S=p.cpl.high_S,
-        )
-        for p, d in zip(plants, local, strict=True)
-    )
-
-
 def sharing_layer(
     grid: Grid,
     arrays: GridArrays,
@@ -222,7 +202,8 @@ def sharing_layer(
         solver=solver,
     )
     return design_secondary(
-        dg_loops(arrays, plants, local),
+        plants,
+        local,
         arrays.incidence,
         arrays.R_line_ohm,
         arrays.L_line_H,

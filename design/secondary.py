@@ -18,25 +18,24 @@ region with L2 gain γ from w to z. It is not compositional (P is full), which i
 the sharing layer be certified at all (the per-channel indices of the local design cannot,
 §4.4).
 
-Topology: the LMI is affine in the link weights a for fixed (P, τ). Alternating
-P-steps (P, λ, τ, γ² free; a fixed) and a-steps (a, λ, γ² free; P, τ fixed) minimises
-c_γ γ² + w_c Σ c_l a_l; links whose weight ends below ``prune`` are removed and the final
-topology is certified by a last P-step. The graph must stay connected (a disconnected layer
-has a conserved sharing error per component, so the strict LMI excludes it by itself).
+Gains: (k_P, k_I) from a candidate set, by the sampled-data decay on every candidate link.
+Topology: greedy backward elimination on c_γ H2² + w_c Σ c_l a_l (H2 of the filtered
+sharing error; :func:`select_topology`), keeping the graph connected (a disconnected layer
+has a conserved sharing error per component) and the sampled loop stable; the LMI then
+certifies the chosen topology. (Alternating LMI steps in P and in the link weights, for
+which the LMI is affine, were tried first and barely moved the weights: docs/theory.md §6.)
 """
 
 from __future__ import annotations
 
-import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cvxpy as cp
 import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 
 from dcmg.design.extended import (
-    DGLoop,
     ExtendedNetwork,
     Modes,
     SecondaryGains,
@@ -44,6 +43,7 @@ from dcmg.design.extended import (
     classify_modes,
     sampled_decay_per_s,
 )
+from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.errors import InfeasibleDesign
 from dcmg.model import FloatArray
 
@@ -93,35 +93,29 @@ class SecondaryDesign:
     sampled_decay_per_s: float
     sampled_decay_controllable_per_s: float
     network: ExtendedNetwork
-    solve_time_s: float
+    """The scaled model the LMI was solved on (P, λ, τ refer to it)."""
 
 
 def lmi_blocks(net: ExtendedNetwork, a: FloatArray, P, lam, tau, g, theta: float, lib=np):
-    """The quadratic form of the dissipation inequality in ζ = [x, q, φ, w]."""
+    """The quadratic form of the dissipation inequality in ζ = [x, q, φ, w] (numpy values,
+    or cvxpy variables with ``lib=cp``)."""
     A, Ku = net.A(a), net.Ku(a)
     N, m = net.N, net.B_w.shape[1]
     lo, hi = net.cpl_low_S, net.cpl_high_S
-    if lib is cp:
-        diag = cp.diag
-        xx = P @ A + A.T @ P + net.C_z.T @ net.C_z - net.C_V.T @ cp.diag(cp.multiply(lam, lo * hi)) @ net.C_V
-        xq = P @ net.B_q + net.C_V.T @ cp.diag(cp.multiply(lam, (lo + hi) / 2))
-        xphi = P @ net.B_phi - theta * Ku.T @ cp.diag(tau)
-        blocks = [
-            [xx, xq, xphi, P @ net.B_w],
-            [xq.T, -diag(lam), np.zeros((N, N)), np.zeros((N, m))],
-            [xphi.T, np.zeros((N, N)), -2 * diag(tau), np.zeros((N, m))],
-            [(P @ net.B_w).T, np.zeros((m, N)), np.zeros((m, N)), -g * np.eye(m)],
-        ]
-        return cp.bmat(blocks)
-    xx = P @ A + A.T @ P + net.C_z.T @ net.C_z - net.C_V.T @ np.diag(lam * lo * hi) @ net.C_V
-    xq = P @ net.B_q + net.C_V.T @ np.diag(lam * (lo + hi) / 2)
-    xphi = P @ net.B_phi - theta * Ku.T @ np.diag(tau)
-    return np.block(
+    diag = cp.diag if lib is cp else np.diag
+    mul = cp.multiply if lib is cp else np.multiply
+    block = cp.bmat if lib is cp else np.block
+    xx = P @ A + A.T @ P + net.C_z.T @ net.C_z - net.C_V.T @ diag(mul(lam, lo * hi)) @ net.C_V
+    xq = P @ net.B_q + net.C_V.T @ diag(mul(lam, (lo + hi) / 2))
+    xphi = P @ net.B_phi - theta * Ku.T @ diag(tau)
+    xw = P @ net.B_w
+    z_nn, z_nm = np.zeros((N, N)), np.zeros((N, m))
+    return block(
         [
-            [xx, xq, xphi, P @ net.B_w],
-            [xq.T, -np.diag(lam), np.zeros((N, N)), np.zeros((N, m))],
-            [xphi.T, np.zeros((N, N)), -2 * np.diag(tau), np.zeros((N, m))],
-            [(P @ net.B_w).T, np.zeros((m, N)), np.zeros((m, N)), -g * np.eye(m)],
+            [xx, xq, xphi, xw],
+            [xq.T, -diag(lam), z_nn, z_nm],
+            [xphi.T, z_nn, -2 * diag(tau), z_nm],
+            [xw.T, z_nm.T, z_nm.T, -g * np.eye(m)],
         ]
     )
 
@@ -145,8 +139,6 @@ def _solve(problem: cp.Problem, solver: str) -> str:
 
 
 def _scaled(net: ExtendedNetwork) -> ExtendedNetwork:
-    from dataclasses import replace
-
     t = _scaling(net)
     T, Ti = np.diag(t), np.diag(1.0 / t)
     return replace(
@@ -251,14 +243,14 @@ def choose_gains(
 
 
 def design_secondary(
-    dgs: tuple[DGLoop, ...],
+    plants: tuple[DGPlant, ...],
+    local: tuple[LocalDesign, ...],
     incidence: FloatArray,
     R_line_ohm: FloatArray,
     L_line_H: FloatArray,
     candidates: tuple[tuple[int, int], ...],
     link_cost: FloatArray,
     options: SecondaryOptions,
-    clock=time.perf_counter,
 ) -> SecondaryDesign:
     """Gains, topology and certificate of the secondary layer.
 
@@ -267,8 +259,7 @@ def design_secondary(
     InfeasibleDesign
         When the candidate graph is not connected, or no certificate is found.
     """
-    t0 = clock()
-    N = len(dgs)
+    N = len(plants)
     if not _connected(N, candidates):
         raise InfeasibleDesign(
             f"secondary layer: the allowed links {list(candidates)} do not connect all {N} DGs; "
@@ -278,7 +269,8 @@ def design_secondary(
 
     def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
         return build_extended(
-            dgs,
+            plants,
+            local,
             incidence,
             R_line_ohm,
             L_line_H,
@@ -315,7 +307,6 @@ def design_secondary(
         sampled_decay_per_s=total,
         sampled_decay_controllable_per_s=controllable,
         network=final_net,
-        solve_time_s=clock() - t0,
     )
 
 

@@ -356,11 +356,11 @@ class Node:
         # 6. publish: consensus before command
         if self.state == NodeState.RUNNING and self.params is not None and k % n_c == 0:
             sent = self._pu_on_wire(self.output.per_unit_current)
+            # lockstep: Seq is the consensus round, so receivers can pick the right snapshot
+            self._seq = (k // n_c) % 256 if lockstep else (self._seq + 1) % 256
             if lockstep:
-                self._seq = (k // n_c) % 256
                 self._remember(self.config.node_id, self._seq, _Input(sent, now))
             self._send(self.net, self._names["cons"], {"PerUnitCurrent": sent, "Seq": self._seq})
-            self._seq = (self._seq + 1) % 256
             self.counters.consensus_sent += 1
         self._send(
             self.hil,

@@ -10,7 +10,7 @@ import pytest
 
 from dcmg.design.certificate import certify
 from dcmg.design.extended import SecondaryGains, build_extended, classify_modes
-from dcmg.design.pipeline import dg_loops, run_design, sharing_layer
+from dcmg.design.pipeline import run_design, sharing_layer
 from dcmg.grid import builtin_grid
 
 
@@ -34,15 +34,16 @@ def test_the_mesh_mode_is_set_by_the_lines_whatever_the_controller(result):
     """The circulating current of the 2–3–4 cycle injects nothing at any node: its eigenvalue
     stays at the loop's −R/L for no links, every link, and gains scaled ×0.2 … ×5."""
     arr = result.arrays
-    loops = dg_loops(arr, result.plants, result.local)
     cycle_r_over_l = [2.105, 2.229, 2.176]  # lines 2–3, 2–4, 3–4 of the default grid [1/s]
     full = tuple((i, j) for i in range(4) for j in range(i + 1, 4))
     seen = []
     for scale in (0.2, 1.0, 5.0):
-        scaled = tuple(dataclasses.replace(d, K=d.K * scale) for d in loops)
+        scaled = tuple(dataclasses.replace(d, K=d.K * scale) for d in result.local)
         for links in ((), full):
             gains = SecondaryGains(10.0, 200.0)
-            net = build_extended(scaled, arr.incidence, arr.R_line_ohm, arr.L_line_H, links, gains)
+            net = build_extended(
+                result.plants, scaled, arr.incidence, arr.R_line_ohm, arr.L_line_H, links, gains
+            )
             modes = classify_modes(net, net.A_linear(np.ones(len(links))))
             assert len(modes.mesh_modes_per_s) == 1
             seen.append(modes.mesh_modes_per_s[0])

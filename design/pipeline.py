@@ -152,7 +152,7 @@ def run_design(
     secondary = None
     if grid.design.sharing_layer and grid.n_dg > 1:
         t = clock()
-        secondary = sharing_layer(grid, arrays, plants, tuple(local), lopts.saturation_theta, solver)
+        secondary = sharing_layer(grid, arrays, plants, tuple(local), lopts.saturation_theta)
         seconds["sharing layer"] = clock() - t
         report("sharing layer", 1, 1)
     return DesignResult(
@@ -179,7 +179,6 @@ def sharing_layer(
     plants: tuple[DGPlant, ...],
     local: tuple[LocalDesign, ...],
     theta: float,
-    solver: str = "CLARABEL",
     cost_weight: float | None = None,
 ) -> SecondaryDesign:
     """Gains, links and certificate of the secondary layer over the links the graph mode allows.
@@ -199,7 +198,6 @@ def sharing_layer(
         theta=theta,
         cost_gamma=grid.design.cost_gamma,
         cost_weight=grid.design.link_cost_weight if cost_weight is None else cost_weight,
-        solver=solver,
     )
     return design_secondary(
         plants,

@@ -6,7 +6,8 @@ current loop cannot change sharing; shifting the references can. The layer of
 :mod:`dcmg.design.extended` (a PI on the per-unit sharing error over symmetric links) makes
 sharing exact at steady state on every connected topology and keeps the average reference.
 
-Certificate: one network LMI with a quadratic storage xᵀPx of the whole linear part and
+Certificate: one network LMI (solved through a Riccati equation per multiplier choice,
+:func:`certify_layer`) with a quadratic storage xᵀPx of the whole linear part and
 S-procedure multipliers for every DG's CPL sector (λ_i) and regional dead-zone sector (τ_i):
 
     V̇ + zᵀz − γ² wᵀw + Σ λ_i σ_i + Σ 2 τ_i ζ_i ≤ −ε|·|²,
@@ -28,12 +29,10 @@ which the LMI is affine, were tried first and barely moved the weights: docs/the
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 
-import cvxpy as cp
 import numpy as np
-from scipy.linalg import solve_continuous_lyapunov
+from scipy.linalg import solve_continuous_are, solve_continuous_lyapunov
 
 from dcmg.design.extended import (
     ExtendedNetwork,
@@ -46,8 +45,6 @@ from dcmg.design.extended import (
 from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.errors import InfeasibleDesign
 from dcmg.model import FloatArray
-
-ACCEPTED = ("optimal", "optimal_inaccurate")
 
 
 @dataclass(frozen=True)
@@ -72,8 +69,6 @@ class SecondaryOptions:
     )
     """(k_P [V/pu], k_I [V/(pu·s)]) tried on the full candidate graph; the one with the
     fastest sampled-data decay (mesh modes apart) is kept."""
-    margin: float = 1e-6
-    solver: str = "CLARABEL"
 
 
 @dataclass(frozen=True)
@@ -96,21 +91,26 @@ class SecondaryDesign:
     """The scaled model the LMI was solved on (P, λ, τ refer to it)."""
 
 
-def lmi_blocks(net: ExtendedNetwork, a: FloatArray, P, lam, tau, g, theta: float, lib=np):
-    """The quadratic form of the dissipation inequality in ζ = [x, q, φ, w] (numpy values,
-    or cvxpy variables with ``lib=cp``)."""
+def lmi_blocks(
+    net: ExtendedNetwork,
+    a: FloatArray,
+    P: FloatArray,
+    lam: FloatArray,
+    tau: FloatArray,
+    g: float,
+    theta: float,
+) -> FloatArray:
+    """The quadratic form of the dissipation inequality in ζ = [x, q, φ, w]."""
     A, Ku = net.A(a), net.Ku(a)
     N, m = net.N, net.B_w.shape[1]
     lo, hi = net.cpl_low_S, net.cpl_high_S
-    diag = cp.diag if lib is cp else np.diag
-    mul = cp.multiply if lib is cp else np.multiply
-    block = cp.bmat if lib is cp else np.block
-    xx = P @ A + A.T @ P + net.C_z.T @ net.C_z - net.C_V.T @ diag(mul(lam, lo * hi)) @ net.C_V
-    xq = P @ net.B_q + net.C_V.T @ diag(mul(lam, (lo + hi) / 2))
+    diag = np.diag
+    xx = P @ A + A.T @ P + net.C_z.T @ net.C_z - net.C_V.T @ diag(lam * lo * hi) @ net.C_V
+    xq = P @ net.B_q + net.C_V.T @ diag(lam * (lo + hi) / 2)
     xphi = P @ net.B_phi - theta * Ku.T @ diag(tau)
     xw = P @ net.B_w
     z_nn, z_nm = np.zeros((N, N)), np.zeros((N, m))
-    return block(
+    return np.block(
         [
             [xx, xq, xphi, xw],
             [xq.T, -diag(lam), z_nn, z_nm],
@@ -126,16 +126,6 @@ def _scaling(net: ExtendedNetwork) -> FloatArray:
     for i in range(net.N):
         t[3 * i + 2] = 1e-2
     return t
-
-
-def _solve(problem: cp.Problem, solver: str) -> str:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            problem.solve(solver=solver)
-        except cp.error.SolverError:
-            return "solver_error"
-    return str(problem.status)
 
 
 def _scaled(net: ExtendedNetwork) -> ExtendedNetwork:
@@ -156,20 +146,70 @@ def _scaled(net: ExtendedNetwork) -> ExtendedNetwork:
     )
 
 
-def p_step(net: ExtendedNetwork, a: FloatArray, options: SecondaryOptions):
-    """Storage, multipliers and γ² for fixed link weights (scaled coordinates)."""
-    n, N = net.n, net.N
-    P = cp.Variable((n, n), symmetric=True)
-    lam, tau = cp.Variable(N, nonneg=True), cp.Variable(N, nonneg=True)
-    g = cp.Variable(nonneg=True)
-    M = lmi_blocks(net, a, P, lam, tau, g, options.theta, lib=cp)
-    size = M.shape[0]
-    eps = options.margin
-    cons = [P >> eps * np.eye(n), (M + M.T) / 2 << -eps * np.eye(size)]
-    status = _solve(cp.Problem(cp.Minimize(g), cons), options.solver)
-    if status not in ACCEPTED or P.value is None:
-        return None, status
-    return (P.value, lam.value, tau.value, float(g.value)), status
+def riccati_storage(
+    net: ExtendedNetwork, a: FloatArray, lam: FloatArray, tau: FloatArray, g: float, theta: float
+):
+    """The storage P that makes the dissipation LMI hold for *fixed* multipliers, or None.
+
+    With the multipliers fixed the LMI is [[He(PA) + Q, PB + S], [·, R]] ≺ 0 with
+    R = −diag(λ, 2τ, γ²) ≺ 0; by the Schur complement and the KYP lemma it is feasible iff
+    the Riccati equation AᵀP + PA + Q − (PB + S) R⁻¹ (PB + S)ᵀ + εI = 0 has a stabilising
+    solution, which then satisfies it. The solution is accepted only if it is positive
+    definite and the assembled LMI is negative definite (checked here, and again by the
+    certificate)."""
+    A, Ku = net.A(a), net.Ku(a)
+    lo, hi = net.cpl_low_S, net.cpl_high_S
+    m = net.B_w.shape[1]
+    Q = net.C_z.T @ net.C_z - net.C_V.T @ np.diag(lam * lo * hi) @ net.C_V
+    Q = Q + RICCATI_MARGIN * np.eye(net.n)
+    B = np.hstack([net.B_q, net.B_phi, net.B_w])
+    S = np.hstack(
+        [net.C_V.T @ np.diag(lam * (lo + hi) / 2), -theta * Ku.T @ np.diag(tau), np.zeros((net.n, m))]
+    )
+    R = -np.diag(np.concatenate([lam, 2 * tau, np.full(m, g)]))
+    try:
+        P = solve_continuous_are(A, B, Q, R, s=S)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    P = (P + P.T) / 2
+    if np.linalg.eigvalsh(P).min() <= 0.0:
+        return None
+    M = lmi_blocks(net, a, P, lam, tau, g, theta)
+    if np.linalg.eigvalsh((M + M.T) / 2).max() >= 0.0:
+        return None
+    return P
+
+
+RICCATI_MARGIN = 1e-6
+LAMBDA_GRID = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+TAU_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+
+
+def certify_layer(net: ExtendedNetwork, a: FloatArray, theta: float, gamma_sq_max: float = 1e4):
+    """(P, λ, τ, γ²) with the smallest γ² found, or None.
+
+    Multipliers: uniform λ and τ from a log grid, kept if the Riccati storage exists at
+    ``gamma_sq_max``; then γ² is bisected (log scale) for each kept pair. A full SDP over
+    P, λ, τ gives a slightly smaller γ on small grids but its cost grows with the sixth
+    power of the state dimension (Clarabel: 0.8 s at 4 DGs, 43 s at 8 DGs)."""
+    N = net.N
+    best = None
+    for lam_v in LAMBDA_GRID:
+        for tau_v in TAU_GRID:
+            lam, tau = np.full(N, lam_v), np.full(N, tau_v)
+            if riccati_storage(net, a, lam, tau, gamma_sq_max, theta) is None:
+                continue
+            lo, hi = np.log(1e-6), np.log(gamma_sq_max)
+            for _ in range(20):
+                mid = 0.5 * (lo + hi)
+                if riccati_storage(net, a, lam, tau, float(np.exp(mid)), theta) is None:
+                    lo = mid
+                else:
+                    hi = mid
+            g = float(np.exp(hi))
+            if best is None or g < best[3]:
+                best = (riccati_storage(net, a, lam, tau, g, theta), lam, tau, g)
+    return best
 
 
 def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
@@ -286,10 +326,11 @@ def design_secondary(
     links = tuple(c for c, k in zip(candidates, keep, strict=True) if k)
     weights = a[keep]
     final_net = _scaled(build(gains, links))
-    sol, status = p_step(final_net, weights, options)
+    sol = certify_layer(final_net, weights, options.theta)
     if sol is None:
         raise InfeasibleDesign(
-            f"secondary layer: the selected topology {links} is not certified (status {status!r})"
+            f"secondary layer: no storage and multipliers certify the selected topology {links} "
+            f"(uniform λ ∈ {LAMBDA_GRID}, τ ∈ {TAU_GRID}, γ² ≤ 1e4)"
         )
     P, lam, tau, g = sol
     phys = build(gains, links)

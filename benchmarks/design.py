@@ -10,6 +10,7 @@ import time
 
 from dcmg.design.certificate import certify
 from dcmg.design.pipeline import run_design
+from dcmg.errors import DcmgError
 from dcmg.generate import random_grid
 
 
@@ -17,12 +18,17 @@ def main() -> None:
     top = int(sys.argv[1]) if len(sys.argv) > 1 else 64
     sizes = [n for n in (4, 8, 16, 32, 64) if n <= top]
     print(
-        f"{'DGs':>4} {'lines':>5} {'op.point':>9} {'local':>8} {'global':>8} {'total':>8} {'certificate':>12} {'slowest pole':>13} {'gamma':>8}"
+        f"{'DGs':>4} {'lines':>5} {'op.point':>9} {'local':>8} {'global':>8} {'sharing':>8} {'total':>8} "
+        f"{'certificate':>12} {'slowest pole':>13} {'movable':>8} {'links':>5} {'gamma':>8}"
     )
     for n in sizes:
         grid = random_grid(n, seed=1)
         t0 = time.perf_counter()
-        result = run_design(grid)
+        try:
+            result = run_design(grid)
+        except DcmgError as exc:
+            print(f"{n:>4} {grid.n_line:>5} design failed after {time.perf_counter() - t0:.1f} s: {exc}")
+            continue
         total = time.perf_counter() - t0
         t1 = time.perf_counter()
         cert = certify(result, samples=100_000)
@@ -30,8 +36,9 @@ def main() -> None:
         s = result.stage_seconds
         print(
             f"{n:>4} {grid.n_line:>5} {s['operating point']:>8.3f}s {s['local LMIs']:>7.2f}s {s['global LMI']:>7.2f}s "
-            f"{total:>7.2f}s {tc:>11.2f}s {cert.slowest_pole_per_s:>12.4f} {cert.gamma:>8.3g}"
-            + ("" if cert.passed else "  CERTIFICATE FAILED")
+            f"{s.get('sharing layer', 0.0):>7.2f}s {total:>7.2f}s {tc:>11.2f}s {cert.slowest_pole_per_s:>12.4f} "
+            f"{cert.slowest_controllable_pole_per_s:>8.3f} {len(result.secondary.links) if result.secondary else 0:>5} "
+            f"{cert.gamma:>8.3g}" + ("" if cert.passed else "  CERTIFICATE FAILED")
         )
 
 

@@ -28,6 +28,7 @@ Progress = Callable[[str, int, int], None]
 
 METHOD = "dissipative"
 MAX_SOFT_CANDIDATES = 28
+NEAREST = 3
 
 
 @dataclass(frozen=True)
@@ -183,15 +184,18 @@ def sharing_layer(
 ) -> SecondaryDesign:
     """Gains, links and certificate of the secondary layer over the links the graph mode allows.
 
-    The greedy topology search costs O(links²) H2 evaluations: beyond
+    The greedy topology search costs (links added) × (candidates) H2 evaluations: beyond
     ``MAX_SOFT_CANDIDATES`` candidate links (soft graphs of more than 8 DGs) the candidates
-    are the physical neighbours only (measured: 8 DGs / 28 candidates take about 65 s)."""
+    are the physical neighbours and each DG's ``NEAREST`` cheapest links."""
     allowed, cost = link_costs(grid)
     N = grid.n_dg
     candidates = tuple((i, j) for i in range(N) for j in range(i + 1, N) if allowed[i, j])
     if len(candidates) > MAX_SOFT_CANDIDATES:
-        physical = {tuple(sorted((grid.index_of(ln.from_dg), grid.index_of(ln.to_dg)))) for ln in grid.line}
-        candidates = tuple(c for c in candidates if c in physical)
+        keep = {tuple(sorted((grid.index_of(ln.from_dg), grid.index_of(ln.to_dg)))) for ln in grid.line}
+        for i in range(N):
+            order = [j for j in np.argsort(cost[i], kind="stable") if j != i][:NEAREST]
+            keep |= {(min(i, int(j)), max(i, int(j))) for j in order}
+        candidates = tuple(c for c in candidates if c in keep)
     options = SecondaryOptions(
         control_period_s=grid.design.control_period_s,
         consensus_period_s=grid.design.consensus_period_s,

@@ -189,26 +189,34 @@ def certify_layer(net: ExtendedNetwork, a: FloatArray, theta: float, gamma_sq_ma
     """(P, λ, τ, γ²) with the smallest γ² found, or None.
 
     Multipliers: uniform λ and τ from a log grid, kept if the Riccati storage exists at
-    ``gamma_sq_max``; then γ² is bisected (log scale) for each kept pair. A full SDP over
+    ``gamma_sq_max``; γ² is bisected coarsely (log scale) for each kept pair and finely for
+    the best one. A full SDP over
     P, λ, τ gives a slightly smaller γ on small grids but its cost grows with the sixth
     power of the state dimension (Clarabel: 0.8 s at 4 DGs, 43 s at 8 DGs)."""
     N = net.N
-    best = None
+
+    def bisect(lam: FloatArray, tau: FloatArray, lo: float, hi: float, steps: int) -> float:
+        for _ in range(steps):  # log scale; hi stays feasible
+            mid = 0.5 * (lo + hi)
+            if riccati_storage(net, a, lam, tau, float(np.exp(mid)), theta) is None:
+                lo = mid
+            else:
+                hi = mid
+        return hi
+
+    top = np.log(gamma_sq_max)
+    coarse = []
     for lam_v in LAMBDA_GRID:
         for tau_v in TAU_GRID:
             lam, tau = np.full(N, lam_v), np.full(N, tau_v)
-            if riccati_storage(net, a, lam, tau, gamma_sq_max, theta) is None:
-                continue
-            lo, hi = np.log(1e-6), np.log(gamma_sq_max)
-            for _ in range(20):
-                mid = 0.5 * (lo + hi)
-                if riccati_storage(net, a, lam, tau, float(np.exp(mid)), theta) is None:
-                    lo = mid
-                else:
-                    hi = mid
-            g = float(np.exp(hi))
-            if best is None or g < best[3]:
-                best = (riccati_storage(net, a, lam, tau, g, theta), lam, tau, g)
+            if riccati_storage(net, a, lam, tau, gamma_sq_max, theta) is not None:
+                coarse.append((bisect(lam, tau, np.log(1e-6), top, 8), lam, tau))
+    if not coarse:
+        return None
+    hi, lam, tau = min(coarse, key=lambda c: c[0])
+    step = (top - np.log(1e-6)) / 2**8
+    g = float(np.exp(bisect(lam, tau, hi - step, hi, 12)))
+    best = (riccati_storage(net, a, lam, tau, g, theta), lam, tau, g)
     return best
 
 
@@ -232,26 +240,23 @@ def select_topology(
     options: SecondaryOptions,
     n_c: int,
 ) -> FloatArray:
-    """Greedy backward elimination on J = c_γ H2² + w_c Σ c_l a_l over 0/1 link weights.
+    """Greedy forward selection on J = c_γ H2² + w_c Σ c_l a_l over 0/1 link weights.
 
-    Starts from every candidate link and removes, one at a time, the link whose removal
-    lowers J most, keeping the graph connected and the sampled loop stable; stops when no
-    removal lowers J."""
-    a = np.ones(len(net.links))
+    Starts from the cheapest connected topology (the minimum spanning tree of the link
+    costs) and adds, one at a time, the link that lowers J most while the sampled loop
+    stays stable; stops when no addition lowers J. Each trial is one Lyapunov equation."""
+    a = minimum_spanning_tree(net.N, net.links, costs)
 
     def score(weights: FloatArray) -> float:
-        return options.cost_gamma * sharing_h2(net, weights) ** 2 + options.cost_weight * float(
-            costs @ weights
-        )
+        h2 = sharing_h2(net, weights)
+        return options.cost_gamma * h2**2 + options.cost_weight * float(costs @ weights)
 
     best = score(a)
     while True:
         trials = []
-        for k in np.flatnonzero(a):
+        for k in np.flatnonzero(a == 0.0):
             b = a.copy()
-            b[k] = 0.0
-            if not _connected(net.N, tuple(c for c, w in zip(net.links, b, strict=True) if w > 0)):
-                continue
+            b[k] = 1.0
             trials.append((score(b), int(k), b))
         trials.sort(key=lambda t: t[0])
         chosen = None
@@ -267,15 +272,35 @@ def select_topology(
         best, a = chosen
 
 
+def minimum_spanning_tree(N: int, links: tuple[tuple[int, int], ...], costs: FloatArray) -> FloatArray:
+    """0/1 weights of the cheapest spanning tree among ``links`` (Kruskal)."""
+    parent = list(range(N))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    a = np.zeros(len(links))
+    for k in np.argsort(costs, kind="stable"):
+        i, j = links[k]
+        ri, rj = root(i), root(j)
+        if ri != rj:
+            parent[ri] = rj
+            a[k] = 1.0
+    return a
+
+
 def choose_gains(
-    build, n_links: int, control_period_s: float, n_c: int, candidates: tuple[tuple[float, float], ...]
+    build, weights: FloatArray, control_period_s: float, n_c: int, candidates: tuple[tuple[float, float], ...]
 ) -> tuple[SecondaryGains, float]:
-    """The candidate (k_P, k_I) with the fastest sampled-data decay on all candidate links."""
+    """The candidate (k_P, k_I) with the fastest sampled-data decay (mesh modes apart) on
+    the links with the given weights."""
     best: tuple[float, SecondaryGains] | None = None
-    ones = np.ones(n_links)
     for k_P, k_I in candidates:
         gains = SecondaryGains(k_P, k_I)
-        _, decay = sampled_decay_per_s(build(gains), ones, gains, control_period_s, n_c)
+        _, decay = sampled_decay_per_s(build(gains), weights, gains, control_period_s, n_c)
         if best is None or decay < best[0]:
             best = (decay, gains)
     assert best is not None
@@ -319,12 +344,15 @@ def design_secondary(
             weight_sharing_V_per_pu=options.weight_sharing_V_per_pu,
         )
 
-    gains, _ = choose_gains(build, len(candidates), options.control_period_s, n_c, options.gain_candidates)
+    # gains for every candidate link, topology for those gains, gains again for the topology
+    T, cands = options.control_period_s, options.gain_candidates
+    gains, _ = choose_gains(build, np.ones(len(candidates)), T, n_c, cands)
     costs = np.array([link_cost[i, j] + link_cost[j, i] for i, j in candidates])
     a = select_topology(build(gains), costs, gains, options, n_c)
     keep = a > 0
     links = tuple(c for c, k in zip(candidates, keep, strict=True) if k)
     weights = a[keep]
+    gains, _ = choose_gains(lambda g: build(g, links), weights, T, n_c, cands)
     final_net = _scaled(build(gains, links))
     sol = certify_layer(final_net, weights, options.theta)
     if sol is None:

@@ -63,8 +63,10 @@ class Quantiser:
         return self._q(np.clip(x, *self.current_range_A), self.current_scale)
 
     def per_unit(self, x: float) -> float:
-        """A per-unit current as the consensus frame carries it."""
-        return float(self._q(np.clip(x, *self.per_unit_range), self.per_unit_scale))
+        """A per-unit current as the consensus frame carries it (scalar; round-half-even
+        like the array methods)."""
+        lo, hi = self.per_unit_range
+        return round(min(max(x, lo), hi) / self.per_unit_scale) * self.per_unit_scale
 
     def command(self, x: FloatArray) -> FloatArray:
         return self._q(x, self.command_scale)

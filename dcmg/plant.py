@@ -123,17 +123,18 @@ class Plant:
         the applied (saturated) VSC voltage [V]."""
         g = self.grid
         N = g.n_dg
-        u_sat = np.clip(command_V, g.vsc_min_V, g.vsc_max_V)
+        u_sat = np.minimum(np.maximum(command_V, g.vsc_min_V), g.vsc_max_V)
         Phi, Gam = self.discretisation(loads, topo)
         x = state.vector()
-        w = np.zeros(N) if disturbance_A is None else disturbance_A
-        off = ~np.array(topo.dg_in_service)
         f = np.zeros_like(x)
         f[N : 2 * N] = u_sat / g.L_t_H
+        constant = -loads.I_A if disturbance_A is None else disturbance_A - loads.I_A  # [A]
+        drive = Gam @ f  # the held command's part of the forcing, the same every sub-step
+        G_V = Gam[:, :N] / g.C_t_F  # forcing of the PCC rows, per ampere
+        any_off = not all(topo.dg_in_service)
+        off = ~np.array(topo.dg_in_service) if any_off else None
         for _ in range(self.substeps):
-            V = x[:N]
-            f[:N] = (-loads.I_A - loads.P_W / V + w) / g.C_t_F
-            x = Phi @ x + Gam @ f
-            if off.any():
+            x = Phi @ x + drive + G_V @ (constant - loads.P_W / x[:N])
+            if off is not None:
                 x[N : 2 * N][off] = 0.0
         return PlantState(x[:N].copy(), x[N : 2 * N].copy(), x[2 * N :].copy()), u_sat

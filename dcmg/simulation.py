@@ -6,7 +6,9 @@ consensus values used one consensus period after they were sent), so a lockstep 
 CAN must reproduce it. Controllers:
 
 - ``proposed``: the designed gains;
-- ``no-aw``: the same with K_aw = 0, to show what windup does.
+- ``no-aw``: the same with K_aw = 0, to show what windup does;
+- ``hard-graph``: the designed gains run as they are; the caller passes gains designed with
+  the communication graph restricted to the physical one (:func:`hard_graph_gains`).
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ from dcmg.model import FloatArray
 from dcmg.scenario import Scenario
 from dcmg.wire import Wire
 
-Controller = Literal["proposed", "no-aw"]
-CONTROLLERS: tuple[str, ...] = ("proposed", "no-aw")
+Controller = Literal["proposed", "no-aw", "hard-graph"]
+CONTROLLERS: tuple[str, ...] = ("proposed", "no-aw", "hard-graph")
 
 
 Sharing = Literal["design", "none", "redispatch", "hand-set"]
@@ -195,3 +197,16 @@ def simulate(
     )
     how = f"exponential Euler, {options.substeps} sub-steps of {Ts / options.substeps * 1e3:g} ms per {Ts * 1e3:g} ms tick"
     return SimResult(grid, scenario, options, gains, traces, how)
+
+
+def hard_graph_gains(grid: Grid) -> tuple[GainSet, ...]:
+    """The default design with its sharing-layer links restricted to physical neighbours."""
+    from dcmg.design.certificate import certify, require
+    from dcmg.design.export import gain_sets
+    from dcmg.design.pipeline import run_design
+
+    hard = grid.model_copy(update={"design": grid.design.model_copy(update={"graph": "hard"})})
+    result = run_design(hard)
+    certificate = certify(result)
+    require(certificate)
+    return gain_sets(result, certificate)

@@ -132,3 +132,22 @@ def test_secondary_layer_keeps_the_sum_of_reference_shifts():
         _, s2 = step(p2, s2, 48.0, 10.0, sent)
     assert s1.delta_V < 0 < s2.delta_V  # the over-loaded DG lowers its reference
     assert s1.delta_V + s2.delta_V == pytest.approx(0.0, abs=1e-12)
+
+
+def test_compare_runs_every_controller_and_shows_where_sharing_falls_short(gains, tmp_path, capsys):
+    from dcmg.cli import main
+    from dcmg.gainfile import encode
+
+    gdir = tmp_path / "gains"
+    gdir.mkdir()
+    for g in gains:
+        (gdir / f"node{g.node_id}.json").write_bytes(encode(g))
+    out = tmp_path / "cmp"
+    assert main(["compare", "--gains", str(gdir), "--out", str(out)]) == 0
+    table = (out / "comparison.md").read_text()
+    rows = {line.split("|")[1].strip(): line.split("|") for line in table.splitlines()[2:]}
+    assert set(rows) == {"proposed", "no-aw", "hard-graph", "proposed-no-sharing", "proposed-redispatch"}
+    worst_spread = {k: float(v[3]) for k, v in rows.items()}
+    assert worst_spread["proposed"] < 0.01 and worst_spread["hard-graph"] < 0.01
+    assert worst_spread["proposed-no-sharing"] > 0.05  # sharing is lost without the layer
+    assert (out / "hard-graph.png").exists() and "hard-graph" in capsys.readouterr().out

@@ -17,7 +17,7 @@ from dcmg.grid import Grid, grid_hash, resolve_grid
 from dcmg.metrics import compute_metrics, metrics_table
 from dcmg.plots import run_figure
 from dcmg.scenario import load_scenario
-from dcmg.simulation import CONTROLLERS, SHARING, SimOptions, simulate
+from dcmg.simulation import CONTROLLERS, SHARING, SimOptions, hard_graph_gains, simulate
 
 
 def load_gain_dir(grid: Grid, folder: str | Path) -> list[GainSet]:
@@ -57,36 +57,37 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmp_.set_defaults(func=run_compare)
 
 
-def _run_one(grid, gains, scenario, controller, out: Path, sharing: str = "design") -> dict:
+def _run_one(grid, gains, scenario, controller, out: Path, sharing: str = "design", label: str = "") -> dict:
+    if controller == "hard-graph":
+        print("  hard-graph: designing with links between physical neighbours only", file=sys.stderr)
+        gains = hard_graph_gains(grid)
+    name = label or controller
     t0 = time.perf_counter()
 
     def progress(k, total):
-        print(f"\r  {controller}: {100 * k // total:3d} %", end="", file=sys.stderr, flush=True)
+        print(f"\r  {name}: {100 * k // total:3d} %", end="", file=sys.stderr, flush=True)
 
     result = simulate(
         grid, gains, scenario, SimOptions(controller=controller, sharing=sharing), progress=progress
     )
     wall = time.perf_counter() - t0
     print(
-        f"\r  {controller}: done in {wall:.2f} s ({scenario.duration_s / wall:.0f}× real time)",
+        f"\r  {name}: done in {wall:.2f} s ({scenario.duration_s / wall:.0f}× real time)",
         file=sys.stderr,
     )
     metrics = compute_metrics(result)
     out.mkdir(parents=True, exist_ok=True)
     data = {
         "controller": controller,
+        "sharing": sharing,
         "scenario": scenario.name,
         "integrator": result.integrator,
         "wall_s": wall,
         "metrics": dataclasses.asdict(metrics),
     }
-    write_atomic(out / f"metrics_{controller}.json", (json.dumps(data, indent=2) + "\n").encode())
-    write_atomic(
-        out / f"metrics_{controller}.md", metrics_table(metrics, f"{scenario.name} — {controller}").encode()
-    )
-    write_atomic(
-        out / f"{controller}.png", run_figure(result, f"{grid.name}: {scenario.name} — {controller}")
-    )
+    write_atomic(out / f"metrics_{name}.json", (json.dumps(data, indent=2) + "\n").encode())
+    write_atomic(out / f"metrics_{name}.md", metrics_table(metrics, f"{scenario.name} — {name}").encode())
+    write_atomic(out / f"{name}.png", run_figure(result, f"{grid.name}: {scenario.name} — {name}"))
     return {"metrics": metrics, "wall": wall}
 
 
@@ -115,16 +116,19 @@ def run_compare(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     out = Path(args.out)
     rows = [
-        "| controller | worst steady err [V] | final spread [pu] | max peak dev [V] | max peak ∫ [V·s] | sat [s] |",
-        "|---|---|---|---|---|---|",
+        "| controller | worst steady err [V] | worst end-of-window spread [pu] | final spread [pu] | max peak dev [V] | max peak ∫ [V·s] | sat [s] |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for controller in CONTROLLERS:
-        m = _run_one(grid, gains, scenario, controller, out)["metrics"]
+    runs = [(c, "design", c) for c in CONTROLLERS]
+    runs += [("proposed", "none", "proposed-no-sharing"), ("proposed", "redispatch", "proposed-redispatch")]
+    for controller, sharing, label in runs:
+        m = _run_one(grid, gains, scenario, controller, out, sharing, label)["metrics"]
         peak = max(d.peak_deviation_V for w in m.windows for d in w.dgs)
         integ = max(d.peak_integrator_Vs for w in m.windows for d in w.dgs)
         sat = sum(d.saturated_s for w in m.windows for d in w.dgs)
         rows.append(
-            f"| {controller} | {m.worst_steady_error_V():.4f} | {m.final_sharing_spread():.4f} | {peak:.3f} | {integ:.4f} | {sat:.3f} |"
+            f"| {label} | {m.worst_steady_error_V():.4f} | {max(w.sharing_spread for w in m.windows):.4f} "
+            f"| {m.final_sharing_spread():.4f} | {peak:.3f} | {integ:.4f} | {sat:.3f} |"
         )
     table = "\n".join(rows) + "\n"
     write_atomic(out / "comparison.md", table.encode())

@@ -20,7 +20,9 @@ from typing import Literal
 
 import numpy as np
 
+from dcmg import baseline
 from dcmg.design.operating_point import solve_operating_point
+from dcmg.firmware_sim import droop_law
 from dcmg.firmware_sim.control_law import LawParams, LawState, step
 from dcmg.gainfile import GainSet
 from dcmg.grid import Grid
@@ -29,8 +31,8 @@ from dcmg.model import FloatArray
 from dcmg.scenario import Scenario
 from dcmg.wire import Wire
 
-Controller = Literal["proposed", "no-aw", "hard-graph"]
-CONTROLLERS: tuple[str, ...] = ("proposed", "no-aw", "hard-graph")
+Controller = Literal["proposed", "no-aw", "hard-graph", "droop"]
+CONTROLLERS: tuple[str, ...] = ("proposed", "no-aw", "hard-graph", "droop")
 
 
 Sharing = Literal["design", "none", "redispatch", "hand-set"]
@@ -156,15 +158,24 @@ def simulate(
     published: dict[int, float] = {}  # node id → value sent at the last consensus tick
     usable: dict[int, float] = {}  # values a neighbour may use (one consensus period old)
     events: list[tuple[int, int]] = []
+    droop = baseline.droop_params(grid, gains) if options.controller == "droop" else None
+    d_states = [droop_law.DroopState() for _ in range(N)]
+    d_published: dict[int, tuple[float, float]] = {}
+    d_usable: dict[int, tuple[float, float]] = {}
     for k in range(K):
         V, I, applied_events = plant.sample()
         events += [(k, e) for e in applied_events]
         if applied_events and options.sharing == "redispatch":
             params = _redispatch(grid, plant, params)
         if k % n_c == 0:
-            usable = dict(published)
+            usable, d_usable = dict(published), dict(d_published)
         cmds = np.zeros(N)
         for i in range(N):
+            if droop is not None:
+                cmds[i] = _droop_tick(
+                    droop[i], d_states, i, k, Ts, n_c, V, I, gains[i], d_usable, d_published, out, sat
+                )
+                continue
             o, states[i] = step(params[i], states[i], float(V[i]), float(I[i]), usable)
             cmds[i] = o.command_V
             out["unl"][k, i], out["uL"][k, i], out["uG"][k, i] = o.unlimited_V, o.u_L_V, o.u_G_V
@@ -197,6 +208,21 @@ def simulate(
     )
     how = f"exponential Euler, {options.substeps} sub-steps of {Ts / options.substeps * 1e3:g} ms per {Ts * 1e3:g} ms tick"
     return SimResult(grid, scenario, options, gains, traces, how)
+
+
+def _droop_tick(p, d_states, i, k, Ts, n_c, V, I, gains, usable, published, out, sat) -> float:
+    """One baseline tick of DG i (secondary at consensus ticks from its start time)."""
+    consensus = k % n_c == 0
+    if consensus and k * Ts >= baseline.START_S - 1e-12:
+        d_states[i] = droop_law.secondary_step(p, d_states[i], float(V[i]), usable)
+    o, d_states[i] = droop_law.step(p, d_states[i], float(V[i]), float(I[i]))
+    out["unl"][k, i], out["uL"][k, i], out["uG"][k, i] = o.unlimited_V, o.u_L_V, d_states[i].secondary_V
+    out["pu"][k, i] = o.per_unit_current
+    out["integ"][k, i] = d_states[i].local.integrator_Vs
+    sat[k, i] = o.saturated
+    if consensus:
+        published[p.local.node_id] = (float(V[i]), d_states[i].secondary_V)
+    return o.command_V
 
 
 def hard_graph_gains(grid: Grid) -> tuple[GainSet, ...]:

@@ -468,6 +468,12 @@ def resolve_grid(spec: str | Path | None) -> Grid:
     return load_grid(text)
 
 
+def with_design(grid: Grid, **changes: Any) -> Grid:
+    """The same grid with some design options changed (validated like a loaded grid)."""
+    design = DesignOptions.model_validate({**grid.design.model_dump(), **changes})
+    return grid.model_copy(update={"design": design})
+
+
 def grid_hash(grid: Grid) -> str:
     """SHA-256 (hex) of the grid's physical content (band, VSC limits, DGs, lines) in canonical
     JSON: identifies the plant in gain files. Names and design options are left out, so a

@@ -51,3 +51,33 @@ def run_figure(result: SimResult, title: str) -> bytes:
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
     return buf.getvalue()
+
+
+def tradeoff_figure(points, no_links_spread: float) -> bytes:
+    """Communication cost against γ and against the simulated sharing spread, per graph mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for graph, marker in (("soft", "o"), ("hard", "s")):
+        pts = sorted(
+            (p for p in points if p.graph == graph and p.certified), key=lambda p: p.communication_cost
+        )
+        if not pts:
+            continue
+        cost = [p.communication_cost for p in pts]
+        ax1.plot(cost, [p.gamma for p in pts], marker=marker, label=f"{graph} graph")
+        ax2.plot(cost, [100 * p.worst_spread_pu for p in pts], marker=marker, label=f"{graph} graph")
+    ax2.axhline(100 * no_links_spread, color="k", ls=":", label="no communication")
+    ax1.set(xlabel="communication cost", ylabel="certified γ (filtered sharing error)")
+    ax2.set(xlabel="communication cost", ylabel="worst end-of-window spread [%]", yscale="log")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()

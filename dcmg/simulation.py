@@ -25,7 +25,7 @@ from dcmg.design.operating_point import solve_operating_point
 from dcmg.firmware_sim import droop_law
 from dcmg.firmware_sim.control_law import LawParams, LawState, step
 from dcmg.gainfile import GainSet
-from dcmg.grid import Grid
+from dcmg.grid import Grid, with_design
 from dcmg.lockstep import LockstepPlant, Quantiser
 from dcmg.model import FloatArray
 from dcmg.scenario import Scenario
@@ -231,8 +231,7 @@ def hard_graph_gains(grid: Grid) -> tuple[GainSet, ...]:
     from dcmg.design.export import gain_sets
     from dcmg.design.pipeline import run_design
 
-    hard = grid.model_copy(update={"design": grid.design.model_copy(update={"graph": "hard"})})
-    result = run_design(hard)
+    result = run_design(with_design(grid, graph="hard"))
     certificate = certify(result)
     require(certificate)
     return gain_sets(result, certificate)

@@ -57,6 +57,10 @@ class NodeConfig:
     """Control period used before a gain set is loaded."""
     uds_secret: bytes | None = None
     """Deployment secret for UDS security access; None disables the diagnostic server."""
+    sync_offset: float = 0.25
+    """Real time: ticks run this share of a period after the latest measurement frame
+    arrived — the node's timer is phase-locked to the plant's sampling, as a CANopen SYNC
+    would do, so a command reaches the plant within the period it belongs to."""
     consensus_wait_s: float = 0.5
     """Lockstep: how long (wall clock) a consensus tick waits for the neighbour values of
     the previous consensus round before it runs without the missing ones."""
@@ -134,6 +138,7 @@ class Node:
         self._pending_since: float | None = None
         """Lockstep: wall time at which a measurement arrived whose tick has not run yet."""
         self.wall_clock: Callable[[], float] = time.monotonic
+        self._meas_arrival_s: float | None = None
         self._announced_grid: int | None = None
         self._plant_running = True
         self._stop = False
@@ -253,6 +258,8 @@ class Node:
         if self.config.mode == "lockstep":
             self._pending_since = self.wall_clock()
             self.try_tick()
+        else:
+            self._meas_arrival_s = self._meas.received_s
 
     def _remember(self, sender: int, seq: int, inp: _Input) -> None:
         rounds = self._rounds.setdefault(sender, {})
@@ -493,7 +500,14 @@ class Node:
             self.counters.deadline_misses += 1
             self.faults |= Fault.DEADLINE_MISSED
         self.control_tick()
-        return deadline_s + self.period_s
+        if self._meas_arrival_s is None:
+            return deadline_s + self.period_s
+        # phase lock: the next tick is sync_offset after the next expected measurement
+        nxt = self._meas_arrival_s + self.config.sync_offset * self.period_s
+        now = self.clock.now()
+        while nxt <= now:
+            nxt += self.period_s
+        return nxt
 
 
 def _clip_pu(value: float, signal) -> float:

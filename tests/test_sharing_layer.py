@@ -75,3 +75,19 @@ def test_the_certificate_rejects_a_wrong_sharing_gain(result):
     failed = {c.name for c in cert.failures()}
     assert "sharing layer: H∞ norm w → z vs its γ" in failed
     assert "sharing layer: network LMI λ_max" in failed
+
+
+def test_tradeoff_report_has_both_graph_modes_and_beats_no_communication(result):
+    from dcmg.scenario import load_scenario
+    from dcmg.tradeoff import COST_WEIGHTS, tradeoff, tradeoff_markdown
+
+    points, none = tradeoff(result, load_scenario("builtin:paper_10s"))
+    assert len(COST_WEIGHTS) >= 5 and len(points) == 2 * len(COST_WEIGHTS)
+    assert all(p.certified for p in points)
+    soft = [p for p in points if p.graph == "soft"]
+    sizes = {len(p.links) for p in soft}
+    assert min(sizes) < 6 and max(sizes) == 6  # from every link down to fewer
+    moderate = [p for p in soft if 3 < len(p.links) < 6]  # neither no links nor all links
+    assert moderate and all(p.worst_spread_pu < none / 10 for p in points)
+    assert none > 0.05
+    assert "| hard |" in tradeoff_markdown(points, none, "paper_10s")

@@ -146,7 +146,14 @@ def test_compare_runs_every_controller_and_shows_where_sharing_falls_short(gains
     assert main(["compare", "--gains", str(gdir), "--out", str(out)]) == 0
     table = (out / "comparison.md").read_text()
     rows = {line.split("|")[1].strip(): line.split("|") for line in table.splitlines()[2:]}
-    assert set(rows) == {"proposed", "no-aw", "hard-graph", "droop", "proposed-no-sharing", "proposed-redispatch"}
+    assert set(rows) == {
+        "proposed",
+        "no-aw",
+        "hard-graph",
+        "droop",
+        "proposed-no-sharing",
+        "proposed-redispatch",
+    }
     worst_spread = {k: float(v[3]) for k, v in rows.items()}
     worst_error = {k: float(v[2]) for k, v in rows.items()}
     assert worst_spread["proposed"] < 0.01 and worst_spread["hard-graph"] < 0.01

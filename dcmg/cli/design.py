@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -13,7 +14,7 @@ from dcmg.design.certificate import certify, require
 from dcmg.design.export import gain_sets, report_data, report_markdown, topology_png
 from dcmg.design.pipeline import run_design
 from dcmg.gainfile import encode
-from dcmg.grid import Grid, resolve_grid
+from dcmg.grid import Grid, resolve_grid, with_design
 
 METHODS = ("dissipative", "paper")
 
@@ -35,13 +36,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--samples", type=int, default=100_000, help="sampled dissipation checks per DG")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument(
+        "--tradeoff",
+        action="store_true",
+        help="also write the sharing layer's topology trade-off (cost weights × hard/soft, simulated on the paper scenario)",
+    )
     parser.set_defaults(func=run)
 
 
 def with_graph(grid: Grid, graph: str | None) -> Grid:
-    if graph is None or graph == grid.design.graph:
-        return grid
-    return grid.model_copy(update={"design": grid.design.model_copy(update={"graph": graph})})
+    return grid if graph is None else with_design(grid, graph=graph)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
     write_atomic(out / "report.json", (json.dumps(data, indent=2) + "\n").encode())
     write_atomic(out / "report.md", report_markdown(data).encode())
     write_atomic(out / "topology.png", topology_png(result))
+    if getattr(args, "tradeoff", False):
+        write_tradeoff(result, out)
     print(summary_line(data, out))
     return 0
 
@@ -81,3 +87,20 @@ def summary_line(data: dict, out: Path) -> str:
         f"{len(data['sharing_layer']['links']) if data.get('sharing_layer') else 0} sharing links) in {total:.2f} s; "
         f"{data['grid']['dgs']} gain files and report in {out}/"
     )
+
+
+def write_tradeoff(result, out: Path) -> None:
+    from dcmg.plots import tradeoff_figure
+    from dcmg.scenario import load_scenario
+    from dcmg.tradeoff import tradeoff, tradeoff_markdown
+
+    scenario = load_scenario("builtin:paper_10s")
+    points, none = tradeoff(result, scenario)
+    rows = [dataclasses.asdict(p) for p in points]
+    write_atomic(
+        out / "tradeoff.json",
+        (json.dumps({"points": rows, "no_links_spread": none}, indent=2) + "\n").encode(),
+    )
+    write_atomic(out / "tradeoff.md", tradeoff_markdown(points, none, scenario.name).encode())
+    write_atomic(out / "tradeoff.png", tradeoff_figure(points, none))
+    print(f"topology trade-off: {out}/tradeoff.md, {out}/tradeoff.png")

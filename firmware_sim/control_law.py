@@ -12,7 +12,7 @@ node firmware both call :func:`step`, so there is one implementation of the math
     u_G = Σ_j k_ij (y_i − y_j),  y = I_t / P_n            [V]
     u   = u_S + u_L + u_G,  u_sat = clip(u, V_t^min, V_t^max),  φ = u_sat − u
     v  ← v + T_s (e − K_aw φ)                             [V·s]  (forward Euler)
-    ξ  ← clip(ξ − T_s Σ_j k_I,ij (y_i − y_j), ±δ_max)       [V]    (secondary integral)
+    ξ  ← clip(ξ − T_s Σ_j k_I,ij (y_i − y_j), ±4 δ_max)     [V]    (secondary integral)
 
 The secondary layer shifts the voltage reference by a PI of the sharing error, computed
 from the snapshots of one consensus period ago (this node's own included, so both ends of
@@ -26,6 +26,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from dcmg.gainfile import GainSet
+
+SECONDARY_INTEGRAL_MARGIN = 4.0
+"""ξ is bounded at this multiple of the δ limit. Measured on a generated 8-DG grid: with ξ
+clipped at the δ limit itself, the clip was hit in a load transient and the average
+voltage stayed 0.06 … 0.1 V off for the rest of the run."""
 
 
 @dataclass(frozen=True)
@@ -52,7 +57,8 @@ class LawParams:
     one consensus period ago, used so that both ends of a secondary link compare the same
     snapshots (and Σ δ stays zero)."""
     secondary_limit_V: float = 2.4
-    """|δ| ≤ this: the secondary layer never moves a reference out of the voltage band [V]."""
+    """|δ| ≤ this: the secondary layer never moves a reference out of the voltage band [V]
+    (its integral ξ is bounded at ``SECONDARY_INTEGRAL_MARGIN`` times this)."""
 
     @property
     def listen_ids(self) -> tuple[int, ...]:
@@ -146,7 +152,10 @@ def step(
     u_sat = min(max(u, params.vsc_min_V), params.vsc_max_V)
     phi = u_sat - u
     v_next = state.integrator_Vs + params.control_period_s * (e - params.K_aw * phi)
-    delta_next = min(max(state.delta_V - params.control_period_s * e_I, -lim), lim)
+    # ξ is bounded far outside the output limit: clipping it at one end of a link breaks
+    # Σ ξ = 0 (the kept average) for good, so it should only ever bound a long windup
+    wide = SECONDARY_INTEGRAL_MARGIN * lim
+    delta_next = min(max(state.delta_V - params.control_period_s * e_I, -wide), wide)
     out = LawOutput(
         command_V=u_sat,
         unlimited_V=u,

@@ -91,3 +91,23 @@ def test_tradeoff_report_has_both_graph_modes_and_beats_no_communication(result)
     assert moderate and all(p.worst_spread_pu < none / 10 for p in points)
     assert none > 0.05
     assert "| hard |" in tradeoff_markdown(points, none, "paper_10s")
+
+
+def test_generated_8_dg_grid_shares_within_one_percent():
+    """A generated meshed 8-DG grid: certified, and the paper scenario shares within 1 %
+    with the average voltage within 0.1 % after every event."""
+    from dcmg.design.export import gain_sets
+    from dcmg.generate import random_grid
+    from dcmg.metrics import compute_metrics
+    from dcmg.scenario import load_scenario
+    from dcmg.simulation import simulate
+
+    grid = random_grid(8, seed=1)
+    design = run_design(grid)
+    cert = certify(design, samples=20_000)
+    assert cert.passed, cert.failures()
+    assert cert.mesh_modes_per_s  # meshed: the line loops keep their own slow modes
+    metrics = compute_metrics(simulate(grid, gain_sets(design, cert), load_scenario("builtin:paper_10s")))
+    for w in metrics.windows:
+        assert w.sharing_spread < 0.01, w.label
+        assert w.mean_voltage_error < 0.001 * 48.0, w.label

@@ -23,8 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, null_space
+from scipy.linalg import null_space
 
+from dcmg.design.linear import zoh
 from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.model import FloatArray
 
@@ -237,10 +238,7 @@ def sampled_monodromy(
     A_open = A_lin - Bu @ K_full  # the plant without its local feedback
     Ap, Bp = A_open[np.ix_(plant, plant)], Bu[plant]
     npl = plant.size
-    M = np.zeros((npl + N, npl + N))
-    M[:npl, :npl], M[:npl, npl:] = Ap, Bp
-    E = expm(M * T_s)
-    Ad, Bd = E[:npl, :npl], E[:npl, npl:]
+    Ad, Bd = zoh(Ap, Bp, T_s)
     pick_V = np.zeros((N, npl))
     pick_I = np.zeros((N, npl))
     for i in range(N):

@@ -106,6 +106,15 @@ def hinf_norm(
     return best, best_w
 
 
+def zoh(A: FloatArray, B: FloatArray, T_s: float) -> tuple[FloatArray, FloatArray]:
+    """Zero-order-hold discretisation (A_d, B_d) of ẋ = A x + B u over T_s [s]."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    E = expm(M * T_s)
+    return E[:n, :n], E[:n, n:]
+
+
 def sampled_spectral_radius(net: LinearNetwork, T_s: float) -> float:
     """Spectral radius of the loop as the nodes run it.
 
@@ -121,11 +130,7 @@ def sampled_spectral_radius(net: LinearNetwork, T_s: float) -> float:
     Ap = net.A_open[np.ix_(plant, plant)]
     Bp = net.B_u[plant]
     np_ = plant.size
-    M = np.zeros((np_ + m, np_ + m))
-    M[:np_, :np_] = Ap
-    M[:np_, np_:] = Bp
-    E = expm(M * T_s)
-    Ad, Bd = E[:np_, :np_], E[:np_, np_:]
+    Ad, Bd = zoh(Ap, Bp, T_s)
     Kp = net.K[:, plant]
     Kv = net.K[:, integ]  # N × N diagonal (k_I)
     volt = np.zeros((N, np_))  # picks Ṽ_i out of the plant state

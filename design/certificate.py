@@ -13,7 +13,8 @@ A design is certified only when every check passes:
 - the linearised networked closed loop is Hurwitz, and its H∞ norm from w to z does not
   exceed the certified γ;
 - the sampled-data loop (ZOH, one tick of delay) is stable at the control period;
-- with the sharing layer: its network LMI is negative definite and its storage positive
+- with the sharing layer: the designer's model equals one rebuilt from the grid and the local
+  designs; its network LMI is negative definite and its storage positive
   definite at the returned values; V̇ + zᵀz − γ²|w|² ≤ 0 on 10⁵ random samples with the
   true CPL secant and the true dead-zone inside the certified region (computed from the
   dynamics, not from the S-procedure form); the linearised loop with the layer is Hurwitz
@@ -23,16 +24,18 @@ A design is certified only when every check passes:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
+from dcmg.design.extended import ExtendedNetwork, build_extended, classify_modes, sampled_decay_per_s
 from dcmg.design.linear import build_linear_network, hinf_norm, largest_stable_period, sampled_spectral_radius
 from dcmg.design.lines import line_lmi_matrix
 from dcmg.design.local import DGPlant, LocalDesign, local_lmi_violation, output_matrix, plant_matrices
 from dcmg.design.network_lmi import global_lmi_matrix
 from dcmg.design.pipeline import DesignResult
-from dcmg.design.secondary import certificate_matrix
+from dcmg.design.secondary import certificate_matrix, scaled
 from dcmg.errors import CertificateError
 from dcmg.model import FloatArray
 
@@ -231,8 +234,21 @@ def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Gene
     sec = result.secondary
     assert sec is not None
     theta = result.local_options.saturation_theta
-    net, a = sec.network, sec.weights
+    phys = rebuilt_network(result)
+    net, a = scaled(phys), sec.weights
     checks = []
+    same = all(
+        np.allclose(getattr(net, k), getattr(sec.network, k), rtol=1e-12, atol=0.0)
+        for k in ("A0", "Ku0", "B_q", "B_phi", "B_w", "C_z", "C_V")
+    ) and all(
+        np.allclose(x, y, rtol=1e-12, atol=0.0) for x, y in zip(net.A_link, sec.network.A_link, strict=True)
+    )
+    checks.append(
+        _check(
+            "sharing layer: designer's model equals the model rebuilt from the grid", float(same), 1.0, ">="
+        )
+    )
+    sec = dataclasses.replace(sec, network=net)  # everything below uses the rebuilt model
     M = certificate_matrix(sec, theta)
     checks.append(
         _check("sharing layer: network LMI λ_max", float(np.linalg.eigvalsh((M + M.T) / 2).max()), 0.0, "<")
@@ -253,22 +269,35 @@ def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Gene
     A_full = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
     peak = hinf_norm(A_full, net.B_w, net.C_z)[0] if slowest < 0 else np.inf
     checks.append(_check("sharing layer: H∞ norm w → z vs its γ", peak, sec.gamma * (1 + 1e-6), "<="))
-    checks.append(
-        _check(
-            f"sharing layer: sampled-data decay at T_c = {result.grid.design.consensus_period_s:g} s",
-            sec.sampled_decay_per_s,
-            0.0,
-            "<",
-        )
-    )
+    T_s, T_c = result.grid.design.control_period_s, result.grid.design.consensus_period_s
+    decay, decay_movable = sampled_decay_per_s(phys, a, sec.gains, T_s, max(1, round(T_c / T_s)))
+    checks.append(_check(f"sharing layer: sampled-data decay at T_c = {T_c:g} s", decay, 0.0, "<"))
+    modes = classify_modes(phys, phys.A_linear(a))
     extra = {
         "slowest_per_s": slowest,
-        "slowest_controllable_pole_per_s": sec.modes.slowest_controllable_per_s,
-        "mesh_modes_per_s": sec.modes.mesh_modes_per_s,
+        "slowest_controllable_pole_per_s": modes.slowest_controllable_per_s,
+        "mesh_modes_per_s": modes.mesh_modes_per_s,
         "sharing_gamma": sec.gamma,
-        "sharing_sampled_decay_per_s": sec.sampled_decay_controllable_per_s,
+        "sharing_sampled_decay_per_s": decay_movable,
     }
     return checks, extra
+
+
+def rebuilt_network(result: DesignResult) -> ExtendedNetwork:
+    """The loop with the sharing layer, built again from the grid, the local designs and the
+    layer's links and gains (not taken from the designer)."""
+    sec, arr = result.secondary, result.arrays
+    assert sec is not None
+    return build_extended(
+        result.plants,
+        result.local,
+        arr.incidence,
+        arr.R_line_ohm,
+        arr.L_line_H,
+        sec.links,
+        sec.gains,
+        sec.performance,
+    )
 
 
 def sharing_dissipation_margin(result: DesignResult, samples: int, rng: np.random.Generator) -> float:
@@ -276,7 +305,7 @@ def sharing_dissipation_margin(result: DesignResult, samples: int, rng: np.rando
     model with the true CPL secant and the true dead-zone, inside the certified region."""
     sec = result.secondary
     assert sec is not None
-    net, a = sec.network, sec.weights
+    net, a = scaled(rebuilt_network(result)), sec.weights
     op, arr, grid = result.operating_point, result.arrays, result.grid
     A, Ku = net.A(a), net.Ku(a)
     theta = result.local_options.saturation_theta

@@ -39,6 +39,18 @@ class SecondaryGains:
 
 
 @dataclass(frozen=True)
+class Performance:
+    """The performance output z = [q_V Ṽ, f], f' = ω_f (q_s (y − ȳ) − f)."""
+
+    weight_voltage: float = 0.01
+    """q_V [1/V · V]."""
+    weight_sharing_V_per_pu: float = 10.0
+    """q_s: 1 % sharing error weighs like 0.1 V."""
+    filter_per_s: float = 20.0
+    """ω_f of the low-pass on the sharing error [rad/s]."""
+
+
+@dataclass(frozen=True)
 class ExtendedNetwork:
     """ẋ = A(a) x + B_q q + B_φ φ + B_w w, ũ = K_u(a) x, z = C_z x."""
 
@@ -99,9 +111,7 @@ def build_extended(
     L_line_H: FloatArray,
     links: tuple[tuple[int, int], ...],
     gains: SecondaryGains,
-    weight_voltage: float = 0.01,
-    weight_sharing_V_per_pu: float = 10.0,
-    filter_per_s: float = 20.0,
+    performance: Performance = Performance(),
 ) -> ExtendedNetwork:
     N, L = incidence.shape
     nx = 3 * N + L
@@ -151,11 +161,12 @@ def build_extended(
     # performance filter f' = ω_f (q_s (y − ȳ) − f): the sharing error that matters is the
     # slow one (the fast part is the local loops' business, not the topology's)
     fil = slice(n_phys, n)
-    A0[fil, :] += filter_per_s * weight_sharing_V_per_pu * centre @ C_y
-    A0[fil, fil] = -filter_per_s * np.eye(N)
+    w_f = performance.filter_per_s
+    A0[fil, :] += w_f * performance.weight_sharing_V_per_pu * centre @ C_y
+    A0[fil, fil] = -w_f * np.eye(N)
     C_f = np.zeros((N, n))
     C_f[:, fil] = np.eye(N)
-    C_z = np.vstack([weight_voltage * C_V, C_f])
+    C_z = np.vstack([performance.weight_voltage * C_V, C_f])
     cycles = null_space(incidence) if L > 0 else np.zeros((0, 0))
     return ExtendedNetwork(
         N=N,

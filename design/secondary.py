@@ -29,7 +29,7 @@ which the LMI is affine, were tried first and barely moved the weights: docs/the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.linalg import solve_continuous_are, solve_continuous_lyapunov
@@ -37,6 +37,7 @@ from scipy.linalg import solve_continuous_are, solve_continuous_lyapunov
 from dcmg.design.extended import (
     ExtendedNetwork,
     Modes,
+    Performance,
     SecondaryGains,
     build_extended,
     classify_modes,
@@ -56,8 +57,7 @@ class SecondaryOptions:
     cost_gamma: float = 1.0
     cost_weight: float = 1.0
     """w_c: weight of the communication cost Σ c_l a_l against c_γ γ²."""
-    weight_sharing_V_per_pu: float = 10.0
-    """z_s = q_s (y − mean y): 1 % sharing error weighs like 0.1 V."""
+    performance: Performance = field(default_factory=Performance)
     gain_candidates: tuple[tuple[float, float], ...] = (
         (5.0, 50.0),
         (5.0, 100.0),
@@ -83,6 +83,8 @@ class SecondaryDesign:
     P: FloatArray
     lam: FloatArray
     tau: FloatArray
+    performance: Performance
+    """The output γ refers to."""
     modes: Modes
     """Continuous-time loop at the equilibrium CPL slope."""
     sampled_decay_per_s: float
@@ -128,7 +130,8 @@ def _scaling(net: ExtendedNetwork) -> FloatArray:
     return t
 
 
-def _scaled(net: ExtendedNetwork) -> ExtendedNetwork:
+def scaled(net: ExtendedNetwork) -> ExtendedNetwork:
+    """The model in the coordinates the storage P refers to (integrator states in volts)."""
     t = _scaling(net)
     T, Ti = np.diag(t), np.diag(1.0 / t)
     return replace(
@@ -341,7 +344,7 @@ def design_secondary(
             L_line_H,
             links,
             gains,
-            weight_sharing_V_per_pu=options.weight_sharing_V_per_pu,
+            performance=options.performance,
         )
 
     # gains for every candidate link, topology for those gains, gains again for the topology
@@ -353,7 +356,7 @@ def design_secondary(
     links = tuple(c for c, k in zip(candidates, keep, strict=True) if k)
     weights = a[keep]
     gains, _ = choose_gains(lambda g: build(g, links), weights, T, n_c, cands)
-    final_net = _scaled(build(gains, links))
+    final_net = scaled(build(gains, links))
     sol = certify_layer(final_net, weights, options.theta)
     if sol is None:
         raise InfeasibleDesign(
@@ -372,6 +375,7 @@ def design_secondary(
         P=P,
         lam=lam,
         tau=tau,
+        performance=options.performance,
         modes=classify_modes(phys, phys.A_linear(weights)),
         sampled_decay_per_s=total,
         sampled_decay_controllable_per_s=controllable,

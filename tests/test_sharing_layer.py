@@ -23,7 +23,7 @@ def test_default_design_certifies_the_sharing_layer(result):
     cert = certify(result, samples=20_000)
     assert cert.passed, cert.failures()
     names = [c.name for c in cert.checks if c.name.startswith("sharing layer")]
-    assert len(names) == 6
+    assert len(names) == 7
     assert result.secondary is not None and len(result.secondary.links) >= 3
     # every mode the nodes can move is faster than −20 1/s, in continuous time and sampled
     assert cert.slowest_controllable_pole_per_s <= -20.0
@@ -75,6 +75,19 @@ def test_the_certificate_rejects_a_wrong_sharing_gain(result):
     failed = {c.name for c in cert.failures()}
     assert "sharing layer: H∞ norm w → z vs its γ" in failed
     assert "sharing layer: network LMI λ_max" in failed
+    # a designer whose model is not the grid's (here: line resistances halved) is caught
+    arr = result.arrays
+    other = dataclasses.replace(arr, R_line_ohm=arr.R_line_ohm / 2)
+    tampered = build_extended(
+        result.plants, result.local, other.incidence, other.R_line_ohm, other.L_line_H, sec.links, sec.gains
+    )
+    from dcmg.design.secondary import scaled
+
+    bad = dataclasses.replace(sec, network=scaled(tampered))
+    cert = certify(dataclasses.replace(result, secondary=bad), samples=10_000)
+    assert "sharing layer: designer's model equals the model rebuilt from the grid" in {
+        c.name for c in cert.failures()
+    }
 
 
 def test_tradeoff_report_has_both_graph_modes_and_beats_no_communication(result):

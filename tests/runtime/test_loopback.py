@@ -88,8 +88,14 @@ def test_slow_receiver_queue_is_bounded_and_drops_are_counted(hub):
             a.send(_msg(0x100, k.to_bytes(2, "little")))
         time.sleep(0.5)
         assert hub.dropped > 0
+        # every frame is either delivered or counted as dropped; the hub may still be
+        # forwarding when the sender is done (a loaded CI machine), so wait for the account
         received = 0
-        while slow.recv(0.2) is not None:
+        deadline = time.monotonic() + 20.0
+        while received + hub.dropped < 5000 and time.monotonic() < deadline:
+            if slow.recv(0.05) is not None:
+                received += 1
+        while slow.recv(0.2) is not None:  # nothing may arrive beyond the 5000
             received += 1
         assert received + hub.dropped == 5000
     finally:

@@ -56,11 +56,15 @@ class Quantiser:
     def _q(x: FloatArray, scale: float) -> FloatArray:
         return np.rint(np.asarray(x, dtype=float) / scale) * scale
 
+    @staticmethod
+    def _clip(x: FloatArray, bounds: tuple[float, float]) -> FloatArray:
+        return np.minimum(np.maximum(x, bounds[0]), bounds[1])  # np.clip, without its overhead
+
     def voltage(self, x: FloatArray) -> FloatArray:
-        return self._q(np.clip(x, *self.voltage_range_V), self.voltage_scale)
+        return self._q(self._clip(x, self.voltage_range_V), self.voltage_scale)
 
     def current(self, x: FloatArray) -> FloatArray:
-        return self._q(np.clip(x, *self.current_range_A), self.current_scale)
+        return self._q(self._clip(x, self.current_range_A), self.current_scale)
 
     def per_unit(self, x: float) -> float:
         """A per-unit current as the consensus frame carries it (scalar; round-half-even
@@ -122,8 +126,13 @@ class LockstepPlant:
 
     def _apply_events(self) -> list[int]:
         """Apply every event due at the current tick; returns their indices."""
-        done = []
+        done: list[int] = []
         t = self.time_s
+        if (
+            self._next_event >= len(self._order)
+            or self.scenario.event[self._order[self._next_event]].t_s > t + 1e-9
+        ):
+            return done
         nominal = self.plant.nominal_loads()
         while self._next_event < len(self._order):
             k = self._order[self._next_event]

@@ -103,6 +103,19 @@ class Plant:
             self._cache[key] = (E[:n, :n], E[:n, n:])
         return self._cache[key]
 
+    def _step_matrices(self, loads: Loads, topo: Topology):
+        """(Φ, Γ_u, Γ_V, converters off) for the loads and topology in force; kept until
+        either object changes (events replace them)."""
+        last = self._cache.get("last")
+        if last is not None and last[0] is loads and last[1] is topo:
+            return last[2]
+        g, N = self.grid, self.grid.n_dg
+        Phi, Gam = self.discretisation(loads, topo)
+        off = None if all(topo.dg_in_service) else ~np.array(topo.dg_in_service)
+        mats = (Phi, Gam[:, N : 2 * N] / g.L_t_H, Gam[:, :N] / g.C_t_F, off)
+        self._cache["last"] = (loads, topo, mats)
+        return mats
+
     def steady_state(self, V_V: FloatArray, I_t_A: FloatArray, topo: Topology | None = None) -> PlantState:
         """A consistent initial state: given voltages and converter currents, the line
         currents of the DC steady state."""
@@ -124,15 +137,10 @@ class Plant:
         g = self.grid
         N = g.n_dg
         u_sat = np.minimum(np.maximum(command_V, g.vsc_min_V), g.vsc_max_V)
-        Phi, Gam = self.discretisation(loads, topo)
+        Phi, G_u, G_V, off = self._step_matrices(loads, topo)
         x = state.vector()
-        f = np.zeros_like(x)
-        f[N : 2 * N] = u_sat / g.L_t_H
         constant = -loads.I_A if disturbance_A is None else disturbance_A - loads.I_A  # [A]
-        drive = Gam @ f  # the held command's part of the forcing, the same every sub-step
-        G_V = Gam[:, :N] / g.C_t_F  # forcing of the PCC rows, per ampere
-        any_off = not all(topo.dg_in_service)
-        off = ~np.array(topo.dg_in_service) if any_off else None
+        drive = G_u @ u_sat  # the held command's part of the forcing, the same every sub-step
         for _ in range(self.substeps):
             x = Phi @ x + drive + G_V @ (constant - loads.P_W / x[:N])
             if off is not None:

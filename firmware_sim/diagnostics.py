@@ -140,6 +140,11 @@ class DiagServer:
     def _txfn(self, msg: isotp.CanMessage) -> None:
         self.bus.send(can.Message(arbitration_id=msg.arbitration_id, data=msg.data, is_extended_id=False))
 
+    @property
+    def idle(self) -> bool:
+        """No frame waiting and no transfer in progress: :meth:`process` has nothing to do."""
+        return not self._rx and not self.tp.transmitting() and not self.tp.is_rx_active()
+
     def process(self) -> None:
         """Step the transport and answer every complete request."""
         self.tp.process()

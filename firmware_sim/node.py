@@ -64,6 +64,10 @@ class NodeConfig:
     consensus_wait_s: float = 0.5
     """Lockstep: how long (wall clock) a consensus tick waits for the neighbour values of
     the previous consensus round before it runs without the missing ones."""
+    acceptance_filters: bool = True
+    """Program the buses' acceptance filters (SocketCAN kernel filters, the loopback hub's,
+    an adapter's hardware filters) to the frames this node uses, as CAN firmware does:
+    the node is not woken for other nodes' traffic."""
 
 
 @dataclass
@@ -160,6 +164,8 @@ class Node:
                 active=lambda: self.gains,
             )
             self._diag_id = wire.frame_id(wire.dg_message("DiagRequest", me))
+        self._consensus_ticks = 10
+        self._listen_ids: tuple[int, ...] = ()
         self._names = {
             "meas": wire.dg_message("Measurement", me),
             "cmd": wire.dg_message("Command", me),
@@ -176,7 +182,14 @@ class Node:
     def consensus_ticks(self) -> int:
         if not self.gains:
             return 10
-        return max(1, round(self.gains.timing.consensus_period_s / self.gains.timing.control_period_s))
+        return self._consensus_ticks
+
+    def _derive_timing(self) -> None:
+        """Quantities of the gain set the tick uses (computed once per gain set)."""
+        if self.gains and self.params:
+            t = self.gains.timing
+            self._consensus_ticks = max(1, round(t.consensus_period_s / t.control_period_s))
+            self._listen_ids = self.params.listen_ids
 
     def boot(self) -> None:
         """Load the gain set from the parameter store and enter WaitingForGains or Ready."""
@@ -186,7 +199,36 @@ class Node:
         self.gain_refusal = result.reason
         self.faults = (self.faults & ~(Fault.NO_GAINS | Fault.BAD_GAINS | Fault.FOREIGN_NODE)) | result.fault
         self.law_state = LawState()
+        self._derive_timing()
+        self._configure_acceptance()
         self._update_state()
+
+    def accepted_ids(self) -> dict[str, list[int]]:
+        """Frame IDs this node reads, per bus ("hil", "net"): its measurement and PlantSync;
+        PlantStatus, its diagnostic requests and its in-neighbours' consensus frames."""
+        w, me = self.wire, self.config.node_id
+        hil = [w.frame_id(self._names["meas"]), w.frame_id("PlantSync")]
+        net = [w.frame_id("PlantStatus"), w.frame_id(w.dg_message("DiagRequest", me))]
+        if self.params:
+            net += [w.frame_id(w.dg_message("Consensus", j)) for j in self.params.listen_ids if j != me]
+        return {"hil": hil, "net": net}
+
+    def _configure_acceptance(self) -> None:
+        if not self.config.acceptance_filters:
+            return
+        ids = self.accepted_ids()
+        per_bus = (
+            [(self.hil, ids["hil"] + ids["net"])]
+            if self.hil is self.net
+            else [
+                (self.hil, ids["hil"]),
+                (self.net, ids["net"]),
+            ]
+        )
+        for bus, frame_ids in per_bus:
+            set_filters = getattr(bus, "set_filters", None)
+            if set_filters is not None:
+                set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in frame_ids])
 
     def _update_state(self) -> None:
         previous = self.state
@@ -217,8 +259,7 @@ class Node:
         if not self.params:
             return False
         return any(
-            frame_id == self.wire.frame_id(self.wire.dg_message("Consensus", j))
-            for j in self.params.listen_ids
+            frame_id == self.wire.frame_id(self.wire.dg_message("Consensus", j)) for j in self._listen_ids
         )
 
     def _pu_on_wire(self, y_pu: float) -> float:
@@ -234,7 +275,7 @@ class Node:
             self._on_measurement(frame)
         elif name.endswith("_Consensus"):
             sender = int(name[2 : name.index("_")])
-            if self.params and sender in self.params.listen_ids:
+            if self.params and sender in self._listen_ids:
                 inp = _Input(frame.signals["PerUnitCurrent"], self.clock.now())
                 self._neighbours[sender] = inp
                 self._remember(sender, int(frame.signals["Seq"]), inp)
@@ -284,7 +325,7 @@ class Node:
         now = self.clock.now()
         return [
             j
-            for j in self.params.listen_ids
+            for j in self._listen_ids
             if j in self._neighbours
             and now - self._neighbours[j].received_s <= limit + 1e-12
             and seq not in self._rounds.get(j, {})
@@ -321,7 +362,7 @@ class Node:
             own = self._usable.get(self.config.node_id)
             if own is not None:
                 fresh[self.config.node_id] = own.value
-            for j in self.params.listen_ids:
+            for j in self._listen_ids:
                 heard = self._neighbours.get(j)  # staleness: when this neighbour was last heard
                 age = now - heard.received_s if heard else float("inf")
                 ages[j] = age
@@ -456,7 +497,7 @@ class Node:
             self.on_raw(raw)
             handled += 1
         self.try_tick()
-        if self.diag is not None:
+        if self.diag is not None and not self.diag.idle:
             self.diag.process()
         return handled
 
@@ -482,6 +523,8 @@ class Node:
             self.law_state = LawState()
         self.gains, self.params, self.gain_refusal = request.gains, new, ""
         self.faults &= ~(Fault.NO_GAINS | Fault.BAD_GAINS | Fault.FOREIGN_NODE | Fault.FOREIGN_GRID)
+        self._derive_timing()
+        self._configure_acceptance()
         self._update_state()
         self._publish_status()
         return ""

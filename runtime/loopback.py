@@ -12,10 +12,15 @@ the same way). The client side is a python-can ``BusABC`` registered as the inte
 
 Timestamps are taken by the receiving client (like SocketCAN's receive timestamps); own
 frames are echoed only with ``receive_own_messages=True``, with ``is_rx`` False. A lost
-hub raises ``can.CanOperationError``. This is a development stand-in: real deployments use
-SocketCAN or a real adapter.
+hub raises ``can.CanOperationError``. Acceptance filters (``can_filters`` /
+``set_filters``) are applied in the hub, as SocketCAN applies them in the kernel: a client
+is not woken for frames it does not accept. This is a development stand-in: real
+deployments use SocketCAN or a real adapter.
 
 Transport record (not a CAN layout): u32 arbitration id | u8 flags | u8 dlc | 8 data bytes.
+A record with the control flag set is addressed to the hub, not forwarded: "filters
+follow" (dlc = their count) or one filter (id, u32 mask in data[0:4], data[4] = 0 any /
+1 standard only / 2 extended only).
 """
 
 from __future__ import annotations
@@ -35,7 +40,11 @@ import can
 
 RECORD = struct.Struct("<IBB8s")
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
+FLAG_CONTROL, FLAG_ECHO = 0x40, 0x80
+CTRL_FILTERS, CTRL_FILTER = 1, 2
+ID = struct.Struct("<I")
 DEFAULT_QUEUE = 20_000
+ACK = RECORD.pack(0, FLAG_CONTROL, 0, bytes(8))
 
 
 def _address(channel: str):
@@ -56,18 +65,41 @@ def encode_record(msg: can.Message) -> bytes:
     return RECORD.pack(msg.arbitration_id, flags, len(data), data.ljust(8, b"\0"))
 
 
-def decode_record(raw: bytes, channel: str) -> can.Message:
-    arb, flags, dlc, data = RECORD.unpack(raw)
-    return can.Message(
-        arbitration_id=arb,
-        is_extended_id=bool(flags & FLAG_EXTENDED),
-        is_remote_frame=bool(flags & FLAG_REMOTE),
-        is_error_frame=bool(flags & FLAG_ERROR),
-        dlc=dlc,
-        data=data[:dlc],
-        timestamp=time.time(),
-        channel=channel,
-    )
+def encode_filters(filters) -> bytes:
+    """Control records that replace a client's acceptance filters (none: accept all)."""
+    filters = list(filters or [])
+    out = [
+        RECORD.pack(
+            0, FLAG_CONTROL, CTRL_FILTERS, bytes([len(filters) & 0xFF, len(filters) >> 8]).ljust(8, b"\0")
+        )
+    ]
+    for f in filters:
+        ext = f.get("extended")
+        mode = 0 if ext is None else (2 if ext else 1)
+        data = ID.pack(int(f["can_mask"]) & 0x1FFFFFFF) + bytes([mode])
+        out.append(
+            RECORD.pack(int(f["can_id"]) & 0x1FFFFFFF, FLAG_CONTROL, CTRL_FILTER, data.ljust(8, b"\0"))
+        )
+    return b"".join(out)
+
+
+class _Acceptance:
+    """One client's acceptance filters, as python-can defines them. Filters on exact
+    standard IDs (mask 0x7FF, extended False: what a node sets) become one set lookup."""
+
+    def __init__(self, filters: list[tuple[int, int, int]]) -> None:
+        self.filters = filters
+        exact = all(mask == 0x7FF and mode == 1 for _, mask, mode in filters)
+        self.standard_ids = frozenset(i & 0x7FF for i, _, _ in filters) if exact else None
+
+    def accepts(self, arb: int, flags: int) -> bool:
+        ext = bool(flags & FLAG_EXTENDED)
+        if self.standard_ids is not None:
+            return not ext and arb in self.standard_ids
+        return any(
+            arb & mask == can_id & mask and (mode == 0 or (mode == 2) == ext)
+            for can_id, mask, mode in self.filters
+        )
 
 
 class Hub:
@@ -118,7 +150,14 @@ class Hub:
             conn.setblocking(False)
             if conn.family == socket.AF_INET:
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self.clients[conn] = {"inbuf": b"", "out": bytearray(), "echo": False, "hello": False}
+            self.clients[conn] = {
+                "inbuf": b"",
+                "out": bytearray(),
+                "echo": False,
+                "hello": False,
+                "accept": None,
+                "pending_filters": None,
+            }
             self.selector.register(conn, selectors.EVENT_READ)
 
     def _read(self, sock: socket.socket) -> None:
@@ -141,19 +180,54 @@ class Hub:
             buf = buf[1:]
         n = len(buf) // RECORD.size * RECORD.size
         records, state["inbuf"] = buf[:n], buf[n:]
-        if not records:
+        if records and any(records[k + 4] & FLAG_CONTROL for k in range(0, n, RECORD.size)):
+            records = self._take_control(state, records)
+        n = len(records)
+        if not n:
             return
         self.frames += n // RECORD.size
         for other, ostate in self.clients.items():
             if other is sock and not ostate["echo"]:
                 continue
             payload = records if other is not sock else _mark_echo(records)
+            accept = ostate["accept"]
+            if accept is not None:
+                payload = b"".join(
+                    payload[k : k + RECORD.size]
+                    for k in range(0, n, RECORD.size)
+                    if accept.accepts(ID.unpack_from(payload, k)[0], payload[k + 4])
+                )
+                if not payload:
+                    continue
             out = ostate["out"]
+            size = len(payload)
             room = max(0, (self.queue_bytes - len(out)) // RECORD.size * RECORD.size)
-            if room < n:
-                self.dropped += (n - room) // RECORD.size
+            if room < size:
+                self.dropped += (size - room) // RECORD.size
                 payload = payload[:room]
             out += payload
+
+    @staticmethod
+    def _take_control(state: dict, records: bytes) -> bytes:
+        """Apply the client's control records (its acceptance filters); return the frames."""
+        frames = []
+        for k in range(0, len(records), RECORD.size):
+            arb, flags, kind, data = RECORD.unpack_from(records, k)
+            if not flags & FLAG_CONTROL:
+                frames.append(records[k : k + RECORD.size])
+            elif kind == CTRL_FILTERS:
+                count = data[0] | data[1] << 8
+                state["pending_filters"] = ([], count)
+                if count == 0:
+                    state["accept"], state["pending_filters"] = None, None
+                    state["out"] += ACK
+            elif kind == CTRL_FILTER and state["pending_filters"] is not None:
+                got, count = state["pending_filters"]
+                got.append((arb, ID.unpack_from(data)[0], data[4]))
+                if len(got) == count:
+                    state["accept"], state["pending_filters"] = _Acceptance(got), None
+                    state["out"] += ACK
+        return b"".join(frames)
 
     def _flush(self) -> None:
         for sock, state in list(self.clients.items()):
@@ -190,7 +264,7 @@ def _mark_echo(records: bytes) -> bytes:
     """Mark echoed own frames (bit 7 of the flags byte) so the client sets is_rx False."""
     out = bytearray(records)
     for k in range(0, len(out), RECORD.size):
-        out[k + 4] |= 0x80
+        out[k + 4] |= FLAG_ECHO
     return bytes(out)
 
 
@@ -229,12 +303,27 @@ class LoopbackBus(can.BusABC):
         sock.sendall(b"E" if receive_own_messages else b"N")
         self._sock = sock
         self._buf = b""
-        self._pending: deque[can.Message] = deque()
+        self._pending: deque[tuple[can.Message, bool]] = deque()
+        self._filters_sent = self._filters_acked = 0
         self._closed = False
         super().__init__(channel=channel, **kwargs)
 
     def fileno(self) -> int:
         return self._sock.fileno()
+
+    def _apply_filters(self, filters) -> None:
+        """Acceptance filters run in the hub (frames that do not pass never reach this
+        client); returns once the hub has taken them, as a kernel filter is set synchronously."""
+        try:
+            self._sock.sendall(encode_filters(filters))
+        except OSError as exc:
+            raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+        self._filters_sent += 1
+        deadline = time.monotonic() + 5.0
+        while self._filters_acked < self._filters_sent:
+            if time.monotonic() > deadline:
+                raise can.CanOperationError(f"loopback hub at {self._channel} did not take the filters")
+            self._fill(0.1)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._closed:
@@ -263,14 +352,30 @@ class LoopbackBus(can.BusABC):
             raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
         if not chunk:
             raise can.CanOperationError(f"loopback hub at {self._channel} closed the connection")
-        buf = self._buf + chunk
+        buf = self._buf + chunk if self._buf else chunk
         n = len(buf) // RECORD.size * RECORD.size
-        for k in range(0, n, RECORD.size):
-            rec = buf[k : k + RECORD.size]
-            own = bool(rec[4] & 0x80)
-            msg = decode_record(rec[:4] + bytes([rec[4] & 0x7F]) + rec[5:], self._label)
-            msg.is_rx = not own
-            self._pending.append(msg)
+        stamp = time.time()
+        for arb, flags, dlc, data in RECORD.iter_unpack(buf[:n]):
+            if flags & FLAG_CONTROL:
+                self._filters_acked += 1
+                continue
+            self._pending.append(
+                (
+                    can.Message(
+                        arbitration_id=arb,
+                        is_extended_id=bool(flags & FLAG_EXTENDED),
+                        is_remote_frame=bool(flags & FLAG_REMOTE),
+                        is_error_frame=bool(flags & FLAG_ERROR),
+                        dlc=dlc,
+                        data=data[:dlc],
+                        timestamp=stamp,
+                        channel=self._label,
+                        is_rx=not flags & FLAG_ECHO,
+                        check=False,
+                    ),
+                    self._filters_acked == self._filters_sent,
+                )
+            )
         self._buf = buf[n:]
 
     def _recv_internal(self, timeout: float | None):
@@ -279,7 +384,9 @@ class LoopbackBus(can.BusABC):
             while not self._pending and self._buf:
                 self._fill(timeout)
         if self._pending:
-            return self._pending.popleft(), False
+            # Frames that arrived after the hub took this client's filters were filtered
+            # there (own echoes too, as SocketCAN does); older ones python-can filters.
+            return self._pending.popleft()
         return None, False
 
     def shutdown(self) -> None:

@@ -112,6 +112,19 @@ class PlantProcess:
         self.node_states: dict[int, int] = {}
         self.last_cmd = u_S.copy()
         self._buses = [hil] if hil is net else [hil, net]
+        self._configure_acceptance()
+
+    def _configure_acceptance(self) -> None:
+        """The plant reads the nodes' commands (HIL link) and status frames (microgrid bus)."""
+        cmd = [self.wire.frame_id(n) for n in self.cmd_names]
+        status = [self.wire.frame_id(n) for n in self.status_names]
+        per_bus = (
+            [(self.hil, cmd + status)] if self.hil is self.net else [(self.hil, cmd), (self.net, status)]
+        )
+        for bus, ids in per_bus:
+            set_filters = getattr(bus, "set_filters", None)
+            if set_filters is not None:
+                set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
 
     # --- frames ---------------------------------------------------------------------------
     def _announce(self) -> None:
@@ -156,11 +169,12 @@ class PlantProcess:
             self.record.events += [(k, e) for e in events]
             if k % status_every == 0:
                 self._announce()
-            self.hil.send(self.wire.encode("PlantSync", {"Tick": k, "Mode": mode, "Running": 1}))
-            for name, v, i in zip(self.meas_names, V, I, strict=True):
-                self.hil.send(
-                    self.wire.encode(name, {"Voltage": float(v), "Current": float(i), "Tick": tick16})
-                )
+            frames = [self.wire.encode("PlantSync", {"Tick": k, "Mode": mode, "Running": 1})]
+            frames += [
+                self.wire.encode(name, {"Voltage": float(v), "Current": float(i), "Tick": tick16})
+                for name, v, i in zip(self.meas_names, V, I, strict=True)
+            ]
+            send_all(self.hil, frames)
             got: dict[int, tuple[float, bool]] = {}
             if cfg.mode == "lockstep":
                 end = time.monotonic() + cfg.lockstep_timeout_s

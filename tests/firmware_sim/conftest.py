@@ -68,10 +68,12 @@ def channel():
 
 @pytest.fixture
 def make_node(wire, channel):
-    def build(gain_bytes: bytes | None, node_id: int = 1, mode: str = "lockstep", clock=None):
+    def build(
+        gain_bytes: bytes | None, node_id: int = 1, mode: str = "lockstep", clock=None, filters: bool = True
+    ):
         bus = channel()
         node = Node(
-            NodeConfig(node_id=node_id, mode=mode),
+            NodeConfig(node_id=node_id, mode=mode, acceptance_filters=filters),
             wire,
             bus,
             bus,

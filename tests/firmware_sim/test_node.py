@@ -162,8 +162,21 @@ def test_out_of_range_consensus_is_rejected(make_node, tester, wire, gains_bytes
     assert node.counters.consensus_rejected == 1 and node.faults & Fault.NEIGHBOUR_REJECTED
 
 
-def test_unknown_frames_are_ignored_and_counted(make_node, tester, wire, gains_bytes):
+def test_acceptance_filters_keep_other_traffic_away(make_node, tester, wire, gains_bytes):
     node = make_node(gains_bytes)
+    before = wire.rejects.unknown_id
+    tester.send("DG3_Measurement", {"Voltage": 48.0, "Current": 1.0, "Tick": 1})  # not this node's
+    tester.send_raw(0x123, b"")
+    assert node.poll(0.0) == 0 and wire.rejects.unknown_id == before
+    ids = node.accepted_ids()
+    assert wire.frame_id("DG1_Measurement") in ids["hil"]
+    assert {wire.frame_id(f"DG{j}_Consensus") for j in node.params.listen_ids if j != 1} <= set(ids["net"])
+    _measure(tester, node, 1, 48.0, 12.8)
+    assert tester.expect("DG1_Command")["Safe"] == 0
+
+
+def test_unknown_frames_are_ignored_and_counted(make_node, tester, wire, gains_bytes):
+    node = make_node(gains_bytes, filters=False)  # an adapter without acceptance filters
     before = wire.rejects.unknown_id
     tester.send_raw(0x7FF, b"\x01\x02")
     tester.send_raw(0x123, b"")

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dcmg.grid import Grid
+from dcmg.jit import jit
 from dcmg.model import FloatArray, GridArrays, grid_arrays
 from dcmg.plant import Loads, Plant, PlantState, Topology
 from dcmg.scenario import Scenario, check_against
@@ -52,19 +53,11 @@ class Quantiser:
             current_range_A=(i.minimum, i.maximum),
         )
 
-    @staticmethod
-    def _q(x: FloatArray, scale: float) -> FloatArray:
-        return np.rint(np.asarray(x, dtype=float) / scale) * scale
-
-    @staticmethod
-    def _clip(x: FloatArray, bounds: tuple[float, float]) -> FloatArray:
-        return np.minimum(np.maximum(x, bounds[0]), bounds[1])  # np.clip, without its overhead
-
     def voltage(self, x: FloatArray) -> FloatArray:
-        return self._q(self._clip(x, self.voltage_range_V), self.voltage_scale)
+        return _elementwise(x, self.voltage_scale, *self.voltage_range_V)
 
     def current(self, x: FloatArray) -> FloatArray:
-        return self._q(self._clip(x, self.current_range_A), self.current_scale)
+        return _elementwise(x, self.current_scale, *self.current_range_A)
 
     def per_unit(self, x: float) -> float:
         """A per-unit current as the consensus frame carries it (scalar; round-half-even
@@ -72,8 +65,28 @@ class Quantiser:
         lo, hi = self.per_unit_range
         return round(min(max(x, lo), hi) / self.per_unit_scale) * self.per_unit_scale
 
+    def per_unit_array(self, x: FloatArray) -> FloatArray:
+        """:meth:`per_unit` of every element (the same rounding)."""
+        return _elementwise(x, self.per_unit_scale, *self.per_unit_range)
+
     def command(self, x: FloatArray) -> FloatArray:
-        return self._q(x, self.command_scale)
+        return _elementwise(x, self.command_scale, -np.inf, np.inf)
+
+
+def _elementwise(x, scale: float, lo: float, hi: float):
+    a = np.asarray(x, dtype=float)
+    out = quantise(a.reshape(-1), scale, lo, hi)
+    return out[0] if a.ndim == 0 else out.reshape(a.shape)
+
+
+@jit
+def quantise(x, scale, lo, hi):
+    """Clip to [lo, hi], then round to a multiple of ``scale`` (half to even), elementwise;
+    a new array."""
+    out = np.empty_like(x)
+    for k in range(x.shape[0]):
+        out[k] = np.rint(min(max(x[k], lo), hi) / scale) * scale
+    return out
 
 
 @dataclass
@@ -119,6 +132,14 @@ class LockstepPlant:
         self._disturbance_until = np.full(N, -1.0)
         self._disturbance_A = np.zeros(N)
         self._order = sorted(range(len(self.scenario.event)), key=lambda k: self.scenario.event[k].t_s)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load the compiled kernels now (a pure call, result discarded), so the first tick of
+        a real-time run is not late by the compiler's start-up."""
+        self.plant.advance(self.state, self.pending, self.loads, self.topology)
+        if self.quantiser is not None:
+            self.quantiser.voltage(self.state.V_V)
 
     @property
     def time_s(self) -> float:

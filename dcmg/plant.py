@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
+from dcmg.jit import jit
 from dcmg.model import FloatArray, GridArrays
 
 
@@ -111,7 +112,7 @@ class Plant:
             return last[2]
         g, N = self.grid, self.grid.n_dg
         Phi, Gam = self.discretisation(loads, topo)
-        off = None if all(topo.dg_in_service) else ~np.array(topo.dg_in_service)
+        off = ~np.array(topo.dg_in_service, dtype=np.bool_)
         mats = (Phi, Gam[:, N : 2 * N] / g.L_t_H, Gam[:, :N] / g.C_t_F, off)
         self._cache["last"] = (loads, topo, mats)
         return mats
@@ -138,11 +139,36 @@ class Plant:
         N = g.n_dg
         u_sat = np.minimum(np.maximum(command_V, g.vsc_min_V), g.vsc_max_V)
         Phi, G_u, G_V, off = self._step_matrices(loads, topo)
-        x = state.vector()
         constant = -loads.I_A if disturbance_A is None else disturbance_A - loads.I_A  # [A]
-        drive = G_u @ u_sat  # the held command's part of the forcing, the same every sub-step
-        for _ in range(self.substeps):
-            x = Phi @ x + drive + G_V @ (constant - loads.P_W / x[:N])
-            if off is not None:
-                x[N : 2 * N][off] = 0.0
-        return PlantState(x[:N].copy(), x[N : 2 * N].copy(), x[2 * N :].copy()), u_sat
+        x = integrate(Phi, G_u, G_V, u_sat, constant, loads.P_W, state.vector(), off, self.substeps)
+        return PlantState(x[:N], x[N : 2 * N], x[2 * N :]), u_sat
+
+
+@jit
+def integrate(Phi, G_u, G_V, u_sat, constant, P, x, off, substeps):
+    """``substeps`` exponential-Euler sub-steps with the command held:
+    x ← Φ x + Γ_u sat(u) + Γ_V (−Ī_L − P_L / V + w), converter currents of tripped DGs
+    (``off``) held at zero. Returns the new state vector (a new array)."""
+    n, N = x.shape[0], P.shape[0]
+    drive = np.zeros(n)  # the held command's part of the forcing, the same every sub-step
+    for r in range(n):
+        for c in range(N):
+            drive[r] += G_u[r, c] * u_sat[c]
+    f = np.empty(N)
+    for _ in range(substeps):
+        for c in range(N):
+            f[c] = constant[c] - P[c] / x[c]
+        nxt = np.empty(n)
+        for r in range(n):
+            linear = 0.0
+            for c in range(n):
+                linear += Phi[r, c] * x[c]
+            forced = 0.0
+            for c in range(N):
+                forced += G_V[r, c] * f[c]
+            nxt[r] = linear + drive[r] + forced
+        for c in range(N):
+            if off[c]:
+                nxt[N + c] = 0.0
+        x = nxt
+    return x

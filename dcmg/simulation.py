@@ -23,7 +23,7 @@ import numpy as np
 from dcmg import baseline
 from dcmg.design.operating_point import solve_operating_point
 from dcmg.firmware_sim import droop_law
-from dcmg.firmware_sim.control_law import LawParams, LawState, step
+from dcmg.firmware_sim.control_law import LawParams, law_all, pack_all
 from dcmg.gainfile import GainSet
 from dcmg.grid import Grid, with_design
 from dcmg.lockstep import LockstepPlant, Quantiser
@@ -153,44 +153,13 @@ def simulate(
     out = {name: np.zeros((K, N)) for name in ("V", "I", "cmd", "unl", "app", "integ", "uL", "uG", "pu")}
     out["Il"] = np.zeros((K, L))
     sat = np.zeros((K, N), dtype=bool)
-    states = [LawState() for _ in range(N)]
     ids = [g.node_id for g in gains]
-    published: dict[int, float] = {}  # node id → value sent at the last consensus tick
-    usable: dict[int, float] = {}  # values a neighbour may use (one consensus period old)
     events: list[tuple[int, int]] = []
     droop = baseline.droop_params(grid, gains) if options.controller == "droop" else None
-    d_states = [droop_law.DroopState() for _ in range(N)]
-    d_published: dict[int, tuple[float, float]] = {}
-    d_usable: dict[int, tuple[float, float]] = {}
-    for k in range(K):
-        V, I, applied_events = plant.sample()
-        events += [(k, e) for e in applied_events]
-        if applied_events and options.sharing == "redispatch":
-            params = _redispatch(grid, plant, params)
-        if k % n_c == 0:
-            usable, d_usable = dict(published), dict(d_published)
-        cmds = np.zeros(N)
-        for i in range(N):
-            if droop is not None:
-                cmds[i] = _droop_tick(
-                    droop[i], d_states, i, k, Ts, n_c, V, I, gains[i], d_usable, d_published, out, sat
-                )
-                continue
-            o, states[i] = step(params[i], states[i], float(V[i]), float(I[i]), usable)
-            cmds[i] = o.command_V
-            out["unl"][k, i], out["uL"][k, i], out["uG"][k, i] = o.unlimited_V, o.u_L_V, o.u_G_V
-            out["pu"][k, i] = o.per_unit_current
-            out["integ"][k, i] = states[i].integrator_Vs
-            sat[k, i] = o.saturated
-            if k % n_c == 0:  # as the consensus frame carries it
-                published[ids[i]] = q.per_unit(o.per_unit_current) if q is not None else o.per_unit_current
-        out["V"][k], out["I"][k] = V, I
-        out["cmd"][k] = q.command(cmds) if q is not None else cmds  # as sent on the wire
-        out["Il"][k] = plant.state.I_line_A
-        plant.advance(cmds)
-        out["app"][k] = plant.applied
-        if progress is not None and k % 1000 == 0:
-            progress(k, K)
+    if droop is not None:
+        _run_droop(plant, droop, gains, K, Ts, n_c, out, sat, events, progress)
+    else:
+        _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events, progress)
     traces = Traces(
         t_s=np.arange(K) * Ts,
         V_V=out["V"],
@@ -208,6 +177,64 @@ def simulate(
     )
     how = f"exponential Euler, {options.substeps} sub-steps of {Ts / options.substeps * 1e3:g} ms per {Ts * 1e3:g} ms tick"
     return SimResult(grid, scenario, options, gains, traces, how)
+
+
+def _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events, progress) -> None:
+    """The tick loop of the proposed controllers: every DG's law in one compiled call."""
+    N = len(ids)
+    S, LINKS, SOURCE = pack_all(params, ids)
+    law_out = np.zeros((7, K, N))
+    v, xi = np.zeros(N), np.zeros(N)
+    published, have_published = np.zeros(N), np.zeros(N, dtype=np.bool_)
+    snapshot, fresh = published.copy(), have_published.copy()
+    for k in range(K):
+        V, I, applied_events = plant.sample()
+        events += [(k, e) for e in applied_events]
+        if applied_events and options.sharing == "redispatch":
+            params = _redispatch(grid, plant, params)
+            S, LINKS, SOURCE = pack_all(params, ids)
+        if k % n_c == 0:
+            snapshot[:], fresh[:] = published, have_published
+        law_all(S, LINKS, SOURCE, snapshot, fresh, v, xi, V, I, k, law_out)
+        cmds = law_out[0, k]
+        if k % n_c == 0:  # as the consensus frame carries it
+            published[:] = q.per_unit_array(law_out[4, k]) if q is not None else law_out[4, k]
+            have_published[:] = True
+        out["V"][k], out["I"][k] = V, I
+        out["cmd"][k] = q.command(cmds) if q is not None else cmds  # as sent on the wire
+        out["Il"][k] = plant.state.I_line_A
+        plant.advance(cmds)
+        out["app"][k] = plant.applied
+        if progress is not None and k % 1000 == 0:
+            progress(k, K)
+    out["unl"][:], out["uL"][:], out["uG"][:] = law_out[1], law_out[2], law_out[3]
+    out["pu"][:], out["integ"][:] = law_out[4], law_out[5]
+    sat[:] = law_out[6] != 0.0
+
+
+def _run_droop(plant, droop, gains, K, Ts, n_c, out, sat, events, progress) -> None:
+    """The tick loop of the droop + secondary baseline (one law call per DG)."""
+    N = len(gains)
+    d_states = [droop_law.DroopState() for _ in range(N)]
+    d_published: dict[int, tuple[float, float]] = {}
+    d_usable: dict[int, tuple[float, float]] = {}
+    for k in range(K):
+        V, I, applied_events = plant.sample()
+        events += [(k, e) for e in applied_events]
+        if k % n_c == 0:
+            d_usable = dict(d_published)
+        cmds = np.zeros(N)
+        for i in range(N):
+            cmds[i] = _droop_tick(
+                droop[i], d_states, i, k, Ts, n_c, V, I, gains[i], d_usable, d_published, out, sat
+            )
+        out["V"][k], out["I"][k] = V, I
+        out["cmd"][k] = cmds if plant.quantiser is None else plant.quantiser.command(cmds)
+        out["Il"][k] = plant.state.I_line_A
+        plant.advance(cmds)
+        out["app"][k] = plant.applied
+        if progress is not None and k % 1000 == 0:
+            progress(k, K)
 
 
 def _droop_tick(p, d_states, i, k, Ts, n_c, V, I, gains, usable, published, out, sat) -> float:

@@ -18,14 +18,22 @@ The secondary layer shifts the voltage reference by a PI of the sharing error, c
 from the snapshots of one consensus period ago (this node's own included, so both ends of
 a link see the same difference); with symmetric gains Σ_i δ_i stays zero, so the average
 reference is kept (``dcmg.design.secondary`` designs the gains and links).
+
+The maths is :func:`law_kernel`, compiled by numba (:mod:`dcmg.jit`) and called by
+:func:`step` for one node and by the reference simulation for all DGs of a tick
+(:func:`law_all`) — one implementation, bit-identical in both.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
 
 from dcmg.gainfile import GainSet
+from dcmg.jit import jit
 
 SECONDARY_INTEGRAL_MARGIN = 4.0
 """ξ is bounded at this multiple of the δ limit. Measured on a generated 8-DG grid: with ξ
@@ -116,46 +124,167 @@ def per_unit(params: LawParams, I_t_A: float) -> float:
     return I_t_A / params.rated_current_A
 
 
-def secondary_errors(params: LawParams, y: float, neighbour_pu: Mapping[int, float]) -> tuple[float, float]:
-    """(Σ k_P,ij (y_i − y_j) [V], Σ k_I,ij (y_i − y_j) [V/s]) over the fresh secondary links;
-    y_i is this node's snapshot of the same consensus tick when it has one."""
-    y_sent = neighbour_pu.get(params.node_id, y)
-    e_P = e_I = 0.0
-    for node_id, k_P, k_I in params.secondary_gains:
-        if node_id in neighbour_pu:
-            d = y_sent - neighbour_pu[node_id]
-            e_P += k_P * d
-            e_I += k_I * d
-    return e_P, e_I
+SCALARS = (
+    "V_ref_V",
+    "I_t_ref_A",
+    "u_S_V",
+    "rated_current_A",
+    "k_V",
+    "k_C_ohm",
+    "k_I_per_s",
+    "K_aw",
+    "vsc_min_V",
+    "vsc_max_V",
+    "control_period_s",
+    "secondary_limit_V",
+)
+"""Order of the scalar parameters in :attr:`PackedLaw.scalars`."""
+
+
+@dataclass(frozen=True)
+class PackedLaw:
+    """A :class:`LawParams` as the compiled kernel takes it."""
+
+    scalars: np.ndarray
+    """The parameters named in :data:`SCALARS`, in that order."""
+    listen_ids: tuple[int, ...]
+    links: np.ndarray
+    """One row per listened node: (k_ij [V/pu], k_P,ij [V/pu], k_I,ij [V/(pu·s)], 1 if
+    the node is a consensus in-neighbour else 0)."""
+
+
+@lru_cache(maxsize=1024)
+def pack(params: LawParams) -> PackedLaw:
+    ids = params.listen_ids
+    links = np.zeros((len(ids), 4))
+    row = {j: m for m, j in enumerate(ids)}
+    for j, k in params.neighbour_gains:
+        links[row[j], 0], links[row[j], 3] = k, 1.0
+    for j, k_P, k_I in params.secondary_gains:
+        links[row[j], 1], links[row[j], 2] = k_P, k_I
+    scalars = np.array([getattr(params, name) for name in SCALARS], dtype=float)
+    return PackedLaw(scalars, ids, links)
+
+
+@jit
+def law_kernel(s, links, y_nb, have_nb, y_own, have_own, v, xi, V, I):
+    """One control tick (the equations of the module docstring).
+
+    ``s``: :data:`SCALARS`; ``links``: :attr:`PackedLaw.links`; ``y_nb``/``have_nb``: the
+    listened nodes' per-unit currents and whether each is fresh; ``y_own``/``have_own``:
+    this node's snapshot of the same consensus tick; ``v``, ``xi``: the state.
+    Returns (u_sat, u, u_L, u_G, φ, y, neighbours used, v⁺, ξ⁺).
+    """
+    V_ref, I_ref, u_S, rated, k_V, k_C, k_I, K_aw = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]
+    v_min, v_max, Ts, lim = s[8], s[9], s[10], s[11]
+    y = I / rated
+    y_sent = y_own if have_own else y
+    e_P = 0.0
+    e_I = 0.0
+    u_G = 0.0
+    used = 0
+    for m in range(links.shape[0]):
+        if have_nb[m]:
+            d = y_sent - y_nb[m]
+            e_P += links[m, 1] * d
+            e_I += links[m, 2] * d
+            if links[m, 3] != 0.0:
+                u_G += links[m, 0] * (y - y_nb[m])
+                used += 1
+    delta = min(max(xi - e_P, -lim), lim)
+    e = V - (V_ref + delta)
+    u_L = k_V * e + k_C * (I - I_ref) + k_I * v
+    u = u_S + u_L + u_G
+    u_sat = min(max(u, v_min), v_max)
+    phi = u_sat - u
+    v_next = v + Ts * (e - K_aw * phi)
+    # ξ is bounded far outside the output limit: clipping it at one end of a link breaks
+    # Σ ξ = 0 (the kept average) for good, so it should only ever bound a long windup
+    wide = SECONDARY_INTEGRAL_MARGIN * lim
+    xi_next = min(max(xi - Ts * e_I, -wide), wide)
+    return u_sat, u, u_L, u_G, phi, y, used, v_next, xi_next
+
+
+@jit
+def law_all(S, LINKS, SOURCE, snapshot, fresh, v, xi, V, I, row, out):
+    """One tick of every DG's law, as :func:`step` computes each (the reference simulation).
+
+    ``S`` (N × scalars), ``LINKS`` (N × M × 4, zero-padded) and ``SOURCE`` (N × M: the DG
+    index each link listens to, −1 for padding) are the DGs' :class:`PackedLaw`;
+    ``snapshot``/``fresh``: the consensus values in use (by DG index) and which exist;
+    ``v``, ``xi`` are updated in place; ``out`` (7 × K × N: u_sat, u, u_L, u_G, y, v⁺,
+    saturated) receives row ``row``.
+    """
+    N, M = SOURCE.shape
+    y_nb = np.zeros(M)
+    have = np.zeros(M, dtype=np.bool_)
+    for i in range(N):
+        for m in range(M):
+            j = SOURCE[i, m]
+            have[m] = j >= 0 and fresh[j]
+            y_nb[m] = snapshot[j] if have[m] else 0.0
+        u_sat, u, u_L, u_G, phi, y, _used, v_next, xi_next = law_kernel(
+            S[i], LINKS[i], y_nb, have, snapshot[i], fresh[i], v[i], xi[i], V[i], I[i]
+        )
+        v[i], xi[i] = v_next, xi_next
+        out[0, row, i], out[1, row, i], out[2, row, i], out[3, row, i] = u_sat, u, u_L, u_G
+        out[4, row, i], out[5, row, i], out[6, row, i] = y, v_next, 1.0 if phi != 0.0 else 0.0
+
+
+def pack_all(params: list[LawParams], ids: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S, LINKS, SOURCE) of :func:`law_all` for the DGs with node ids ``ids`` (in order)."""
+    packed = [pack(p) for p in params]
+    M = max([len(q.listen_ids) for q in packed] + [1])
+    S = np.array([q.scalars for q in packed])
+    LINKS = np.zeros((len(params), M, 4))
+    SOURCE = np.full((len(params), M), -1, dtype=np.int64)
+    index = {j: k for k, j in enumerate(ids)}
+    for k, q in enumerate(packed):
+        for m, j in enumerate(q.listen_ids):
+            if j in index:  # a link to a node that is not on the grid carries nothing
+                LINKS[k, m], SOURCE[k, m] = q.links[m], index[j]
+    return S, LINKS, SOURCE
+
+
+def warm_up() -> None:
+    """Load the compiled law now (a pure call on dummy values), as firmware initialises
+    before it enables its control interrupt: the first tick is then on time."""
+    law_kernel(
+        np.ones(len(SCALARS)),
+        np.zeros((1, 4)),
+        np.zeros(1),
+        np.zeros(1, np.bool_),
+        0.0,
+        False,
+        0.0,
+        0.0,
+        1.0,
+        0.0,
+    )
 
 
 def step(
     params: LawParams, state: LawState, V_V: float, I_t_A: float, neighbour_pu: Mapping[int, float]
 ) -> tuple[LawOutput, LawState]:
-    """One control tick. ``neighbour_pu`` holds only *fresh* neighbour values; a missing
-    neighbour contributes nothing (the caller has already expired stale inputs)."""
-    y = per_unit(params, I_t_A)
-    e_P, e_I = secondary_errors(params, y, neighbour_pu)
-    lim = params.secondary_limit_V
-    delta = min(max(state.delta_V - e_P, -lim), lim)
-    e = V_V - (params.V_ref_V + delta)
-    u_L = (
-        params.k_V * e + params.k_C_ohm * (I_t_A - params.I_t_ref_A) + params.k_I_per_s * state.integrator_Vs
+    """One control tick. ``neighbour_pu`` holds only *fresh* neighbour values (and this
+    node's own snapshot under its id); a missing neighbour contributes nothing (the caller
+    has already expired stale inputs)."""
+    p = pack(params)
+    y_nb = np.array([neighbour_pu.get(j, 0.0) for j in p.listen_ids], dtype=float)
+    have = np.array([j in neighbour_pu for j in p.listen_ids], dtype=np.bool_)
+    own = neighbour_pu.get(params.node_id)
+    u_sat, u, u_L, u_G, phi, y, used, v_next, xi_next = law_kernel(
+        p.scalars,
+        p.links,
+        y_nb,
+        have,
+        0.0 if own is None else float(own),
+        own is not None,
+        state.integrator_Vs,
+        state.delta_V,
+        float(V_V),
+        float(I_t_A),
     )
-    u_G = 0.0
-    used = 0
-    for node_id, k in params.neighbour_gains:
-        if node_id in neighbour_pu:
-            u_G += k * (y - neighbour_pu[node_id])
-            used += 1
-    u = params.u_S_V + u_L + u_G
-    u_sat = min(max(u, params.vsc_min_V), params.vsc_max_V)
-    phi = u_sat - u
-    v_next = state.integrator_Vs + params.control_period_s * (e - params.K_aw * phi)
-    # ξ is bounded far outside the output limit: clipping it at one end of a link breaks
-    # Σ ξ = 0 (the kept average) for good, so it should only ever bound a long windup
-    wide = SECONDARY_INTEGRAL_MARGIN * lim
-    delta_next = min(max(state.delta_V - params.control_period_s * e_I, -wide), wide)
     out = LawOutput(
         command_V=u_sat,
         unlimited_V=u,
@@ -164,9 +293,9 @@ def step(
         dead_zone_V=phi,
         per_unit_current=y,
         saturated=phi != 0.0,
-        neighbours_used=used,
+        neighbours_used=int(used),
     )
-    return out, LawState(integrator_Vs=v_next, delta_V=delta_next)
+    return out, LawState(integrator_Vs=v_next, delta_V=xi_next)
 
 
 def safe_command(V_V: float, vsc_min_V: float = 0.0, vsc_max_V: float = 65.0) -> float:

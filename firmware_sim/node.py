@@ -32,7 +32,7 @@ from typing import Literal
 import can
 import numpy as np
 
-from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, safe_command, step
+from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, safe_command, step, warm_up
 from dcmg.firmware_sim.diagnostics import Activation, DiagServer
 from dcmg.firmware_sim.faults import FAULT_INFO, Fault
 from dcmg.firmware_sim.gain_store import grid_matches, load_gains
@@ -193,6 +193,7 @@ class Node:
 
     def boot(self) -> None:
         """Load the gain set from the parameter store and enter WaitingForGains or Ready."""
+        warm_up()
         result = load_gains(self.store, self.config.node_id)
         self.gains = result.gains
         self.params = LawParams.from_gains(result.gains) if result.gains else None

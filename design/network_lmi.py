@@ -176,7 +176,9 @@ def _solve_once(net: NetworkData, options: GlobalOptions, weights: FloatArray, s
     gamma_sq = cp.Variable(name="gamma_sq")
     off = cp.Variable((N, N), name="Q_offdiag")
     Q = off - cp.diag(cp.sum(off, axis=1))  # zero row sums: consensus vanishes at equal sharing
-    cons = [p >= 1e-3, p_bar >= 1e-3, cp.sum(p) + cp.sum(p_bar) <= 1e3, gamma_sq >= 0]
+    # Each multiplier bounded on its own: a bound on their sum (used before) made the LMI
+    # infeasible beyond ~40 DGs, where the multipliers needed (≈ 14 … 17 each) add up to more.
+    cons = [p >= 1e-3, p_bar >= 1e-3, p <= 1e3, p_bar <= 1e3, gamma_sq >= 0]
     cons += [gamma_sq <= options.gamma_sq_max, cp.multiply(1 - support, off) == 0]
     phi = _phi(net, options, p, p_bar, Q, gamma_sq, cp)
     if options.consensus:
@@ -240,7 +242,8 @@ def design_global(net: NetworkData, options: GlobalOptions = GlobalOptions()) ->
     elapsed = 0.0
     result = None
     status = "not solved"
-    for _ in range(max(1, options.reweight_iterations)):
+    # Without the consensus channel there are no links to re-weight or prune: one solve.
+    for _ in range(max(1, options.reweight_iterations) if options.consensus else 1):
         status, result, dt = _solve_once(net, options, weights, support)
         elapsed += dt
         if result is None:
@@ -256,9 +259,11 @@ def design_global(net: NetworkData, options: GlobalOptions = GlobalOptions()) ->
     np.fill_diagonal(k, 0.0)
     kmax = np.abs(k).max()
     keep = (np.abs(k) > options.prune_relative * kmax) if kmax > 1e-9 else np.zeros_like(k, dtype=bool)
-    polish = GlobalOptions(**{**options.__dict__, "reweight_iterations": 1})
-    status, polished, dt = _solve_once(net, polish, np.zeros((N, N)), keep.astype(float))
-    elapsed += dt
+    polished = None
+    if options.consensus:
+        polish = GlobalOptions(**{**options.__dict__, "reweight_iterations": 1})
+        status, polished, dt = _solve_once(net, polish, np.zeros((N, N)), keep.astype(float))
+        elapsed += dt
     if polished is not None:
         result = polished
         support = keep.astype(float)

@@ -191,9 +191,8 @@ TAU_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 def certify_layer(net: ExtendedNetwork, a: FloatArray, theta: float, gamma_sq_max: float = 1e4):
     """(P, λ, τ, γ²) with the smallest γ² found, or None.
 
-    Multipliers: uniform λ and τ from a log grid, kept if the Riccati storage exists at
-    ``gamma_sq_max``; γ² is bisected coarsely (log scale) for each kept pair and finely for
-    the best one. A full SDP over
+    Multipliers: uniform λ and τ from a log grid; γ² is bisected coarsely (log scale) for
+    each pair that beats the best so far and finely for the best one. A full SDP over
     P, λ, τ gives a slightly smaller γ on small grids but its cost grows with the sixth
     power of the state dimension (Clarabel: 0.8 s at 4 DGs, 43 s at 8 DGs)."""
     N = net.N
@@ -207,20 +206,31 @@ def certify_layer(net: ExtendedNetwork, a: FloatArray, theta: float, gamma_sq_ma
                 hi = mid
         return hi
 
-    top = np.log(gamma_sq_max)
-    coarse = []
+    # Incumbent search: a pair is bisected only if it beats the best γ² so far by one
+    # coarse step (one Riccati equation to find out), so most pairs cost a single solve.
+    bottom, top = np.log(1e-6), np.log(gamma_sq_max)
+    step = (top - bottom) / 2**8
+    best = None
+    hi = top + step
     for lam_v in LAMBDA_GRID:
         for tau_v in TAU_GRID:
             lam, tau = np.full(N, lam_v), np.full(N, tau_v)
-            if riccati_storage(net, a, lam, tau, gamma_sq_max, theta) is not None:
-                coarse.append((bisect(lam, tau, np.log(1e-6), top, 8), lam, tau))
-    if not coarse:
+            if riccati_storage(net, a, lam, tau, float(np.exp(hi - step)), theta) is None:
+                continue
+            hi = _coarse_bisect(bisect, lam, tau, bottom, hi - step, step)
+            best = (lam, tau)
+    if best is None:
         return None
-    hi, lam, tau = min(coarse, key=lambda c: c[0])
-    step = (top - np.log(1e-6)) / 2**8
+    lam, tau = best
     g = float(np.exp(bisect(lam, tau, hi - step, hi, 12)))
-    best = (riccati_storage(net, a, lam, tau, g, theta), lam, tau, g)
-    return best
+    return riccati_storage(net, a, lam, tau, g, theta), lam, tau, g
+
+
+def _coarse_bisect(bisect, lam, tau, bottom: float, feasible: float, step: float) -> float:
+    """Smallest point of the coarse grid (spacing ``step`` from ``bottom``) at or below the
+    feasible log γ² where the storage exists."""
+    steps = max(0, int(np.ceil(np.log2(max((feasible - bottom) / step, 1.0)))))
+    return bisect(lam, tau, feasible - step * 2**steps, feasible, steps)
 
 
 def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
@@ -236,6 +246,29 @@ def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
     return float(np.sqrt(max(np.trace(C @ X @ C.T), 0.0)))
 
 
+SCREEN_ABOVE = 40
+"""Beyond this many open candidate links, a round of the topology search scores exactly
+only the :data:`SCREENED` links the H2 gradient ranks best (two Lyapunov equations for
+all candidates instead of one per candidate)."""
+SCREENED = 4
+
+
+def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
+    """∂(H2²)/∂a_l for every candidate link: 2 tr(Y A_l X), with X the controllability
+    Gramian of the disturbances and Y the observability Gramian of the filtered sharing
+    error (inf everywhere when the loop is not stable)."""
+    s = np.sqrt(net.cpl_low_S * net.cpl_high_S)
+    A = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
+    if np.max(np.linalg.eigvals(A).real) >= 0.0:
+        return np.full(len(net.links), np.inf)
+    B = net.B_w[:, : net.N]
+    C = net.C_z[net.N :]
+    X = solve_continuous_lyapunov(A, -B @ B.T)
+    Y = solve_continuous_lyapunov(A.T, -C.T @ C)
+    M = (X @ Y).T
+    return np.array([2.0 * float(np.sum(Al * M)) for Al in net.A_link])
+
+
 def select_topology(
     net: ExtendedNetwork,
     costs: FloatArray,
@@ -247,7 +280,8 @@ def select_topology(
 
     Starts from the cheapest connected topology (the minimum spanning tree of the link
     costs) and adds, one at a time, the link that lowers J most while the sampled loop
-    stays stable; stops when no addition lowers J. Each trial is one Lyapunov equation."""
+    stays stable; stops when no addition lowers J. Each trial is one Lyapunov equation;
+    on large candidate sets the trials are screened by the gradient of H2²."""
     a = minimum_spanning_tree(net.N, net.links, costs)
 
     def score(weights: FloatArray) -> float:
@@ -257,7 +291,11 @@ def select_topology(
     best = score(a)
     while True:
         trials = []
-        for k in np.flatnonzero(a == 0.0):
+        open_links = np.flatnonzero(a == 0.0)
+        if len(open_links) > SCREEN_ABOVE:
+            predicted = options.cost_gamma * sharing_h2_gradient(net, a) + options.cost_weight * costs
+            open_links = open_links[np.argsort(predicted[open_links], kind="stable")[:SCREENED]]
+        for k in open_links:
             b = a.copy()
             b[k] = 1.0
             trials.append((score(b), int(k), b))

@@ -124,3 +124,43 @@ def test_generated_8_dg_grid_shares_within_one_percent():
     for w in metrics.windows:
         assert w.sharing_spread < 0.01, w.label
         assert w.mean_voltage_error < 0.001 * 48.0, w.label
+
+
+def test_h2_gradient_matches_finite_differences(result):
+    """The gradient that screens topology trials on large grids is ∂(H2²)/∂a."""
+    from dcmg.design.secondary import sharing_h2, sharing_h2_gradient
+
+    arr = result.arrays
+    full = tuple((i, j) for i in range(4) for j in range(i + 1, 4))
+    net = build_extended(
+        result.plants,
+        result.local,
+        arr.incidence,
+        arr.R_line_ohm,
+        arr.L_line_H,
+        full,
+        SecondaryGains(10.0, 200.0),
+    )
+    a = np.array([1.0, 0.0, 1.0, 0.5, 1.0, 0.0])
+    grad = sharing_h2_gradient(net, a)
+    h = 1e-5
+    for k in range(len(full)):
+        up, down = a.copy(), a.copy()
+        up[k] += h
+        down[k] -= h
+        fd = (sharing_h2(net, up) ** 2 - sharing_h2(net, down) ** 2) / (2 * h)
+        assert grad[k] == pytest.approx(fd, rel=1e-4, abs=1e-9)
+    assert np.any(grad < 0)  # some link would lower the sharing error
+
+
+def test_screened_topology_search_stays_close_to_the_exhaustive_one(result, monkeypatch):
+    from dcmg.design import secondary
+
+    grid = result.grid
+    theta = result.local_options.saturation_theta
+    exhaustive = sharing_layer(grid, result.arrays, result.plants, result.local, theta, cost_weight=0.03)
+    monkeypatch.setattr(secondary, "SCREEN_ABOVE", 0)
+    monkeypatch.setattr(secondary, "SCREENED", 1)
+    screened = sharing_layer(grid, result.arrays, result.plants, result.local, theta, cost_weight=0.03)
+    assert screened.gamma <= 1.25 * exhaustive.gamma
+    assert abs(len(screened.links) - len(exhaustive.links)) <= 1

@@ -190,7 +190,9 @@ def _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events
     for k in range(K):
         V, I, applied_events = plant.sample()
         events += [(k, e) for e in applied_events]
-        if applied_events and options.sharing == "redispatch":
+        if options.sharing == "redispatch" and (
+            applied_events or k == 0
+        ):  # the supervisor dispatches at start too
             params = _redispatch(grid, plant, params)
             S, LINKS, SOURCE = pack_all(params, ids)
         if k % n_c == 0:

@@ -229,13 +229,30 @@ def _solve_robustly(problem: cp.Problem, solver: str) -> str:
 
 def design_global(net: NetworkData, options: GlobalOptions = GlobalOptions()) -> GlobalDesign:
     """Co-design consensus gains and topology; returns a design that the numerical check
-    of :func:`global_lmi_matrix` confirms (λ_min > 0).
+    of :func:`global_lmi_matrix` confirms (λ_min > 0). When the solver's answer misses that
+    check by its own inaccuracy (measured at 48 DGs: "optimal_inaccurate", λ_min = −1e-7
+    against a margin of 1e-7), it is solved again with a 10× and then 100× larger margin.
 
     Raises
     ------
     InfeasibleDesign
         When the LMI has no certified solution even with every allowed link.
     """
+    failure: InfeasibleDesign | None = None
+    for strictness in (1.0, 10.0, 100.0):
+        try:
+            return _design_global(
+                net, GlobalOptions(**{**options.__dict__, "margin": options.margin * strictness})
+            )
+        except InfeasibleDesign as exc:
+            failure = failure or exc
+            if "assembled matrix" not in str(exc):
+                break  # the solver found no point at all: more strictness will not help
+    assert failure is not None
+    raise failure
+
+
+def _design_global(net: NetworkData, options: GlobalOptions) -> GlobalDesign:
     N = net.incidence.shape[0]
     support = net.allowed.copy()
     weights = np.ones((N, N))

@@ -110,3 +110,16 @@ def test_generated_8dg_grid_is_certified():
     result = run_design(random_grid(8, seed=2))
     cert = certify(result, samples=5_000)
     assert cert.passed, [c.name for c in cert.failures()]
+
+
+def test_network_lmi_solves_beyond_forty_dgs():
+    """Regression: a bound on the *sum* of the storage multipliers made the network LMI
+    infeasible beyond ~40 DGs (each multiplier needs 14 … 17). Each is bounded on its own."""
+    from dcmg.design.network_lmi import global_lmi_matrix
+    from dcmg.grid import with_design
+
+    grid = with_design(random_grid(48, seed=1), sharing_layer=False)
+    result = run_design(grid)
+    glob = result.global_design
+    assert glob.p.sum() + glob.p_bar.sum() > 1e3  # the old normalisation could not hold it
+    assert np.linalg.eigvalsh(global_lmi_matrix(result.network, result.global_options, glob)).min() > 0

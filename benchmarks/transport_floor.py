@@ -21,14 +21,10 @@ from pathlib import Path
 
 import can
 
-from dcmg.firmware_sim.hal import recv_any
+from dcmg.firmware_sim.hal import accept_only, recv_any
 from dcmg.runtime.loopback import Hub, LoopbackBus
 
 MEAS, CMD = 0x100, 0x200
-
-
-def _only(ids: list[int]) -> list[dict]:
-    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
 
 def _serve(path: str, stop) -> None:
@@ -38,7 +34,8 @@ def _serve(path: str, stop) -> None:
 
 
 def _node(path: str, i: int, ticks: int) -> None:
-    bus = LoopbackBus(path, can_filters=_only([MEAS + i]))
+    bus = LoopbackBus(path)
+    accept_only(bus, [MEAS + i])
     reply = can.Message(arbitration_id=CMD + i, data=bytes(8), is_extended_id=False)
     done = 0
     while done < ticks:
@@ -67,7 +64,8 @@ def run(n: int, ticks: int, logger: bool) -> float:
     procs += [mp.Process(target=_node, args=(path, i, ticks)) for i in range(n)]
     for p in procs[1:]:
         p.start()
-    plant = LoopbackBus(path, can_filters=_only([CMD + i for i in range(n)]))
+    plant = LoopbackBus(path)
+    accept_only(plant, [CMD + i for i in range(n)])
     time.sleep(1.0)  # every client connected and filtered
     meas = [can.Message(arbitration_id=MEAS + i, data=bytes(8), is_extended_id=False) for i in range(n)]
     t0 = time.perf_counter()

@@ -190,9 +190,8 @@ def _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events
     for k in range(K):
         V, I, applied_events = plant.sample()
         events += [(k, e) for e in applied_events]
-        if options.sharing == "redispatch" and (
-            applied_events or k == 0
-        ):  # the supervisor dispatches at start too
+        # the supervisor re-dispatches at every event, and for the loads at start
+        if options.sharing == "redispatch" and (applied_events or k == 0):
             params = _redispatch(grid, plant, params)
             S, LINKS, SOURCE = pack_all(params, ids)
         if k % n_c == 0:
@@ -202,13 +201,7 @@ def _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events
         if k % n_c == 0:  # as the consensus frame carries it
             published[:] = q.per_unit_array(law_out[4, k]) if q is not None else law_out[4, k]
             have_published[:] = True
-        out["V"][k], out["I"][k] = V, I
-        out["cmd"][k] = q.command(cmds) if q is not None else cmds  # as sent on the wire
-        out["Il"][k] = plant.state.I_line_A
-        plant.advance(cmds)
-        out["app"][k] = plant.applied
-        if progress is not None and k % 1000 == 0:
-            progress(k, K)
+        _record_and_advance(plant, k, V, I, cmds, out, progress, K)
     out["unl"][:], out["uL"][:], out["uG"][:] = law_out[1], law_out[2], law_out[3]
     out["pu"][:], out["integ"][:] = law_out[4], law_out[5]
     sat[:] = law_out[6] != 0.0
@@ -230,13 +223,18 @@ def _run_droop(plant, droop, gains, K, Ts, n_c, out, sat, events, progress) -> N
             cmds[i] = _droop_tick(
                 droop[i], d_states, i, k, Ts, n_c, V, I, gains[i], d_usable, d_published, out, sat
             )
-        out["V"][k], out["I"][k] = V, I
-        out["cmd"][k] = cmds if plant.quantiser is None else plant.quantiser.command(cmds)
-        out["Il"][k] = plant.state.I_line_A
-        plant.advance(cmds)
-        out["app"][k] = plant.applied
-        if progress is not None and k % 1000 == 0:
-            progress(k, K)
+        _record_and_advance(plant, k, V, I, cmds, out, progress, K)
+
+
+def _record_and_advance(plant, k, V, I, cmds, out, progress, K) -> None:
+    """Record tick k's samples and commands (as sent on the wire), then integrate the plant."""
+    out["V"][k], out["I"][k] = V, I
+    out["cmd"][k] = cmds if plant.quantiser is None else plant.quantiser.command(cmds)
+    out["Il"][k] = plant.state.I_line_A
+    plant.advance(cmds)
+    out["app"][k] = plant.applied
+    if progress is not None and k % 1000 == 0:
+        progress(k, K)
 
 
 def _droop_tick(p, d_states, i, k, Ts, n_c, V, I, gains, usable, published, out, sat) -> float:

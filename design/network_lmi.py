@@ -238,21 +238,22 @@ def design_global(net: NetworkData, options: GlobalOptions = GlobalOptions()) ->
     InfeasibleDesign
         When the LMI has no certified solution even with every allowed link.
     """
-    failure: InfeasibleDesign | None = None
+    first = None
     for strictness in (1.0, 10.0, 100.0):
-        try:
-            return _design_global(
-                net, GlobalOptions(**{**options.__dict__, "margin": options.margin * strictness})
-            )
-        except InfeasibleDesign as exc:
-            failure = failure or exc
-            if "assembled matrix" not in str(exc):
-                break  # the solver found no point at all: more strictness will not help
-    assert failure is not None
-    raise failure
+        strict = GlobalOptions(**{**options.__dict__, "margin": options.margin * strictness})
+        design = _design_global(net, strict)  # raises when the solver finds no point at all
+        lam = float(np.linalg.eigvalsh(global_lmi_matrix(net, options, design)).min())
+        if lam > 0:
+            return design
+        first = first or (design.status, lam)
+    raise InfeasibleDesign(
+        f"global LMI: the solver reported {first[0]!r} but the assembled matrix has λ_min = {first[1]:.3g} ≤ 0 "
+        "(also with 10× and 100× the margin)"
+    )
 
 
 def _design_global(net: NetworkData, options: GlobalOptions) -> GlobalDesign:
+    """One co-design at the given margin (not yet checked)."""
     N = net.incidence.shape[0]
     support = net.allowed.copy()
     weights = np.ones((N, N))
@@ -302,9 +303,4 @@ def _design_global(net: NetworkData, options: GlobalOptions) -> GlobalDesign:
         status=status,
         solve_time_s=elapsed,
     )
-    lam = float(np.linalg.eigvalsh(global_lmi_matrix(net, options, design)).min())
-    if lam <= 0:
-        raise InfeasibleDesign(
-            f"global LMI: the solver reported {status!r} but the assembled matrix has λ_min = {lam:.3g} ≤ 0"
-        )
     return design

@@ -90,6 +90,14 @@ class MemoryParameterStore:
         self.data = bytes(data)
 
 
+def accept_only(bus: BusPort, frame_ids: list[int]) -> None:
+    """Program ``bus``'s acceptance filters to exactly these standard frame IDs, where the
+    bus has filters (python-can: SocketCAN kernel filters, the loopback hub's, an adapter's)."""
+    set_filters = getattr(bus, "set_filters", None)
+    if set_filters is not None:
+        set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in frame_ids])
+
+
 def recv_any(buses: list[BusPort], timeout: float) -> list[can.Message]:
     """Frames waiting on any of ``buses``: waits up to ``timeout`` for the first one, then
     drains without waiting. Uses ``select`` on the buses' file descriptors when they have

@@ -36,7 +36,7 @@ from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, safe_c
 from dcmg.firmware_sim.diagnostics import Activation, DiagServer
 from dcmg.firmware_sim.faults import FAULT_INFO, Fault
 from dcmg.firmware_sim.gain_store import grid_matches, load_gains
-from dcmg.firmware_sim.hal import BusPort, Clock, ParameterStore, recv_any
+from dcmg.firmware_sim.hal import BusPort, Clock, ParameterStore, accept_only, recv_any
 from dcmg.firmware_sim.states import NodeState, next_state
 from dcmg.gainfile import GainSet, short_checksum
 from dcmg.wire import Frame, Wire
@@ -218,18 +218,11 @@ class Node:
         if not self.config.acceptance_filters:
             return
         ids = self.accepted_ids()
-        per_bus = (
-            [(self.hil, ids["hil"] + ids["net"])]
-            if self.hil is self.net
-            else [
-                (self.hil, ids["hil"]),
-                (self.net, ids["net"]),
-            ]
-        )
-        for bus, frame_ids in per_bus:
-            set_filters = getattr(bus, "set_filters", None)
-            if set_filters is not None:
-                set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in frame_ids])
+        if self.hil is self.net:
+            accept_only(self.hil, ids["hil"] + ids["net"])
+        else:
+            accept_only(self.hil, ids["hil"])
+            accept_only(self.net, ids["net"])
 
     def _update_state(self) -> None:
         previous = self.state

@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 
 from dcmg.design.operating_point import solve_operating_point
-from dcmg.firmware_sim.hal import BusPort, recv_any
+from dcmg.firmware_sim.hal import BusPort, accept_only, recv_any
 from dcmg.grid import Grid, grid_hash
 from dcmg.lockstep import LockstepPlant, Quantiser
 from dcmg.model import grid_arrays
@@ -118,13 +118,11 @@ class PlantProcess:
         """The plant reads the nodes' commands (HIL link) and status frames (microgrid bus)."""
         cmd = [self.wire.frame_id(n) for n in self.cmd_names]
         status = [self.wire.frame_id(n) for n in self.status_names]
-        per_bus = (
-            [(self.hil, cmd + status)] if self.hil is self.net else [(self.hil, cmd), (self.net, status)]
-        )
-        for bus, ids in per_bus:
-            set_filters = getattr(bus, "set_filters", None)
-            if set_filters is not None:
-                set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
+        if self.hil is self.net:
+            accept_only(self.hil, cmd + status)
+        else:
+            accept_only(self.hil, cmd)
+            accept_only(self.net, status)
 
     # --- frames ---------------------------------------------------------------------------
     def _announce(self) -> None:

@@ -134,6 +134,20 @@ class VscDefaults(BaseModel):
     supply_V: float = Field(120.0, gt=0, description="converter DC supply voltage [V] (informative)")
 
 
+class LoadEnvelope(BaseModel):
+    """The loads the design must be stable for, as multiples of each DG's nominal load.
+
+    The impedance loads may drop from nominal to ``impedance_min`` × nominal and the
+    constant-power loads range over [``power_min``, ``power_max``] × nominal; the gains are
+    placed for the worst corner and the sharing layer is certified over all of it."""
+
+    model_config = _FROZEN
+
+    impedance_min: float = Field(0.0, ge=0, le=1, description="smallest impedance load [× nominal]")
+    power_min: float = Field(0.0, ge=0, le=1, description="smallest constant-power load [× nominal]")
+    power_max: float = Field(2.0, ge=1, description="largest constant-power load [× nominal]")
+
+
 class DesignOptions(BaseModel):
     """Options of the offline designer and the node timing."""
 
@@ -159,6 +173,9 @@ class DesignOptions(BaseModel):
         0.01,
         ge=0,
         description="weight w_c of the communication cost against the sharing H2² in the sharing layer's topology",
+    )
+    load_envelope: LoadEnvelope = Field(
+        default_factory=LoadEnvelope, description="loads the design is placed and certified for"
     )
 
 

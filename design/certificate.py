@@ -233,7 +233,6 @@ def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Gene
     """The checks of the sharing layer (see the module docstring) and its figures."""
     sec = result.secondary
     assert sec is not None
-    theta = result.local_options.saturation_theta
     phys = rebuilt_network(result)
     net, a = scaled(phys), sec.weights
     checks = []
@@ -249,7 +248,7 @@ def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Gene
         )
     )
     sec = dataclasses.replace(sec, network=net)  # everything below uses the rebuilt model
-    M = certificate_matrix(sec, theta)
+    M = certificate_matrix(sec)
     checks.append(
         _check("sharing layer: network LMI λ_max", float(np.linalg.eigvalsh((M + M.T) / 2).max()), 0.0, "<")
     )
@@ -265,13 +264,24 @@ def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Gene
     A = net.A_linear(a)
     slowest = float(np.max(np.linalg.eigvals(A).real))
     checks.append(_check("sharing layer: linearised loop max Re λ", slowest, 0.0, "<"))
-    s = np.sqrt(net.cpl_low_S * net.cpl_high_S)
+    s = net.cpl_nominal_S
     A_full = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
     peak = hinf_norm(A_full, net.B_w, net.C_z)[0] if slowest < 0 else np.inf
     checks.append(_check("sharing layer: H∞ norm w → z vs its γ", peak, sec.gamma * (1 + 1e-6), "<="))
     T_s, T_c = result.grid.design.control_period_s, result.grid.design.consensus_period_s
-    decay, decay_movable = sampled_decay_per_s(phys, a, sec.gains, T_s, max(1, round(T_c / T_s)))
+    n_c = max(1, round(T_c / T_s))
+    decay, decay_movable = sampled_decay_per_s(phys, a, sec.gains, T_s, n_c)
     checks.append(_check(f"sharing layer: sampled-data decay at T_c = {T_c:g} s", decay, 0.0, "<"))
+    for end, slope in (("light", phys.cpl_low_S), ("heavy", phys.cpl_high_S)):
+        at_end = dataclasses.replace(phys, cpl_nominal_S=slope)
+        checks.append(
+            _check(
+                f"sharing layer: sampled-data decay at the {end} end of the load envelope",
+                sampled_decay_per_s(at_end, a, sec.gains, T_s, n_c)[0],
+                0.0,
+                "<",
+            )
+        )
     modes = classify_modes(phys, phys.A_linear(a))
     extra = {
         "slowest_per_s": slowest,
@@ -302,13 +312,15 @@ def rebuilt_network(result: DesignResult) -> ExtendedNetwork:
 
 def sharing_dissipation_margin(result: DesignResult, samples: int, rng: np.random.Generator) -> float:
     """min over samples of −(V̇ + zᵀz − γ²|w|²) / |ζ|², from the dynamics of the scaled
-    model with the true CPL secant and the true dead-zone, inside the certified region."""
+    model with the true CPL secant and the true dead-zone, inside the certified region.
+    Each sample draws its loads from the envelope: impedance loads z·Y, CPLs p·P."""
     sec = result.secondary
     assert sec is not None
     net, a = scaled(rebuilt_network(result)), sec.weights
     op, arr, grid = result.operating_point, result.arrays, result.grid
     A, Ku = net.A(a), net.Ku(a)
-    theta = result.local_options.saturation_theta
+    theta = sec.theta
+    env = grid.design.load_envelope
     V_e = op.V_ref_V
     lo_h, hi_h = op.headroom_low_V, op.headroom_high_V
     region = np.minimum(lo_h, hi_h) / (1.0 - theta)
@@ -326,7 +338,9 @@ def sharing_dissipation_margin(result: DesignResult, samples: int, rng: np.rando
         x, w, dV, u = x[inside], w[inside], dV[inside], u[inside]
         if x.shape[0] == 0:
             continue
-        q = -(arr.P_load_W / (V_e + dV) - arr.P_load_W / V_e)  # CPL's negative-conductance current
+        p = rng.uniform(env.power_min, env.power_max, dV.shape) * arr.P_load_W
+        z_drop = (1.0 - rng.uniform(env.impedance_min, 1.0, dV.shape)) * arr.Y_load_S
+        q = -(p / (V_e + dV) - p / V_e) + z_drop * dV  # extra current relative to the nominal Y
         phi = np.clip(u, -lo_h, hi_h) - u
         dx = x @ A.T + q @ net.B_q.T + phi @ net.B_phi.T + w @ net.B_w.T
         Vdot = 2 * np.einsum("bi,ij,bj->b", x, sec.P, dx)

@@ -133,6 +133,7 @@ def report_data(result: DesignResult, certificate: Certificate, gains: tuple[Gai
                 "poles_per_s": [[_f(p.real), _f(p.imag)] for p in d.poles_per_s],
                 "command_region_V": d.command_region_V,
                 "cpl_sector_S": [p.cpl.low_S, p.cpl.high_S],
+                "load_envelope_sector_S": [p.load_sector.low_S, p.load_sector.high_S],
             }
             for d, p in zip(result.local, result.plants, strict=True)
         ],
@@ -186,6 +187,13 @@ def _sharing_data(result: DesignResult) -> dict[str, Any] | None:
         "cost_weight": g.design.link_cost_weight,
         "graph_mode": g.design.graph,
         "sampled_decay_per_s": sec.sampled_decay_controllable_per_s,
+        "theta": sec.theta,
+        "load_envelope": g.design.load_envelope.model_dump(),
+        "voltage_loop": {
+            "natural_frequency_per_s": result.local_options.natural_frequency_per_s,
+            "damping": result.local_options.damping,
+            "integral_pole_per_s": result.local_options.integral_pole_per_s,
+        },
     }
 
 
@@ -201,7 +209,22 @@ def _sharing_lines(sh: dict[str, Any] | None) -> list[str]:
         f"per link; links ({sh['graph_mode']} graph, cost weight {sh['cost_weight']:g}): {links}; "
         f"communication cost {sh['communication_cost']:.4g}; certified L2 gain to the filtered sharing error "
         f"γ = {sh['gamma']:.4g}; sampled-data decay (mesh modes apart) {sh['sampled_decay_per_s']:.3g} 1/s.",
+        "",
+        _envelope_line(sh),
     ]
+
+
+def _envelope_line(sh: dict[str, Any]) -> str:
+    env, loop = sh.get("load_envelope"), sh.get("voltage_loop")
+    if env is None or loop is None:
+        return ""
+    return (
+        f"Load envelope: impedance loads {env['impedance_min']:g}–1 × nominal, constant-power loads "
+        f"{env['power_min']:g}–{env['power_max']:g} × nominal. Voltage loop placed for its worst corner: "
+        f"ω_n = {loop['natural_frequency_per_s']:g} rad/s, ζ = {loop['damping']:g}, "
+        f"ω_i = {loop['integral_pole_per_s']:g} rad/s. The sharing layer is certified over the envelope "
+        f"with the dead-zone sector θ = {sh['theta']:g}."
+    )
 
 
 def report_markdown(data: dict[str, Any]) -> str:

@@ -76,8 +76,11 @@ class ExtendedNetwork:
     """ξ = U η."""
     cpl_low_S: FloatArray
     cpl_high_S: FloatArray
+    """Sector of q_i: the load envelope's negative conductance relative to Y [S]."""
     cycle_basis: FloatArray
     """Columns span the line currents that inject nothing at any node (B i = 0)."""
+    cpl_nominal_S: FloatArray
+    """The CPL's slope at the nominal loads (geometric mean of its nominal sector) [S]."""
 
     @property
     def n(self) -> int:
@@ -91,8 +94,8 @@ class ExtendedNetwork:
 
     def A_linear(self, a: FloatArray, cpl_slope_S: FloatArray | None = None) -> FloatArray:
         """Unsaturated loop (performance filter excluded) with the CPL at a fixed slope
-        (default: its equilibrium slope, the geometric mean of the sector bounds)."""
-        s = np.sqrt(self.cpl_low_S * self.cpl_high_S) if cpl_slope_S is None else cpl_slope_S
+        (default: its slope at the nominal loads, :attr:`cpl_nominal_S`)."""
+        s = self.cpl_nominal_S if cpl_slope_S is None else cpl_slope_S
         full = self.A(a) + self.B_q @ np.diag(s) @ self.C_V
         return full[: self.n_phys, : self.n_phys]
 
@@ -184,9 +187,10 @@ def build_extended(
         C_V=C_V,
         C_y=C_y,
         U=U,
-        cpl_low_S=np.array([d.cpl.low_S for d in plants]),
-        cpl_high_S=np.array([d.cpl.high_S for d in plants]),
+        cpl_low_S=np.array([d.load_sector.low_S for d in plants]),
+        cpl_high_S=np.array([d.load_sector.high_S for d in plants]),
         cycle_basis=cycles,
+        cpl_nominal_S=np.array([np.sqrt(d.cpl.low_S * d.cpl.high_S) for d in plants]),
     )
 
 

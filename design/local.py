@@ -62,6 +62,14 @@ class DGPlant:
     cpl: CplSector
     headroom_V: float
     """Smallest distance of u_S to a VSC limit [V]."""
+    envelope: CplSector | None = None
+    """Negative-conductance sector of the whole load envelope relative to ``Y_load_S``
+    (:mod:`dcmg.design.envelope`); None: the nominal loads only."""
+
+    @property
+    def load_sector(self) -> CplSector:
+        """The sector gains are placed for and the sharing layer is certified over."""
+        return self.cpl if self.envelope is None else self.envelope
 
 
 @dataclass(frozen=True)
@@ -129,7 +137,8 @@ def output_matrix(dg: DGPlant) -> FloatArray:
 
 
 def place_gains(dg: DGPlant, options: LocalOptions) -> FloatArray:
-    """K = [k_V, k_C, k_I] placing the unsaturated loop's poles (worst CPL slope).
+    """K = [k_V, k_C, k_I] placing the unsaturated loop's poles (worst slope of the load
+    sector: the envelope's when there is one).
 
     Raises
     ------
@@ -138,7 +147,7 @@ def place_gains(dg: DGPlant, options: LocalOptions) -> FloatArray:
         the load conductance is then too small for that bandwidth.
     """
     C, L, R = dg.C_t_F, dg.L_t_H, dg.R_t_ohm
-    g = dg.Y_load_S - dg.cpl.high_S
+    g = dg.Y_load_S - dg.load_sector.high_S
     wn, z, wi = options.natural_frequency_per_s, options.damping, options.integral_pole_per_s
     c = (L * C * (wi + 2 * z * wn) - L * g) / C
     a = L * C * (wn**2 + 2 * z * wi * wn) - g * c
@@ -252,16 +261,21 @@ def local_lmi_violation(dg: DGPlant, design: LocalDesign, options: LocalOptions)
 
 
 def _solve(cons, objective, solver: str = "CLARABEL") -> tuple[str, float]:
-    """Solve; returns the status and the solver's own time [s]."""
+    """Solve; returns the status and the solver's own time [s]. Clarabel is retried with ten
+    times its default static regularisation when it stops on a numerical error (measured on
+    stiff DGs whose u_G output index sits near its bound)."""
     problem = cp.Problem(objective, cons)
-    settings = {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10} if solver == "CLARABEL" else {}
-    try:
-        with warnings.catch_warnings():  # "may be inaccurate": every result is re-checked
-            warnings.simplefilter("ignore", UserWarning)
-            problem.solve(solver=solver, **settings)
-    except cp.SolverError:
-        return "solver_error", 0.0
-    return problem.status, float(problem.solver_stats.solve_time or 0.0)
+    tight = {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10}
+    attempts = (tight, {**tight, "static_regularization_constant": 1e-7}) if solver == "CLARABEL" else ({},)
+    for settings in attempts:
+        try:
+            with warnings.catch_warnings():  # "may be inaccurate": every result is re-checked
+                warnings.simplefilter("ignore", UserWarning)
+                problem.solve(solver=solver, **settings)
+        except cp.SolverError:
+            continue
+        return problem.status, float(problem.solver_stats.solve_time or 0.0)
+    return "solver_error", 0.0
 
 
 def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDesign:
@@ -276,7 +290,7 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
         When no anti-windup gain gives a certified positive ρ_V.
     """
     K = place_gains(dg, options)
-    A, _, B = plant_matrices(dg, dg.cpl.high_S)
+    A, _, B = plant_matrices(dg, dg.load_sector.high_S)
     poles = np.linalg.eigvals(A + B @ K[None, :])
     elapsed = 0.0
 

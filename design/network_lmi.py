@@ -202,9 +202,13 @@ def _solve_once(net: NetworkData, options: GlobalOptions, weights: FloatArray, s
 
 #: Clarabel settings tried in turn. Its default clique-graph merge of the chordal
 #: decomposition was measured to panic (index out of bounds, Clarabel 0.11) on the 64-DG
-#: benchmark grid, so the parent-child merge comes first.
+#: benchmark grid, so the parent-child merge comes first. On the generated 48-DG grid it
+#: stalls near the optimum with a NumericalError; ten times the default static
+#: regularisation (1e-8) converges there in 37 iterations, while the clique-graph merge ran
+#: for minutes.
 _CLARABEL_FALLBACKS = (
     {"chordal_decomposition_merge_method": "parent_child"},
+    {"chordal_decomposition_merge_method": "parent_child", "static_regularization_constant": 1e-7},
     {},
     {"chordal_decomposition_enable": False},
 )

@@ -1,4 +1,5 @@
-"""The default design pipeline: operating point → local designs → lines → network LMI.
+"""The default design pipeline: operating point → bandwidth for the load envelope → local
+designs → lines → network LMI → sharing layer.
 
 Pure: the pipeline takes a grid and options and returns a frozen :class:`DesignResult`.
 Progress is reported through an optional callback and stage times through an injected
@@ -9,10 +10,11 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from dcmg.design.envelope import choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
@@ -83,7 +85,8 @@ def link_costs(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
 
 def dg_plants(grid: Grid, arrays: GridArrays, op: OperatingPoint) -> tuple[DGPlant, ...]:
     band = (grid.voltage.min_V, grid.voltage.max_V)
-    return tuple(
+    env = grid.design.load_envelope
+    plants = tuple(
         DGPlant(
             name=d.name,
             R_t_ohm=float(arrays.R_t_ohm[k]),
@@ -95,6 +98,13 @@ def dg_plants(grid: Grid, arrays: GridArrays, op: OperatingPoint) -> tuple[DGPla
             headroom_V=float(min(op.headroom_low_V[k], op.headroom_high_V[k])),
         )
         for k, d in enumerate(grid.dg)
+    )
+    return tuple(
+        replace(
+            p,
+            envelope=envelope_sector(p.cpl, p.Y_load_S, env.impedance_min, env.power_min, env.power_max),
+        )
+        for p in plants
     )
 
 
@@ -127,6 +137,11 @@ def run_design(
     report("operating point", 1, 1)
 
     plants = dg_plants(grid, arrays, op)
+    if local_options is None:
+        t = clock()
+        lopts, _ = choose_bandwidth(arrays, plants, lopts, grid.design.control_period_s)
+        seconds["load envelope"] = clock() - t
+        report("load envelope", 1, 1)
     t = clock()
     local: list[LocalDesign] = []
     for k, plant in enumerate(plants):

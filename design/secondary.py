@@ -83,6 +83,9 @@ class SecondaryDesign:
     P: FloatArray
     lam: FloatArray
     tau: FloatArray
+    theta: float
+    """Regional dead-zone sector the certificate uses: it holds while |ũ_i| ≤ headroom_i / (1 − θ)
+    (at most the local design's θ; smaller when the load envelope needs it)."""
     performance: Performance
     """The output γ refers to."""
     modes: Modes
@@ -184,6 +187,9 @@ def riccati_storage(
 
 
 RICCATI_MARGIN = 1e-6
+THETA_LADDER = (0.5, 0.4, 0.3, 0.2, 0.1)
+"""Dead-zone sectors tried, in order, after the local design's θ: a smaller θ certifies a
+smaller command region (headroom / (1 − θ)) but weighs less on the LMI."""
 LAMBDA_GRID = (1.0, 10.0, 100.0, 1000.0, 10000.0)
 TAU_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 
@@ -236,7 +242,7 @@ def _coarse_bisect(bisect, lam, tau, bottom: float, feasible: float, step: float
 def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
     """H2 norm from the PCC current disturbances w_v [A] to the filtered sharing error
     (CPL at its equilibrium slope; inf when the loop is not stable)."""
-    s = np.sqrt(net.cpl_low_S * net.cpl_high_S)
+    s = net.cpl_nominal_S
     A = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
     if np.max(np.linalg.eigvals(A).real) >= 0.0:
         return float("inf")
@@ -257,7 +263,7 @@ def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
     """∂(H2²)/∂a_l for every candidate link: 2 tr(Y A_l X), with X the controllability
     Gramian of the disturbances and Y the observability Gramian of the filtered sharing
     error (inf everywhere when the loop is not stable)."""
-    s = np.sqrt(net.cpl_low_S * net.cpl_high_S)
+    s = net.cpl_nominal_S
     A = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
     if np.max(np.linalg.eigvals(A).real) >= 0.0:
         return np.full(len(net.links), np.inf)
@@ -267,6 +273,15 @@ def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
     Y = solve_continuous_lyapunov(A.T, -C.T @ C)
     M = (X @ Y).T
     return np.array([2.0 * float(np.sum(Al * M)) for Al in net.A_link])
+
+
+def envelope_decay_per_s(
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+) -> float:
+    """Slowest sampled-data decay of the movable modes [1/s] over the nominal loads and both
+    ends of the load envelope's sector (:mod:`dcmg.design.envelope`)."""
+    slopes = (net.cpl_nominal_S, net.cpl_low_S, net.cpl_high_S)
+    return max(sampled_decay_per_s(replace(net, cpl_nominal_S=s), a, gains, T_s, n_c)[1] for s in slopes)
 
 
 def select_topology(
@@ -304,8 +319,7 @@ def select_topology(
         for J, _, b in trials:
             if best <= J:
                 break
-            _, decay = sampled_decay_per_s(net, b, gains, options.control_period_s, n_c)
-            if decay < 0.0:
+            if envelope_decay_per_s(net, b, gains, options.control_period_s, n_c) < 0.0:
                 chosen = (J, b)
                 break
         if chosen is None:
@@ -336,16 +350,18 @@ def minimum_spanning_tree(N: int, links: tuple[tuple[int, int], ...], costs: Flo
 def choose_gains(
     build, weights: FloatArray, control_period_s: float, n_c: int, candidates: tuple[tuple[float, float], ...]
 ) -> tuple[SecondaryGains, float]:
-    """The candidate (k_P, k_I) with the fastest sampled-data decay (mesh modes apart) on
-    the links with the given weights."""
-    best: tuple[float, SecondaryGains] | None = None
+    """The candidate (k_P, k_I) with the fastest sampled-data decay at the nominal loads
+    (mesh modes apart) among those that stay stable over the whole load envelope; when none
+    does, the one with the best worst case. Returns the gains and their nominal decay [1/s]."""
+    scored = []
     for k_P, k_I in candidates:
         gains = SecondaryGains(k_P, k_I)
-        _, decay = sampled_decay_per_s(build(gains), weights, gains, control_period_s, n_c)
-        if best is None or decay < best[0]:
-            best = (decay, gains)
-    assert best is not None
-    return best[1], best[0]
+        net = build(gains)
+        nominal = sampled_decay_per_s(net, weights, gains, control_period_s, n_c)[1]
+        worst = envelope_decay_per_s(net, weights, gains, control_period_s, n_c)
+        scored.append((worst >= 0.0, nominal if worst < 0.0 else worst, nominal, gains))
+    _, _, nominal, gains = min(scored, key=lambda t: (t[0], t[1]))
+    return gains, nominal
 
 
 def design_secondary(
@@ -395,11 +411,16 @@ def design_secondary(
     weights = a[keep]
     gains, _ = choose_gains(lambda g: build(g, links), weights, T, n_c, cands)
     final_net = scaled(build(gains, links))
-    sol = certify_layer(final_net, weights, options.theta)
-    if sol is None:
+    thetas = (options.theta, *(t for t in THETA_LADDER if t < options.theta))
+    for theta in thetas:
+        sol = certify_layer(final_net, weights, theta)
+        if sol is not None:
+            break
+    else:
         raise InfeasibleDesign(
             f"secondary layer: no storage and multipliers certify the selected topology {links} "
-            f"(uniform λ ∈ {LAMBDA_GRID}, τ ∈ {TAU_GRID}, γ² ≤ 1e4)"
+            f"over the load envelope (uniform λ ∈ {LAMBDA_GRID}, τ ∈ {TAU_GRID}, γ² ≤ 1e4, "
+            f"dead-zone sector θ ∈ {thetas})"
         )
     P, lam, tau, g = sol
     phys = build(gains, links)
@@ -413,6 +434,7 @@ def design_secondary(
         P=P,
         lam=lam,
         tau=tau,
+        theta=theta,
         performance=options.performance,
         modes=classify_modes(phys, phys.A_linear(weights)),
         sampled_decay_per_s=total,
@@ -421,10 +443,10 @@ def design_secondary(
     )
 
 
-def certificate_matrix(design: SecondaryDesign, theta: float) -> FloatArray:
+def certificate_matrix(design: SecondaryDesign) -> FloatArray:
     """The assembled LMI of the final P-step (scaled coordinates); must be negative definite."""
     return lmi_blocks(
-        design.network, design.weights, design.P, design.lam, design.tau, design.gamma**2, theta
+        design.network, design.weights, design.P, design.lam, design.tau, design.gamma**2, design.theta
     )
 
 

@@ -47,7 +47,7 @@ def test_poles_are_where_they_were_placed(default_design):
         np.array([-wi, -z * wn + 1j * wn * np.sqrt(1 - z**2), -z * wn - 1j * wn * np.sqrt(1 - z**2)])
     )
     for plant, d in zip(result.plants, result.local, strict=True):
-        A, _, B = plant_matrices(plant, plant.cpl.high_S)
+        A, _, B = plant_matrices(plant, plant.load_sector.high_S)  # the envelope's worst corner
         got = np.sort_complex(np.linalg.eigvals(A + B @ d.K[None, :]))
         np.testing.assert_allclose(got, wanted, rtol=1e-8)
         assert np.array_equal(place_gains(plant, opts), d.K)

@@ -47,7 +47,7 @@ def test_round_trip(design_dir):
 
 
 def test_corrupted_file_is_refused(design_dir):
-    data = (design_dir / "node1.json").read_bytes().replace(b'"k_V":-0.', b'"k_V":-1.')
+    data = (design_dir / "node1.json").read_bytes().replace(b'"k_V":-', b'"k_V":-1', 1)
     with pytest.raises(GainFileError, match="checksum mismatch") as info:
         decode(data)
     assert info.value.reason == "checksum"

@@ -250,3 +250,8 @@ L_H = 0.001
     assert grid.dg[1].load.conductance_S == 0.0
     assert grid.line[0].name == "DG2-DG1"
     assert math.isclose(grid.rated_current_A()[0], 10.0)
+
+
+def test_load_envelope_below_the_nominal_power_is_refused(default_grid_data):
+    default_grid_data.setdefault("design", {})["load_envelope"] = {"power_max": 0.5}
+    _expect(default_grid_data, "power_max", "0.5")

@@ -23,11 +23,12 @@ def test_default_design_certifies_the_sharing_layer(result):
     cert = certify(result, samples=20_000)
     assert cert.passed, cert.failures()
     names = [c.name for c in cert.checks if c.name.startswith("sharing layer")]
-    assert len(names) == 7
+    assert len(names) == 9  # incl. the sampled loop at both ends of the load envelope
     assert result.secondary is not None and len(result.secondary.links) >= 3
-    # every mode the nodes can move is faster than −20 1/s, in continuous time and sampled
-    assert cert.slowest_controllable_pole_per_s <= -20.0
-    assert cert.sharing_sampled_decay_per_s <= -20.0
+    # every mode the nodes can move is faster than −10 1/s, in continuous time and sampled
+    # (−21 1/s before the layer gains had to hold over the whole load envelope: docs/theory.md §6.0)
+    assert cert.slowest_controllable_pole_per_s <= -10.0
+    assert cert.sharing_sampled_decay_per_s <= -10.0
 
 
 def test_the_mesh_mode_is_set_by_the_lines_whatever_the_controller(result):
@@ -63,14 +64,16 @@ def test_topology_trade_off_is_not_flat(result):
     gammas = [d.gamma for d in designs]
     assert counts[0] == 6 and 3 <= counts[-1] < 6  # all links at no cost; a spanning tree at high cost
     assert all(a >= b - 1e-9 for a, b in itertools.pairwise(costs))  # cost falls
-    assert gammas[-1] > 2 * gammas[0]  # and the certified sharing bound grows
+    assert gammas[-1] > 1.5 * gammas[0]  # and the certified sharing bound grows
     assert len(set(counts)) >= 2
 
 
 def test_the_certificate_rejects_a_wrong_sharing_gain(result):
     sec = result.secondary
     assert sec is not None
-    wrong = dataclasses.replace(sec, gamma=sec.gamma / 10)
+    wrong = dataclasses.replace(
+        sec, gamma=sec.gamma / 100
+    )  # γ holds over the envelope: far above the nominal H∞
     cert = certify(dataclasses.replace(result, secondary=wrong), samples=10_000)
     failed = {c.name for c in cert.failures()}
     assert "sharing layer: H∞ norm w → z vs its γ" in failed

@@ -1,0 +1,128 @@
+"""The load envelope: which loads the design is placed for and certified over.
+
+The nominal design (paper, §4) linearises around the nominal loads: its gains are placed
+for the nominal impedance conductance Y minus the CPL's worst slope. With the impedance
+loads switched off and the CPLs doubled, the net conductance is far more negative than
+that, and on the generated grids the loop is then unstable (docs/theory.md §6.0).
+
+Envelope. Impedance loads z·Y with z ∈ [z_min, 1], constant-power loads p·P with
+p ∈ [p_min, p_max]. Relative to the nominal impedance load, the extra current drawn
+is (in error coordinates, see :mod:`dcmg.design.sectors`)
+
+    q = ((1 − z) Y + p s) Ṽ,   s ∈ [P/(V_r V_max), P/(V_r V_min)],
+
+a negative conductance in the sector
+
+    [p_min · P/(V_r V_max),  (1 − z_min) Y + p_max · P/(V_r V_min)]   [S],
+
+which holds for every load of the envelope, also while it switches. The sharing layer's
+network certificate (:mod:`dcmg.design.secondary`) is imposed over that sector with one
+S-procedure multiplier per DG. The compositional certificate of the local and network LMIs
+stays at the nominal load: a DG whose net conductance Y − s is negative has no positive
+output index ρ_V at all (at high frequency its admittance tends to Y − s; §6.0).
+
+Gains. Placed for the envelope's worst net conductance; the first bandwidth candidate
+whose sampled loop (one tick of computation delay) is stable at both ends of the sector
+is kept (:func:`choose_bandwidth`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from dcmg.design.linear import build_linear_network, sampled_spectral_radius
+from dcmg.design.local import DGPlant, LocalOptions, place_gains
+from dcmg.design.sectors import CplSector
+from dcmg.errors import InfeasibleDesign
+from dcmg.model import FloatArray, GridArrays
+
+#: (ω_n [rad/s] as a multiple of the grid's default, ζ, ω_i as a share of ω_n), tried in order.
+BANDWIDTH_CANDIDATES: tuple[tuple[float, float, float], ...] = (
+    (1.0, 0.7, 0.2),
+    (1.0, 0.85, 0.2),
+    (1.0, 1.0, 0.2),
+    (0.8, 1.0, 0.2),
+    (0.6, 1.0, 0.2),
+    (0.4, 1.0, 0.2),
+)
+
+
+def envelope_sector(
+    nominal: CplSector, Y_load_S: float, impedance_min: float, power_min: float, power_max: float
+) -> CplSector:
+    """Negative-conductance sector [S] of the loads of the envelope, relative to the nominal
+    impedance load ``Y_load_S`` (``nominal`` is the CPL's own sector at nominal power)."""
+    if not (0.0 <= impedance_min <= 1.0 and 0.0 <= power_min <= 1.0 <= power_max):
+        raise ValueError(
+            "envelope_sector: expected 0 ≤ impedance_min ≤ 1 and 0 ≤ power_min ≤ 1 ≤ power_max, found "
+            f"{impedance_min}, {power_min}, {power_max}"
+        )
+    return CplSector(
+        low_S=power_min * nominal.low_S,
+        high_S=(1.0 - impedance_min) * Y_load_S + power_max * nominal.high_S,
+        band_V=nominal.band_V,
+    )
+
+
+def candidate_options(base: LocalOptions, candidate: tuple[float, float, float]) -> LocalOptions:
+    scale, damping, integral_share = candidate
+    wn = scale * base.natural_frequency_per_s
+    return dataclasses.replace(
+        base, natural_frequency_per_s=wn, damping=damping, integral_pole_per_s=integral_share * wn
+    )
+
+
+def vertex_radii(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArray, T_s: float) -> FloatArray:
+    """Spectral radius of the sampled loop (no sharing layer) at the two ends of every DG's
+    envelope sector (all DGs at their low end, then all at their high end)."""
+    out = []
+    for end in ("low_S", "high_S"):
+        conductance = np.array([p.Y_load_S - getattr(p.load_sector, end) for p in plants])
+        net = build_linear_network(
+            arrays.incidence,
+            arrays.R_t_ohm,
+            arrays.L_t_H,
+            arrays.C_t_F,
+            conductance,
+            arrays.R_line_ohm,
+            arrays.L_line_H,
+            gains,
+        )
+        out.append(sampled_spectral_radius(net, T_s))
+    return np.array(out)
+
+
+def choose_bandwidth(
+    arrays: GridArrays, plants: Sequence[DGPlant], base: LocalOptions, T_s: float
+) -> tuple[LocalOptions, FloatArray]:
+    """The first candidate of :data:`BANDWIDTH_CANDIDATES` whose gains (placed for the
+    envelope's worst corner) keep the sampled loop stable at both ends of the envelope;
+    returns its options and its gains (one row per DG).
+
+    Raises
+    ------
+    InfeasibleDesign
+        When no candidate does, naming the spectral radii found.
+    """
+    tried = []
+    for candidate in BANDWIDTH_CANDIDATES:
+        options = candidate_options(base, candidate)
+        try:
+            gains = np.vstack([place_gains(p, options) for p in plants])  # at the worst corner
+        except InfeasibleDesign as exc:
+            tried.append(f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: {exc}")
+            continue
+        radii = vertex_radii(arrays, plants, gains, T_s)
+        if np.all(radii < 1.0):
+            return options, gains
+        tried.append(
+            f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: sampled spectral "
+            f"radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads), expected < 1"
+        )
+    raise InfeasibleDesign(
+        f"local gains: no bandwidth keeps the sampled loop at T_s = {T_s:g} s stable over the load "
+        "envelope (narrow design.load_envelope or shorten the control period):\n  " + "\n  ".join(tried)
+    )

@@ -1,0 +1,61 @@
+"""The load envelope: gains placed for its worst corner, the sharing layer certified over it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dcmg.design.certificate import certify
+from dcmg.design.envelope import BANDWIDTH_CANDIDATES, candidate_options, envelope_sector, vertex_radii
+from dcmg.design.export import gain_sets
+from dcmg.design.local import place_gains
+from dcmg.design.pipeline import local_options_for, run_design
+from dcmg.design.sectors import CplSector
+from dcmg.generate import random_grid
+from dcmg.metrics import compute_metrics
+from dcmg.scenario import load_scenario
+from dcmg.simulation import simulate
+
+
+def test_envelope_sector_adds_the_lost_impedance_load_and_scales_the_cpl():
+    nominal = CplSector(low_S=0.010, high_S=0.012, band_V=(43.2, 52.8))
+    s = envelope_sector(nominal, Y_load_S=0.2, impedance_min=0.25, power_min=0.5, power_max=2.0)
+    assert s.low_S == pytest.approx(0.005)
+    assert s.high_S == pytest.approx(0.75 * 0.2 + 0.024)
+    assert s.band_V == nominal.band_V
+    same = envelope_sector(nominal, Y_load_S=0.2, impedance_min=1.0, power_min=1.0, power_max=1.0)
+    assert (same.low_S, same.high_S) == (nominal.low_S, nominal.high_S)
+    with pytest.raises(ValueError, match="power_min ≤ 1 ≤ power_max"):
+        envelope_sector(nominal, 0.2, impedance_min=0.0, power_min=0.0, power_max=0.9)
+
+
+@pytest.fixture(scope="module")
+def eight():
+    grid = random_grid(8, seed=1)
+    result = run_design(grid)
+    return grid, result, certify(result, samples=4000)
+
+
+def test_generated_grid_rejects_the_underdamped_loop_over_the_envelope(eight):
+    """On the generated 8-DG grid the default voltage loop (ζ = 0.7), placed for the worst
+    corner, is unstable in the sampled loop with every CPL doubled and no impedance load;
+    the designer moves on to a candidate that is stable at both ends."""
+    grid, result, _ = eight
+    first = candidate_options(local_options_for(grid), BANDWIDTH_CANDIDATES[0])
+    assert result.local_options.damping != first.damping
+    T_s = grid.design.control_period_s
+    bad = np.vstack([place_gains(p, first) for p in result.plants])  # placed for the worst corner
+    assert vertex_radii(result.arrays, result.plants, bad, T_s)[1] > 1.0
+    good = np.vstack([d.K for d in result.local])
+    assert np.all(vertex_radii(result.arrays, result.plants, good, T_s) < 1.0)
+
+
+def test_generated_grid_is_certified_over_the_envelope_and_shares_with_the_cpls_doubled(eight):
+    grid, result, cert = eight
+    assert cert.passed, [c.name for c in cert.failures()]
+    assert any("heavy end of the load envelope" in c.name for c in cert.checks)
+    assert 0.0 < result.secondary.theta <= result.local_options.saturation_theta
+    metrics = compute_metrics(simulate(grid, gain_sets(result, cert), load_scenario("builtin:cpl_double")))
+    for w in metrics.windows:
+        assert w.sharing_spread < 0.01, w.label
+        assert max(abs(d.steady_error_V) for d in w.dgs) < 0.15, w.label

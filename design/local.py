@@ -282,7 +282,8 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
     """Place the gains, choose the anti-windup gain and certify the DG's dissipativity.
 
     The anti-windup gain starts from back-calculation (:func:`default_anti_windup`) and is
-    halved until the certified ρ_V keeps ``rho_keep`` of its value without saturation.
+    halved until the certified ρ_V keeps ``rho_keep`` of its value without saturation (then
+    the shares of :data:`RHO_KEEP_LADDER` of it).
 
     Raises
     ------
@@ -295,7 +296,7 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
     elapsed = 0.0
 
     # Best ρ_V of the unsaturated loop: the reference for the anti-windup trade-off.
-    cons, P, nu_G, rho, tau = _certify(dg, K, 0.0, options, None, saturation=False)
+    cons, _, _, rho, _ = _certify(dg, K, 0.0, options, None, saturation=False)
     status, dt = _solve(cons, cp.Maximize(rho[0]), options.solver)
     elapsed += dt
     if status not in ACCEPTED or rho.value is None or rho.value[0] <= 0:
@@ -303,10 +304,33 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
             f"{dg.name}: no positive output index ρ_V even without saturation (status {status!r}); "
             f"the load conductance {dg.Y_load_S:.4g} S minus the CPL's {dg.cpl.high_S:.4g} S is too small"
         )
-    rho_target = options.rho_keep * float(rho.value[0])
-
-    K_aw = default_anti_windup(K, options)
+    best_rho = float(rho.value[0])
     status = "not solved"
+    for share in RHO_KEEP_LADDER:
+        rho_target = share * options.rho_keep * best_rho
+        design, status, dt = _anti_windup_search(dg, K, options, rho_target, poles)
+        elapsed += dt
+        if design is not None:
+            return dataclasses.replace(design, solve_time_s=elapsed)
+    raise InfeasibleDesign(
+        f"{dg.name}: no anti-windup gain down to {default_anti_windup(K, options) * 0.5**11:.3g} keeps ρ_V ≥ "
+        f"{rho_target:.4g} S under the regional dead-zone sector θ = {options.saturation_theta:g} "
+        f"(last status {status!r})"
+    )
+
+
+#: Shares of ``rho_keep`` tried in turn: a stiff DG may hold half its best ρ_V only without
+#: saturation (measured on the generated 32-DG grid: a quarter of it certifies).
+RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
+
+
+def _anti_windup_search(
+    dg: DGPlant, K: FloatArray, options: LocalOptions, rho_target: float, poles: FloatArray
+) -> tuple[LocalDesign | None, str, float]:
+    """Halve K_aw from back-calculation until the certified ρ_V reaches ``rho_target`` [S];
+    returns the checked design (or None), the last solver status and the solver time [s]."""
+    K_aw = default_anti_windup(K, options)
+    status, elapsed = "not solved", 0.0
     for _ in range(12):
         for strictness in (1.0, 10.0, 100.0):
             opts = dataclasses.replace(options, margin=options.margin * strictness)
@@ -332,9 +356,6 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
             )
             # Accept only what the numerical check confirms strictly (half the margin).
             if local_lmi_violation(dg, design, options) < 0:
-                return dataclasses.replace(design, solve_time_s=elapsed)
+                return design, status, elapsed
         K_aw *= 0.5
-    raise InfeasibleDesign(
-        f"{dg.name}: no anti-windup gain down to {K_aw:.3g} keeps ρ_V ≥ {rho_target:.4g} S under the "
-        f"regional dead-zone sector θ = {options.saturation_theta:g} (last status {status!r})"
-    )
+    return None, status, elapsed

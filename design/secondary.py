@@ -32,7 +32,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.linalg import solve_continuous_are, solve_continuous_lyapunov
+from scipy.linalg import schur, solve
+from scipy.linalg.lapack import dtrsyl as trsyl
 
 from dcmg.design.extended import (
     ExtendedNetwork,
@@ -160,7 +161,7 @@ def riccati_storage(
     With the multipliers fixed the LMI is [[He(PA) + Q, PB + S], [·, R]] ≺ 0 with
     R = −diag(λ, 2τ, γ²) ≺ 0; by the Schur complement and the KYP lemma it is feasible iff
     the Riccati equation AᵀP + PA + Q − (PB + S) R⁻¹ (PB + S)ᵀ + εI = 0 has a stabilising
-    solution, which then satisfies it. The solution is accepted only if it is positive
+    solution (:func:`stabilising_riccati`), which then satisfies it. The solution is accepted only if it is positive
     definite and the assembled LMI is negative definite (checked here, and again by the
     certificate)."""
     A, Ku = net.A(a), net.Ku(a)
@@ -172,18 +173,41 @@ def riccati_storage(
     S = np.hstack(
         [net.C_V.T @ np.diag(lam * (lo + hi) / 2), -theta * Ku.T @ np.diag(tau), np.zeros((net.n, m))]
     )
-    R = -np.diag(np.concatenate([lam, 2 * tau, np.full(m, g)]))
-    try:
-        P = solve_continuous_are(A, B, Q, R, s=S)
-    except (np.linalg.LinAlgError, ValueError):
+    r = -np.concatenate([lam, 2 * tau, np.full(m, g)])  # R = diag(r) ≺ 0
+    P = stabilising_riccati(A, B, Q, r, S)
+    if P is None:
         return None
-    P = (P + P.T) / 2
     if np.linalg.eigvalsh(P).min() <= 0.0:
         return None
     M = lmi_blocks(net, a, P, lam, tau, g, theta)
     if np.linalg.eigvalsh((M + M.T) / 2).max() >= 0.0:
         return None
     return P
+
+
+def stabilising_riccati(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArray, S: FloatArray):
+    """Stabilising solution of AᵀP + PA + Q − (PB + S) R⁻¹ (PB + S)ᵀ = 0 for a diagonal
+    R = diag(r), or None.
+
+    With Ã = A − B R⁻¹ Sᵀ, G = B R⁻¹ Bᵀ and Q̃ = Q − S R⁻¹ Sᵀ it is ÃᵀP + PÃ + Q̃ − PGP = 0,
+    whose stabilising solution spans the stable invariant subspace [U₁; U₂] of the
+    Hamiltonian [[Ã, −G], [−Q̃, −Ãᵀ]]: P = U₂ U₁⁻¹. One ordered real Schur form of a 2n
+    matrix; measured 3–5× faster than the extended-pencil QZ of scipy's
+    ``solve_continuous_are`` (n = 202: 0.15 s against 0.4–0.8 s, same P to 2e-12)."""
+    n = A.shape[0]
+    BR, SR = B / r, S / r
+    At = A - BR @ S.T
+    H = np.block([[At, -BR @ B.T], [-(Q - SR @ S.T), -At.T]])
+    try:
+        _, Z, stable = schur(H, sort="lhp")
+        if stable != n:
+            return None
+        P = solve(Z[:n, :n].T, Z[n:, :n].T).T
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if not np.all(np.isfinite(P)):
+        return None
+    return (P + P.T) / 2
 
 
 RICCATI_MARGIN = 1e-6
@@ -239,17 +263,33 @@ def _coarse_bisect(bisect, lam, tau, bottom: float, feasible: float, step: float
     return bisect(lam, tau, feasible - step * 2**steps, feasible, steps)
 
 
+def _gramians(net: ExtendedNetwork, a: FloatArray, observability: bool):
+    """(X, Y): the disturbance Gramian (A X + X Aᵀ + B Bᵀ = 0) and, if asked, the Gramian of
+    the filtered sharing error (Aᵀ Y + Y A + Cᵀ C = 0), both from one real Schur form of the
+    loop at the nominal CPL slope (its diagonal gives the real parts of the eigenvalues);
+    None when the loop is not stable."""
+    A = net.A(a) + net.B_q @ np.diag(net.cpl_nominal_S) @ net.C_V
+    T, U = schur(A)
+    if np.max(np.diag(T)) >= 0.0:
+        return None
+    B = U.T @ net.B_w[:, : net.N]
+    X, scale, _ = trsyl(T, T, -B @ B.T, tranb="T")
+    X = U @ (X / scale) @ U.T
+    if not observability:
+        return X, None
+    C = net.C_z[net.N :] @ U
+    Y, scale, _ = trsyl(T, T, -C.T @ C, trana="T")
+    return X, U @ (Y / scale) @ U.T
+
+
 def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
     """H2 norm from the PCC current disturbances w_v [A] to the filtered sharing error
     (CPL at its equilibrium slope; inf when the loop is not stable)."""
-    s = net.cpl_nominal_S
-    A = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
-    if np.max(np.linalg.eigvals(A).real) >= 0.0:
+    grams = _gramians(net, a, observability=False)
+    if grams is None:
         return float("inf")
-    B = net.B_w[:, : net.N]
     C = net.C_z[net.N :]
-    X = solve_continuous_lyapunov(A, -B @ B.T)
-    return float(np.sqrt(max(np.trace(C @ X @ C.T), 0.0)))
+    return float(np.sqrt(max(np.trace(C @ grams[0] @ C.T), 0.0)))
 
 
 SCREEN_ABOVE = 40
@@ -263,25 +303,25 @@ def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
     """∂(H2²)/∂a_l for every candidate link: 2 tr(Y A_l X), with X the controllability
     Gramian of the disturbances and Y the observability Gramian of the filtered sharing
     error (inf everywhere when the loop is not stable)."""
-    s = net.cpl_nominal_S
-    A = net.A(a) + net.B_q @ np.diag(s) @ net.C_V
-    if np.max(np.linalg.eigvals(A).real) >= 0.0:
+    grams = _gramians(net, a, observability=True)
+    if grams is None:
         return np.full(len(net.links), np.inf)
-    B = net.B_w[:, : net.N]
-    C = net.C_z[net.N :]
-    X = solve_continuous_lyapunov(A, -B @ B.T)
-    Y = solve_continuous_lyapunov(A.T, -C.T @ C)
+    X, Y = grams
     M = (X @ Y).T
     return np.array([2.0 * float(np.sum(Al * M)) for Al in net.A_link])
 
 
-def envelope_decay_per_s(
+def envelope_decays_per_s(
     net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
-) -> float:
-    """Slowest sampled-data decay of the movable modes [1/s] over the nominal loads and both
-    ends of the load envelope's sector (:mod:`dcmg.design.envelope`)."""
-    slopes = (net.cpl_nominal_S, net.cpl_low_S, net.cpl_high_S)
-    return max(sampled_decay_per_s(replace(net, cpl_nominal_S=s), a, gains, T_s, n_c)[1] for s in slopes)
+) -> tuple[float, float]:
+    """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads,
+    and the slowest over those and both ends of the load envelope's sector
+    (:mod:`dcmg.design.envelope`)."""
+    nominal, *ends = (
+        sampled_decay_per_s(replace(net, cpl_nominal_S=s), a, gains, T_s, n_c)[1]
+        for s in (net.cpl_nominal_S, net.cpl_low_S, net.cpl_high_S)
+    )
+    return nominal, max(nominal, *ends)
 
 
 def select_topology(
@@ -296,35 +336,83 @@ def select_topology(
     Starts from the cheapest connected topology (the minimum spanning tree of the link
     costs) and adds, one at a time, the link that lowers J most while the sampled loop
     stays stable; stops when no addition lowers J. Each trial is one Lyapunov equation;
-    on large candidate sets the trials are screened by the gradient of H2²."""
+    on large candidate sets the trials are screened by the gradient of H2², and on very
+    large ones (:data:`BATCH_ABOVE`) links are added in batches and the sampled loop is
+    checked once at the end, stepping back through the accepted topologies until it holds."""
     a = minimum_spanning_tree(net.N, net.links, costs)
 
     def score(weights: FloatArray) -> float:
         h2 = sharing_h2(net, weights)
         return options.cost_gamma * h2**2 + options.cost_weight * float(costs @ weights)
 
+    def stable(weights: FloatArray) -> bool:
+        return envelope_decays_per_s(net, weights, gains, options.control_period_s, n_c)[1] < 0.0
+
     best = score(a)
+    deferred: list[FloatArray] = []  # topologies accepted before checking the sampled loop
     while True:
-        trials = []
         open_links = np.flatnonzero(a == 0.0)
-        if len(open_links) > SCREEN_ABOVE:
+        large = net.n > LARGE_STATES
+        batched = large or len(open_links) > BATCH_ABOVE
+        if large or len(open_links) > SCREEN_ABOVE:
             predicted = options.cost_gamma * sharing_h2_gradient(net, a) + options.cost_weight * costs
-            open_links = open_links[np.argsort(predicted[open_links], kind="stable")[:SCREENED]]
-        for k in open_links:
-            b = a.copy()
-            b[k] = 1.0
-            trials.append((score(b), int(k), b))
-        trials.sort(key=lambda t: t[0])
-        chosen = None
-        for J, _, b in trials:
-            if best <= J:
-                break
-            if envelope_decay_per_s(net, b, gains, options.control_period_s, n_c) < 0.0:
-                chosen = (J, b)
-                break
+            open_links = open_links[np.argsort(predicted[open_links], kind="stable")]
+            if batched:
+                step = _batch_step(a, open_links[predicted[open_links] < 0.0], best, score)
+                if step is not None:
+                    deferred.append(a)
+                    best, a = step
+                    continue
+            open_links = open_links[:SCREENED]
+        chosen = _best_single(a, open_links, best, score, (lambda b: True) if batched else stable)
         if chosen is None:
-            return a
+            break
+        if batched:
+            deferred.append(a)
         best, a = chosen
+    while deferred and not stable(a):
+        a = deferred.pop()
+    return a
+
+
+def _best_single(a: FloatArray, open_links, best: float, score, stable):
+    """(J, weights) after adding the single open link that lowers J most and keeps
+    ``stable``, or None."""
+    trials = []
+    for k in open_links:
+        b = a.copy()
+        b[k] = 1.0
+        trials.append((score(b), int(k), b))
+    trials.sort(key=lambda t: t[0])
+    for J, _, b in trials:
+        if best <= J:
+            return None
+        if stable(b):
+            return J, b
+    return None
+
+
+LARGE_STATES = 300
+"""Beyond this many states (about 40 DGs) every round is screened and batched whatever the
+number of open links: an exact trial costs a Lyapunov equation of that size (0.35 s at
+64 DGs, n = 402), and a 40-link round of them took 14 s."""
+BATCH_ABOVE = 80
+"""Beyond this many open candidate links a round first tries to add, at once, half of the
+links whose gradient predicts a lower J (then a quarter, …, down to two)."""
+
+
+def _batch_step(a: FloatArray, promising: FloatArray, best: float, score):
+    """(J, weights) after adding the largest leading batch of ``promising`` (ranked best
+    first) that lowers J below ``best``, or None."""
+    k = len(promising) // 2
+    while k >= 2:
+        b = a.copy()
+        b[promising[:k]] = 1.0
+        J = score(b)
+        if best > J:
+            return J, b
+        k //= 2
+    return None
 
 
 def minimum_spanning_tree(N: int, links: tuple[tuple[int, int], ...], costs: FloatArray) -> FloatArray:
@@ -356,9 +444,7 @@ def choose_gains(
     scored = []
     for k_P, k_I in candidates:
         gains = SecondaryGains(k_P, k_I)
-        net = build(gains)
-        nominal = sampled_decay_per_s(net, weights, gains, control_period_s, n_c)[1]
-        worst = envelope_decay_per_s(net, weights, gains, control_period_s, n_c)
+        nominal, worst = envelope_decays_per_s(build(gains), weights, gains, control_period_s, n_c)
         scored.append((worst >= 0.0, nominal if worst < 0.0 else worst, nominal, gains))
     _, _, nominal, gains = min(scored, key=lambda t: (t[0], t[1]))
     return gains, nominal

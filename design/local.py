@@ -313,7 +313,7 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
         if design is not None:
             return dataclasses.replace(design, solve_time_s=elapsed)
     raise InfeasibleDesign(
-        f"{dg.name}: no anti-windup gain down to {default_anti_windup(K, options) * 0.5**11:.3g} keeps ρ_V ≥ "
+        f"{dg.name}: no anti-windup gain down to {default_anti_windup(K, options) * 0.5**AW_HALVINGS:.3g} keeps ρ_V ≥ "
         f"{rho_target:.4g} S under the regional dead-zone sector θ = {options.saturation_theta:g} "
         f"(last status {status!r})"
     )
@@ -327,35 +327,74 @@ RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
 def _anti_windup_search(
     dg: DGPlant, K: FloatArray, options: LocalOptions, rho_target: float, poles: FloatArray
 ) -> tuple[LocalDesign | None, str, float]:
-    """Halve K_aw from back-calculation until the certified ρ_V reaches ``rho_target`` [S];
-    returns the checked design (or None), the last solver status and the solver time [s]."""
-    K_aw = default_anti_windup(K, options)
+    """The largest K_aw = K_aw,0 / 2^k (k = 0 … 11, K_aw,0 from back-calculation) whose
+    certified ρ_V reaches ``rho_target`` [S]; returns the checked design (or None), the last
+    solver status and the solver time [s].
+
+    k = 0 is tried first, then k = 11, then a bisection on k in between: 5–6 certifications
+    instead of up to 12 when halving one step at a time. (If the certified set in k were not
+    an interval, a feasible but not the largest K_aw is returned; every returned design is
+    certified either way.)"""
+    K_aw0 = default_anti_windup(K, options)
+    spent = [0.0]
+    last = ["not solved"]
+
+    def attempt(k: int) -> LocalDesign | None:
+        design, status, dt = _certify_anti_windup(dg, K, K_aw0 * 0.5**k, options, rho_target, poles)
+        spent[0] += dt
+        last[0] = status
+        return design
+
+    found = attempt(0)
+    if found is not None:
+        return found, last[0], spent[0]
+    lo, hi = 0, AW_HALVINGS  # attempt(lo) failed; hi is feasible once checked
+    best = attempt(hi)
+    if best is None:
+        return None, last[0], spent[0]
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        design = attempt(mid)
+        if design is None:
+            lo = mid
+        else:
+            hi, best = mid, design
+    return best, last[0], spent[0]
+
+
+AW_HALVINGS = 11
+"""Smallest anti-windup gain tried: K_aw,0 / 2^11."""
+
+
+def _certify_anti_windup(
+    dg: DGPlant, K: FloatArray, K_aw: float, options: LocalOptions, rho_target: float, poles: FloatArray
+) -> tuple[LocalDesign | None, str, float]:
+    """The certified design with this K_aw and ρ_V ≥ ``rho_target`` (strictness ×1, ×10,
+    ×100 when the solver's point misses the numerical check), or None."""
     status, elapsed = "not solved", 0.0
-    for _ in range(12):
-        for strictness in (1.0, 10.0, 100.0):
-            opts = dataclasses.replace(options, margin=options.margin * strictness)
-            cons, P, nu_G, rho, tau = _certify(dg, K, K_aw, opts, rho_target)
-            status, dt = _solve(cons, cp.Maximize(rho[1] + nu_G), options.solver)
-            elapsed += dt
-            if status not in ACCEPTED or P.value is None:
-                break  # more strictness will not help; try a smaller anti-windup gain
-            w = options.time_scale_per_s
-            T = np.diag([1.0, 1.0, w])
-            design = LocalDesign(
-                name=dg.name,
-                K=K,
-                K_aw=K_aw,
-                P=T.T @ P.value @ T,
-                nu=np.array([options.nu_V_ohm, float(nu_G.value)]),
-                rho=np.asarray(rho.value, dtype=float),
-                tau=float(tau.value),
-                theta=options.saturation_theta,
-                command_region_V=dg.headroom_V / (1.0 - options.saturation_theta),
-                poles_per_s=poles,
-                solve_time_s=elapsed,
-            )
-            # Accept only what the numerical check confirms strictly (half the margin).
-            if local_lmi_violation(dg, design, options) < 0:
-                return design, status, elapsed
-        K_aw *= 0.5
+    for strictness in (1.0, 10.0, 100.0):
+        opts = dataclasses.replace(options, margin=options.margin * strictness)
+        cons, P, nu_G, rho, tau = _certify(dg, K, K_aw, opts, rho_target)
+        status, dt = _solve(cons, cp.Maximize(rho[1] + nu_G), options.solver)
+        elapsed += dt
+        if status not in ACCEPTED or P.value is None:
+            break  # more strictness will not help
+        w = options.time_scale_per_s
+        T = np.diag([1.0, 1.0, w])
+        design = LocalDesign(
+            name=dg.name,
+            K=K,
+            K_aw=K_aw,
+            P=T.T @ P.value @ T,
+            nu=np.array([options.nu_V_ohm, float(nu_G.value)]),
+            rho=np.asarray(rho.value, dtype=float),
+            tau=float(tau.value),
+            theta=options.saturation_theta,
+            command_region_V=dg.headroom_V / (1.0 - options.saturation_theta),
+            poles_per_s=poles,
+            solve_time_s=elapsed,
+        )
+        # Accept only what the numerical check confirms strictly (half the margin).
+        if local_lmi_violation(dg, design, options) < 0:
+            return design, status, elapsed
     return None, status, elapsed

@@ -278,12 +278,15 @@ def _solve(cons, objective, solver: str = "CLARABEL") -> tuple[str, float]:
     return "solver_error", 0.0
 
 
-def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDesign:
+def design_local(
+    dg: DGPlant, options: LocalOptions = LocalOptions(), aw_hint: int | None = None
+) -> LocalDesign:
     """Place the gains, choose the anti-windup gain and certify the DG's dissipativity.
 
     The anti-windup gain starts from back-calculation (:func:`default_anti_windup`) and is
     halved until the certified ρ_V keeps ``rho_keep`` of its value without saturation (then
-    the shares of :data:`RHO_KEEP_LADDER` of it).
+    the shares of :data:`RHO_KEEP_LADDER` of it). ``aw_hint``: the number of halvings a
+    similar DG needed, where the search starts (:func:`anti_windup_halvings`).
 
     Raises
     ------
@@ -306,9 +309,10 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
         )
     best_rho = float(rho.value[0])
     status = "not solved"
-    for share in RHO_KEEP_LADDER:
+    for rung, share in enumerate(RHO_KEEP_LADDER):
         rho_target = share * options.rho_keep * best_rho
-        design, status, dt = _anti_windup_search(dg, K, options, rho_target, poles)
+        hint = aw_hint if rung == 0 else None
+        design, status, dt = _anti_windup_search(dg, K, options, rho_target, poles, hint)
         elapsed += dt
         if design is not None:
             return dataclasses.replace(design, solve_time_s=elapsed)
@@ -325,30 +329,46 @@ RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
 
 
 def _anti_windup_search(
-    dg: DGPlant, K: FloatArray, options: LocalOptions, rho_target: float, poles: FloatArray
+    dg: DGPlant,
+    K: FloatArray,
+    options: LocalOptions,
+    rho_target: float,
+    poles: FloatArray,
+    hint: int | None = None,
 ) -> tuple[LocalDesign | None, str, float]:
     """The largest K_aw = K_aw,0 / 2^k (k = 0 … 11, K_aw,0 from back-calculation) whose
     certified ρ_V reaches ``rho_target`` [S]; returns the checked design (or None), the last
     solver status and the solver time [s].
 
     k = 0 is tried first, then k = 11, then a bisection on k in between: 5–6 certifications
-    instead of up to 12 when halving one step at a time. (If the certified set in k were not
-    an interval, a feasible but not the largest K_aw is returned; every returned design is
-    certified either way.)"""
+    instead of up to 12 when halving one step at a time. A hint (the k of a similar DG) is
+    tried after k = 0 with its neighbour k − 1; when the DGs are alike that settles it in
+    three certifications. (If the certified
+    set in k were not an interval, a feasible but not the largest K_aw is returned; every
+    returned design is certified either way.)"""
     K_aw0 = default_anti_windup(K, options)
     spent = [0.0]
     last = ["not solved"]
+    tried: dict[int, LocalDesign | None] = {}
 
     def attempt(k: int) -> LocalDesign | None:
-        design, status, dt = _certify_anti_windup(dg, K, K_aw0 * 0.5**k, options, rho_target, poles)
-        spent[0] += dt
-        last[0] = status
-        return design
+        if k not in tried:
+            design, status, dt = _certify_anti_windup(dg, K, K_aw0 * 0.5**k, options, rho_target, poles)
+            spent[0] += dt
+            last[0] = status
+            tried[k] = design
+        return tried[k]
 
-    found = attempt(0)
-    if found is not None:
-        return found, last[0], spent[0]
-    lo, hi = 0, AW_HALVINGS  # attempt(lo) failed; hi is feasible once checked
+    if attempt(0) is not None:
+        return tried[0], last[0], spent[0]
+    lo, hi = 0, AW_HALVINGS  # attempt(lo) failed; attempt(hi) is checked before use
+    if hint is not None and 0 < hint <= AW_HALVINGS:
+        if attempt(hint) is not None:
+            if attempt(hint - 1) is None:
+                return tried[hint], last[0], spent[0]
+            hi = hint - 1
+        else:
+            lo = hint
     best = attempt(hi)
     if best is None:
         return None, last[0], spent[0]
@@ -360,6 +380,11 @@ def _anti_windup_search(
         else:
             hi, best = mid, design
     return best, last[0], spent[0]
+
+
+def anti_windup_halvings(design: LocalDesign, options: LocalOptions) -> int:
+    """k of a design's K_aw = K_aw,0 / 2^k (a hint for the next, similar DG)."""
+    return round(float(np.log2(default_anti_windup(design.K, options) / design.K_aw)))
 
 
 AW_HALVINGS = 11

@@ -167,3 +167,59 @@ def test_screened_topology_search_stays_close_to_the_exhaustive_one(result, monk
     screened = sharing_layer(grid, result.arrays, result.plants, result.local, theta, cost_weight=0.03)
     assert screened.gamma <= 1.25 * exhaustive.gamma
     assert abs(len(screened.links) - len(exhaustive.links)) <= 1
+
+
+def test_batched_topology_search_ends_stable_and_no_worse_than_the_tree(result, monkeypatch):
+    """The large-grid path (batches of gradient-ranked links, one sampled-loop check at the
+    end) on the default grid: connected, stable over the load envelope, J below the tree's."""
+    from dcmg.design import secondary
+    from dcmg.design.pipeline import link_costs
+
+    monkeypatch.setattr(secondary, "LARGE_STATES", 0)
+    grid, arr = result.grid, result.arrays
+    sec = result.secondary
+    _, cost = link_costs(grid)
+    candidates = tuple((i, j) for i in range(grid.n_dg) for j in range(i + 1, grid.n_dg))
+    net = build_extended(
+        result.plants, result.local, arr.incidence, arr.R_line_ohm, arr.L_line_H, candidates, sec.gains
+    )
+    costs = np.array([cost[i, j] + cost[j, i] for i, j in candidates])
+    options = secondary.SecondaryOptions(
+        control_period_s=grid.design.control_period_s,
+        consensus_period_s=grid.design.consensus_period_s,
+        cost_weight=0.03,
+    )
+    n_c = round(grid.design.consensus_period_s / grid.design.control_period_s)
+    a = secondary.select_topology(net, costs, sec.gains, options, n_c)
+    tree = secondary.minimum_spanning_tree(grid.n_dg, candidates, costs)
+
+    def J(w):
+        return options.cost_gamma * secondary.sharing_h2(net, w) ** 2 + options.cost_weight * float(costs @ w)
+
+    assert secondary._connected(grid.n_dg, tuple(c for c, w in zip(candidates, a, strict=True) if w > 0))
+    assert secondary.envelope_decays_per_s(net, a, sec.gains, options.control_period_s, n_c)[1] < 0
+    assert J(a) <= J(tree)
+    assert a.sum() > tree.sum()  # it did add links
+
+
+def test_hamiltonian_riccati_matches_scipy():
+    """stabilising_riccati against scipy's extended-pencil solver on a random stable system
+    with an indefinite (negative) R and a cross term."""
+    from scipy.linalg import solve_continuous_are
+
+    from dcmg.design.secondary import stabilising_riccati
+
+    rng = np.random.default_rng(3)
+    n, m = 12, 5
+    A = rng.standard_normal((n, n)) - 6.0 * np.eye(n)
+    B = rng.standard_normal((n, m))
+    C = rng.standard_normal((3, n))
+    Q = C.T @ C + 1e-3 * np.eye(n)
+    S = 0.1 * rng.standard_normal((n, m))
+    r = -np.full(m, 50.0)
+    P = stabilising_riccati(A, B, Q, r, S)
+    ref = solve_continuous_are(A, B, Q, np.diag(r), s=S)
+    assert P is not None
+    np.testing.assert_allclose(P, ref, rtol=1e-8, atol=1e-10)
+    residual = A.T @ P + P @ A + Q - (P @ B + S) @ np.diag(1 / r) @ (P @ B + S).T
+    assert np.abs(residual).max() < 1e-8

@@ -163,3 +163,26 @@ def test_compare_runs_every_controller_and_shows_where_sharing_falls_short(gains
     assert worst_error["droop"] > 0.05 > worst_error["proposed"]
     assert worst_spread["droop"] > 10 * worst_spread["proposed"]
     assert (out / "hard-graph.png").exists() and "hard-graph" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("before", "after", "ticks", "leaves"),
+    [
+        ((1, 1, 0), (0, 1, 0), 1, True),  # Z loads off at 4 s: out of the band within one tick
+        ((1, 0, 0), (1, 1, 0), 2, True),  # I loads on at 1 s: out within the two held ticks
+        ((0, 1, 0), (0, 1, 1), 2, False),  # CPLs on at 5 s: still inside
+    ],
+)
+def test_no_controller_holds_the_band_through_the_paper_load_steps(before, after, ticks, leaves):
+    """Held-command bound (dcmg.reach): the commands cannot react for the first ticks after
+    a step, so these excursions happen whatever the gains."""
+    from dcmg.design.operating_point import solve_operating_point
+    from dcmg.model import grid_arrays
+    from dcmg.reach import held_command_excursion
+
+    grid = builtin_grid()
+    op = solve_operating_point(grid_arrays(grid), grid.voltage.min_V, grid.voltage.max_V)
+    bound = held_command_excursion(grid, op.V_ref_V, before, after, ticks=ticks)
+    assert bound.leaves_band is leaves
+    if before[0] == 1 and after[0] == 0:
+        assert bound.V_V.min() > grid.voltage.max_V + 1.5  # > 51.9 V after 1 ms

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dcmg.model import FloatArray
+from dcmg.reach import forced_band_exits
 from dcmg.simulation import SimResult
 
 
@@ -46,6 +47,9 @@ class RegionReport:
     first_exit_s: float | None
     first_exit_dg: str | None
     time_outside_s: float
+    forced_by_plant_s: tuple[float, ...] = ()
+    """Load steps [s] after which the plant alone leaves the band before any command can
+    react (:func:`dcmg.reach.forced_band_exits`): no controller could have held it."""
 
 
 @dataclass(frozen=True)
@@ -140,8 +144,13 @@ def region_report(result: SimResult, Ts: float) -> RegionReport:
     if not out.any():
         return RegionReport(True, None, None, 0.0)
     k, i = np.argwhere(out)[0]
+    V_start = np.array([g.operating_point.V_ref_V for g in result.gains])
     return RegionReport(
-        False, float(result.traces.t_s[k]), result.grid.dg[int(i)].name, float(out.any(axis=1).sum() * Ts)
+        False,
+        float(result.traces.t_s[k]),
+        result.grid.dg[int(i)].name,
+        float(out.any(axis=1).sum() * Ts),
+        forced_band_exits(result.grid, result.scenario, V_start),
     )
 
 
@@ -168,5 +177,16 @@ def metrics_table(metrics: RunMetrics, title: str) -> str:
         "Stayed inside the certified voltage band."
         if r.stayed_inside
         else f"Left the certified voltage band at t = {r.first_exit_s:.3f} s ({r.first_exit_dg}); {r.time_outside_s:.3f} s outside in total."
+        + _forced_note(r)
     )
     return "\n".join(rows) + "\n"
+
+
+def _forced_note(r: RegionReport) -> str:
+    if not r.forced_by_plant_s:
+        return ""
+    times = ", ".join(f"{t:g}" for t in r.forced_by_plant_s)
+    return (
+        f" After the load steps at t = {times} s the plant leaves the band before any command can react "
+        "(two held control periods), whatever the gains: docs/theory.md §6.3."
+    )

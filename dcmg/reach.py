@@ -15,10 +15,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from dcmg.grid import Grid
 from dcmg.model import FloatArray, grid_arrays
 from dcmg.plant import Loads, Plant
+from dcmg.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -35,25 +37,29 @@ class HeldCommandExcursion:
         return bool(np.any((lo > self.V_V) | (hi < self.V_V)))
 
 
+Scales = tuple[ArrayLike, ArrayLike, ArrayLike]
+"""(Z, I, P) as multiples of each DG's nominal load: scalars or one value per DG."""
+
+
 def held_command_excursion(
     grid: Grid,
     V_start_V: FloatArray,
-    before: tuple[float, float, float],
-    after: tuple[float, float, float],
+    before: Scales,
+    after: Scales,
     ticks: int = 2,
     substeps: int = 8,
 ) -> HeldCommandExcursion:
-    """Start from the DC steady state at ``V_start_V`` with the loads ``before`` (Z, I, P
-    as multiples of nominal), switch to ``after`` and hold each VSC at its steady-state
-    voltage V + R_t I_t for ``ticks`` control periods."""
+    """Start from the DC steady state at ``V_start_V`` with the loads ``before``, switch to
+    ``after`` and hold each VSC at its steady-state voltage V + R_t I_t for ``ticks``
+    control periods."""
     if ticks < 1:
         raise ValueError(f"held_command_excursion: expected ticks ≥ 1, found {ticks}")
     arrays = grid_arrays(grid)
     plant = Plant(arrays, grid.design.control_period_s, substeps)
     nominal, topology = plant.nominal_loads(), plant.full_topology()
 
-    def scaled(z: float, i: float, p: float) -> Loads:
-        return Loads(nominal.Y_S * z, nominal.I_A * i, nominal.P_W * p)
+    def scaled(z: ArrayLike, i: ArrayLike, p: ArrayLike) -> Loads:
+        return Loads(nominal.Y_S * np.asarray(z), nominal.I_A * np.asarray(i), nominal.P_W * np.asarray(p))
 
     V = np.asarray(V_start_V, dtype=float)
     start = scaled(*before)
@@ -64,3 +70,29 @@ def held_command_excursion(
     for _ in range(ticks):
         state, _ = plant.advance(state, command, loads, topology)
     return HeldCommandExcursion(state.V_V.copy(), ticks, (grid.voltage.min_V, grid.voltage.max_V))
+
+
+def forced_band_exits(
+    grid: Grid, scenario: Scenario, V_start_V: FloatArray, ticks: int = 2
+) -> tuple[float, ...]:
+    """Times [s] of the scenario's load steps after which the plant leaves the voltage band
+    within ``ticks`` held control periods, starting from the steady state at ``V_start_V``
+    (the regulated references) with the loads of that moment."""
+    N = grid.n_dg
+    ids = np.array([d.id for d in grid.dg])
+    now = [np.full(N, getattr(scenario.initial, c), dtype=float) for c in ("Z", "I", "P")]
+    forced = []
+    for ev in sorted(scenario.event, key=lambda e: e.t_s):
+        changes = [getattr(ev, c) for c in ("Z", "I", "P")]
+        if all(c is None for c in changes):
+            continue
+        sel = np.ones(N, dtype=bool) if ev.dgs == "all" else np.isin(ids, ev.dgs)
+        after = [x.copy() for x in now]
+        for x, c in zip(after, changes, strict=True):
+            if c is not None:
+                x[sel] = c
+        bound = held_command_excursion(grid, V_start_V, tuple(now), tuple(after), ticks)
+        if bound.leaves_band:
+            forced.append(float(ev.t_s))
+        now = after
+    return tuple(forced)

@@ -13,9 +13,12 @@ S-procedure multipliers for every DG's CPL sector (λ_i) and regional dead-zone 
     V̇ + zᵀz − γ² wᵀw + Σ λ_i σ_i + Σ 2 τ_i ζ_i ≤ −ε|·|²,
     σ_i = −(q_i − s_lo Ṽ_i)(q_i − s_hi Ṽ_i) ≥ 0,   ζ_i = −φ_i(φ_i + θ ũ_i) ≥ 0,
 
-a quadratic form in (x, q, φ, w). It holds for every slope of every CPL in its band and
-every dead-zone state inside the regional sector, so it certifies the nonlinear loop in that
-region with L2 gain γ from w to z. It is not compositional (P is full), which is what lets
+a quadratic form in (x, q, φ, w). The sector [s_lo, s_hi] of q_i is that of the whole load
+envelope (:mod:`dcmg.design.envelope`): CPLs over their power range and the impedance load
+down to its smallest share. It holds for every such load and every dead-zone state inside
+the regional sector, so it certifies the nonlinear loop in that region with L2 gain γ from
+w to z. When no storage exists with the local design's θ, smaller θ are tried
+(:data:`THETA_LADDER`): a smaller certified command region. It is not compositional (P is full), which is what lets
 the sharing layer be certified at all (the per-channel indices of the local design cannot,
 §4.4).
 

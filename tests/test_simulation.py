@@ -186,3 +186,10 @@ def test_no_controller_holds_the_band_through_the_paper_load_steps(before, after
     assert bound.leaves_band is leaves
     if before[0] == 1 and after[0] == 0:
         assert bound.V_V.min() > grid.voltage.max_V + 1.5  # > 51.9 V after 1 ms
+
+
+def test_region_report_names_the_exits_the_plant_forces(gains):
+    result = simulate(builtin_grid(), gains, load_scenario("builtin:paper_10s"))
+    region = compute_metrics(result).region
+    assert not region.stayed_inside
+    assert region.forced_by_plant_s == (1.0, 4.0, 7.0)  # the I and both Z steps, not the CPL step

@@ -104,6 +104,11 @@ def run_simulate(args: argparse.Namespace) -> int:
             "stayed in the certified band"
             if m.region.stayed_inside
             else f"left the certified band at {m.region.first_exit_s:.3f} s ({m.region.first_exit_dg})"
+            + (
+                f" (forced by the plant after the steps at {', '.join(f'{t:g}' for t in m.region.forced_by_plant_s)} s)"
+                if m.region.forced_by_plant_s
+                else ""
+            )
         )
         + f"; results in {args.out}/"
     )

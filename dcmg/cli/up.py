@@ -209,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
         "worst_steady_voltage_error_V": metrics.worst_steady_error_V(),
         "final_sharing_spread_pu": metrics.final_sharing_spread(),
         "stayed_in_certified_band": metrics.region.stayed_inside,
+        "band_exits_forced_by_plant_s": list(metrics.region.forced_by_plant_s),
         "bus": stats,
         "metrics": dataclasses.asdict(metrics),
     }
@@ -239,7 +240,7 @@ def render_summary(s: dict, run_dir: Path, info: dict) -> str:
     region = (
         "stayed inside the certified band"
         if s["stayed_in_certified_band"]
-        else "left the certified band during transients"
+        else "left the certified band during transients" + _forced(s.get("band_exits_forced_by_plant_s", []))
     )
     return "\n".join(
         [
@@ -255,4 +256,14 @@ def render_summary(s: dict, run_dir: Path, info: dict) -> str:
             f"  metrics {run_dir / 'metrics.md'}, plot {run_dir / 'run.png'}, summary {run_dir / 'summary.json'}",
             f"  rerun recording {run_dir / 'run.rrd'} with blueprint {run_dir / 'run.rbl'} (rerun {run_dir / 'run.rrd'} {run_dir / 'run.rbl'})",
         ]
+    )
+
+
+def _forced(times: list[float]) -> str:
+    if not times:
+        return ""
+    return (
+        " (after the steps at "
+        + ", ".join(f"{t:g}" for t in times)
+        + " s no controller could hold it: theory §6.3)"
     )

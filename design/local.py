@@ -171,7 +171,16 @@ PORT_SCALE = np.array([10.0, 1.0])
 
 
 def _lmi(
-    dg: DGPlant, K: FloatArray, K_aw: float, gamma_S: float, options: LocalOptions, P, nu, rho, tau, lib
+    dg: DGPlant,
+    K: FloatArray,
+    K_aw: float | cp.Parameter,
+    gamma_S: float,
+    options: LocalOptions,
+    P,
+    nu,
+    rho,
+    tau,
+    lib,
 ):
     """The local dissipativity LMI (scaled), built with ``lib`` = cvxpy or numpy.
 
@@ -187,14 +196,15 @@ def _lmi(
     A, b_iota, B = plant_matrices(dg, gamma_S)
     A_s = T @ (A + B @ K[None, :]) @ Ti / w
     Bu_s = T @ np.hstack([b_iota, B]) / w @ D
-    Baw_s = np.array([[0.0], [1.0 / (dg.L_t_H * w)], [-K_aw]])
+    Baw0_s = np.array([[0.0], [1.0 / (dg.L_t_H * w)], [0.0]])  # ṽ̇ gets −K_aw φ: below
+    e_v = np.array([[0.0], [0.0], [1.0]])
     eG = D @ np.array([[0.0], [1.0]])
     theta = options.saturation_theta
     diag = cp.diag if lib is cp else np.diag
     xx = P @ A_s + A_s.T @ P + Cy_s.T @ diag(rho) @ Cy_s / w
     xu = P @ Bu_s - 0.5 * Cy_s.T @ D / w
     uu = D @ diag(nu) @ D / w
-    xphi = P @ Baw_s - tau * theta * K_s.T
+    xphi = P @ Baw0_s - K_aw * (P @ e_v) - tau * theta * K_s.T  # K_aw may be a cvxpy Parameter
     phiphi = -2 * tau * np.ones((1, 1))
     if lib is cp:
         phiphi = cp.reshape(-2 * tau, (1, 1), order="C")
@@ -205,9 +215,9 @@ def _lmi(
 def _certify(
     dg: DGPlant,
     K: FloatArray,
-    K_aw: float,
+    K_aw: float | cp.Parameter,
     options: LocalOptions,
-    rho_V_min: float | None,
+    rho_V_min: float | cp.Parameter | None,
     saturation: bool = True,
 ):
     """Constraints of the local LMI for fixed gains, and its variables (P scaled)."""
@@ -261,10 +271,14 @@ def local_lmi_violation(dg: DGPlant, design: LocalDesign, options: LocalOptions)
 
 
 def _solve(cons, objective, solver: str = "CLARABEL") -> tuple[str, float]:
+    """Solve a new problem; see :func:`_solve_problem`."""
+    return _solve_problem(cp.Problem(objective, cons), solver)
+
+
+def _solve_problem(problem: cp.Problem, solver: str = "CLARABEL") -> tuple[str, float]:
     """Solve; returns the status and the solver's own time [s]. Clarabel is retried with ten
     times its default static regularisation when it stops on a numerical error (measured on
     stiff DGs whose u_G output index sits near its bound)."""
-    problem = cp.Problem(objective, cons)
     tight = {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10}
     attempts = (tight, {**tight, "static_regularization_constant": 1e-7}) if solver == "CLARABEL" else ({},)
     for settings in attempts:
@@ -350,10 +364,11 @@ def _anti_windup_search(
     spent = [0.0]
     last = ["not solved"]
     tried: dict[int, LocalDesign | None] = {}
+    lmis = _AntiWindupLmis(dg, K, options)
 
     def attempt(k: int) -> LocalDesign | None:
         if k not in tried:
-            design, status, dt = _certify_anti_windup(dg, K, K_aw0 * 0.5**k, options, rho_target, poles)
+            design, status, dt = _certify_anti_windup(lmis, K_aw0 * 0.5**k, rho_target, poles)
             spent[0] += dt
             last[0] = status
             tried[k] = design
@@ -391,16 +406,36 @@ AW_HALVINGS = 11
 """Smallest anti-windup gain tried: K_aw,0 / 2^11."""
 
 
+class _AntiWindupLmis:
+    """The saturated local LMI of one DG with K_aw and the ρ_V floor as cvxpy Parameters,
+    compiled once per strictness: canonicalisation (about 26 ms) costs six times the solve
+    (about 4 ms), and the anti-windup search solves it 5–10 times per DG."""
+
+    def __init__(self, dg: DGPlant, K: FloatArray, options: LocalOptions) -> None:
+        self.dg, self.K, self.options = dg, K, options
+        self.K_aw = cp.Parameter(nonneg=True, name="K_aw")
+        self.rho_min = cp.Parameter(name="rho_V_min")
+        self._built: dict[float, tuple] = {}
+
+    def problem(self, strictness: float):
+        if strictness not in self._built:
+            opts = dataclasses.replace(self.options, margin=self.options.margin * strictness)
+            cons, P, nu_G, rho, tau = _certify(self.dg, self.K, self.K_aw, opts, self.rho_min)
+            self._built[strictness] = (cp.Problem(cp.Maximize(rho[1] + nu_G), cons), P, nu_G, rho, tau)
+        return self._built[strictness]
+
+
 def _certify_anti_windup(
-    dg: DGPlant, K: FloatArray, K_aw: float, options: LocalOptions, rho_target: float, poles: FloatArray
+    lmis: _AntiWindupLmis, K_aw: float, rho_target: float, poles: FloatArray
 ) -> tuple[LocalDesign | None, str, float]:
     """The certified design with this K_aw and ρ_V ≥ ``rho_target`` (strictness ×1, ×10,
     ×100 when the solver's point misses the numerical check), or None."""
+    dg, K, options = lmis.dg, lmis.K, lmis.options
+    lmis.K_aw.value, lmis.rho_min.value = K_aw, rho_target
     status, elapsed = "not solved", 0.0
     for strictness in (1.0, 10.0, 100.0):
-        opts = dataclasses.replace(options, margin=options.margin * strictness)
-        cons, P, nu_G, rho, tau = _certify(dg, K, K_aw, opts, rho_target)
-        status, dt = _solve(cons, cp.Maximize(rho[1] + nu_G), options.solver)
+        problem, P, nu_G, rho, tau = lmis.problem(strictness)
+        status, dt = _solve_problem(problem, options.solver)
         elapsed += dt
         if status not in ACCEPTED or P.value is None:
             break  # more strictness will not help

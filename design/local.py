@@ -219,8 +219,10 @@ def _certify(
     options: LocalOptions,
     rho_V_min: float | cp.Parameter | None,
     saturation: bool = True,
+    margins: cp.Parameter | None = None,
 ):
-    """Constraints of the local LMI for fixed gains, and its variables (P scaled)."""
+    """Constraints of the local LMI for fixed gains, and its variables (P scaled).
+    ``margins``: a Parameter standing for :func:`_margins` (saturated LMI only)."""
     P = cp.Variable((3, 3), symmetric=True, name="P")
     nu_G = cp.Variable(name="nu_G")
     rho = cp.Variable(2, name="rho")
@@ -236,7 +238,8 @@ def _certify(
         )
         if not saturation:
             lmi = lmi[:5, :5]
-        cons.append((lmi + lmi.T) / 2 << -np.diag(_margins(options, lmi.shape[0])))
+        strict = -np.diag(_margins(options, lmi.shape[0])) if margins is None else -cp.diag(margins)
+        cons.append((lmi + lmi.T) / 2 << strict)
     return cons, P, nu_G, rho, tau
 
 
@@ -323,10 +326,11 @@ def design_local(
         )
     best_rho = float(rho.value[0])
     status = "not solved"
+    lmis = _AntiWindupLmis(dg, K, options)
     for rung, share in enumerate(RHO_KEEP_LADDER):
         rho_target = share * options.rho_keep * best_rho
         hint = aw_hint if rung == 0 else None
-        design, status, dt = _anti_windup_search(dg, K, options, rho_target, poles, hint)
+        design, status, dt = _anti_windup_search(lmis, rho_target, poles, hint)
         elapsed += dt
         if design is not None:
             return dataclasses.replace(design, solve_time_s=elapsed)
@@ -343,9 +347,7 @@ RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
 
 
 def _anti_windup_search(
-    dg: DGPlant,
-    K: FloatArray,
-    options: LocalOptions,
+    lmis: _AntiWindupLmis,
     rho_target: float,
     poles: FloatArray,
     hint: int | None = None,
@@ -360,11 +362,10 @@ def _anti_windup_search(
     three certifications. (If the certified
     set in k were not an interval, a feasible but not the largest K_aw is returned; every
     returned design is certified either way.)"""
-    K_aw0 = default_anti_windup(K, options)
+    K_aw0 = default_anti_windup(lmis.K, lmis.options)
     spent = [0.0]
     last = ["not solved"]
     tried: dict[int, LocalDesign | None] = {}
-    lmis = _AntiWindupLmis(dg, K, options)
 
     def attempt(k: int) -> LocalDesign | None:
         if k not in tried:
@@ -407,22 +408,25 @@ AW_HALVINGS = 11
 
 
 class _AntiWindupLmis:
-    """The saturated local LMI of one DG with K_aw and the ρ_V floor as cvxpy Parameters,
-    compiled once per strictness: canonicalisation (about 26 ms) costs six times the solve
-    (about 4 ms), and the anti-windup search solves it 5–10 times per DG."""
+    """The saturated local LMI of one DG with K_aw, the ρ_V floor and the strictness margins
+    as cvxpy Parameters, compiled once: canonicalisation (70 ms for this parametrised form,
+    26 ms for a plain one) costs many times a solve (4–8 ms), and the anti-windup search
+    solves it 5–10 times per DG. (Rewriting the LMI's expressions so that one compiled
+    problem serves every DG was tried: Clarabel then lands on other points near the
+    boundary, e.g. γ 14.0 → 21.2 on the built-in grid, so it was not kept.)"""
 
     def __init__(self, dg: DGPlant, K: FloatArray, options: LocalOptions) -> None:
         self.dg, self.K, self.options = dg, K, options
         self.K_aw = cp.Parameter(nonneg=True, name="K_aw")
         self.rho_min = cp.Parameter(name="rho_V_min")
-        self._built: dict[float, tuple] = {}
+        self.margins = cp.Parameter(6, nonneg=True, name="margins")
+        cons, P, nu_G, rho, tau = _certify(dg, K, self.K_aw, options, self.rho_min, margins=self.margins)
+        self.built = (cp.Problem(cp.Maximize(rho[1] + nu_G), cons), P, nu_G, rho, tau)
 
     def problem(self, strictness: float):
-        if strictness not in self._built:
-            opts = dataclasses.replace(self.options, margin=self.options.margin * strictness)
-            cons, P, nu_G, rho, tau = _certify(self.dg, self.K, self.K_aw, opts, self.rho_min)
-            self._built[strictness] = (cp.Problem(cp.Maximize(rho[1] + nu_G), cons), P, nu_G, rho, tau)
-        return self._built[strictness]
+        opts = dataclasses.replace(self.options, margin=self.options.margin * strictness)
+        self.margins.value = _margins(opts, 6)
+        return self.built
 
 
 def _certify_anti_windup(

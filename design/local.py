@@ -295,15 +295,12 @@ def _solve_problem(problem: cp.Problem, solver: str = "CLARABEL") -> tuple[str, 
     return "solver_error", 0.0
 
 
-def design_local(
-    dg: DGPlant, options: LocalOptions = LocalOptions(), aw_hint: int | None = None
-) -> LocalDesign:
+def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDesign:
     """Place the gains, choose the anti-windup gain and certify the DG's dissipativity.
 
     The anti-windup gain starts from back-calculation (:func:`default_anti_windup`) and is
     halved until the certified ρ_V keeps ``rho_keep`` of its value without saturation (then
-    the shares of :data:`RHO_KEEP_LADDER` of it). ``aw_hint``: the number of halvings a
-    similar DG needed, where the search starts (:func:`anti_windup_halvings`).
+    the shares of :data:`RHO_KEEP_LADDER` of it).
 
     Raises
     ------
@@ -327,10 +324,9 @@ def design_local(
     best_rho = float(rho.value[0])
     status = "not solved"
     lmis = _AntiWindupLmis(dg, K, options)
-    for rung, share in enumerate(RHO_KEEP_LADDER):
+    for share in RHO_KEEP_LADDER:
         rho_target = share * options.rho_keep * best_rho
-        hint = aw_hint if rung == 0 else None
-        design, status, dt = _anti_windup_search(lmis, rho_target, poles, hint)
+        design, status, dt = _anti_windup_search(lmis, rho_target, poles)
         elapsed += dt
         if design is not None:
             return dataclasses.replace(design, solve_time_s=elapsed)
@@ -350,57 +346,23 @@ def _anti_windup_search(
     lmis: _AntiWindupLmis,
     rho_target: float,
     poles: FloatArray,
-    hint: int | None = None,
 ) -> tuple[LocalDesign | None, str, float]:
-    """The largest K_aw = K_aw,0 / 2^k (k = 0 … 11, K_aw,0 from back-calculation) whose
+    """The first K_aw = K_aw,0 / 2^k (k = 0, 1, … 11, K_aw,0 from back-calculation) whose
     certified ρ_V reaches ``rho_target`` [S]; returns the checked design (or None), the last
     solver status and the solver time [s].
 
-    k = 0 is tried first, then k = 11, then a bisection on k in between: 5–6 certifications
-    instead of up to 12 when halving one step at a time. A hint (the k of a similar DG) is
-    tried after k = 0 with its neighbour k − 1; when the DGs are alike that settles it in
-    three certifications. (If the certified
-    set in k were not an interval, a feasible but not the largest K_aw is returned; every
-    returned design is certified either way.)"""
+    The halvings are stepped through one at a time. A bisection over k was tried: the
+    certified set in k is not always an interval, and on the generated 32-DG grid the
+    designs it found made the network LMI infeasible (so did starting from the previous
+    DG's k)."""
     K_aw0 = default_anti_windup(lmis.K, lmis.options)
-    spent = [0.0]
-    last = ["not solved"]
-    tried: dict[int, LocalDesign | None] = {}
-
-    def attempt(k: int) -> LocalDesign | None:
-        if k not in tried:
-            design, status, dt = _certify_anti_windup(lmis, K_aw0 * 0.5**k, rho_target, poles)
-            spent[0] += dt
-            last[0] = status
-            tried[k] = design
-        return tried[k]
-
-    if attempt(0) is not None:
-        return tried[0], last[0], spent[0]
-    lo, hi = 0, AW_HALVINGS  # attempt(lo) failed; attempt(hi) is checked before use
-    if hint is not None and 0 < hint <= AW_HALVINGS:
-        if attempt(hint) is not None:
-            if attempt(hint - 1) is None:
-                return tried[hint], last[0], spent[0]
-            hi = hint - 1
-        else:
-            lo = hint
-    best = attempt(hi)
-    if best is None:
-        return None, last[0], spent[0]
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        design = attempt(mid)
-        if design is None:
-            lo = mid
-        else:
-            hi, best = mid, design
-    return best, last[0], spent[0]
-
-
-def anti_windup_halvings(design: LocalDesign, options: LocalOptions) -> int:
-    """k of a design's K_aw = K_aw,0 / 2^k (a hint for the next, similar DG)."""
-    return round(float(np.log2(default_anti_windup(design.K, options) / design.K_aw)))
+    status, elapsed = "not solved", 0.0
+    for k in range(AW_HALVINGS + 1):
+        design, status, dt = _certify_anti_windup(lmis, K_aw0 * 0.5**k, rho_target, poles)
+        elapsed += dt
+        if design is not None:
+            return design, status, elapsed
+    return None, status, elapsed
 
 
 AW_HALVINGS = 11

@@ -16,7 +16,7 @@ import numpy as np
 
 from dcmg.design.envelope import choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
-from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, anti_windup_halvings, design_local
+from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
 from dcmg.design.operating_point import OperatingPoint, solve_operating_point
 from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
@@ -145,8 +145,7 @@ def run_design(
     t = clock()
     local: list[LocalDesign] = []
     for k, plant in enumerate(plants):
-        hint = anti_windup_halvings(local[-1], lopts) if local else None
-        local.append(design_local(plant, lopts, aw_hint=hint))
+        local.append(design_local(plant, lopts))
         report("local LMIs", k + 1, len(plants))
     seconds["local LMIs"] = clock() - t
 

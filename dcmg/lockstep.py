@@ -122,10 +122,7 @@ class LockstepPlant:
         s = self.scenario.initial
         self.loads = Loads(nominal.Y_S * s.Z, nominal.I_A * s.I, nominal.P_W * s.P)
         self.topology = self.plant.full_topology()
-        V = np.asarray(self.V_start_V, dtype=float)
-        lap = self.arrays.laplacian_S()
-        I_t = lap @ V + self.loads.Y_S * V + self.loads.I_A + self.loads.P_W / V
-        self.state = self.plant.steady_state(V, I_t, self.topology)
+        self.state = self.plant.dc_steady_state(self.V_start_V, self.loads, self.topology)
         self.pending = np.asarray(self.u_S_V, dtype=float).copy()
         self.applied = self.pending.copy()
         N = self.arrays.n_dg

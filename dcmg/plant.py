@@ -117,6 +117,13 @@ class Plant:
         self._cache["last"] = (loads, topo, mats)
         return mats
 
+    def dc_steady_state(self, V_V: FloatArray, loads: Loads, topo: Topology | None = None) -> PlantState:
+        """The DC steady state with PCC voltages ``V_V`` under ``loads``: converter currents
+        from the current balance at each PCC, line currents from the voltage differences."""
+        V = np.asarray(V_V, dtype=float)
+        I_t = self.grid.laplacian_S() @ V + loads.Y_S * V + loads.I_A + loads.P_W / V
+        return self.steady_state(V, I_t, topo)
+
     def steady_state(self, V_V: FloatArray, I_t_A: FloatArray, topo: Topology | None = None) -> PlantState:
         """A consistent initial state: given voltages and converter currents, the line
         currents of the DC steady state."""

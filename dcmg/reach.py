@@ -61,11 +61,8 @@ def held_command_excursion(
     def scaled(z: ArrayLike, i: ArrayLike, p: ArrayLike) -> Loads:
         return Loads(nominal.Y_S * np.asarray(z), nominal.I_A * np.asarray(i), nominal.P_W * np.asarray(p))
 
-    V = np.asarray(V_start_V, dtype=float)
-    start = scaled(*before)
-    I_t = arrays.laplacian_S() @ V + start.Y_S * V + start.I_A + start.P_W / V
-    state = plant.steady_state(V, I_t, topology)
-    command = V + arrays.R_t_ohm * I_t
+    state = plant.dc_steady_state(V_start_V, scaled(*before), topology)
+    command = state.V_V + arrays.R_t_ohm * state.I_t_A
     loads = scaled(*after)
     for _ in range(ticks):
         state, _ = plant.advance(state, command, loads, topology)

@@ -19,7 +19,7 @@ which holds for every load of the envelope, also while it switches. The sharing 
 network certificate (:mod:`dcmg.design.secondary`) is imposed over that sector with one
 S-procedure multiplier per DG. The compositional certificate of the local and network LMIs
 stays at the nominal load: a DG whose net conductance Y − s is negative has no positive
-output index ρ_V at all (at high frequency its admittance tends to Y − s; §6.0).
+output index ρ_V at all (at high frequency its admittance tends to Y − s; docs/theory.md §6.2).
 
 Gains. Placed for the envelope's worst net conductance; the first bandwidth candidate
 whose sampled loop (one tick of computation delay) is stable at both ends of the sector
@@ -97,10 +97,10 @@ def vertex_radii(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArra
 
 def choose_bandwidth(
     arrays: GridArrays, plants: Sequence[DGPlant], base: LocalOptions, T_s: float
-) -> tuple[LocalOptions, FloatArray]:
-    """The first candidate of :data:`BANDWIDTH_CANDIDATES` whose gains (placed for the
-    envelope's worst corner) keep the sampled loop stable at both ends of the envelope;
-    returns its options and its gains (one row per DG).
+) -> LocalOptions:
+    """The options of the first candidate of :data:`BANDWIDTH_CANDIDATES` whose gains
+    (placed for the envelope's worst corner) keep the sampled loop stable at both ends of
+    the envelope.
 
     Raises
     ------
@@ -117,7 +117,7 @@ def choose_bandwidth(
             continue
         radii = vertex_radii(arrays, plants, gains, T_s)
         if np.all(radii < 1.0):
-            return options, gains
+            return options
         tried.append(
             f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: sampled spectral "
             f"radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads), expected < 1"

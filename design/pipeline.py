@@ -139,7 +139,7 @@ def run_design(
     plants = dg_plants(grid, arrays, op)
     if local_options is None:
         t = clock()
-        lopts, _ = choose_bandwidth(arrays, plants, lopts, grid.design.control_period_s)
+        lopts = choose_bandwidth(arrays, plants, lopts, grid.design.control_period_s)
         seconds["load envelope"] = clock() - t
         report("load envelope", 1, 1)
     t = clock()

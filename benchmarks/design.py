@@ -11,7 +11,7 @@ import time
 from dcmg.design.certificate import certify
 from dcmg.design.pipeline import run_design
 from dcmg.errors import DcmgError
-from dcmg.generate import random_grid
+from dcmg.physics.generate import random_grid
 
 
 def main() -> None:

@@ -8,9 +8,9 @@ from __future__ import annotations
 import platform
 import time
 
-from dcmg.design.operating_point import solve_operating_point
-from dcmg.generate import random_grid
-from dcmg.model import grid_arrays
+from dcmg.physics.generate import random_grid
+from dcmg.physics.model import grid_arrays
+from dcmg.physics.operating_point import solve_operating_point
 
 
 def main() -> None:

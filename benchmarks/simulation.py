@@ -11,9 +11,9 @@ import time
 from dcmg.design.certificate import certify
 from dcmg.design.export import gain_sets
 from dcmg.design.pipeline import run_design
-from dcmg.grid import builtin_grid
-from dcmg.scenario import load_scenario
-from dcmg.simulation import SimOptions, simulate
+from dcmg.physics.grid import builtin_grid
+from dcmg.physics.scenario import load_scenario
+from dcmg.simulation.reference import SimOptions, simulate
 
 
 def main() -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import can
 
-from dcmg.firmware_sim.hal import accept_only, recv_any
+from dcmg.contract.bus import accept_only, recv_any
 from dcmg.runtime.loopback import Hub, LoopbackBus
 
 MEAS, CMD = 0x100, 0x200

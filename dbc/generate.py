@@ -27,14 +27,14 @@ from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttrib
 from cantools.database.can.formats.dbc.dbc_specifics import DbcSpecifics
 from cantools.database.conversion import BaseConversion
 
-from dcmg.firmware_sim.faults import FAULT_INFO
+from dcmg.contract.faults import FAULT_INFO
 
 MAX_NODES = 16
 
 STATES = {0: "Boot", 1: "WaitingForGains", 2: "Ready", 3: "Running", 4: "Fault", 5: "Stopped"}
 MODES = {0: "Lockstep", 1: "RealTime"}
 #: Fault bits of DGn_Status, in bit order, with their cause and remedy (one definition,
-#: in the firmware: dcmg.firmware_sim.faults).
+#: in the firmware: dcmg.contract.faults).
 FAULTS = tuple((sig, f"{cause}; remedy: {remedy}") for sig, cause, remedy in FAULT_INFO.values())
 
 

@@ -37,7 +37,7 @@ from dcmg.design.network_lmi import global_lmi_matrix
 from dcmg.design.pipeline import DesignResult
 from dcmg.design.secondary import certificate_matrix, scaled
 from dcmg.errors import CertificateError
-from dcmg.model import FloatArray
+from dcmg.physics.model import FloatArray
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ from dcmg.design.linear import build_linear_network, sampled_spectral_radius
 from dcmg.design.local import DGPlant, LocalOptions, place_gains
 from dcmg.design.sectors import CplSector
 from dcmg.errors import InfeasibleDesign
-from dcmg.model import FloatArray, GridArrays
+from dcmg.physics.model import FloatArray, GridArrays
 
 #: (ω_n [rad/s] as a multiple of the grid's default, ζ, ω_i as a share of ω_n), tried in order.
 BANDWIDTH_CANDIDATES: tuple[tuple[float, float, float], ...] = (

@@ -8,9 +8,7 @@ from typing import Any
 import numpy as np
 
 from dcmg import __version__
-from dcmg.design.certificate import Certificate
-from dcmg.design.pipeline import DesignResult
-from dcmg.gainfile import (
+from dcmg.contract.gainfile import (
     CertificateSummary,
     ControllerGains,
     GainSet,
@@ -21,6 +19,8 @@ from dcmg.gainfile import (
     Timing,
     checksum,
 )
+from dcmg.design.certificate import Certificate
+from dcmg.design.pipeline import DesignResult
 
 
 def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) -> tuple[GainSet, ...]:

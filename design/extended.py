@@ -27,7 +27,7 @@ from scipy.linalg import null_space
 
 from dcmg.design.linear import zoh
 from dcmg.design.local import DGPlant, LocalDesign
-from dcmg.model import FloatArray
+from dcmg.physics.model import FloatArray
 
 
 @dataclass(frozen=True)
@@ -235,7 +235,7 @@ def sampled_monodromy(
     Plant (PCC voltages, converter and line currents) under ZOH; each node integrates its
     voltage error by forward Euler; the command computed at tick k is applied over
     [k+1, k+2). The secondary layer works on the per-unit currents published at the last
-    consensus tick and used one consensus period later (``dcmg.simulation``): at each
+    consensus tick and used one consensus period later (``dcmg.simulation.reference``): at each
     consensus tick the published snapshot becomes usable and a new one is taken; between
     them ξ integrates the fixed snapshot error every tick and δ is held. The CPL is at its
     equilibrium slope and the dead-zone at zero (unsaturated).

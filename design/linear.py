@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from dcmg.model import FloatArray
+from dcmg.physics.model import FloatArray
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dcmg.model import FloatArray
+from dcmg.physics.model import FloatArray
 
 
 @dataclass(frozen=True)

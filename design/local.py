@@ -43,7 +43,7 @@ import numpy as np
 
 from dcmg.design.sectors import CplSector
 from dcmg.errors import InfeasibleDesign
-from dcmg.model import FloatArray
+from dcmg.physics.model import FloatArray
 
 #: Solver statuses that may be used (always followed by the independent check).
 ACCEPTED = ("optimal", "optimal_inaccurate")

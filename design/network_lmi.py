@@ -38,7 +38,7 @@ import numpy as np
 from dcmg.design.lines import LineIndices
 from dcmg.design.local import LocalDesign
 from dcmg.errors import InfeasibleDesign
-from dcmg.model import FloatArray
+from dcmg.physics.model import FloatArray
 
 ACCEPTED = ("optimal", "optimal_inaccurate")
 

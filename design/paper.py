@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from dcmg.grid import Grid
-from dcmg.model import dg_matrices, grid_arrays, interconnection
+from dcmg.physics.grid import Grid
+from dcmg.physics.model import dg_matrices, grid_arrays, interconnection
 
 MU_VALUES = (0.1, 1.0, 10.0)
 

@@ -18,12 +18,12 @@ from dcmg.design.envelope import choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
-from dcmg.design.operating_point import OperatingPoint, solve_operating_point
 from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
 from dcmg.design.sectors import cpl_sector
 from dcmg.errors import InfeasibleDesign
-from dcmg.grid import Grid, distance, grid_hash
-from dcmg.model import GridArrays, grid_arrays
+from dcmg.physics.grid import Grid, distance, grid_hash
+from dcmg.physics.model import GridArrays, grid_arrays
+from dcmg.physics.operating_point import OperatingPoint, solve_operating_point
 
 Progress = Callable[[str, int, int], None]
 """progress(stage, done, total)"""

@@ -49,7 +49,7 @@ from dcmg.design.extended import (
 )
 from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.errors import InfeasibleDesign
-from dcmg.model import FloatArray
+from dcmg.physics.model import FloatArray
 
 
 @dataclass(frozen=True)

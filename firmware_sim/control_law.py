@@ -32,7 +32,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from dcmg.gainfile import GainSet
+from dcmg.contract.gainfile import GainSet
 from dcmg.jit import jit
 
 SECONDARY_INTEGRAL_MARGIN = 4.0

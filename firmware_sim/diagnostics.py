@@ -22,7 +22,6 @@ Every refusal is a negative response with its NRC; the reason is kept in ``last_
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import os
 from collections import deque
@@ -31,47 +30,24 @@ from dataclasses import dataclass
 
 import can
 import isotp
+from udsoncan import Response
 
+from dcmg.contract.bus import BusPort
+from dcmg.contract.gainfile import GainSet, decode, short_checksum
+from dcmg.contract.uds import (
+    DID_CHECKSUM,
+    DID_NODE,
+    DID_VERSION,
+    MAX_BLOB,
+    MAX_BLOCK,
+    ROUTINE_ACTIVATE,
+    derive_key,
+)
 from dcmg.errors import GainFileError
-from dcmg.firmware_sim.hal import BusPort, Clock
-from dcmg.gainfile import GainSet, decode, short_checksum
+from dcmg.firmware_sim.hal import Clock
 
-ROUTINE_ACTIVATE = 0xFF00
-DID_VERSION, DID_CHECKSUM, DID_NODE = 0xD001, 0xD002, 0xD003
-MAX_BLOB = 64 * 1024
-MAX_BLOCK = 256
-
-# Negative response codes (ISO 14229-1)
-NRC_SUBFUNCTION = 0x12
-NRC_FORMAT = 0x13
-NRC_CONDITIONS = 0x22
-NRC_SEQUENCE = 0x24
-NRC_OUT_OF_RANGE = 0x31
-NRC_SECURITY_DENIED = 0x33
-NRC_INVALID_KEY = 0x35
-NRC_EXCEEDED_ATTEMPTS = 0x36
-NRC_DELAY_NOT_EXPIRED = 0x37
-NRC_UPLOAD_DOWNLOAD_NOT_ACCEPTED = 0x70
-NRC_TRANSFER_SUSPENDED = 0x71
-NRC_PROGRAMMING_FAILURE = 0x72
-NRC_WRONG_BLOCK_SEQUENCE = 0x73
-NRC_SERVICE_NOT_SUPPORTED = 0x11
-
-
-def derive_key(secret: bytes, seed: bytes) -> bytes:
-    """The security-access key for a seed: HMAC-SHA256 with the per-grid secret, 8 bytes."""
-    return hmac.new(secret, seed, hashlib.sha256).digest()[:8]
-
-
-DEFAULT_SECRET = "dcmg-development-secret"
-
-
-def deployment_secret(text: str | None = None) -> bytes:
-    """The secret shared by the nodes and the tester of one grid installation, from the
-    operator's passphrase (``--uds-secret`` or ``DCMG_UDS_SECRET``; a development default
-    otherwise)."""
-    phrase = text if text is not None else os.environ.get("DCMG_UDS_SECRET", DEFAULT_SECRET)
-    return hashlib.sha256(b"dcmg-uds|" + phrase.encode("utf-8")).digest()
+NRC = Response.Code
+"""ISO 14229-1 negative response codes, by udsoncan's names."""
 
 
 @dataclass
@@ -172,15 +148,15 @@ class DiagServer:
             0x22: self._read_did,
         }.get(sid)
         if handler is None:
-            return self._negative(sid, NRC_SERVICE_NOT_SUPPORTED, f"service 0x{sid:02X} not supported")
+            return self._negative(sid, NRC.ServiceNotSupported, f"service 0x{sid:02X} not supported")
         if len(req) < 2 and sid != 0x37:
-            return self._negative(sid, NRC_FORMAT, "request too short")
+            return self._negative(sid, NRC.IncorrectMessageLengthOrInvalidFormat, "request too short")
         return handler(req)
 
     def _session(self, req: bytes) -> bytes:
         sub = req[1] & 0x7F
         if sub not in (1, 2):
-            return self._negative(0x10, NRC_SUBFUNCTION, f"session 0x{sub:02X} not supported")
+            return self._negative(0x10, NRC.SubFunctionNotSupported, f"session 0x{sub:02X} not supported")
         self.session = sub
         if sub == 1:
             self.unlocked = False
@@ -192,17 +168,21 @@ class DiagServer:
         now = self.clock.now()
         if now < self._locked_until:
             return self._negative(
-                0x27, NRC_DELAY_NOT_EXPIRED, f"locked out for {self._locked_until - now:.1f} s more"
+                0x27, NRC.RequiredTimeDelayNotExpired, f"locked out for {self._locked_until - now:.1f} s more"
             )
         if self.session != 2:
-            return self._negative(0x27, NRC_CONDITIONS, "security access needs the programming session")
+            return self._negative(
+                0x27, NRC.ConditionsNotCorrect, "security access needs the programming session"
+            )
         if sub == 1:
             self._seed = os.urandom(8)
             return bytes([0x67, 0x01]) + self._seed
         if sub == 2:
             secret = self.secret()
             if not self._seed or secret is None:
-                return self._negative(0x27, NRC_SEQUENCE, "no seed requested (or no grid known yet)")
+                return self._negative(
+                    0x27, NRC.RequestSequenceError, "no seed requested (or no grid known yet)"
+                )
             ok = hmac.compare_digest(req[2:], derive_key(secret, self._seed))
             self._seed = b""
             if ok:
@@ -215,40 +195,42 @@ class DiagServer:
                 self._locked_until = now + self.lockout_s
                 return self._negative(
                     0x27,
-                    NRC_EXCEEDED_ATTEMPTS,
+                    NRC.ExceedNumberOfAttempts,
                     f"{self.max_attempts} wrong keys: locked out for {self.lockout_s:g} s",
                 )
-            return self._negative(0x27, NRC_INVALID_KEY, "wrong key")
-        return self._negative(0x27, NRC_SUBFUNCTION, f"security level 0x{sub:02X} not supported")
+            return self._negative(0x27, NRC.InvalidKey, "wrong key")
+        return self._negative(0x27, NRC.SubFunctionNotSupported, f"security level 0x{sub:02X} not supported")
 
     def _request_download(self, req: bytes) -> bytes:
         if self.session != 2:
-            return self._negative(0x34, NRC_CONDITIONS, "download needs the programming session")
+            return self._negative(0x34, NRC.ConditionsNotCorrect, "download needs the programming session")
         if not self.unlocked:
-            return self._negative(0x34, NRC_SECURITY_DENIED, "download needs security access")
+            return self._negative(0x34, NRC.SecurityAccessDenied, "download needs security access")
         if len(req) < 3:
-            return self._negative(0x34, NRC_FORMAT, "request too short")
+            return self._negative(0x34, NRC.IncorrectMessageLengthOrInvalidFormat, "request too short")
         alfid = req[2]
         n_addr, n_size = alfid & 0x0F, alfid >> 4
         if len(req) != 3 + n_addr + n_size or n_size == 0:
-            return self._negative(0x34, NRC_FORMAT, "bad address/length format")
+            return self._negative(
+                0x34, NRC.IncorrectMessageLengthOrInvalidFormat, "bad address/length format"
+            )
         size = int.from_bytes(req[3 + n_addr : 3 + n_addr + n_size], "big")
         if not 0 < size <= MAX_BLOB:
-            return self._negative(0x34, NRC_OUT_OF_RANGE, f"blob size {size} B outside 1 … {MAX_BLOB} B")
+            return self._negative(0x34, NRC.RequestOutOfRange, f"blob size {size} B outside 1 … {MAX_BLOB} B")
         self._blob, self._expected, self._seq, self._complete = bytearray(), size, 1, False
         return bytes([0x74, 0x20]) + MAX_BLOCK.to_bytes(2, "big")
 
     def _transfer_data(self, req: bytes) -> bytes:
         if self._blob is None:
-            return self._negative(0x36, NRC_SEQUENCE, "no download in progress")
+            return self._negative(0x36, NRC.RequestSequenceError, "no download in progress")
         if req[1] != self._seq:
             return self._negative(
-                0x36, NRC_WRONG_BLOCK_SEQUENCE, f"block {req[1]} received, {self._seq} expected"
+                0x36, NRC.WrongBlockSequenceCounter, f"block {req[1]} received, {self._seq} expected"
             )
         chunk = req[2:]
         if len(self._blob) + len(chunk) > self._expected:
             self._blob = None
-            return self._negative(0x36, NRC_TRANSFER_SUSPENDED, "more data than announced")
+            return self._negative(0x36, NRC.TransferDataSuspended, "more data than announced")
         self._blob += chunk
         self._seq = (self._seq + 1) % 256
         return bytes([0x76, req[1]])
@@ -256,33 +238,39 @@ class DiagServer:
     def _transfer_exit(self, req: bytes) -> bytes:
         if self._blob is None or len(self._blob) != self._expected:
             got = 0 if self._blob is None else len(self._blob)
-            return self._negative(0x37, NRC_SEQUENCE, f"transfer incomplete ({got} of {self._expected} B)")
+            return self._negative(
+                0x37, NRC.RequestSequenceError, f"transfer incomplete ({got} of {self._expected} B)"
+            )
         self._complete = True
         return bytes([0x77])
 
     def _routine(self, req: bytes) -> bytes:
         if len(req) < 4 or req[1] != 0x01:
-            return self._negative(0x31, NRC_SUBFUNCTION, "only startRoutine is supported")
+            return self._negative(0x31, NRC.SubFunctionNotSupported, "only startRoutine is supported")
         rid = int.from_bytes(req[2:4], "big")
         if rid != ROUTINE_ACTIVATE:
-            return self._negative(0x31, NRC_OUT_OF_RANGE, f"routine 0x{rid:04X} unknown")
+            return self._negative(0x31, NRC.RequestOutOfRange, f"routine 0x{rid:04X} unknown")
         if not self.unlocked or self.session != 2:
             return self._negative(
-                0x31, NRC_SECURITY_DENIED, "activation needs the programming session and security access"
+                0x31, NRC.SecurityAccessDenied, "activation needs the programming session and security access"
             )
         if not self._complete or self._blob is None:
-            return self._negative(0x31, NRC_SEQUENCE, "no complete blob downloaded")
+            return self._negative(0x31, NRC.RequestSequenceError, "no complete blob downloaded")
         hot = len(req) > 4 and req[4] == 0x01
         blob = bytes(self._blob)
         try:
             gains = decode(blob, node_id=self.node_id)
         except GainFileError as exc:
             self._blob, self._complete = None, False
-            nrc = NRC_OUT_OF_RANGE if exc.reason in ("node_id", "grid_hash") else NRC_PROGRAMMING_FAILURE
+            nrc = (
+                NRC.RequestOutOfRange
+                if exc.reason in ("node_id", "grid_hash")
+                else NRC.GeneralProgrammingFailure
+            )
             return self._negative(0x31, nrc, str(exc))
         refusal = self.activate(Activation(gains, blob, hot))
         if refusal:
-            return self._negative(0x31, NRC_CONDITIONS, refusal)
+            return self._negative(0x31, NRC.ConditionsNotCorrect, refusal)
         self._blob, self._complete = None, False
         return bytes([0x71, 0x01]) + rid.to_bytes(2, "big") + b"\x00"
 
@@ -298,6 +286,6 @@ class DiagServer:
             elif did == DID_NODE:
                 value = bytes([self.node_id])
             else:
-                return self._negative(0x22, NRC_OUT_OF_RANGE, f"DID 0x{did:04X} unknown")
+                return self._negative(0x22, NRC.RequestOutOfRange, f"DID 0x{did:04X} unknown")
             out += req[k : k + 2] + value
         return bytes(out)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from dcmg.contract.faults import Fault
+from dcmg.contract.gainfile import GainSet, decode
 from dcmg.errors import GainFileError
-from dcmg.firmware_sim.faults import Fault
 from dcmg.firmware_sim.hal import ParameterStore
-from dcmg.gainfile import GainSet, decode
 
 _REASON_FAULT = {
     "format": Fault.BAD_GAINS,

@@ -32,14 +32,16 @@ from typing import Literal
 import can
 import numpy as np
 
+from dcmg.contract.bus import BusPort, accept_only, recv_any
+from dcmg.contract.faults import FAULT_INFO, Fault
+from dcmg.contract.gainfile import GainSet, short_checksum
+from dcmg.contract.states import NodeState
+from dcmg.contract.wire import Frame, Wire
 from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, safe_command, step, warm_up
 from dcmg.firmware_sim.diagnostics import Activation, DiagServer
-from dcmg.firmware_sim.faults import FAULT_INFO, Fault
 from dcmg.firmware_sim.gain_store import grid_matches, load_gains
-from dcmg.firmware_sim.hal import BusPort, Clock, ParameterStore, accept_only, recv_any
-from dcmg.firmware_sim.states import NodeState, next_state
-from dcmg.gainfile import GainSet, short_checksum
-from dcmg.wire import Frame, Wire
+from dcmg.firmware_sim.hal import Clock, ParameterStore
+from dcmg.firmware_sim.state_machine import next_state
 
 Telemetry = Callable[[int, dict], None]
 

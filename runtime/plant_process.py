@@ -2,7 +2,7 @@
 
 Per control tick: apply due scenario events, send PlantSync and one DGn_Measurement per
 DG (HIL bus), collect one DGn_Command per DG, integrate one period (lockstep semantics of
-:mod:`dcmg.lockstep`). In lockstep the plant waits for every command of the tick; in real
+:mod:`dcmg.physics.lockstep`). In lockstep the plant waits for every command of the tick; in real
 time it paces itself by the wall clock (time-scale factor) and takes what has arrived by
 the deadline. A node that misses its deadline is counted and its last command is held
 (or zeroed, by policy). PlantStatus (simulated time, grid hash) goes out every 100 ms.
@@ -16,13 +16,13 @@ from typing import Literal
 
 import numpy as np
 
-from dcmg.design.operating_point import solve_operating_point
-from dcmg.firmware_sim.hal import BusPort, accept_only, recv_any
-from dcmg.grid import Grid, grid_hash
-from dcmg.lockstep import LockstepPlant, Quantiser
-from dcmg.model import grid_arrays
-from dcmg.scenario import Scenario
-from dcmg.wire import Wire
+from dcmg.contract.bus import BusPort, accept_only, recv_any
+from dcmg.contract.wire import Wire
+from dcmg.physics.grid import Grid, grid_hash
+from dcmg.physics.lockstep import LockstepPlant, Quantiser
+from dcmg.physics.model import grid_arrays
+from dcmg.physics.operating_point import solve_operating_point
+from dcmg.physics.scenario import Scenario
 
 
 @dataclass(frozen=True)

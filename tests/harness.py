@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import can
 
-from dcmg.wire import Frame, Wire
+from dcmg.contract.wire import Frame, Wire
 
 
 class Tester:

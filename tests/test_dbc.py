@@ -10,10 +10,10 @@ import canmatrix.formats
 import cantools
 import pytest
 
+from dcmg.contract.faults import FAULT_SIGNALS
+from dcmg.contract.wire import Wire, WireError
 from dcmg.dbc import dbc_path
 from dcmg.dbc.generate import dbc_text
-from dcmg.firmware_sim.faults import FAULT_SIGNALS
-from dcmg.wire import Wire, WireError
 
 DB = cantools.database.load_file(str(dbc_path()), strict=True)
 

@@ -14,8 +14,8 @@ from dcmg.design.lines import line_indices, line_lmi_matrix
 from dcmg.design.local import place_gains, plant_matrices
 from dcmg.design.pipeline import run_design
 from dcmg.errors import CertificateError
-from dcmg.generate import random_grid
-from dcmg.grid import builtin_grid
+from dcmg.physics.generate import random_grid
+from dcmg.physics.grid import builtin_grid
 
 SAMPLES = 20_000
 
@@ -116,7 +116,7 @@ def test_network_lmi_solves_beyond_forty_dgs():
     """Regression: a bound on the *sum* of the storage multipliers made the network LMI
     infeasible beyond ~40 DGs (each multiplier needs 14 … 17). Each is bounded on its own."""
     from dcmg.design.network_lmi import global_lmi_matrix
-    from dcmg.grid import with_design
+    from dcmg.physics.grid import with_design
 
     grid = with_design(random_grid(48, seed=1), sharing_layer=False)
     result = run_design(grid)

@@ -11,10 +11,10 @@ from dcmg.design.export import gain_sets
 from dcmg.design.local import place_gains
 from dcmg.design.pipeline import local_options_for, run_design
 from dcmg.design.sectors import CplSector
-from dcmg.generate import random_grid
-from dcmg.metrics import compute_metrics
-from dcmg.scenario import load_scenario
-from dcmg.simulation import simulate
+from dcmg.physics.generate import random_grid
+from dcmg.physics.scenario import load_scenario
+from dcmg.simulation.metrics import compute_metrics
+from dcmg.simulation.reference import simulate
 
 
 def test_envelope_sector_adds_the_lost_impedance_load_and_scales_the_cpl():

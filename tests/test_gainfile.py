@@ -8,9 +8,9 @@ import pytest
 
 from dcmg.atomic import write_atomic
 from dcmg.cli import main
+from dcmg.contract.gainfile import SCHEMA, checksum, decode, encode, short_checksum
 from dcmg.errors import GainFileError
-from dcmg.gainfile import SCHEMA, checksum, decode, encode, short_checksum
-from dcmg.grid import builtin_grid, grid_hash
+from dcmg.physics.grid import builtin_grid, grid_hash
 
 
 @pytest.fixture(scope="module")

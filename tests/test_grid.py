@@ -7,7 +7,7 @@ import math
 import pytest
 
 from dcmg.errors import DcmgError, GridConfigError
-from dcmg.grid import (
+from dcmg.physics.grid import (
     builtin_grid,
     builtin_grid_names,
     grid_hash,

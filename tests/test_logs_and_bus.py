@@ -10,9 +10,9 @@ from pathlib import Path
 import can
 import pytest
 
-from dcmg.busload import bus_load, frame_bits
 from dcmg.cli import main
-from dcmg.wire import Wire
+from dcmg.contract.busload import bus_load, frame_bits
+from dcmg.contract.wire import Wire
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dcmg.grid import builtin_grid
-from dcmg.model import (
+from dcmg.physics.grid import builtin_grid
+from dcmg.physics.model import (
     cpl_current_A,
     cpl_error_term,
     dead_zone,

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from dcmg.design.operating_point import solve_operating_point, solve_voltages
 from dcmg.errors import InfeasibleOperatingPoint
-from dcmg.generate import random_grid
-from dcmg.grid import builtin_grid
-from dcmg.model import grid_arrays
+from dcmg.physics.generate import random_grid
+from dcmg.physics.grid import builtin_grid
+from dcmg.physics.model import grid_arrays
+from dcmg.physics.operating_point import solve_operating_point, solve_voltages
 
 BAND = (45.6, 50.4)
 

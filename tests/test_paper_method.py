@@ -8,7 +8,7 @@ import pytest
 
 from dcmg.cli import main
 from dcmg.design.paper import run_paper
-from dcmg.grid import builtin_grid
+from dcmg.physics.grid import builtin_grid
 
 
 @pytest.fixture(scope="module")

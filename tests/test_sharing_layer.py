@@ -11,7 +11,7 @@ import pytest
 from dcmg.design.certificate import certify
 from dcmg.design.extended import SecondaryGains, build_extended, classify_modes
 from dcmg.design.pipeline import run_design, sharing_layer
-from dcmg.grid import builtin_grid
+from dcmg.physics.grid import builtin_grid
 
 
 @pytest.fixture(scope="module")
@@ -94,8 +94,8 @@ def test_the_certificate_rejects_a_wrong_sharing_gain(result):
 
 
 def test_tradeoff_report_has_both_graph_modes_and_beats_no_communication(result):
-    from dcmg.scenario import load_scenario
-    from dcmg.tradeoff import COST_WEIGHTS, tradeoff, tradeoff_markdown
+    from dcmg.physics.scenario import load_scenario
+    from dcmg.simulation.tradeoff import COST_WEIGHTS, tradeoff, tradeoff_markdown
 
     points, none = tradeoff(result, load_scenario("builtin:paper_10s"))
     assert len(COST_WEIGHTS) >= 5 and len(points) == 2 * len(COST_WEIGHTS)
@@ -113,10 +113,10 @@ def test_generated_8_dg_grid_shares_within_one_percent():
     """A generated meshed 8-DG grid: certified, and the paper scenario shares within 1 %
     with the average voltage within 0.1 % after every event."""
     from dcmg.design.export import gain_sets
-    from dcmg.generate import random_grid
-    from dcmg.metrics import compute_metrics
-    from dcmg.scenario import load_scenario
-    from dcmg.simulation import simulate
+    from dcmg.physics.generate import random_grid
+    from dcmg.physics.scenario import load_scenario
+    from dcmg.simulation.metrics import compute_metrics
+    from dcmg.simulation.reference import simulate
 
     grid = random_grid(8, seed=1)
     design = run_design(grid)

@@ -5,16 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dcmg.contract.wire import Wire
 from dcmg.design.certificate import certify
 from dcmg.design.export import gain_sets
 from dcmg.design.pipeline import run_design
 from dcmg.errors import ScenarioError
-from dcmg.grid import builtin_grid
-from dcmg.lockstep import Quantiser
-from dcmg.metrics import compute_metrics
-from dcmg.scenario import check_against, load_scenario, parse_scenario
-from dcmg.simulation import simulate
-from dcmg.wire import Wire
+from dcmg.physics.grid import builtin_grid
+from dcmg.physics.lockstep import Quantiser
+from dcmg.physics.scenario import check_against, load_scenario, parse_scenario
+from dcmg.simulation.metrics import compute_metrics
+from dcmg.simulation.reference import simulate
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_paper_scenario_voltages_return_to_their_references(gains):
 
 def test_sharing_is_lost_after_load_changes_without_a_remedy(gains):
     """With fixed V_r and integral voltage action the loads and lines set the currents."""
-    from dcmg.simulation import SimOptions
+    from dcmg.simulation.reference import SimOptions
 
     grid = builtin_grid()
     options = SimOptions(sharing="none")
@@ -105,7 +105,7 @@ def test_sensors_saturate_at_the_dbc_range_instead_of_failing():
 def test_redispatch_restores_most_of_the_sharing(gains):
     """Remedy (a): re-solving the operating point at each event; the slow inter-DG mode
     (about −0.1 1/s) keeps the spread from reaching zero within the 1 s windows."""
-    from dcmg.simulation import SimOptions
+    from dcmg.simulation.reference import SimOptions
 
     grid = builtin_grid()
     scenario = load_scenario("builtin:paper_10s")
@@ -136,7 +136,7 @@ def test_secondary_layer_keeps_the_sum_of_reference_shifts():
 
 def test_compare_runs_every_controller_and_shows_where_sharing_falls_short(gains, tmp_path, capsys):
     from dcmg.cli import main
-    from dcmg.gainfile import encode
+    from dcmg.contract.gainfile import encode
 
     gdir = tmp_path / "gains"
     gdir.mkdir()
@@ -174,11 +174,11 @@ def test_compare_runs_every_controller_and_shows_where_sharing_falls_short(gains
     ],
 )
 def test_no_controller_holds_the_band_through_the_paper_load_steps(before, after, ticks, leaves):
-    """Held-command bound (dcmg.reach): the commands cannot react for the first ticks after
+    """Held-command bound (dcmg.physics.reach): the commands cannot react for the first ticks after
     a step, so these excursions happen whatever the gains."""
-    from dcmg.design.operating_point import solve_operating_point
-    from dcmg.model import grid_arrays
-    from dcmg.reach import held_command_excursion
+    from dcmg.physics.model import grid_arrays
+    from dcmg.physics.operating_point import solve_operating_point
+    from dcmg.physics.reach import held_command_excursion
 
     grid = builtin_grid()
     op = solve_operating_point(grid_arrays(grid), grid.voltage.min_V, grid.voltage.max_V)

@@ -8,13 +8,13 @@ import time
 import can
 import pytest
 
-from dcmg.deploy import DeployError, deploy_blob, verify_readback
-from dcmg.firmware_sim.diagnostics import deployment_secret
+from dcmg.contract.gainfile import encode
+from dcmg.contract.states import NodeState
+from dcmg.contract.uds import deployment_secret
+from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.hal import MemoryParameterStore, MonotonicClock
 from dcmg.firmware_sim.node import Node, NodeConfig
-from dcmg.firmware_sim.states import NodeState
-from dcmg.gainfile import encode
-from dcmg.wire import Wire
+from dcmg.runtime.deploy import DeployError, deploy_blob, verify_readback
 from tests.firmware_sim.conftest import make_gains
 
 SECRET = deployment_secret("test-secret")
@@ -83,7 +83,7 @@ def test_wrong_key_is_refused_and_locks_out(nodes, tester):
         deploy_blob(tester, 1, blob, wrong)
     with pytest.raises(DeployError, match="NRC 0x35"):
         deploy_blob(tester, 1, blob, wrong)
-    with pytest.raises(DeployError, match=r"NRC 0x36 exceeded number of attempts"):
+    with pytest.raises(DeployError, match=r"NRC 0x36 exceed number of attempts"):
         deploy_blob(tester, 1, blob, wrong)
     with pytest.raises(DeployError, match=r"NRC 0x37 required time delay not expired"):
         deploy_blob(tester, 1, blob, SECRET)  # even the right key waits out the lockout

@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 from dcmg.cli import main
-from dcmg.gainfile import decode, short_checksum
+from dcmg.contract.gainfile import decode, short_checksum
 
 
 def test_deploy_to_node_processes_booted_without_gains(hub, tmp_path, capsys):

@@ -7,9 +7,7 @@ import itertools
 import can
 import pytest
 
-from dcmg.firmware_sim.hal import MemoryParameterStore, TickClock
-from dcmg.firmware_sim.node import Node, NodeConfig
-from dcmg.gainfile import (
+from dcmg.contract.gainfile import (
     CertificateSummary,
     ControllerGains,
     GainSet,
@@ -19,7 +17,9 @@ from dcmg.gainfile import (
     Timing,
     encode,
 )
-from dcmg.wire import Wire
+from dcmg.contract.wire import Wire
+from dcmg.firmware_sim.hal import MemoryParameterStore, TickClock
+from dcmg.firmware_sim.node import Node, NodeConfig
 from tests.harness import Tester
 
 GRID_HASH = "ab" * 32

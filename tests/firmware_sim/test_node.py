@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
+from dcmg.contract.faults import Fault
+from dcmg.contract.gainfile import encode
+from dcmg.contract.states import NodeState
 from dcmg.firmware_sim.control_law import LawParams, LawState, step
-from dcmg.firmware_sim.faults import Fault
-from dcmg.firmware_sim.states import NodeState
-from dcmg.gainfile import encode
 from tests.firmware_sim.conftest import GRID_HASH, make_gains
 
 HASH32 = int(GRID_HASH[:8], 16)

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from dcmg.gainfile import encode
+from dcmg.contract.gainfile import encode
 from tests.firmware_sim.conftest import make_gains
 
 

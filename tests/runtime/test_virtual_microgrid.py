@@ -13,10 +13,10 @@ import pytest
 
 from dcmg.cli import main
 from dcmg.cli.simulate import load_gain_dir
-from dcmg.grid import builtin_grid
+from dcmg.physics.grid import builtin_grid
+from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.launcher import RunFailed, run_microgrid
-from dcmg.scenario import load_scenario
-from dcmg.simulation import simulate
+from dcmg.simulation.reference import simulate
 
 DURATION = 1.2  # covers the paper scenario's first event (1 s)
 

@@ -1,0 +1,98 @@
+"""``dcmg deploy`` and ``dcmg nodes``: calibrate running nodes over CAN (ISO-TP + UDS)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from dcmg.cli.node import add_bus_options, open_bus
+from dcmg.contract.gainfile import decode
+from dcmg.contract.states import NodeState
+from dcmg.contract.uds import deployment_secret
+from dcmg.contract.wire import Wire
+from dcmg.errors import DcmgError
+from dcmg.runtime.deploy import deploy_blob, verify_readback
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    dep = sub.add_parser("deploy", help="deploy gain files to running nodes over CAN (ISO-TP + UDS)")
+    dep.add_argument("gains", help="a gain file or a folder of node<N>.json")
+    dep.add_argument("--node", type=int, action="append", help="only this node id (repeatable)")
+    dep.add_argument("--hot-swap", action="store_true", help="activate on running nodes, bumpless")
+    dep.add_argument(
+        "--uds-secret", help="deployment passphrase (default: DCMG_UDS_SECRET or the development one)"
+    )
+    add_bus_options(dep)
+    dep.set_defaults(func=run_deploy)
+    nodes = sub.add_parser("nodes", help="list the nodes on the bus from their heartbeats")
+    nodes.add_argument("--listen", type=float, default=1.0, help="seconds to listen")
+    add_bus_options(nodes)
+    nodes.set_defaults(func=run_nodes)
+
+
+def _files(spec: str, only: list[int] | None) -> list[tuple[int, bytes]]:
+    path = Path(spec)
+    paths = sorted(path.glob("node*.json")) if path.is_dir() else [path]
+    if not paths:
+        raise DcmgError(f"deploy: no node<N>.json in {path}")
+    out = []
+    for p in paths:
+        try:
+            blob = p.read_bytes()
+        except FileNotFoundError as exc:
+            raise DcmgError(f"deploy: {p} not found") from exc
+        node_id = decode(blob).node_id  # refuse a corrupt file before touching the bus
+        if only is None or node_id in only:
+            out.append((node_id, blob))
+    return out
+
+
+def run_deploy(args: argparse.Namespace) -> int:
+    files = _files(args.gains, args.node)
+    secret = deployment_secret(args.uds_secret)
+    bus = open_bus(args.interface, args.channel, args.bitrate)
+    try:
+        for node_id, blob in files:
+            with tqdm(total=len(blob), unit="B", desc=f"node {node_id}", file=sys.stderr, leave=False) as bar:
+
+                def progress(done, total, bar=bar):
+                    bar.update(done - bar.n)
+
+                back = deploy_blob(bus, node_id, blob, secret, hot_swap=args.hot_swap, progress=progress)
+            verify_readback(node_id, blob, back)
+            print(
+                f"node {node_id}: gain set version {back.version} active, checksum {back.checksum32:08x} read back and matching"
+            )
+    finally:
+        bus.shutdown()
+    return 0
+
+
+def run_nodes(args: argparse.Namespace) -> int:
+    wire = Wire()
+    bus = open_bus(args.interface, args.channel, args.bitrate)
+    seen: dict[int, dict] = {}
+    end = time.monotonic() + args.listen
+    try:
+        while time.monotonic() < end:
+            msg = bus.recv(0.05)
+            frame = wire.decode(msg) if msg is not None else None
+            if frame is not None and frame.name.endswith("_Status"):
+                seen[int(frame.name[2 : frame.name.index("_")])] = frame.signals
+    finally:
+        bus.shutdown()
+    if not seen:
+        print(f"no node heartbeat within {args.listen:g} s")
+        return 1
+    print(f"{'id':>3}  {'state':<16} {'gain version':>12}  checksum  faults")
+    for node_id in sorted(seen):
+        s = seen[node_id]
+        faults = [k.removeprefix("Fault") for k, v in s.items() if k.startswith("Fault") and v]
+        print(
+            f"{node_id:>3}  {NodeState(int(s['State'])).name:<16} {int(s['GainVersion']):>12}  {int(s['GainChecksum']):08x}  {', '.join(faults) or '-'}"
+        )
+    return 0

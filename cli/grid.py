@@ -1,0 +1,164 @@
+"""``dcmg grid``: list, check and show microgrid description files."""
+
+from __future__ import annotations
+
+import argparse
+
+from dcmg.cli.table import format_table
+from dcmg.physics.grid import BUILTIN_DEFAULT, Grid, builtin_grid_names, grid_hash, resolve_grid
+
+GRID_HELP = f"microgrid file (TOML) or builtin:NAME; default builtin:{BUILTIN_DEFAULT}"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("grid", help="check and show microgrid descriptions")
+    actions = parser.add_subparsers(dest="grid_command", metavar="ACTION", required=True)
+
+    check = actions.add_parser("check", help="validate a microgrid description")
+    check.add_argument("file", nargs="?", help=GRID_HELP)
+    check.set_defaults(func=run_check)
+
+    show = actions.add_parser("show", help="print the DGs, loads, lines and topology of a grid")
+    show.add_argument("file", nargs="?", help=GRID_HELP)
+    show.set_defaults(func=run_show)
+
+    listing = actions.add_parser("list", help="list the grids shipped with dcmg-hil")
+    listing.set_defaults(func=run_list)
+
+    gen = actions.add_parser(
+        "generate", help="write a reproducible synthetic grid (meshed, realistic values)"
+    )
+    gen.add_argument("--dgs", type=int, required=True, help="number of DGs")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--out", help="file to write (default: standard output)")
+    gen.set_defaults(func=run_generate)
+
+
+def run_check(args: argparse.Namespace) -> int:
+    grid = resolve_grid(args.file)
+    print(check_summary(grid))
+    return 0
+
+
+def run_show(args: argparse.Namespace) -> int:
+    print(render_grid(resolve_grid(args.file)))
+    return 0
+
+
+def run_list(args: argparse.Namespace) -> int:
+    for name in builtin_grid_names():
+        grid = resolve_grid(f"builtin:{name}")
+        print(f"builtin:{name:<14} {grid.n_dg:>2} DGs {grid.n_line:>2} lines  {grid.description}")
+    return 0
+
+
+def run_generate(args: argparse.Namespace) -> int:
+    from dcmg.atomic import write_atomic
+    from dcmg.physics.generate import random_grid
+    from dcmg.physics.grid import grid_to_toml
+
+    text = grid_to_toml(random_grid(args.dgs, seed=args.seed))
+    if args.out:
+        write_atomic(args.out, text.encode())
+    else:
+        print(text, end="")
+    return 0
+
+
+def check_summary(grid: Grid) -> str:
+    return (
+        f"ok: grid {grid.name!r}: {grid.n_dg} DGs, {grid.n_line} lines, physically connected, "
+        f"band {grid.voltage.min_V:g}–{grid.voltage.max_V:g} V; grid hash {grid_hash(grid)[:16]}"
+    )
+
+
+def render_grid(grid: Grid) -> str:
+    """A readable multi-section description of a grid."""
+    band = grid.voltage
+    head = [
+        f"Grid {grid.name!r}" + (f" — {grid.description}" if grid.description else ""),
+        f"  voltage band {band.min_V:g}–{band.max_V:g} V around {band.reference_V:g} V nominal; "
+        f"converter supply {grid.vsc.supply_V:g} V",
+        f"  grid hash {grid_hash(grid)}",
+    ]
+    pn = grid.rated_current_A()
+    dg_rows = [
+        (
+            d.id,
+            d.name,
+            f"{d.R_t_ohm:.4g}",
+            f"{d.L_t_H * 1e3:.4g}",
+            f"{d.C_t_F * 1e3:.4g}",
+            f"{d.rating_W:g}",
+            f"{pn[k]:.3f}",
+            f"{d.reference_V:g}",
+            f"{d.vsc_min_V:g}–{d.vsc_max_V:g}",
+        )
+        for k, d in enumerate(grid.dg)
+    ]
+    load_rows = [
+        (
+            d.id,
+            d.name,
+            f"{1 / d.load.conductance_S:.4g}" if d.load.conductance_S > 0 else "—",
+            f"{d.load.I_A:.4g}",
+            f"{d.load.P_W:.4g}",
+            _load_at_ref(d),
+        )
+        for d in grid.dg
+    ]
+    line_rows = [
+        (k, ln.name, f"DG{ln.from_dg}→DG{ln.to_dg}", f"{ln.R_ohm:.4g}", f"{ln.L_H * 1e3:.4g}")
+        for k, ln in enumerate(grid.line, start=1)
+    ]
+    neighbours = {d.id: [] for d in grid.dg}
+    for ln in grid.line:
+        neighbours[ln.from_dg].append(ln.to_dg)
+        neighbours[ln.to_dg].append(ln.from_dg)
+    topo = [f"  DG{i}: " + ", ".join(f"DG{j}" for j in sorted(js)) for i, js in neighbours.items()]
+    opts = grid.design
+    design = [
+        f"  p_i = {opts.p_dg:g}, p̄_l = {opts.p_line:g}, γ̄ = {opts.gamma_bar:g}, graph = {opts.graph}, "
+        f"c_γ = {opts.cost_gamma:g}, cost/distance = {opts.cost_distance:g}, "
+        f"physical-link factor = {opts.physical_link_factor:g}",
+        f"  control period T_s = {opts.control_period_s * 1e3:g} ms, "
+        f"consensus period T_c = {opts.consensus_period_s * 1e3:g} ms",
+    ]
+    return "\n".join(
+        [
+            *head,
+            "",
+            "DGs",
+            format_table(
+                [
+                    "id",
+                    "name",
+                    "R_t [Ω]",
+                    "L_t [mH]",
+                    "C_t [mF]",
+                    "rating [W]",
+                    "P_n [A]",
+                    "V_ref [V]",
+                    "VSC [V]",
+                ],
+                dg_rows,
+            ),
+            "",
+            "Loads (ZIP, at each PCC)",
+            format_table(["id", "name", "Z: R [Ω]", "I [A]", "P [W]", "total at V_ref [A]"], load_rows),
+            "",
+            "Lines (orientation defines the incidence matrix)",
+            format_table(["#", "name", "from→to", "R [Ω]", "L [mH]"], line_rows),
+            "",
+            "Physical topology (neighbours)",
+            *topo,
+            "",
+            "Design options",
+            *design,
+        ]
+    )
+
+
+def _load_at_ref(d) -> str:
+    v = d.reference_V
+    return f"{d.load.conductance_S * v + d.load.I_A + d.load.P_W / v:.4g}"

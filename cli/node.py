@@ -1,0 +1,150 @@
+"""``dcmg node``: run one DG controller node as its own process until SIGTERM/SIGINT."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+
+import can
+
+from dcmg.contract.uds import deployment_secret
+from dcmg.contract.wire import Wire
+from dcmg.errors import DcmgError
+from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
+from dcmg.firmware_sim.node import Node, NodeConfig
+
+
+class BusOpenError(DcmgError, RuntimeError):
+    """A CAN bus could not be opened with the given python-can configuration."""
+
+
+def add_bus_options(parser: argparse.ArgumentParser) -> None:
+    """Bus options shared by every process. Anything not given is resolved by python-can
+    (``CAN_INTERFACE``/``CAN_CHANNEL`` environment, ``~/.canrc``)."""
+    parser.add_argument(
+        "--interface", help="python-can interface of the microgrid bus (e.g. socketcan, dcmg-loopback)"
+    )
+    parser.add_argument("--channel", help="channel of the microgrid bus (e.g. vcan1)")
+    parser.add_argument("--bitrate", type=int, help="bitrate of the microgrid bus [bit/s]")
+    parser.add_argument("--hil-interface", help="interface of the HIL I/O bus (default: the microgrid bus's)")
+    parser.add_argument(
+        "--hil-channel", help="channel of the HIL I/O bus (default: the same bus as --channel)"
+    )
+
+
+def open_bus(interface: str | None, channel: str | None, bitrate: int | None = None, **extra) -> can.BusABC:
+    kwargs = {
+        k: v
+        for k, v in {"interface": interface, "channel": channel, "bitrate": bitrate, **extra}.items()
+        if v is not None
+    }
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, ValueError, OSError, ImportError) as exc:
+        raise BusOpenError(f"cannot open CAN bus {kwargs or '(python-can defaults)'}: {exc}") from exc
+
+
+def open_buses(args: argparse.Namespace) -> tuple[can.BusABC, can.BusABC]:
+    net = open_bus(args.interface, args.channel, args.bitrate)
+    if args.hil_channel is None and args.hil_interface is None:
+        return net, net
+    return open_bus(args.hil_interface or args.interface, args.hil_channel or args.channel), net
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("node", help="run one embedded-style DG controller node")
+    parser.add_argument("--id", type=int, required=True, help="node id (the DG's id in the grid file)")
+    parser.add_argument("--gains", required=True, help="gain file; the node's parameter store")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument(
+        "--time-scale", type=float, default=1.0, help="real time: simulated s per wall s (as the plant's)"
+    )
+    parser.add_argument("--rrd", help="write this node's rerun recording here at exit")
+    parser.add_argument(
+        "--uds-secret", help="deployment passphrase for UDS security access (default: DCMG_UDS_SECRET)"
+    )
+    parser.add_argument(
+        "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
+    )
+    add_bus_options(parser)
+    parser.set_defaults(func=run)
+
+
+def record_node(
+    path: str, recording_id: str, node_id: int, period_s: float, rows: list[tuple[int, dict]]
+) -> None:
+    """The node's internals as rerun columns (written once, at exit)."""
+    import numpy as np
+
+    from dcmg.runtime.recording import ProcessRecorder
+
+    rec = ProcessRecorder(path, recording_id, period_s)
+    if rows:
+        ticks = np.array([t for t, _ in rows])
+        base = f"/node/dg{node_id}"
+        for key, entity in (
+            ("integrator_Vs", "integrator"),
+            ("u_L", "u_L"),
+            ("u_G", "u_G"),
+            ("u_unlimited", "u_unlimited"),
+            ("state", "state"),
+            ("rejected", "rejected"),
+        ):
+            rec.scalars(f"{base}/{entity}", ticks, np.array([float(r[key]) for _, r in rows]))
+        rec.scalars(f"{base}/saturated", ticks, np.array([float(r["saturated"]) for _, r in rows]))
+        neighbours = sorted({j for _, r in rows for j in r["neighbour_ages_s"]})
+        for j in neighbours:
+            ages = np.array([r["neighbour_ages_s"].get(j, np.nan) for _, r in rows], dtype=float)
+            rec.scalars(f"{base}/neighbour_age/dg{j}", ticks, np.where(np.isinf(ages), np.nan, ages))
+    rec.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    wire = Wire()
+    if not 1 <= args.id <= wire.max_nodes():
+        raise DcmgError(f"node id: expected 1 … {wire.max_nodes()} (the DBC's DG frames), found {args.id}")
+    hil, net = open_buses(args)
+    store = FileParameterStore(args.gains)
+    clock = TickClock(1e-3) if args.mode == "lockstep" else MonotonicClock(args.time_scale)
+    rows: list[tuple[int, dict]] = []
+    telemetry = (lambda tick, row: rows.append((tick, row))) if args.rrd else None
+    config = NodeConfig(node_id=args.id, mode=args.mode, uds_secret=deployment_secret(args.uds_secret))
+    node = Node(config, wire, hil, net, clock, store, telemetry)
+    stopping = False
+
+    def on_signal(signum, _frame):
+        nonlocal stopping
+        stopping = True
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        node.boot()
+        print(f"node {args.id}: {node.state.name} {node.gain_refusal}".rstrip(), flush=True)
+        deadline = clock.now() + node.period_s
+        last_beat = 0.0
+        while not stopping:
+            if args.mode == "lockstep":
+                node.poll(0.05)
+                if node.counters.ticks == 0 and time.monotonic() - last_beat > 0.1:
+                    node.heartbeat()  # until the plant starts ticking
+                    last_beat = time.monotonic()
+            else:
+                deadline = node.run_realtime_step(deadline)
+        node.stop()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for bus in {id(hil): hil, id(net): net}.values():
+            bus.shutdown()
+    if args.rrd:
+        record_node(args.rrd, args.recording_id, args.id, node.period_s, rows)
+    c = node.counters
+    print(
+        f"node {args.id}: stopped after {c.ticks} ticks, {c.commands_sent} commands, "
+        f"{c.meas_rejected + c.consensus_rejected} rejected frames, {c.deadline_misses} late ticks",
+        file=sys.stderr,
+        flush=True,
+    )
+    return 0

@@ -1,0 +1,110 @@
+"""``dcmg plant``: run the plant process (VSCs, lines, loads) for a scenario."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dcmg.atomic import write_atomic
+from dcmg.cli.grid import GRID_HELP
+from dcmg.cli.node import add_bus_options, open_buses
+from dcmg.contract.wire import Wire
+from dcmg.physics.grid import resolve_grid
+from dcmg.physics.scenario import load_scenario
+from dcmg.runtime.plant_process import PlantConfig, PlantProcess
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("plant", help="run the plant process of the virtual microgrid")
+    parser.add_argument("grid", nargs="?", help=GRID_HELP)
+    parser.add_argument("--scenario", default="builtin:paper_10s")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--time-scale", type=float, default=1.0, help="real time: simulated s per wall s")
+    parser.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    parser.add_argument(
+        "--missing", choices=("hold", "zero"), default="hold", help="policy for a missing command"
+    )
+    parser.add_argument("--out", default="out/run", help="folder for plant_trace.npz and plant.json")
+    parser.add_argument("--rrd", help="write this process's rerun recording here")
+    parser.add_argument(
+        "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
+    )
+    add_bus_options(parser)
+    parser.set_defaults(func=run)
+
+
+def record_plant(path, recording_id, grid, scenario, period_s, record) -> None:
+    """The plant's traces as rerun columns (see :mod:`dcmg.runtime.recording`)."""
+    from dcmg.runtime.recording import ProcessRecorder
+
+    rec = ProcessRecorder(path, recording_id, period_s)
+    a = record.arrays()
+    ticks = np.arange(a["V_V"].shape[0])
+    Pn = np.array(grid.rated_current_A())
+    for i, dg in enumerate(grid.dg):
+        name = f"dg{dg.id}"
+        rec.scalars(f"/voltage/{name}", ticks, a["V_V"][:, i])
+        rec.scalars(f"/current/{name}", ticks, a["I_t_A"][:, i])
+        rec.scalars(f"/per_unit/{name}", ticks, a["I_t_A"][:, i] / Pn[i])
+        rec.scalars(f"/command/{name}", ticks, a["command_V"][:, i])
+        rec.scalars(f"/applied/{name}", ticks, a["applied_V"][:, i])
+    ends = np.array([0, ticks[-1]]) if ticks.size else np.array([0])
+    rec.scalars("/limits/vsc_min", ends, np.full(ends.size, min(d.vsc_min_V for d in grid.dg)))
+    rec.scalars("/limits/vsc_max", ends, np.full(ends.size, max(d.vsc_max_V for d in grid.dg)))
+    for k in range(a["I_line_A"].shape[1] if a["I_line_A"].ndim == 2 else 0):
+        rec.scalars(f"/line_current/line{k + 1}", ticks, a["I_line_A"][:, k])
+    ev = a["events"]
+    if ev.size:
+        texts = []
+        for _tick, idx in ev:
+            e = scenario.event[int(idx)]
+            parts = [f"{c}×{getattr(e, c):g}" for c in ("Z", "I", "P") if getattr(e, c) is not None]
+            texts.append(f"t = {e.t_s:g} s: " + (" ".join(parts) or "event"))
+        rec.texts("/events", ev[:, 0], texts)
+    rec.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    grid = resolve_grid(args.grid)
+    scenario = load_scenario(args.scenario)
+    wire = Wire()
+    hil, net = open_buses(args)
+    config = PlantConfig(
+        mode=args.mode,
+        time_scale=args.time_scale,
+        control_period_s=grid.design.control_period_s,
+        missing_policy=args.missing,
+    )
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        plant = PlantProcess(grid, scenario, wire, hil, net, config)
+        plant.wait_for_nodes()
+        print(f"plant: {grid.n_dg} nodes reported; running {scenario.name} in {args.mode}", flush=True)
+        record = plant.run(args.duration)
+    finally:
+        for bus in {id(hil): hil, id(net): net}.values():
+            bus.shutdown()
+    out = Path(args.out)
+    buf = io.BytesIO()
+    np.savez(buf, t_s=np.arange(len(record.V_V)) * config.control_period_s, **record.arrays())
+    write_atomic(out / "plant_trace.npz", buf.getvalue())
+    if args.rrd:
+        record_plant(args.rrd, args.recording_id, grid, scenario, config.control_period_s, record)
+    info = {
+        "ticks": len(record.V_V),
+        "wall_s": record.wall_s,
+        "missed_commands": record.missed,
+        "late_commands": record.late,
+    }
+    write_atomic(out / "plant.json", (json.dumps(info, indent=2) + "\n").encode())
+    print(
+        f"plant: {info['ticks']} ticks in {record.wall_s:.2f} s, {record.missed} missed and {record.late} late commands",
+        file=sys.stderr,
+    )
+    return 0

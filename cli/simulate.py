@@ -1,0 +1,141 @@
+"""``dcmg simulate`` and ``dcmg compare``: the reference simulation of a scenario."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from dcmg.atomic import write_atomic
+from dcmg.cli.grid import GRID_HELP
+from dcmg.contract.gainfile import GainSet, decode
+from dcmg.errors import DcmgError
+from dcmg.physics.grid import Grid, grid_hash, resolve_grid
+from dcmg.physics.scenario import load_scenario
+from dcmg.simulation.metrics import compute_metrics, metrics_table
+from dcmg.simulation.plots import run_figure
+from dcmg.simulation.reference import CONTROLLERS, SHARING, SimOptions, hard_graph_gains, simulate
+
+
+def load_gain_dir(grid: Grid, folder: str | Path) -> list[GainSet]:
+    """One verified gain set per DG of ``grid`` from ``folder/node<N>.json``."""
+    folder = Path(folder)
+    h = grid_hash(grid)
+    out = []
+    for d in grid.dg:
+        path = folder / f"node{d.id}.json"
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError as exc:
+            raise DcmgError(f"gains: {path} not found (run dcmg design first)") from exc
+        out.append(decode(data, node_id=d.id, grid_hash=h))
+    return out
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    sim = sub.add_parser("simulate", help="reference simulation of a scenario with the designed gains")
+    sim.add_argument("grid", nargs="?", help=GRID_HELP)
+    sim.add_argument("--gains", required=True, help="folder with node<N>.json gain files")
+    sim.add_argument("--scenario", default="builtin:paper_10s", help="scenario file or builtin:NAME")
+    sim.add_argument("--controller", choices=CONTROLLERS, default="proposed")
+    sim.add_argument(
+        "--sharing",
+        choices=SHARING,
+        default="design",
+        help="sharing after load changes (design: the designed secondary layer in the gain files, default; none: off; redispatch: re-solve the operating point centrally; hand-set: integral layer on physical neighbours)",
+    )
+    sim.add_argument("--out", default="out/sim", help="output folder")
+    sim.set_defaults(func=run_simulate)
+    cmp_ = sub.add_parser("compare", help="run every controller on a scenario and compare")
+    cmp_.add_argument("grid", nargs="?", help=GRID_HELP)
+    cmp_.add_argument("--gains", required=True)
+    cmp_.add_argument("--scenario", default="builtin:paper_10s")
+    cmp_.add_argument("--out", default="out/compare")
+    cmp_.set_defaults(func=run_compare)
+
+
+def _run_one(grid, gains, scenario, controller, out: Path, sharing: str = "design", label: str = "") -> dict:
+    if controller == "hard-graph":
+        print("  hard-graph: designing with links between physical neighbours only", file=sys.stderr)
+        gains = hard_graph_gains(grid)
+    name = label or controller
+    t0 = time.perf_counter()
+
+    def progress(k, total):
+        print(f"\r  {name}: {100 * k // total:3d} %", end="", file=sys.stderr, flush=True)
+
+    result = simulate(
+        grid, gains, scenario, SimOptions(controller=controller, sharing=sharing), progress=progress
+    )
+    wall = time.perf_counter() - t0
+    print(
+        f"\r  {name}: done in {wall:.2f} s ({scenario.duration_s / wall:.0f}× real time)",
+        file=sys.stderr,
+    )
+    metrics = compute_metrics(result)
+    out.mkdir(parents=True, exist_ok=True)
+    data = {
+        "controller": controller,
+        "sharing": sharing,
+        "scenario": scenario.name,
+        "integrator": result.integrator,
+        "wall_s": wall,
+        "metrics": dataclasses.asdict(metrics),
+    }
+    write_atomic(out / f"metrics_{name}.json", (json.dumps(data, indent=2) + "\n").encode())
+    write_atomic(out / f"metrics_{name}.md", metrics_table(metrics, f"{scenario.name} — {name}").encode())
+    write_atomic(out / f"{name}.png", run_figure(result, f"{grid.name}: {scenario.name} — {name}"))
+    return {"metrics": metrics, "wall": wall}
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    grid = resolve_grid(args.grid)
+    gains = load_gain_dir(grid, args.gains)
+    scenario = load_scenario(args.scenario)
+    res = _run_one(grid, gains, scenario, args.controller, Path(args.out), args.sharing)
+    m = res["metrics"]
+    print(
+        f"{scenario.name} / {args.controller}: worst steady-state voltage error {m.worst_steady_error_V():.4f} V, "
+        f"final sharing spread {m.final_sharing_spread():.4f} pu, "
+        + (
+            "stayed in the certified band"
+            if m.region.stayed_inside
+            else f"left the certified band at {m.region.first_exit_s:.3f} s ({m.region.first_exit_dg})"
+            + (
+                f" (forced by the plant after the steps at {', '.join(f'{t:g}' for t in m.region.forced_by_plant_s)} s)"
+                if m.region.forced_by_plant_s
+                else ""
+            )
+        )
+        + f"; results in {args.out}/"
+    )
+    return 0
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    grid = resolve_grid(args.grid)
+    gains = load_gain_dir(grid, args.gains)
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out)
+    rows = [
+        "| controller | worst steady err [V] | worst end-of-window spread [pu] | final spread [pu] | max peak dev [V] | max peak ∫ [V·s] | sat [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    runs = [(c, "design", c) for c in CONTROLLERS]
+    runs += [("proposed", "none", "proposed-no-sharing"), ("proposed", "redispatch", "proposed-redispatch")]
+    for controller, sharing, label in runs:
+        m = _run_one(grid, gains, scenario, controller, out, sharing, label)["metrics"]
+        peak = max(d.peak_deviation_V for w in m.windows for d in w.dgs)
+        integ = max(d.peak_integrator_Vs for w in m.windows for d in w.dgs)
+        sat = sum(d.saturated_s for w in m.windows for d in w.dgs)
+        rows.append(
+            f"| {label} | {m.worst_steady_error_V():.4f} | {max(w.sharing_spread for w in m.windows):.4f} "
+            f"| {m.final_sharing_spread():.4f} | {peak:.3f} | {integ:.4f} | {sat:.3f} |"
+        )
+    table = "\n".join(rows) + "\n"
+    write_atomic(out / "comparison.md", table.encode())
+    print(table)
+    return 0

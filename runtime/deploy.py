@@ -1,0 +1,139 @@
+"""The tester side of gain deployment: udsoncan over can-isotp on the DBC's diagnostic IDs.
+
+Sequence per node: programming session → security access (seed/key) → RequestDownload →
+TransferData blocks → RequestTransferExit → RoutineControl "verify and activate" →
+ReadDataByIdentifier of version, checksum and node id, compared with the blob.
+"""
+
+from __future__ import annotations
+
+import copy
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+import isotp
+import udsoncan
+from udsoncan.client import Client
+from udsoncan.connections import PythonIsoTpConnection
+from udsoncan.exceptions import NegativeResponseException, TimeoutException
+
+from dcmg.contract.gainfile import decode, short_checksum
+from dcmg.contract.uds import (
+    DID_CHECKSUM,
+    DID_NODE,
+    DID_VERSION,
+    MAX_BLOCK,
+    ROUTINE_ACTIVATE,
+    derive_key,
+)
+from dcmg.contract.wire import Wire
+from dcmg.errors import DcmgError
+
+
+def nrc_name(code: int) -> str:
+    """udsoncan's name of a negative response code, in words ("invalid key")."""
+    name = udsoncan.Response.Code.get_name(code) or "unknown"
+    return re.sub(r"(?<!^)(?=[A-Z])", " ", name).lower()
+
+
+class DeployError(DcmgError, RuntimeError):
+    """A node refused or did not answer a step of the deployment."""
+
+    def __init__(self, node_id: int, step: str, nrc: int | None, detail: str) -> None:
+        self.node_id, self.step, self.nrc = node_id, step, nrc
+        code = f" (NRC 0x{nrc:02X} {nrc_name(nrc)})" if nrc is not None else ""
+        super().__init__(f"node {node_id}: {step} refused{code}: {detail}")
+
+
+@dataclass(frozen=True)
+class ReadBack:
+    node_id: int
+    version: int
+    checksum32: int
+
+
+def _client(bus: can.BusABC, node_id: int, secret: bytes, timeout_s: float) -> Client:
+    wire = Wire()
+    address = isotp.Address(
+        isotp.AddressingMode.Normal_11bits,
+        txid=wire.frame_id(wire.dg_message("DiagRequest", node_id)),
+        rxid=wire.frame_id(wire.dg_message("DiagResponse", node_id)),
+    )
+    stack = isotp.CanStack(bus, address=address, params={"tx_padding": 0x00, "blocking_send": False})
+    config = copy.deepcopy(udsoncan.configs.default_client_config)
+    config["security_algo"] = lambda level, seed, params: derive_key(secret, seed)
+    config["data_identifiers"] = {DID_VERSION: ">H", DID_CHECKSUM: ">I", DID_NODE: "B"}
+    config["request_timeout"] = timeout_s
+    config["p2_timeout"] = timeout_s
+    config["p2_star_timeout"] = timeout_s
+    return Client(PythonIsoTpConnection(stack), config=config)
+
+
+def deploy_blob(
+    bus: can.BusABC,
+    node_id: int,
+    blob: bytes,
+    secret: bytes,
+    *,
+    hot_swap: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    stop_after_bytes: int | None = None,
+    timeout_s: float = 2.0,
+) -> ReadBack:
+    """Deploy one gain file to one node and read back what it activated.
+
+    ``stop_after_bytes`` abandons the transfer midway (for tests of interrupted transfers).
+
+    Raises
+    ------
+    DeployError
+        Naming the step, the NRC and the node's reason class.
+    """
+    step = "connect"
+    try:
+        with _client(bus, node_id, secret, timeout_s) as client:
+            step = "programming session"
+            client.change_session(2)
+            step = "security access"
+            client.unlock_security_access(1)
+            step = "request download"
+            client.request_download(
+                udsoncan.MemoryLocation(0, len(blob), address_format=32, memorysize_format=32)
+            )
+            step = "transfer data"
+            chunk = MAX_BLOCK - 2
+            seq = 1
+            for start in range(0, len(blob), chunk):
+                if stop_after_bytes is not None and start >= stop_after_bytes:
+                    raise DeployError(node_id, "transfer data", None, f"abandoned after {start} B on purpose")
+                client.transfer_data(seq, blob[start : start + chunk])
+                seq = (seq + 1) % 256
+                if progress:
+                    progress(min(start + chunk, len(blob)), len(blob))
+            step = "request transfer exit"
+            client.request_transfer_exit()
+            step = "verify and activate"
+            client.start_routine(ROUTINE_ACTIVATE, data=b"\x01" if hot_swap else b"\x00")
+            step = "read back"
+            resp = client.read_data_by_identifier([DID_VERSION, DID_CHECKSUM, DID_NODE])
+            values = {k: (v[0] if isinstance(v, tuple) else v) for k, v in resp.service_data.values.items()}
+            return ReadBack(
+                node_id=values[DID_NODE], version=values[DID_VERSION], checksum32=values[DID_CHECKSUM]
+            )
+    except NegativeResponseException as exc:
+        raise DeployError(node_id, step, exc.response.code, exc.response.code_name) from exc
+    except TimeoutException as exc:
+        raise DeployError(node_id, step, None, f"no answer within {timeout_s:g} s") from exc
+
+
+def verify_readback(node_id: int, blob: bytes, back: ReadBack) -> None:
+    """Compare the read-back identity with the blob that was sent."""
+    gains = decode(blob)
+    expected = (node_id, gains.version, short_checksum(gains))
+    got = (back.node_id, back.version, back.checksum32)
+    if got != expected:
+        raise DeployError(
+            node_id, "read back", None, f"node reports (id, version, checksum) {got}, expected {expected}"
+        )

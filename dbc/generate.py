@@ -20,18 +20,18 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import cantools
 from cantools.database import Message, Signal
 from cantools.database.can import Database, Node
-from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
-from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
-from cantools.database.can.formats.dbc.dbc_specifics import DbcSpecifics
 from cantools.database.conversion import BaseConversion
 
 from dcmg.contract.faults import FAULT_INFO
+from dcmg.contract.states import NodeState
 
 MAX_NODES = 16
 
-STATES = {0: "Boot", 1: "WaitingForGains", 2: "Ready", 3: "Running", 4: "Fault", 5: "Stopped"}
+#: Value table of the State signal, from the NodeState contract (WAITING_FOR_GAINS → WaitingForGains).
+STATES = {int(s): s.name.title().replace("_", "") for s in NodeState}
 MODES = {0: "Lockstep", 1: "RealTime"}
 #: Fault bits of DGn_Status, in bit order, with their cause and remedy (one definition,
 #: in the firmware: dcmg.contract.faults).
@@ -53,15 +53,10 @@ class Sig:
 
 
 #: GenMsgSendType (Vector's attribute): Cyclic messages carry GenMsgCycleTime, Event ones
-#: (the ISO-TP diagnostics) are sent on request.
-SEND_TYPE = DbcAttributeDefinition(
-    "GenMsgSendType", default_value="Cyclic", kind="BO_", type_name="ENUM", choices=["Cyclic", "Event"]
-)
-
-
-def _send_type(kind: str) -> DbcSpecifics:
-    # DBC writes ENUM attribute values as the index into the choices.
-    return DbcSpecifics(attributes={"GenMsgSendType": DbcAttribute(SEND_TYPE.choices.index(kind), SEND_TYPE)})
+#: (the ISO-TP diagnostics) are sent on request. cantools has no public API to define a
+#: custom attribute, so it is written as DBC text and cantools' parser takes it in.
+SEND_TYPES = ("Cyclic", "Event")
+EVENT_MESSAGES = ("DiagRequest", "DiagResponse")
 
 
 def _signal(s: Sig, receivers: list[str]) -> Signal:
@@ -94,7 +89,6 @@ def _diag_message(frame_id: int, name: str, sender: str, receiver: str, comment:
         length=8,
         senders=[sender],
         cycle_time=0,
-        dbc_specifics=_send_type("Event"),
         comment=comment,
         signals=[
             _signal(
@@ -409,16 +403,37 @@ def build() -> Database:
         messages += _dg_messages(n, dgs)
     messages.append(status)
     messages.sort(key=lambda m: m.frame_id)
-    for m in messages:
-        if m.dbc is None:
-            m.dbc = _send_type("Cyclic")
     nodes = [
         Node("Plant", comment="plant process: emulates VSCs, lines and loads"),
         Node("Tester", comment="diagnostic tester (dcmg deploy)"),
     ]
     nodes += [Node(d, comment=f"controller node of {d}") for d in dgs]
-    specifics = DbcSpecifics(attribute_definitions={"GenMsgSendType": SEND_TYPE})
-    return Database(messages=messages, nodes=nodes, version="dcmg-hil 1", dbc_specifics=specifics)
+    plain = Database(messages=messages, nodes=nodes, version="dcmg-hil 1")
+    return cantools.database.load_string(_with_send_types(plain), database_format="dbc", strict=True)
+
+
+def _with_send_types(db: Database) -> str:
+    """``db`` as DBC text with the GenMsgSendType definition, default and per-message values."""
+    text = db.as_dbc_string().replace("\r\n", "\n")
+    choices = ",".join(f'"{c}"' for c in SEND_TYPES)
+    values = "".join(
+        f'BA_ "GenMsgSendType" BO_ {m.frame_id} {SEND_TYPES.index(_send_type(m))};\n' for m in db.messages
+    )
+    text = _insert_before(text, "BA_DEF_ ", f'BA_DEF_ BO_ "GenMsgSendType" ENUM {choices};\n')
+    text = _insert_before(text, "BA_DEF_DEF_ ", f'BA_DEF_DEF_ "GenMsgSendType" "{SEND_TYPES[0]}";\n')
+    return _insert_before(text, "BA_ ", values)
+
+
+def _send_type(message: Message) -> str:
+    return "Event" if message.name.endswith(EVENT_MESSAGES) else "Cyclic"
+
+
+def _insert_before(text: str, line_start: str, lines: str) -> str:
+    """``lines`` inserted before the first line of ``text`` that starts with ``line_start``."""
+    at = text.find("\n" + line_start) + 1
+    if at == 0:
+        raise ValueError(f"DBC text has no line starting with {line_start!r}")
+    return text[:at] + lines + text[at:]
 
 
 def dbc_text() -> str:

@@ -81,327 +81,150 @@ def _signal(s: Sig, receivers: list[str]) -> Signal:
     )
 
 
-def _diag_message(frame_id: int, name: str, sender: str, receiver: str, comment: str) -> Message:
-    """An event-driven ISO-TP message: one raw 64-bit signal, decoded by can-isotp."""
-    return Message(
-        frame_id=frame_id,
-        name=name,
-        length=8,
-        senders=[sender],
-        cycle_time=0,
-        comment=comment,
-        signals=[
-            _signal(
-                Sig(
-                    "IsoTpFrame",
-                    0,
-                    64,
-                    minimum=0,
-                    maximum=2**64 - 1,
-                    unit="raw",
-                    comment="raw ISO-TP frame bytes",
-                ),
-                [receiver],
-            )
-        ],
-    )
+@dataclass(frozen=True)
+class Template:
+    """One message kind: per DG n it is ``{me}_{kind}`` at ``base_id + n`` (``{me}`` = DGn).
+
+    ``sender`` and ``receivers`` name ECUs; ``"me"`` stands for the DG itself and
+    ``"peers"`` for every other DG.
+    """
+
+    kind: str
+    base_id: int
+    length: int
+    sender: str
+    receivers: tuple[str, ...]
+    cycle_time_ms: int
+    comment: str
+    signals: tuple[Sig, ...]
 
 
-def _dg_messages(n: int, all_dgs: list[str]) -> list[Message]:
+_FLAG = {"minimum": 0, "maximum": 1, "unit": "flag"}
+_TICK16 = {"minimum": 0, "maximum": 65535, "unit": "tick"}
+_ISOTP = (
+    Sig("IsoTpFrame", 0, 64, minimum=0, maximum=2**64 - 1, unit="raw", comment="raw ISO-TP frame bytes"),
+)
+
+#: The per-DG messages, in arbitration order.
+DG_TEMPLATES = (
+    Template(
+        "Measurement", 0x100, 6, "Plant", ("me",), 1,
+        "Plant → {me}: PCC voltage and converter current sampled at the tick (HIL I/O bus).",
+        (
+            Sig("Voltage", 0, 16, scale=0.001, minimum=0, maximum=65.0, unit="V",
+                comment="PCC voltage V_i; 1 mV resolution, valid 0 to 65 V"),
+            Sig("Current", 16, 16, signed=True, scale=0.002, minimum=-60.0, maximum=60.0, unit="A",
+                comment="converter current I_t,i; 2 mA resolution, valid ±60 A"),
+            Sig("Tick", 32, 16, **_TICK16, comment="control tick the sample belongs to (wraps)"),
+        ),
+    ),
+    Template(
+        "Command", 0x180, 5, "me", ("Plant",), 1,
+        "{me} → Plant: VSC voltage command for the tick of the measurement it answers (HIL I/O bus).",
+        (
+            Sig("Command", 0, 16, scale=0.001, minimum=0, maximum=65.0, unit="V",
+                comment="VSC command after the node's limits; 1 mV resolution, valid 0 to 65 V"),
+            Sig("Tick", 16, 16, **_TICK16, comment="tick of the measurement this command answers"),
+            Sig("Saturated", 32, 1, **_FLAG, comment="1: the unlimited command was outside the VSC limits"),
+            Sig("Safe", 33, 1, **_FLAG, comment="1: safe command (node in fault)"),
+        ),
+    ),
+    Template(
+        "Consensus", 0x200, 3, "me", ("peers",), 10,
+        "{me} → peers: per-unit converter current for consensus (microgrid bus, every consensus period).",
+        (
+            Sig("PerUnitCurrent", 0, 16, signed=True, scale=1 / 16384, minimum=-1.5, maximum=1.5, unit="pu",
+                comment="I_t,i / P_n,i; 6.1e-5 pu resolution, valid ±1.5 pu"),
+            Sig("Seq", 16, 8, minimum=0, maximum=255, unit="count", comment="sequence counter (wraps)"),
+        ),
+    ),
+    Template(
+        "Status", 0x300, 8, "me", ("Plant", "Tester"), 100,
+        "{me} heartbeat: state, fault flags, saturation and the active gain set (microgrid bus).",
+        (
+            Sig("State", 0, 4, minimum=0, maximum=max(STATES), unit="enum", comment="node state machine",
+                choices=STATES),
+            Sig("SatActive", 4, 1, **_FLAG, comment="1: the VSC command is saturated"),
+            *(Sig(f"Fault{name}", 5 + k, 1, **_FLAG, comment=f"fault flag: {text}")
+              for k, (name, text) in enumerate(FAULTS)),
+            Sig("GainVersion", 16, 16, minimum=0, maximum=65535, unit="version",
+                comment="version of the active gain set (0: none)"),
+            Sig("GainChecksum", 32, 32, minimum=0, maximum=2**32 - 1, unit="hash",
+                comment="first 32 bits of the active gain set's SHA-256"),
+        ),
+    ),
+    Template(
+        "DiagRequest", 0x600, 8, "Tester", ("me",), 0,
+        "Tester → {me}: ISO-TP (ISO 15765-2) frames carrying UDS requests; event-driven, decoded by can-isotp, not by signal.",
+        _ISOTP,
+    ),
+    Template(
+        "DiagResponse", 0x680, 8, "me", ("Tester",), 0,
+        "{me} → Tester: ISO-TP frames carrying UDS responses; event-driven.",
+        _ISOTP,
+    ),
+)  # fmt: skip
+
+#: The plant's broadcast messages: (frame id, name, length, cycle time [ms], comment, signals).
+PLANT_MESSAGES = (
+    (
+        0x080, "PlantSync", 5, 1,
+        "Plant → all nodes: start of a control tick; highest priority (HIL I/O bus).",
+        (
+            Sig("Tick", 0, 32, minimum=0, maximum=2**32 - 1, unit="tick", comment="control tick number"),
+            Sig("Mode", 32, 2, minimum=0, maximum=1, unit="enum", comment="timing mode", choices=MODES),
+            Sig("Running", 34, 1, **_FLAG, comment="1: the scenario is running"),
+        ),
+    ),
+    (
+        0x400, "PlantStatus", 8, 100,
+        "Plant → all: simulated time and the identity of the grid it emulates (microgrid bus).",
+        (
+            Sig("SimTime", 0, 32, scale=0.001, minimum=0, maximum=4294967.295, unit="s",
+                comment="simulated time; 1 ms resolution"),
+            Sig("GridHash", 32, 32, minimum=0, maximum=2**32 - 1, unit="hash",
+                comment="first 32 bits of the grid hash (nodes refuse gains for another grid)"),
+        ),
+    ),
+)  # fmt: skip
+
+
+def _dg_message(t: Template, n: int, dgs: list[str]) -> Message:
     me = f"DG{n}"
-    peers = [d for d in all_dgs if d != me]
-    meas = Message(
-        frame_id=0x100 + n,
-        name=f"{me}_Measurement",
-        length=6,
-        senders=["Plant"],
-        cycle_time=1,
-        comment=f"Plant → {me}: PCC voltage and converter current sampled at the tick (HIL I/O bus).",
-        signals=[
-            _signal(
-                Sig(
-                    "Voltage",
-                    0,
-                    16,
-                    scale=0.001,
-                    minimum=0,
-                    maximum=65.0,
-                    unit="V",
-                    comment="PCC voltage V_i; 1 mV resolution, valid 0 to 65 V",
-                ),
-                [me],
-            ),
-            _signal(
-                Sig(
-                    "Current",
-                    16,
-                    16,
-                    signed=True,
-                    scale=0.002,
-                    minimum=-60.0,
-                    maximum=60.0,
-                    unit="A",
-                    comment="converter current I_t,i; 2 mA resolution, valid ±60 A",
-                ),
-                [me],
-            ),
-            _signal(
-                Sig(
-                    "Tick",
-                    32,
-                    16,
-                    minimum=0,
-                    maximum=65535,
-                    unit="tick",
-                    comment="control tick the sample belongs to (wraps)",
-                ),
-                [me],
-            ),
-        ],
+
+    def ecus(names: tuple[str, ...]) -> list[str]:
+        out: list[str] = []
+        for name in names:
+            out += [d for d in dgs if d != me] if name == "peers" else [me if name == "me" else name]
+        return out
+
+    return Message(
+        frame_id=t.base_id + n,
+        name=f"{me}_{t.kind}",
+        length=t.length,
+        senders=ecus((t.sender,)),
+        cycle_time=t.cycle_time_ms,
+        comment=t.comment.format(me=me),
+        signals=[_signal(s, ecus(t.receivers)) for s in t.signals],
     )
-    cmd = Message(
-        frame_id=0x180 + n,
-        name=f"{me}_Command",
-        length=5,
-        senders=[me],
-        cycle_time=1,
-        comment=f"{me} → Plant: VSC voltage command for the tick of the measurement it answers (HIL I/O bus).",
-        signals=[
-            _signal(
-                Sig(
-                    "Command",
-                    0,
-                    16,
-                    scale=0.001,
-                    minimum=0,
-                    maximum=65.0,
-                    unit="V",
-                    comment="VSC command after the node's limits; 1 mV resolution, valid 0 to 65 V",
-                ),
-                ["Plant"],
-            ),
-            _signal(
-                Sig(
-                    "Tick",
-                    16,
-                    16,
-                    minimum=0,
-                    maximum=65535,
-                    unit="tick",
-                    comment="tick of the measurement this command answers",
-                ),
-                ["Plant"],
-            ),
-            _signal(
-                Sig(
-                    "Saturated",
-                    32,
-                    1,
-                    minimum=0,
-                    maximum=1,
-                    unit="flag",
-                    comment="1: the unlimited command was outside the VSC limits",
-                ),
-                ["Plant"],
-            ),
-            _signal(
-                Sig(
-                    "Safe",
-                    33,
-                    1,
-                    minimum=0,
-                    maximum=1,
-                    unit="flag",
-                    comment="1: safe command (node in fault)",
-                ),
-                ["Plant"],
-            ),
-        ],
-    )
-    cons = Message(
-        frame_id=0x200 + n,
-        name=f"{me}_Consensus",
-        length=3,
-        senders=[me],
-        cycle_time=10,
-        comment=f"{me} → peers: per-unit converter current for consensus (microgrid bus, every consensus period).",
-        signals=[
-            _signal(
-                Sig(
-                    "PerUnitCurrent",
-                    0,
-                    16,
-                    signed=True,
-                    scale=1 / 16384,
-                    minimum=-1.5,
-                    maximum=1.5,
-                    unit="pu",
-                    comment="I_t,i / P_n,i; 6.1e-5 pu resolution, valid ±1.5 pu",
-                ),
-                peers,
-            ),
-            _signal(
-                Sig("Seq", 16, 8, minimum=0, maximum=255, unit="count", comment="sequence counter (wraps)"),
-                peers,
-            ),
-        ],
-    )
-    status = Message(
-        frame_id=0x300 + n,
-        name=f"{me}_Status",
-        length=8,
-        senders=[me],
-        cycle_time=100,
-        comment=f"{me} heartbeat: state, fault flags, saturation and the active gain set (microgrid bus).",
-        signals=[
-            _signal(
-                Sig(
-                    "State",
-                    0,
-                    4,
-                    minimum=0,
-                    maximum=5,
-                    unit="enum",
-                    comment="node state machine",
-                    choices=STATES,
-                ),
-                ["Plant", "Tester"],
-            ),
-            _signal(
-                Sig(
-                    "SatActive",
-                    4,
-                    1,
-                    minimum=0,
-                    maximum=1,
-                    unit="flag",
-                    comment="1: the VSC command is saturated",
-                ),
-                ["Plant", "Tester"],
-            ),
-            *[
-                _signal(
-                    Sig(
-                        f"Fault{name}",
-                        5 + k,
-                        1,
-                        minimum=0,
-                        maximum=1,
-                        unit="flag",
-                        comment=f"fault flag: {text}",
-                    ),
-                    ["Plant", "Tester"],
-                )
-                for k, (name, text) in enumerate(FAULTS)
-            ],
-            _signal(
-                Sig(
-                    "GainVersion",
-                    16,
-                    16,
-                    minimum=0,
-                    maximum=65535,
-                    unit="version",
-                    comment="version of the active gain set (0: none)",
-                ),
-                ["Plant", "Tester"],
-            ),
-            _signal(
-                Sig(
-                    "GainChecksum",
-                    32,
-                    32,
-                    minimum=0,
-                    maximum=2**32 - 1,
-                    unit="hash",
-                    comment="first 32 bits of the active gain set's SHA-256",
-                ),
-                ["Plant", "Tester"],
-            ),
-        ],
-    )
-    req = _diag_message(
-        0x600 + n,
-        f"{me}_DiagRequest",
-        "Tester",
-        me,
-        f"Tester → {me}: ISO-TP (ISO 15765-2) frames carrying UDS requests; event-driven, decoded by can-isotp, not by signal.",
-    )
-    resp = _diag_message(
-        0x680 + n,
-        f"{me}_DiagResponse",
-        me,
-        "Tester",
-        f"{me} → Tester: ISO-TP frames carrying UDS responses; event-driven.",
-    )
-    return [meas, cmd, cons, status, req, resp]
 
 
 def build() -> Database:
+    """The whole database: the plant's messages and every DG's, sorted by arbitration ID."""
     dgs = [f"DG{n}" for n in range(1, MAX_NODES + 1)]
-    sync = Message(
-        frame_id=0x080,
-        name="PlantSync",
-        length=5,
-        senders=["Plant"],
-        cycle_time=1,
-        comment="Plant → all nodes: start of a control tick; highest priority (HIL I/O bus).",
-        signals=[
-            _signal(
-                Sig("Tick", 0, 32, minimum=0, maximum=2**32 - 1, unit="tick", comment="control tick number"),
-                dgs,
-            ),
-            _signal(
-                Sig("Mode", 32, 2, minimum=0, maximum=1, unit="enum", comment="timing mode", choices=MODES),
-                dgs,
-            ),
-            _signal(
-                Sig(
-                    "Running", 34, 1, minimum=0, maximum=1, unit="flag", comment="1: the scenario is running"
-                ),
-                dgs,
-            ),
-        ],
-    )
-    status = Message(
-        frame_id=0x400,
-        name="PlantStatus",
-        length=8,
-        senders=["Plant"],
-        cycle_time=100,
-        comment="Plant → all: simulated time and the identity of the grid it emulates (microgrid bus).",
-        signals=[
-            _signal(
-                Sig(
-                    "SimTime",
-                    0,
-                    32,
-                    scale=0.001,
-                    minimum=0,
-                    maximum=4294967.295,
-                    unit="s",
-                    comment="simulated time; 1 ms resolution",
-                ),
-                dgs,
-            ),
-            _signal(
-                Sig(
-                    "GridHash",
-                    32,
-                    32,
-                    minimum=0,
-                    maximum=2**32 - 1,
-                    unit="hash",
-                    comment="first 32 bits of the grid hash (nodes refuse gains for another grid)",
-                ),
-                dgs,
-            ),
-        ],
-    )
-    messages = [sync]
-    for n in range(1, MAX_NODES + 1):
-        messages += _dg_messages(n, dgs)
-    messages.append(status)
+    messages = [
+        Message(
+            frame_id=frame_id,
+            name=name,
+            length=length,
+            senders=["Plant"],
+            cycle_time=cycle,
+            comment=comment,
+            signals=[_signal(s, dgs) for s in signals],
+        )
+        for frame_id, name, length, cycle, comment, signals in PLANT_MESSAGES
+    ]
+    messages += [_dg_message(t, n, dgs) for n in range(1, MAX_NODES + 1) for t in DG_TEMPLATES]
     messages.sort(key=lambda m: m.frame_id)
     nodes = [
         Node("Plant", comment="plant process: emulates VSCs, lines and loads"),

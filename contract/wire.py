@@ -40,12 +40,16 @@ class RejectCounters:
     """Counts of frames that were not used, by reason and message name."""
 
     unknown_id: int = 0
+    """Frames whose ID the DBC does not define (or with an extended ID)."""
+    wrong_length: Counter = field(default_factory=Counter)
+    """Frames whose DLC differs from the DBC's length, and remote or error frames."""
     out_of_range: Counter = field(default_factory=Counter)
     malformed: Counter = field(default_factory=Counter)
 
     @property
     def total(self) -> int:
-        return self.unknown_id + sum(self.out_of_range.values()) + sum(self.malformed.values())
+        counted = (self.wrong_length, self.out_of_range, self.malformed)
+        return self.unknown_id + sum(sum(c.values()) for c in counted)
 
 
 class Wire:
@@ -95,10 +99,17 @@ class Wire:
         return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, timestamp=timestamp)
 
     def decode(self, raw: can.Message) -> Frame | None:
-        """Decode and range-check a frame; ``None`` (and a count) for unknown IDs and rejects."""
+        """Decode and range-check a frame; ``None`` (and a count) for unknown IDs and rejects.
+
+        A frame is used only if its length is exactly the DBC's: a longer one is not "the
+        same frame with padding" but a frame this contract does not define.
+        """
         msg = self._by_id.get(raw.arbitration_id)
         if msg is None or raw.is_extended_id:
             self.rejects.unknown_id += 1
+            return None
+        if len(raw.data) != msg.length or raw.dlc != msg.length or raw.is_remote_frame or raw.is_error_frame:
+            self.rejects.wrong_length[msg.name] += 1
             return None
         try:
             values = msg.decode(bytes(raw.data), decode_choices=False, scaling=True, allow_truncated=False)

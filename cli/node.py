@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
-import time
 
 import can
 
+from dcmg.atomic import write_atomic
 from dcmg.contract.uds import deployment_secret
 from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
@@ -63,6 +64,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--rrd", help="write this node's rerun recording here at exit")
     parser.add_argument(
+        "--report",
+        metavar="PATH",
+        help="write the node's final state, faults, counters and gain version here at exit (JSON)",
+    )
+    parser.add_argument(
         "--uds-secret", help="deployment passphrase for UDS security access (default: DCMG_UDS_SECRET)"
     )
     parser.add_argument(
@@ -101,13 +107,19 @@ def record_node(
     rec.close()
 
 
+def write_report(path: str, node: Node) -> None:
+    """The node's final account as JSON, written atomically (a reader never sees half)."""
+    write_atomic(path, (json.dumps(node.report(), indent=2) + "\n").encode("utf-8"))
+
+
 def run(args: argparse.Namespace) -> int:
     wire = Wire()
     if not 1 <= args.id <= wire.max_nodes():
         raise DcmgError(f"node id: expected 1 … {wire.max_nodes()} (the DBC's DG frames), found {args.id}")
     hil, net = open_buses(args)
     store = FileParameterStore(args.gains)
-    clock = TickClock(1e-3) if args.mode == "lockstep" else MonotonicClock(args.time_scale)
+    # lockstep time is the plant's tick × the gain file's control period
+    clock = TickClock() if args.mode == "lockstep" else MonotonicClock(args.time_scale)
     rows: list[tuple[int, dict]] = []
     telemetry = (lambda tick, row: rows.append((tick, row))) if args.rrd else None
     config = NodeConfig(node_id=args.id, mode=args.mode, uds_secret=deployment_secret(args.uds_secret))
@@ -122,22 +134,16 @@ def run(args: argparse.Namespace) -> int:
     try:
         node.boot()
         print(f"node {args.id}: {node.state.name} {node.gain_refusal}".rstrip(), flush=True)
-        deadline = clock.now() + node.period_s
-        last_beat = 0.0
         while not stopping:
-            if args.mode == "lockstep":
-                node.poll(0.05)
-                if node.counters.ticks == 0 and time.monotonic() - last_beat > 0.1:
-                    node.heartbeat()  # until the plant starts ticking
-                    last_beat = time.monotonic()
-            else:
-                deadline = node.run_realtime_step(deadline)
+            node.serve()
         node.stop()
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
         for bus in {id(hil): hil, id(net): net}.values():
             bus.shutdown()
+        if args.report:
+            write_report(args.report, node)
     if args.rrd:
         record_node(args.rrd, args.recording_id, args.id, node.period_s, rows)
     c = node.counters

@@ -2,7 +2,8 @@
 
 A gain file is canonical JSON (sorted keys, no spaces) of a :class:`GainSet` plus a
 ``sha256`` field over the canonical form of everything else. Loading checks, in order,
-that it parses, that the schema version is known, that the checksum matches, and — when
+that it parses, that the schema version is this one (an older file is refused, not
+guessed at: version 2 added the reference-shift limit and the node's timeouts), that the checksum matches, and — when
 the caller says which — that it is for this node id and this grid; each refusal is a
 :class:`~dcmg.errors.GainFileError` with a named reason. Nothing here touches files:
 callers read and write bytes (atomically, see :func:`dcmg.atomic.write_atomic`).
@@ -18,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dcmg.errors import GainFileError
 
-SCHEMA = "dcmg-gains/1"
+SCHEMA = "dcmg-gains/2"
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
@@ -61,17 +62,42 @@ class ControllerGains(BaseModel):
 
 
 class Limits(BaseModel):
+    """The node's limits; the safe command (no closed-loop control) is also kept inside
+    the VSC limits."""
+
     model_config = _FROZEN
-    vsc_min_V: float
-    vsc_max_V: float
+    vsc_min_V: float = Field(description="lowest VSC command [V]")
+    vsc_max_V: float = Field(description="highest VSC command [V]")
     voltage_min_V: float
     voltage_max_V: float
+    secondary_limit_V: float = Field(
+        gt=0, description="|δ| ≤ this: the sharing layer's largest shift of the voltage reference [V]"
+    )
 
 
 class Timing(BaseModel):
+    """The periods the design is certified for [s]."""
+
     model_config = _FROZEN
     control_period_s: float = Field(gt=0)
     consensus_period_s: float = Field(gt=0)
+
+    @property
+    def consensus_ticks(self) -> int:
+        """Control ticks per consensus period, n_c = round(T_c / T_s) ≥ 1."""
+        return max(1, round(self.consensus_period_s / self.control_period_s))
+
+
+class Timeouts(BaseModel):
+    """When the node stops trusting an input [s]."""
+
+    model_config = _FROZEN
+    stale_link_s: float = Field(
+        gt=0, description="a neighbour not heard for longer than this is stale (dropped, flagged) [s]"
+    )
+    measurement_s: float = Field(
+        gt=0, description="real time: no measurement for longer than this is a fatal fault [s]"
+    )
 
 
 class CertificateSummary(BaseModel):
@@ -98,6 +124,7 @@ class GainSet(BaseModel):
     controller: ControllerGains
     limits: Limits
     timing: Timing
+    timeouts: Timeouts
     in_neighbours: tuple[InNeighbour, ...] = ()
     secondary_neighbours: tuple[SecondaryLink, ...] = ()
     certificate: CertificateSummary
@@ -127,6 +154,15 @@ def encode(gains: GainSet) -> bytes:
     return _canonical(body) + b"\n"
 
 
+def _hint(schema: object) -> str:
+    """What to do about a schema of another version."""
+    prefix, _, number = str(schema).rpartition("/")
+    ours = int(SCHEMA.rpartition("/")[2])
+    if prefix == SCHEMA.rpartition("/")[0] and number.isdigit() and int(number) < ours:
+        return " (written by an older designer: design the grid again with `dcmg design`)"
+    return ""
+
+
 def decode(data: bytes, *, node_id: int | None = None, grid_hash: str | None = None) -> GainSet:
     """Parse and verify gain-file bytes.
 
@@ -145,7 +181,9 @@ def decode(data: bytes, *, node_id: int | None = None, grid_hash: str | None = N
         raise GainFileError("format", f"gain file: expected a JSON object, found {type(raw).__name__}")
     schema = raw.get("schema")
     if schema != SCHEMA:
-        raise GainFileError("schema", f"gain file: expected schema {SCHEMA!r}, found {schema!r}")
+        raise GainFileError(
+            "schema", f"gain file: expected schema {SCHEMA!r}, found {schema!r}{_hint(schema)}"
+        )
     claimed = raw.pop("sha256", None)
     if not isinstance(claimed, str):
         raise GainFileError("checksum", "gain file: missing sha256 field")

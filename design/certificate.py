@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dcmg.contract.gainfile import Timing
 from dcmg.design.extended import ExtendedNetwork, build_extended, classify_modes, sampled_decay_per_s
 from dcmg.design.linear import build_linear_network, hinf_norm, largest_stable_period, sampled_spectral_radius
 from dcmg.design.lines import line_lmi_matrix
@@ -269,7 +270,7 @@ def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Gene
     peak = hinf_norm(A_full, net.B_w, net.C_z)[0] if slowest < 0 else np.inf
     checks.append(_check("sharing layer: H∞ norm w → z vs its γ", peak, sec.gamma * (1 + 1e-6), "<="))
     T_s, T_c = result.grid.design.control_period_s, result.grid.design.consensus_period_s
-    n_c = max(1, round(T_c / T_s))
+    n_c = Timing(control_period_s=T_s, consensus_period_s=T_c).consensus_ticks
     decay, decay_movable = sampled_decay_per_s(phys, a, sec.gains, T_s, n_c)
     checks.append(_check(f"sharing layer: sampled-data decay at T_c = {T_c:g} s", decay, 0.0, "<"))
     for end, slope in (("light", phys.cpl_low_S), ("heavy", phys.cpl_high_S)):

@@ -16,11 +16,13 @@ from dcmg.contract.gainfile import (
     Limits,
     OperatingPointGains,
     SecondaryLink,
+    Timeouts,
     Timing,
     checksum,
 )
 from dcmg.design.certificate import Certificate
 from dcmg.design.pipeline import DesignResult
+from dcmg.physics.grid import DG, Grid
 
 
 def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) -> tuple[GainSet, ...]:
@@ -56,16 +58,12 @@ def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) 
                     k_I_per_s=float(local.K[2]),
                     K_aw=local.K_aw,
                 ),
-                limits=Limits(
-                    vsc_min_V=dg.vsc_min_V,
-                    vsc_max_V=dg.vsc_max_V,
-                    voltage_min_V=grid.voltage.min_V,
-                    voltage_max_V=grid.voltage.max_V,
-                ),
+                limits=node_limits(grid, dg),
                 timing=Timing(
                     control_period_s=grid.design.control_period_s,
                     consensus_period_s=grid.design.consensus_period_s,
                 ),
+                timeouts=node_timeouts(grid),
                 in_neighbours=neighbours,
                 secondary_neighbours=secondary_links(result, i),
                 certificate=CertificateSummary(
@@ -77,6 +75,35 @@ def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) 
             )
         )
     return tuple(out)
+
+
+STALE_LINK_CONSENSUS_PERIODS = 3
+"""A neighbour not heard for this many consensus periods is stale: two lost frames in a
+row are tolerated, a third drops the link."""
+MEASUREMENT_TIMEOUT_PERIODS = 5
+"""Real time: a node without a measurement for this many control periods goes to Fault."""
+
+
+def node_limits(grid: Grid, dg: DG) -> Limits:
+    """DG ``dg``'s command limits and the sharing layer's reference-shift limit: the half
+    band around the grid's nominal reference, so a shifted reference stays inside the
+    band (the same limit at every node, so both ends of a link clip alike)."""
+    v = grid.voltage
+    return Limits(
+        vsc_min_V=dg.vsc_min_V,
+        vsc_max_V=dg.vsc_max_V,
+        voltage_min_V=v.min_V,
+        voltage_max_V=v.max_V,
+        secondary_limit_V=min(v.reference_V - v.min_V, v.max_V - v.reference_V),
+    )
+
+
+def node_timeouts(grid: Grid) -> Timeouts:
+    """The node's input timeouts, from the periods the design is certified for."""
+    return Timeouts(
+        stale_link_s=STALE_LINK_CONSENSUS_PERIODS * grid.design.consensus_period_s,
+        measurement_s=MEASUREMENT_TIMEOUT_PERIODS * grid.design.control_period_s,
+    )
 
 
 def secondary_links(result: DesignResult, i: int) -> tuple[SecondaryLink, ...]:

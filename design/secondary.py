@@ -38,6 +38,7 @@ import numpy as np
 from scipy.linalg import schur, solve
 from scipy.linalg.lapack import dtrsyl as trsyl
 
+from dcmg.contract.gainfile import Timing
 from dcmg.design.extended import (
     ExtendedNetwork,
     Modes,
@@ -476,7 +477,9 @@ def design_secondary(
             f"secondary layer: the allowed links {list(candidates)} do not connect all {N} DGs; "
             "sharing needs a connected communication graph (use graph = 'soft' or add lines)"
         )
-    n_c = max(1, round(options.consensus_period_s / options.control_period_s))
+    n_c = Timing(
+        control_period_s=options.control_period_s, consensus_period_s=options.consensus_period_s
+    ).consensus_ticks
 
     def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
         return build_extended(

@@ -21,7 +21,9 @@ reference is kept (``dcmg.design.secondary`` designs the gains and links).
 
 The maths is :func:`law_kernel`, compiled by numba (:mod:`dcmg.jit`) and called by
 :func:`step` for one node and by the reference simulation for all DGs of a tick
-(:func:`law_all`) — one implementation, bit-identical in both.
+(:func:`law_all`) — one implementation, bit-identical in both. Its local voltage loop
+(:func:`local_loop`) is also the droop baseline's, through :func:`local_step`, and
+:func:`bumpless_state` inverts it for a hot swap of the gains.
 """
 
 from __future__ import annotations
@@ -56,6 +58,9 @@ class LawParams:
     vsc_min_V: float
     vsc_max_V: float
     control_period_s: float
+    secondary_limit_V: float
+    """|δ| ≤ this: the secondary layer never moves a reference out of the voltage band [V]
+    (its integral ξ is bounded at ``SECONDARY_INTEGRAL_MARGIN`` times this)."""
     neighbour_gains: tuple[tuple[int, float], ...] = ()
     """(node id, k_ij [V/pu]) of each in-neighbour of the consensus on the command."""
     secondary_gains: tuple[tuple[int, float, float], ...] = ()
@@ -64,9 +69,6 @@ class LawParams:
     """This node's id: ``neighbour_pu[node_id]``, when present, is the value this node sent
     one consensus period ago, used so that both ends of a secondary link compare the same
     snapshots (and Σ δ stays zero)."""
-    secondary_limit_V: float = 2.4
-    """|δ| ≤ this: the secondary layer never moves a reference out of the voltage band [V]
-    (its integral ξ is bounded at ``SECONDARY_INTEGRAL_MARGIN`` times this)."""
 
     @property
     def listen_ids(self) -> tuple[int, ...]:
@@ -88,6 +90,7 @@ class LawParams:
             vsc_min_V=lim.vsc_min_V,
             vsc_max_V=lim.vsc_max_V,
             control_period_s=gains.timing.control_period_s,
+            secondary_limit_V=lim.secondary_limit_V,
             neighbour_gains=tuple((n.node_id, n.gain_V_per_pu) for n in gains.in_neighbours),
             secondary_gains=tuple(
                 (n.node_id, n.gain_V_per_pu, n.gain_V_per_pu_s) for n in gains.secondary_neighbours
@@ -100,8 +103,9 @@ class LawParams:
 class LawState:
     integrator_Vs: float = 0.0
     """v: integral of the voltage error, corrected by the anti-windup term [V·s]."""
-    delta_V: float = 0.0
-    """ξ: the secondary layer's integral shift of the voltage reference [V]."""
+    xi_V: float = 0.0
+    """ξ: the secondary layer's integral of the sharing error, the integral part of the
+    reference shift δ [V]."""
 
 
 @dataclass(frozen=True)
@@ -167,6 +171,21 @@ def pack(params: LawParams) -> PackedLaw:
 
 
 @jit
+def local_loop(s, v, V, I, delta, u_G):
+    """The local voltage loop of one tick: tracks V_r + ``delta`` with ``u_G`` added to the
+    command (``s``: :data:`SCALARS`; ``v``: the integrator). Returns (u_sat, u, u_L, φ, v⁺)."""
+    V_ref, I_ref, u_S, k_V, k_C, k_I, K_aw = s[0], s[1], s[2], s[4], s[5], s[6], s[7]
+    v_min, v_max, Ts = s[8], s[9], s[10]
+    e = V - (V_ref + delta)
+    u_L = k_V * e + k_C * (I - I_ref) + k_I * v
+    u = u_S + u_L + u_G
+    u_sat = min(max(u, v_min), v_max)
+    phi = u_sat - u
+    v_next = v + Ts * (e - K_aw * phi)
+    return u_sat, u, u_L, phi, v_next
+
+
+@jit
 def law_kernel(s, links, y_nb, have_nb, y_own, have_own, v, xi, V, I):
     """One control tick (the equations of the module docstring).
 
@@ -175,8 +194,7 @@ def law_kernel(s, links, y_nb, have_nb, y_own, have_own, v, xi, V, I):
     this node's snapshot of the same consensus tick; ``v``, ``xi``: the state.
     Returns (u_sat, u, u_L, u_G, φ, y, neighbours used, v⁺, ξ⁺).
     """
-    V_ref, I_ref, u_S, rated, k_V, k_C, k_I, K_aw = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]
-    v_min, v_max, Ts, lim = s[8], s[9], s[10], s[11]
+    rated, Ts, lim = s[3], s[10], s[11]
     y = I / rated
     y_sent = y_own if have_own else y
     e_P = 0.0
@@ -192,12 +210,7 @@ def law_kernel(s, links, y_nb, have_nb, y_own, have_own, v, xi, V, I):
                 u_G += links[m, 0] * (y - y_nb[m])
                 used += 1
     delta = min(max(xi - e_P, -lim), lim)
-    e = V - (V_ref + delta)
-    u_L = k_V * e + k_C * (I - I_ref) + k_I * v
-    u = u_S + u_L + u_G
-    u_sat = min(max(u, v_min), v_max)
-    phi = u_sat - u
-    v_next = v + Ts * (e - K_aw * phi)
+    u_sat, u, u_L, phi, v_next = local_loop(s, v, V, I, delta, u_G)
     # ξ is bounded far outside the output limit: clipping it at one end of a link breaks
     # Σ ξ = 0 (the kept average) for good, so it should only ever bound a long windup
     wide = SECONDARY_INTEGRAL_MARGIN * lim
@@ -281,7 +294,7 @@ def step(
         0.0 if own is None else float(own),
         own is not None,
         state.integrator_Vs,
-        state.delta_V,
+        state.xi_V,
         float(V_V),
         float(I_t_A),
     )
@@ -295,10 +308,48 @@ def step(
         saturated=phi != 0.0,
         neighbours_used=int(used),
     )
-    return out, LawState(integrator_Vs=v_next, delta_V=xi_next)
+    return out, LawState(integrator_Vs=v_next, xi_V=xi_next)
 
 
-def safe_command(V_V: float, vsc_min_V: float = 0.0, vsc_max_V: float = 65.0) -> float:
+def local_step(
+    params: LawParams, state: LawState, V_V: float, I_t_A: float, reference_shift_V: float
+) -> tuple[LawOutput, LawState]:
+    """One tick of the local voltage loop alone, tracking V_r + ``reference_shift_V``: no
+    consensus term and no sharing layer (ξ is kept as it is). The droop baseline's loop."""
+    u_sat, u, u_L, phi, v_next = local_loop(
+        pack(params).scalars, state.integrator_Vs, float(V_V), float(I_t_A), float(reference_shift_V), 0.0
+    )
+    out = LawOutput(
+        command_V=u_sat,
+        unlimited_V=u,
+        u_L_V=u_L,
+        u_G_V=0.0,
+        dead_zone_V=phi,
+        per_unit_current=per_unit(params, I_t_A),
+        saturated=phi != 0.0,
+        neighbours_used=0,
+    )
+    return out, LawState(integrator_Vs=v_next, xi_V=state.xi_V)
+
+
+def bumpless_state(
+    params: LawParams, state: LawState, V_V: float, I_t_A: float, u_local_V: float
+) -> LawState:
+    """The law state with which ``params`` computes the local command ``u_local_V`` (u_S +
+    u_L, the command without the consensus term) from the measurement (V, I_t): the
+    integrator solved from u_L = k_V e + k_C (I_t − I_t,ref) + k_I v, with e taken against
+    the reference shifted by ξ. A hot swap of the gains then does not make the command jump.
+    ξ is kept. Without integral action (k_I = 0) there is nothing to solve for: the state
+    starts afresh."""
+    if params.k_I_per_s == 0.0:
+        return LawState()
+    e = V_V - (params.V_ref_V + state.xi_V)
+    u_L = u_local_V - params.u_S_V
+    v = (u_L - params.k_V * e - params.k_C_ohm * (I_t_A - params.I_t_ref_A)) / params.k_I_per_s
+    return LawState(integrator_Vs=v, xi_V=state.xi_V)
+
+
+def safe_command(V_V: float, vsc_min_V: float, vsc_max_V: float) -> float:
     """The command of a node without closed-loop control (no gains, or a fatal fault): the
     measured PCC voltage, so the converter drives no voltage across its filter and its
     current decays to zero — the converter is softly disabled. (0 V would short the bus

@@ -1,6 +1,6 @@
 """The conventional baseline: droop with a distributed secondary layer (pure, one call per tick).
 
-The paper authors' comparison controller (shared/reference/README.md) per DG:
+The paper authors' comparison controller (from their public simulation scripts), per DG:
 
     V*  = V_ref + u_s − R_d I_t                                   [V]   droop reference
     e_s = (V_ref − V̄) + Σ_j (u_s,j − u_s,i)                        [V]   secondary error
@@ -35,8 +35,7 @@ import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState
-from dcmg.firmware_sim.control_law import step as local_step
+from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, local_step
 
 
 @dataclass(frozen=True)
@@ -61,10 +60,8 @@ class DroopState:
 
 def step(params: DroopParams, state: DroopState, V_V: float, I_t_A: float) -> tuple[LawOutput, DroopState]:
     """One control tick: the local loop tracks the droop reference V*."""
-    p = params.local
-    shift = state.secondary_V - params.droop_ohm * (I_t_A - p.I_t_ref_A)
-    plain = dataclasses.replace(p, secondary_gains=(), secondary_limit_V=float("inf"))
-    out, local = local_step(plain, dataclasses.replace(state.local, delta_V=shift), V_V, I_t_A, {})
+    shift = state.secondary_V - params.droop_ohm * (I_t_A - params.local.I_t_ref_A)
+    out, local = local_step(params.local, state.local, V_V, I_t_A, shift)
     return out, dataclasses.replace(state, local=local)
 
 

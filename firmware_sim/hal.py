@@ -27,8 +27,20 @@ __all__ = [
 
 
 class Clock(Protocol):
+    """The node's time base. Lockstep time is the plant's tick count times the control
+    period; real time is the wall clock, optionally slowed down."""
+
     def now(self) -> float:
-        """Seconds on a monotonic time base."""
+        """Simulated seconds on a monotonic time base."""
+        ...
+
+    def follow_tick(self, tick: int, period_s: float) -> None:
+        """The plant's tick number of the measurement being handled and the control period:
+        a lockstep clock takes its time from them, a wall clock ignores them."""
+        ...
+
+    def wall_s(self, sim_s: float) -> float:
+        """Wall-clock seconds in which ``sim_s`` simulated seconds pass (how long to wait)."""
         ...
 
 
@@ -52,16 +64,30 @@ class MonotonicClock:
     def now(self) -> float:
         return time.monotonic() * self.scale
 
+    def follow_tick(self, tick: int, period_s: float) -> None:
+        """Real time runs on the wall clock, whatever tick the plant is at."""
+
+    def wall_s(self, sim_s: float) -> float:
+        return sim_s / self.scale
+
 
 class TickClock:
-    """Time derived from the control tick: deterministic, advanced by the node in lockstep."""
+    """Lockstep time: the plant's tick number times the control period (the gain file's),
+    deterministic and independent of the wall clock; 0 before the first measurement."""
 
-    def __init__(self, period_s: float) -> None:
-        self.period_s = period_s
+    def __init__(self) -> None:
         self.tick = 0
+        self.period_s = 0.0
 
     def now(self) -> float:
         return self.tick * self.period_s
+
+    def follow_tick(self, tick: int, period_s: float) -> None:
+        self.tick, self.period_s = tick, period_s
+
+    def wall_s(self, sim_s: float) -> float:
+        """Lockstep is paced by the plant, not by this clock: no conversion."""
+        return sim_s
 
 
 class FileParameterStore:

@@ -23,7 +23,7 @@ import numpy as np
 from dcmg.contract.gainfile import GainSet
 from dcmg.contract.wire import Wire
 from dcmg.firmware_sim import droop_law
-from dcmg.firmware_sim.control_law import LawParams, law_all, pack_all
+from dcmg.firmware_sim.control_law import LawOutput, LawParams, law_all, pack_all
 from dcmg.physics.grid import Grid, with_design
 from dcmg.physics.lockstep import LockstepPlant, Quantiser
 from dcmg.physics.model import FloatArray
@@ -122,6 +122,65 @@ def _redispatch(grid: Grid, plant: LockstepPlant, params: list[LawParams]) -> li
     ]
 
 
+@dataclass(frozen=True)
+class _Run:
+    """What every tick loop of one run shares."""
+
+    grid: Grid
+    plant: LockstepPlant
+    options: SimOptions
+    ids: tuple[int, ...]
+    """Node ids in grid order."""
+    ticks: int
+    consensus_ticks: int
+    progress: Callable[[int, int], None] | None
+
+
+@dataclass(frozen=True)
+class _Record:
+    """The recorded run, one row per tick and one column per DG (line for ``I_line_A``);
+    the arrays are filled in place as the run goes."""
+
+    V_V: FloatArray
+    I_t_A: FloatArray
+    I_line_A: FloatArray
+    command_V: FloatArray
+    unlimited_V: FloatArray
+    applied_V: FloatArray
+    saturated: np.ndarray
+    integrator_Vs: FloatArray
+    u_L_V: FloatArray
+    u_G_V: FloatArray
+    per_unit: FloatArray
+    events: list[tuple[int, int]]
+
+    @classmethod
+    def empty(cls, K: int, N: int, L: int) -> _Record:
+        def z() -> FloatArray:
+            return np.zeros((K, N))
+
+        return cls(
+            z(), z(), np.zeros((K, L)), z(), z(), z(), np.zeros((K, N), dtype=bool), z(), z(), z(), z(), []
+        )
+
+    def traces(self, period_s: float) -> Traces:
+        return Traces(
+            t_s=np.arange(self.V_V.shape[0]) * period_s,
+            V_V=self.V_V,
+            I_t_A=self.I_t_A,
+            I_line_A=self.I_line_A,
+            command_V=self.command_V,
+            unlimited_V=self.unlimited_V,
+            applied_V=self.applied_V,
+            saturated=self.saturated,
+            integrator_Vs=self.integrator_Vs,
+            u_L_V=self.u_L_V,
+            u_G_V=self.u_G_V,
+            per_unit=self.per_unit,
+            event_ticks=tuple(self.events),
+        )
+
+
 def simulate(
     grid: Grid,
     gains: Sequence[GainSet],
@@ -136,9 +195,8 @@ def simulate(
         params = _with_secondary(grid, params, options.secondary_gain_V_per_pu_s)
     elif options.sharing != "design":
         params = [dataclasses.replace(p, secondary_gains=()) for p in params]
-    Ts = gains[0].timing.control_period_s
-    n_c = max(1, round(gains[0].timing.consensus_period_s / Ts))
-    q = Quantiser.from_dbc(Wire()) if options.quantise else None
+    timing = gains[0].timing
+    Ts = timing.control_period_s
     plant = LockstepPlant(
         grid=grid,
         scenario=scenario,
@@ -146,41 +204,22 @@ def simulate(
         u_S_V=np.array([g.operating_point.u_S_V for g in gains]),
         V_start_V=np.array([g.operating_point.V_ref_V for g in gains]),
         substeps=options.substeps,
-        quantiser=q,
+        quantiser=Quantiser.from_dbc(Wire()) if options.quantise else None,
     )
-    N, L = grid.n_dg, grid.n_line
     K = round(scenario.duration_s / Ts)
-    out = {name: np.zeros((K, N)) for name in ("V", "I", "cmd", "unl", "app", "integ", "uL", "uG", "pu")}
-    out["Il"] = np.zeros((K, L))
-    sat = np.zeros((K, N), dtype=bool)
-    ids = [g.node_id for g in gains]
-    events: list[tuple[int, int]] = []
-    droop = baseline.droop_params(grid, gains) if options.controller == "droop" else None
-    if droop is not None:
-        _run_droop(plant, droop, gains, K, Ts, n_c, out, sat, events, progress)
+    run = _Run(grid, plant, options, tuple(g.node_id for g in gains), K, timing.consensus_ticks, progress)
+    record = _Record.empty(K, grid.n_dg, grid.n_line)
+    if options.controller == "droop":
+        _run_droop(run, baseline.droop_params(grid, gains), record)
     else:
-        _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events, progress)
-    traces = Traces(
-        t_s=np.arange(K) * Ts,
-        V_V=out["V"],
-        I_t_A=out["I"],
-        I_line_A=out["Il"],
-        command_V=out["cmd"],
-        unlimited_V=out["unl"],
-        applied_V=out["app"],
-        saturated=sat,
-        integrator_Vs=out["integ"],
-        u_L_V=out["uL"],
-        u_G_V=out["uG"],
-        per_unit=out["pu"],
-        event_ticks=tuple(events),
-    )
+        _run_proposed(run, params, record)
     how = f"exponential Euler, {options.substeps} sub-steps of {Ts / options.substeps * 1e3:g} ms per {Ts * 1e3:g} ms tick"
-    return SimResult(grid, scenario, options, gains, traces, how)
+    return SimResult(grid, scenario, options, gains, record.traces(Ts), how)
 
 
-def _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events, progress) -> None:
+def _run_proposed(run: _Run, params: list[LawParams], record: _Record) -> None:
     """The tick loop of the proposed controllers: every DG's law in one compiled call."""
+    plant, ids, K, n_c, q = run.plant, list(run.ids), run.ticks, run.consensus_ticks, run.plant.quantiser
     N = len(ids)
     S, LINKS, SOURCE = pack_all(params, ids)
     law_out = np.zeros((7, K, N))
@@ -189,10 +228,10 @@ def _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events
     snapshot, fresh = published.copy(), have_published.copy()
     for k in range(K):
         V, I, applied_events = plant.sample()
-        events += [(k, e) for e in applied_events]
+        record.events.extend((k, e) for e in applied_events)
         # the supervisor re-dispatches at every event, and for the loads at start
-        if options.sharing == "redispatch" and (applied_events or k == 0):
-            params = _redispatch(grid, plant, params)
+        if run.options.sharing == "redispatch" and (applied_events or k == 0):
+            params = _redispatch(run.grid, plant, params)
             S, LINKS, SOURCE = pack_all(params, ids)
         if k % n_c == 0:
             snapshot[:], fresh[:] = published, have_published
@@ -201,55 +240,72 @@ def _run_proposed(grid, plant, params, ids, options, q, K, n_c, out, sat, events
         if k % n_c == 0:  # as the consensus frame carries it
             published[:] = q.per_unit_array(law_out[4, k]) if q is not None else law_out[4, k]
             have_published[:] = True
-        _record_and_advance(plant, k, V, I, cmds, out, progress, K)
-    out["unl"][:], out["uL"][:], out["uG"][:] = law_out[1], law_out[2], law_out[3]
-    out["pu"][:], out["integ"][:] = law_out[4], law_out[5]
-    sat[:] = law_out[6] != 0.0
+        _record_and_advance(run, record, k, V, I, cmds)
+    record.unlimited_V[:], record.u_L_V[:], record.u_G_V[:] = law_out[1], law_out[2], law_out[3]
+    record.per_unit[:], record.integrator_Vs[:] = law_out[4], law_out[5]
+    record.saturated[:] = law_out[6] != 0.0
 
 
-def _run_droop(plant, droop, gains, K, Ts, n_c, out, sat, events, progress) -> None:
+def _run_droop(run: _Run, droop: list[droop_law.DroopParams], record: _Record) -> None:
     """The tick loop of the droop + secondary baseline (one law call per DG)."""
-    N = len(gains)
-    d_states = [droop_law.DroopState() for _ in range(N)]
-    d_published: dict[int, tuple[float, float]] = {}
-    d_usable: dict[int, tuple[float, float]] = {}
-    for k in range(K):
-        V, I, applied_events = plant.sample()
-        events += [(k, e) for e in applied_events]
-        if k % n_c == 0:
-            d_usable = dict(d_published)
-        cmds = np.zeros(N)
-        for i in range(N):
-            cmds[i] = _droop_tick(
-                droop[i], d_states, i, k, Ts, n_c, V, I, gains[i], d_usable, d_published, out, sat
+    states = [droop_law.DroopState() for _ in droop]
+    published: dict[int, tuple[float, float]] = {}
+    usable: dict[int, tuple[float, float]] = {}
+    Ts = run.plant.period_s
+    for k in range(run.ticks):
+        V, I, applied_events = run.plant.sample()
+        record.events.extend((k, e) for e in applied_events)
+        consensus = k % run.consensus_ticks == 0
+        if consensus:
+            usable = dict(published)
+        secondary_on = consensus and k * Ts >= baseline.START_S - 1e-12
+        cmds = np.zeros(len(droop))
+        for i, p in enumerate(droop):
+            o, states[i] = _droop_tick(
+                p, states[i], float(V[i]), float(I[i]), usable if secondary_on else None
             )
-        _record_and_advance(plant, k, V, I, cmds, out, progress, K)
+            cmds[i] = o.command_V
+            _record_droop(record, k, i, o, states[i])
+            if consensus:
+                published[p.local.node_id] = (float(V[i]), states[i].secondary_V)
+        _record_and_advance(run, record, k, V, I, cmds)
 
 
-def _record_and_advance(plant, k, V, I, cmds, out, progress, K) -> None:
+def _droop_tick(
+    p: droop_law.DroopParams,
+    state: droop_law.DroopState,
+    V_V: float,
+    I_A: float,
+    snapshots: dict[int, tuple[float, float]] | None,
+) -> tuple[LawOutput, droop_law.DroopState]:
+    """One baseline tick of one DG: its secondary layer first when ``snapshots`` are given
+    (a consensus tick after the layer's start), then the droop law."""
+    if snapshots is not None:
+        state = droop_law.secondary_step(p, state, V_V, snapshots)
+    return droop_law.step(p, state, V_V, I_A)
+
+
+def _record_droop(record: _Record, k: int, i: int, o: LawOutput, state: droop_law.DroopState) -> None:
+    record.unlimited_V[k, i], record.u_L_V[k, i], record.u_G_V[k, i] = (
+        o.unlimited_V,
+        o.u_L_V,
+        state.secondary_V,
+    )
+    record.per_unit[k, i] = o.per_unit_current
+    record.integrator_Vs[k, i] = state.local.integrator_Vs
+    record.saturated[k, i] = o.saturated
+
+
+def _record_and_advance(run: _Run, record: _Record, k: int, V: FloatArray, I: FloatArray, cmds) -> None:
     """Record tick k's samples and commands (as sent on the wire), then integrate the plant."""
-    out["V"][k], out["I"][k] = V, I
-    out["cmd"][k] = cmds if plant.quantiser is None else plant.quantiser.command(cmds)
-    out["Il"][k] = plant.state.I_line_A
+    plant = run.plant
+    record.V_V[k], record.I_t_A[k] = V, I
+    record.command_V[k] = cmds if plant.quantiser is None else plant.quantiser.command(cmds)
+    record.I_line_A[k] = plant.state.I_line_A
     plant.advance(cmds)
-    out["app"][k] = plant.applied
-    if progress is not None and k % 1000 == 0:
-        progress(k, K)
-
-
-def _droop_tick(p, d_states, i, k, Ts, n_c, V, I, gains, usable, published, out, sat) -> float:
-    """One baseline tick of DG i (secondary at consensus ticks from its start time)."""
-    consensus = k % n_c == 0
-    if consensus and k * Ts >= baseline.START_S - 1e-12:
-        d_states[i] = droop_law.secondary_step(p, d_states[i], float(V[i]), usable)
-    o, d_states[i] = droop_law.step(p, d_states[i], float(V[i]), float(I[i]))
-    out["unl"][k, i], out["uL"][k, i], out["uG"][k, i] = o.unlimited_V, o.u_L_V, d_states[i].secondary_V
-    out["pu"][k, i] = o.per_unit_current
-    out["integ"][k, i] = d_states[i].local.integrator_Vs
-    sat[k, i] = o.saturated
-    if consensus:
-        published[p.local.node_id] = (float(V[i]), d_states[i].secondary_V)
-    return o.command_V
+    record.applied_V[k] = plant.applied
+    if run.progress is not None and k % 1000 == 0:
+        run.progress(k, run.ticks)
 
 
 def hard_graph_gains(grid: Grid) -> tuple[GainSet, ...]:

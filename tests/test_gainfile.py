@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import pytest
 
 from dcmg.atomic import write_atomic
 from dcmg.cli import main
-from dcmg.contract.gainfile import SCHEMA, checksum, decode, encode, short_checksum
+from dcmg.contract.gainfile import SCHEMA, Timing, checksum, decode, encode, short_checksum
 from dcmg.errors import GainFileError
 from dcmg.physics.grid import builtin_grid, grid_hash
 
@@ -72,12 +73,56 @@ def test_foreign_grid_is_refused(design_dir):
     assert info.value.reason == "grid_hash"
 
 
+def _resigned(raw: dict) -> bytes:
+    """``raw`` with a valid checksum again, as a designer of that version would have written it."""
+    body = {k: v for k, v in raw.items() if k != "sha256"}
+    body["sha256"] = hashlib.sha256(
+        json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+    ).hexdigest()
+    return json.dumps(body).encode()
+
+
 def test_unknown_schema_is_refused(design_dir):
     raw = json.loads((design_dir / "node1.json").read_bytes())
     raw["schema"] = "dcmg-gains/99"
-    with pytest.raises(GainFileError, match="expected schema 'dcmg-gains/1', found 'dcmg-gains/99'") as info:
-        decode(json.dumps(raw).encode())
+    with pytest.raises(GainFileError, match="expected schema 'dcmg-gains/2', found 'dcmg-gains/99'$") as info:
+        decode(_resigned(raw))
     assert info.value.reason == "schema"
+
+
+def test_a_file_of_the_previous_schema_is_refused_with_what_to_do(design_dir):
+    """Version 1 had no reference-shift limit and no timeouts: the node must not guess them."""
+    raw = json.loads((design_dir / "node1.json").read_bytes())
+    raw["schema"] = "dcmg-gains/1"
+    del raw["timeouts"]
+    del raw["limits"]["secondary_limit_V"]
+    with pytest.raises(
+        GainFileError,
+        match=r"expected schema 'dcmg-gains/2', found 'dcmg-gains/1' \(written by an older designer: "
+        r"design the grid again with `dcmg design`\)",
+    ) as info:
+        decode(_resigned(raw))
+    assert info.value.reason == "schema"
+
+
+def test_the_designer_writes_every_limit_and_timeout_the_node_uses(design_dir):
+    """From the grid's band and periods: the reference shift keeps V_r inside the band, the
+    timeouts are whole periods, and the consensus ticks come from the two periods."""
+    grid = builtin_grid()
+    gains = decode((design_dir / "node1.json").read_bytes())
+    v, d = grid.voltage, grid.design
+    assert gains.limits.secondary_limit_V == min(v.reference_V - v.min_V, v.max_V - v.reference_V)
+    assert gains.limits.vsc_max_V == grid.dg[0].vsc_max_V
+    assert gains.timeouts.stale_link_s == pytest.approx(3 * d.consensus_period_s, rel=1e-12)
+    assert gains.timeouts.measurement_s == pytest.approx(5 * d.control_period_s, rel=1e-12)
+    assert gains.timing.consensus_ticks == round(d.consensus_period_s / d.control_period_s)
+
+
+@pytest.mark.parametrize(
+    ("control_s", "consensus_s", "ticks"), [(1e-3, 10e-3, 10), (0.5e-3, 10e-3, 20), (1e-3, 0.4e-3, 1)]
+)
+def test_consensus_ticks(control_s, consensus_s, ticks):
+    assert Timing(control_period_s=control_s, consensus_period_s=consensus_s).consensus_ticks == ticks
 
 
 def test_atomic_write_never_leaves_a_partial_file(tmp_path):

@@ -130,8 +130,8 @@ def test_secondary_layer_keeps_the_sum_of_reference_shifts():
     for _ in range(50):
         _, s1 = step(p1, s1, 48.0, 14.0, sent)
         _, s2 = step(p2, s2, 48.0, 10.0, sent)
-    assert s1.delta_V < 0 < s2.delta_V  # the over-loaded DG lowers its reference
-    assert s1.delta_V + s2.delta_V == pytest.approx(0.0, abs=1e-12)
+    assert s1.xi_V < 0 < s2.xi_V  # the over-loaded DG lowers its reference
+    assert s1.xi_V + s2.xi_V == pytest.approx(0.0, abs=1e-12)
 
 
 def test_compare_runs_every_controller_and_shows_where_sharing_falls_short(gains, tmp_path, capsys):

@@ -14,6 +14,7 @@ from dcmg.contract.gainfile import (
     InNeighbour,
     Limits,
     OperatingPointGains,
+    Timeouts,
     Timing,
     encode,
 )
@@ -26,7 +27,13 @@ GRID_HASH = "ab" * 32
 _channels = itertools.count()
 
 
-def make_gains(node_id: int = 1, neighbours=((2, 0.5),), grid_hash: str = GRID_HASH) -> GainSet:
+def make_gains(
+    node_id: int = 1,
+    neighbours=((2, 0.5),),
+    grid_hash: str = GRID_HASH,
+    control_period_s: float = 0.001,
+    consensus_period_s: float = 0.01,
+) -> GainSet:
     return GainSet(
         node_id=node_id,
         name=f"DG{node_id}",
@@ -37,13 +44,32 @@ def make_gains(node_id: int = 1, neighbours=((2, 0.5),), grid_hash: str = GRID_H
             V_ref_V=48.0, sharing_ratio=0.8, rated_current_A=16.0, I_t_ref_A=12.8, u_S_V=48.64
         ),
         controller=ControllerGains(k_V=-0.5, k_C_ohm=-3.5, k_I_per_s=-80.0, K_aw=0.6),
-        limits=Limits(vsc_min_V=0.0, vsc_max_V=60.0, voltage_min_V=45.6, voltage_max_V=50.4),
-        timing=Timing(control_period_s=0.001, consensus_period_s=0.01),
+        limits=Limits(
+            vsc_min_V=0.0, vsc_max_V=60.0, voltage_min_V=45.6, voltage_max_V=50.4, secondary_limit_V=2.4
+        ),
+        timing=Timing(control_period_s=control_period_s, consensus_period_s=consensus_period_s),
+        timeouts=Timeouts(stale_link_s=3 * consensus_period_s, measurement_s=5 * control_period_s),
         in_neighbours=tuple(InNeighbour(node_id=j, gain_V_per_pu=k) for j, k in neighbours),
         certificate=CertificateSummary(
             method="dissipative", gamma=15.0, command_region_V=45.0, voltage_band_V=(45.6, 50.4)
         ),
     )
+
+
+class ManualClock:
+    """A real-time clock a test sets by hand (``t`` simulated seconds)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def follow_tick(self, tick: int, period_s: float) -> None:
+        """Real time: the plant's tick does not set this clock."""
+
+    def wall_s(self, sim_s: float) -> float:
+        return sim_s
 
 
 @pytest.fixture
@@ -69,15 +95,22 @@ def channel():
 @pytest.fixture
 def make_node(wire, channel):
     def build(
-        gain_bytes: bytes | None, node_id: int = 1, mode: str = "lockstep", clock=None, filters: bool = True
+        gain_bytes: bytes | None,
+        node_id: int = 1,
+        mode: str = "lockstep",
+        clock=None,
+        filters: bool = True,
+        consensus_wait_s: float = 0.5,
     ):
         bus = channel()
         node = Node(
-            NodeConfig(node_id=node_id, mode=mode, acceptance_filters=filters),
+            NodeConfig(
+                node_id=node_id, mode=mode, acceptance_filters=filters, consensus_wait_s=consensus_wait_s
+            ),
             wire,
             bus,
             bus,
-            clock or TickClock(0.001),
+            clock or TickClock(),
             MemoryParameterStore(gain_bytes),
         )
         node.boot()

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import encode
 from dcmg.contract.states import NodeState
 from dcmg.firmware_sim.control_law import LawParams, LawState, step
-from tests.firmware_sim.conftest import GRID_HASH, make_gains
+from tests.firmware_sim.conftest import GRID_HASH, ManualClock, make_gains
 
 HASH32 = int(GRID_HASH[:8], 16)
 
@@ -32,7 +34,7 @@ def test_commands_equal_the_control_law(make_node, tester, gains_bytes):
     tester.send("DG2_Consensus", {"PerUnitCurrent": 0.75, "Seq": 0})
     node.poll(0.0)
     params = LawParams.from_gains(make_gains())
-    n_c = node.consensus_ticks
+    n_c = node.gains.timing.consensus_ticks
     state = LawState()
     samples = [(47.9, 13.0), (47.95, 13.2), (48.02, 12.9), (48.1, 12.5), (47.99, 12.8)]
     # lockstep: from consensus tick n_c on, the values of round 0 (Seq 0) are used
@@ -64,32 +66,54 @@ def test_stale_neighbour_is_dropped_and_flagged(make_node, tester, gains_bytes):
     node = make_node(gains_bytes)
     tester.send("DG2_Consensus", {"PerUnitCurrent": 0.9, "Seq": 0})
     node.poll(0.0)
-    params = LawParams.from_gains(make_gains())
-    n_c = node.consensus_ticks
+    n_c = node.gains.timing.consensus_ticks
     _measure(tester, node, n_c, 48.0, 12.8)  # the first consensus tick uses round 0
     assert node.output.neighbours_used == 1
     assert not node.faults & Fault.NEIGHBOUR_STALE
-    # silence for more than 3 consensus periods (30 ticks)
-    state = node.law_state
-    for tick in range(n_c + 1, 40):
+    for tick in range(n_c + 1, 40):  # silence for more than 3 consensus periods (30 ticks)
         _measure(tester, node, tick, 48.0, 12.8)
-        if tick < 31:
-            state = node.law_state
     assert node.faults & Fault.NEIGHBOUR_STALE
     assert node.output.neighbours_used == 0 and node.output.u_G_V == 0.0
     assert node.state == NodeState.RUNNING  # not fatal
-    expected, _ = step(params, state, 48.0, 12.8, {})
-    assert expected.u_G_V == 0.0
+
+
+def test_consensus_term_is_the_weighted_sum_of_current_differences():
+    """u_G = Σ_j k_ij (y_i − y_j) with y = I_t / P_n, computed by hand for two neighbours."""
+    params = LawParams.from_gains(make_gains(neighbours=((2, 0.5), (3, -1.25))))
+    I_t = 12.8  # y_i = 0.8 pu at P_n = 16 A
+    out, _ = step(params, LawState(), 48.0, I_t, {2: 0.6, 3: 0.95})
+    assert out.u_G_V == pytest.approx(0.5 * (0.8 - 0.6) - 1.25 * (0.8 - 0.95), rel=1e-12)
+    assert out.neighbours_used == 2
+    only_2, _ = step(params, LawState(), 48.0, I_t, {2: 0.6})  # neighbour 3 stale: no term
+    assert only_2.u_G_V == pytest.approx(0.5 * (0.8 - 0.6), rel=1e-12)
+    assert out.command_V - only_2.command_V == pytest.approx(-1.25 * (0.8 - 0.95), rel=1e-9)
+
+
+def _first_stale_tick(node, tester, last_tick: int) -> int | None:
+    """Drive lockstep ticks 1 … last_tick after one DG2 consensus frame at time 0."""
+    tester.send("DG2_Consensus", {"PerUnitCurrent": 0.9, "Seq": 0})
+    node.poll(0.0)
+    for tick in range(1, last_tick + 1):
+        _measure(tester, node, tick, 48.0, 12.8)
+        if node.faults & Fault.NEIGHBOUR_STALE:
+            return tick
+    return None
+
+
+@pytest.mark.parametrize("control_period_s", [0.5e-3, 1e-3])
+def test_a_neighbour_is_stale_at_the_tick_the_gain_file_implies(make_node, tester, control_period_s):
+    """Lockstep time is the plant's tick × the gain file's control period: the neighbour
+    goes stale at the first tick k with k T_s > the gain file's stale-link timeout."""
+    gains = make_gains(control_period_s=control_period_s, consensus_period_s=0.01)
+    node = make_node(encode(gains), consensus_wait_s=0.0)  # DG2 stays silent: do not wait for it
+    T_s, timeout = gains.timing.control_period_s, gains.timeouts.stale_link_s
+    expected = next(k for k in itertools.count(1) if k * T_s > timeout + 1e-12)
+    assert expected == 3 * gains.timing.consensus_ticks + 1  # 3 consensus periods, then one tick
+    assert _first_stale_tick(node, tester, expected + 5) == expected
 
 
 def test_missing_measurements_give_the_safe_command_and_a_fault(make_node, tester, gains_bytes):
-    class Manual:
-        t = 0.0
-
-        def now(self):
-            return self.t
-
-    clock = Manual()
+    clock = ManualClock()
     node = make_node(gains_bytes, mode="realtime", clock=clock)
     tester.send("DG1_Measurement", {"Voltage": 47.5, "Current": 12.0, "Tick": 1})
     node.poll(0.0)

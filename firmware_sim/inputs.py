@@ -1,0 +1,79 @@
+"""The node's inputs with their age: the latest measurement, the plant's tick count, and the
+consensus values by sender and by round."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Received:
+    """One consensus value and when this node received it [s, node time]."""
+
+    value: float
+    received_s: float
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """The latest sample of the node's PCC: voltage [V], converter current [A], the plant's
+    16-bit tick it belongs to, and when it was received [s, node time]."""
+
+    V_V: float
+    I_A: float
+    tick16: int
+    received_s: float
+
+
+@dataclass
+class PlantTick:
+    """The plant's tick number, unwrapped from the 16-bit ``Tick`` signal."""
+
+    value: int = 0
+    _last16: int | None = None
+
+    def update(self, tick16: int) -> int:
+        if self._last16 is None:
+            self.value = tick16
+        else:
+            self.value += (tick16 - self._last16) % 65536
+        self._last16 = tick16
+        return self.value
+
+
+ROUNDS_KEPT = 4
+"""Consensus rounds kept per sender (older ones are dropped): enough for the frames of the
+previous round that arrive after the next one."""
+
+
+@dataclass
+class ConsensusInbox:
+    """Consensus values: the latest heard from each neighbour (for its age and for real
+    time), and the last few rounds by Seq (for lockstep, this node's own included)."""
+
+    latest: dict[int, Received] = field(default_factory=dict)
+    rounds: dict[int, dict[int, Received]] = field(default_factory=dict)
+    """sender → Seq → value."""
+
+    def heard(self, sender: int, seq: int, inp: Received) -> None:
+        """A neighbour's frame: its latest value and its value of round ``seq``."""
+        self.latest[sender] = inp
+        self.remember(sender, seq, inp)
+
+    def remember(self, sender: int, seq: int, inp: Received) -> None:
+        rounds = self.rounds.setdefault(sender, {})
+        rounds[seq] = inp
+        for old in [q for q in rounds if (seq - q) % 256 > ROUNDS_KEPT]:
+            del rounds[old]
+
+    def round(self, seq: int) -> dict[int, Received]:
+        """Every sender's value of round ``seq`` that is in."""
+        return {j: r[seq] for j, r in self.rounds.items() if seq in r}
+
+    def has(self, sender: int, seq: int) -> bool:
+        return seq in self.rounds.get(sender, {})
+
+    def age_s(self, sender: int, now_s: float) -> float:
+        """How long ago ``sender`` was last heard [s]; infinite if never."""
+        heard = self.latest.get(sender)
+        return now_s - heard.received_s if heard else float("inf")

@@ -73,7 +73,7 @@ class NodeLogic:
     """One DG node's state, faults, gains and control law."""
 
     node_id: int
-    wire: WireLimits
+    dbc: WireLimits
     telemetry: Telemetry | None = None
     state: NodeState = NodeState.BOOT
     faults: Fault = Fault.NONE
@@ -97,7 +97,7 @@ class NodeLogic:
     # --- gains ---------------------------------------------------------------------------
     @property
     def period_s(self) -> float:
-        return self.gains.timing.control_period_s if self.gains else self.wire.period_s
+        return self.gains.timing.control_period_s if self.gains else self.dbc.period_s
 
     @property
     def listen_ids(self) -> tuple[int, ...]:
@@ -252,7 +252,7 @@ class NodeLogic:
         timeout = (
             self.gains.timeouts.measurement_s
             if self.gains
-            else BOOT_MEASUREMENT_TIMEOUT_PERIODS * self.wire.period_s
+            else BOOT_MEASUREMENT_TIMEOUT_PERIODS * self.dbc.period_s
         )
         if meas is None or now_s - meas.received_s > timeout + EPS_S:
             self.faults |= Fault.MEAS_TIMEOUT
@@ -275,7 +275,7 @@ class NodeLogic:
         self.output = None
         if self.gains:
             return safe_command(meas.V_V, self.gains.limits.vsc_min_V, self.gains.limits.vsc_max_V), False
-        return safe_command(meas.V_V, self.wire.command_min_V, self.wire.command_max_V), False
+        return safe_command(meas.V_V, self.dbc.command_min_V, self.dbc.command_max_V), False
 
     def _check_region(self, V_V: float, out: LawOutput) -> None:
         g = self.gains
@@ -292,7 +292,7 @@ class NodeLogic:
         number, so a lockstep receiver picks the right snapshot, and this node keeps its own
         value of the round for both ends of a sharing link to compare the same snapshots."""
         assert self.output is not None and self.gains is not None
-        sent = self.wire.pu_on_wire(self.output.per_unit_current)
+        sent = self.dbc.pu_on_wire(self.output.per_unit_current)
         seq = (k // self.gains.timing.consensus_ticks) % 256
         self.inbox.remember(self.node_id, seq, Received(sent, now_s))
         name = Wire.dg_message("Consensus", self.node_id)
@@ -300,7 +300,7 @@ class NodeLogic:
         self.counters.consensus_sent += 1
 
     def _status_if_due(self, now_s: float) -> None:
-        if now_s - self.last_status_s >= self.wire.status_period_s - EPS_S:
+        if now_s - self.last_status_s >= self.dbc.status_period_s - EPS_S:
             self.publish_status(now_s)
 
     def publish_status(self, now_s: float) -> None:

@@ -62,6 +62,6 @@ def test_deploy_to_node_processes_booted_without_gains(hub, tmp_path, capsys):
 
 def test_deploy_names_a_corrupt_file_before_touching_the_bus(tmp_path, capsys):
     bad = tmp_path / "node1.json"
-    bad.write_bytes(b'{"schema": "dcmg-gains/1"}')
+    bad.write_bytes(b'{"schema": "dcmg-gains/2"}')
     assert main(["deploy", str(bad), "--interface", "virtual"]) == 2
     assert "error: gain file: missing sha256 field" in capsys.readouterr().err

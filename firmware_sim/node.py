@@ -18,6 +18,7 @@ import numpy as np
 
 from dcmg.contract.bus import BusPort, accept_only, recv_any
 from dcmg.contract.faults import Fault
+from dcmg.contract.gainfile import GainSet
 from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Frame, Wire
 from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, warm_up
@@ -123,7 +124,7 @@ class Node:
         return self.logic.faults
 
     @property
-    def gains(self):
+    def gains(self) -> GainSet | None:
         return self.logic.gains
 
     @property

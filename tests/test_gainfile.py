@@ -85,7 +85,9 @@ def _resigned(raw: dict) -> bytes:
 def test_unknown_schema_is_refused(design_dir):
     raw = json.loads((design_dir / "node1.json").read_bytes())
     raw["schema"] = "dcmg-gains/99"
-    with pytest.raises(GainFileError, match="expected schema 'dcmg-gains/2', found 'dcmg-gains/99'$") as info:
+    with pytest.raises(
+        GainFileError, match=r"expected schema 'dcmg-gains/2', found 'dcmg-gains/99'$"
+    ) as info:
         decode(_resigned(raw))
     assert info.value.reason == "schema"
 

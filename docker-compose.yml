@@ -42,7 +42,7 @@ services:
     depends_on:
       design:
         condition: service_completed_successfully
-    entrypoint: ["sh", "-c", "exec dcmg plant --scenario builtin:paper_10s --out /out/compose --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}"]
+    entrypoint: ["sh", "-c", "exec dcmg plant --gains /gains --scenario builtin:paper_10s --out /out/compose --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}"]
 
   dg1:
     <<: *node

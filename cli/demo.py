@@ -15,6 +15,7 @@ from pathlib import Path
 from dcmg.cli import design as design_cmd
 from dcmg.cli import up as up_cmd
 from dcmg.cli.grid import GRID_HELP, check_summary
+from dcmg.cli.simulate import SCENARIO_HELP
 from dcmg.physics.grid import resolve_grid
 
 
@@ -23,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "demo", help="design the built-in grid and run it over CAN with the paper's scenario"
     )
     parser.add_argument("grid", nargs="?", help=GRID_HELP)
-    parser.add_argument("--scenario", default="builtin:paper_10s")
+    parser.add_argument("--scenario", default="builtin:paper_10s", help=SCENARIO_HELP)
     parser.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     parser.add_argument("--out", default="out/demo", help="run folder (default out/demo)")
     parser.set_defaults(func=run)
@@ -48,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     design_s = time.perf_counter() - t0
     report = json.loads((out / "design" / "report.json").read_text(encoding="utf-8"))
     print(
-        f"design time {design_s:.2f} s ("
+        f"design wall time {design_s:.2f} s, certificate and files included (design stages: "
         + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in report["stage_seconds"].items())
         + ")"
     )

@@ -7,15 +7,23 @@ import sys
 import time
 from pathlib import Path
 
-from tqdm import tqdm
-
-from dcmg.cli.node import add_bus_options, open_bus
+from dcmg.cli.node import open_bus
 from dcmg.contract.gainfile import decode
 from dcmg.contract.states import NodeState
 from dcmg.contract.uds import deployment_secret
 from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.runtime.deploy import deploy_blob, verify_readback
+
+
+def add_microgrid_bus_options(parser: argparse.ArgumentParser) -> None:
+    """Deployment and the node listing use only the microgrid bus (no HIL link). Anything not
+    given is resolved by python-can (``CAN_INTERFACE``/``CAN_CHANNEL``, ``~/.canrc``)."""
+    parser.add_argument(
+        "--interface", help="python-can interface of the microgrid bus (e.g. socketcan, dcmg-loopback)"
+    )
+    parser.add_argument("--channel", help="channel of the microgrid bus (e.g. vcan1)")
+    parser.add_argument("--bitrate", type=int, help="bitrate of the microgrid bus [bit/s]")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,11 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     dep.add_argument(
         "--uds-secret", help="deployment passphrase (default: DCMG_UDS_SECRET or the development one)"
     )
-    add_bus_options(dep)
+    add_microgrid_bus_options(dep)
     dep.set_defaults(func=run_deploy)
     nodes = sub.add_parser("nodes", help="list the nodes on the bus from their heartbeats")
-    nodes.add_argument("--listen", type=float, default=1.0, help="seconds to listen")
-    add_bus_options(nodes)
+    nodes.add_argument("--listen", type=float, default=1.0, help="how long to listen for heartbeats [s]")
+    add_microgrid_bus_options(nodes)
     nodes.set_defaults(func=run_nodes)
 
 
@@ -52,6 +60,8 @@ def _files(spec: str, only: list[int] | None) -> list[tuple[int, bytes]]:
 
 
 def run_deploy(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     files = _files(args.gains, args.node)
     secret = deployment_secret(args.uds_secret)
     bus = open_bus(args.interface, args.channel, args.bitrate)

@@ -11,10 +11,9 @@ from pathlib import Path
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP
 from dcmg.contract.gainfile import encode
-from dcmg.design.certificate import certify, require
-from dcmg.design.export import gain_sets, report_data, report_markdown, topology_png
-from dcmg.design.pipeline import run_design
 from dcmg.physics.grid import Grid, resolve_grid, with_design
+
+# The designer (cvxpy) is imported by run(): `dcmg --help` and every node process skip it.
 
 METHODS = ("dissipative", "paper")
 
@@ -49,6 +48,10 @@ def with_graph(grid: Grid, graph: str | None) -> Grid:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dcmg.design.certificate import certify, require
+    from dcmg.design.export import gain_sets, report_data, report_markdown, topology_png
+    from dcmg.design.pipeline import run_design
+
     grid = with_graph(resolve_grid(args.grid), args.graph)
     out = Path(args.out)
 
@@ -84,7 +87,7 @@ def summary_line(data: dict, out: Path) -> str:
     return (
         f"design {data['method']} for grid {data['grid']['name']!r}: certified "
         f"(γ = {data['network']['gamma']:.4g}, slowest pole {cert['slowest_pole_per_s']:.3g} 1/s, "
-        f"{len(data['sharing_layer']['links']) if data.get('sharing_layer') else 0} sharing links) in {total:.2f} s; "
+        f"{len(data['sharing_layer']['links']) if data.get('sharing_layer') else 0} sharing links); design stages {total:.2f} s; "
         f"{data['grid']['dgs']} gain files and report in {out}/"
     )
 

@@ -24,18 +24,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     conv = actions.add_parser(
         "convert", help="convert a CAN log to another format by extension (.asc, .blf, .log, .csv)"
     )
-    conv.add_argument("file")
-    conv.add_argument("out")
+    conv.add_argument("file", help="CAN log to read (.log, .asc, .blf, …)")
+    conv.add_argument("out", help="file to write; its extension picks the format")
     conv.set_defaults(func=run_convert)
     plot = actions.add_parser("plot", help="plot signals over time to a PNG")
-    plot.add_argument("file")
+    plot.add_argument("file", help="CAN log to read (.log, .asc, .blf, …)")
     plot.add_argument(
         "--signal",
         action="append",
         required=True,
         help="MESSAGE.SIGNAL, e.g. DG1_Measurement.Voltage (repeatable)",
     )
-    plot.add_argument("--out", default="signals.png")
+    plot.add_argument("--out", default="signals.png", help="PNG to write (default signals.png)")
     plot.set_defaults(func=run_plot)
 
 

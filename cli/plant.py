@@ -14,17 +14,30 @@ import numpy as np
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP
 from dcmg.cli.node import add_bus_options, open_buses
+from dcmg.cli.simulate import SCENARIO_HELP
 from dcmg.contract.wire import Wire
 from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
+from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess
+
+MODES = ("lockstep", "realtime")
+MODE_HELP = (
+    "lockstep: every tick waits for every node's command (reproducible bit for bit); "
+    "realtime: paced by the wall clock, late commands are counted and the last one held"
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("plant", help="run the plant process of the virtual microgrid")
     parser.add_argument("grid", nargs="?", help=GRID_HELP)
-    parser.add_argument("--scenario", default="builtin:paper_10s")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument(
+        "--gains",
+        required=True,
+        help="folder with the nodes' node<N>.json: the plant ticks with their control period",
+    )
+    parser.add_argument("--scenario", default="builtin:paper_10s", help=SCENARIO_HELP)
+    parser.add_argument("--mode", choices=MODES, default="lockstep", help=MODE_HELP)
     parser.add_argument("--time-scale", type=float, default=1.0, help="real time: simulated s per wall s")
     parser.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     parser.add_argument(
@@ -72,15 +85,13 @@ def record_plant(path, recording_id, grid, scenario, period_s, record) -> None:
 
 def run(args: argparse.Namespace) -> int:
     grid = resolve_grid(args.grid)
+    period_s = control_period_s(grid, load_gain_dir(grid, args.gains))
     scenario = load_scenario(args.scenario)
     wire = Wire()
-    hil, net = open_buses(args)
     config = PlantConfig(
-        mode=args.mode,
-        time_scale=args.time_scale,
-        control_period_s=grid.design.control_period_s,
-        missing_policy=args.missing,
+        control_period_s=period_s, mode=args.mode, time_scale=args.time_scale, missing_policy=args.missing
     )
+    hil, net = open_buses(args)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:
         plant = PlantProcess(grid, scenario, wire, hil, net, config)

@@ -11,49 +11,42 @@ from pathlib import Path
 
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP
-from dcmg.contract.gainfile import GainSet, decode
-from dcmg.errors import DcmgError
-from dcmg.physics.grid import Grid, grid_hash, resolve_grid
+from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
+from dcmg.runtime.gain_files import load_gain_dir
 from dcmg.simulation.metrics import compute_metrics, metrics_table
 from dcmg.simulation.plots import run_figure
 from dcmg.simulation.reference import CONTROLLERS, SHARING, SimOptions, hard_graph_gains, simulate
 
-
-def load_gain_dir(grid: Grid, folder: str | Path) -> list[GainSet]:
-    """One verified gain set per DG of ``grid`` from ``folder/node<N>.json``."""
-    folder = Path(folder)
-    h = grid_hash(grid)
-    out = []
-    for d in grid.dg:
-        path = folder / f"node{d.id}.json"
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError as exc:
-            raise DcmgError(f"gains: {path} not found (run dcmg design first)") from exc
-        out.append(decode(data, node_id=d.id, grid_hash=h))
-    return out
+SCENARIO_HELP = "scenario file (TOML of timed events) or builtin:NAME; default builtin:paper_10s"
+GAINS_HELP = "folder with the node<N>.json gain files written by dcmg design"
+CONTROLLER_HELP = (
+    "proposed: the designed gains; no-aw: the same without anti-windup; hard-graph: redesigned "
+    "with links between physical neighbours only; droop: the droop + secondary baseline"
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     sim = sub.add_parser("simulate", help="reference simulation of a scenario with the designed gains")
     sim.add_argument("grid", nargs="?", help=GRID_HELP)
-    sim.add_argument("--gains", required=True, help="folder with node<N>.json gain files")
-    sim.add_argument("--scenario", default="builtin:paper_10s", help="scenario file or builtin:NAME")
-    sim.add_argument("--controller", choices=CONTROLLERS, default="proposed")
+    sim.add_argument("--gains", required=True, help=GAINS_HELP)
+    sim.add_argument("--scenario", default="builtin:paper_10s", help=SCENARIO_HELP)
+    sim.add_argument("--controller", choices=CONTROLLERS, default="proposed", help=CONTROLLER_HELP)
     sim.add_argument(
         "--sharing",
         choices=SHARING,
         default="design",
         help="sharing after load changes (design: the designed secondary layer in the gain files, default; none: off; redispatch: re-solve the operating point centrally; hand-set: integral layer on physical neighbours)",
     )
-    sim.add_argument("--out", default="out/sim", help="output folder")
+    sim.add_argument("--out", default="out/sim", help="output folder (metrics, plot); default out/sim")
     sim.set_defaults(func=run_simulate)
     cmp_ = sub.add_parser("compare", help="run every controller on a scenario and compare")
     cmp_.add_argument("grid", nargs="?", help=GRID_HELP)
-    cmp_.add_argument("--gains", required=True)
-    cmp_.add_argument("--scenario", default="builtin:paper_10s")
-    cmp_.add_argument("--out", default="out/compare")
+    cmp_.add_argument("--gains", required=True, help=GAINS_HELP)
+    cmp_.add_argument("--scenario", default="builtin:paper_10s", help=SCENARIO_HELP)
+    cmp_.add_argument(
+        "--out", default="out/compare", help="output folder (one metrics file and plot per controller)"
+    )
     cmp_.set_defaults(func=run_compare)
 
 

@@ -297,21 +297,23 @@ def report_markdown(data: dict[str, Any]) -> str:
 
 
 def topology_png(result: DesignResult) -> bytes:
-    """PNG of the physical graph (lines) and the communication graph (links), side by side."""
+    """PNG of the physical graph (lines) and the communication graph, side by side: the
+    consensus links of the network design (arrows, speaker → listener) and the sharing
+    layer's links (undirected: both ends exchange per-unit currents)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     g = result.grid
+    ring = np.array([(np.cos(2 * np.pi * k / g.n_dg), np.sin(2 * np.pi * k / g.n_dg)) for k in range(g.n_dg)])
     pos = np.array(
-        [
-            d.position
-            if d.position is not None
-            else (np.cos(2 * np.pi * k / g.n_dg), np.sin(2 * np.pi * k / g.n_dg))
-            for k, d in enumerate(g.dg)
-        ]
+        [d.position if d.position is not None else ring[k] for k, d in enumerate(g.dg)], dtype=float
     )
+    gaps = np.linalg.norm(pos[:, None] - pos[None, :], axis=-1)
+    gaps[np.diag_indices(g.n_dg)] = np.inf
+    if g.n_dg > 1 and gaps.min() < 0.08 * np.ptp(pos, axis=0).max():
+        pos = ring  # positions that put two DGs on top of each other hide links: draw a ring
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
     for ax, title in zip(axes, ("physical topology (lines)", "communication topology (links)"), strict=True):
         ax.set_title(title)
@@ -328,7 +330,20 @@ def topology_png(result: DesignResult) -> bytes:
         axes[1].annotate(
             "", xy=pos[i], xytext=pos[j], arrowprops={"arrowstyle": "->", "color": "#dd8452", "lw": 1.5}
         )
-    if not result.global_design.links:
+    sharing = result.secondary.links if result.secondary is not None else ()
+    for n, (i, j) in enumerate(sharing):
+        axes[1].plot(
+            [pos[i][0], pos[j][0]],
+            [pos[i][1], pos[j][1]],
+            color="#55a868",
+            lw=2,
+            label="sharing layer" if n == 0 else None,
+        )
+    if result.global_design.links:
+        axes[1].plot([], [], color="#dd8452", label="consensus (speaker → listener)")
+    if sharing or result.global_design.links:
+        axes[1].legend(loc="lower center", bbox_to_anchor=(0.5, -0.12), fontsize=8, frameon=False)
+    else:
         axes[1].text(0.5, 0.02, "no links selected", transform=axes[1].transAxes, ha="center")
     buf = io.BytesIO()
     fig.tight_layout()

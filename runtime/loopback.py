@@ -56,6 +56,12 @@ def _address(channel: str):
     return socket.AF_UNIX, channel
 
 
+def channel_label(channel: str) -> str:
+    """The name frames of ``channel`` carry, like an interface name: the socket's stem
+    ("can", "hil") or "tcp127.0.0.1PORT"."""
+    return Path(channel).stem if not channel.startswith("tcp:") else channel.replace(":", "")
+
+
 def encode_record(msg: can.Message) -> bytes:
     flags = (FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
     flags |= FLAG_ERROR if msg.is_error_frame else 0
@@ -280,12 +286,7 @@ class LoopbackBus(can.BusABC):
     ) -> None:
         self.channel_info = f"dcmg-loopback hub at {channel}"
         self._channel = str(channel)
-        # Frames are labelled like an interface name (the socket's stem: "can", "hil").
-        self._label = (
-            Path(self._channel).stem
-            if not self._channel.startswith("tcp:")
-            else self._channel.replace(":", "")
-        )
+        self._label = channel_label(self._channel)
         family, address = _address(self._channel)
         deadline = time.monotonic() + connect_timeout
         while True:
@@ -397,20 +398,41 @@ class LoopbackBus(can.BusABC):
         super().shutdown()
 
 
+def hub_stats(hubs: list[Hub]) -> dict:
+    """What each hub forwarded and dropped, per channel (the run folder's ``hub.json``)."""
+    return {
+        "channels": [
+            {
+                "channel": h.channel,
+                "label": channel_label(h.channel),
+                "frames": h.frames,
+                "dropped": h.dropped,
+            }
+            for h in hubs
+        ]
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    if not args:
-        print(
-            "usage: python -m dcmg.runtime.loopback CHANNEL [CHANNEL …]  (unix socket path or tcp:127.0.0.1:PORT)"
-        )
-        return 2
-    hubs = [Hub(c) for c in args]
+    import argparse
+    import json
+    import signal
+
+    parser = argparse.ArgumentParser(
+        prog="python -m dcmg.runtime.loopback", description="Run loopback CAN hubs until SIGTERM/SIGINT."
+    )
+    parser.add_argument(
+        "channels", nargs="+", metavar="CHANNEL", help="unix socket path or tcp:127.0.0.1:PORT, one hub each"
+    )
+    parser.add_argument(
+        "--stats", help="write the frames forwarded and dropped per channel here (JSON) at exit"
+    )
+    args = parser.parse_args(argv)
+    hubs = [Hub(c) for c in args.channels]
     threads = [threading.Thread(target=h.serve, daemon=True) for h in hubs]
     for t in threads:
         t.start()
-    print("loopback hub ready: " + ", ".join(args), flush=True)
-    import signal
-
+    print("loopback hub ready: " + ", ".join(args.channels), flush=True)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
@@ -419,6 +441,10 @@ def main(argv: list[str] | None = None) -> int:
         h.stop()
     for t in threads:
         t.join(timeout=2)
+    if args.stats:
+        from dcmg.atomic import write_atomic
+
+        write_atomic(args.stats, (json.dumps(hub_stats(hubs), indent=2) + "\n").encode())
     total = sum(h.frames for h in hubs)
     dropped = sum(h.dropped for h in hubs)
     print(f"loopback hub stopped: {total} frames forwarded, {dropped} dropped", file=sys.stderr, flush=True)

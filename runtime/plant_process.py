@@ -18,6 +18,7 @@ import numpy as np
 
 from dcmg.contract.bus import BusPort, accept_only, recv_any
 from dcmg.contract.wire import Wire
+from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, grid_hash
 from dcmg.physics.lockstep import LockstepPlant, Quantiser
 from dcmg.physics.model import grid_arrays
@@ -27,10 +28,12 @@ from dcmg.physics.scenario import Scenario
 
 @dataclass(frozen=True)
 class PlantConfig:
+    control_period_s: float
+    """The nodes' control period, from their gain files
+    (:func:`dcmg.runtime.gain_files.control_period_s`)."""
     mode: Literal["lockstep", "realtime"] = "lockstep"
     time_scale: float = 1.0
     """Real time: simulated seconds per wall second (0.1 = ten times slower than real time)."""
-    control_period_s: float = 1e-3
     substeps: int = 4
     missing_policy: Literal["hold", "zero"] = "hold"
     lockstep_timeout_s: float = 5.0
@@ -79,6 +82,10 @@ def initial_commands(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     """(V_r, u_S) of the grid's operating point: the plant's initial state and command."""
     op = solve_operating_point(grid_arrays(grid), grid.voltage.min_V, grid.voltage.max_V)
     return op.V_ref_V, op.u_S_V
+
+
+class NodesSilent(DcmgError, TimeoutError):
+    """Some nodes sent no status frame before the run was to start."""
 
 
 class PlantProcess:
@@ -152,7 +159,10 @@ class PlantProcess:
             self._drain(0.1, -1, {})
         missing = sorted(set(self.ids) - set(self.node_states))
         if missing:
-            raise TimeoutError(f"plant: no status from node(s) {missing} within {timeout_s:g} s")
+            raise NodesSilent(
+                f"plant: expected a status frame from every node {self.ids} within {timeout_s:g} s, "
+                f"none from node(s) {missing}"
+            )
 
     # --- the run ---------------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> PlantRecord:

@@ -19,23 +19,33 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
+
+from dcmg.contract.gainfile import GainSet
+from dcmg.physics.grid import Grid
+
+if TYPE_CHECKING:
+    from dcmg.runtime.run_result import RunResult
 
 APPLICATION_ID = "dcmg-hil"
+# rerun is imported where it is used: a node, the hub and `dcmg --help` never need it.
 
 
 class ProcessRecorder:
     """One process's recording stream, saved to ``path``."""
 
     def __init__(self, path: str | Path, recording_id: str, period_s: float) -> None:
+        import rerun as rr
+
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         self.stream.save(str(path))
         self.period_s = period_s
 
     def _indexes(self, ticks: np.ndarray):
+        import rerun as rr
+
         return [
             rr.TimeColumn("tick", sequence=ticks),
             rr.TimeColumn("sim_time", duration=ticks * self.period_s),
@@ -48,6 +58,8 @@ class ProcessRecorder:
         keep = np.isfinite(values)
         if not keep.any():
             return
+        import rerun as rr
+
         rr.send_columns(
             entity,
             indexes=self._indexes(ticks[keep]),
@@ -58,6 +70,8 @@ class ProcessRecorder:
     def texts(self, entity: str, ticks: np.ndarray, texts: Sequence[str]) -> None:
         if len(texts) == 0:
             return
+        import rerun as rr
+
         rr.send_columns(
             entity,
             indexes=self._indexes(np.asarray(ticks, dtype=np.int64)),
@@ -66,6 +80,8 @@ class ProcessRecorder:
         )
 
     def static(self, entity: str, archetype) -> None:
+        import rerun as rr
+
         rr.log(entity, archetype, static=True, recording=self.stream)
 
     def close(self) -> None:
@@ -80,6 +96,8 @@ def record_topology(
     links: Iterable[tuple[int, int]],
 ) -> None:
     """Physical (lines) and communication (links, directed) graphs as rerun graphs."""
+    import rerun as rr
+
     pos = np.asarray(positions, dtype=float) * 300.0
     for entity, edges, kind in (
         ("/topology/physical", lines, "undirected"),
@@ -89,6 +107,38 @@ def record_topology(
         pairs = [(names[a], names[b]) for a, b in edges]
         if pairs:
             rec.static(entity, rr.GraphEdges(pairs, graph_type=kind))
+
+
+def communication_links(grid: Grid, gains: Sequence[GainSet]) -> list[tuple[int, int]]:
+    """Directed (speaker, listener) DG index pairs: every consensus in-neighbour and every
+    sharing-layer neighbour a node's gain file tells it to listen to."""
+    links = []
+    for g in gains:
+        me = grid.index_of(g.node_id)
+        for other in (*g.in_neighbours, *g.secondary_neighbours):
+            links.append((grid.index_of(other.node_id), me))
+    return sorted(set(links))
+
+
+def record_bus_and_topology(
+    path: Path, recording_id: str, result: RunResult, can_log: Path, bitrate_bps: int
+) -> None:
+    """Bus load per 100 ms window of the CAN log (per bus and per message kind) and the two
+    topologies, as the launcher's own recording."""
+    from dcmg.runtime.can_log import bus_windows
+
+    grid = result.grid
+    rec = ProcessRecorder(path, recording_id, result.control_period_s)
+    names = [d.name for d in grid.dg]
+    positions = [d.position or (np.cos(k), np.sin(k)) for k, d in enumerate(grid.dg)]
+    lines = [(grid.index_of(ln.from_dg), grid.index_of(ln.to_dg)) for ln in grid.line]
+    record_topology(rec, names, positions, lines, communication_links(grid, result.gains))
+    for w in bus_windows(can_log, result.control_period_s, bitrate_bps):
+        rec.scalars(f"/bus/{w.label}/frames_per_s", w.ticks, w.frames_per_s)
+        rec.scalars(f"/bus/{w.label}/load", w.ticks, w.load)
+        for kind, share in w.load_by_message.items():
+            rec.scalars(f"/bus/{w.label}/load_by_message/{kind}", w.ticks, share)
+    rec.close()
 
 
 BLUEPRINT_ORIGINS = (
@@ -102,9 +152,11 @@ BLUEPRINT_ORIGINS = (
 )
 
 
-def blueprint() -> rrb.Blueprint:
+def blueprint():
     """Time series of voltages, per-unit currents and commands (with the VSC limits), node
-    internals and bus load, next to the two topology graphs."""
+    internals and bus load, next to the two topology graphs (a ``rerun.blueprint.Blueprint``)."""
+    import rerun.blueprint as rrb
+
     series = [
         rrb.TimeSeriesView(origin="/", contents=["/voltage/**"], name=BLUEPRINT_ORIGINS[0][1]),
         rrb.TimeSeriesView(origin="/per_unit", name=BLUEPRINT_ORIGINS[1][1]),
@@ -136,9 +188,42 @@ def entity_rows(path: Path) -> dict[str, int]:
     """Entity path → number of rows, read back with rerun's own reader."""
     from rerun.chunk import RrdReader
 
-    rows = {}
+    rows: dict[str, int] = {}
     for line in RrdReader(str(path)).store().summary().splitlines():
         parts = line.split()
         if parts and parts[0].startswith("/") and parts[1].startswith("rows="):
-            rows[parts[0]] = int(parts[1].removeprefix("rows="))
+            rows[parts[0]] = rows.get(parts[0], 0) + int(parts[1].removeprefix("rows="))
     return rows
+
+
+def _batches(path: Path, entity: str):
+    from rerun.chunk import RrdReader
+
+    for chunk in RrdReader(str(path)).store().stream().to_chunks():
+        if chunk.entity_path == entity:
+            yield chunk.to_record_batch()
+
+
+def scalar_series(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(ticks, values) of one scalar entity of a recording, in tick order (empty if absent)."""
+    ticks, values = [], []
+    for batch in _batches(path, entity):
+        if "Scalars:scalars" not in batch.schema.names:
+            continue
+        ticks.append(batch.column("tick").to_numpy())
+        values.append(batch.column("Scalars:scalars").flatten().to_numpy())
+    if not ticks:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    t, v = np.concatenate(ticks), np.concatenate(values)
+    order = np.argsort(t, kind="stable")
+    return t[order], v[order]
+
+
+def graph_edges(path: Path, entity: str) -> set[tuple[str, str]]:
+    """The (first, second) node names of every edge a graph entity of a recording holds."""
+    edges: set[tuple[str, str]] = set()
+    for batch in _batches(path, entity):
+        if "GraphEdges:edges" in batch.schema.names:
+            for row in batch.column("GraphEdges:edges").to_pylist():
+                edges |= {(e["first"], e["second"]) for e in row or ()}
+    return edges

@@ -7,10 +7,10 @@ import io
 
 import numpy as np
 
-from dcmg.simulation.reference import SimResult
+from dcmg.simulation.metrics import RecordedRun
 
 
-def run_figure(result: SimResult, title: str) -> bytes:
+def run_figure(result: RecordedRun, title: str) -> bytes:
     import matplotlib
 
     matplotlib.use("Agg")

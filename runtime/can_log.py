@@ -1,0 +1,138 @@
+"""The run's CAN log (candump ``can.log``): frame counts and bus load per bus, the same in
+100 ms windows for the recording, and the log again as Vector ASC and BLF.
+
+Each bus is named by the label its frames carry (``msg.channel``: "can"/"hil" over the
+loopback hub, "vcan1"/"vcan0" over SocketCAN) and has a role: the HIL I/O link (measurements
+and commands), the microgrid bus (consensus, heartbeats, diagnostics), or both when they
+share one channel.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from dcmg.contract.busload import bus_load, frame_bits
+from dcmg.contract.wire import Wire
+
+HIL, MICROGRID, SHARED = "HIL I/O link", "microgrid bus", "HIL I/O link and microgrid bus"
+
+
+@dataclass(frozen=True)
+class BusStatistics:
+    """One bus over the whole run."""
+
+    label: str
+    role: str
+    """:data:`HIL`, :data:`MICROGRID` or :data:`SHARED`."""
+    frames: int
+    frames_per_s: float
+    """Per simulated second of the run."""
+    load: float
+    """Share of the bitrate the frames occupy, stuff bits included [1]."""
+    bitrate_bps: int
+
+
+@dataclass(frozen=True)
+class BusWindows:
+    """One bus in fixed wall-clock windows of the log (for the recording)."""
+
+    label: str
+    ticks: np.ndarray
+    """Control tick at the start of each window."""
+    frames_per_s: np.ndarray
+    load: np.ndarray
+    load_by_message: Mapping[str, np.ndarray]
+    """Message kind ("Measurement", "Consensus", …) → its share of the bitrate [1]."""
+
+
+@dataclass(frozen=True)
+class _Frame:
+    timestamp: float
+    label: str
+    name: str
+    dlc: int
+
+
+def _frames(path: Path) -> Iterator[_Frame]:
+    wire = Wire()
+    for msg in can.LogReader(str(path)):
+        try:
+            name = wire.db.get_message_by_frame_id(msg.arbitration_id).name
+        except KeyError:
+            name = f"0x{msg.arbitration_id:X}"
+        yield _Frame(msg.timestamp, msg.channel or "?", name, msg.dlc)
+
+
+def bus_statistics(
+    path: Path, roles: Mapping[str, str], duration_s: float, bitrate_bps: int
+) -> tuple[BusStatistics, ...]:
+    """Frames and load per bus of the log at ``path`` over ``duration_s`` of simulated time."""
+    counts: dict[str, Counter] = {}
+    dlc: dict[str, int] = {}
+    for f in _frames(path):
+        counts.setdefault(f.label, Counter())[f.name] += 1
+        dlc[f.name] = f.dlc
+    out = []
+    for label in sorted(counts):
+        load = bus_load(counts[label], dlc, duration_s, bitrate_bps)
+        out.append(
+            BusStatistics(
+                label=label,
+                role=roles.get(label, f"unknown bus (not {', '.join(sorted(roles))})"),
+                frames=sum(counts[label].values()),
+                frames_per_s=load.frames_per_s,
+                load=load.load,
+                bitrate_bps=bitrate_bps,
+            )
+        )
+    return tuple(out)
+
+
+def bus_windows(
+    path: Path, period_s: float, bitrate_bps: int, window_s: float = 0.1
+) -> tuple[BusWindows, ...]:
+    """Frames per second and load per ``window_s`` window of the log, per bus."""
+    per: dict[str, dict[int, Counter]] = {}
+    t0 = None
+    for f in _frames(path):
+        t0 = f.timestamp if t0 is None else t0
+        w = int((f.timestamp - t0) / window_s)
+        per.setdefault(f.label, {}).setdefault(w, Counter())[(f.name.split("_")[-1], f.dlc)] += 1
+    ticks_per_window = round(window_s / period_s)
+    out = []
+    for label, windows in sorted(per.items()):
+        idx = sorted(windows)
+
+        def share(w: int, kind: str | None = None, windows=windows) -> float:
+            bits = sum(c * frame_bits(dlc) for (k, dlc), c in windows[w].items() if kind in (None, k))
+            return bits / window_s / bitrate_bps
+
+        kinds = sorted({k for w in idx for (k, _) in windows[w]})
+        out.append(
+            BusWindows(
+                label=label,
+                ticks=np.array(idx, dtype=np.int64) * ticks_per_window,
+                frames_per_s=np.array([sum(windows[w].values()) for w in idx]) / window_s,
+                load=np.array([share(w) for w in idx]),
+                load_by_message={k: np.array([share(w, k) for w in idx]) for k in kinds},
+            )
+        )
+    return tuple(out)
+
+
+def export_vector_logs(path: Path) -> tuple[Path, ...]:
+    """The candump log at ``path`` again as Vector ASC and BLF (python-can's writers)."""
+    written = []
+    for ext in (".asc", ".blf"):
+        target = path.with_suffix(ext)
+        with can.Logger(str(target)) as writer:
+            for msg in can.LogReader(str(path)):
+                writer.on_message_received(msg)
+        written.append(target)
+    return tuple(written)

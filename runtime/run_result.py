@@ -1,0 +1,276 @@
+"""What a virtual-microgrid run produced, read from its run folder into one frozen result.
+
+Every process reports as data, never as log text: the plant writes ``plant_trace.npz`` and
+``plant.json``, each node ``node<N>.report.json`` (state, faults, counters, gain version)
+and its rerun recording (its integrator among its internals), the loopback hub
+``hub.json``; the launcher's candump log gives the bus statistics. What a process did not
+report is named in :attr:`RunResult.missing`, never filled in.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dcmg.contract.gainfile import GainSet
+from dcmg.errors import DcmgError
+from dcmg.physics.grid import Grid
+from dcmg.physics.scenario import Scenario
+from dcmg.runtime.can_log import BusStatistics, bus_statistics
+
+
+class RunFolderError(DcmgError, ValueError):
+    """A run folder lacks the plant's results or holds a malformed report."""
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """Where each process of a run writes what it reports."""
+
+    path: Path
+
+    @property
+    def plant_trace(self) -> Path:
+        return self.path / "plant_trace.npz"
+
+    @property
+    def plant_report(self) -> Path:
+        return self.path / "plant.json"
+
+    @property
+    def can_log(self) -> Path:
+        return self.path / "can.log"
+
+    @property
+    def hub_stats(self) -> Path:
+        return self.path / "hub.json"
+
+    @property
+    def run_rrd(self) -> Path:
+        """The merged recording of every process; its blueprint is ``run.rbl`` beside it."""
+        return self.path / "run.rrd"
+
+    @property
+    def rrd_parts(self) -> Path:
+        return self.path / "rrd_parts"
+
+    def node_report(self, node_id: int) -> Path:
+        return self.path / f"node{node_id}.report.json"
+
+    def node_rrd(self, node_id: int) -> Path:
+        return self.rrd_parts / f"node{node_id}.rrd"
+
+
+@dataclass(frozen=True)
+class PlantReport:
+    ticks: int
+    wall_s: float
+    """Wall time of the tick loop [s]."""
+    missed_commands: int
+    late_commands: int
+
+
+@dataclass(frozen=True)
+class NodeReport:
+    """A node's own account at exit (``dcmg node --report``)."""
+
+    node_id: int
+    state: str
+    faults: tuple[str, ...]
+    counters: Mapping[str, int]
+    gain_version: int
+
+    @property
+    def rejected_frames(self) -> int:
+        """Frames the node refused (every ``*rejected*`` counter)."""
+        return sum(v for k, v in self.counters.items() if "rejected" in k)
+
+
+@dataclass(frozen=True)
+class HubChannel:
+    """What the loopback hub forwarded and dropped on one channel."""
+
+    label: str
+    frames: int
+    dropped: int
+
+
+@dataclass(frozen=True)
+class RunTraces:
+    """Per tick k (rows) and DG / line (columns), as the plant and the nodes recorded them."""
+
+    t_s: np.ndarray
+    V_V: np.ndarray
+    I_t_A: np.ndarray
+    I_line_A: np.ndarray
+    command_V: np.ndarray
+    applied_V: np.ndarray
+    saturated: np.ndarray
+    integrator_Vs: np.ndarray
+    """From each node's recording; a column of NaN where a node's recording is missing."""
+    per_unit: np.ndarray
+    event_ticks: tuple[tuple[int, int], ...]
+
+
+@dataclass(frozen=True)
+class RunResult:
+    run_dir: Path
+    grid: Grid
+    scenario: Scenario
+    gains: tuple[GainSet, ...]
+    control_period_s: float
+    traces: RunTraces
+    plant: PlantReport
+    nodes: tuple[NodeReport, ...]
+    """The reports that were written, in node order."""
+    hub: tuple[HubChannel, ...] | None
+    """None when the run used no loopback hub."""
+    buses: tuple[BusStatistics, ...]
+    missing: tuple[str, ...]
+    """One line per thing a process did not report (a node report, a recording, …)."""
+
+
+def read_plant_report(folder: RunFolder) -> PlantReport:
+    try:
+        data = json.loads(folder.plant_report.read_text(encoding="utf-8"))
+        return PlantReport(
+            ticks=int(data["ticks"]),
+            wall_s=float(data["wall_s"]),
+            missed_commands=int(data["missed_commands"]),
+            late_commands=int(data["late_commands"]),
+        )
+    except FileNotFoundError as exc:
+        raise RunFolderError(f"run folder {folder.path}: the plant wrote no plant.json") from exc
+    except (ValueError, KeyError, TypeError) as exc:
+        raise RunFolderError(
+            f"{folder.plant_report}: expected ticks, wall_s, missed_commands, late_commands; found {exc!r}"
+        ) from exc
+
+
+def read_node_report(path: Path, node_id: int) -> NodeReport:
+    """One node's report; raises :class:`RunFolderError` if missing or malformed."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise RunFolderError(f"node {node_id} wrote no report ({path.name})") from exc
+    except ValueError as exc:
+        raise RunFolderError(f"node {node_id}'s report {path.name} is not JSON: {exc}") from exc
+    try:
+        report = NodeReport(
+            node_id=int(data["node_id"]),
+            state=str(data["state"]),
+            faults=tuple(str(f) for f in data["faults"]),
+            counters={str(k): int(v) for k, v in dict(data["counters"]).items()},
+            gain_version=int(data["gain_version"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RunFolderError(
+            f"node {node_id}'s report {path.name}: expected node_id, state, faults, counters, "
+            f"gain_version; found {sorted(data) if isinstance(data, dict) else type(data).__name__}"
+        ) from exc
+    if report.node_id != node_id:
+        raise RunFolderError(
+            f"{path.name}: expected the report of node {node_id}, found node {report.node_id}"
+        )
+    return report
+
+
+def read_hub_stats(path: Path) -> tuple[HubChannel, ...]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return tuple(
+            HubChannel(label=str(c["label"]), frames=int(c["frames"]), dropped=int(c["dropped"]))
+            for c in data["channels"]
+        )
+    except FileNotFoundError as exc:
+        raise RunFolderError(f"the loopback hub wrote no statistics ({path.name})") from exc
+    except (ValueError, KeyError, TypeError) as exc:
+        raise RunFolderError(f"{path.name}: expected channels with label, frames, dropped; {exc!r}") from exc
+
+
+def read_traces(folder: RunFolder, gains: tuple[GainSet, ...]) -> tuple[RunTraces, tuple[str, ...]]:
+    """The plant's trace with the integrator column of each node's recording."""
+    from dcmg.runtime.recording import scalar_series
+
+    try:
+        data = np.load(folder.plant_trace)
+    except FileNotFoundError as exc:
+        raise RunFolderError(f"run folder {folder.path}: the plant wrote no plant_trace.npz") from exc
+    V, I = data["V_V"], data["I_t_A"]
+    K = V.shape[0]
+    integrator = np.full_like(V, np.nan)
+    missing = []
+    for col, g in enumerate(gains):
+        path = folder.node_rrd(g.node_id)
+        if path.exists():
+            ticks, values = scalar_series(path, f"/node/dg{g.node_id}/integrator")
+            keep = (ticks >= 0) & (ticks < K)
+            integrator[ticks[keep], col] = values[keep]
+        if not np.isfinite(integrator[:, col]).all():
+            missing.append(
+                f"node {g.node_id}'s integrator trace: {int(np.isfinite(integrator[:, col]).sum())} of {K} ticks recorded"
+            )
+    Pn = np.array([g.operating_point.rated_current_A for g in gains])
+    traces = RunTraces(
+        t_s=data["t_s"],
+        V_V=V,
+        I_t_A=I,
+        I_line_A=data["I_line_A"],
+        command_V=data["command_V"],
+        applied_V=data["applied_V"],
+        saturated=data["saturated"],
+        integrator_Vs=integrator,
+        per_unit=I / Pn,
+        event_ticks=tuple((int(k), int(e)) for k, e in data["events"]),
+    )
+    return traces, tuple(missing)
+
+
+def read_run(
+    folder: RunFolder,
+    *,
+    grid: Grid,
+    scenario: Scenario,
+    gains: tuple[GainSet, ...],
+    control_period_s: float,
+    roles: Mapping[str, str],
+    bitrate_bps: int,
+    hub: bool,
+) -> RunResult:
+    """Everything the run's processes reported, from ``folder``.
+
+    ``roles`` maps each bus label of the CAN log to its role; ``hub`` says whether a loopback
+    hub ran (and so should have written its statistics).
+    """
+    plant = read_plant_report(folder)
+    traces, missing = read_traces(folder, gains)
+    nodes, lost = [], list(missing)
+    for g in gains:
+        try:
+            nodes.append(read_node_report(folder.node_report(g.node_id), g.node_id))
+        except RunFolderError as exc:
+            lost.append(str(exc))
+    hub_stats = None
+    if hub:
+        try:
+            hub_stats = read_hub_stats(folder.hub_stats)
+        except RunFolderError as exc:
+            lost.append(str(exc))
+    buses = bus_statistics(folder.can_log, roles, plant.ticks * control_period_s, bitrate_bps)
+    return RunResult(
+        run_dir=folder.path,
+        grid=grid,
+        scenario=scenario,
+        gains=gains,
+        control_period_s=control_period_s,
+        traces=traces,
+        plant=plant,
+        nodes=tuple(nodes),
+        hub=hub_stats,
+        buses=buses,
+        missing=tuple(lost),
+    )

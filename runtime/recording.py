@@ -85,7 +85,9 @@ class ProcessRecorder:
         rr.log(entity, archetype, static=True, recording=self.stream)
 
     def close(self) -> None:
+        """Flush and finish the file (its footer written), so it can be read back at once."""
         self.stream.flush()
+        self.stream.disconnect()
 
 
 def record_topology(
@@ -199,7 +201,7 @@ def entity_rows(path: Path) -> dict[str, int]:
 def _batches(path: Path, entity: str):
     from rerun.chunk import RrdReader
 
-    for chunk in RrdReader(str(path)).store().stream().to_chunks():
+    for chunk in RrdReader(str(path)).stream().to_chunks():
         if chunk.entity_path == entity:
             yield chunk.to_record_batch()
 

@@ -3,7 +3,10 @@ simulation, supervised (a dead node is reported, nothing is left behind), decoda
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -12,10 +15,13 @@ import numpy as np
 import pytest
 
 from dcmg.cli import main
-from dcmg.cli.simulate import load_gain_dir
+from dcmg.contract.gainfile import decode, encode
 from dcmg.physics.grid import builtin_grid
 from dcmg.physics.scenario import load_scenario
+from dcmg.runtime.can_log import HIL, MICROGRID
+from dcmg.runtime.gain_files import load_gain_dir
 from dcmg.runtime.launcher import RunFailed, run_microgrid
+from dcmg.runtime.run_result import RunResult
 from dcmg.simulation.reference import simulate
 
 DURATION = 1.2  # covers the paper scenario's first event (1 s)
@@ -28,16 +34,15 @@ def gains_dir(tmp_path_factory):
     return out
 
 
-def _run(gains_dir: Path, run_dir: Path) -> dict:
-    run_microgrid(
+def _run(gains_dir: Path, run_dir: Path) -> RunResult:
+    return run_microgrid(
         grid_spec=None,
         gains_dir=gains_dir,
         scenario="builtin:paper_10s",
         run_dir=run_dir,
-        node_ids=[1, 2, 3, 4],
         duration_s=DURATION,
+        recording_id="test-run",  # the nodes record their internals, the integrator among them
     )
-    return dict(np.load(run_dir / "plant_trace.npz"))
 
 
 @pytest.fixture(scope="module")
@@ -46,25 +51,32 @@ def two_runs(gains_dir, tmp_path_factory):
 
 
 def test_lockstep_runs_are_identical(two_runs):
-    a, b = two_runs
-    for key in ("V_V", "I_t_A", "command_V", "applied_V", "I_line_A"):
-        assert np.array_equal(a[key], b[key]), key
-    assert a["V_V"].shape == (round(DURATION / 1e-3), 4)
+    a, b = (r.traces for r in two_runs)
+    for key in ("V_V", "I_t_A", "command_V", "applied_V", "I_line_A", "integrator_Vs"):
+        assert np.array_equal(getattr(a, key), getattr(b, key)), key
+    assert a.V_V.shape == (round(DURATION / 1e-3), 4)
 
 
 def test_lockstep_run_equals_the_reference_simulation(two_runs, gains_dir):
-    run, _ = two_runs
+    run = two_runs[0].traces
     grid = builtin_grid()
     scenario = load_scenario("builtin:paper_10s").truncated(DURATION)
     ref = simulate(grid, load_gain_dir(grid, gains_dir), scenario).traces
-    for key, ref_key in (
-        ("V_V", "V_V"),
-        ("I_t_A", "I_t_A"),
-        ("command_V", "command_V"),
-        ("applied_V", "applied_V"),
-    ):
-        np.testing.assert_allclose(run[key], getattr(ref, ref_key), rtol=1e-9, atol=0, err_msg=key)
-    assert [tuple(e) for e in run["events"]] == [tuple(e) for e in ref.event_ticks]
+    for key in ("V_V", "I_t_A", "command_V", "applied_V", "integrator_Vs"):
+        np.testing.assert_allclose(getattr(run, key), getattr(ref, key), rtol=1e-9, atol=0, err_msg=key)
+    assert np.abs(run.integrator_Vs).max() > 0.1  # the nodes' integrators, not a column of zeros
+    assert run.event_ticks == ref.event_ticks
+
+
+def test_every_process_reports_and_the_hub_saw_what_the_log_holds(two_runs):
+    run = two_runs[0]
+    assert run.missing == ()
+    assert [n.node_id for n in run.nodes] == [1, 2, 3, 4]
+    assert all(n.counters["ticks"] == run.plant.ticks for n in run.nodes)
+    assert run.plant.ticks == round(DURATION / 1e-3) and run.plant.missed_commands == 0
+    assert run.hub is not None and all(h.dropped == 0 for h in run.hub)
+    assert {h.label: h.frames for h in run.hub} == {b.label: b.frames for b in run.buses}
+    assert {b.label: b.role for b in run.buses} == {"hil": HIL, "can": MICROGRID}
 
 
 def _processes_mentioning(text: str) -> list[int]:
@@ -88,17 +100,14 @@ def test_a_killed_node_is_reported_and_nothing_is_left_behind(gains_dir, tmp_pat
             gains_dir=gains_dir,
             scenario="builtin:paper_10s",
             run_dir=run_dir,
-            node_ids=[1, 2, 3, 4],
             duration_s=30.0,
             kill_node_after_s=(2, 1.5),
         )
     assert _processes_mentioning(str(gains_dir)) == []
 
 
-def test_the_can_log_decodes_with_cantools(two_runs, gains_dir, tmp_path):
-    run_dir = tmp_path / "log"
-    _run(gains_dir, run_dir)
-    log = run_dir / "can.log"
+def test_the_can_log_decodes_with_cantools(two_runs):
+    log = two_runs[0].run_dir / "can.log"
     from dcmg.dbc import dbc_path
 
     with open(log, "rb") as fh:
@@ -135,10 +144,11 @@ def test_demo_runs_design_and_the_grid_over_can(tmp_path, capsys):
 
 
 def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, capsys):
-    from dcmg.runtime.recording import BLUEPRINT_ORIGINS, entity_rows
+    from dcmg.runtime.recording import BLUEPRINT_ORIGINS, entity_rows, graph_edges
 
     run = tmp_path / "up"
-    assert main(["up", "--gains", str(gains_dir), "--duration", str(DURATION), "--out", str(run)]) == 0
+    argv = ["up", "--gains", str(gains_dir), "--duration", str(DURATION), "--out", str(run)]
+    assert main([*argv, "--bitrate", "250000"]) == 0
     rows = entity_rows(run / "run.rrd")
     ticks = round(DURATION / 1e-3)
     for i in range(1, 5):
@@ -150,7 +160,17 @@ def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, caps
         assert rows[f"/line_current/line{k}"] == ticks
     assert rows["/events"] == 1  # the 1 s event of the paper scenario
     assert rows["/bus/can/load"] > 5 and rows["/bus/hil/frames_per_s"] > 5
-    assert rows["/topology/physical"] >= 1 and rows["/topology/communication"] >= 1
+    # Every link a node listens on, as its gain file says (the sharing layer: both ways).
+    grid = builtin_grid()
+    expected = {
+        (f"DG{other.node_id}", f"DG{g.node_id}")
+        for g in load_gain_dir(grid, gains_dir)
+        for other in (*g.in_neighbours, *g.secondary_neighbours)
+    }
+    assert len(expected) >= 2 and graph_edges(run / "run.rrd", "/topology/communication") == expected
+    assert graph_edges(run / "run.rrd", "/topology/physical") == {
+        (f"DG{ln.from_dg}", f"DG{ln.to_dg}") for ln in grid.line
+    }
     # The blueprint only references entity paths that exist.
     for origin, _title in BLUEPRINT_ORIGINS:
         assert any(path == origin or path.startswith(origin + "/") for path in rows), origin
@@ -160,36 +180,61 @@ def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, caps
     n_log = sum(1 for _ in can.LogReader(str(run / "can.log")))
     assert sum(1 for _ in can.LogReader(str(run / "can.asc"))) == n_log
     assert sum(1 for _ in can.LogReader(str(run / "can.blf"))) == n_log
-    assert "rerun recording" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "rerun recording" in out
+    assert "HIL I/O link hil" in out and "microgrid bus can" in out
+    assert "% of 250 kbit/s" in out and "500 kbit/s" not in out
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["not_reported"] == [] and len(summary["nodes"]) == 4
+    integrators = [d["peak_integrator_Vs"] for w in summary["metrics"]["windows"] for d in w["dgs"]]
+    assert min(integrators) > 0.0
+
+
+def _af_can_available() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (AttributeError, OSError):
+        return False
+    return True
+
+
+@pytest.mark.skipif(_af_can_available(), reason="this host has SocketCAN: the error path is not reachable")
+def test_up_on_socketcan_without_af_can_is_an_error_line_and_leaves_nothing(gains_dir, tmp_path, capsys):
+    out = tmp_path / "sc"
+    argv = ["up", "--gains", str(gains_dir), "--interface", "socketcan", "--out", str(out)]
+    assert main([*argv, "--channel", "vcan1", "--hil-channel", "vcan0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: cannot open CAN bus 'vcan0' with python-can interface 'socketcan'"), err
+    assert "Traceback" not in err
+    assert not out.exists()  # no empty run folder, no rrd_parts/
+    assert main(argv) == 2
+    assert "expected a microgrid bus channel (--channel, e.g. vcan1), found none" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_up_and_plant_refuse_gain_files_with_another_control_period(gains_dir, tmp_path, capsys):
+    mixed = tmp_path / "mixed"
+    shutil.copytree(gains_dir, mixed)
+    node2 = decode((mixed / "node2.json").read_bytes())
+    timing = node2.timing.model_copy(update={"control_period_s": 5e-4})
+    (mixed / "node2.json").write_bytes(encode(node2.model_copy(update={"timing": timing})))
+    message = (
+        "error: gains: node 2's control period: expected 0.001 s (as node 1's gain file), found 0.0005 s"
+    )
+    assert main(["up", "--gains", str(mixed), "--out", str(tmp_path / "run")]) == 2
+    assert capsys.readouterr().err.startswith(message)
+    assert not (tmp_path / "run").exists()
+    assert main(["plant", "--gains", str(mixed), "--interface", "virtual", "--out", str(tmp_path / "p")]) == 2
+    assert capsys.readouterr().err.startswith(message)
 
 
 def test_realtime_mode_paces_by_the_wall_clock(gains_dir, tmp_path, capsys):
-    import json
-    import time as _time
-
     run = tmp_path / "rt"
-    t0 = _time.monotonic()
-    assert (
-        main(
-            [
-                "up",
-                "--gains",
-                str(gains_dir),
-                "--mode",
-                "realtime",
-                "--time-scale",
-                "0.2",
-                "--duration",
-                "0.2",
-                "--out",
-                str(run),
-            ]
-        )
-        == 0
-    )
-    plant = json.loads((run / "plant.json").read_text())
-    assert plant["ticks"] == 200
-    assert plant["wall_s"] >= 0.2 / 0.2 * 0.95  # 0.2 s simulated at 1/5 speed takes ~1 s
-    assert plant["missed_commands"] < 200  # nodes keep up with most ticks
-    assert _time.monotonic() - t0 < 60
+    argv = ["up", "--gains", str(gains_dir), "--mode", "realtime", "--time-scale", "0.2"]
+    assert main([*argv, "--duration", "0.2", "--out", str(run)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["mode"] == "realtime" and summary["ticks"] == 200
+    # The plant waits for each tick's deadline: 200 ticks of 1 ms at a fifth of real time
+    # cannot end before 1 s (a lower bound by construction; no upper bound on a loaded host).
+    assert summary["run_wall_s"] >= 0.2 / 0.2
     assert "realtime" in capsys.readouterr().out

@@ -1,0 +1,85 @@
+"""Start fast: the entry point, the light subcommands and a node process import neither the
+designer's solver (cvxpy), the viewer (rerun) nor matplotlib; every option says what it does."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+HEAVY = ("cvxpy", "rerun", "matplotlib")
+
+PROBE = """
+import json, sys
+{body}
+print(json.dumps(sorted(m for m in {heavy!r} if m in sys.modules)))
+"""
+
+
+def _heavy_after(body: str) -> list[str]:
+    proc = subprocess.run(
+        [sys.executable, "-c", PROBE.format(body=body, heavy=HEAVY)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+LIGHT = """
+import contextlib, io
+import dcmg.cli
+# what a `dcmg node` process imports before it runs
+import dcmg.cli.node, dcmg.firmware_sim.node, dcmg.runtime.loopback
+for argv in (["--help"], ["up", "--help"], ["log", "--help"], ["grid", "list"]):
+    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):
+        dcmg.cli.main(argv)
+"""
+
+
+def test_light_commands_leave_the_heavy_packages_out():
+    # One process for all of them: each step only adds modules, so none of them took one.
+    assert _heavy_after(LIGHT) == []
+
+
+def test_the_probe_sees_a_heavy_import():
+    assert _heavy_after("import dcmg.design.local") == ["cvxpy"]
+
+
+def _options(parser: argparse.ArgumentParser, path: str):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _options(sub, f"{path} {name}")
+        elif not isinstance(action, argparse._HelpAction):
+            yield path, action
+
+
+MINE = ("up", "demo", "plant", "design", "simulate", "compare", "log", "deploy", "nodes")
+
+
+def test_every_option_of_these_subcommands_has_help():
+    from dcmg.cli import build_parser
+
+    missing = [
+        f"{path} {'/'.join(a.option_strings) or a.dest}"
+        for path, a in _options(build_parser(), "dcmg")
+        if path.split()[1:2] and path.split()[1] in MINE and not a.help
+    ]
+    assert missing == []
+
+
+def test_deploy_offers_no_hil_options():
+    from dcmg.cli import build_parser
+
+    for name in ("deploy", "nodes"):
+        options = {
+            o
+            for path, a in _options(build_parser(), "dcmg")
+            if path == f"dcmg {name}"
+            for o in a.option_strings
+        }
+        assert "--channel" in options and not {o for o in options if o.startswith("--hil")}, name

@@ -126,13 +126,25 @@ def bus_windows(
     return tuple(out)
 
 
-def export_vector_logs(path: Path) -> tuple[Path, ...]:
-    """The candump log at ``path`` again as Vector ASC and BLF (python-can's writers)."""
+def vector_channels(roles: Mapping[str, str]) -> dict[str, int]:
+    """Bus label → 0-based channel number for ASC/BLF (written 1-based): the HIL I/O link
+    first, then the microgrid bus, so each bus keeps its own channel as CANoe expects."""
+    order = {HIL: 0, SHARED: 0, MICROGRID: 1}
+    labels = sorted(roles, key=lambda label: (order.get(roles[label], 2), label))
+    return {label: k for k, label in enumerate(labels)}
+
+
+def export_vector_logs(path: Path, channels: Mapping[str, int]) -> tuple[Path, ...]:
+    """The candump log at ``path`` again as Vector ASC and BLF (python-can's writers), each
+    bus on its channel from ``channels`` (label → 0-based number; others after them)."""
+    numbers = dict(channels)
     written = []
     for ext in (".asc", ".blf"):
         target = path.with_suffix(ext)
         with can.Logger(str(target)) as writer:
             for msg in can.LogReader(str(path)):
+                label = msg.channel or "?"
+                msg.channel = numbers.setdefault(label, len(numbers))
                 writer.on_message_received(msg)
         written.append(target)
     return tuple(written)

@@ -27,7 +27,7 @@ from dcmg.contract.gainfile import GainSet
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, resolve_grid
 from dcmg.physics.scenario import load_scenario
-from dcmg.runtime.can_log import HIL, MICROGRID, SHARED, export_vector_logs
+from dcmg.runtime.can_log import HIL, MICROGRID, SHARED, export_vector_logs, vector_channels
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.loopback import channel_label
 from dcmg.runtime.run_result import RunFolder, RunResult, read_run
@@ -308,7 +308,7 @@ def _supervise(sup: Supervisor, plant: subprocess.Popen, kill_node_after_s: tupl
 def _finish(plan: RunPlan, result: RunResult, bitrate_bps: int) -> None:
     """The log as ASC/BLF; with a recording, the bus statistics and topologies joined to the
     processes' recordings in ``run.rrd`` (with its blueprint ``run.rbl``)."""
-    export_vector_logs(plan.folder.can_log)
+    export_vector_logs(plan.folder.can_log, vector_channels(plan.buses.roles()))
     if plan.recording_id:
         from dcmg.runtime.recording import merge, record_bus_and_topology
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import json
+from collections import Counter
 
 import can
 import numpy as np
@@ -209,3 +210,12 @@ def test_the_plant_refuses_gain_files_that_disagree_on_the_control_period(grid, 
         match=r"node 1's control period: expected 0.0005 s \(the grid file's \[design\] control_period_s\), found 0.001 s",
     ):
         control_period_s(faster, gains)
+
+
+def test_the_vector_logs_keep_each_bus_on_its_own_channel(run_folder):
+    from dcmg.runtime.can_log import export_vector_logs, vector_channels
+
+    roles = BusSetup("socketcan", "vcan1", "vcan0").roles()
+    for path in export_vector_logs(run_folder.can_log, vector_channels(roles)):
+        counts = Counter(m.channel for m in can.LogReader(str(path)))
+        assert counts == {0: K, 1: K // 10}, path.name  # ASC/BLF channel 1: vcan0, 2: vcan1

@@ -9,6 +9,7 @@ import shutil
 import socket
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -144,7 +145,7 @@ def test_demo_runs_design_and_the_grid_over_can(tmp_path, capsys):
 
 
 def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, capsys):
-    from dcmg.runtime.recording import BLUEPRINT_ORIGINS, entity_rows, graph_edges
+    from dcmg.runtime.recording import BLUEPRINT_ORIGINS, entity_rows, graph_edges, scalar_series
 
     run = tmp_path / "up"
     argv = ["up", "--gains", str(gains_dir), "--duration", str(DURATION), "--out", str(run)]
@@ -177,17 +178,23 @@ def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, caps
     assert (run / "run.rbl").stat().st_size > 0
     import can
 
-    n_log = sum(1 for _ in can.LogReader(str(run / "can.log")))
-    assert sum(1 for _ in can.LogReader(str(run / "can.asc"))) == n_log
-    assert sum(1 for _ in can.LogReader(str(run / "can.blf"))) == n_log
+    per_bus = Counter(m.channel for m in can.LogReader(str(run / "can.log")))
+    for ext in (".asc", ".blf"):  # each bus its own channel: the HIL link 1, the microgrid bus 2
+        vector = Counter(m.channel for m in can.LogReader(str(run / f"can{ext}")))
+        assert vector == {0: per_bus["hil"], 1: per_bus["can"]}, ext
     out = capsys.readouterr().out
     assert "rerun recording" in out
     assert "HIL I/O link hil" in out and "microgrid bus can" in out
     assert "% of 250 kbit/s" in out and "500 kbit/s" not in out
     summary = json.loads((run / "summary.json").read_text())
     assert summary["not_reported"] == [] and len(summary["nodes"]) == 4
-    integrators = [d["peak_integrator_Vs"] for w in summary["metrics"]["windows"] for d in w["dgs"]]
-    assert min(integrators) > 0.0
+    # The integrator column is the nodes' own record, as the merged recording holds it.
+    first = summary["metrics"]["windows"][0]
+    for i, d in enumerate(first["dgs"], start=1):
+        ticks, values = scalar_series(run / "run.rrd", f"/node/dg{i}/integrator")
+        in_window = ticks < round(first["end_s"] / 1e-3)
+        assert d["peak_integrator_Vs"] == pytest.approx(np.abs(values[in_window]).max(), rel=1e-12)
+        assert d["peak_integrator_Vs"] > 0.0
 
 
 def _af_can_available() -> bool:

@@ -57,6 +57,19 @@ def bus_setup(args: argparse.Namespace) -> BusSetup | None:
     return BusSetup(args.interface, args.channel, args.hil_channel or args.channel)
 
 
+def announce_buses(buses: BusSetup) -> None:
+    """Where a user can attach python-can's own tools while the run is going."""
+    for label, role in buses.roles().items():
+        channel = next(c for c in buses.channels() if buses.label(c) == label)
+        print(f"{role} {label}: interface {buses.interface}, channel {channel}", file=sys.stderr, flush=True)
+    if buses.interface == LOOPBACK:
+        print(
+            f"  watch with: python -m can.logger -i {LOOPBACK} -c {buses.can_channel}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     from dcmg.simulation.metrics import compute_metrics, metrics_table
     from dcmg.simulation.plots import run_figure
@@ -73,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         time_scale=args.time_scale,
         duration_s=args.duration,
         bitrate_bps=args.bitrate,
+        on_buses=announce_buses,
     )
     metrics = compute_metrics(result)
     folder = RunFolder(result.run_dir)

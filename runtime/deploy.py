@@ -68,6 +68,9 @@ def _client(bus: can.BusABC, node_id: int, secret: bytes, timeout_s: float) -> C
     config["request_timeout"] = timeout_s
     config["p2_timeout"] = timeout_s
     config["p2_star_timeout"] = timeout_s
+    # The node announces a real ECU's P2 (50 ms) in its session response; a node simulated
+    # on a loaded host may answer later, so the tester keeps its own timeout_s instead.
+    config["use_server_timing"] = False
     return Client(PythonIsoTpConnection(stack), config=config)
 
 

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -205,10 +206,12 @@ def run_microgrid(
     kill_node_after_s: tuple[int, float] | None = None,
     recording_id: str | None = None,
     bitrate_bps: int = 500_000,
+    on_buses: Callable[[BusSetup], None] | None = None,
 ) -> RunResult:
     """Run one virtual microgrid to completion; returns what every process reported.
 
-    ``bitrate_bps`` is the nominal bitrate of the bus-load figures.
+    ``bitrate_bps`` is the nominal bitrate of the bus-load figures. ``on_buses`` is told the
+    buses once they are up (before any node starts), e.g. to say where to attach a logger.
     ``kill_node_after_s = (id, seconds)`` kills that node's process mid-run (for tests of
     the supervisor).
 
@@ -234,7 +237,7 @@ def run_microgrid(
         *(mode, time_scale, duration_s, recording_id),
     )
     try:
-        _launch(plan, kill_node_after_s)
+        _launch(plan, kill_node_after_s, on_buses)
     finally:
         if sock_dir is not None:
             with contextlib.suppress(OSError):
@@ -256,7 +259,11 @@ def run_microgrid(
     return result
 
 
-def _launch(plan: RunPlan, kill_node_after_s: tuple[int, float] | None) -> None:
+def _launch(
+    plan: RunPlan,
+    kill_node_after_s: tuple[int, float] | None,
+    on_buses: Callable[[BusSetup], None] | None,
+) -> None:
     """Start the hub, the logger, the nodes and the plant; supervise until the plant ends."""
     buses, folder = plan.buses, plan.folder
     log_buses: list[can.BusABC] = []
@@ -273,6 +280,8 @@ def _launch(plan: RunPlan, kill_node_after_s: tuple[int, float] | None) -> None:
             folder.rrd_parts.mkdir(exist_ok=True)
         logger = can.Logger(str(folder.can_log))
         notifier = can.Notifier(log_buses, [logger], timeout=0.05)
+        if on_buses is not None:
+            on_buses(buses)
         for i in plan.grid.dg_ids:
             sup.start(f"node{i}", plan.node_argv(i))
         _supervise(sup, sup.start("plant", plan.plant_argv()), kill_node_after_s)

@@ -182,7 +182,9 @@ def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, caps
     for ext in (".asc", ".blf"):  # each bus its own channel: the HIL link 1, the microgrid bus 2
         vector = Counter(m.channel for m in can.LogReader(str(run / f"can{ext}")))
         assert vector == {0: per_bus["hil"], 1: per_bus["can"]}, ext
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
+    assert "watch with: python -m can.logger -i dcmg-loopback -c /" in captured.err
     assert "rerun recording" in out
     assert "HIL I/O link hil" in out and "microgrid bus can" in out
     assert "% of 250 kbit/s" in out and "500 kbit/s" not in out

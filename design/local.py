@@ -20,16 +20,14 @@ worst CPL slope b) at −ω_i and −ζω_n ± jω_n√(1−ζ²):
 
 g = Y_L − b_CPL. Such gains always satisfy k_I L_t ≤ (1 − k_V)(R_t − k_C), the condition
 for the converter branch to be passive, so the DG port (ι → Ṽ) is passive too.
-Choosing gains first and certifying afterwards avoids the conservatism of a common
-Lyapunov matrix for pole region and dissipativity (measured in ``docs/theory.md``: with
-one matrix for both, the best input-feedforward index is ν_V ≈ −0.13 Ω, six times the
-line resistance, and composition fails).
+Gains are chosen first and certified afterwards: one Lyapunov matrix for both pole region
+and dissipativity is too conservative for the network to compose (docs/theory.md §4.2).
 
 Certificate. With K and K_aw fixed the storage xᵀPx, the per-channel IF-OFP indices
 (ν, ρ) and the dead-zone multiplier enter linearly. The dead-zone is covered by the
 *regional* sector φ(φ + θ ũ) ≤ 0, which holds while |(1 − θ) ũ| ≤ headroom of the VSC
 command; θ = 1 is the global sector, for which no positive output index exists with
-integral action (measured), so the certificate is regional, like the CPL's.
+integral action (docs/theory.md §4.3), so the certificate is regional, like the CPL's.
 """
 
 from __future__ import annotations
@@ -47,6 +45,13 @@ from dcmg.physics.model import FloatArray
 
 #: Solver statuses that may be used (always followed by the independent check).
 ACCEPTED = ("optimal", "optimal_inaccurate")
+
+#: Shares of ``rho_keep`` tried in turn: a stiff DG may hold half its best ρ_V only without
+#: saturation (on the generated 32-DG grid a quarter of it certifies).
+RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
+
+AW_HALVINGS = 11
+"""Smallest anti-windup gain tried: K_aw,0 / 2^11."""
 
 
 @dataclass(frozen=True)
@@ -337,11 +342,6 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
     )
 
 
-#: Shares of ``rho_keep`` tried in turn: a stiff DG may hold half its best ρ_V only without
-#: saturation (measured on the generated 32-DG grid: a quarter of it certifies).
-RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
-
-
 def _anti_windup_search(
     lmis: _AntiWindupLmis,
     rho_target: float,
@@ -351,10 +351,8 @@ def _anti_windup_search(
     certified ρ_V reaches ``rho_target`` [S]; returns the checked design (or None), the last
     solver status and the solver time [s].
 
-    The halvings are stepped through one at a time. A bisection over k was tried: the
-    certified set in k is not always an interval, and on the generated 32-DG grid the
-    designs it found made the network LMI infeasible (so did starting from the previous
-    DG's k)."""
+    The halvings are stepped through one at a time because the certified set in k is not
+    always an interval (docs/theory.md §6.0)."""
     K_aw0 = default_anti_windup(lmis.K, lmis.options)
     status, elapsed = "not solved", 0.0
     for k in range(AW_HALVINGS + 1):
@@ -365,17 +363,10 @@ def _anti_windup_search(
     return None, status, elapsed
 
 
-AW_HALVINGS = 11
-"""Smallest anti-windup gain tried: K_aw,0 / 2^11."""
-
-
 class _AntiWindupLmis:
     """The saturated local LMI of one DG with K_aw, the ρ_V floor and the strictness margins
-    as cvxpy Parameters, compiled once: canonicalisation (70 ms for this parametrised form,
-    26 ms for a plain one) costs many times a solve (4–8 ms), and the anti-windup search
-    solves it 5–10 times per DG. (Rewriting the LMI's expressions so that one compiled
-    problem serves every DG was tried: Clarabel then lands on other points near the
-    boundary, e.g. γ 14.0 → 21.2 on the built-in grid, so it was not kept.)"""
+    as cvxpy Parameters, compiled once per DG: canonicalisation costs many times a solve,
+    and the anti-windup search solves it 5–10 times per DG (docs/theory.md §6.0)."""
 
     def __init__(self, dg: DGPlant, K: FloatArray, options: LocalOptions) -> None:
         self.dg, self.K, self.options = dg, K, options

@@ -20,7 +20,6 @@ from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
 from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
 from dcmg.design.sectors import cpl_sector
-from dcmg.errors import InfeasibleDesign
 from dcmg.physics.grid import Grid, distance, grid_hash
 from dcmg.physics.model import GridArrays, grid_arrays
 from dcmg.physics.operating_point import OperatingPoint, solve_operating_point
@@ -159,10 +158,7 @@ def run_design(
         incidence=arrays.incidence, dg=tuple(local), lines=lines, allowed=allowed, link_cost=cost
     )
     t = clock()
-    try:
-        glob = design_global(net, gopts)
-    except InfeasibleDesign as exc:
-        raise InfeasibleDesign(str(exc)) from exc
+    glob = design_global(net, gopts)
     seconds["global LMI"] = clock() - t
     report("global LMI", 1, 1)
     secondary = None

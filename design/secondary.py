@@ -26,8 +26,7 @@ Gains: (k_P, k_I) from a candidate set, by the sampled-data decay on every candi
 Topology: greedy backward elimination on c_γ H2² + w_c Σ c_l a_l (H2 of the filtered
 sharing error; :func:`select_topology`), keeping the graph connected (a disconnected layer
 has a conserved sharing error per component) and the sampled loop stable; the LMI then
-certifies the chosen topology. (Alternating LMI steps in P and in the link weights, for
-which the LMI is affine, were tried first and barely moved the weights: docs/theory.md §6.)
+certifies the chosen topology (docs/theory.md §6 says why not alternating LMI steps).
 """
 
 from __future__ import annotations
@@ -50,6 +49,26 @@ from dcmg.design.extended import (
 from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.errors import InfeasibleDesign
 from dcmg.physics.model import FloatArray
+
+RICCATI_MARGIN = 1e-6
+"""Added to the Riccati equation's Q so that its storage is strictly feasible (scaled units)."""
+THETA_LADDER = (0.5, 0.4, 0.3, 0.2, 0.1)
+"""Dead-zone sectors tried, in order, after the local design's θ: a smaller θ certifies a
+smaller command region (headroom / (1 − θ)) but weighs less on the LMI."""
+LAMBDA_GRID = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+TAU_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+SCREEN_ABOVE = 40
+"""Beyond this many open candidate links, a round of the topology search scores exactly
+only the :data:`SCREENED` links the H2 gradient ranks best (two Lyapunov equations for
+all candidates instead of one per candidate)."""
+SCREENED = 4
+LARGE_STATES = 300
+"""Beyond this many states (about 40 DGs) every round is screened and batched whatever the
+number of open links: an exact trial costs a Lyapunov equation of that size (0.35 s at
+64 DGs, n = 402), and a 40-link round of them took 14 s."""
+BATCH_ABOVE = 80
+"""Beyond this many open candidate links a round first tries to add, at once, half of the
+links whose gradient predicts a lower J (then a quarter, …, down to two)."""
 
 
 @dataclass(frozen=True)
@@ -195,8 +214,7 @@ def stabilising_riccati(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArr
     With Ã = A − B R⁻¹ Sᵀ, G = B R⁻¹ Bᵀ and Q̃ = Q − S R⁻¹ Sᵀ it is ÃᵀP + PÃ + Q̃ − PGP = 0,
     whose stabilising solution spans the stable invariant subspace [U₁; U₂] of the
     Hamiltonian [[Ã, −G], [−Q̃, −Ãᵀ]]: P = U₂ U₁⁻¹. One ordered real Schur form of a 2n
-    matrix; measured 3–5× faster than the extended-pencil QZ of scipy's
-    ``solve_continuous_are`` (n = 202: 0.15 s against 0.4–0.8 s, same P to 2e-12)."""
+    matrix, 3–5× faster than scipy's ``solve_continuous_are`` (docs/theory.md §6.0)."""
     n = A.shape[0]
     BR, SR = B / r, S / r
     At = A - BR @ S.T
@@ -213,21 +231,12 @@ def stabilising_riccati(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArr
     return (P + P.T) / 2
 
 
-RICCATI_MARGIN = 1e-6
-THETA_LADDER = (0.5, 0.4, 0.3, 0.2, 0.1)
-"""Dead-zone sectors tried, in order, after the local design's θ: a smaller θ certifies a
-smaller command region (headroom / (1 − θ)) but weighs less on the LMI."""
-LAMBDA_GRID = (1.0, 10.0, 100.0, 1000.0, 10000.0)
-TAU_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
-
-
 def certify_layer(net: ExtendedNetwork, a: FloatArray, theta: float, gamma_sq_max: float = 1e4):
     """(P, λ, τ, γ²) with the smallest γ² found, or None.
 
     Multipliers: uniform λ and τ from a log grid; γ² is bisected coarsely (log scale) for
-    each pair that beats the best so far and finely for the best one. A full SDP over
-    P, λ, τ gives a slightly smaller γ on small grids but its cost grows with the sixth
-    power of the state dimension (Clarabel: 0.8 s at 4 DGs, 43 s at 8 DGs)."""
+    each pair that beats the best so far and finely for the best one: a full SDP over
+    P, λ, τ costs the sixth power of the state dimension (docs/theory.md §6.0)."""
     N = net.N
 
     def bisect(lam: FloatArray, tau: FloatArray, lo: float, hi: float, steps: int) -> float:
@@ -293,13 +302,6 @@ def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
         return float("inf")
     C = net.C_z[net.N :]
     return float(np.sqrt(max(np.trace(C @ grams[0] @ C.T), 0.0)))
-
-
-SCREEN_ABOVE = 40
-"""Beyond this many open candidate links, a round of the topology search scores exactly
-only the :data:`SCREENED` links the H2 gradient ranks best (two Lyapunov equations for
-all candidates instead of one per candidate)."""
-SCREENED = 4
 
 
 def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
@@ -393,15 +395,6 @@ def _best_single(a: FloatArray, open_links, best: float, score, stable):
         if stable(b):
             return J, b
     return None
-
-
-LARGE_STATES = 300
-"""Beyond this many states (about 40 DGs) every round is screened and batched whatever the
-number of open links: an exact trial costs a Lyapunov equation of that size (0.35 s at
-64 DGs, n = 402), and a 40-link round of them took 14 s."""
-BATCH_ABOVE = 80
-"""Beyond this many open candidate links a round first tries to add, at once, half of the
-links whose gradient predicts a lower J (then a quarter, …, down to two)."""
 
 
 def _batch_step(a: FloatArray, promising: FloatArray, best: float, score):

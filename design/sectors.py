@@ -20,9 +20,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-from numpy.typing import ArrayLike
-
 
 @dataclass(frozen=True)
 class CplSector:
@@ -44,9 +41,3 @@ def cpl_sector(P_W: float, V_ref_V: float, v_min_V: float, v_max_V: float) -> Cp
         high_S=P_W / (V_ref_V * v_min_V),
         band_V=(v_min_V, v_max_V),
     )
-
-
-def cpl_extra_current_A(P_W: float, V_ref_V: float, V_err_V: ArrayLike) -> np.ndarray:
-    """h(Ṽ) = P/(V_r + Ṽ) − P/V_r [A]."""
-    dv = np.asarray(V_err_V, dtype=float)
-    return P_W / (V_ref_V + dv) - P_W / V_ref_V

@@ -223,15 +223,15 @@ def _global_with_slack(grid: Grid, arr) -> tuple[float | None, float | None, str
     p = cp.Variable(N, name="p")
     pb = cp.Variable(L, name="p_bar")
     gt = cp.Variable(name="gamma_tilde")
-    n3 = 3 * N
-    rep = np.repeat(np.eye(N), 3, axis=1)  # maps DG weights to their 3 rows
+    n3 = ic.C_bar.shape[0]  # DG states
+    rep = ic.owner  # maps DG weights to their rows
     Xp11 = cp.diag(cp.multiply(p, -nu) @ rep)
     Xp22 = cp.diag(cp.multiply(p, -rho) @ rep)
     X21Xp11 = cp.diag((p / 2) @ rep)  # (−1/(2ν))(−pν) = p/2
     Xb11 = cp.diag(cp.multiply(pb, -nu_l))
     Xb22 = cp.diag(cp.multiply(pb, -rho_l))
     Xb21Xb11 = cp.diag(pb / 2)
-    E = np.diag(np.concatenate([[1 / d.C_t_F, 1 / d.L_t_H, 1.0] for d in grid.dg]))
+    E = ic.E
     Eb = np.diag(1 / arr.L_line_H)
     Ec = np.hstack([E, np.zeros((n3, L))])
     Ebc = np.hstack([np.zeros((L, n3)), Eb])

@@ -1,4 +1,4 @@
-"""The networked DC-microgrid model as pure functions of a :class:`~dcmg.physics.grid.Grid`.
+"""The grid's parameters as arrays, and the paper's printed per-DG and interconnection matrices.
 
 Notation follows the paper (section "Networked System Model"). Per DG *i* the state is
 ``x_i = [V_i, I_t,i, v_i]`` — PCC voltage [V], converter current [A], integral of the
@@ -7,14 +7,11 @@ voltage error [V·s] — and
     ẋ_i = A_i x_i + B_i u_i + B_i^aw φ_i(u_i) + E_i d_i + ξ_i + g_i(x_i)        (Eq:DGCompact)
 
 with u_i the VSC command [V], φ_i the dead-zone sat(u_i) − u_i, d_i the disturbance, ξ_i
-the line coupling and g_i the constant-power-load (CPL) term. Per line *l* the state is its
-current I_l [A], L_l İ_l = −R_l I_l + ū_l with ū_l = Σ_i B_il V_i (Eq:LineCompact).
-
-The interconnection blocks of the paper's matrix M are C̄ (3N × L, line currents into the
-DG voltage rows) and C (L × 3N, DG voltages into the lines), with C = −C̄ᵀ C_t
-(Eq:DGClosedLoopInputVector, Eq:linecontroller).
-
-Nothing here performs I/O; all functions return new arrays.
+the line coupling and g_i the constant-power-load (CPL) term. The interconnection blocks
+of the paper's matrix M are C̄ (3N × L, line currents into the DG voltage rows) and C
+(L × 3N, DG voltages into the lines), with C = −C̄ᵀ C_t (Eq:DGClosedLoopInputVector,
+Eq:linecontroller). Every matrix is read off the one assembly of
+:mod:`dcmg.physics.blocks`; nothing here performs I/O.
 """
 
 from __future__ import annotations
@@ -22,48 +19,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
 
-from dcmg.physics.grid import DG, Grid, Line
+from dcmg.physics.blocks import FloatArray, Layout, Network, assemble, local_controllers
+from dcmg.physics.grid import DG, Grid
 
-FloatArray = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class DGMatrices:
-    """Matrices of one DG in Eq. (DG_Matrix_definition): ẋ = A x + B u + B_aw φ + E d."""
-
-    A: FloatArray
-    """3 × 3 state matrix (without the CPL, which is the separate term g_i)."""
-    B: FloatArray
-    """3 × 1 VSC-command input matrix [0, 1/L_t, 0]ᵀ."""
-    B_aw: FloatArray
-    """3 × 1 dead-zone input matrix [0, 1/L_t, −K_aw]ᵀ."""
-    E: FloatArray
-    """3 × 3 disturbance matrix diag(1/C_t, 1/L_t, 1)."""
-
-
-@dataclass(frozen=True)
-class LineMatrices:
-    """Matrices of one line in Eq. (LineMatrices): İ = Ā I + B̄ ū + Ē w̄ (all 1 × 1)."""
-
-    A: FloatArray
-    B: FloatArray
-    E: FloatArray
-
-
-@dataclass(frozen=True)
-class Interconnection:
-    """The fixed, physical blocks of the interconnection matrix M."""
-
-    incidence: FloatArray
-    """𝓑, N × L: +1 where a line leaves a DG, −1 where it enters."""
-    C_bar: FloatArray
-    """C̄, 3N × L: block (i, l) is −[𝓑_il / C_t,i, 0, 0]ᵀ."""
-    C: FloatArray
-    """C, L × 3N: block (l, i) is [𝓑_il, 0, 0]."""
-    C_t: FloatArray
-    """C_t, 3N × 3N: diag(C_t,i · I_3)."""
+__all__ = ["FloatArray", "GridArrays", "dg_matrices", "grid_arrays", "incidence_matrix", "interconnection"]
 
 
 @dataclass(frozen=True)
@@ -101,6 +61,38 @@ class GridArrays:
         return (B / self.R_line_ohm) @ B.T
 
 
+@dataclass(frozen=True)
+class DGMatrices:
+    """Matrices of one DG in Eq. (DG_Matrix_definition): ẋ = A x + B u + B_aw φ + E d."""
+
+    A: FloatArray
+    """3 × 3 state matrix (without the CPL, which is the separate term g_i)."""
+    B: FloatArray
+    """3 × 1 VSC-command input matrix [0, 1/L_t, 0]ᵀ."""
+    B_aw: FloatArray
+    """3 × 1 dead-zone input matrix [0, 1/L_t, −K_aw]ᵀ."""
+    E: FloatArray
+    """3 × 3 disturbance matrix diag(1/C_t, 1/L_t, 1)."""
+
+
+@dataclass(frozen=True)
+class Interconnection:
+    """The fixed, physical blocks of the interconnection matrix M, in the paper's DG order."""
+
+    incidence: FloatArray
+    """𝓑, N × L: +1 where a line leaves a DG, −1 where it enters."""
+    C_bar: FloatArray
+    """C̄, 3N × L: block (i, l) is −[𝓑_il / C_t,i, 0, 0]ᵀ."""
+    C: FloatArray
+    """C, L × 3N: block (l, i) is [𝓑_il, 0, 0]."""
+    C_t: FloatArray
+    """C_t, 3N × 3N: diag(C_t,i · I_3)."""
+    E: FloatArray
+    """3N × 3N: diag(E_i), the disturbance matrices of every DG."""
+    owner: FloatArray
+    """N × 3N: 1 where a DG state belongs to DG i (spreads per-DG weights on its rows)."""
+
+
 def incidence_matrix(grid: Grid) -> FloatArray:
     """𝓑 ∈ R^{N×L}: +1 at each line's ``from`` DG, −1 at its ``to`` DG."""
     B = np.zeros((grid.n_dg, grid.n_line))
@@ -108,53 +100,6 @@ def incidence_matrix(grid: Grid) -> FloatArray:
         B[grid.index_of(line.from_dg), k] = 1.0
         B[grid.index_of(line.to_dg), k] = -1.0
     return B
-
-
-def dg_matrices(dg: DG, k_aw: float = 0.0) -> DGMatrices:
-    """A_i, B_i, B_i^aw, E_i of Eq. (DG_Matrix_definition) for one DG.
-
-    Parameters
-    ----------
-    dg
-        The DG (its Z-load conductance enters A_i; the I and P parts are disturbance / CPL).
-    k_aw
-        Anti-windup gain K_aw,i [1/s · s/V = dimensionless per second of integration].
-    """
-    Y = dg.load.conductance_S
-    C, L, R = dg.C_t_F, dg.L_t_H, dg.R_t_ohm
-    A = np.array(
-        [
-            [-Y / C, 1.0 / C, 0.0],
-            [-1.0 / L, -R / L, 0.0],
-            [1.0, 0.0, 0.0],
-        ]
-    )
-    B = np.array([[0.0], [1.0 / L], [0.0]])
-    B_aw = np.array([[0.0], [1.0 / L], [-k_aw]])
-    E = np.diag([1.0 / C, 1.0 / L, 1.0])
-    return DGMatrices(A=A, B=B, B_aw=B_aw, E=E)
-
-
-def line_matrices(line: Line) -> LineMatrices:
-    """Ā_l = −R_l/L_l, B̄_l = 1/L_l, Ē_l = 1/L_l of Eq. (LineMatrices)."""
-    return LineMatrices(
-        A=np.array([[-line.R_ohm / line.L_H]]),
-        B=np.array([[1.0 / line.L_H]]),
-        E=np.array([[1.0 / line.L_H]]),
-    )
-
-
-def interconnection(grid: Grid) -> Interconnection:
-    """The physical blocks C̄ and C of the interconnection matrix M (and C_t)."""
-    Bi = incidence_matrix(grid)
-    N, L = Bi.shape
-    C_bar = np.zeros((3 * N, L))
-    C = np.zeros((L, 3 * N))
-    for i, dg in enumerate(grid.dg):
-        C_bar[3 * i, :] = -Bi[i, :] / dg.C_t_F
-        C[:, 3 * i] = Bi[i, :]
-    C_t = np.diag(np.repeat([d.C_t_F for d in grid.dg], 3))
-    return Interconnection(incidence=Bi, C_bar=C_bar, C=C, C_t=C_t)
 
 
 def grid_arrays(grid: Grid) -> GridArrays:
@@ -180,30 +125,58 @@ def grid_arrays(grid: Grid) -> GridArrays:
     )
 
 
-def cpl_current_A(P_W: ArrayLike, V: ArrayLike) -> FloatArray:
-    """Current drawn by a constant-power load, P / V [A] (Eq. LoadModel, part iii)."""
-    return np.asarray(P_W, dtype=float) / np.asarray(V, dtype=float)
+def _disturbance(net: Network) -> FloatArray:
+    """E = diag(1/C_t, 1/L_t, 1) per DG: d enters the V, I_t and v rows of its DG."""
+    lay = net.layout
+    E = np.zeros((lay.size, lay.size))
+    E[:, lay.V] = net.B_i
+    E[:, lay.I_t] = net.B_u
+    E[lay.v, lay.v] = 1.0
+    return E
 
 
-def cpl_error_term(P_W: ArrayLike, C_t_F: ArrayLike, V_ref_V: ArrayLike, V_err_V: ArrayLike) -> FloatArray:
-    """The CPL nonlinearity of the error dynamics, Eq. (nonlinear_scalar) [V/s]:
+def dg_matrices(dg: DG, k_aw: float = 0.0) -> DGMatrices:
+    """A_i, B_i, B_i^aw, E_i of Eq. (DG_Matrix_definition) for one DG.
 
-    g_i(Ṽ_i) = (P_L,i / C_t,i) · (1/V_r,i − 1/(Ṽ_i + V_r,i)).
-
-    It is zero at Ṽ = 0 and has the sign of Ṽ (a CPL draws less current when V rises).
+    Parameters
+    ----------
+    dg
+        The DG (its Z-load conductance enters A_i; the I and P parts are disturbance / CPL).
+    k_aw
+        Anti-windup gain K_aw,i [1/s · s/V = dimensionless per second of integration].
     """
-    P = np.asarray(P_W, dtype=float)
-    Vr = np.asarray(V_ref_V, dtype=float)
-    return P / np.asarray(C_t_F, dtype=float) * (1.0 / Vr - 1.0 / (np.asarray(V_err_V, dtype=float) + Vr))
+    net = assemble(
+        Layout.by_dg(1, 0),
+        [dg.C_t_F],
+        [dg.L_t_H],
+        [dg.R_t_ohm],
+        [dg.load.conductance_S],
+        np.zeros((1, 0)),
+        [],
+        [],
+    )
+    ctrl = local_controllers(net, np.zeros((1, 3)), np.array([k_aw]))
+    return DGMatrices(A=net.A, B=net.B_u, B_aw=ctrl.B_phi, E=_disturbance(net))
 
 
-def saturate(u_V: ArrayLike, u_min_V: ArrayLike, u_max_V: ArrayLike) -> FloatArray:
-    """The VSC command saturation sat(u) [V]."""
-    return np.clip(np.asarray(u_V, dtype=float), u_min_V, u_max_V)
-
-
-def dead_zone(u_V: ArrayLike, u_min_V: ArrayLike, u_max_V: ArrayLike) -> FloatArray:
-    """The dead-zone φ(u) = sat(u) − u of Eq. (Saturation) [V]: zero inside the limits,
-    negative above the upper limit, positive below the lower one."""
-    u = np.asarray(u_V, dtype=float)
-    return saturate(u, u_min_V, u_max_V) - u
+def interconnection(grid: Grid) -> Interconnection:
+    """The physical blocks C̄ and C of the interconnection matrix M (and C_t, E)."""
+    arr = grid_arrays(grid)
+    lay = Layout.by_dg(arr.n_dg, arr.n_line)
+    net = assemble(
+        lay, arr.C_t_F, arr.L_t_H, arr.R_t_ohm, arr.Y_load_S, arr.incidence, arr.R_line_ohm, arr.L_line_H
+    )
+    dg = lay.dg_states
+    capacitance = np.zeros(lay.size)
+    owner = np.zeros((arr.n_dg, lay.size))
+    for states in (lay.V, lay.I_t, lay.v):
+        capacitance[states] = arr.C_t_F
+        owner[np.arange(arr.n_dg), states] = 1.0
+    return Interconnection(
+        incidence=arr.incidence,
+        C_bar=net.A[np.ix_(dg, lay.I_l)],
+        C=arr.incidence.T @ net.C_V[:, dg],
+        C_t=np.diag(capacitance[dg]),
+        E=_disturbance(net)[np.ix_(dg, dg)],
+        owner=owner[:, dg],
+    )

@@ -13,6 +13,7 @@ propagated exactly by its matrix exponential — it copes with any stiffness —
 current-load and CPL currents are held over each sub-step. The local error is
 O(h² · d(P/V)/dt); m = 4 at T_s = 1 ms is the default and is stated in every result.
 Tripped lines are removed from 𝓑; a tripped converter has its current held at zero.
+The linear part is :func:`dcmg.physics.blocks.assemble` in the signal-grouped layout.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from dcmg.jit import jit
+from dcmg.physics.blocks import Layout, assemble
 from dcmg.physics.model import FloatArray, GridArrays
 
 
@@ -49,8 +51,15 @@ class PlantState:
     I_t_A: FloatArray
     I_line_A: FloatArray
 
-    def vector(self) -> FloatArray:
-        return np.concatenate([self.V_V, self.I_t_A, self.I_line_A])
+    def vector(self, layout: Layout) -> FloatArray:
+        """The state vector in ``layout``'s order."""
+        x = np.empty(layout.size)
+        x[layout.V], x[layout.I_t], x[layout.I_l] = self.V_V, self.I_t_A, self.I_line_A
+        return x
+
+    @classmethod
+    def from_vector(cls, x: FloatArray, layout: Layout) -> PlantState:
+        return cls(x[layout.V], x[layout.I_t], x[layout.I_l])
 
 
 @dataclass
@@ -66,29 +75,24 @@ class Plant:
     def n_dg(self) -> int:
         return self.grid.n_dg
 
+    @property
+    def layout(self) -> Layout:
+        """The plant's state order: x = [V (N), I_t (N), I_l (L)]."""
+        return Layout.by_signal(self.grid.n_dg, self.grid.n_line)
+
     def nominal_loads(self) -> Loads:
         return Loads(self.grid.Y_load_S.copy(), self.grid.I_load_A.copy(), self.grid.P_load_W.copy())
 
     def full_topology(self) -> Topology:
         return Topology(tuple([True] * self.grid.n_line), tuple([True] * self.grid.n_dg))
 
-    def _matrices(self, Y: FloatArray, topo: Topology):
-        g = self.grid
-        N, L = g.n_dg, g.n_line
-        Bi = g.incidence * np.array(topo.line_in_service, dtype=float)[None, :]
-        n = 2 * N + L
-        A = np.zeros((n, n))
-        iV, iI, iL = np.arange(N), N + np.arange(N), 2 * N + np.arange(L)
-        A[iV, iV] = -Y / g.C_t_F
-        A[iV, iI] = 1.0 / g.C_t_F
-        A[np.ix_(iV, iL)] = -Bi / g.C_t_F[:, None]
-        A[iI, iV] = -1.0 / g.L_t_H
-        A[iI, iI] = -g.R_t_ohm / g.L_t_H
-        A[np.ix_(iL, iV)] = Bi.T / g.L_line_H[:, None]
-        A[iL, iL] = -g.R_line_ohm / g.L_line_H
-        for k, ok in enumerate(topo.line_in_service):
-            if not ok:
-                A[2 * N + k, :] = 0.0  # a tripped line carries no current
+    def _matrices(self, Y: FloatArray, topo: Topology) -> FloatArray:
+        """The linear part's state matrix with impedance loads ``Y`` [S] and ``topo``."""
+        g, lay = self.grid, self.layout
+        in_service = np.array(topo.line_in_service, dtype=bool)
+        Bi = g.incidence * in_service.astype(float)[None, :]
+        A = assemble(lay, g.C_t_F, g.L_t_H, g.R_t_ohm, Y, Bi, g.R_line_ohm, g.L_line_H).A
+        A[lay.I_l[~in_service], :] = 0.0  # a tripped line carries no current
         return A
 
     def discretisation(self, loads: Loads, topo: Topology) -> tuple[FloatArray, FloatArray]:
@@ -110,10 +114,10 @@ class Plant:
         last = self._cache.get("last")
         if last is not None and last[0] is loads and last[1] is topo:
             return last[2]
-        g, N = self.grid, self.grid.n_dg
+        g, lay = self.grid, self.layout
         Phi, Gam = self.discretisation(loads, topo)
         off = ~np.array(topo.dg_in_service, dtype=np.bool_)
-        mats = (Phi, Gam[:, N : 2 * N] / g.L_t_H, Gam[:, :N] / g.C_t_F, off)
+        mats = (Phi, Gam[:, lay.I_t] / g.L_t_H, Gam[:, lay.V] / g.C_t_F, off)
         self._cache["last"] = (loads, topo, mats)
         return mats
 
@@ -142,20 +146,22 @@ class Plant:
     ) -> tuple[PlantState, FloatArray]:
         """Integrate one control period with the command held. Returns the new state and
         the applied (saturated) VSC voltage [V]."""
-        g = self.grid
-        N = g.n_dg
+        g, lay = self.grid, self.layout
         u_sat = np.minimum(np.maximum(command_V, g.vsc_min_V), g.vsc_max_V)
         Phi, G_u, G_V, off = self._step_matrices(loads, topo)
         constant = -loads.I_A if disturbance_A is None else disturbance_A - loads.I_A  # [A]
-        x = integrate(Phi, G_u, G_V, u_sat, constant, loads.P_W, state.vector(), off, self.substeps)
-        return PlantState(x[:N], x[N : 2 * N], x[2 * N :]), u_sat
+        x = integrate(
+            Phi, G_u, G_V, u_sat, constant, loads.P_W, state.vector(lay), off, self.substeps, lay.V, lay.I_t
+        )
+        return PlantState.from_vector(x, lay), u_sat
 
 
 @jit
-def integrate(Phi, G_u, G_V, u_sat, constant, P, x, off, substeps):
+def integrate(Phi, G_u, G_V, u_sat, constant, P, x, off, substeps, iV, iI):
     """``substeps`` exponential-Euler sub-steps with the command held:
     x ← Φ x + Γ_u sat(u) + Γ_V (−Ī_L − P_L / V + w), converter currents of tripped DGs
-    (``off``) held at zero. Returns the new state vector (a new array)."""
+    (``off``) held at zero; ``iV``, ``iI``: where V and I_t sit in x. Returns the new state
+    vector (a new array)."""
     n, N = x.shape[0], P.shape[0]
     drive = np.zeros(n)  # the held command's part of the forcing, the same every sub-step
     for r in range(n):
@@ -164,7 +170,7 @@ def integrate(Phi, G_u, G_V, u_sat, constant, P, x, off, substeps):
     f = np.empty(N)
     for _ in range(substeps):
         for c in range(N):
-            f[c] = constant[c] - P[c] / x[c]
+            f[c] = constant[c] - P[c] / x[iV[c]]
         nxt = np.empty(n)
         for r in range(n):
             linear = 0.0
@@ -176,6 +182,6 @@ def integrate(Phi, G_u, G_V, u_sat, constant, P, x, off, substeps):
             nxt[r] = linear + drive[r] + forced
         for c in range(N):
             if off[c]:
-                nxt[N + c] = 0.0
+                nxt[iI[c]] = 0.0
         x = nxt
     return x

@@ -4,21 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
 
+from dcmg.physics.blocks import Layout, assemble
 from dcmg.physics.grid import builtin_grid
-from dcmg.physics.model import (
-    cpl_current_A,
-    cpl_error_term,
-    dead_zone,
-    dg_matrices,
-    grid_arrays,
-    incidence_matrix,
-    interconnection,
-    line_matrices,
-    saturate,
-)
+from dcmg.physics.model import dg_matrices, grid_arrays, incidence_matrix, interconnection
 
 
 def test_dg1_matrices_match_the_paper_definition():
@@ -40,10 +29,19 @@ def test_dg1_matrices_match_the_paper_definition():
     np.testing.assert_allclose(m.E, np.diag([405.303, 93.3106, 1.0]), rtol=1e-5)
 
 
-def test_line_matrices():
-    m = line_matrices(builtin_grid().line[0])  # 0.0210746 Ω, 9.25598 mH
-    assert m.A[0, 0] == pytest.approx(-2.27686, rel=1e-5)
-    assert m.B[0, 0] == m.E[0, 0] == pytest.approx(108.038, rel=1e-5)
+def test_line_block_of_the_default_grid():
+    # line 1: 0.0210746 Ω, 9.25598 mH: −R/L = −2.27686 s⁻¹, 1/L = 108.038 H⁻¹
+    arr = grid_arrays(builtin_grid())
+    lay = Layout.by_dg(arr.n_dg, arr.n_line)
+    net = assemble(
+        lay, arr.C_t_F, arr.L_t_H, arr.R_t_ohm, arr.Y_load_S, arr.incidence, arr.R_line_ohm, arr.L_line_H
+    )
+    row = lay.I_l[0]
+    assert net.A[row, row] == pytest.approx(-2.27686, rel=1e-5)
+    assert net.B_l[row, 0] == pytest.approx(108.038, rel=1e-5)
+    # it runs from DG1 to DG3: +V_1/L and −V_3/L drive it
+    assert net.A[row, lay.V[0]] == pytest.approx(108.038, rel=1e-5)
+    assert net.A[row, lay.V[2]] == pytest.approx(-108.038, rel=1e-5)
 
 
 def test_incidence_matrix_of_default_grid():
@@ -89,20 +87,3 @@ def test_laplacian_is_a_weighted_laplacian():
     assert Lap[0, 2] == pytest.approx(-1 / 0.0210746)
     eig = np.linalg.eigvalsh(Lap)
     assert eig[0] == pytest.approx(0.0, abs=1e-8) and eig[1] > 1.0  # connected
-
-
-def test_cpl_terms():
-    assert cpl_current_A(96.0, 48.0) == pytest.approx(2.0)
-    # g(Ṽ) = P/C (1/V_r − 1/(Ṽ + V_r)); at Ṽ = 2 V: 100/0.002 · (1/48 − 1/50)
-    assert cpl_error_term(100.0, 0.002, 48.0, 2.0) == pytest.approx(50000 * (1 / 48 - 1 / 50))
-    assert cpl_error_term(100.0, 0.002, 48.0, 0.0) == 0.0
-
-
-@given(u=st.floats(-1e3, 1e3), lo=st.floats(-100, 0), hi=st.floats(0.5, 100))
-def test_dead_zone_decomposition_and_sector(u, lo, hi):
-    phi = float(dead_zone(u, lo, hi))
-    assert saturate(u, lo, hi) == pytest.approx(u + phi)
-    # Sector of Lm. Saturation_Sector_condition, for limits around zero: φ (φ + u) ≤ 0.
-    assert phi * (phi + u) <= 1e-9
-    if lo <= u <= hi:
-        assert phi == 0.0

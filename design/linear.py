@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from dcmg.physics.model import FloatArray
+from dcmg.physics.blocks import FloatArray, Layout, assemble, local_controllers
 
 
 @dataclass(frozen=True)
@@ -27,6 +27,8 @@ class LinearNetwork:
     """N × n static feedback of the local controllers (ũ = K x)."""
     B_w: FloatArray
     C_z: FloatArray
+    layout: Layout
+    """Where each DG's V, I_t, v and each line's I_l sit in x."""
 
     @property
     def A(self) -> FloatArray:
@@ -44,7 +46,7 @@ def build_linear_network(
     L_line: FloatArray,
     gains: FloatArray,
 ) -> LinearNetwork:
-    """Assemble the linear networked model.
+    """Assemble the linear networked model from :mod:`dcmg.physics.blocks`.
 
     Parameters
     ----------
@@ -54,31 +56,10 @@ def build_linear_network(
         N × 3 local gains [k_V, k_C, k_I] per DG.
     """
     N, L = incidence.shape
-    n = 3 * N + L
-    A = np.zeros((n, n))
-    B_u = np.zeros((n, N))
-    K = np.zeros((N, n))
-    B_w = np.zeros((n, N + L))
-    C_z = np.zeros((N, n))
-    for i in range(N):
-        r = 3 * i
-        A[r, r] = -conductance_S[i] / C_t[i]
-        A[r, r + 1] = 1.0 / C_t[i]
-        A[r + 1, r] = -1.0 / L_t[i]
-        A[r + 1, r + 1] = -R_t[i] / L_t[i]
-        A[r + 2, r] = 1.0
-        B_u[r + 1, i] = 1.0 / L_t[i]
-        K[i, r : r + 3] = gains[i]
-        B_w[r, i] = 1.0 / C_t[i]
-        C_z[i, r] = 1.0
-        for k in range(L):
-            A[r, 3 * N + k] = -incidence[i, k] / C_t[i]
-    for k in range(L):
-        for i in range(N):
-            A[3 * N + k, 3 * i] = incidence[i, k] / L_line[k]
-        A[3 * N + k, 3 * N + k] = -R_line[k] / L_line[k]
-        B_w[3 * N + k, N + k] = 1.0 / L_line[k]
-    return LinearNetwork(A_open=A, B_u=B_u, K=K, B_w=B_w, C_z=C_z)
+    layout = Layout.by_dg(N, L)
+    net = assemble(layout, C_t, L_t, R_t, conductance_S, incidence, R_line, L_line)
+    K = local_controllers(net, gains, np.zeros(N)).K
+    return LinearNetwork(A_open=net.A, B_u=net.B_u, K=K, B_w=net.B_w, C_z=net.C_V, layout=layout)
 
 
 def hinf_norm(
@@ -123,19 +104,15 @@ def sampled_spectral_radius(net: LinearNetwork, T_s: float) -> float:
     and the command computed from the samples at k is applied over [k+1, k+2) — one tick
     of computation delay.
     """
-    n, m = net.B_u.shape
-    N = m
-    integ = np.array([3 * i + 2 for i in range(N)])
-    plant = np.setdiff1d(np.arange(n), integ)
+    m = N = net.B_u.shape[1]
+    integ, plant = net.layout.v, net.layout.physical
     Ap = net.A_open[np.ix_(plant, plant)]
     Bp = net.B_u[plant]
     np_ = plant.size
     Ad, Bd = zoh(Ap, Bp, T_s)
     Kp = net.K[:, plant]
     Kv = net.K[:, integ]  # N × N diagonal (k_I)
-    volt = np.zeros((N, np_))  # picks Ṽ_i out of the plant state
-    for i in range(N):
-        volt[i, int(np.searchsorted(plant, 3 * i))] = 1.0
+    volt = net.layout.picker(net.layout.V)[:, plant]  # picks Ṽ_i out of the plant state
     # z = [x_p, v, u]
     top = np.hstack([Ad, np.zeros((np_, N)), Bd])
     mid = np.hstack([T_s * volt, np.eye(N), np.zeros((N, m))])

@@ -32,12 +32,19 @@ import numpy as np
 from dcmg.design.extended import ExtendedNetwork, build_extended, classify_modes, sampled_decay_per_s
 from dcmg.design.linear import build_linear_network, hinf_norm, largest_stable_period, sampled_spectral_radius
 from dcmg.design.lines import line_lmi_matrix
-from dcmg.design.local import DGPlant, LocalDesign, local_lmi_violation, output_matrix, plant_matrices
+from dcmg.design.local import (
+    DGPlant,
+    LocalDesign,
+    dg_network,
+    local_lmi_violation,
+    output_matrix,
+    plant_matrices,
+)
 from dcmg.design.network_lmi import global_lmi_matrix
 from dcmg.design.pipeline import DesignResult
 from dcmg.design.secondary import certificate_matrix, scaled
 from dcmg.errors import CertificateError
-from dcmg.physics.model import FloatArray
+from dcmg.physics.blocks import FloatArray, local_controllers
 
 
 @dataclass(frozen=True)
@@ -98,7 +105,6 @@ def sampled_dissipation_margin(
     States are drawn so that V stays in the CPL band and the command stays in the region
     where the regional dead-zone sector holds; ports are drawn at the scale of the DG.
     """
-    C, L, R, Y = plant.C_t_F, plant.L_t_H, plant.R_t_ohm, plant.Y_load_S
     v_lo, v_hi = plant.cpl.band_V
     Vt = rng.uniform(v_lo - V_ref_V, v_hi - V_ref_V, samples)
     It = rng.normal(0.0, plant.rated_current_A, samples)
@@ -119,13 +125,9 @@ def sampled_dissipation_margin(
         cpl_extra = P_load_W / (V_ref_V + Vt) - P_load_W / V_ref_V
         sat = np.clip(u_cmd, -headroom_low_V, headroom_high_V)
         phi = sat - u_cmd
-    xdot = np.vstack(
-        [
-            (x[1] - Y * x[0] - cpl_extra + iota) / C,
-            (-x[0] - R * x[1] + u_cmd + phi) / L,
-            x[0] - design.K_aw * phi,
-        ]
-    )
+    net = dg_network(plant, 0.0)  # the CPL enters below as its true extra current
+    B_phi = local_controllers(net, design.K[None, :], np.array([design.K_aw])).B_phi
+    xdot = net.A @ x + net.B_i @ (iota - cpl_extra)[None, :] + net.B_u @ u_cmd[None, :] + B_phi @ phi[None, :]
     Sdot = 2 * np.einsum("in,ij,jn->n", x, design.P, xdot)
     y = output_matrix(plant) @ x
     u = np.vstack([iota, uG])

@@ -41,7 +41,7 @@ import numpy as np
 
 from dcmg.design.sectors import CplSector
 from dcmg.errors import InfeasibleDesign
-from dcmg.physics.model import FloatArray
+from dcmg.physics.blocks import FloatArray, Layout, Network, assemble
 
 #: Solver statuses that may be used (always followed by the independent check).
 ACCEPTED = ("optimal", "optimal_inaccurate")
@@ -127,18 +127,33 @@ class LocalDesign:
     solve_time_s: float
 
 
+#: State order of the DG error subsystem, x = [Ṽ, Ĩ_t, ṽ].
+LAYOUT = Layout.by_dg(1, 0)
+
+
+def dg_network(dg: DGPlant, gamma_S: float) -> Network:
+    """The DG block alone (no lines) with its integrator, the CPL at secant slope γ [S]."""
+    return assemble(
+        LAYOUT, [dg.C_t_F], [dg.L_t_H], [dg.R_t_ohm], [dg.Y_load_S - gamma_S], np.zeros((1, 0)), [], []
+    )
+
+
 def plant_matrices(dg: DGPlant, gamma_S: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """A(γ), b_ι and B of the DG error subsystem in physical units."""
-    C, L, R, Y = dg.C_t_F, dg.L_t_H, dg.R_t_ohm, dg.Y_load_S
-    A = np.array([[(-Y + gamma_S) / C, 1.0 / C, 0.0], [-1.0 / L, -R / L, 0.0], [1.0, 0.0, 0.0]])
-    b_iota = np.array([[1.0 / C], [0.0], [0.0]])
-    B = np.array([[0.0], [1.0 / L], [0.0]])
-    return A, b_iota, B
+    net = dg_network(dg, gamma_S)
+    return net.A, net.B_i, net.B_u
 
 
 def output_matrix(dg: DGPlant) -> FloatArray:
     """C_y with y = [Ṽ, Ĩ_t / P_n] = C_y x."""
-    return np.array([[1.0, 0.0, 0.0], [0.0, 1.0 / dg.rated_current_A, 0.0]])
+    return np.vstack([LAYOUT.picker(LAYOUT.V), LAYOUT.picker(LAYOUT.I_t) / dg.rated_current_A])
+
+
+def _time_scaling(options: LocalOptions) -> FloatArray:
+    """T: scaled state = T x, the integrator scaled by ω_b (see :func:`_lmi`)."""
+    t = np.ones(LAYOUT.size)
+    t[LAYOUT.v] = options.time_scale_per_s
+    return np.diag(t)
 
 
 def place_gains(dg: DGPlant, options: LocalOptions) -> FloatArray:
@@ -193,7 +208,7 @@ def _lmi(
     The quadratic form is  Ṡ − s(u, y) + 2τ·(−φ (φ + θ ũ))  in scaled time.
     """
     w = options.time_scale_per_s
-    T = np.diag([1.0, 1.0, w])
+    T = _time_scaling(options)
     Ti = np.linalg.inv(T)
     D = np.diag(PORT_SCALE)
     K_s = K[None, :] @ Ti
@@ -201,8 +216,8 @@ def _lmi(
     A, b_iota, B = plant_matrices(dg, gamma_S)
     A_s = T @ (A + B @ K[None, :]) @ Ti / w
     Bu_s = T @ np.hstack([b_iota, B]) / w @ D
-    Baw0_s = np.array([[0.0], [1.0 / (dg.L_t_H * w)], [0.0]])  # ṽ̇ gets −K_aw φ: below
-    e_v = np.array([[0.0], [0.0], [1.0]])
+    Baw0_s = T @ B / w  # the dead-zone through the converter; ṽ̇ gets −K_aw φ: below
+    e_v = LAYOUT.picker(LAYOUT.v).T
     eG = D @ np.array([[0.0], [1.0]])
     theta = options.saturation_theta
     diag = cp.diag if lib is cp else np.diag
@@ -263,8 +278,7 @@ def local_lmi_matrix(dg: DGPlant, design: LocalDesign, gamma_S: float, options: 
 
     A certified design has ``max eig(M + diag(margins)/2) < 0``.
     """
-    w = options.time_scale_per_s
-    Ti = np.linalg.inv(np.diag([1.0, 1.0, w]))
+    Ti = np.linalg.inv(_time_scaling(options))
     P_s = Ti.T @ design.P @ Ti
     return _lmi(dg, design.K, design.K_aw, gamma_S, options, P_s, design.nu, design.rho, design.tau, np)
 
@@ -396,8 +410,7 @@ def _certify_anti_windup(
         elapsed += dt
         if status not in ACCEPTED or P.value is None:
             break  # more strictness will not help
-        w = options.time_scale_per_s
-        T = np.diag([1.0, 1.0, w])
+        T = _time_scaling(options)
         design = LocalDesign(
             name=dg.name,
             K=K,

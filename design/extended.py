@@ -27,7 +27,7 @@ from scipy.linalg import null_space
 
 from dcmg.design.linear import zoh
 from dcmg.design.local import DGPlant, LocalDesign
-from dcmg.physics.model import FloatArray
+from dcmg.physics.blocks import FloatArray, Layout, assemble, closed_loop, local_controllers
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,8 @@ class ExtendedNetwork:
     """Columns span the line currents that inject nothing at any node (B i = 0)."""
     cpl_nominal_S: FloatArray
     """The CPL's slope at the nominal loads (geometric mean of its nominal sector) [S]."""
+    layout: Layout
+    """Where the DG and line states sit among the first ``layout.size`` states."""
 
     @property
     def n(self) -> int:
@@ -106,6 +108,13 @@ def link_laplacian(N: int, i: int, j: int) -> FloatArray:
     return np.outer(e, e)
 
 
+def _embed(M: FloatArray, shape: tuple[int, int]) -> FloatArray:
+    """M in the top-left corner of a zero matrix of ``shape`` (the DG and line states first)."""
+    out = np.zeros(shape)
+    out[: M.shape[0], : M.shape[1]] = M
+    return out
+
+
 def build_extended(
     plants: tuple[DGPlant, ...],
     local: tuple[LocalDesign, ...],
@@ -116,42 +125,34 @@ def build_extended(
     gains: SecondaryGains,
     performance: Performance = Performance(),
 ) -> ExtendedNetwork:
+    """The DG, line and local-controller blocks of :mod:`dcmg.physics.blocks` closed with
+    the secondary layer on ``links`` and the performance filter (module docstring)."""
     N, L = incidence.shape
-    nx = 3 * N + L
+    layout = Layout.by_dg(N, L)
+    phys = assemble(
+        layout,
+        np.array([d.C_t_F for d in plants]),
+        np.array([d.L_t_H for d in plants]),
+        np.array([d.R_t_ohm for d in plants]),
+        np.array([d.Y_load_S for d in plants]),
+        incidence,
+        R_line_ohm,
+        L_line_H,
+    )
+    ctrl = local_controllers(phys, np.vstack([c.K for c in local]), np.array([c.K_aw for c in local]))
+    nx = layout.size
     U = null_space(np.ones((1, N)))
     n_phys = nx + N - 1
     n = n_phys + N
-    A0 = np.zeros((n, n))
-    Bq, Bphi = np.zeros((n, N)), np.zeros((n, N))
-    Bw = np.zeros((n, N + L))
-    Bdelta = np.zeros((n, N))
-    C_V, C_y = np.zeros((N, n)), np.zeros((N, n))
-    Ku0 = np.zeros((N, n))
-    for i, (d, c) in enumerate(zip(plants, local, strict=True)):
-        r = 3 * i
-        A0[r, r] = -d.Y_load_S / d.C_t_F
-        A0[r, r + 1] = 1.0 / d.C_t_F
-        A0[r + 1, r] = -1.0 / d.L_t_H
-        A0[r + 1, r + 1] = -d.R_t_ohm / d.L_t_H
-        A0[r + 2, r] = 1.0
-        A0[r + 1, r : r + 3] += c.K / d.L_t_H
-        A0[r, 3 * N : nx] = -incidence[i] / d.C_t_F
-        Bq[r, i] = 1.0 / d.C_t_F
-        Bw[r, i] = 1.0 / d.C_t_F
-        Bphi[r + 1, i] = 1.0 / d.L_t_H
-        Bphi[r + 2, i] = -c.K_aw
-        Bdelta[r + 1, i] = -c.K[0] / d.L_t_H
-        Bdelta[r + 2, i] = -1.0
-        C_V[i, r] = 1.0
-        C_y[i, r + 1] = 1.0 / d.rated_current_A
-        Ku0[i, r : r + 3] = c.K
-    for k in range(L):
-        A0[3 * N + k, 0 : 3 * N : 3] = incidence[:, k] / L_line_H[k]
-        A0[3 * N + k, 3 * N + k] = -R_line_ohm[k] / L_line_H[k]
-        Bw[3 * N + k, N + k] = 1.0 / L_line_H[k]
+
+    A0 = _embed(closed_loop(phys, ctrl), (n, n))
+    Bq, Bphi, Bdelta = (_embed(M, (n, N)) for M in (phys.B_i, ctrl.B_phi, ctrl.B_delta))
+    Bw = _embed(phys.B_w, (n, N + L))
+    rated = np.array([d.rated_current_A for d in plants])
+    C_V, C_y, Ku0 = (_embed(M, (N, n)) for M in (phys.C_V, phys.C_I / rated[:, None], ctrl.K))
     k_V = np.array([c.K[0] for c in local])
     A0[:, nx:n_phys] = Bdelta @ U
-    Ku0[:, nx:n_phys] = -np.diag(k_V) @ U
+    Ku0[:, nx:n_phys] = ctrl.D_delta @ U
     A_link, Ku_link = [], []
     for i, j in links:
         Lij = link_laplacian(N, i, j)
@@ -191,6 +192,7 @@ def build_extended(
         cpl_high_S=np.array([d.load_sector.high_S for d in plants]),
         cycle_basis=cycles,
         cpl_nominal_S=np.array([np.sqrt(d.cpl.low_S * d.cpl.high_S) for d in plants]),
+        layout=layout,
     )
 
 
@@ -201,7 +203,7 @@ def mesh_fraction(net: ExtendedNetwork, eigenvector: FloatArray) -> float:
     if net.cycle_basis.size == 0:
         return 0.0
     v = np.asarray(eigenvector)
-    lines = v[3 * net.N : 3 * net.N + net.L]
+    lines = v[net.layout.I_l]
     circ = net.cycle_basis @ (net.cycle_basis.T @ lines)
     return float(np.linalg.norm(circ) ** 2 / max(np.linalg.norm(v) ** 2, 1e-300))
 
@@ -242,11 +244,10 @@ def sampled_monodromy(
 
     Lifted state: [x_p, v (N), u_pending (N), ξ (N), y_published (N), y_usable (N)].
     """
-    N, L = net.N, net.L
-    nx = 3 * N + L
+    N, lay = net.N, net.layout
+    nx = lay.size
     A_lin = net.A_linear(np.zeros(len(net.links)))[:nx, :nx]
-    integ = np.array([3 * i + 2 for i in range(N)])
-    plant = np.setdiff1d(np.arange(nx), integ)
+    integ, plant = lay.v, lay.physical
     K_full = net.Ku0[:, :nx]
     Bu = net.B_phi[:nx].copy()  # the command enters the converter-current rows (1/L_t)
     Bu[integ] = 0.0
@@ -254,16 +255,14 @@ def sampled_monodromy(
     Ap, Bp = A_open[np.ix_(plant, plant)], Bu[plant]
     npl = plant.size
     Ad, Bd = zoh(Ap, Bp, T_s)
-    pick_V = np.zeros((N, npl))
-    pick_I = np.zeros((N, npl))
-    for i in range(N):
-        pick_V[i, int(np.searchsorted(plant, 3 * i))] = 1.0
-        pick_I[i, int(np.searchsorted(plant, 3 * i + 1))] = 1.0
-    Pn_inv = np.array([net.C_y[i, 3 * i + 1] for i in range(N)])
+    pick_V = lay.picker(lay.V)[:, plant]
+    pick_I = lay.picker(lay.I_t)[:, plant]
+    dg = np.arange(N)
+    Pn_inv = net.C_y[dg, lay.I_t]
     Lap = sum((w * link_laplacian(N, i, j) for w, (i, j) in zip(a, net.links, strict=True)), np.zeros((N, N)))
-    k_V = np.array([K_full[i, 3 * i] for i in range(N)])
+    k_V = K_full[dg, lay.V]
     Kp = K_full[:, plant]
-    k_I_loc = np.diag([K_full[i, 3 * i + 2] for i in range(N)])
+    k_I_loc = np.diag(K_full[dg, lay.v])
     sizes = [npl, N, N, N, N, N]
     off = np.cumsum([0, *sizes])
     nz = int(off[-1])

@@ -98,15 +98,18 @@ class NetworkData:
     """N × N communication cost c_ij of each link."""
 
 
+#: The blocks of the port vector v = [Ṽ (N), y_s (N), Ĩ (L), w_v (N), w̄ (L)], in order.
+_PORTS = ("V", "s", "I", "wv", "wl")
+
+
+def _port_sizes(N: int, L: int) -> tuple[int, ...]:
+    return (N, N, L, N, L)
+
+
 def _selectors(N: int, L: int):
-    n = 2 * N + L + N + L
-    eye = np.eye(n)
-    S_V = eye[0:N]
-    S_s = eye[N : 2 * N]
-    S_I = eye[2 * N : 2 * N + L]
-    S_wv = eye[2 * N + L : 3 * N + L]
-    S_wl = eye[3 * N + L : n]
-    return S_V, S_s, S_I, S_wv, S_wl
+    """S_V, S_s, S_I, S_wv, S_wl: the rows of the identity that read each block of v."""
+    sizes = _port_sizes(N, L)
+    return tuple(np.split(np.eye(sum(sizes)), np.cumsum(sizes)[:-1]))
 
 
 def _he(X):
@@ -164,7 +167,8 @@ def global_lmi_matrix(net: NetworkData, options: GlobalOptions, design: GlobalDe
 
 def _kept_rows(N: int, L: int) -> np.ndarray:
     """Rows of v without the y_s block (used when there is no consensus channel)."""
-    return np.r_[0:N, 2 * N : 4 * N + 2 * L - N]
+    block = np.repeat(np.arange(len(_PORTS)), _port_sizes(N, L))
+    return np.flatnonzero(block != _PORTS.index("s"))
 
 
 def _solve_once(net: NetworkData, options: GlobalOptions, weights: FloatArray, support: FloatArray):

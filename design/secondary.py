@@ -151,8 +151,7 @@ def lmi_blocks(
 def _scaling(net: ExtendedNetwork) -> FloatArray:
     """Diagonal state scaling x = T x̂ that brings the integrator states (V·s) to volts."""
     t = np.ones(net.n)
-    for i in range(net.N):
-        t[3 * i + 2] = 1e-2
+    t[net.layout.v] = 1e-2
     return t
 
 

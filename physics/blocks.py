@@ -63,10 +63,9 @@ class Layout:
         return cls(first, first + 1, v, per * n_dg + np.arange(n_line))
 
     @classmethod
-    def by_signal(cls, n_dg: int, n_line: int, integrators: bool = False) -> Layout:
+    def by_signal(cls, n_dg: int, n_line: int) -> Layout:
         k = np.arange(n_dg)
-        v = 2 * n_dg + k if integrators else np.zeros(0, dtype=np.intp)
-        return cls(k, n_dg + k, v, n_dg * (3 if integrators else 2) + np.arange(n_line))
+        return cls(k, n_dg + k, np.zeros(0, dtype=np.intp), 2 * n_dg + np.arange(n_line))
 
     @property
     def n_dg(self) -> int:

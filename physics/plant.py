@@ -19,6 +19,7 @@ The linear part is :func:`dcmg.physics.blocks.assemble` in the signal-grouped la
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.linalg import expm
@@ -75,7 +76,7 @@ class Plant:
     def n_dg(self) -> int:
         return self.grid.n_dg
 
-    @property
+    @cached_property
     def layout(self) -> Layout:
         """The plant's state order: x = [V (N), I_t (N), I_l (L)]."""
         return Layout.by_signal(self.grid.n_dg, self.grid.n_line)

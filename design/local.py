@@ -20,16 +20,14 @@ worst CPL slope b) at −ω_i and −ζω_n ± jω_n√(1−ζ²):
 
 g = Y_L − b_CPL. Such gains always satisfy k_I L_t ≤ (1 − k_V)(R_t − k_C), the condition
 for the converter branch to be passive, so the DG port (ι → Ṽ) is passive too.
-Choosing gains first and certifying afterwards avoids the conservatism of a common
-Lyapunov matrix for pole region and dissipativity (measured in ``docs/theory.md``: with
-one matrix for both, the best input-feedforward index is ν_V ≈ −0.13 Ω, six times the
-line resistance, and composition fails).
+Gains are chosen first and certified afterwards: one Lyapunov matrix for both pole region
+and dissipativity is too conservative for the network to compose (docs/theory.md §4.2).
 
 Certificate. With K and K_aw fixed the storage xᵀPx, the per-channel IF-OFP indices
 (ν, ρ) and the dead-zone multiplier enter linearly. The dead-zone is covered by the
 *regional* sector φ(φ + θ ũ) ≤ 0, which holds while |(1 − θ) ũ| ≤ headroom of the VSC
 command; θ = 1 is the global sector, for which no positive output index exists with
-integral action (measured), so the certificate is regional, like the CPL's.
+integral action (docs/theory.md §4.3), so the certificate is regional, like the CPL's.
 """
 
 from __future__ import annotations
@@ -43,10 +41,17 @@ import numpy as np
 
 from dcmg.design.sectors import CplSector
 from dcmg.errors import InfeasibleDesign
-from dcmg.physics.model import FloatArray
+from dcmg.physics.blocks import FloatArray, Layout, Network, assemble
 
 #: Solver statuses that may be used (always followed by the independent check).
 ACCEPTED = ("optimal", "optimal_inaccurate")
+
+#: Shares of ``rho_keep`` tried in turn: a stiff DG may hold half its best ρ_V only without
+#: saturation (on the generated 32-DG grid a quarter of it certifies).
+RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
+
+AW_HALVINGS = 11
+"""Smallest anti-windup gain tried: K_aw,0 / 2^11."""
 
 
 @dataclass(frozen=True)
@@ -122,18 +127,33 @@ class LocalDesign:
     solve_time_s: float
 
 
+#: State order of the DG error subsystem, x = [Ṽ, Ĩ_t, ṽ].
+LAYOUT = Layout.by_dg(1, 0)
+
+
+def dg_network(dg: DGPlant, gamma_S: float) -> Network:
+    """The DG block alone (no lines) with its integrator, the CPL at secant slope γ [S]."""
+    return assemble(
+        LAYOUT, [dg.C_t_F], [dg.L_t_H], [dg.R_t_ohm], [dg.Y_load_S - gamma_S], np.zeros((1, 0)), [], []
+    )
+
+
 def plant_matrices(dg: DGPlant, gamma_S: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """A(γ), b_ι and B of the DG error subsystem in physical units."""
-    C, L, R, Y = dg.C_t_F, dg.L_t_H, dg.R_t_ohm, dg.Y_load_S
-    A = np.array([[(-Y + gamma_S) / C, 1.0 / C, 0.0], [-1.0 / L, -R / L, 0.0], [1.0, 0.0, 0.0]])
-    b_iota = np.array([[1.0 / C], [0.0], [0.0]])
-    B = np.array([[0.0], [1.0 / L], [0.0]])
-    return A, b_iota, B
+    net = dg_network(dg, gamma_S)
+    return net.A, net.B_i, net.B_u
 
 
 def output_matrix(dg: DGPlant) -> FloatArray:
     """C_y with y = [Ṽ, Ĩ_t / P_n] = C_y x."""
-    return np.array([[1.0, 0.0, 0.0], [0.0, 1.0 / dg.rated_current_A, 0.0]])
+    return np.vstack([LAYOUT.picker(LAYOUT.V), LAYOUT.picker(LAYOUT.I_t) / dg.rated_current_A])
+
+
+def _time_scaling(options: LocalOptions) -> FloatArray:
+    """T: scaled state = T x, the integrator scaled by ω_b (see :func:`_lmi`)."""
+    t = np.ones(LAYOUT.size)
+    t[LAYOUT.v] = options.time_scale_per_s
+    return np.diag(t)
 
 
 def place_gains(dg: DGPlant, options: LocalOptions) -> FloatArray:
@@ -188,7 +208,7 @@ def _lmi(
     The quadratic form is  Ṡ − s(u, y) + 2τ·(−φ (φ + θ ũ))  in scaled time.
     """
     w = options.time_scale_per_s
-    T = np.diag([1.0, 1.0, w])
+    T = _time_scaling(options)
     Ti = np.linalg.inv(T)
     D = np.diag(PORT_SCALE)
     K_s = K[None, :] @ Ti
@@ -196,8 +216,8 @@ def _lmi(
     A, b_iota, B = plant_matrices(dg, gamma_S)
     A_s = T @ (A + B @ K[None, :]) @ Ti / w
     Bu_s = T @ np.hstack([b_iota, B]) / w @ D
-    Baw0_s = np.array([[0.0], [1.0 / (dg.L_t_H * w)], [0.0]])  # ṽ̇ gets −K_aw φ: below
-    e_v = np.array([[0.0], [0.0], [1.0]])
+    Baw0_s = T @ B / w  # the dead-zone through the converter; ṽ̇ gets −K_aw φ: below
+    e_v = LAYOUT.picker(LAYOUT.v).T
     eG = D @ np.array([[0.0], [1.0]])
     theta = options.saturation_theta
     diag = cp.diag if lib is cp else np.diag
@@ -258,8 +278,7 @@ def local_lmi_matrix(dg: DGPlant, design: LocalDesign, gamma_S: float, options: 
 
     A certified design has ``max eig(M + diag(margins)/2) < 0``.
     """
-    w = options.time_scale_per_s
-    Ti = np.linalg.inv(np.diag([1.0, 1.0, w]))
+    Ti = np.linalg.inv(_time_scaling(options))
     P_s = Ti.T @ design.P @ Ti
     return _lmi(dg, design.K, design.K_aw, gamma_S, options, P_s, design.nu, design.rho, design.tau, np)
 
@@ -337,11 +356,6 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
     )
 
 
-#: Shares of ``rho_keep`` tried in turn: a stiff DG may hold half its best ρ_V only without
-#: saturation (measured on the generated 32-DG grid: a quarter of it certifies).
-RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
-
-
 def _anti_windup_search(
     lmis: _AntiWindupLmis,
     rho_target: float,
@@ -351,10 +365,8 @@ def _anti_windup_search(
     certified ρ_V reaches ``rho_target`` [S]; returns the checked design (or None), the last
     solver status and the solver time [s].
 
-    The halvings are stepped through one at a time. A bisection over k was tried: the
-    certified set in k is not always an interval, and on the generated 32-DG grid the
-    designs it found made the network LMI infeasible (so did starting from the previous
-    DG's k)."""
+    The halvings are stepped through one at a time because the certified set in k is not
+    always an interval (docs/theory.md §6.0)."""
     K_aw0 = default_anti_windup(lmis.K, lmis.options)
     status, elapsed = "not solved", 0.0
     for k in range(AW_HALVINGS + 1):
@@ -365,17 +377,10 @@ def _anti_windup_search(
     return None, status, elapsed
 
 
-AW_HALVINGS = 11
-"""Smallest anti-windup gain tried: K_aw,0 / 2^11."""
-
-
 class _AntiWindupLmis:
     """The saturated local LMI of one DG with K_aw, the ρ_V floor and the strictness margins
-    as cvxpy Parameters, compiled once: canonicalisation (70 ms for this parametrised form,
-    26 ms for a plain one) costs many times a solve (4–8 ms), and the anti-windup search
-    solves it 5–10 times per DG. (Rewriting the LMI's expressions so that one compiled
-    problem serves every DG was tried: Clarabel then lands on other points near the
-    boundary, e.g. γ 14.0 → 21.2 on the built-in grid, so it was not kept.)"""
+    as cvxpy Parameters, compiled once per DG: canonicalisation costs many times a solve,
+    and the anti-windup search solves it 5–10 times per DG (docs/theory.md §6.0)."""
 
     def __init__(self, dg: DGPlant, K: FloatArray, options: LocalOptions) -> None:
         self.dg, self.K, self.options = dg, K, options
@@ -405,8 +410,7 @@ def _certify_anti_windup(
         elapsed += dt
         if status not in ACCEPTED or P.value is None:
             break  # more strictness will not help
-        w = options.time_scale_per_s
-        T = np.diag([1.0, 1.0, w])
+        T = _time_scaling(options)
         design = LocalDesign(
             name=dg.name,
             K=K,

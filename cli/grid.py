@@ -3,11 +3,31 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 
 from dcmg.cli.table import format_table
-from dcmg.physics.grid import BUILTIN_DEFAULT, Grid, builtin_grid_names, grid_hash, resolve_grid
+from dcmg.errors import DcmgError
+from dcmg.physics.generate import DG_COUNT, SEED
+from dcmg.physics.grid import BUILTIN_DEFAULT, Grid, Range, builtin_grid_names, grid_hash, resolve_grid
 
 GRID_HELP = f"microgrid file (TOML) or builtin:NAME; default builtin:{BUILTIN_DEFAULT}"
+
+
+def integer_in(allowed: Range) -> Callable[[str], int]:
+    """An argparse ``type`` accepting a whole number inside ``allowed``; anything else is a
+    usage error (``error: argument --dgs: expected …, found …``, exit status 2)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {allowed.expected()}, found {text!r}") from None
+        if not allowed.contains(value):
+            raise argparse.ArgumentTypeError(f"expected {allowed.expected()}, found {value}")
+        return value
+
+    parse.__name__ = "integer"  # what argparse calls the type in its own messages
+    return parse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,8 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen = actions.add_parser(
         "generate", help="write a reproducible synthetic grid (meshed, realistic values)"
     )
-    gen.add_argument("--dgs", type=int, required=True, help="number of DGs")
-    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument(
+        "--dgs", type=integer_in(DG_COUNT), required=True, help=f"number of DGs, an integer in {DG_COUNT}"
+    )
+    gen.add_argument(
+        "--seed", type=integer_in(SEED), default=0, help="random seed (the same seed gives the same grid)"
+    )
     gen.add_argument("--out", help="file to write (default: standard output)")
     gen.set_defaults(func=run_generate)
 
@@ -59,7 +83,12 @@ def run_generate(args: argparse.Namespace) -> int:
 
     text = grid_to_toml(random_grid(args.dgs, seed=args.seed))
     if args.out:
-        write_atomic(args.out, text.encode())
+        try:
+            write_atomic(args.out, text.encode())
+        except OSError as exc:
+            raise DcmgError(
+                f"--out {args.out}: cannot write the generated grid: {exc.strerror or exc}"
+            ) from exc
     else:
         print(text, end="")
     return 0

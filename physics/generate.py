@@ -10,13 +10,31 @@ from __future__ import annotations
 
 import numpy as np
 
-from dcmg.physics.grid import Grid, parse_grid
+from dcmg.errors import GridConfigError
+from dcmg.physics.grid import MAX_DG_ID, Grid, Range, parse_grid
+
+#: How many DGs a generated grid may have: at least two for a line, at most one per node id.
+DG_COUNT = Range(2, MAX_DG_ID, integer=True)
+#: The seeds accepted (any non-negative 63-bit integer).
+SEED = Range(0, 2**63 - 1, integer=True)
 
 
 def random_grid(n_dg: int, seed: int = 0, name: str | None = None) -> Grid:
-    """A valid :class:`~dcmg.physics.grid.Grid` with ``n_dg`` DGs (``n_dg`` ≥ 2)."""
-    if n_dg < 2:
-        raise ValueError(f"random_grid: expected n_dg ≥ 2, found {n_dg}")
+    """A valid :class:`~dcmg.physics.grid.Grid` with ``n_dg`` DGs, ``n_dg`` in :data:`DG_COUNT`.
+
+    Raises
+    ------
+    GridConfigError
+        When ``n_dg`` or ``seed`` is outside its range.
+    """
+    source = f"random_grid({n_dg!r}, seed={seed!r})"
+    problems = [
+        f"{what}: expected {allowed.expected()}, found {value!r}"
+        for what, allowed, value in (("n_dg", DG_COUNT, n_dg), ("seed", SEED, seed))
+        if not allowed.contains(value)
+    ]
+    if problems:
+        raise GridConfigError(source, problems)
     rng = np.random.default_rng(seed)
     pos = rng.uniform(0.0, 1.0, size=(n_dg, 2))
     dist = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
@@ -67,7 +85,7 @@ def random_grid(n_dg: int, seed: int = 0, name: str | None = None) -> Grid:
         "dg": dgs,
         "line": lines,
     }
-    return parse_grid(data, f"random_grid({n_dg}, seed={seed})")
+    return parse_grid(data, source)
 
 
 def _spanning_tree(dist: np.ndarray) -> list[tuple[int, int]]:

@@ -25,51 +25,125 @@ scenario fits every grid:
     dgs = [1]
     disturbance_A = 2.0       # extra current drawn at the PCC …
     disturbance_s = 0.2       # … for this long
+
+Every number must be finite and inside the range :data:`SCENARIO_RANGES` states for it; the
+file is read within the size and nesting limits of the grid files. A scenario with several
+problems reports them all at once, those between its fields included; given the grid it
+runs on, also those against the grid.
 """
 
 from __future__ import annotations
 
-import tomllib
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from types import MappingProxyType
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from dcmg.errors import ScenarioError
-from dcmg.physics.grid import Grid
+from dcmg.physics.grid import (
+    MAX_DG_ID,
+    MAX_LINES,
+    MAX_NAME_CHARS,
+    FieldView,
+    Grid,
+    Range,
+    range_key,
+    read_toml_file,
+    read_toml_text,
+    shown,
+)
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
+#: The longest scenario [s]: the one-hour soak.
+MAX_DURATION_S = 3600.0
+#: The most events a scenario may hold.
+MAX_EVENTS = 10_000
+
+_TIME = Range(0.0, MAX_DURATION_S, "s")
+_SPAN = Range(0.0, MAX_DURATION_S, "s", low_open=True)
+_SCALE = Range(0.0, 100.0, "× nominal")
+_DG_ID = Range(1, MAX_DG_ID, integer=True)
+
+#: Every number of a scenario file and the values it may take, by location (list indices
+#: left out: ``event.P`` is the constant-power scale of any event).
+SCENARIO_RANGES: Mapping[str, Range] = MappingProxyType(
+    {
+        "duration_s": _SPAN,
+        "initial.Z": _SCALE,
+        "initial.I": _SCALE,
+        "initial.P": _SCALE,
+        "event.t_s": _TIME,
+        "event.dgs": _DG_ID,
+        "event.Z": _SCALE,
+        "event.I": _SCALE,
+        "event.P": _SCALE,
+        "event.line": Range(1, MAX_LINES, integer=True),
+        "event.disturbance_A": Range(-1e5, 1e5, "A"),
+        "event.disturbance_s": _SPAN,
+    }
+)
+
+
+def _q(key: str, default: Any, description: str) -> Any:
+    return SCENARIO_RANGES[key].field(default, description)
+
 
 class Scales(BaseModel):
+    """Scale factors of the grid's nominal ZIP loads."""
+
     model_config = _FROZEN
-    Z: float = Field(1.0, ge=0, description="scale of the constant-impedance loads")
-    I: float = Field(1.0, ge=0, description="scale of the constant-current loads")
-    P: float = Field(1.0, ge=0, description="scale of the constant-power loads")
+    Z: float = _q("initial.Z", 1.0, "scale of the constant-impedance loads")
+    I: float = _q("initial.I", 1.0, "scale of the constant-current loads")
+    P: float = _q("initial.P", 1.0, "scale of the constant-power loads")
 
 
 class Event(BaseModel):
+    """One timed change: load scales, a converter, a line or a current disturbance."""
+
     model_config = _FROZEN
-    t_s: float = Field(ge=0, description="event time [s]")
+    t_s: float = _q("event.t_s", ..., "event time [s]")
     dgs: Literal["all"] | tuple[int, ...] = "all"
-    Z: float | None = Field(None, ge=0)
-    I: float | None = Field(None, ge=0)
-    P: float | None = Field(None, ge=0)
+    Z: float | None = _q("event.Z", None, "new scale of the constant-impedance loads")
+    I: float | None = _q("event.I", None, "new scale of the constant-current loads")
+    P: float | None = _q("event.P", None, "new scale of the constant-power loads")
     converter: Literal["trip", "restart"] | None = None
-    line: int | None = Field(None, ge=1)
+    line: int | None = _q("event.line", None, "1-based line number")
     line_action: Literal["trip", "restore"] | None = None
-    disturbance_A: float | None = None
-    disturbance_s: float | None = Field(None, gt=0)
+    disturbance_A: float | None = _q("event.disturbance_A", None, "extra current drawn at the PCC [A]")
+    disturbance_s: float | None = _q("event.disturbance_s", None, "how long the disturbance lasts [s]")
+
+    @field_validator("dgs", mode="before")
+    @classmethod
+    def _dg_ids(cls, value: Any) -> Any:
+        if value == "all" or (
+            isinstance(value, list | tuple) and value and all(_DG_ID.contains(v) for v in value)
+        ):
+            return tuple(value) if isinstance(value, list) else value
+        raise ValueError(
+            f'expected "all" or a non-empty list of DG ids, each {_DG_ID.expected()}, found {shown(value)}'
+        )
 
 
 class Scenario(BaseModel):
+    """A validated scenario: a duration, the initial load scales and timed events."""
+
     model_config = _FROZEN
-    name: str
-    description: str = ""
-    duration_s: float = Field(gt=0)
+    name: str = Field(min_length=1, max_length=MAX_NAME_CHARS)
+    description: str = Field("", max_length=10 * MAX_NAME_CHARS)
+    duration_s: float = _q("duration_s", ..., "length of the run [s]")
     initial: Scales = Field(default_factory=Scales)
-    event: tuple[Event, ...] = ()
+    event: tuple[Event, ...] = Field((), max_length=MAX_EVENTS)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Scenario:
+        problems = pairing_problems(FieldView(self.model_dump()))
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
 
     def truncated(self, duration_s: float) -> Scenario:
         """The first ``duration_s`` seconds of the scenario (later events dropped)."""
@@ -78,19 +152,134 @@ class Scenario(BaseModel):
         )
 
 
-def parse_scenario(data: dict, source: str = "<data>") -> Scenario:
+# Cross-field checks ---------------------------------------------------------------------------
+
+_PAIRS = (("line", "line_action"), ("disturbance_A", "disturbance_s"))
+
+
+def _event_label(view: FieldView, k: int) -> str:
+    t = view.number("event", k, "t_s")
+    return f"event #{k + 1}" + (f" (t = {t:g} s)" if t is not None else "")
+
+
+def pairing_problems(view: FieldView) -> list[str]:
+    """Keys of an event that only make sense together (``line`` and ``line_action``, …)."""
+    problems = []
+    for k in range(view.count("event")):
+        entry = view.value("event", k)
+        if not isinstance(entry, Mapping):
+            continue
+        for a, b in _PAIRS:
+            given = [key for key in (a, b) if entry.get(key) is not None]
+            if len(given) == 1:
+                problems.append(
+                    f"{_event_label(view, k)}: expected '{a}' and '{b}' together, found only '{given[0]}'"
+                )
+    return problems
+
+
+def fit_problems(view: FieldView, grid: Grid) -> list[str]:
+    """Where a scenario does not fit ``grid``: unknown DGs or lines, events after its end,
+    a run shorter than one control period."""
+    problems = []
+    duration = view.number("duration_s")
+    period = grid.design.control_period_s
+    if duration is not None and duration < period:
+        problems.append(
+            f"duration_s: expected at least the grid's control period {period:g} s, found {duration:g} s"
+        )
+    ids = set(grid.dg_ids)
+    for k in range(view.count("event")):
+        where = _event_label(view, k)
+        t = view.number("event", k, "t_s")
+        if t is not None and duration is not None and t > duration:
+            problems.append(f"{where}: expected t_s ≤ duration_s = {duration:g} s, found {t:g} s")
+        dgs = view.value("event", k, "dgs")
+        if isinstance(dgs, list | tuple):
+            problems += [
+                f"{where}: unknown DG id {d}; expected one of {sorted(ids)}"
+                for d in dgs
+                if isinstance(d, int) and d not in ids
+            ]
+        line = view.integer("event", k, "line")
+        if line is not None and line > grid.n_line:
+            problems.append(f"{where}: unknown line {line}; the grid has lines 1 … {grid.n_line}")
+    return problems
+
+
+# Parsing and loading -------------------------------------------------------------------------
+
+_RANGE_ERRORS = frozenset(
+    {
+        "greater_than",
+        "greater_than_equal",
+        "less_than",
+        "less_than_equal",
+        "finite_number",
+        "float_type",
+        "int_type",
+    }
+)
+
+
+def _describe(err: Mapping[str, Any]) -> list[str]:
+    """One line per problem: where (dotted), what was expected, what was found."""
+    loc = tuple(err.get("loc", ()))
+    where = ".".join(str(x) for x in loc)
+    kind = err.get("type", "")
+    if kind == "missing":
+        return [f"{where}: missing required field"]
+    if kind == "extra_forbidden":
+        return [f"{'.'.join(str(x) for x in loc[:-1]) or 'file'}: unknown key {str(loc[-1])!r}"]
+    if kind == "value_error":
+        lines = str((err.get("ctx") or {}).get("error", err.get("msg", ""))).splitlines()
+        return [f"{where}: {m}" if where else m for m in lines if m.strip()]
+    text = f"{where}: {err.get('msg', kind)} (found {shown(err.get('input'))})"
+    rng = SCENARIO_RANGES.get(range_key(loc))
+    if rng is not None and kind in _RANGE_ERRORS:
+        text += f"; expected {rng.expected()}"
+    return [text]
+
+
+def parse_scenario(data: Mapping[str, Any], source: str = "<data>", grid: Grid | None = None) -> Scenario:
+    """Validate an already-parsed scenario (a TOML table); with ``grid``, also check that it
+    fits that grid (:func:`check_against`).
+
+    Raises
+    ------
+    ScenarioError
+        Listing every problem found: field, cross-field and, with ``grid``, against the grid.
+    """
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"invalid scenario {source}: expected a table, found {type(data).__name__}")
+    events = data.get("event")
+    if isinstance(events, list) and len(events) > MAX_EVENTS:
+        raise ScenarioError(
+            f"invalid scenario {source}: event: expected at most {MAX_EVENTS} events, found {len(events)}"
+        )
     try:
-        return Scenario.model_validate(data)
+        scenario = Scenario.model_validate(data)
     except ValidationError as exc:
-        problems = []
-        for err in exc.errors(include_url=False):
-            loc = ".".join(str(x) for x in err["loc"])
-            problems.append(f"{loc}: {err['msg']} (found {err.get('input')!r})")
-        raise ScenarioError(f"invalid scenario {source}:\n  - " + "\n  - ".join(problems)) from exc
+        errors = exc.errors(include_url=False)
+        bad = {tuple(e["loc"]) for e in errors}
+        problems = [line for e in errors for line in _describe(e)]
+        view = FieldView(data, bad)
+        if any(bad - {()}):  # a field failed, so the model's own cross-field check did not run
+            problems += pairing_problems(view)
+        problems += fit_problems(view, grid) if grid is not None else []
+        raise ScenarioError(_listing(f"invalid scenario {source}", problems)) from exc
+    if grid is not None:
+        check_against(scenario, grid)
+    return scenario
 
 
-def load_scenario(spec: str | Path) -> Scenario:
-    """A scenario from a file path or ``builtin:NAME``."""
+def _listing(head: str, problems: list[str]) -> str:
+    unique = list(dict.fromkeys(problems))
+    return f"{head}:\n  - " + "\n  - ".join(unique)
+
+
+def load_scenario(spec: str | Path, grid: Grid | None = None) -> Scenario:
+    """A scenario from a file path or ``builtin:NAME``; with ``grid``, checked against it."""
     text_spec = str(spec)
     if text_spec.startswith("builtin:"):
         name = text_spec.removeprefix("builtin:")
@@ -98,40 +287,28 @@ def load_scenario(spec: str | Path) -> Scenario:
         names = sorted(p.name.removesuffix(".toml") for p in root.iterdir() if p.name.endswith(".toml"))
         if name not in names:
             raise ScenarioError(f"no built-in scenario {name!r}; expected one of {names}")
-        return parse_scenario(
-            tomllib.loads(root.joinpath(f"{name}.toml").read_text(encoding="utf-8")), text_spec
-        )
+        data = read_toml_text(root.joinpath(f"{name}.toml").read_text(encoding="utf-8"))
+        return parse_scenario(data, text_spec, grid)
     path = Path(text_spec)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = read_toml_file(path)
     except FileNotFoundError as exc:
         raise ScenarioError(f"scenario {path}: file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario {path}: not valid TOML: {exc}") from exc
-    return parse_scenario(data, str(path))
+    except OSError as exc:
+        raise ScenarioError(f"scenario {path}: cannot read file: {exc.strerror or exc}") from exc
+    except ValueError as exc:
+        raise ScenarioError(f"scenario {path}: {exc}") from exc
+    return parse_scenario(data, str(path), grid)
 
 
 def check_against(scenario: Scenario, grid: Grid) -> None:
-    """Refuse events that name unknown DGs or lines or fall outside the run."""
-    ids = set(grid.dg_ids)
-    problems = []
-    for k, ev in enumerate(scenario.event, start=1):
-        where = f"event #{k} (t = {ev.t_s:g} s)"
-        if ev.t_s > scenario.duration_s:
-            problems.append(
-                f"{where}: expected t_s ≤ duration_s = {scenario.duration_s:g} s, found {ev.t_s:g} s"
-            )
-        if ev.dgs != "all":
-            for d in ev.dgs:
-                if d not in ids:
-                    problems.append(f"{where}: unknown DG id {d}; expected one of {sorted(ids)}")
-        if ev.line is not None and ev.line > grid.n_line:
-            problems.append(f"{where}: unknown line {ev.line}; the grid has lines 1 … {grid.n_line}")
-        if (ev.line is None) != (ev.line_action is None):
-            problems.append(f"{where}: 'line' and 'line_action' go together")
-        if (ev.disturbance_A is None) != (ev.disturbance_s is None):
-            problems.append(f"{where}: 'disturbance_A' and 'disturbance_s' go together")
+    """Refuse events that name unknown DGs or lines or fall outside the run.
+
+    Raises
+    ------
+    ScenarioError
+        Listing every way the scenario does not fit ``grid``.
+    """
+    problems = fit_problems(FieldView(scenario.model_dump()), grid)
     if problems:
-        raise ScenarioError(
-            f"scenario {scenario.name!r} does not fit grid {grid.name!r}:\n  - " + "\n  - ".join(problems)
-        )
+        raise ScenarioError(_listing(f"scenario {scenario.name!r} does not fit grid {grid.name!r}", problems))

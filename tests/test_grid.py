@@ -62,23 +62,33 @@ def _expect(data: dict, *patterns: str) -> GridConfigError:
 
 
 @pytest.mark.parametrize(
-    ("field", "unit"), [("R_t_ohm", "Ω"), ("L_t_H", "H"), ("C_t_F", "F"), ("rating_W", "W")]
+    ("field", "allowed"),
+    [
+        ("R_t_ohm", "[1e-06, 1000] Ω"),
+        ("L_t_H", "[1e-09, 10] H"),
+        ("C_t_F", "[1e-09, 10] F"),
+        ("rating_W", "[1, 1e+08] W"),
+    ],
 )
 @pytest.mark.parametrize("value", [0.0, -0.5])
-def test_non_positive_dg_parameter(default_grid_data, field, unit, value):
+def test_non_positive_dg_parameter(default_grid_data, field, allowed, value):
     default_grid_data["dg"][1][field] = value
-    _expect(default_grid_data, f"[[dg]] #2 (id 2) {field}: expected a value > 0 {unit}, found {value} {unit}")
+    unit = allowed.split()[-1]
+    _expect(
+        default_grid_data, f"[[dg]] #2 (id 2) {field}: expected a value in {allowed}, found {value} {unit}"
+    )
 
 
-@pytest.mark.parametrize(("field", "unit"), [("R_ohm", "Ω"), ("L_H", "H")])
-def test_non_positive_line_parameter(default_grid_data, field, unit):
+@pytest.mark.parametrize(("field", "allowed"), [("R_ohm", "[1e-06, 1000] Ω"), ("L_H", "[1e-09, 10] H")])
+def test_non_positive_line_parameter(default_grid_data, field, allowed):
     default_grid_data["line"][2][field] = -1.0
-    _expect(default_grid_data, f"[[line]] #3 (2→4) {field}: expected a value > 0 {unit}, found -1.0 {unit}")
+    unit = allowed.split()[-1]
+    _expect(default_grid_data, f"[[line]] #3 (2→4) {field}: expected a value in {allowed}, found -1.0 {unit}")
 
 
 def test_negative_load(default_grid_data):
     default_grid_data["dg"][0]["load"]["P_W"] = -10.0
-    _expect(default_grid_data, "[[dg]] #1 (id 1) load.P_W: expected a value ≥ 0 W, found -10.0 W")
+    _expect(default_grid_data, "[[dg]] #1 (id 1) load.P_W: expected a value in [0, 1e+08] W, found -10.0 W")
 
 
 def test_impedance_given_twice(default_grid_data):
@@ -105,7 +115,7 @@ def test_duplicate_line_in_either_orientation(default_grid_data):
 
 def test_duplicate_dg_id(default_grid_data):
     default_grid_data["dg"][3]["id"] = 2
-    _expect(default_grid_data, "[[dg]] #4 (DG2): id 2 is already used by [[dg]] #2")
+    _expect(default_grid_data, "[[dg]] #4 (id 2): id 2 is already used by [[dg]] #2")
 
 
 def test_disconnected_physical_graph(default_grid_data):
@@ -121,7 +131,7 @@ def test_vsc_limits_inverted(default_grid_data):
     default_grid_data["dg"][2]["vsc_min_V"] = 70.0
     _expect(
         default_grid_data,
-        "[[dg]] #3 (DG3): VSC limits inverted: expected vsc_min_V < vsc_max_V, found vsc_min_V=70.0 V, vsc_max_V=60.0 V",
+        "[[dg]] #3 (id 3): VSC limits inverted: expected vsc_min_V < vsc_max_V, found vsc_min_V=70.0 V, vsc_max_V=60.0 V",
     )
 
 
@@ -146,7 +156,7 @@ def test_dg_reference_outside_band(default_grid_data):
     default_grid_data["dg"][0]["reference_V"] = 52.0
     _expect(
         default_grid_data,
-        "[[dg]] #1 (DG1): expected reference_V inside the voltage band [45.6, 50.4] V, found 52.0 V",
+        "[[dg]] #1 (id 1): expected reference_V inside the voltage band [45.6, 50.4] V, found 52.0 V",
     )
 
 
@@ -173,9 +183,9 @@ def test_wrong_types(default_grid_data):
     default_grid_data["line"][0]["from"] = [1]
     err = _expect(
         default_grid_data,
-        "[[dg]] #1 (id 1) L_t_H: expected a valid number, found 'ten millihenry' (str)",
+        "[[dg]] #1 (id 1) L_t_H: expected a number in [1e-09, 10] H, found 'ten millihenry' (str)",
         "design.graph: expected 'hard' or 'soft', found 'medium' (str)",
-        "[[line]] #1 ([1]→3) from: expected a valid integer, found [1] (list)",
+        "[[line]] #1 ([1]→3) from: expected an integer in [1, 64], found [1] (list)",
     )
     assert len(err.problems) == 3  # every problem at once, not one per run
 

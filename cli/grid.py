@@ -1,4 +1,5 @@
-"""``dcmg grid``: list, check and show microgrid description files."""
+"""``dcmg grid``: list, check and show microgrid description files, print the ranges their
+numbers must lie in, and generate synthetic grids."""
 
 from __future__ import annotations
 
@@ -8,7 +9,15 @@ from collections.abc import Callable
 from dcmg.cli.table import format_table
 from dcmg.errors import DcmgError
 from dcmg.physics.generate import DG_COUNT, SEED
-from dcmg.physics.grid import BUILTIN_DEFAULT, Grid, Range, builtin_grid_names, grid_hash, resolve_grid
+from dcmg.physics.grid import (
+    BUILTIN_DEFAULT,
+    GRID_RANGES,
+    Grid,
+    Range,
+    builtin_grid_names,
+    grid_hash,
+    resolve_grid,
+)
 
 GRID_HELP = f"microgrid file (TOML) or builtin:NAME; default builtin:{BUILTIN_DEFAULT}"
 
@@ -45,6 +54,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     listing = actions.add_parser("list", help="list the grids shipped with dcmg-hil")
     listing.set_defaults(func=run_list)
 
+    ranges = actions.add_parser(
+        "ranges", help="print the range every number of a grid or scenario file must lie in"
+    )
+    ranges.set_defaults(func=run_ranges)
+
     gen = actions.add_parser(
         "generate", help="write a reproducible synthetic grid (meshed, realistic values)"
     )
@@ -73,6 +87,15 @@ def run_list(args: argparse.Namespace) -> int:
     for name in builtin_grid_names():
         grid = resolve_grid(f"builtin:{name}")
         print(f"builtin:{name:<14} {grid.n_dg:>2} DGs {grid.n_line:>2} lines  {grid.description}")
+    return 0
+
+
+def run_ranges(args: argparse.Namespace) -> int:
+    from dcmg.physics.scenario import SCENARIO_RANGES
+
+    rows = [("grid", key, str(rng)) for key, rng in GRID_RANGES.items()]
+    rows += [("scenario", key, str(rng)) for key, rng in SCENARIO_RANGES.items()]
+    print(format_table(["file", "number", "allowed (finite)"], rows))
     return 0
 
 

@@ -48,8 +48,6 @@ MAX_TOML_DEPTH = 20
 #: The longest name or label [characters].
 MAX_NAME_CHARS = 200
 
-_FROZEN = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
-
 
 # Physical ranges ------------------------------------------------------------------------------
 
@@ -96,7 +94,7 @@ class Range:
             bounds: dict[str, Any] = {"le": int(self.high), ("gt" if self.low_open else "ge"): int(self.low)}
         else:
             bounds = {"le": self.high, ("gt" if self.low_open else "ge"): self.low, "allow_inf_nan": False}
-        text = f"{description} {self}".strip()
+        text = f"{description}; allowed {self}" if description else f"allowed {self}"
         return Field(default, strict=True, description=text, **bounds, **extra)
 
 
@@ -167,14 +165,38 @@ _Name = Annotated[str, Field(max_length=MAX_NAME_CHARS)]
 # The description ------------------------------------------------------------------------------
 
 
-class ZipLoad(BaseModel):
+def _plain(value: Any) -> Any:
+    """A number of any numeric type (numpy's too) as a plain ``int``/``float``; lists item-wise."""
+    if isinstance(value, bool | int | float | str):
+        return value
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        return float(value)
+    if isinstance(value, list | tuple):
+        return type(value)(_plain(v) for v in value)
+    return value
+
+
+class Record(BaseModel):
+    """Base of every table of a description or scenario: frozen, no unknown keys, and the
+    numbers of a caller's dict (numpy scalars included) taken as plain numbers, so the strict
+    checks refuse only what TOML itself could not mean (strings, booleans for numbers)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _plain_numbers(cls, data: Any) -> Any:
+        return {k: _plain(v) for k, v in data.items()} if isinstance(data, Mapping) else data
+
+
+class ZipLoad(Record):
     """The load at one DG's point of common coupling (PCC).
 
     The constant-impedance part is given either as a resistance ``R_ohm`` or as a
     conductance ``Y_S`` (not both); omit both for no impedance load.
     """
-
-    model_config = _FROZEN
 
     R_ohm: float | None = _q("dg.load.R_ohm", None, "constant-impedance load resistance [Ω]")
     Y_S: float | None = _q("dg.load.Y_S", None, "constant-impedance load conductance [S]")
@@ -198,10 +220,8 @@ class ZipLoad(BaseModel):
         return self.Y_S or 0.0
 
 
-class DG(BaseModel):
+class DG(Record):
     """One distributed generator: VSC with RLC filter, its local load and limits."""
-
-    model_config = _FROZEN
 
     id: int = _q("dg.id", description="node id, also the CAN node number")
     name: _Name = Field("", description="display name; defaults to 'DG<id>'")
@@ -227,10 +247,8 @@ class DG(BaseModel):
         return data
 
 
-class Line(BaseModel):
+class Line(Record):
     """An RL line between two DGs; ``from``/``to`` fix the orientation of its current."""
-
-    model_config = _FROZEN
 
     from_dg: int = _q("line.from", alias="from", description="DG id at the +1 end of the incidence matrix")
     to_dg: int = _q("line.to", alias="to", description="DG id at the −1 end of the incidence matrix")
@@ -248,44 +266,36 @@ class Line(BaseModel):
         return data
 
 
-class VoltageBand(BaseModel):
+class VoltageBand(Record):
     """The allowed PCC voltage band, which also bounds the CPL sector."""
-
-    model_config = _FROZEN
 
     reference_V: float = _q("voltage.reference_V", description="nominal (desired) reference voltage [V]")
     min_V: float = _q("voltage.min_V", description="lowest allowed PCC voltage [V]")
     max_V: float = _q("voltage.max_V", description="highest allowed PCC voltage [V]")
 
 
-class VscDefaults(BaseModel):
+class VscDefaults(Record):
     """Default VSC command limits for DGs that do not set their own."""
-
-    model_config = _FROZEN
 
     min_V: float = _q("vsc.min_V", 0.0, "lowest VSC voltage command [V]")
     max_V: float = _q("vsc.max_V", 60.0, "highest VSC voltage command [V]")
     supply_V: float = _q("vsc.supply_V", 120.0, "converter DC supply voltage [V] (informative)")
 
 
-class LoadEnvelope(BaseModel):
+class LoadEnvelope(Record):
     """The loads the design must be stable for, as multiples of each DG's nominal load.
 
     The impedance loads may drop from nominal to ``impedance_min`` × nominal and the
     constant-power loads range over [``power_min``, ``power_max``] × nominal; the gains are
     placed for the worst corner and the sharing layer is certified over all of it."""
 
-    model_config = _FROZEN
-
     impedance_min: float = _q("design.load_envelope.impedance_min", 0.0, "smallest impedance load")
     power_min: float = _q("design.load_envelope.power_min", 0.0, "smallest constant-power load")
     power_max: float = _q("design.load_envelope.power_max", 2.0, "largest constant-power load")
 
 
-class DesignOptions(BaseModel):
+class DesignOptions(Record):
     """Options of the offline designer and the node timing."""
-
-    model_config = _FROZEN
 
     p_dg: float = _q("design.p_dg", 0.1, "storage weight p_i of every DG in the global LMI")
     p_line: float = _q("design.p_line", 0.01, "storage weight p̄_l of every line in the global LMI")
@@ -313,11 +323,9 @@ class DesignOptions(BaseModel):
     )
 
 
-class Grid(BaseModel):
+class Grid(Record):
     """A validated microgrid description. Construct it with :func:`load_grid` or
     :func:`parse_grid`; every instance is internally consistent."""
-
-    model_config = _FROZEN
 
     name: _Name = Field(min_length=1, description="short name of the grid")
     description: str = Field("", max_length=10 * MAX_NAME_CHARS)
@@ -445,16 +453,16 @@ class FieldView:
 
     def number(self, *path: Any) -> float | None:
         """The finite number at ``path``, or None."""
-        return _finite(self.value(*path))
+        return _finite(_plain(self.value(*path)))
 
     def number_or(self, default: float, *path: Any) -> float | None:
         """The finite number at ``path``; ``default`` when an optional key is absent."""
         v = self._get(path)
-        return default if v is _ABSENT else _finite(v)
+        return default if v is _ABSENT else _finite(_plain(v))
 
     def integer(self, *path: Any) -> int | None:
         """The integer at ``path``, or None."""
-        v = self.value(*path)
+        v = _plain(self.value(*path))
         return v if isinstance(v, int) and not isinstance(v, bool) else None
 
     def count(self, *path: Any) -> int:

@@ -40,7 +40,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from dcmg.errors import ScenarioError
 from dcmg.physics.grid import (
@@ -50,13 +50,12 @@ from dcmg.physics.grid import (
     FieldView,
     Grid,
     Range,
+    Record,
     range_key,
     read_toml_file,
     read_toml_text,
     shown,
 )
-
-_FROZEN = ConfigDict(frozen=True, extra="forbid")
 
 #: The longest scenario [s]: the one-hour soak.
 MAX_DURATION_S = 3600.0
@@ -92,19 +91,17 @@ def _q(key: str, default: Any, description: str) -> Any:
     return SCENARIO_RANGES[key].field(default, description)
 
 
-class Scales(BaseModel):
+class Scales(Record):
     """Scale factors of the grid's nominal ZIP loads."""
 
-    model_config = _FROZEN
     Z: float = _q("initial.Z", 1.0, "scale of the constant-impedance loads")
     I: float = _q("initial.I", 1.0, "scale of the constant-current loads")
     P: float = _q("initial.P", 1.0, "scale of the constant-power loads")
 
 
-class Event(BaseModel):
+class Event(Record):
     """One timed change: load scales, a converter, a line or a current disturbance."""
 
-    model_config = _FROZEN
     t_s: float = _q("event.t_s", ..., "event time [s]")
     dgs: Literal["all"] | tuple[int, ...] = "all"
     Z: float | None = _q("event.Z", None, "new scale of the constant-impedance loads")
@@ -128,10 +125,9 @@ class Event(BaseModel):
         )
 
 
-class Scenario(BaseModel):
+class Scenario(Record):
     """A validated scenario: a duration, the initial load scales and timed events."""
 
-    model_config = _FROZEN
     name: str = Field(min_length=1, max_length=MAX_NAME_CHARS)
     description: str = Field("", max_length=10 * MAX_NAME_CHARS)
     duration_s: float = _q("duration_s", ..., "length of the run [s]")

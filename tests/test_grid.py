@@ -265,3 +265,67 @@ L_H = 0.001
 def test_load_envelope_below_the_nominal_power_is_refused(default_grid_data):
     default_grid_data.setdefault("design", {})["load_envelope"] = {"power_max": 0.5}
     _expect(default_grid_data, "power_max", "0.5")
+
+
+def test_numpy_numbers_are_plain_numbers(default_grid_data):
+    import numpy as np
+
+    default_grid_data["dg"][0]["id"] = np.int64(1)
+    default_grid_data["dg"][0]["C_t_F"] = np.float32(0.0025)
+    default_grid_data["line"][0]["from"] = np.int64(1)
+    grid = parse_grid(default_grid_data)
+    assert type(grid.dg[0].id) is int and type(grid.dg[0].C_t_F) is float
+    default_grid_data["dg"][0]["C_t_F"] = np.float64("nan")
+    _expect(
+        default_grid_data,
+        "[[dg]] #1 (id 1) C_t_F: expected a value in [1e-09, 10] F, found np.float64(nan) F",
+    )
+
+
+def test_booleans_and_strings_are_not_numbers(default_grid_data):
+    default_grid_data["dg"][0]["rating_W"] = True
+    default_grid_data["dg"][1]["rating_W"] = "800"
+    _expect(
+        default_grid_data,
+        "[[dg]] #1 (id 1) rating_W: expected a number in [1, 1e+08] W, found True (bool)",
+        "[[dg]] #2 (id 2) rating_W: expected a number in [1, 1e+08] W, found '800' (str)",
+    )
+
+
+def test_with_design_validates_the_changed_grid():
+    from dcmg.physics.grid import with_design
+
+    grid = builtin_grid()
+    hard = with_design(grid, graph="hard")
+    assert hard.design.graph == "hard" and grid_hash(hard) == grid_hash(grid)
+    with pytest.raises(GridConfigError, match="whole multiple of control_period_s"):
+        with_design(grid, consensus_period_s=0.0025)
+    with pytest.raises(
+        GridConfigError, match=r"design\.gamma_bar: expected a value in \[1e-06, 1e\+09\], found inf"
+    ):
+        with_design(grid, gamma_bar=math.inf)
+
+
+def test_ranges_print_and_state_their_bounds(capsys):
+    from dcmg.cli import main
+    from dcmg.physics.grid import GRID_RANGES, Range
+    from dcmg.physics.scenario import SCENARIO_RANGES
+
+    assert main(["grid", "ranges"]) == 0
+    out = capsys.readouterr().out
+    for key, rng in [*GRID_RANGES.items(), *SCENARIO_RANGES.items()]:
+        assert any(key in line and line.rstrip().endswith(str(rng)) for line in out.splitlines()), key
+    volts = Range(0.0, 1500.0, "V", low_open=True)
+    assert str(volts) == "(0, 1500] V" and volts.expected() == "a value in (0, 1500] V"
+    assert [volts.contains(v) for v in (0.0, 1e-9, 1500.0, 1500.1, math.nan, math.inf, True, "1")] == [
+        False,
+        True,
+        True,
+        False,
+        False,
+        False,
+        False,
+        False,
+    ]
+    ids = Range(1, 64, integer=True)
+    assert str(ids) == "[1, 64]" and [ids.contains(v) for v in (1, 64, 65, 2.0)] == [True, True, False, False]

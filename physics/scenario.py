@@ -116,7 +116,7 @@ class Event(Record):
     @field_validator("dgs", mode="before")
     @classmethod
     def _dg_ids(cls, value: Any) -> Any:
-        if value == "all" or (
+        if (isinstance(value, str) and value == "all") or (
             isinstance(value, list | tuple) and value and all(_DG_ID.contains(v) for v in value)
         ):
             return tuple(value) if isinstance(value, list) else value

@@ -53,6 +53,22 @@ from dcmg.physics.model import FloatArray
 
 
 @dataclass(frozen=True)
+class GainSearch:
+    """The (k_P, k_I) search, in the grid's own units (:func:`gain_units`).
+
+    k_P = s · k_ref and k_I = k_P · r · ω_ref, with s and r searched on a log scale: a
+    coarse scan of s, then of r, then log-halving steps around the best point.
+    """
+
+    scales: tuple[float, ...] = tuple(2.0**k for k in range(-6, 4))
+    """s = k_P / k_ref of the coarse scan."""
+    zero_ratios: tuple[float, ...] = (0.0625, 0.125, 0.25, 0.5, 1.0)
+    """r = (k_I / k_P) / ω_ref: the PI zero against the voltage loop's integral pole."""
+    refine_steps: int = 3
+    """Log-halving steps of the local refinement (each tries ×2^(±1/2^k) in s and in r)."""
+
+
+@dataclass(frozen=True)
 class SecondaryOptions:
     control_period_s: float
     consensus_period_s: float
@@ -62,17 +78,7 @@ class SecondaryOptions:
     cost_weight: float = 1.0
     """w_c: weight of the communication cost Σ c_l a_l against c_γ γ²."""
     performance: Performance = field(default_factory=Performance)
-    gain_candidates: tuple[tuple[float, float], ...] = (
-        (5.0, 50.0),
-        (5.0, 100.0),
-        (10.0, 100.0),
-        (10.0, 200.0),
-        (15.0, 100.0),
-        (15.0, 200.0),
-        (20.0, 200.0),
-    )
-    """(k_P [V/pu], k_I [V/(pu·s)]) tried on the full candidate graph; the one with the
-    fastest sampled-data decay (mesh modes apart) is kept."""
+    search: GainSearch = field(default_factory=lambda: GainSearch())
 
 
 @dataclass(frozen=True)
@@ -217,53 +223,127 @@ RICCATI_MARGIN = 1e-6
 THETA_LADDER = (0.5, 0.4, 0.3, 0.2, 0.1)
 """Dead-zone sectors tried, in order, after the local design's θ: a smaller θ certifies a
 smaller command region (headroom / (1 − θ)) but weighs less on the LMI."""
-LAMBDA_GRID = (1.0, 10.0, 100.0, 1000.0, 10000.0)
-TAU_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+LOG10_LAMBDA = (-2.0, 6.0)
+LOG10_TAU = (-4.0, 6.0)
+"""Decades searched for the uniform CPL (λ) and dead-zone (τ) multipliers. They scale with
+the filters (τ with the inverse square of L_t through B_φ = 1/L_t): the built-in grid
+certifies near τ = 1e-1, a grid of 2 mH filters needs τ ≈ 1e4."""
+GAMMA_SQ_MAX = 1e6
+"""Largest γ² the search accepts: a weak L2 bound still certifies stability of the region."""
 
 
-def certify_layer(net: ExtendedNetwork, a: FloatArray, theta: float, gamma_sq_max: float = 1e4):
+def feasible_multipliers(
+    net: ExtendedNetwork, a: FloatArray, theta: float, fine: bool, gamma_sq_max: float = GAMMA_SQ_MAX
+) -> tuple[float, float] | None:
+    """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: the first
+    feasible point of a 100×-step grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then
+    (when ``fine``) of the 10×-step points between."""
+
+    def feasible(pair: tuple[float, float]) -> bool:
+        lam, tau = np.full(net.N, 10.0 ** pair[0]), np.full(net.N, 10.0 ** pair[1])
+        return riccati_storage(net, a, lam, tau, gamma_sq_max, theta) is not None
+
+    return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,))
+
+
+def largest_theta(
+    net: ExtendedNetwork, a: FloatArray, ladder: tuple[float, ...]
+) -> tuple[float, tuple[float, float]] | None:
+    """(θ, feasible multipliers) for the largest θ of the descending ``ladder`` that has a
+    storage, or None. Feasibility is monotone in θ (a smaller θ is a narrower dead-zone
+    sector), so the ladder is bisected on the coarse grid; the fine grid is tried only for the
+    smallest θ when the coarse one finds nothing there."""
+    last = len(ladder) - 1
+    found = feasible_multipliers(net, a, ladder[last], fine=False) or feasible_multipliers(
+        net, a, ladder[last], fine=True
+    )
+    if found is None:
+        return None
+    lo, hi, best = -1, last, found  # ladder[hi] is feasible, ladder[lo] is not (or lo = −1)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        pair = feasible_multipliers(net, a, ladder[mid], fine=False)
+        lo, hi, best = (lo, mid, pair) if pair is not None else (mid, hi, best)
+    return ladder[hi], best
+
+
+def certify_layer(
+    net: ExtendedNetwork,
+    a: FloatArray,
+    theta: float,
+    start: tuple[float, float] | None = None,
+    gamma_sq_max: float = GAMMA_SQ_MAX,
+):
     """(P, λ, τ, γ²) with the smallest γ² found, or None.
 
-    Multipliers: uniform λ and τ from a log grid; γ² is bisected coarsely (log scale) for
-    each pair that beats the best so far and finely for the best one. A full SDP over
-    P, λ, τ gives a slightly smaller γ on small grids but its cost grows with the sixth
-    power of the state dimension (Clarabel: 0.8 s at 4 DGs, 43 s at 8 DGs)."""
+    Multipliers are uniform over the DGs and searched on a log scale from a feasible
+    ``start`` (by default :func:`feasible_multipliers`): a pattern search around the best
+    pair at 10×, √10× and ∜10× steps, each pair bisecting γ² only when it beats the incumbent
+    by one coarse step (one Riccati equation to find out). A full SDP over P, λ, τ gives a
+    slightly smaller γ on small grids but its cost grows with the sixth power of the state
+    dimension.
+    """
     N = net.N
 
-    def bisect(lam: FloatArray, tau: FloatArray, lo: float, hi: float, steps: int) -> float:
-        for _ in range(steps):  # log scale; hi stays feasible
-            mid = 0.5 * (lo + hi)
-            if riccati_storage(net, a, lam, tau, float(np.exp(mid)), theta) is None:
-                lo = mid
-            else:
-                hi = mid
-        return hi
+    def feasible(log_lam: float, log_tau: float, log_g: float) -> bool:
+        lam, tau = np.full(N, 10.0**log_lam), np.full(N, 10.0**log_tau)
+        return riccati_storage(net, a, lam, tau, float(np.exp(log_g)), theta) is not None
 
-    # Incumbent search: a pair is bisected only if it beats the best γ² so far by one
-    # coarse step (one Riccati equation to find out), so most pairs cost a single solve.
     bottom, top = np.log(1e-6), np.log(gamma_sq_max)
     step = (top - bottom) / 2**8
-    best = None
-    hi = top + step
-    for lam_v in LAMBDA_GRID:
-        for tau_v in TAU_GRID:
-            lam, tau = np.full(N, lam_v), np.full(N, tau_v)
-            if riccati_storage(net, a, lam, tau, float(np.exp(hi - step)), theta) is None:
-                continue
-            hi = _coarse_bisect(bisect, lam, tau, bottom, hi - step, step)
-            best = (lam, tau)
-    if best is None:
+
+    def smallest(pair: tuple[float, float], lo: float, hi: float, steps: int) -> float:
+        for _ in range(steps):  # log scale; hi stays feasible
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if not feasible(*pair, mid) else (lo, mid)
+        return hi
+
+    start = start or feasible_multipliers(net, a, theta, fine=True, gamma_sq_max=gamma_sq_max)
+    if start is None:
         return None
-    lam, tau = best
-    g = float(np.exp(bisect(lam, tau, hi - step, hi, 12)))
+    best, hi = start, _coarse_bisect(lambda lo, h, n: smallest(start, lo, h, n), bottom, top, step)
+    for delta in (1.0, 0.5, 0.25):
+        moved = True
+        while moved:
+            moved = False
+            for pair in _neighbours(best, delta):
+                if feasible(*pair, hi - step):
+                    best, hi, moved = (
+                        pair,
+                        _coarse_bisect(
+                            lambda lo, h, n, p=pair: smallest(p, lo, h, n), bottom, hi - step, step
+                        ),
+                        True,
+                    )
+    g = float(np.exp(smallest(best, hi - step, hi, 12)))
+    lam, tau = np.full(N, 10.0 ** best[0]), np.full(N, 10.0 ** best[1])
     return riccati_storage(net, a, lam, tau, g, theta), lam, tau, g
 
 
-def _coarse_bisect(bisect, lam, tau, bottom: float, feasible: float, step: float) -> float:
+def _first_feasible(feasible, lam_range, tau_range, spacings: tuple[float, ...]):
+    """The first feasible (log10 λ, log10 τ) of a grid with 10^2 steps, then (spacing 1.0) of
+    the 10× points between."""
+    for spacing in spacings:
+        for log_tau in np.arange(tau_range[0], tau_range[1] + 1e-9, spacing):
+            for log_lam in np.arange(lam_range[0], lam_range[1] + 1e-9, spacing):
+                if (spacing == 1.0 and log_tau % 2 == 0 and log_lam % 2 == 0) or not feasible(
+                    (float(log_lam), float(log_tau))
+                ):
+                    continue
+                return float(log_lam), float(log_tau)
+    return None
+
+
+def _neighbours(pair: tuple[float, float], delta: float) -> list[tuple[float, float]]:
+    lam, tau = pair
+    return [(lam + d1 * delta, tau + d2 * delta) for d1 in (-1, 0, 1) for d2 in (-1, 0, 1) if d1 or d2]
+
+
+def _coarse_bisect(smallest, bottom: float, feasible: float, step: float) -> float:
     """Smallest point of the coarse grid (spacing ``step`` from ``bottom``) at or below the
     feasible log γ² where the storage exists."""
     steps = max(0, int(np.ceil(np.log2(max((feasible - bottom) / step, 1.0)))))
-    return bisect(lam, tau, feasible - step * 2**steps, feasible, steps)
+    return smallest(feasible - step * 2**steps, feasible, steps)
 
 
 def _gramians(net: ExtendedNetwork, a: FloatArray, observability: bool):
@@ -438,19 +518,52 @@ def minimum_spanning_tree(N: int, links: tuple[tuple[int, int], ...], costs: Flo
     return a
 
 
-def choose_gains(
-    build, weights: FloatArray, control_period_s: float, n_c: int, candidates: tuple[tuple[float, float], ...]
-) -> tuple[SecondaryGains, float]:
-    """The candidate (k_P, k_I) with the fastest sampled-data decay at the nominal loads
-    (mesh modes apart) among those that stay stable over the whole load envelope; when none
-    does, the one with the best worst case. Returns the gains and their nominal decay [1/s]."""
-    scored = []
-    for k_P, k_I in candidates:
-        gains = SecondaryGains(k_P, k_I)
-        nominal, worst = envelope_decays_per_s(build(gains), weights, gains, control_period_s, n_c)
-        scored.append((worst >= 0.0, nominal if worst < 0.0 else worst, nominal, gains))
-    _, _, nominal, gains = min(scored, key=lambda t: (t[0], t[1]))
-    return gains, nominal
+def gain_units(
+    local: tuple[LocalDesign, ...], plants: tuple[DGPlant, ...], R_line_ohm: FloatArray, L_line_H: FloatArray
+) -> tuple[float, float]:
+    """(k_ref [V/pu], ω_ref [1/s]): the grid's own scale for the sharing layer's gains.
+
+    A reference shift δ on one end of a line drives a circulating current δ / Z_l(jω) at the
+    frequencies the voltage loops follow, so a per-unit gain k_P moves the per-unit current
+    by k_P / (|Z_l(jω_v)| P_n): k_ref = median over lines of |R_l + jω_v L_l| times the median
+    rated current, with ω_v the median voltage-loop pole magnitude. ω_ref is the median of the
+    slowest local pole (the voltage loops' integral action), the scale of the PI zero. On the
+    built-in grid k_ref ≈ 39 V/pu (inductive lines); on a grid of resistive µH lines it is the
+    line resistance times the rating (≈ 6.5 V/pu on the Tucci-style grid).
+    """
+    poles = [np.abs(d.poles_per_s) for d in local]
+    w_v = float(np.median([np.median(p) for p in poles]))
+    w_ref = float(np.median([p.min() for p in poles]))
+    Z = np.abs(np.asarray(R_line_ohm) + 1j * w_v * np.asarray(L_line_H))
+    P_n = float(np.median([p.rated_current_A for p in plants]))
+    return float(np.median(Z)) * P_n, w_ref
+
+
+def fit_gains(
+    evaluate, k_ref: float, w_ref: float, search: GainSearch
+) -> tuple[SecondaryGains, float, float]:
+    """The gains whose sampled loop decays fastest at the worst end of the load envelope.
+
+    ``evaluate(gains) -> (nominal, worst)`` decay [1/s]. Unstable gains rank after every
+    stable one, by how unstable they are. Returns (gains, nominal, worst).
+    """
+    seen: dict[tuple[float, float], tuple[float, float]] = {}
+
+    def key(s: float, r: float) -> tuple[bool, float]:
+        if (s, r) not in seen:
+            seen[(s, r)] = evaluate(SecondaryGains(k_ref * s, k_ref * s * w_ref * r))
+        worst = seen[(s, r)][1]
+        return (worst >= 0.0, worst)
+
+    r = search.zero_ratios[len(search.zero_ratios) // 2]
+    s = min(search.scales, key=lambda x: key(x, r))
+    r = min(search.zero_ratios, key=lambda x: key(s, x))
+    for k in range(1, search.refine_steps + 1):
+        f = 2.0 ** (1.0 / 2**k)
+        s = min((s / f, s, s * f), key=lambda x: key(x, r))
+        r = min((r / f, r, r * f), key=lambda x: key(s, x))
+    nominal, worst = seen[(s, r)]
+    return SecondaryGains(k_ref * s, k_ref * s * w_ref * r), nominal, worst
 
 
 def design_secondary(
@@ -491,27 +604,40 @@ def design_secondary(
         )
 
     # gains for every candidate link, topology for those gains, gains again for the topology
-    T, cands = options.control_period_s, options.gain_candidates
-    gains, _ = choose_gains(build, np.ones(len(candidates)), T, n_c, cands)
+    T = options.control_period_s
+    k_ref, w_ref = gain_units(local, plants, R_line_ohm, L_line_H)
+
+    def fit(links, weights):
+        def evaluate(g: SecondaryGains) -> tuple[float, float]:
+            return envelope_decays_per_s(build(g, links), weights, g, T, n_c)
+
+        return fit_gains(evaluate, k_ref, w_ref, options.search)
+
+    gains, _, worst = fit(candidates, np.ones(len(candidates)))
+    if worst >= 0.0:
+        raise InfeasibleDesign(
+            f"secondary layer: no gains keep the sampled loop stable over the load envelope on the full "
+            f"candidate graph (best worst-case decay {worst:+.4g} 1/s, expected < 0; searched k_P = "
+            f"{k_ref * min(options.search.scales):.3g} … {k_ref * max(options.search.scales):.3g} V/pu)"
+        )
     costs = np.array([link_cost[i, j] + link_cost[j, i] for i, j in candidates])
     a = select_topology(build(gains), costs, gains, options, n_c)
     keep = a > 0
     links = tuple(c for c, k in zip(candidates, keep, strict=True) if k)
     weights = a[keep]
-    gains, _ = choose_gains(lambda g: build(g, links), weights, T, n_c, cands)
+    gains, _, _ = fit(links, weights)
     final_net = scaled(build(gains, links))
     thetas = (options.theta, *(t for t in THETA_LADDER if t < options.theta))
-    for theta in thetas:
-        sol = certify_layer(final_net, weights, theta)
-        if sol is not None:
-            break
-    else:
+    found = largest_theta(final_net, weights, thetas)
+    sol = None if found is None else certify_layer(final_net, weights, found[0], start=found[1])
+    if sol is None:
         raise InfeasibleDesign(
             f"secondary layer: no storage and multipliers certify the selected topology {links} "
-            f"over the load envelope (uniform λ ∈ {LAMBDA_GRID}, τ ∈ {TAU_GRID}, γ² ≤ 1e4, "
-            f"dead-zone sector θ ∈ {thetas})"
+            f"over the load envelope (uniform λ ∈ 1e{LOG10_LAMBDA[0]:g} … 1e{LOG10_LAMBDA[1]:g}, "
+            f"τ ∈ 1e{LOG10_TAU[0]:g} … 1e{LOG10_TAU[1]:g}, γ² ≤ {GAMMA_SQ_MAX:g}, dead-zone sector θ ∈ {thetas})"
         )
     P, lam, tau, g = sol
+    theta = found[0]
     phys = build(gains, links)
     total, controllable = sampled_decay_per_s(phys, weights, gains, options.control_period_s, n_c)
     return SecondaryDesign(

@@ -11,6 +11,7 @@ import pytest
 from dcmg.design.certificate import certify
 from dcmg.design.extended import SecondaryGains, build_extended, classify_modes
 from dcmg.design.pipeline import run_design, sharing_layer
+from dcmg.design.secondary import envelope_decays_per_s
 from dcmg.physics.grid import builtin_grid
 
 
@@ -25,9 +26,16 @@ def test_default_design_certifies_the_sharing_layer(result):
     names = [c.name for c in cert.checks if c.name.startswith("sharing layer")]
     assert len(names) == 9  # incl. the sampled loop at both ends of the load envelope
     assert result.secondary is not None and len(result.secondary.links) >= 3
-    # every mode the nodes can move is faster than −10 1/s, in continuous time and sampled
-    # (−21 1/s before the layer gains had to hold over the whole load envelope: docs/theory.md §6.0)
-    assert cert.slowest_controllable_pole_per_s <= -10.0
+    # the gains are fitted for the worst end of the load envelope: there, every mode the nodes
+    # can move decays faster than −10 1/s in the sampled loop (−6.4 1/s with the fixed
+    # (10, 100) of the earlier candidate list); at nominal load, faster than −9.5 1/s in
+    # continuous time and −10 1/s sampled
+    sec = result.secondary
+    T_s = result.grid.design.control_period_s
+    n_c = round(result.grid.design.consensus_period_s / T_s)
+    _, worst = envelope_decays_per_s(sec.network, sec.weights, sec.gains, T_s, n_c)
+    assert worst <= -10.0
+    assert cert.slowest_controllable_pole_per_s <= -9.5
     assert cert.sharing_sampled_decay_per_s <= -10.0
 
 

@@ -143,10 +143,7 @@ def run_design(
         seconds["load envelope"] = clock() - t
         report("load envelope", 1, 1)
     t = clock()
-    local: list[LocalDesign] = []
-    for k, plant in enumerate(plants):
-        local.append(design_local(plant, lopts))
-        report("local LMIs", k + 1, len(plants))
+    local, lopts = design_locals(plants, lopts, lambda done: report("local LMIs", done, len(plants)))
     seconds["local LMIs"] = clock() - t
 
     t = clock()
@@ -187,6 +184,40 @@ def run_design(
         secondary=secondary,
         stage_seconds=seconds,
     )
+
+
+LOCAL_THETA_LADDER = (0.5, 0.3)
+"""Regional dead-zone sectors tried, in order, after the configured one when a DG's local
+LMI has no anti-windup gain for it: a smaller θ certifies a smaller command region
+(headroom / (1 − θ)), measured necessary at a 0.1 ms control period (ω_n = 2.5 krad/s)."""
+
+
+def design_locals(
+    plants: tuple[DGPlant, ...], options: LocalOptions, progress: Callable[[int], None]
+) -> tuple[list[LocalDesign], LocalOptions]:
+    """Every DG's local design at one dead-zone sector θ: the configured one, else the first
+    of :data:`LOCAL_THETA_LADDER` below it that certifies every DG.
+
+    Raises
+    ------
+    InfeasibleDesign
+        From the smallest θ tried, naming the DG that fails.
+    """
+    ladder = (options.saturation_theta, *(t for t in LOCAL_THETA_LADDER if t < options.saturation_theta))
+    for theta in ladder[:-1]:
+        try:
+            return _locals_at(plants, replace(options, saturation_theta=theta), progress)
+        except InfeasibleDesign:
+            continue
+    return _locals_at(plants, replace(options, saturation_theta=ladder[-1]), progress)
+
+
+def _locals_at(plants, options: LocalOptions, progress) -> tuple[list[LocalDesign], LocalOptions]:
+    local = []
+    for plant in plants:
+        local.append(design_local(plant, options))
+        progress(len(local))
+    return local, options
 
 
 def sharing_layer(

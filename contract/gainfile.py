@@ -149,7 +149,10 @@ def decode(data: bytes, *, node_id: int | None = None, grid_hash: str | None = N
     claimed = raw.pop("sha256", None)
     if not isinstance(claimed, str):
         raise GainFileError("checksum", "gain file: missing sha256 field")
-    actual = hashlib.sha256(_canonical(raw)).hexdigest()
+    try:
+        actual = hashlib.sha256(_canonical(raw)).hexdigest()
+    except UnicodeEncodeError as exc:  # a "\ud800"-style escape: JSON, but not Unicode text
+        raise GainFileError("format", f"gain file: text that is not valid Unicode: {exc}") from exc
     if claimed != actual:
         raise GainFileError(
             "checksum", f"gain file: checksum mismatch (file says {claimed[:16]}…, content is {actual[:16]}…)"

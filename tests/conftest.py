@@ -1,15 +1,24 @@
-"""Shared fixtures."""
+"""Shared fixtures, and a guard that fails any test leaving processes or threads behind."""
 
 from __future__ import annotations
 
 import copy
+import os
+import signal
+import threading
 import tomllib
 from importlib import resources
 from pathlib import Path
 
 import pytest
 
+from tests.harness import wait_for
+
 DATA = Path(__file__).parent / "data"
+
+#: How long a test's leftovers may take to finish after it returns [s]: a process that was
+#: signalled but not waited for, a thread that was told to stop but not joined.
+LEAK_GRACE_S = 20.0
 
 
 @pytest.fixture
@@ -17,3 +26,56 @@ def default_grid_data() -> dict:
     """The built-in default grid as a freshly parsed (mutable) TOML table."""
     text = resources.files("dcmg.physics.grids").joinpath("paper_4dg.toml").read_text(encoding="utf-8")
     return copy.deepcopy(tomllib.loads(text))
+
+
+def child_pids() -> set[int]:
+    """Living child processes of this process, from /proc (zombies have ended: not counted)."""
+    me = os.getpid()
+    pids = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # it ended while we looked
+            continue
+        state, ppid = text.rsplit(")", 1)[1].split()[:2]  # the name in (…) may hold spaces
+        if int(ppid) == me and state != "Z":
+            pids.add(int(stat.parent.name))
+    return pids
+
+
+def live_threads() -> set[threading.Thread]:
+    """Running non-daemon threads: each would keep the interpreter from exiting."""
+    return {t for t in threading.enumerate() if t.is_alive() and not t.daemon}
+
+
+@pytest.fixture(autouse=True)
+def no_leaks(request):
+    """Fail the test if it leaves child processes or non-daemon threads running.
+
+    Whatever was running before the test (module fixtures' processes, say) is not its
+    doing. Leftovers get :data:`LEAK_GRACE_S` to finish; what still runs then is killed
+    (children, by pid) so the next test starts clean, and the test errors naming it.
+    """
+    pids, threads = child_pids(), live_threads()
+    yield
+
+    def leftovers() -> tuple[set[int], set[threading.Thread]]:
+        return child_pids() - pids, live_threads() - threads
+
+    try:
+        wait_for(lambda: leftovers() == (set(), set()), "leftovers to end", timeout_s=LEAK_GRACE_S)
+    except AssertionError:
+        procs, stray = leftovers()
+        for pid in procs:
+            _kill(pid)
+        names = sorted(t.name for t in stray)
+        pytest.fail(f"{request.node.nodeid} left running: child processes {sorted(procs)}, threads {names}")
+
+
+def _kill(pid: int) -> None:
+    """SIGKILL one leaked child and reap it (it may have ended meanwhile)."""
+    try:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    except (ProcessLookupError, ChildProcessError):
+        pass

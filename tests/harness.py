@@ -1,10 +1,35 @@
-"""A tester that drives nodes by message and signal names over a python-can bus."""
+"""Test helpers: a tester that drives nodes by message and signal names over a python-can
+bus, and :func:`wait_for`, which waits on a condition instead of sleeping."""
 
 from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import TypeVar
 
 import can
 
 from dcmg.contract.wire import Frame, Wire
+
+T = TypeVar("T")
+
+#: How long :func:`wait_for` waits by default [s]. Generous on purpose: it bounds a hang on a
+#: loaded machine; a healthy run meets the condition far sooner and never waits this long.
+WAIT_S = 60.0
+
+
+def wait_for(condition: Callable[[], T], what: str, timeout_s: float = WAIT_S, poll_s: float = 0.01) -> T:
+    """Return ``condition()``'s first truthy value, polled every ``poll_s`` [s].
+
+    The outcome depends only on the condition, never on how long it took: the deadline
+    ``timeout_s`` [s] only turns a hang into a failure that says ``what`` was awaited.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not (value := condition()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(poll_s)
+    return value
 
 
 class Tester:

@@ -70,9 +70,12 @@ def test_certificate_rejects_optimistic_indices(default_design):
     optimistic = tuple(dataclasses.replace(d, rho=d.rho * np.array([5.0, 1.0])) for d in result.local)
     cert = certify(dataclasses.replace(result, local=optimistic), samples=SAMPLES)
     failed = [c.name for c in cert.failures()]
-    assert any("local LMI" in n for n in failed)
-    assert any("sampled dissipation" in n for n in failed)
-    assert any("DC consistency" in n for n in failed) or any("sampled" in n for n in failed)
+    # Five times the line-port index is claimed for every DG: the LMI re-check and the
+    # independent sampled dissipation inequality must each refuse every one of them.
+    for plant in result.plants:
+        mine = [n for n in failed if n.startswith(f"{plant.name}:")]
+        assert any("local LMI" in n for n in mine), (plant.name, failed)
+        assert any("sampled dissipation" in n for n in mine), (plant.name, failed)
 
 
 def test_certificate_rejects_an_optimistic_gamma(default_design):

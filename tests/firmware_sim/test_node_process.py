@@ -5,33 +5,46 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
+import threading
 
+import can
 import pytest
 
 from dcmg.contract.gainfile import encode
+from dcmg.contract.wire import Wire
+from dcmg.runtime.loopback import Hub
 from tests.firmware_sim.conftest import make_gains
+from tests.harness import wait_for
+
+
+@pytest.fixture
+def hub(tmp_path):
+    """A loopback hub in this process, so the test sees what the node process sends."""
+    h = Hub(str(tmp_path / "can.sock"))
+    t = threading.Thread(target=h.serve, daemon=True)
+    t.start()
+    yield h
+    h.stop()
+    t.join(timeout=5)
+
+
+def _status_seen(bus: can.BusABC, wire: Wire) -> bool:
+    """True once a DG1_Status frame (the node's idle heartbeat) has arrived."""
+    while (raw := bus.recv(0.1)) is not None:
+        frame = wire.decode(raw)
+        if frame is not None and frame.name == "DG1_Status":
+            return True
+    return False
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_node_process_stops_cleanly(tmp_path, sig):
+def test_node_process_stops_cleanly(tmp_path, hub, sig):
     gains = tmp_path / "node1.json"
     gains.write_bytes(encode(make_gains()))
+    watcher = can.Bus(interface="dcmg-loopback", channel=hub.channel)
+    node = ["node", "--id", "1", "--gains", str(gains), "--interface", "dcmg-loopback"]
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "dcmg",
-            "node",
-            "--id",
-            "1",
-            "--gains",
-            str(gains),
-            "--interface",
-            "virtual",
-            "--channel",
-            "solo",
-        ],
+        [sys.executable, "-m", "dcmg", *node, "--channel", hub.channel],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -39,12 +52,16 @@ def test_node_process_stops_cleanly(tmp_path, sig):
     try:
         line = proc.stdout.readline()
         assert line.startswith("node 1: READY"), line
-        time.sleep(0.2)
+        # Stop it inside its main loop: it beats while it waits for the plant's first tick.
+        wire = Wire()
+        wait_for(lambda: _status_seen(watcher, wire), "the node's heartbeat on the bus")
         proc.send_signal(sig)
-        _out, err = proc.communicate(timeout=20)
+        _out, err = proc.communicate(timeout=60)
     finally:
+        watcher.shutdown()
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
     assert proc.returncode == 0, err
     assert "node 1: stopped after" in err
 

@@ -12,6 +12,11 @@ import can
 import pytest
 
 from dcmg.runtime.loopback import Hub
+from tests.harness import wait_for
+
+#: Receive timeout [s]: a frame normally arrives in microseconds; the bound only stops a
+#: hang on a loaded machine, so it is generous. No test waits for a frame that must not come.
+RECV_S = 30.0
 
 
 @pytest.fixture
@@ -37,11 +42,14 @@ def test_frames_reach_other_clients_with_receive_timestamps(hub):
     try:
         before = time.time()
         a.send(_msg(0x123, b"\x01\x02\x03"))
-        got = b.recv(2.0)
+        got = b.recv(RECV_S)
         assert got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02\x03" and got.is_rx
         assert before <= got.timestamp <= time.time()
         assert got.channel == "bus"
-        assert a.recv(0.2) is None  # no echo by default
+        # No echo by default: b's reply is the first frame a gets. An echo of a's own frame
+        # would have been queued for a before it, as the hub forwards in one total order.
+        b.send(_msg(0x124))
+        assert a.recv(RECV_S).arbitration_id == 0x124
     finally:
         a.shutdown()
         b.shutdown()
@@ -51,7 +59,7 @@ def test_echo_of_own_frames_is_marked_tx(hub):
     a = _bus(hub, receive_own_messages=True)
     try:
         a.send(_msg(0x10))
-        echo = a.recv(2.0)
+        echo = a.recv(RECV_S)
         assert echo.arbitration_id == 0x10 and echo.is_rx is False
     finally:
         a.shutdown()
@@ -62,8 +70,8 @@ def test_one_total_order_for_all_receivers(hub):
     try:
         for k in range(40):
             (s1 if k % 2 else s2).send(_msg(0x100 + k))
-        seq1 = [r1.recv(2.0).arbitration_id for _ in range(40)]
-        seq2 = [r2.recv(2.0).arbitration_id for _ in range(40)]
+        seq1 = [r1.recv(RECV_S).arbitration_id for _ in range(40)]
+        seq2 = [r2.recv(RECV_S).arbitration_id for _ in range(40)]
         assert seq1 == seq2
     finally:
         for b in (s1, s2, r1, r2):
@@ -75,7 +83,7 @@ def test_filters(hub):
     try:
         a.send(_msg(0x123))
         a.send(_msg(0x200))
-        assert b.recv(2.0).arbitration_id == 0x200
+        assert b.recv(RECV_S).arbitration_id == 0x200
     finally:
         a.shutdown()
         b.shutdown()
@@ -86,18 +94,20 @@ def test_slow_receiver_queue_is_bounded_and_drops_are_counted(hub):
     try:
         for k in range(5000):
             a.send(_msg(0x100, k.to_bytes(2, "little")))
-        time.sleep(0.5)
-        assert hub.dropped > 0
-        # every frame is either delivered or counted as dropped; the hub may still be
-        # forwarding when the sender is done (a loaded CI machine), so wait for the account
+        # Once the hub has read all 5000 frames, each is either queued for the slow
+        # receiver or counted as dropped: the account is final.
+        wait_for(lambda: hub.frames == 5000, "the hub to read the 5000 frames")
+        dropped = hub.dropped
+        assert dropped > 0  # 5000 frames against a 64-frame queue
         received = 0
-        deadline = time.monotonic() + 20.0
-        while received + hub.dropped < 5000 and time.monotonic() < deadline:
-            if slow.recv(0.05) is not None:
-                received += 1
-        while slow.recv(0.2) is not None:  # nothing may arrive beyond the 5000
+        while received + dropped < 5000:
+            got = slow.recv(RECV_S)
+            assert got is not None, f"{received} received + {dropped} dropped of 5000: frames lost"
             received += 1
-        assert received + hub.dropped == 5000
+        # Nothing beyond the 5000: a marker sent now, to the drained queue, comes next.
+        a.send(_msg(0x7FF))
+        assert slow.recv(RECV_S).arbitration_id == 0x7FF
+        assert hub.dropped == dropped
     finally:
         a.shutdown()
         slow.shutdown()
@@ -110,7 +120,7 @@ def test_fileno_signals_readable_data(hub):
     try:
         assert b.fileno() >= 0
         a.send(_msg(0x1))
-        ready, _, _ = select.select([b.fileno()], [], [], 2.0)
+        ready, _, _ = select.select([b.fileno()], [], [], RECV_S)
         assert ready and b.recv(0.0) is not None
     finally:
         a.shutdown()
@@ -138,18 +148,37 @@ def test_python_can_logger_records_from_the_hub(hub, tmp_path):
     log = tmp_path / "out.log"
     proc = subprocess.Popen(
         [sys.executable, "-m", "can.logger", "-i", "dcmg-loopback", "-c", hub.channel, "-f", str(log)],
-        stdout=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
     try:
-        time.sleep(2.0)  # python-can's logger imports slowly
+        wait_for(lambda: _running(proc) and hub.clients, "python-can's logger to connect to the hub")
         a = _bus(hub)
         for k in range(5):
             a.send(_msg(0x101 + k, b"\xaa"))
-        time.sleep(0.5)
+        # The logger buffers its file; frames after the five push them out to disk, so
+        # seeing them there means the logger has taken them off the bus.
+        wait_for(lambda: _pad(a) and _running(proc) and _count_aa(log) == 5, "the logger to write 5 frames")
         a.shutdown()
     finally:
         proc.send_signal(signal.SIGINT)  # the logger flushes its file on Ctrl-C
-        proc.wait(timeout=20)
-    lines = log.read_text().splitlines()
-    assert sum("#AA" in line for line in lines) == 5
+        _, err = proc.communicate(timeout=60)
+    lines = [line for line in log.read_text().splitlines() if "#AA" in line]
+    assert [line.split()[2] for line in lines] == [f"{0x101 + k:03X}#AA" for k in range(5)], err
+
+
+def _running(proc: subprocess.Popen) -> bool:
+    if proc.poll() is not None:
+        raise AssertionError(f"the logger exited with {proc.returncode}: {proc.stderr.read().decode()}")
+    return True
+
+
+def _pad(bus: can.BusABC) -> bool:
+    """Send 20 filler frames (0x7FF, 0xBB), enough to push the logger's file buffer out."""
+    for _ in range(20):
+        bus.send(_msg(0x7FF, b"\xbb"))
+    return True
+
+
+def _count_aa(log) -> int:
+    return log.read_text().count("#AA") if log.exists() else 0

@@ -26,7 +26,7 @@ def hub(tmp_path):
     t.start()
     yield h
     h.stop()
-    t.join(timeout=5)
+    t.join(timeout=RECV_S)
 
 
 def _bus(hub, **kw):
@@ -133,9 +133,10 @@ def test_lost_hub_raises_a_python_can_error(tmp_path):
     t.start()
     b = can.Bus(interface="dcmg-loopback", channel=h.channel)
     h.stop()
-    t.join(timeout=5)
+    t.join(timeout=RECV_S)
+    assert not t.is_alive()  # the hub has closed every client's socket
     with pytest.raises(can.CanOperationError):
-        b.recv(1.0)
+        b.recv(RECV_S)
     b.shutdown()
 
 

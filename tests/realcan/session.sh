@@ -1,0 +1,132 @@
+#!/usr/bin/env bash
+# The workload of the real-CAN tests: everything that has to run on the real Linux CAN
+# stack, done in one go because each VM boot is expensive. Runs inside the VM that
+# tools/realcan/vm-run.sh boots, or natively on a host that has vcan0 and vcan1
+# (pytest --realcan-native). The analysis is done by the tests afterwards, on the host, from
+# what this leaves in OUT:
+#
+#   candump.log                candump -L any over both buses during the socketcan run,
+#                              between a start and an end marker frame on each bus
+#   socketcan/, loopback/      the two `dcmg up` run folders (same gains, same scenario)
+#   filters/rcvlist_*          the kernel's receive lists while the socketcan run ticks
+#   missing.{out,err}          `dcmg up` on a socketcan channel that does not exist
+#   steps.tsv                  step, exit status, wall seconds (what the VM time went on)
+#
+#   session.sh OUT GAINS SCENARIO
+set -uo pipefail
+
+OUT="$1" GAINS="$2" SCENARIO="$3"
+# The marker frames that bracket the capture: an ID the DBC does not define, so they can
+# never be mistaken for the microgrid's own traffic. The tests strip exactly these.
+MARK_ID=7FF
+START_DATA=4443414E53545254 # "DCANSTRT"
+END_DATA=4443414E454E4420   # "DCANEND "
+WAIT_S=600                  # a bounded deadline for every wait: Python starts slowly here
+
+# numba's kernels were compiled on the host for a generic x86-64 into this folder; the
+# same CPU name here makes them valid, so no process compiles under emulation.
+export NUMBA_CACHE_DIR="$OUT/numba" NUMBA_CPU_NAME=generic
+export MPLBACKEND=Agg MPLCONFIGDIR="$OUT/mpl" # the guest's home is read-only
+export DCMG_NO_VIEWER=1
+
+say() { printf 'realcan session: %s\n' "$*"; }
+
+timed() {
+    # timed NAME COMMAND...: runs COMMAND, appends "NAME status seconds" to steps.tsv.
+    local name="$1" start=$SECONDS status
+    shift
+    say "step $name: $*"
+    "$@"
+    status=$?
+    printf '%s\t%s\t%s\n' "$name" "$status" "$((SECONDS - start))" >>"$OUT/steps.tsv"
+    say "step $name: status $status after $((SECONDS - start)) s"
+    return "$status"
+}
+
+wait_for() {
+    # wait_for WHAT COMMAND...: polls COMMAND until it succeeds, at most WAIT_S seconds.
+    local what="$1" deadline=$((SECONDS + WAIT_S))
+    shift
+    until "$@"; do
+        if [ "$SECONDS" -ge "$deadline" ]; then
+            say "gave up waiting for $what after ${WAIT_S}s"
+            return 1
+        fi
+        sleep 0.2
+    done
+}
+
+marker_seen() {
+    # marker_seen DATA: the marker frame is in candump.log on both buses.
+    grep -q "vcan0 $MARK_ID#$1" "$OUT/candump.log" && grep -q "vcan1 $MARK_ID#$1" "$OUT/candump.log"
+}
+
+send_markers() {
+    cansend vcan0 "$MARK_ID#$1" && cansend vcan1 "$MARK_ID#$1"
+}
+
+start_capture() {
+    # Line-buffered, so a marker is in the file as soon as candump has read it; a large
+    # receive buffer and -d, so a capture that could not keep up says so (DROPCOUNT lines).
+    stdbuf -oL candump -L -d -r 8388608 any >"$OUT/candump.log" 2>"$OUT/candump.err" &
+    CANDUMP_PID=$!
+    # A marker that came back proves the capture is listening on both buses.
+    wait_for "candump to listen on vcan0 and vcan1" bash -c \
+        "cansend vcan0 $MARK_ID#$START_DATA; cansend vcan1 $MARK_ID#$START_DATA; sleep 0.5; \
+         grep -q 'vcan0 $MARK_ID#$START_DATA' '$OUT/candump.log' && \
+         grep -q 'vcan1 $MARK_ID#$START_DATA' '$OUT/candump.log'"
+}
+
+stop_capture() {
+    # Frames are queued to candump in bus order, so once the end markers are in the file
+    # every frame of the run is too; only then is candump stopped.
+    send_markers "$END_DATA"
+    wait_for "candump to read the end markers" marker_seen "$END_DATA"
+    local status=$?
+    kill -TERM "$CANDUMP_PID" && wait "$CANDUMP_PID"
+    return "$status"
+}
+
+snapshot_filters() {
+    # The acceptance filters the nodes and the plant programmed, as the kernel holds them,
+    # taken once the plant ticks (its first PlantSync frame), which it does only after
+    # every node has reported; plant.json appears only when the run is over.
+    local run="$OUT/socketcan"
+    wait_for "the plant's first PlantSync frame" grep -q 'vcan0 080#' "$OUT/candump.log" || return 1
+    mkdir -p "$OUT/filters"
+    [ -e "$run/plant.json" ] && echo "plant.json existed already" >"$OUT/filters/late"
+    for f in /proc/net/can/rcvlist_*; do
+        cat "$f" >"$OUT/filters/$(basename "$f")"
+    done
+    say "kernel receive lists saved"
+}
+
+run_socketcan() {
+    start_capture || return 1
+    snapshot_filters &
+    local snap=$!
+    timed socketcan dcmg up --gains "$GAINS" --scenario "$SCENARIO" --interface socketcan \
+        --channel vcan1 --hil-channel vcan0 --out "$OUT/socketcan" \
+        >"$OUT/socketcan.out" 2>"$OUT/socketcan.err"
+    local status=$?
+    wait "$snap" || say "no filter snapshot"
+    stop_capture || return 1
+    return "$status"
+}
+
+main() {
+    mkdir -p "$OUT" "$MPLCONFIGDIR" || exit 1
+    : >"$OUT/steps.tsv"
+    local start=$SECONDS failed=0
+    run_socketcan || failed=1
+    timed loopback dcmg up --gains "$GAINS" --scenario "$SCENARIO" --out "$OUT/loopback" \
+        >"$OUT/loopback.out" 2>"$OUT/loopback.err" || failed=1
+    # Expected to fail: the tests check it fails the right way (error: and status 2).
+    timed missing-channel dcmg up --gains "$GAINS" --scenario "$SCENARIO" --interface socketcan \
+        --channel vcan9 --hil-channel vcan0 --out "$OUT/missing" >"$OUT/missing.out" 2>"$OUT/missing.err"
+    printf '%s\t%s\t%s\n' total "$failed" "$((SECONDS - start))" >>"$OUT/steps.tsv"
+    say "done after $((SECONDS - start)) s"
+    return "$failed"
+}
+
+main "$@"

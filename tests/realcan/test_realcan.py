@@ -1,0 +1,196 @@
+"""The microgrid on a real Linux CAN stack (vcan), checked on the host from what one session
+in the VM (or on a vcan host) left behind: the candump capture of both buses, the socketcan
+and loopback run folders, the kernel's receive lists, the error case."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pytest
+
+from tests.realcan.capture import END, START, launcher_log_counts, read_candump, read_rcvlist, read_steps
+
+pytestmark = pytest.mark.realcan
+
+DBC = Path(__file__).parents[2] / "dbc" / "microgrid.dbc"
+HIL, NET = "vcan0", "vcan1"
+DG_IDS = (1, 2, 3, 4)
+
+
+@pytest.fixture(scope="module")
+def db():
+    return cantools.database.load_file(str(DBC), strict=True)
+
+
+@pytest.fixture(scope="module")
+def capture(realcan):
+    return read_candump(realcan.out / "candump.log")
+
+
+@pytest.fixture(scope="module")
+def steps(realcan):
+    steps = read_steps(realcan.out / "steps.tsv")
+    for name, (status, seconds) in steps.items():
+        realcan.note(f"step {name}: status {status}, {seconds} s wall")
+    return steps
+
+
+def _frame_id(db, name: str) -> int:
+    return db.get_message_by_name(name).frame_id
+
+
+def test_guest_reports_kernel_and_links(realcan):
+    log = realcan.log
+    kernel = next((line for line in log.splitlines() if "realcan guest: kernel " in line), None)
+    if realcan.mode == "vm":
+        assert kernel is not None, f"no kernel line in the guest log:\n{log}"
+        realcan.note(kernel.removeprefix("realcan guest: "))
+        for dev in (HIL, NET):
+            assert f"{dev}: <NOARP,UP,LOWER_UP>" in log, f"{dev} is not up in the guest:\n{log}"
+        assert log.count("link/can") >= 2
+        details = log.split("ip -details link show vcan0:\n", 1)[1].split("realcan guest:", 1)[0]
+        realcan.note("ip -details link show vcan0: " + " | ".join(s.strip() for s in details.splitlines()))
+    else:
+        assert "step socketcan" in log
+
+
+def test_socketcan_run_completes_in_lockstep(realcan, steps):
+    status, _ = steps["socketcan"]
+    err = (realcan.out / "socketcan.err").read_text()
+    assert status == 0, f"dcmg up over socketcan exited {status}:\n{err}"
+    summary = realcan.summary("socketcan")
+    assert summary["ticks"] == 300  # 0.3 s at the 1 ms control period
+    assert summary["missed_commands"] == 0
+    assert summary["late_commands"] == 0
+    assert summary["rejected_frames"] == 0
+    realcan.note(
+        f"socketcan run: {summary['ticks']} ticks in {summary['run_wall_s']:.1f} s of lockstep "
+        f"({summary['node_steps_per_s']:.0f} node-steps/s)"
+    )
+
+
+def test_capture_is_bracketed_and_complete(realcan, capture):
+    # Start markers before every frame of the run and end markers after, on both buses.
+    assert {(m.channel, m.data) for m in capture.markers} == {
+        (b, d) for b in (HIL, NET) for d in (START, END)
+    }
+    first_end = min(m.timestamp_s for m in capture.markers if m.data == END)
+    last_start = max(m.timestamp_s for m in capture.markers if m.data == START)
+    assert all(last_start <= f.timestamp_s <= first_end for f in capture.frames)
+    drops = [line for line in capture.other_lines if "DROPCOUNT" in line]
+    assert not drops, f"candump could not keep up: {drops}"
+    assert capture.other_lines == ()
+
+
+def test_every_captured_frame_decodes(realcan, capture, db):
+    decoded = 0
+    for frame in capture.frames:
+        message = db.get_message_by_frame_id(frame.frame_id)
+        assert len(frame.data) == message.length, f"{message.name}: DLC {len(frame.data)}"
+        db.decode_message(frame.frame_id, frame.data)
+        decoded += 1
+    per_bus = capture.per_bus()
+    assert decoded == len(capture.frames) > 0
+    assert set(per_bus) == {HIL, NET}
+    realcan.note(
+        f"candump -L any: {len(capture.frames)} frames ({HIL} {per_bus[HIL]}, {NET} {per_bus[NET]}), "
+        f"{decoded} decoded by cantools against dbc/microgrid.dbc"
+    )
+
+
+def test_each_frame_is_on_its_own_bus(capture, db):
+    hil_ids = {_frame_id(db, "PlantSync")}
+    for i in DG_IDS:
+        hil_ids |= {_frame_id(db, f"DG{i}_Measurement"), _frame_id(db, f"DG{i}_Command")}
+    on_wrong_bus = Counter(
+        (f.channel, db.get_message_by_frame_id(f.frame_id).name)
+        for f in capture.frames
+        if (f.frame_id in hil_ids) != (f.channel == HIL)
+    )
+    assert not on_wrong_bus
+
+
+def test_candump_saw_what_the_launcher_logged(realcan, capture):
+    # Two independent listeners on the same kernel buses: the launcher's python-can logger
+    # and candump. Each sees every frame the others send.
+    launcher = launcher_log_counts(realcan.out / "socketcan" / "can.log")
+    assert launcher == capture.per_bus_and_id()
+
+
+def test_tick_paced_traffic_equals_the_loopback_run(realcan, capture, db):
+    loopback = launcher_log_counts(realcan.out / "loopback" / "can.log")
+    by_name_real = Counter(
+        db.get_message_by_frame_id(i).name for (_, i) in capture.per_bus_and_id().elements()
+    )
+    by_name_loop = Counter(db.get_message_by_frame_id(i).name for (_, i) in loopback.elements())
+    paced_by_ticks = [n for n in by_name_real if not n.endswith("_Status") and n != "PlantStatus"]
+    assert {n: by_name_real[n] for n in paced_by_ticks} == {n: by_name_loop[n] for n in paced_by_ticks}
+    assert by_name_real["PlantSync"] == 300
+    status_real = sum(c for n, c in by_name_real.items() if n.endswith("_Status"))
+    status_loop = sum(c for n, c in by_name_loop.items() if n.endswith("_Status"))
+    realcan.note(
+        f"status frames (wall-clock paced): {status_real} over socketcan, {status_loop} over the loopback hub; "
+        f"PlantStatus {by_name_real['PlantStatus']} / {by_name_loop['PlantStatus']}"
+    )
+
+
+def test_plant_traces_are_equal_bit_for_bit(realcan, steps):
+    assert steps["loopback"][0] == 0, (realcan.out / "loopback.err").read_text()
+    real = np.load(realcan.out / "socketcan" / "plant_trace.npz")
+    loop = np.load(realcan.out / "loopback" / "plant_trace.npz")
+    assert sorted(real.files) == sorted(loop.files)
+    for key in real.files:
+        assert real[key].dtype == loop[key].dtype, key
+        assert real[key].shape == loop[key].shape, key
+        assert real[key].tobytes() == loop[key].tobytes(), f"{key} differs between socketcan and loopback"
+    host = np.load(realcan.out / "host" / "plant_trace.npz")
+    diff = max(float(np.max(np.abs(real[k] - host[k]))) for k in ("V_V", "I_t_A", "command_V"))
+    realcan.note(
+        f"plant trace socketcan == loopback bit for bit; largest difference to the host's run {diff:.3g}"
+    )
+
+
+def _expected_filters(realcan, db) -> Counter:
+    """(device, can_id) of every acceptance filter the plant and the nodes program."""
+    want: Counter = Counter()
+    for i in DG_IDS:
+        gains = json.loads((realcan.out / "design" / f"node{i}.json").read_text())
+        listen = {n["node_id"] for n in gains["in_neighbours"]} | {
+            n["node_id"] for n in gains["secondary_neighbours"]
+        }
+        want[(HIL, _frame_id(db, f"DG{i}_Measurement"))] += 1
+        want[(HIL, _frame_id(db, "PlantSync"))] += 1
+        want[(NET, _frame_id(db, "PlantStatus"))] += 1
+        want[(NET, _frame_id(db, f"DG{i}_DiagRequest"))] += 1
+        for j in listen - {i}:
+            want[(NET, _frame_id(db, f"DG{j}_Consensus"))] += 1
+        want[(HIL, _frame_id(db, f"DG{i}_Command"))] += 1  # the plant's
+        want[(NET, _frame_id(db, f"DG{i}_Status"))] += 1  # the plant's
+    return want
+
+
+def test_kernel_holds_the_filters_the_nodes_program(realcan, db):
+    folder = realcan.out / "filters"
+    assert folder.is_dir(), "no snapshot of the kernel's receive lists was taken during the run"
+    assert not (folder / "late").exists(), "the snapshot was taken after the run had ended"
+    tables = {p.name: read_rcvlist(p) for p in sorted(folder.glob("rcvlist_*"))}
+    single_id = [f for name in ("rcvlist_fil", "rcvlist_sff") for f in tables.get(name, [])]
+    got = Counter((f.device, f.can_id) for f in single_id if f.mask & 0x7FF == 0x7FF)
+    assert got == _expected_filters(realcan, db)
+    # Every program-side listener without filters (candump, the launcher's logger) is in
+    # the "all" list; no process of the run accepts everything.
+    realcan.note(
+        "kernel receive lists: " + ", ".join(f"{name} {len(rows)} entries" for name, rows in tables.items())
+    )
+
+
+def test_a_missing_socketcan_channel_is_an_error(realcan, steps):
+    status, _ = steps["missing-channel"]
+    err = (realcan.out / "missing.err").read_text()
+    assert status == 2, f"exit status {status}, stderr:\n{err}"
+    assert err.startswith("error:") and "vcan9" in err
+    assert "Traceback" not in err

@@ -97,8 +97,9 @@ class RealcanRun:
         """A line for the end-of-run summary (measurements, not assertions)."""
         self.report.append(line)
 
-    def summary(self, run: str) -> dict:
-        return json.loads((self.out / run / "summary.json").read_text())
+    def plant(self, run: str) -> dict:
+        """What the plant process reported for one run (plant.json: ticks, wall_s, commands)."""
+        return json.loads((self.out / run / "plant.json").read_text())
 
 
 def _run(argv: list[str], what: str, timeout_s: int, env: dict | None = None) -> subprocess.CompletedProcess:

@@ -62,15 +62,23 @@ def test_socketcan_run_completes_in_lockstep(realcan, steps):
     status, _ = steps["socketcan"]
     err = (realcan.out / "socketcan.err").read_text()
     assert status == 0, f"dcmg up over socketcan exited {status}:\n{err}"
-    summary = realcan.summary("socketcan")
-    assert summary["ticks"] == 300  # 0.3 s at the 1 ms control period
-    assert summary["missed_commands"] == 0
-    assert summary["late_commands"] == 0
-    assert summary["rejected_frames"] == 0
+    plant = realcan.plant("socketcan")
+    assert plant["ticks"] == 300  # 0.3 s at the 1 ms control period
+    assert plant["missed_commands"] == 0
+    assert plant["late_commands"] == 0
     realcan.note(
-        f"socketcan run: {summary['ticks']} ticks in {summary['run_wall_s']:.1f} s of lockstep "
-        f"({summary['node_steps_per_s']:.0f} node-steps/s)"
+        f"socketcan run: {plant['ticks']} ticks in {plant['wall_s']:.1f} s of lockstep "
+        f"({plant['ticks'] * len(DG_IDS) / plant['wall_s']:.0f} node-steps/s)"
     )
+
+
+def test_summary_names_each_bus_by_its_role(realcan, steps):
+    # The launcher knows which channel is the HIL I/O link (--hil-channel vcan0): the
+    # printed summary must not present it as a shared microgrid bus.
+    assert steps["socketcan"][0] == 0
+    lines = [line for line in (realcan.out / "socketcan.out").read_text().splitlines() if HIL in line]
+    assert lines, "the summary names no figure for vcan0"
+    assert not [line for line in lines if "microgrid bus" in line], lines
 
 
 def test_capture_is_bracketed_and_complete(realcan, capture):

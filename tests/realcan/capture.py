@@ -18,7 +18,7 @@ START = bytes.fromhex("4443414E53545254")
 END = bytes.fromhex("4443414E454E4420")
 
 _CANDUMP_LINE = re.compile(
-    r"^\((?P<t>[0-9.]+)\) (?P<dev>\S+) (?P<id>[0-9A-F]{3}|[0-9A-F]{8})#(?P<data>[0-9A-F]*)$"
+    r"^\((?P<t>[0-9.]+)\) (?P<dev>\S+) (?P<id>[0-9A-F]{3}|[0-9A-F]{8})#(?P<data>[0-9A-F]*)(?: [RT])?$"
 )
 
 
@@ -51,7 +51,8 @@ class Capture:
 
 
 def read_candump(path: Path) -> Capture:
-    """Parse a ``candump -L`` file (classic frames; remote and FD frames would be "other")."""
+    """Parse a ``candump -L`` file (classic frames, with or without the direction flag that
+    newer can-utils append; remote and FD frames would be "other")."""
     markers, frames, other = [], [], []
     for line in path.read_text().splitlines():
         m = _CANDUMP_LINE.match(line.strip())
@@ -95,10 +96,21 @@ def read_rcvlist(path: Path) -> list[KernelFilter]:
     return out
 
 
-def read_steps(path: Path) -> dict[str, tuple[int, int]]:
-    """steps.tsv as {step: (exit status, wall seconds)}."""
+@dataclass(frozen=True)
+class Step:
+    """One line of steps.tsv: a step of the session, its exit status and when it ran."""
+
+    status: int
+    seconds: int
+    start_s: float
+    """Epoch seconds, the clock of candump's timestamps."""
+    end_s: float
+
+
+def read_steps(path: Path) -> dict[str, Step]:
+    """steps.tsv as {step name: Step}."""
     out = {}
     for line in path.read_text().splitlines():
-        name, status, seconds = line.split("\t")
-        out[name] = (int(status), int(seconds))
+        name, status, seconds, start, end = line.split("\t")
+        out[name] = Step(int(status), int(seconds), float(start), float(end))
     return out

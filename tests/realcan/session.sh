@@ -10,7 +10,7 @@
 #   socketcan/, loopback/      the two `dcmg up` run folders (same gains, same scenario)
 #   filters/rcvlist_*          the kernel's receive lists while the socketcan run ticks
 #   missing.{out,err}          `dcmg up` on a socketcan channel that does not exist
-#   steps.tsv                  step, exit status, wall seconds (what the VM time went on)
+#   steps.tsv                  step, exit status, wall seconds, start and end (epoch s)
 #
 #   session.sh OUT GAINS SCENARIO
 set -uo pipefail
@@ -29,22 +29,27 @@ export NUMBA_CACHE_DIR="$OUT/numba" NUMBA_CPU_NAME=generic
 export MPLBACKEND=Agg MPLCONFIGDIR="$OUT/mpl" # the guest's home is read-only
 export DCMG_NO_VIEWER=1
 
-say() { printf 'realcan session: %s\n' "$*"; }
+# Progress goes to fd 3, the session's own output, even while a step's output is redirected.
+say() { printf 'realcan session: %s\n' "$*" >&3; }
 
 timed() {
-    # timed NAME COMMAND...: runs COMMAND, appends "NAME status seconds" to steps.tsv.
-    local name="$1" start=$SECONDS status
+    # timed NAME COMMAND...: runs COMMAND, appends "NAME status seconds start end" to
+    # steps.tsv (start and end as epoch seconds, the clock candump's timestamps use).
+    local name="$1" start=$SECONDS began status
     shift
     say "step $name: $*"
+    began=$(date +%s.%N)
     "$@"
     status=$?
-    printf '%s\t%s\t%s\n' "$name" "$status" "$((SECONDS - start))" >>"$OUT/steps.tsv"
+    printf '%s\t%s\t%s\t%s\t%s\n' "$name" "$status" "$((SECONDS - start))" "$began" "$(date +%s.%N)" \
+        >>"$OUT/steps.tsv"
     say "step $name: status $status after $((SECONDS - start)) s"
     return "$status"
 }
 
 wait_for() {
-    # wait_for WHAT COMMAND...: polls COMMAND until it succeeds, at most WAIT_S seconds.
+    # wait_for WHAT COMMAND...: polls COMMAND until it succeeds, at most WAIT_S seconds,
+    # every POLL_S seconds (each poll costs a process start, slow under emulation).
     local what="$1" deadline=$((SECONDS + WAIT_S))
     shift
     until "$@"; do
@@ -52,7 +57,7 @@ wait_for() {
             say "gave up waiting for $what after ${WAIT_S}s"
             return 1
         fi
-        sleep 0.2
+        sleep "${POLL_S:-0.2}"
     done
 }
 
@@ -92,7 +97,7 @@ snapshot_filters() {
     # taken once the plant ticks (its first PlantSync frame), which it does only after
     # every node has reported; plant.json appears only when the run is over.
     local run="$OUT/socketcan"
-    wait_for "the plant's first PlantSync frame" grep -q 'vcan0 080#' "$OUT/candump.log" || return 1
+    POLL_S=2 wait_for "the plant's first PlantSync frame" grep -q 'vcan0 080#' "$OUT/candump.log" || return 1
     mkdir -p "$OUT/filters"
     [ -e "$run/plant.json" ] && echo "plant.json existed already" >"$OUT/filters/late"
     for f in /proc/net/can/rcvlist_*; do
@@ -115,16 +120,19 @@ run_socketcan() {
 }
 
 main() {
+    exec 3>&1
     mkdir -p "$OUT" "$MPLCONFIGDIR" || exit 1
     : >"$OUT/steps.tsv"
-    local start=$SECONDS failed=0
+    local start=$SECONDS failed=0 began
+    began=$(date +%s.%N)
     run_socketcan || failed=1
     timed loopback dcmg up --gains "$GAINS" --scenario "$SCENARIO" --out "$OUT/loopback" \
         >"$OUT/loopback.out" 2>"$OUT/loopback.err" || failed=1
     # Expected to fail: the tests check it fails the right way (error: and status 2).
     timed missing-channel dcmg up --gains "$GAINS" --scenario "$SCENARIO" --interface socketcan \
         --channel vcan9 --hil-channel vcan0 --out "$OUT/missing" >"$OUT/missing.out" 2>"$OUT/missing.err"
-    printf '%s\t%s\t%s\n' total "$failed" "$((SECONDS - start))" >>"$OUT/steps.tsv"
+    printf '%s\t%s\t%s\t%s\t%s\n' total "$failed" "$((SECONDS - start))" "$began" "$(date +%s.%N)" \
+        >>"$OUT/steps.tsv"
     say "done after $((SECONDS - start)) s"
     return "$failed"
 }

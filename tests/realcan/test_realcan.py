@@ -34,8 +34,8 @@ def capture(realcan):
 @pytest.fixture(scope="module")
 def steps(realcan):
     steps = read_steps(realcan.out / "steps.tsv")
-    for name, (status, seconds) in steps.items():
-        realcan.note(f"step {name}: status {status}, {seconds} s wall")
+    for name, step in steps.items():
+        realcan.note(f"step {name}: status {step.status}, {step.seconds} s wall")
     return steps
 
 
@@ -59,7 +59,7 @@ def test_guest_reports_kernel_and_links(realcan):
 
 
 def test_socketcan_run_completes_in_lockstep(realcan, steps):
-    status, _ = steps["socketcan"]
+    status = steps["socketcan"].status
     err = (realcan.out / "socketcan.err").read_text()
     assert status == 0, f"dcmg up over socketcan exited {status}:\n{err}"
     plant = realcan.plant("socketcan")
@@ -75,10 +75,24 @@ def test_socketcan_run_completes_in_lockstep(realcan, steps):
 def test_summary_names_each_bus_by_its_role(realcan, steps):
     # The launcher knows which channel is the HIL I/O link (--hil-channel vcan0): the
     # printed summary must not present it as a shared microgrid bus.
-    assert steps["socketcan"][0] == 0
+    assert steps["socketcan"].status == 0
     lines = [line for line in (realcan.out / "socketcan.out").read_text().splitlines() if HIL in line]
     assert lines, "the summary names no figure for vcan0"
     assert not [line for line in lines if "microgrid bus" in line], lines
+
+
+def test_where_the_socketcan_run_spent_its_time(realcan, steps, capture, db):
+    # From the kernel's timestamps: the first frame of a node (its first heartbeat, once
+    # its process has started), the plant's first and last PlantSync, the end of `dcmg up`.
+    step = steps["socketcan"]
+    sync = [f.timestamp_s for f in capture.frames if f.frame_id == _frame_id(db, "PlantSync")]
+    first = min(f.timestamp_s for f in capture.frames)
+    assert step.start_s < first <= sync[0] <= sync[-1] < step.end_s
+    realcan.note(
+        f"socketcan run, {step.end_s - step.start_s:.0f} s: {first - step.start_s:.0f} s until a node's first "
+        f"frame, {sync[0] - first:.0f} s more until the plant ticks, {sync[-1] - sync[0]:.0f} s of ticks, "
+        f"{step.end_s - sync[-1]:.0f} s after the last tick (stopping, post-processing)"
+    )
 
 
 def test_capture_is_bracketed_and_complete(realcan, capture):
@@ -137,7 +151,9 @@ def test_tick_paced_traffic_equals_the_loopback_run(realcan, capture, db):
     by_name_loop = Counter(db.get_message_by_frame_id(i).name for (_, i) in loopback.elements())
     paced_by_ticks = [n for n in by_name_real if not n.endswith("_Status") and n != "PlantStatus"]
     assert {n: by_name_real[n] for n in paced_by_ticks} == {n: by_name_loop[n] for n in paced_by_ticks}
-    assert by_name_real["PlantSync"] == 300
+    ticks = realcan.plant("socketcan")["ticks"]
+    for i in DG_IDS:  # one measurement and exactly one command per node and tick
+        assert by_name_real[f"DG{i}_Measurement"] == by_name_real[f"DG{i}_Command"] == ticks
     status_real = sum(c for n, c in by_name_real.items() if n.endswith("_Status"))
     status_loop = sum(c for n, c in by_name_loop.items() if n.endswith("_Status"))
     realcan.note(
@@ -147,7 +163,7 @@ def test_tick_paced_traffic_equals_the_loopback_run(realcan, capture, db):
 
 
 def test_plant_traces_are_equal_bit_for_bit(realcan, steps):
-    assert steps["loopback"][0] == 0, (realcan.out / "loopback.err").read_text()
+    assert steps["loopback"].status == 0, (realcan.out / "loopback.err").read_text()
     real = np.load(realcan.out / "socketcan" / "plant_trace.npz")
     loop = np.load(realcan.out / "loopback" / "plant_trace.npz")
     assert sorted(real.files) == sorted(loop.files)
@@ -197,7 +213,7 @@ def test_kernel_holds_the_filters_the_nodes_program(realcan, db):
 
 
 def test_a_missing_socketcan_channel_is_an_error(realcan, steps):
-    status, _ = steps["missing-channel"]
+    status = steps["missing-channel"].status
     err = (realcan.out / "missing.err").read_text()
     assert status == 2, f"exit status {status}, stderr:\n{err}"
     assert err.startswith("error:") and "vcan9" in err

@@ -5,6 +5,7 @@ Deselected unless asked for, so a plain ``pytest`` stays fast:
 
     pytest tests/realcan --realcan          # in a VM booted under qemu (tools/realcan/)
     pytest tests/realcan --realcan-native   # on this host's vcan0 and vcan1, no VM
+    pytest tests/realcan --realcan-from DIR # analyse an earlier session's folder again
 
 The session designs the gains on the host, warms numba's cache on the host for a generic
 x86-64 (so nothing compiles under emulation), then runs tests/realcan/session.sh once — in
@@ -45,6 +46,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="run the realcan tests in a VM under qemu (provisions it with tools/realcan/provision.sh)",
     )
     group.addoption(
+        "--realcan-from",
+        metavar="DIR",
+        help="analyse the output folder of an earlier realcan session again, without running one",
+    )
+    group.addoption(
         "--realcan-native",
         action="store_true",
         help="run the realcan tests on this host's vcan0 and vcan1, without a VM (needs root for candump)",
@@ -59,6 +65,8 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 def _mode(config: pytest.Config) -> str | None:
+    if config.getoption("--realcan-from", default=None):
+        return "from"
     if config.getoption("--realcan", default=False):
         return "vm"
     if config.getoption("--realcan-native", default=False):
@@ -186,12 +194,27 @@ def _run_natively(out: Path) -> subprocess.CompletedProcess:
     )
 
 
+def _earlier_session(config: pytest.Config) -> RealcanRun:
+    out = Path(config.getoption("--realcan-from")).resolve()
+    status_file, guest_log, native_log = out / "status", out / "guest.log", out / "session.log"
+    if not (out / "steps.tsv").exists():
+        pytest.fail(f"realcan: {out} holds no finished session (no steps.tsv)")
+    mode = "vm" if guest_log.exists() else "native"
+    log = (guest_log if mode == "vm" else native_log).read_text()
+    status = int(status_file.read_text()) if status_file.exists() else 0
+    run = RealcanRun(mode, out, status, log, config.stash[REPORT])
+    run.note(f"mode {mode} (analysed again), output folder {out}")
+    return run
+
+
 @pytest.fixture(scope="session")
 def realcan(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> RealcanRun:
     """The one session on the real CAN stack that every realcan test reads from."""
     mode = _mode(request.config)
     if mode is None:
         pytest.skip("real CAN stack not requested")
+    if mode == "from":
+        return _earlier_session(request.config)
     out = tmp_path_factory.mktemp("realcan")
     _prepare_on_host(out)
     proc = _run_in_vm(out) if mode == "vm" else _run_natively(out)

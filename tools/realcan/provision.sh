@@ -13,7 +13,8 @@ set -euo pipefail
 
 VNG_VERSION="1.42"
 CACHE="${DCMG_REALCAN_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/dcmg-realcan}"
-APT_PACKAGES=(qemu-system-x86 can-utils busybox-static kmod iproute2)
+# vng reads the kernel's version with file(1); xz unpacks the kernel's payload here.
+APT_PACKAGES=(qemu-system-x86 can-utils busybox-static kmod iproute2 file xz-utils)
 
 step() { printf 'realcan provision: %s\n' "$*" >&2; }
 fail() { printf 'realcan provision: FAILED at step "%s"\n' "$1" >&2; exit 1; }

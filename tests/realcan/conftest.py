@@ -160,12 +160,24 @@ def _session_argv(out: Path) -> list[str]:
     return [str(HERE / "session.sh"), str(out), str(out / "design"), str(SCENARIO)]
 
 
-def _run_in_vm(out: Path) -> subprocess.CompletedProcess:
+def _provision() -> None:
     _run(
         ["bash", str(TOOLS / "provision.sh")],
         "provisioning (tools/realcan/provision.sh)",
         HOST_STEP_TIMEOUT_S,
     )
+
+
+def _check_native_links() -> None:
+    missing = [dev for dev in ("vcan0", "vcan1") if not Path("/sys/class/net", dev).exists()]
+    if missing:
+        pytest.fail(
+            f"realcan: --realcan-native needs vcan0 and vcan1 up on this host; missing: {', '.join(missing)} "
+            "(modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0; the same for vcan1)"
+        )
+
+
+def _run_in_vm(out: Path) -> subprocess.CompletedProcess:
     argv = ["bash", str(TOOLS / "vm-run.sh"), "--out", str(out), "--timeout", str(VM_TIMEOUT_S), "--"]
     return subprocess.run(
         [*argv, *_session_argv(out)],
@@ -178,12 +190,6 @@ def _run_in_vm(out: Path) -> subprocess.CompletedProcess:
 
 
 def _run_natively(out: Path) -> subprocess.CompletedProcess:
-    missing = [dev for dev in ("vcan0", "vcan1") if not Path("/sys/class/net", dev).exists()]
-    if missing:
-        pytest.fail(
-            f"realcan: --realcan-native needs vcan0 and vcan1 up on this host; missing: {', '.join(missing)} "
-            "(modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0; the same for vcan1)"
-        )
     return subprocess.run(
         ["bash", *_session_argv(out)],
         cwd=REPO,
@@ -215,6 +221,11 @@ def realcan(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFac
         pytest.skip("real CAN stack not requested")
     if mode == "from":
         return _earlier_session(request.config)
+    # What can fail fast does, before the minutes of design and warm-up on the host.
+    if mode == "vm":
+        _provision()
+    else:
+        _check_native_links()
     out = tmp_path_factory.mktemp("realcan")
     _prepare_on_host(out)
     proc = _run_in_vm(out) if mode == "vm" else _run_natively(out)

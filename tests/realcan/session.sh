@@ -97,7 +97,10 @@ snapshot_filters() {
     # taken once the plant ticks (its first PlantSync frame), which it does only after
     # every node has reported; plant.json appears only when the run is over.
     local run="$OUT/socketcan"
-    POLL_S=2 wait_for "the plant's first PlantSync frame" grep -q 'vcan0 080#' "$OUT/candump.log" || return 1
+    # Start-up under emulation can take far longer than WAIT_S; run_socketcan ends this
+    # watcher when `dcmg up` is over, so the long deadline never holds the session up.
+    WAIT_S=$((WAIT_S * 10)) POLL_S=2 wait_for "the plant's first PlantSync frame" \
+        grep -q 'vcan0 080#' "$OUT/candump.log" || return 1
     mkdir -p "$OUT/filters"
     [ -e "$run/plant.json" ] && echo "plant.json existed already" >"$OUT/filters/late"
     for f in /proc/net/can/rcvlist_*; do
@@ -114,7 +117,8 @@ run_socketcan() {
         --channel vcan1 --hil-channel vcan0 --out "$OUT/socketcan" \
         >"$OUT/socketcan.out" 2>"$OUT/socketcan.err"
     local status=$?
-    wait "$snap" || say "no filter snapshot"
+    kill "$snap" 2>/dev/null
+    wait "$snap" || say "no snapshot of the kernel's receive lists"
     stop_capture || return 1
     return "$status"
 }

@@ -72,12 +72,21 @@ def _frames(path: Path) -> Iterator[_Frame]:
 def bus_statistics(
     path: Path, roles: Mapping[str, str], duration_s: float, bitrate_bps: int
 ) -> tuple[BusStatistics, ...]:
-    """Frames and load per bus of the log at ``path`` over ``duration_s`` of simulated time."""
+    """Frames and load per bus of the log at ``path`` over ``duration_s`` of simulated time.
+
+    Only the frames from the first to the last PlantSync count: the heartbeats nodes send
+    while they wait for the plant (and after it has stopped) belong to no simulated time,
+    and counted against it they inflated the load several times over on a short run.
+    """
+    frames = list(_frames(path))
+    sync = [f.timestamp for f in frames if f.name == "PlantSync"]
+    start, end = (sync[0], sync[-1]) if sync else (float("-inf"), float("inf"))
     counts: dict[str, Counter] = {}
     dlc: dict[str, int] = {}
-    for f in _frames(path):
-        counts.setdefault(f.label, Counter())[f.name] += 1
-        dlc[f.name] = f.dlc
+    for f in frames:
+        if start <= f.timestamp <= end:
+            counts.setdefault(f.label, Counter())[f.name] += 1
+            dlc[f.name] = f.dlc
     out = []
     for label in sorted(counts):
         load = bus_load(counts[label], dlc, duration_s, bitrate_bps)

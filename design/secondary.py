@@ -81,8 +81,11 @@ class GainSearch:
 
     scales: tuple[float, ...] = tuple(2.0**k for k in range(-6, 4))
     """s = k_P / k_ref of the coarse scan."""
-    zero_ratios: tuple[float, ...] = (0.0625, 0.125, 0.25, 0.5, 1.0)
-    """r = (k_I / k_P) / ω_ref: the PI zero against the voltage loop's integral pole."""
+    zero_ratios: tuple[float, ...] = (0.05, 0.1, 0.2, 0.4)
+    """r = (k_I / k_P) / ω_ref: the PI zero against the voltage loop's integral pole. The
+    refinement stays within this range: the linear search does not see the reference-shift
+    clip, and a faster integral (r ≈ 0.8 on the generated 8-DG grid) winds ξ into it after a
+    load step, leaving the average voltage 0.56 V off (Σ ξ no longer zero)."""
     refine_steps: int = 3
     """Log-halving steps of the local refinement (each tries ×2^(±1/2^k) in s and in r)."""
 
@@ -558,7 +561,8 @@ def fit_gains(
     for k in range(1, search.refine_steps + 1):
         f = 2.0 ** (1.0 / 2**k)
         s = min((s / f, s, s * f), key=lambda x: key(x, r))
-        r = min((r / f, r, r * f), key=lambda x: key(s, x))
+        lo, hi = min(search.zero_ratios), max(search.zero_ratios)
+        r = min((max(r / f, lo), r, min(r * f, hi)), key=lambda x: key(s, x))
     nominal, worst = seen[(s, r)]
     return SecondaryGains(k_ref * s, k_ref * s * w_ref * r), nominal, worst
 

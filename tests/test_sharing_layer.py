@@ -30,10 +30,13 @@ def test_default_design_certifies_the_sharing_layer(result):
     # can move decays faster than −10 1/s in the sampled loop (−6.4 1/s with the fixed
     # (10, 100) of the earlier candidate list); at nominal load, faster than −9.5 1/s in
     # continuous time and −10 1/s sampled
-    sec = result.secondary
+    sec, a = result.secondary, result.arrays
     T_s = result.grid.design.control_period_s
     n_c = round(result.grid.design.consensus_period_s / T_s)
-    _, worst = envelope_decays_per_s(sec.network, sec.weights, sec.gains, T_s, n_c)
+    phys = build_extended(
+        result.plants, result.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, sec.gains
+    )
+    _, worst = envelope_decays_per_s(phys, sec.weights, sec.gains, T_s, n_c)
     assert worst <= -10.0
     assert cert.slowest_controllable_pole_per_s <= -9.5
     assert cert.sharing_sampled_decay_per_s <= -10.0

@@ -126,15 +126,41 @@ def check_summary(grid: Grid) -> str:
 
 def render_grid(grid: Grid) -> str:
     """A readable multi-section description of a grid."""
+    return "\n".join(
+        [
+            *_grid_header(grid),
+            "",
+            "DGs",
+            _dg_table(grid),
+            "",
+            "Loads (ZIP, at each PCC)",
+            _load_table(grid),
+            "",
+            "Lines (orientation defines the incidence matrix)",
+            _line_table(grid),
+            "",
+            "Physical topology (neighbours)",
+            *_topology(grid),
+            "",
+            "Design options",
+            *_design_options(grid),
+        ]
+    )
+
+
+def _grid_header(grid: Grid) -> list[str]:
     band = grid.voltage
-    head = [
+    return [
         f"Grid {grid.name!r}" + (f" — {grid.description}" if grid.description else ""),
         f"  voltage band {band.min_V:g}–{band.max_V:g} V around {band.reference_V:g} V nominal; "
         f"converter supply {grid.vsc.supply_V:g} V",
         f"  grid hash {grid_hash(grid)}",
     ]
+
+
+def _dg_table(grid: Grid) -> str:
     pn = grid.rated_current_A()
-    dg_rows = [
+    rows = [
         (
             d.id,
             d.name,
@@ -148,7 +174,24 @@ def render_grid(grid: Grid) -> str:
         )
         for k, d in enumerate(grid.dg)
     ]
-    load_rows = [
+    return format_table(
+        [
+            "id",
+            "name",
+            "R_t [Ω]",
+            "L_t [mH]",
+            "C_t [mF]",
+            "rating [W]",
+            "P_n [A]",
+            "V_ref [V]",
+            "VSC [V]",
+        ],
+        rows,
+    )
+
+
+def _load_table(grid: Grid) -> str:
+    rows = [
         (
             d.id,
             d.name,
@@ -159,56 +202,34 @@ def render_grid(grid: Grid) -> str:
         )
         for d in grid.dg
     ]
-    line_rows = [
+    return format_table(["id", "name", "Z: R [Ω]", "I [A]", "P [W]", "total at V_ref [A]"], rows)
+
+
+def _line_table(grid: Grid) -> str:
+    rows = [
         (k, ln.name, f"DG{ln.from_dg}→DG{ln.to_dg}", f"{ln.R_ohm:.4g}", f"{ln.L_H * 1e3:.4g}")
         for k, ln in enumerate(grid.line, start=1)
     ]
+    return format_table(["#", "name", "from→to", "R [Ω]", "L [mH]"], rows)
+
+
+def _topology(grid: Grid) -> list[str]:
     neighbours = {d.id: [] for d in grid.dg}
     for ln in grid.line:
         neighbours[ln.from_dg].append(ln.to_dg)
         neighbours[ln.to_dg].append(ln.from_dg)
-    topo = [f"  DG{i}: " + ", ".join(f"DG{j}" for j in sorted(js)) for i, js in neighbours.items()]
+    return [f"  DG{i}: " + ", ".join(f"DG{j}" for j in sorted(js)) for i, js in neighbours.items()]
+
+
+def _design_options(grid: Grid) -> list[str]:
     opts = grid.design
-    design = [
+    return [
         f"  p_i = {opts.p_dg:g}, p̄_l = {opts.p_line:g}, γ̄ = {opts.gamma_bar:g}, graph = {opts.graph}, "
         f"c_γ = {opts.cost_gamma:g}, cost/distance = {opts.cost_distance:g}, "
         f"physical-link factor = {opts.physical_link_factor:g}",
         f"  control period T_s = {opts.control_period_s * 1e3:g} ms, "
         f"consensus period T_c = {opts.consensus_period_s * 1e3:g} ms",
     ]
-    return "\n".join(
-        [
-            *head,
-            "",
-            "DGs",
-            format_table(
-                [
-                    "id",
-                    "name",
-                    "R_t [Ω]",
-                    "L_t [mH]",
-                    "C_t [mF]",
-                    "rating [W]",
-                    "P_n [A]",
-                    "V_ref [V]",
-                    "VSC [V]",
-                ],
-                dg_rows,
-            ),
-            "",
-            "Loads (ZIP, at each PCC)",
-            format_table(["id", "name", "Z: R [Ω]", "I [A]", "P [W]", "total at V_ref [A]"], load_rows),
-            "",
-            "Lines (orientation defines the incidence matrix)",
-            format_table(["#", "name", "from→to", "R [Ω]", "L [mH]"], line_rows),
-            "",
-            "Physical topology (neighbours)",
-            *topo,
-            "",
-            "Design options",
-            *design,
-        ]
-    )
 
 
 def _load_at_ref(d) -> str:

@@ -580,12 +580,7 @@ def design_secondary(
     InfeasibleDesign
         When the candidate graph is not connected, or no certificate is found.
     """
-    N = len(plants)
-    if not _connected(N, candidates):
-        raise InfeasibleDesign(
-            f"secondary layer: the allowed links {list(candidates)} do not connect all {N} DGs; "
-            "sharing needs a connected communication graph (use graph = 'soft' or add lines)"
-        )
+    _require_connected(len(plants), candidates)
     n_c = Timing(
         control_period_s=options.control_period_s, consensus_period_s=options.consensus_period_s
     ).consensus_ticks
@@ -626,17 +621,7 @@ def design_secondary(
     weights = a[keep]
     gains, _, _ = fit(links, weights)
     final_net = scaled(build(gains, links))
-    thetas = (options.theta, *(t for t in THETA_LADDER if t < options.theta))
-    found = largest_theta(final_net, weights, thetas)
-    sol = None if found is None else certify_layer(final_net, weights, found[0], start=found[1])
-    if sol is None:
-        raise InfeasibleDesign(
-            f"secondary layer: no storage and multipliers certify the selected topology {links} "
-            f"over the load envelope (uniform λ ∈ 1e{LOG10_LAMBDA[0]:g} … 1e{LOG10_LAMBDA[1]:g}, "
-            f"τ ∈ 1e{LOG10_TAU[0]:g} … 1e{LOG10_TAU[1]:g}, γ² ≤ {GAMMA_SQ_MAX:g}, dead-zone sector θ ∈ {thetas})"
-        )
-    P, lam, tau, g = sol
-    theta = found[0]
+    (P, lam, tau, g), theta = _certify_topology(final_net, weights, links, options.theta)
     phys = build(gains, links)
     total, controllable = sampled_decay_per_s(phys, weights, gains, options.control_period_s, n_c)
     return SecondaryDesign(
@@ -655,6 +640,39 @@ def design_secondary(
         sampled_decay_controllable_per_s=controllable,
         network=final_net,
     )
+
+
+def _require_connected(N: int, candidates: tuple[tuple[int, int], ...]) -> None:
+    """Raise InfeasibleDesign unless the candidate links connect all N DGs."""
+    if not _connected(N, candidates):
+        raise InfeasibleDesign(
+            f"secondary layer: the allowed links {list(candidates)} do not connect all {N} DGs; "
+            "sharing needs a connected communication graph (use graph = 'soft' or add lines)"
+        )
+
+
+def _certify_topology(
+    final_net: ExtendedNetwork, weights: FloatArray, links: tuple[tuple[int, int], ...], theta_max: float
+):
+    """Storage, multipliers and γ² certifying the selected topology, with the dead-zone sector θ used.
+
+    Tries the largest θ of the ladder up to ``theta_max`` that admits a certificate.
+
+    Raises
+    ------
+    InfeasibleDesign
+        When no θ of the ladder yields a certificate.
+    """
+    thetas = (theta_max, *(t for t in THETA_LADDER if t < theta_max))
+    found = largest_theta(final_net, weights, thetas)
+    sol = None if found is None else certify_layer(final_net, weights, found[0], start=found[1])
+    if sol is None:
+        raise InfeasibleDesign(
+            f"secondary layer: no storage and multipliers certify the selected topology {links} "
+            f"over the load envelope (uniform λ ∈ 1e{LOG10_LAMBDA[0]:g} … 1e{LOG10_LAMBDA[1]:g}, "
+            f"τ ∈ 1e{LOG10_TAU[0]:g} … 1e{LOG10_TAU[1]:g}, γ² ≤ {GAMMA_SQ_MAX:g}, dead-zone sector θ ∈ {thetas})"
+        )
+    return sol, found[0]
 
 
 def certificate_matrix(design: SecondaryDesign) -> FloatArray:

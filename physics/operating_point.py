@@ -18,6 +18,7 @@ over the interval of admissible I_s, with every constraint honoured exactly.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -213,34 +214,69 @@ def solve_operating_point(
         # M-matrix, voltages need not rise with I_s, and the bracketing argument fails.
         return _generic(grid, v_min_V, v_max_V, weight_voltage, weight_sharing)
     curve = _VoltageCurve(grid)
-    Rt_Pn = grid.R_t_ohm * grid.rated_current_A
+    band = _BandMargins(grid, curve, v_min_V, v_max_V, names)
+    lo, hi, lo_why, hi_why = _admissible_interval(curve, band)
 
-    def lower_margins(s: float) -> FloatArray:
+    def objective(s: float) -> float:
+        return float(weight_voltage * np.sum((curve(s) - grid.V_ref_V) ** 2) + weight_sharing * s)
+
+    s_opt = _minimise_on(objective, lo, hi)
+    return _finish(grid, s_opt, objective(s_opt), (lo, hi), (lo_why, hi_why))
+
+
+class _BandMargins:
+    """The voltage-band and VSC-command margins along the curve V(I_s), with their names."""
+
+    def __init__(
+        self,
+        grid: GridArrays,
+        curve: _VoltageCurve,
+        v_min_V: float,
+        v_max_V: float,
+        names: tuple[str, ...],
+    ) -> None:
+        self.grid = grid
+        self.curve = curve
+        self.v_min_V = v_min_V
+        self.v_max_V = v_max_V
+        self.names = names
+        self.Rt_Pn = grid.R_t_ohm * grid.rated_current_A
+
+    def lower(self, s: float) -> FloatArray:
         """Margins of the bounds that rise with I_s: V ≥ V_min, command ≥ V_t^min."""
-        v = curve(s)
-        return np.concatenate([v - v_min_V, v + Rt_Pn * s - grid.vsc_min_V])
+        v = self.curve(s)
+        return np.concatenate([v - self.v_min_V, v + self.Rt_Pn * s - self.grid.vsc_min_V])
 
-    def upper_margins(s: float) -> FloatArray:
+    def upper(self, s: float) -> FloatArray:
         """Margins of the bounds that fall with I_s: V ≤ V_max, command ≤ V_t^max."""
-        v = curve(s)
-        return np.concatenate([v_max_V - v, grid.vsc_max_V - v - Rt_Pn * s])
+        v = self.curve(s)
+        return np.concatenate([self.v_max_V - v, self.grid.vsc_max_V - v - self.Rt_Pn * s])
 
-    def lower_name(j: int) -> str:
-        k = j % grid.n_dg
+    def lower_name(self, j: int) -> str:
+        k = j % self.grid.n_dg
         return (
-            f"{names[k]}: V_r ≥ {v_min_V:g} V"
-            if j < grid.n_dg
-            else (f"{names[k]}: VSC command ≥ {grid.vsc_min_V[k]:g} V")
+            f"{self.names[k]}: V_r ≥ {self.v_min_V:g} V"
+            if j < self.grid.n_dg
+            else (f"{self.names[k]}: VSC command ≥ {self.grid.vsc_min_V[k]:g} V")
         )
 
-    def upper_name(j: int) -> str:
-        k = j % grid.n_dg
+    def upper_name(self, j: int) -> str:
+        k = j % self.grid.n_dg
         return (
-            f"{names[k]}: V_r ≤ {v_max_V:g} V"
-            if j < grid.n_dg
-            else (f"{names[k]}: VSC command ≤ {grid.vsc_max_V[k]:g} V")
+            f"{self.names[k]}: V_r ≤ {self.v_max_V:g} V"
+            if j < self.grid.n_dg
+            else (f"{self.names[k]}: VSC command ≤ {self.grid.vsc_max_V[k]:g} V")
         )
 
+
+def _admissible_interval(curve: _VoltageCurve, band: _BandMargins) -> tuple[float, float, str, str]:
+    """The interval [lo, hi] of sharing ratios meeting every bound, and what binds each end.
+
+    Raises
+    ------
+    InfeasibleOperatingPoint
+        Naming the binding constraint(s) when the interval is empty.
+    """
     lo, lo_why = 0.0, "I_s ≥ 0"
     hi, hi_why = 1.0, "I_s ≤ 1"
     if not curve.solvable(hi):
@@ -250,39 +286,52 @@ def solve_operating_point(
         )
     if not curve.solvable(lo):
         lo, lo_why = (
-            _existence_bound(curve, lower_margins, hi),
+            _existence_bound(curve, band.lower, hi),
             ("existence of a load flow (the CPLs collapse the voltage below it)"),
         )
-    low_at_hi = lower_margins(hi)
+    lo, lo_why = _raise_lower_end(band, lo, lo_why, hi)
+    hi, hi_why = _lower_upper_end(band, lo, lo_why, hi, hi_why)
+    return lo, hi, lo_why, hi_why
+
+
+def _raise_lower_end(band: _BandMargins, lo: float, lo_why: str, hi: float) -> tuple[float, str]:
+    """Move lo up to where the rising bounds hold; raise if they fail even at hi."""
+    low_at_hi = band.lower(hi)
     if np.min(low_at_hi) < 0:
         j = int(np.argmin(low_at_hi))
         raise InfeasibleOperatingPoint(
-            f"no admissible sharing ratio: {lower_name(j)} cannot hold even at I_s = 1 "
+            f"no admissible sharing ratio: {band.lower_name(j)} cannot hold even at I_s = 1 "
             f"(short by {-low_at_hi[j]:.4g} V)"
         )
-    if np.min(lower_margins(lo)) < 0:
-        lo = brentq(lambda s: float(np.min(lower_margins(s))), lo, hi, xtol=1e-14)
-        lo_why = lower_name(int(np.argmin(np.abs(lower_margins(lo)))))
-    up_at_lo = upper_margins(lo)
+    if np.min(band.lower(lo)) < 0:
+        lo = brentq(lambda s: float(np.min(band.lower(s))), lo, hi, xtol=1e-14)
+        lo_why = band.lower_name(int(np.argmin(np.abs(band.lower(lo)))))
+    return lo, lo_why
+
+
+def _lower_upper_end(band: _BandMargins, lo: float, lo_why: str, hi: float, hi_why: str) -> tuple[float, str]:
+    """Move hi down to where the falling bounds hold; raise if they fail even at lo."""
+    up_at_lo = band.upper(lo)
     if np.min(up_at_lo) < 0:
         j = int(np.argmin(up_at_lo))
         raise InfeasibleOperatingPoint(
-            f"no admissible sharing ratio: {upper_name(j)} conflicts with {lo_why} "
+            f"no admissible sharing ratio: {band.upper_name(j)} conflicts with {lo_why} "
             f"(at the smallest admissible I_s = {lo:.5f} it is exceeded by {-up_at_lo[j]:.4g} V)"
         )
-    if np.min(upper_margins(hi)) < 0:
-        hi = brentq(lambda s: float(np.min(upper_margins(s))), lo, hi, xtol=1e-14)
-        hi_why = upper_name(int(np.argmin(np.abs(upper_margins(hi)))))
+    if np.min(band.upper(hi)) < 0:
+        hi = brentq(lambda s: float(np.min(band.upper(s))), lo, hi, xtol=1e-14)
+        hi_why = band.upper_name(int(np.argmin(np.abs(band.upper(hi)))))
+    return hi, hi_why
 
-    def objective(s: float) -> float:
-        return float(weight_voltage * np.sum((curve(s) - grid.V_ref_V) ** 2) + weight_sharing * s)
 
+def _minimise_on(objective: Callable[[float], float], lo: float, hi: float) -> float:
+    """The minimiser of the objective on [lo, hi], ends included."""
     s_opt = lo
     if hi - lo > 1e-12:
         res = minimize_scalar(objective, bounds=(lo, hi), method="bounded", options={"xatol": 1e-12})
         candidates = [float(res.x), lo, hi]  # the bounded method never evaluates the ends
         s_opt = min(candidates, key=objective)
-    return _finish(grid, s_opt, objective(s_opt), (lo, hi), (lo_why, hi_why))
+    return s_opt
 
 
 def _generic(

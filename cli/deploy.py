@@ -69,7 +69,7 @@ def run_deploy(args: argparse.Namespace) -> int:
         for node_id, blob in files:
             with tqdm(total=len(blob), unit="B", desc=f"node {node_id}", file=sys.stderr, leave=False) as bar:
 
-                def progress(done, total, bar=bar):
+                def progress(done, total, bar=bar):  # noqa: ARG001 - deploy_blob's progress(done, total)
                     bar.update(done - bar.n)
 
                 back = deploy_blob(bus, node_id, blob, secret, hot_swap=args.hot_swap, progress=progress)

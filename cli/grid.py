@@ -83,14 +83,14 @@ def run_show(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_list(args: argparse.Namespace) -> int:
+def run_list(args: argparse.Namespace) -> int:  # noqa: ARG001 - set_defaults callback signature
     for name in builtin_grid_names():
         grid = resolve_grid(f"builtin:{name}")
         print(f"builtin:{name:<14} {grid.n_dg:>2} DGs {grid.n_line:>2} lines  {grid.description}")
     return 0
 
 
-def run_ranges(args: argparse.Namespace) -> int:
+def run_ranges(args: argparse.Namespace) -> int:  # noqa: ARG001 - set_defaults callback signature
     from dcmg.physics.scenario import SCENARIO_RANGES
 
     rows = [("grid", key, str(rng)) for key, rng in GRID_RANGES.items()]

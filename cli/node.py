@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     node = Node(config, wire, hil, net, clock, store, telemetry)
     stopping = False
 
-    def on_signal(signum, _frame):
+    def on_signal(signum, _frame):  # noqa: ARG001 - signal handler signature
         nonlocal stopping
         stopping = True
 

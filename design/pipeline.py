@@ -124,7 +124,7 @@ def run_design(
     InfeasibleOperatingPoint, InfeasibleDesign
         Naming the stage and the reason.
     """
-    report = progress or (lambda stage, done, total: None)
+    report = progress or (lambda stage, done, total: None)  # noqa: ARG005 - progress(stage, done, total)
     seconds: dict[str, float] = {}
     lopts = local_options or local_options_for(grid, solver)
     gopts = global_options or global_options_for(grid, solver)

@@ -453,7 +453,7 @@ def select_topology(
                     best, a = step
                     continue
             open_links = open_links[:SCREENED]
-        chosen = _best_single(a, open_links, best, score, (lambda b: True) if batched else stable)
+        chosen = _best_single(a, open_links, best, score, (lambda _weights: True) if batched else stable)
         if chosen is None:
             break
         if batched:

@@ -110,7 +110,7 @@ class DiagServer:
             isotp.CanMessage(arbitration_id=raw.arbitration_id, data=bytes(raw.data), dlc=raw.dlc)
         )
 
-    def _rxfn(self, timeout: float) -> isotp.CanMessage | None:
+    def _rxfn(self, timeout: float) -> isotp.CanMessage | None:  # noqa: ARG002 - isotp rxfn(timeout)
         return self._rx.popleft() if self._rx else None
 
     def _txfn(self, msg: isotp.CanMessage) -> None:
@@ -235,7 +235,7 @@ class DiagServer:
         self._seq = (self._seq + 1) % 256
         return bytes([0x76, req[1]])
 
-    def _transfer_exit(self, req: bytes) -> bytes:
+    def _transfer_exit(self, req: bytes) -> bytes:  # noqa: ARG002 - every service handler takes the request
         if self._blob is None or len(self._blob) != self._expected:
             got = 0 if self._blob is None else len(self._blob)
             return self._negative(

@@ -21,7 +21,7 @@ from dcmg.jit import jit
 from dcmg.physics.grid import Grid
 from dcmg.physics.model import FloatArray, GridArrays, grid_arrays
 from dcmg.physics.plant import Loads, Plant, PlantState, Topology
-from dcmg.physics.scenario import Scenario, check_against
+from dcmg.physics.scenario import Event, Scenario, check_against
 
 
 @dataclass(frozen=True)
@@ -157,36 +157,36 @@ class LockstepPlant:
             ev = self.scenario.event[k]
             if ev.t_s > t + 1e-9:
                 break
-            sel = (
-                np.ones(self.arrays.n_dg, dtype=bool)
-                if ev.dgs == "all"
-                else np.isin(self.grid.dg_ids, ev.dgs)
-            )
-            Y, I, P = self.loads.Y_S.copy(), self.loads.I_A.copy(), self.loads.P_W.copy()
-            if ev.Z is not None:
-                Y[sel] = nominal.Y_S[sel] * ev.Z
-            if ev.I is not None:
-                I[sel] = nominal.I_A[sel] * ev.I
-            if ev.P is not None:
-                P[sel] = nominal.P_W[sel] * ev.P
-            self.loads = Loads(Y, I, P)
-            if ev.converter is not None:
-                service = list(self.topology.dg_in_service)
-                for i in np.flatnonzero(sel):
-                    service[i] = ev.converter == "restart"
-                self.topology = Topology(self.topology.line_in_service, tuple(service))
-            if ev.line is not None:
-                service = list(self.topology.line_in_service)
-                service[ev.line - 1] = ev.line_action == "restore"
-                self.topology = Topology(tuple(service), self.topology.dg_in_service)
-                if ev.line_action == "trip":
-                    self.state.I_line_A[ev.line - 1] = 0.0
-            if ev.disturbance_A is not None:
-                self._disturbance_A[sel] = ev.disturbance_A
-                self._disturbance_until[sel] = t + ev.disturbance_s
+            self._apply_event(ev, nominal, t)
             done.append(k)
             self._next_event += 1
         return done
+
+    def _apply_event(self, ev: Event, nominal: Loads, t: float) -> None:
+        """Apply one event to the loads, the topology, the line currents and the disturbances."""
+        sel = np.ones(self.arrays.n_dg, dtype=bool) if ev.dgs == "all" else np.isin(self.grid.dg_ids, ev.dgs)
+        Y, I, P = self.loads.Y_S.copy(), self.loads.I_A.copy(), self.loads.P_W.copy()
+        if ev.Z is not None:
+            Y[sel] = nominal.Y_S[sel] * ev.Z
+        if ev.I is not None:
+            I[sel] = nominal.I_A[sel] * ev.I
+        if ev.P is not None:
+            P[sel] = nominal.P_W[sel] * ev.P
+        self.loads = Loads(Y, I, P)
+        if ev.converter is not None:
+            service = list(self.topology.dg_in_service)
+            for i in np.flatnonzero(sel):
+                service[i] = ev.converter == "restart"
+            self.topology = Topology(self.topology.line_in_service, tuple(service))
+        if ev.line is not None:
+            service = list(self.topology.line_in_service)
+            service[ev.line - 1] = ev.line_action == "restore"
+            self.topology = Topology(tuple(service), self.topology.dg_in_service)
+            if ev.line_action == "trip":
+                self.state.I_line_A[ev.line - 1] = 0.0
+        if ev.disturbance_A is not None:
+            self._disturbance_A[sel] = ev.disturbance_A
+            self._disturbance_until[sel] = t + ev.disturbance_s
 
     def sample(self) -> tuple[FloatArray, FloatArray, list[int]]:
         """Apply due events, then return the (quantised) PCC voltages and converter currents

@@ -63,7 +63,8 @@ def _client(bus: can.BusABC, node_id: int, secret: bytes, timeout_s: float) -> C
     )
     stack = isotp.CanStack(bus, address=address, params={"tx_padding": 0x00, "blocking_send": False})
     config = copy.deepcopy(udsoncan.configs.default_client_config)
-    config["security_algo"] = lambda level, seed, params: derive_key(secret, seed)
+    # udsoncan may call security_algo(level, seed, params) with keywords: the names stay
+    config["security_algo"] = lambda level, seed, params: derive_key(secret, seed)  # noqa: ARG005
     config["data_identifiers"] = {DID_VERSION: ">H", DID_CHECKSUM: ">I", DID_NODE: "B"}
     config["request_timeout"] = timeout_s
     config["p2_timeout"] = timeout_s

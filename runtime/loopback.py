@@ -188,9 +188,12 @@ class Hub:
         records, state["inbuf"] = buf[:n], buf[n:]
         if records and any(records[k + 4] & FLAG_CONTROL for k in range(0, n, RECORD.size)):
             records = self._take_control(state, records)
+        if records:
+            self._forward(sock, records)
+
+    def _forward(self, sock: socket.socket, records: bytes) -> None:
+        """Queue a client's frames for every client that accepts them (itself if it echoes)."""
         n = len(records)
-        if not n:
-            return
         self.frames += n // RECORD.size
         for other, ostate in self.clients.items():
             if other is sock and not ostate["echo"]:
@@ -326,7 +329,7 @@ class LoopbackBus(can.BusABC):
                 raise can.CanOperationError(f"loopback hub at {self._channel} did not take the filters")
             self._fill(0.1)
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:  # noqa: ARG002 - BusABC.send
         if self._closed:
             raise can.CanOperationError("loopback bus is shut down")
         try:

@@ -51,7 +51,7 @@ def candump(tmp_path):
 
 
 @pytest.mark.parametrize("ext", [".asc", ".blf"])
-def test_conversion_to_vector_formats_keeps_every_frame(candump, tmp_path, ext, capsys):
+def test_conversion_to_vector_formats_keeps_every_frame(candump, tmp_path, ext):
     out = tmp_path / f"run{ext}"
     assert main(["log", "convert", str(candump), str(out)]) == 0
     original = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(candump))]

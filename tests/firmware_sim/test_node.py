@@ -152,7 +152,7 @@ def test_corrupted_gain_file_is_refused(make_node, tester, gains_bytes):
     assert tester.expect("DG1_Status")["FaultBadGains"] == 1
 
 
-def test_missing_gain_file(make_node, tester):
+def test_missing_gain_file(make_node):
     node = make_node(None)
     assert node.state == NodeState.WAITING_FOR_GAINS and node.faults & Fault.NO_GAINS
 

@@ -270,15 +270,15 @@ def write(tmp_path: Path, text: str, name: str = "probe.toml") -> Path:
 
 
 @pytest.mark.parametrize(
-    ("tail", "what"),
+    "tail",
     [
-        ("x = " + "[" * 5000 + "]" * 5000, "arrays"),
-        ("x = " + "{a = " * 3000 + "1" + "}" * 3000, "inline tables"),
-        ("[" + ".".join(["a"] * 500) + "]\nb = 1", "a table header"),
-        (".".join(["d"] * 500) + " = 1", "dotted keys"),
+        pytest.param("x = " + "[" * 5000 + "]" * 5000, id="arrays"),
+        pytest.param("x = " + "{a = " * 3000 + "1" + "}" * 3000, id="inline tables"),
+        pytest.param("[" + ".".join(["a"] * 500) + "]\nb = 1", id="a table header"),
+        pytest.param(".".join(["d"] * 500) + " = 1", id="dotted keys"),
     ],
 )
-def test_deep_nesting_names_the_limit(tmp_path, capsys, tail, what):
+def test_deep_nesting_names_the_limit(tmp_path, capsys, tail):
     path = write(tmp_path, tomli_w.dumps(default_data()) + "\n" + tail + "\n")
     status, _, err = run_cli(capsys, "grid", "check", str(path))
     assert_clean_error(status, err, f"nested too deeply: expected at most {MAX_TOML_DEPTH} levels")
@@ -348,7 +348,7 @@ def test_probe_design_refuses_the_grid_before_any_solver(tmp_path, capsys, edit,
     assert not out.exists()  # nothing certified, nothing written
 
 
-def test_probe_a_single_vsc_limit_default_is_reported_once(tmp_path, capsys):
+def test_probe_a_single_vsc_limit_default_is_reported_once():
     data = default_data()
     data["vsc"]["max_V"] = math.inf  # the default of every DG
     with pytest.raises(GridConfigError) as info:

@@ -95,7 +95,8 @@ def test_where_the_socketcan_run_spent_its_time(realcan, steps, capture, db):
     )
 
 
-def test_capture_is_bracketed_and_complete(realcan, capture):
+@pytest.mark.usefixtures("realcan")
+def test_capture_is_bracketed_and_complete(capture):
     # Start markers before every frame of the run and end markers after, on both buses.
     assert {(m.channel, m.data) for m in capture.markers} == {
         (b, d) for b in (HIL, NET) for d in (START, END)

@@ -147,7 +147,7 @@ def render_summary(result: RunResult, metrics, mode: str) -> str:
             f"  worst steady-state voltage error {metrics.worst_steady_error_V() * 1e3:.1f} mV; "
             f"final sharing spread {100 * metrics.final_sharing_spread():.2f} %; {region}",
             *(f"  {_bus_line(b)}" for b in result.buses),
-            f"  CAN log {log} (also can.asc, can.blf; {sum(b.frames for b in result.buses)} frames; "
+            f"  CAN log {log} (also can.asc, can.blf; {sum(b.frames_in_log for b in result.buses)} frames; "
             f"decode with: cantools decode {dbc_path()} < {log})",
             f"  metrics {folder.path / 'metrics.md'}, plot {folder.path / 'run.png'}, "
             f"summary {folder.path / 'summary.json'}",

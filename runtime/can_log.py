@@ -31,6 +31,9 @@ class BusStatistics:
     role: str
     """:data:`HIL`, :data:`MICROGRID` or :data:`SHARED`."""
     frames: int
+    """Frames from the first to the last PlantSync (the simulated run)."""
+    frames_in_log: int
+    """Every frame of the log, the waiting before and after the run included."""
     frames_per_s: float
     """Per simulated second of the run."""
     load: float
@@ -82,19 +85,21 @@ def bus_statistics(
     sync = [f.timestamp for f in frames if f.name == "PlantSync"]
     start, end = (sync[0], sync[-1]) if sync else (float("-inf"), float("inf"))
     counts: dict[str, Counter] = {}
+    totals: Counter = Counter(f.label for f in frames)
     dlc: dict[str, int] = {}
     for f in frames:
         if start <= f.timestamp <= end:
             counts.setdefault(f.label, Counter())[f.name] += 1
             dlc[f.name] = f.dlc
     out = []
-    for label in sorted(counts):
-        load = bus_load(counts[label], dlc, duration_s, bitrate_bps)
+    for label in sorted(totals):
+        load = bus_load(counts.get(label, Counter()), dlc, duration_s, bitrate_bps)
         out.append(
             BusStatistics(
                 label=label,
                 role=roles.get(label, f"unknown bus (not {', '.join(sorted(roles))})"),
-                frames=sum(counts[label].values()),
+                frames=sum(counts.get(label, Counter()).values()),
+                frames_in_log=totals[label],
                 frames_per_s=load.frames_per_s,
                 load=load.load,
                 bitrate_bps=bitrate_bps,

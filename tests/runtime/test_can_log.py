@@ -39,4 +39,5 @@ def test_heartbeats_before_the_first_and_after_the_last_sync_are_not_counted(tmp
     buses = {b.label: b for b in bus_statistics(path, roles, TICKS * PERIOD_S, 500_000)}
     assert buses["vcan0"].frames == TICKS
     assert buses["vcan1"].frames == TICKS
+    assert buses["vcan1"].frames_in_log == TICKS + 50 + 30
     assert buses["vcan1"].frames_per_s == pytest.approx(TICKS / (TICKS * PERIOD_S))

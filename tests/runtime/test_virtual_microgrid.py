@@ -76,7 +76,8 @@ def test_every_process_reports_and_the_hub_saw_what_the_log_holds(two_runs):
     assert all(n.counters["ticks"] == run.plant.ticks for n in run.nodes)
     assert run.plant.ticks == round(DURATION / 1e-3) and run.plant.missed_commands == 0
     assert run.hub is not None and all(h.dropped == 0 for h in run.hub)
-    assert {h.label: h.frames for h in run.hub} == {b.label: b.frames for b in run.buses}
+    assert {h.label: h.frames for h in run.hub} == {b.label: b.frames_in_log for b in run.buses}
+    assert all(0 < b.frames <= b.frames_in_log for b in run.buses)
     assert {b.label: b.role for b in run.buses} == {"hil": HIL, "can": MICROGRID}
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from dcmg.runtime.loopback import Hub
 from tests.harness import wait_for
 
 DATA = Path(__file__).parent / "data"
@@ -79,3 +80,14 @@ def _kill(pid: int) -> None:
         os.waitpid(pid, 0)
     except (ProcessLookupError, ChildProcessError):
         pass
+
+
+@pytest.fixture
+def hub(tmp_path):
+    """A loopback hub served from a thread of this process (a test may override it)."""
+    h = Hub(str(tmp_path / "can.sock"))
+    t = threading.Thread(target=h.serve, daemon=True)
+    t.start()
+    yield h
+    h.stop()
+    t.join(timeout=5)

@@ -8,31 +8,18 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import can
-import pytest
 
 from dcmg.contract.gainfile import encode
 from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Frame, Wire
 from dcmg.firmware_sim.logic import NodeCounters
-from dcmg.runtime.loopback import Hub
 from tests.firmware_sim.conftest import GRID_HASH, make_gains
 
 START_S = 120.0
 """How long the node process may take to start (imports under load) [s, wall clock]."""
-
-
-@pytest.fixture
-def hub(tmp_path):
-    h = Hub(str(tmp_path / "can.sock"))
-    t = threading.Thread(target=h.serve, daemon=True)
-    t.start()
-    yield h
-    h.stop()
-    t.join(timeout=5)
 
 
 def _wait_for(

@@ -5,27 +5,14 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import threading
 
 import can
 import pytest
 
 from dcmg.contract.gainfile import encode
 from dcmg.contract.wire import Wire
-from dcmg.runtime.loopback import Hub
 from tests.firmware_sim.conftest import make_gains
 from tests.harness import wait_for
-
-
-@pytest.fixture
-def hub(tmp_path):
-    """A loopback hub in this process, so the test sees what the node process sends."""
-    h = Hub(str(tmp_path / "can.sock"))
-    t = threading.Thread(target=h.serve, daemon=True)
-    t.start()
-    yield h
-    h.stop()
-    t.join(timeout=5)
 
 
 def _status_seen(bus: can.BusABC, wire: Wire) -> bool:

@@ -14,12 +14,12 @@ import sys
 from collections.abc import Sequence
 
 from dcmg import __version__
-from dcmg.cli import demo, deploy, design, grid, log, node, plant, simulate, up
+from dcmg.cli import demo, deploy, design, grid, log, node, plant, secret, simulate, up
 from dcmg.errors import DcmgError
 
 #: The subcommand modules, in the order ``dcmg --help`` lists them. Each provides
 #: ``register(subparsers)`` which adds its parser and sets ``func``.
-SUBCOMMANDS = (grid, design, simulate, up, log, deploy, node, plant, demo)
+SUBCOMMANDS = (grid, design, simulate, up, log, deploy, node, plant, secret, demo)
 
 EXIT_ERROR = 2
 

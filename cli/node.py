@@ -10,6 +10,8 @@ import sys
 import can
 
 from dcmg.atomic import write_atomic
+from dcmg.cli.secret import add_secret_option
+from dcmg.contract.secrets import installation_secret
 from dcmg.contract.uds import deployment_secret
 from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
@@ -71,6 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--uds-secret", help="deployment passphrase for UDS security access (default: DCMG_UDS_SECRET)"
     )
+    add_secret_option(parser)
     parser.add_argument(
         "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
     )
@@ -122,7 +125,12 @@ def run(args: argparse.Namespace) -> int:
     clock = TickClock() if args.mode == "lockstep" else MonotonicClock(args.time_scale)
     rows: list[tuple[int, dict]] = []
     telemetry = (lambda tick, row: rows.append((tick, row))) if args.rrd else None
-    config = NodeConfig(node_id=args.id, mode=args.mode, uds_secret=deployment_secret(args.uds_secret))
+    config = NodeConfig(
+        node_id=args.id,
+        mode=args.mode,
+        uds_secret=deployment_secret(args.uds_secret),
+        secret=installation_secret(args.secret_file),
+    )
     node = Node(config, wire, hil, net, clock, store, telemetry)
     stopping = False
 

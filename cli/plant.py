@@ -14,7 +14,9 @@ import numpy as np
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP
 from dcmg.cli.node import add_bus_options, open_buses
+from dcmg.cli.secret import add_secret_option
 from dcmg.cli.simulate import SCENARIO_HELP
+from dcmg.contract.secrets import installation_secret
 from dcmg.contract.wire import Wire
 from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
@@ -45,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--out", default="out/run", help="folder for plant_trace.npz and plant.json")
     parser.add_argument("--rrd", help="write this process's rerun recording here")
+    add_secret_option(parser)
     parser.add_argument(
         "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
     )
@@ -89,7 +92,11 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     wire = Wire()
     config = PlantConfig(
-        control_period_s=period_s, mode=args.mode, time_scale=args.time_scale, missing_policy=args.missing
+        control_period_s=period_s,
+        mode=args.mode,
+        time_scale=args.time_scale,
+        missing_policy=args.missing,
+        secret=installation_secret(args.secret_file),
     )
     hil, net = open_buses(args)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))

@@ -60,3 +60,7 @@ class GainFileError(DcmgError, ValueError):
 
 class ScenarioError(DcmgError, ValueError):
     """A scenario file is malformed or does not fit the grid it is run on."""
+
+
+class SecretError(DcmgError, ValueError):
+    """The installation secret file is missing, malformed or readable by other users."""

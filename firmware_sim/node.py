@@ -40,6 +40,8 @@ class NodeConfig:
     mode: Literal["lockstep", "realtime"] = "lockstep"
     uds_secret: bytes | None = None
     """Deployment secret for UDS security access; None disables the diagnostic server."""
+    secret: bytes | None = None
+    """The installation secret (:mod:`dcmg.contract.secrets`) the node's keys derive from."""
     sync_offset: float = 0.25
     """Real time: ticks run this share of a period after the latest measurement frame
     arrived — the node's timer is phase-locked to the plant's sampling, as a CANopen SYNC

@@ -25,6 +25,7 @@ from pathlib import Path
 import can
 
 from dcmg.contract.gainfile import GainSet
+from dcmg.contract.secrets import installation_secret, new_secret_file
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, resolve_grid
 from dcmg.physics.scenario import load_scenario
@@ -159,6 +160,9 @@ class RunPlan:
     time_scale: float
     duration_s: float | None
     recording_id: str | None
+    secret_file: Path
+    """The installation secret every process of the run shares (a fresh one per run unless
+    the caller names one)."""
 
     def node_argv(self, node_id: int) -> list[str]:
         rec = (
@@ -171,6 +175,7 @@ class RunPlan:
             *("--gains", str(self.gains_dir / f"node{node_id}.json")),
             *("--mode", self.mode, "--time-scale", str(self.time_scale)),
             *("--report", str(self.folder.node_report(node_id))),
+            *("--secret-file", str(self.secret_file)),
             *self.buses.args(),
             *rec,
         ]
@@ -179,7 +184,7 @@ class RunPlan:
         argv = [sys.executable, "-m", "dcmg", "plant", *([self.grid_spec] if self.grid_spec else [])]
         argv += ["--gains", str(self.gains_dir), "--scenario", self.scenario]
         argv += ["--mode", self.mode, "--time-scale", str(self.time_scale), "--out", str(self.folder.path)]
-        argv += self.buses.args()
+        argv += ["--secret-file", str(self.secret_file), *self.buses.args()]
         if self.duration_s is not None:
             argv += ["--duration", str(self.duration_s)]
         if self.recording_id:
@@ -207,12 +212,14 @@ def run_microgrid(
     recording_id: str | None = None,
     bitrate_bps: int = 500_000,
     on_buses: Callable[[BusSetup], None] | None = None,
+    secret_file: Path | None = None,
 ) -> RunResult:
     """Run one virtual microgrid to completion; returns what every process reported.
 
     ``bitrate_bps`` is the nominal bitrate of the bus-load figures. ``on_buses`` is told the
     buses once they are up (before any node starts), e.g. to say where to attach a logger.
-    ``kill_node_after_s = (id, seconds)`` kills that node's process mid-run (for tests of
+    ``secret_file`` is the installation secret; without one the run makes its own, fresh,
+    in the run folder (``secret``, mode 0600). ``kill_node_after_s = (id, seconds)`` kills that node's process mid-run (for tests of
     the supervisor).
 
     Raises
@@ -232,9 +239,12 @@ def run_microgrid(
             f"python-can interface {buses.interface!r}: expected a microgrid bus channel "
             "(--channel, e.g. vcan1), found none"
         )
+    folder = RunFolder(run_dir)
+    if secret_file is not None:
+        installation_secret(str(secret_file))  # a bad secret fails before any process starts
     plan = RunPlan(
-        *(grid_spec, grid, gains_dir, gains, period_s, scenario, RunFolder(run_dir), buses),
-        *(mode, time_scale, duration_s, recording_id),
+        *(grid_spec, grid, gains_dir, gains, period_s, scenario, folder, buses),
+        *(mode, time_scale, duration_s, recording_id, secret_file or folder.secret),
     )
     try:
         _launch(plan, kill_node_after_s, on_buses)
@@ -270,6 +280,9 @@ def _launch(
     if buses.interface != "dcmg-loopback":  # a bus that will not open fails before any file is made
         log_buses = [buses.open(ch) for ch in buses.channels()]
     folder.path.mkdir(parents=True, exist_ok=True)
+    if plan.secret_file == folder.secret:  # the run's own: fresh every time
+        folder.secret.unlink(missing_ok=True)
+        new_secret_file(folder.secret)
     sup = Supervisor(folder.path)
     logger = notifier = None
     try:

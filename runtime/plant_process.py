@@ -39,6 +39,8 @@ class PlantConfig:
     lockstep_timeout_s: float = 5.0
     """Lockstep: wall time to wait for a tick's commands before counting them missing."""
     status_period_s: float = 0.1
+    secret: bytes | None = field(default=None, repr=False)
+    """The installation secret (:mod:`dcmg.contract.secrets`) the plant's keys derive from."""
 
 
 @dataclass

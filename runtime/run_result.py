@@ -46,6 +46,11 @@ class RunFolder:
         return self.path / "can.log"
 
     @property
+    def secret(self) -> Path:
+        """The run's own installation secret (mode 0600), made fresh for every run."""
+        return self.path / "secret"
+
+    @property
     def hub_stats(self) -> Path:
         return self.path / "hub.json"
 

@@ -77,6 +77,19 @@ class Traces:
     event_ticks: tuple[tuple[int, int], ...]
     """(tick, event index) of every applied scenario event."""
 
+    @classmethod
+    def allocate(cls, ticks: int, n_dg: int, n_line: int, period_s: float) -> Traces:
+        """Zeroed columns for a run of ``ticks`` periods, filled in place as it goes."""
+        shapes = {"t_s": None, "I_line_A": (ticks, n_line), "event_ticks": None}
+        columns = {
+            f.name: np.zeros(
+                shapes.get(f.name) or (ticks, n_dg), dtype=bool if f.name == "saturated" else float
+            )
+            for f in dataclasses.fields(cls)
+            if f.name not in ("t_s", "event_ticks")
+        }
+        return cls(t_s=np.arange(ticks) * period_s, event_ticks=(), **columns)
+
 
 @dataclass(frozen=True)
 class SimResult:
@@ -134,51 +147,8 @@ class _Run:
     ticks: int
     consensus_ticks: int
     progress: Callable[[int, int], None] | None
-
-
-@dataclass(frozen=True)
-class _Record:
-    """The recorded run, one row per tick and one column per DG (line for ``I_line_A``);
-    the arrays are filled in place as the run goes."""
-
-    V_V: FloatArray
-    I_t_A: FloatArray
-    I_line_A: FloatArray
-    command_V: FloatArray
-    unlimited_V: FloatArray
-    applied_V: FloatArray
-    saturated: np.ndarray
-    integrator_Vs: FloatArray
-    u_L_V: FloatArray
-    u_G_V: FloatArray
-    per_unit: FloatArray
-    events: list[tuple[int, int]]
-
-    @classmethod
-    def empty(cls, K: int, N: int, L: int) -> _Record:
-        def z() -> FloatArray:
-            return np.zeros((K, N))
-
-        return cls(
-            z(), z(), np.zeros((K, L)), z(), z(), z(), np.zeros((K, N), dtype=bool), z(), z(), z(), z(), []
-        )
-
-    def traces(self, period_s: float) -> Traces:
-        return Traces(
-            t_s=np.arange(self.V_V.shape[0]) * period_s,
-            V_V=self.V_V,
-            I_t_A=self.I_t_A,
-            I_line_A=self.I_line_A,
-            command_V=self.command_V,
-            unlimited_V=self.unlimited_V,
-            applied_V=self.applied_V,
-            saturated=self.saturated,
-            integrator_Vs=self.integrator_Vs,
-            u_L_V=self.u_L_V,
-            u_G_V=self.u_G_V,
-            per_unit=self.per_unit,
-            event_ticks=tuple(self.events),
-        )
+    events: list[tuple[int, int]] = dataclasses.field(default_factory=list)
+    """(tick, event index) of every scenario event applied so far."""
 
 
 def simulate(
@@ -208,16 +178,18 @@ def simulate(
     )
     K = round(scenario.duration_s / Ts)
     run = _Run(grid, plant, options, tuple(g.node_id for g in gains), K, timing.consensus_ticks, progress)
-    record = _Record.empty(K, grid.n_dg, grid.n_line)
+    record = Traces.allocate(K, grid.n_dg, grid.n_line, Ts)
     if options.controller == "droop":
         _run_droop(run, baseline.droop_params(grid, gains), record)
     else:
         _run_proposed(run, params, record)
     how = f"exponential Euler, {options.substeps} sub-steps of {Ts / options.substeps * 1e3:g} ms per {Ts * 1e3:g} ms tick"
-    return SimResult(grid, scenario, options, gains, record.traces(Ts), how)
+    return SimResult(
+        grid, scenario, options, gains, dataclasses.replace(record, event_ticks=tuple(run.events)), how
+    )
 
 
-def _run_proposed(run: _Run, params: list[LawParams], record: _Record) -> None:
+def _run_proposed(run: _Run, params: list[LawParams], record: Traces) -> None:
     """The tick loop of the proposed controllers: every DG's law in one compiled call."""
     plant, ids, K, n_c, q = run.plant, list(run.ids), run.ticks, run.consensus_ticks, run.plant.quantiser
     N = len(ids)
@@ -228,7 +200,7 @@ def _run_proposed(run: _Run, params: list[LawParams], record: _Record) -> None:
     snapshot, fresh = published.copy(), have_published.copy()
     for k in range(K):
         V, I, applied_events = plant.sample()
-        record.events.extend((k, e) for e in applied_events)
+        run.events.extend((k, e) for e in applied_events)
         # the supervisor re-dispatches at every event, and for the loads at start
         if run.options.sharing == "redispatch" and (applied_events or k == 0):
             params = _redispatch(run.grid, plant, params)
@@ -246,7 +218,7 @@ def _run_proposed(run: _Run, params: list[LawParams], record: _Record) -> None:
     record.saturated[:] = law_out[6] != 0.0
 
 
-def _run_droop(run: _Run, droop: list[droop_law.DroopParams], record: _Record) -> None:
+def _run_droop(run: _Run, droop: list[droop_law.DroopParams], record: Traces) -> None:
     """The tick loop of the droop + secondary baseline (one law call per DG)."""
     states = [droop_law.DroopState() for _ in droop]
     published: dict[int, tuple[float, float]] = {}
@@ -254,7 +226,7 @@ def _run_droop(run: _Run, droop: list[droop_law.DroopParams], record: _Record) -
     Ts = run.plant.period_s
     for k in range(run.ticks):
         V, I, applied_events = run.plant.sample()
-        record.events.extend((k, e) for e in applied_events)
+        run.events.extend((k, e) for e in applied_events)
         consensus = k % run.consensus_ticks == 0
         if consensus:
             usable = dict(published)
@@ -285,7 +257,7 @@ def _droop_tick(
     return droop_law.step(p, state, V_V, I_A)
 
 
-def _record_droop(record: _Record, k: int, i: int, o: LawOutput, state: droop_law.DroopState) -> None:
+def _record_droop(record: Traces, k: int, i: int, o: LawOutput, state: droop_law.DroopState) -> None:
     record.unlimited_V[k, i], record.u_L_V[k, i], record.u_G_V[k, i] = (
         o.unlimited_V,
         o.u_L_V,
@@ -296,7 +268,7 @@ def _record_droop(record: _Record, k: int, i: int, o: LawOutput, state: droop_la
     record.saturated[k, i] = o.saturated
 
 
-def _record_and_advance(run: _Run, record: _Record, k: int, V: FloatArray, I: FloatArray, cmds) -> None:
+def _record_and_advance(run: _Run, record: Traces, k: int, V: FloatArray, I: FloatArray, cmds) -> None:
     """Record tick k's samples and commands (as sent on the wire), then integrate the plant."""
     plant = run.plant
     record.V_V[k], record.I_t_A[k] = V, I

@@ -1,11 +1,16 @@
 """The per-node gain file: what the designer writes and what a node loads at boot.
 
 A gain file is canonical JSON (sorted keys, no spaces) of a :class:`GainSet` plus a
-``sha256`` field over the canonical form of everything else. Loading checks, in order,
-that it parses, that the schema version is this one (an older file is refused, not
-guessed at: version 2 added the reference-shift limit and the node's timeouts), that the checksum matches, and — when
-the caller says which — that it is for this node id and this grid; each refusal is a
-:class:`~dcmg.errors.GainFileError` with a named reason. Nothing here touches files:
+``sha256`` field over the canonical form of everything else and, when the designer signed
+it, ``signer`` (key id) and ``ed25519`` (signature over the same canonical bytes,
+:mod:`dcmg.contract.signing`). Loading checks, in order, its size and nesting depth, that
+it parses (no NaN or infinity), that the schema version is this one (an older file is
+refused, not guessed at: version 2 added the reference-shift limit and the node's
+timeouts), that the checksum matches, the signature when a trusted key is given (then an
+unsigned file is refused), the fields, their plausibility
+(:mod:`dcmg.contract.plausibility`) and — when the caller says which — that it is for this
+node id and this grid; each refusal is a :class:`~dcmg.errors.GainFileError` with a named
+reason. Nothing here touches files:
 callers read and write bytes (atomically, see :func:`dcmg.atomic.write_atomic`).
 """
 
@@ -15,13 +20,21 @@ import hashlib
 import json
 from typing import Any
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from dcmg.contract import plausibility, signing
 from dcmg.errors import GainFileError
 
 SCHEMA = "dcmg-gains/2"
+MAX_BYTES = 64 * 1024
+"""Largest gain file read [B] (a designed one is a few kB; also the UDS download limit)."""
+MAX_DEPTH = 6
+"""Deepest nesting of a gain file's JSON (the schema needs 4)."""
+ENVELOPE = ("sha256", "signer", "ed25519")
+"""Fields around the payload: its checksum, the signing key's id and the signature."""
 
-_FROZEN = ConfigDict(frozen=True, extra="forbid")
+_FROZEN = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class InNeighbour(BaseModel):
@@ -147,10 +160,15 @@ def short_checksum(gains: GainSet) -> int:
     return int(checksum(gains)[:8], 16)
 
 
-def encode(gains: GainSet) -> bytes:
-    """Canonical bytes of a gain file (payload plus its checksum)."""
+def encode(gains: GainSet, signing_key: Ed25519PrivateKey | None = None) -> bytes:
+    """Canonical bytes of a gain file (payload plus its checksum; signed with
+    ``signing_key`` when one is given)."""
     body = gains.payload()
-    body["sha256"] = checksum(gains)
+    canonical = _canonical(body)
+    body["sha256"] = hashlib.sha256(canonical).hexdigest()
+    if signing_key is not None:
+        body["signer"] = signing.key_id(signing.raw_public(signing_key.public_key()))
+        body["ed25519"] = signing.sign(signing_key, canonical).hex()
     return _canonical(body) + b"\n"
 
 
@@ -163,38 +181,77 @@ def _hint(schema: object) -> str:
     return ""
 
 
-def decode(data: bytes, *, node_id: int | None = None, grid_hash: str | None = None) -> GainSet:
-    """Parse and verify gain-file bytes.
+def _refuse_constant(name: str) -> Any:
+    raise GainFileError("format", f"gain file: expected finite numbers, found {name}")
 
-    Raises
-    ------
-    GainFileError
-        ``format`` (not JSON / not a table / fields invalid), ``schema`` (unknown version),
-        ``checksum`` (content changed), ``node_id`` or ``grid_hash`` (meant for another
-        node or grid).
-    """
+
+def _depth(tree: Any) -> int:
+    if isinstance(tree, dict):
+        return 1 + max((_depth(v) for v in tree.values()), default=0)
+    if isinstance(tree, list):
+        return 1 + max((_depth(v) for v in tree), default=0)
+    return 0
+
+
+def _parse(data: bytes) -> dict[str, Any]:
+    """The JSON object in ``data``, within the size and depth limits."""
+    if len(data) > MAX_BYTES:
+        raise GainFileError("format", f"gain file: expected at most {MAX_BYTES} B, found {len(data)} B")
     try:
-        raw = json.loads(data.decode("utf-8"))
+        raw = json.loads(data.decode("utf-8"), parse_constant=_refuse_constant)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise GainFileError("format", f"gain file is not valid JSON: {exc}") from exc
+    except RecursionError:
+        raise GainFileError(
+            "format", f"gain file: expected nesting depth ≤ {MAX_DEPTH}, found deeper"
+        ) from None
     if not isinstance(raw, dict):
         raise GainFileError("format", f"gain file: expected a JSON object, found {type(raw).__name__}")
+    depth = _depth(raw)
+    if depth > MAX_DEPTH:
+        raise GainFileError("format", f"gain file: expected nesting depth ≤ {MAX_DEPTH}, found {depth}")
+    return raw
+
+
+def _verified_payload(raw: dict[str, Any], trust: bytes | None) -> dict[str, Any]:
+    """``raw`` without its envelope, after the checksum and (with ``trust``) the signature."""
     schema = raw.get("schema")
     if schema != SCHEMA:
         raise GainFileError(
             "schema", f"gain file: expected schema {SCHEMA!r}, found {schema!r}{_hint(schema)}"
         )
-    claimed = raw.pop("sha256", None)
+    claimed, signer, signature = (raw.pop(k, None) for k in ENVELOPE)
     if not isinstance(claimed, str):
         raise GainFileError("checksum", "gain file: missing sha256 field")
     try:
-        actual = hashlib.sha256(_canonical(raw)).hexdigest()
+        canonical = _canonical(raw)
     except UnicodeEncodeError as exc:  # a "\ud800"-style escape: JSON, but not Unicode text
         raise GainFileError("format", f"gain file: text that is not valid Unicode: {exc}") from exc
+    actual = hashlib.sha256(canonical).hexdigest()
     if claimed != actual:
         raise GainFileError(
             "checksum", f"gain file: checksum mismatch (file says {claimed[:16]}…, content is {actual[:16]}…)"
         )
+    if trust is not None:
+        _check_signature(canonical, signer, signature, trust)
+    return raw
+
+
+def _check_signature(canonical: bytes, signer: object, signature: object, trust: bytes) -> None:
+    expected = signing.key_id(trust)
+    if signature is None:
+        raise GainFileError("signature", f"gain file: unsigned, expected a signature by key {expected}")
+    if signer != expected:
+        raise GainFileError("signature", f"gain file: signed by key {signer!r}, expected key {expected}")
+    try:
+        sig = bytes.fromhex(signature) if isinstance(signature, str) else b""
+    except ValueError:
+        sig = b""
+    if not signing.verify(trust, canonical, sig):
+        raise GainFileError("signature", f"gain file: the signature by key {expected} does not verify")
+
+
+def _validated(raw: dict[str, Any]) -> GainSet:
     try:
         gains = GainSet.model_validate(raw)
     except ValidationError as exc:
@@ -203,6 +260,28 @@ def decode(data: bytes, *, node_id: int | None = None, grid_hash: str | None = N
         raise GainFileError(
             "format", f"gain file: {where}: {first['msg']} (found {first.get('input')!r})"
         ) from exc
+    found = plausibility.problems(gains)
+    if found:
+        raise GainFileError("plausibility", "gain file: implausible " + "; ".join(found))
+    return gains
+
+
+def decode(
+    data: bytes, *, node_id: int | None = None, grid_hash: str | None = None, trust: bytes | None = None
+) -> GainSet:
+    """Parse and verify gain-file bytes; ``trust`` is the raw Ed25519 public key whose
+    signature is required (None: the checksum alone is checked).
+
+    Raises
+    ------
+    GainFileError
+        ``format`` (too large or deep, not JSON, not a table, fields invalid or not
+        finite), ``schema`` (unknown version), ``checksum`` (content changed),
+        ``signature`` (unsigned, another key, or forged), ``plausibility`` (a value outside
+        the designer's envelope), ``node_id`` or ``grid_hash`` (meant for another node or
+        grid).
+    """
+    gains = _validated(_verified_payload(_parse(data), trust))
     if node_id is not None and gains.node_id != node_id:
         raise GainFileError("node_id", f"gain file is for node {gains.node_id}, expected node {node_id}")
     if grid_hash is not None and gains.grid_hash != grid_hash:

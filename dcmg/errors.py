@@ -49,8 +49,9 @@ class CertificateError(DcmgError, RuntimeError):
 class GainFileError(DcmgError, ValueError):
     """A gain file is malformed, corrupted, or meant for another node or grid.
 
-    ``reason`` is one of ``"format"``, ``"schema"``, ``"checksum"``, ``"node_id"``,
-    ``"grid_hash"``: nodes map it to a fault flag, the deploy service to a UDS response.
+    ``reason`` is one of ``"format"``, ``"schema"``, ``"checksum"``, ``"signature"``,
+    ``"plausibility"``, ``"node_id"``, ``"grid_hash"``: nodes map it to a fault flag, the
+    deploy service to a UDS response.
     """
 
     def __init__(self, reason: str, message: str) -> None:
@@ -64,3 +65,7 @@ class ScenarioError(DcmgError, ValueError):
 
 class SecretError(DcmgError, ValueError):
     """The installation secret file is missing, malformed or readable by other users."""
+
+
+class SigningKeyError(DcmgError, ValueError):
+    """A gain-signing key file (private or trusted public key) is missing or malformed."""

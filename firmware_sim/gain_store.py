@@ -13,6 +13,8 @@ _REASON_FAULT = {
     "format": Fault.BAD_GAINS,
     "schema": Fault.BAD_GAINS,
     "checksum": Fault.BAD_GAINS,
+    "signature": Fault.BAD_GAINS,
+    "plausibility": Fault.BAD_GAINS,
     "node_id": Fault.FOREIGN_NODE,
     "grid_hash": Fault.FOREIGN_GRID,
 }

@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from dcmg.contract.gainfile import GainSet, decode, encode
+from dcmg.contract.plausibility import problems
 from dcmg.errors import GainFileError
 
 #: Enough cases to hit every field of the four gain sets several times, in a few seconds.
@@ -103,10 +104,12 @@ def valid_gain_sets(draw) -> GainSet:
     for path in draw(st.lists(st.sampled_from(leaves), max_size=6, unique=True)):
         payload = replace(payload, path, draw(nearby_leaf(_at(payload, path))))
     try:
-        return GainSet.model_validate(payload)
+        gains = GainSet.model_validate(payload)
     except ValidationError:
         assume(False)
         raise
+    assume(not problems(gains))  # decode refuses implausible sets (tested on their own)
+    return gains
 
 
 def _at(tree: Any, path: tuple) -> Any:
@@ -205,7 +208,7 @@ def test_mutated_json_is_refused_or_is_a_valid_gain_set(case):
     try:
         back = decode(data)
     except GainFileError as exc:
-        assert exc.reason in {"format", "schema", "checksum"}
+        assert exc.reason in {"format", "schema", "checksum", "plausibility"}
         return
     # Accepted: then it is a gain set in its own right, and the same one when the
     # original checksum was kept (the mutation must have left the content as it was).

@@ -1,0 +1,130 @@
+"""Plausibility of a gain set: what a node checks before it stores or runs one.
+
+The schema says every number is finite and of the right type; this says the numbers fit
+together and lie inside the envelope the designer produces: stabilising signs and bounded
+magnitudes of the gains, an operating point inside its own limits, a certified region and
+band inside the limits, timeouts of at least one period. A node cannot re-run the design,
+but it can refuse a set no design would have written — a sign flip, a gain off by orders
+of magnitude, a band that does not contain its reference. The designer checks its own
+output against the same rules, so a node never refuses a certified file.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dcmg.contract.gainfile import GainSet
+
+COMMAND_RANGE_V = (0.0, 65.0)
+"""The DBC's Command and Voltage signal range [V]: limits outside it cannot be sent."""
+MAX_K_V = 100.0
+"""|k_V| bound [V/V]."""
+MAX_K_C_OHM = 1000.0
+"""|k_C| bound [V/A]."""
+MAX_K_I_PER_S = 1.0e5
+"""|k_I| bound [V/(V·s)]."""
+MAX_K_AW = 1.0e4
+"""Anti-windup gain bound [1]."""
+MAX_LINK_GAIN = 1.0e4
+"""|gain| bound of a consensus or sharing link [V/pu, V/(pu·s)]."""
+PERIOD_RANGE_S = (1.0e-5, 10.0)
+"""Control and consensus periods [s]."""
+MAX_TIMEOUT_S = 60.0
+"""Longest input timeout [s]."""
+CURRENT_SLACK = 1.0e-6
+"""Relative slack of I_t,ref ≤ P_n (rounding of the designer's arithmetic)."""
+
+
+def _within(name: str, value: float, low: float, high: float) -> list[str]:
+    if low <= value <= high:
+        return []
+    return [f"{name}: expected {low:g} … {high:g}, found {value:g}"]
+
+
+def _controller(g: GainSet) -> list[str]:
+    c = g.controller
+    return [
+        *_within("controller.k_V", c.k_V, -MAX_K_V, 0.0),
+        *_within("controller.k_C_ohm", c.k_C_ohm, -MAX_K_C_OHM, 0.0),
+        *_within("controller.k_I_per_s", c.k_I_per_s, -MAX_K_I_PER_S, -1e-12),
+        *_within("controller.K_aw", c.K_aw, 0.0, MAX_K_AW),
+    ]
+
+
+def _limits(g: GainSet) -> list[str]:
+    lim = g.limits
+    lo, hi = COMMAND_RANGE_V
+    out = [
+        *_within("limits.vsc_min_V", lim.vsc_min_V, lo, hi),
+        *_within("limits.vsc_max_V", lim.vsc_max_V, lim.vsc_min_V + 1e-9, hi),
+        *_within("limits.voltage_min_V", lim.voltage_min_V, lo, hi),
+        *_within("limits.voltage_max_V", lim.voltage_max_V, lim.voltage_min_V + 1e-9, hi),
+    ]
+    half_band = (lim.voltage_max_V - lim.voltage_min_V) / 2
+    return out + _within("limits.secondary_limit_V", lim.secondary_limit_V, 0.0, max(half_band, 0.0))
+
+
+def _operating_point(g: GainSet) -> list[str]:
+    op, lim = g.operating_point, g.limits
+    return [
+        *_within("operating_point.V_ref_V", op.V_ref_V, lim.voltage_min_V, lim.voltage_max_V),
+        *_within("operating_point.u_S_V", op.u_S_V, lim.vsc_min_V, lim.vsc_max_V),
+        *_within("operating_point.I_t_ref_A", op.I_t_ref_A, 0.0, op.rated_current_A * (1 + CURRENT_SLACK)),
+    ]
+
+
+def _timing(g: GainSet) -> list[str]:
+    t, to = g.timing, g.timeouts
+    return [
+        *_within("timing.control_period_s", t.control_period_s, *PERIOD_RANGE_S),
+        *_within("timing.consensus_period_s", t.consensus_period_s, *PERIOD_RANGE_S),
+        *_within("timeouts.stale_link_s", to.stale_link_s, t.consensus_period_s, MAX_TIMEOUT_S),
+        *_within("timeouts.measurement_s", to.measurement_s, t.control_period_s, MAX_TIMEOUT_S),
+    ]
+
+
+def _certificate(g: GainSet) -> list[str]:
+    cert, lim = g.certificate, g.limits
+    lo, hi = cert.voltage_band_V
+    return [
+        *_within("certificate.gamma", cert.gamma, 1e-12, 1e12),
+        *_within("certificate.command_region_V", cert.command_region_V, 1e-12, lim.vsc_max_V - lim.vsc_min_V),
+        *_within("certificate.voltage_band_V[0]", lo, lim.voltage_min_V, lim.voltage_max_V),
+        *_within("certificate.voltage_band_V[1]", hi, lo, lim.voltage_max_V),
+    ]
+
+
+def _links(g: GainSet) -> list[str]:
+    out: list[str] = []
+    for kind, links in (("in_neighbours", g.in_neighbours), ("secondary_neighbours", g.secondary_neighbours)):
+        ids = [link.node_id for link in links]
+        if g.node_id in ids:
+            out.append(f"{kind}: expected other nodes only, found node {g.node_id} itself")
+        if len(set(ids)) != len(ids):
+            out.append(f"{kind}: expected each node once, found {sorted(ids)}")
+    for link in g.in_neighbours:
+        out += _within(
+            f"in_neighbours[{link.node_id}].gain_V_per_pu", link.gain_V_per_pu, -MAX_LINK_GAIN, MAX_LINK_GAIN
+        )
+    for s in g.secondary_neighbours:
+        out += _within(
+            f"secondary_neighbours[{s.node_id}].gain_V_per_pu_s", s.gain_V_per_pu_s, 0.0, MAX_LINK_GAIN
+        )
+        out += _within(
+            f"secondary_neighbours[{s.node_id}].gain_V_per_pu", s.gain_V_per_pu, 0.0, MAX_LINK_GAIN
+        )
+    return out
+
+
+def problems(gains: GainSet) -> list[str]:
+    """Every implausible value of ``gains`` (one line each, naming the field, the expected
+    range and what was found); empty when the set is plausible."""
+    return [
+        *_controller(gains),
+        *_limits(gains),
+        *_operating_point(gains),
+        *_timing(gains),
+        *_certificate(gains),
+        *_links(gains),
+    ]

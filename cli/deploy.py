@@ -8,11 +8,13 @@ import time
 from pathlib import Path
 
 from dcmg.cli.node import open_bus
+from dcmg.cli.secret import add_secret_option, add_trust_option
 from dcmg.contract.gainfile import decode
+from dcmg.contract.secrets import ENV_SECRET_FILE, installation_secret
+from dcmg.contract.signing import trust_key
 from dcmg.contract.states import NodeState
-from dcmg.contract.uds import deployment_secret
 from dcmg.contract.wire import Wire
-from dcmg.errors import DcmgError
+from dcmg.errors import DcmgError, GainFileError
 from dcmg.runtime.deploy import deploy_blob, verify_readback
 
 
@@ -31,9 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     dep.add_argument("gains", help="a gain file or a folder of node<N>.json")
     dep.add_argument("--node", type=int, action="append", help="only this node id (repeatable)")
     dep.add_argument("--hot-swap", action="store_true", help="activate on running nodes, bumpless")
-    dep.add_argument(
-        "--uds-secret", help="deployment passphrase (default: DCMG_UDS_SECRET or the development one)"
-    )
+    add_secret_option(dep)
+    add_trust_option(dep)
     add_microgrid_bus_options(dep)
     dep.set_defaults(func=run_deploy)
     nodes = sub.add_parser("nodes", help="list the nodes on the bus from their heartbeats")
@@ -42,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     nodes.set_defaults(func=run_nodes)
 
 
-def _files(spec: str, only: list[int] | None) -> list[tuple[int, bytes]]:
+def _files(spec: str, only: list[int] | None, trust: bytes | None) -> list[tuple[int, bytes]]:
     path = Path(spec)
     paths = sorted(path.glob("node*.json")) if path.is_dir() else [path]
     if not paths:
@@ -53,7 +54,10 @@ def _files(spec: str, only: list[int] | None) -> list[tuple[int, bytes]]:
             blob = p.read_bytes()
         except FileNotFoundError as exc:
             raise DcmgError(f"deploy: {p} not found") from exc
-        node_id = decode(blob).node_id  # refuse a corrupt file before touching the bus
+        try:  # refuse a bad or unsigned file before touching the bus
+            node_id = decode(blob, trust=trust).node_id
+        except GainFileError as exc:
+            raise GainFileError(exc.reason, f"deploy: {p}: {exc}") from None
         if only is None or node_id in only:
             out.append((node_id, blob))
     return out
@@ -62,8 +66,12 @@ def _files(spec: str, only: list[int] | None) -> list[tuple[int, bytes]]:
 def run_deploy(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    files = _files(args.gains, args.node)
-    secret = deployment_secret(args.uds_secret)
+    files = _files(args.gains, args.node, trust_key(args.trust))
+    secret = installation_secret(args.secret_file)
+    if secret is None:
+        raise DcmgError(
+            f"deploy: expected the installation secret (--secret-file or ${ENV_SECRET_FILE}), found neither"
+        )
     bus = open_bus(args.interface, args.channel, args.bitrate)
     try:
         for node_id, blob in files:
@@ -74,8 +82,10 @@ def run_deploy(args: argparse.Namespace) -> int:
 
                 back = deploy_blob(bus, node_id, blob, secret, hot_swap=args.hot_swap, progress=progress)
             verify_readback(node_id, blob, back)
+            note = " (on probation: confirmed once it runs without a fault)" if back.on_probation else ""
             print(
-                f"node {node_id}: gain set version {back.version} active, checksum {back.checksum32:08x} read back and matching"
+                f"node {node_id}: gain set version {back.version} active, checksum {back.checksum32:08x} "
+                f"read back and matching{note}"
             )
     finally:
         bus.shutdown()

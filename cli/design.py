@@ -5,17 +5,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP
 from dcmg.contract.gainfile import encode
+from dcmg.contract.signing import ENV_SIGNING_KEY, load_signing_key, public_pem
 from dcmg.physics.grid import Grid, resolve_grid, with_design
 
 # The designer (cvxpy) is imported by run(): `dcmg --help` and every node process skip it.
 
 METHODS = ("dissipative", "paper")
+TRUST_FILE = "trust.pub"
+"""The public key of the gain files' signer, beside them (``dcmg up`` gives it to the nodes)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,6 +40,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--samples", type=int, default=100_000, help="sampled dissipation checks per DG")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument(
+        "--signing-key",
+        metavar="PATH",
+        help=f"sign every gain file with this Ed25519 key (from `dcmg secret signing-key`; default: "
+        f"${ENV_SIGNING_KEY}) and write its public key to {TRUST_FILE} beside them; neither: unsigned",
+    )
+    parser.add_argument(
         "--tradeoff",
         action="store_true",
         help="also write the sharing layer's topology trade-off (cost weights × hard/soft, simulated on the paper scenario)",
@@ -54,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
 
     grid = with_graph(resolve_grid(args.grid), args.graph)
     out = Path(args.out)
+    key_path = getattr(args, "signing_key", None) or os.environ.get(ENV_SIGNING_KEY)
+    signing_key = load_signing_key(key_path) if key_path else None  # a bad key fails before the design
 
     def progress(stage: str, done: int, total: int) -> None:
         if not args.quiet:
@@ -70,8 +82,7 @@ def run(args: argparse.Namespace) -> int:
     gains = gain_sets(result, certificate)
     data = report_data(result, certificate, gains)
     out.mkdir(parents=True, exist_ok=True)
-    for gs in gains:
-        write_atomic(out / f"node{gs.node_id}.json", encode(gs))
+    write_gain_files(out, gains, signing_key)
     write_atomic(out / "report.json", (json.dumps(data, indent=2) + "\n").encode())
     write_atomic(out / "report.md", report_markdown(data).encode())
     write_atomic(out / "topology.png", topology_png(result))
@@ -79,6 +90,17 @@ def run(args: argparse.Namespace) -> int:
         write_tradeoff(result, out)
     print(summary_line(data, out))
     return 0
+
+
+def write_gain_files(out: Path, gains, signing_key) -> None:
+    """``node<N>.json`` per gain set, signed when a key is given, and ``trust.pub`` with
+    its public key (removed when unsigned, so no stale key vouches for new files)."""
+    for gs in gains:
+        write_atomic(out / f"node{gs.node_id}.json", encode(gs, signing_key))
+    if signing_key is not None:
+        write_atomic(out / TRUST_FILE, public_pem(signing_key.public_key()))
+    else:
+        (out / TRUST_FILE).unlink(missing_ok=True)
 
 
 def summary_line(data: dict, out: Path) -> str:

@@ -10,9 +10,9 @@ import sys
 import can
 
 from dcmg.atomic import write_atomic
-from dcmg.cli.secret import add_secret_option
+from dcmg.cli.secret import add_secret_option, add_trust_option
 from dcmg.contract.secrets import installation_secret
-from dcmg.contract.uds import deployment_secret
+from dcmg.contract.signing import trust_key
 from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
@@ -70,10 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help="write the node's final state, faults, counters and gain version here at exit (JSON)",
     )
-    parser.add_argument(
-        "--uds-secret", help="deployment passphrase for UDS security access (default: DCMG_UDS_SECRET)"
-    )
     add_secret_option(parser)
+    add_trust_option(parser)
     parser.add_argument(
         "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
     )
@@ -128,8 +126,8 @@ def run(args: argparse.Namespace) -> int:
     config = NodeConfig(
         node_id=args.id,
         mode=args.mode,
-        uds_secret=deployment_secret(args.uds_secret),
         secret=installation_secret(args.secret_file),
+        trust=trust_key(args.trust),
     )
     node = Node(config, wire, hil, net, clock, store, telemetry)
     stopping = False
@@ -141,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         node.boot()
-        print(f"node {args.id}: {node.state.name} {node.gain_refusal}".rstrip(), flush=True)
+        print(f"node {args.id}: {node.state.name} {node.gain_refusal} {node.boot_note}".rstrip(), flush=True)
         while not stopping:
             node.serve()
         node.stop()

@@ -34,6 +34,8 @@ MAX_TIMEOUT_S = 60.0
 """Longest input timeout [s]."""
 CURRENT_SLACK = 1.0e-6
 """Relative slack of I_t,ref ≤ P_n (rounding of the designer's arithmetic)."""
+ROUNDING = 1.0e-9
+"""Relative slack of bounds the designer computes from other numbers of the file."""
 
 
 def _within(name: str, value: float, low: float, high: float) -> list[str]:
@@ -61,7 +63,7 @@ def _limits(g: GainSet) -> list[str]:
         *_within("limits.voltage_min_V", lim.voltage_min_V, lo, hi),
         *_within("limits.voltage_max_V", lim.voltage_max_V, lim.voltage_min_V + 1e-9, hi),
     ]
-    half_band = (lim.voltage_max_V - lim.voltage_min_V) / 2
+    half_band = (lim.voltage_max_V - lim.voltage_min_V) / 2 * (1 + ROUNDING)
     return out + _within("limits.secondary_limit_V", lim.secondary_limit_V, 0.0, max(half_band, 0.0))
 
 

@@ -20,8 +20,10 @@ from dcmg.contract.gainfile import (
     Timing,
     checksum,
 )
+from dcmg.contract.plausibility import problems
 from dcmg.design.certificate import Certificate
 from dcmg.design.pipeline import DesignResult
+from dcmg.errors import CertificateError
 from dcmg.physics.grid import DG, Grid
 
 
@@ -74,6 +76,10 @@ def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) 
                 ),
             )
         )
+    for gs in out:
+        found = problems(gs)
+        if found:  # a node would refuse it: never write it
+            raise CertificateError(f"gain set of node {gs.node_id} is implausible: " + "; ".join(found))
     return tuple(out)
 
 

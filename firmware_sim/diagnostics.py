@@ -7,23 +7,29 @@ Services (the standard download pattern, because a gain set is a blob to be veri
 whole before it is used — write-by-identifier would expose half-written parameters):
 
     0x10 DiagnosticSessionControl   01 default, 02 programming
-    0x27 SecurityAccess             01 request seed, 02 send key; key = HMAC-SHA256(secret, seed)[:8];
-                                    3 wrong keys lock the node out for ``lockout_s``
+    0x3E TesterPresent              00 (0x80: no response): keeps a session alive
+    0x27 SecurityAccess             01 seed (16 bytes), 02 key = HMAC-SHA256(node's UDS key, seed)[:16];
+                                    3 wrong keys start a delay (:mod:`.security_access`)
     0x34 RequestDownload            programming session and unlocked; size ≤ 64 KiB
     0x36 TransferData               block sequence counter checked
     0x37 RequestTransferExit
-    0x31 RoutineControl 01 FF00     verify and activate the downloaded blob; option byte
-                                    00 = only when not running, 01 = bumpless hot swap
-    0x22 ReadDataByIdentifier       D001 gain-set version, D002 first 32 bits of its SHA-256,
-                                    D003 node id
+    0x31 RoutineControl 01 FF00     verify (checksum, signature, plausibility, node) and
+                                    activate; option 00 = only when not running, 01 =
+                                    bumpless hot swap; then the session ends (relocked)
+    0x31 RoutineControl 01 FF01     confirm the gain set on probation
+    0x22 ReadDataByIdentifier       D001 version, D002 first 32 bits of its SHA-256,
+                                    D003 node id, D004 bank (0 confirmed, 1 on probation)
 
-Every refusal is a negative response with its NRC; the reason is kept in ``last_refusal``.
+Session timing (ISO 14229-2 S3): a non-default session with no request for ``s3_s`` wall
+seconds falls back to the default session, relocks and drops a download in progress.
+
+Every refusal is a negative response with its NRC; the reason is kept in ``last_refusal``
+and counted in ``refused``.
 """
 
 from __future__ import annotations
 
-import hmac
-import os
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,19 +41,30 @@ from udsoncan import Response
 from dcmg.contract.bus import BusPort
 from dcmg.contract.gainfile import GainSet, decode, short_checksum
 from dcmg.contract.uds import (
+    DID_BANK,
     DID_CHECKSUM,
     DID_NODE,
     DID_VERSION,
     MAX_BLOB,
     MAX_BLOCK,
     ROUTINE_ACTIVATE,
-    derive_key,
+    ROUTINE_CONFIRM,
+    S3_SERVER_S,
+    SEED_BYTES,
 )
 from dcmg.errors import GainFileError
-from dcmg.firmware_sim.hal import Clock
+from dcmg.firmware_sim.security_access import SecurityAccess, Verdict
 
 NRC = Response.Code
 """ISO 14229-1 negative response codes, by udsoncan's names."""
+DEFAULT_SESSION, PROGRAMMING_SESSION = 1, 2
+_GAIN_NRC = {
+    "node_id": NRC.RequestOutOfRange,
+    "grid_hash": NRC.RequestOutOfRange,
+    "plausibility": NRC.RequestOutOfRange,
+    "signature": NRC.SecurityAccessDenied,
+}
+"""NRC of a refused gain set by :class:`GainFileError` reason (others: programming failure)."""
 
 
 @dataclass
@@ -59,9 +76,22 @@ class Activation:
     hot_swap: bool
 
 
+@dataclass(frozen=True)
+class NodeHooks:
+    """What the server may ask of its node."""
+
+    activate: Callable[[Activation], str]
+    """Take a verified set: "" when taken, else the reason (e.g. "converter running")."""
+    confirm: Callable[[], str]
+    """Confirm the set on probation: "" when confirmed, else the reason."""
+    active: Callable[[], GainSet | None]
+    pending: Callable[[], bool]
+    trust: bytes | None = None
+    """The raw Ed25519 key a downloaded set must be signed by (None: checksum only)."""
+
+
 class DiagServer:
-    """UDS server of one node. ``activate(Activation) -> str`` returns "" when the node took
-    the gains, or the reason it refused (e.g. "converter running")."""
+    """UDS server of one node; ``wall`` is the monotonic wall clock of the S3 timer [s]."""
 
     def __init__(
         self,
@@ -69,40 +99,35 @@ class DiagServer:
         request_id: int,
         response_id: int,
         bus: BusPort,
-        clock: Clock,
-        secret: Callable[[], bytes | None],
-        activate: Callable[[Activation], str],
-        active: Callable[[], GainSet | None],
-        lockout_s: float = 10.0,
-        max_attempts: int = 3,
+        security: SecurityAccess,
+        hooks: NodeHooks,
+        wall: Callable[[], float] = time.monotonic,
+        s3_s: float = S3_SERVER_S,
     ) -> None:
-        self.node_id = node_id
-        self.bus = bus
-        self.clock = clock
-        self.secret = secret
-        self.activate = activate
-        self.active = active
-        self.lockout_s = lockout_s
-        self.max_attempts = max_attempts
+        self.node_id, self.bus, self.security, self.hooks = node_id, bus, security, hooks
+        self.wall, self.s3_s = wall, s3_s
         self._rx: deque[isotp.CanMessage] = deque()
-        self._response_id = response_id
         self.tp = isotp.TransportLayerLogic(
             rxfn=self._rxfn,
             txfn=self._txfn,
             address=isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=request_id, txid=response_id),
             params={"tx_padding": 0x00, "blocking_send": False},
         )
-        self.session = 1
+        self.session = DEFAULT_SESSION
         self.unlocked = False
-        self._seed = b""
-        self._failed = 0
-        self._locked_until = -1e18
+        self._last_request_s = wall()
         self._blob: bytearray | None = None
         self._expected = 0
         self._seq = 1
         self._complete = False
         self.last_refusal = ""
-        self.wrong_keys = 0
+        self.refused = 0
+        self.s3_timeouts = 0
+        self.tester_present = 0
+
+    @property
+    def wrong_keys(self) -> int:
+        return self.security.wrong_keys
 
     # --- transport -------------------------------------------------------------------------
     def feed(self, raw: can.Message) -> None:
@@ -127,19 +152,38 @@ class DiagServer:
         while self.tp.available():
             request = self.tp.recv()
             if request:
-                self.tp.send(self.handle(bytes(request)))
+                response = self.handle(bytes(request))
+                if response:
+                    self.tp.send(response)
                 self.tp.process()
+
+    # --- session timing ----------------------------------------------------------------------
+    def check_timers(self) -> None:
+        """End a non-default session that has had no request for S3 (call it often)."""
+        if self.session != DEFAULT_SESSION and self.wall() - self._last_request_s > self.s3_s:
+            self.s3_timeouts += 1
+            self.last_refusal = f"no request for {self.s3_s:g} s (S3): back to the default session, relocked"
+            self._to_default()
+
+    def _to_default(self) -> None:
+        self.session, self.unlocked = DEFAULT_SESSION, False
+        self._blob, self._complete = None, False
+        self.security.forget_seed()
 
     # --- services ----------------------------------------------------------------------------
     def _negative(self, sid: int, nrc: int, reason: str) -> bytes:
         self.last_refusal = reason
+        self.refused += 1
         return bytes([0x7F, sid, nrc])
 
     def handle(self, req: bytes) -> bytes:
-        """One UDS request → its response (positive or negative)."""
+        """One UDS request → its response (positive or negative; empty: no response)."""
+        self.check_timers()
+        self._last_request_s = self.wall()
         sid = req[0]
         handler = {
             0x10: self._session,
+            0x3E: self._tester_present,
             0x27: self._security,
             0x34: self._request_download,
             0x36: self._transfer_data,
@@ -155,54 +199,50 @@ class DiagServer:
 
     def _session(self, req: bytes) -> bytes:
         sub = req[1] & 0x7F
-        if sub not in (1, 2):
+        if sub not in (DEFAULT_SESSION, PROGRAMMING_SESSION):
             return self._negative(0x10, NRC.SubFunctionNotSupported, f"session 0x{sub:02X} not supported")
+        self._to_default()
         self.session = sub
-        if sub == 1:
-            self.unlocked = False
-            self._blob = None
-        return bytes([0x50, sub, 0x00, 0x32, 0x01, 0xF4])
+        return bytes([0x50, sub, 0x00, 0x32, 0x01, 0xF4])  # P2 50 ms, P2* 5 s
+
+    def _tester_present(self, req: bytes) -> bytes:
+        if req[1] & 0x7F != 0:
+            return self._negative(0x3E, NRC.SubFunctionNotSupported, "TesterPresent takes sub-function 00")
+        self.tester_present += 1
+        return b"" if req[1] & 0x80 else bytes([0x7E, 0x00])
 
     def _security(self, req: bytes) -> bytes:
         sub = req[1] & 0x7F
-        now = self.clock.now()
-        if now < self._locked_until:
+        remaining = self.security.delay_remaining_s()
+        if remaining > 0:
             return self._negative(
-                0x27, NRC.RequiredTimeDelayNotExpired, f"locked out for {self._locked_until - now:.1f} s more"
+                0x27, NRC.RequiredTimeDelayNotExpired, f"locked out for {remaining:.1f} s more"
             )
-        if self.session != 2:
+        if self.session != PROGRAMMING_SESSION:
             return self._negative(
                 0x27, NRC.ConditionsNotCorrect, "security access needs the programming session"
             )
         if sub == 1:
-            self._seed = os.urandom(8)
-            return bytes([0x67, 0x01]) + self._seed
+            seed = bytes(SEED_BYTES) if self.unlocked else self.security.new_seed()  # ISO: zeros
+            return bytes([0x67, 0x01]) + seed
         if sub == 2:
-            secret = self.secret()
-            if not self._seed or secret is None:
-                return self._negative(
-                    0x27, NRC.RequestSequenceError, "no seed requested (or no grid known yet)"
-                )
-            ok = hmac.compare_digest(req[2:], derive_key(secret, self._seed))
-            self._seed = b""
-            if ok:
-                self.unlocked, self._failed = True, 0
-                return bytes([0x67, 0x02])
-            self._failed += 1
-            self.wrong_keys += 1
-            if self._failed >= self.max_attempts:
-                self._failed = 0
-                self._locked_until = now + self.lockout_s
-                return self._negative(
-                    0x27,
-                    NRC.ExceedNumberOfAttempts,
-                    f"{self.max_attempts} wrong keys: locked out for {self.lockout_s:g} s",
-                )
-            return self._negative(0x27, NRC.InvalidKey, "wrong key")
+            return self._send_key(req[2:])
         return self._negative(0x27, NRC.SubFunctionNotSupported, f"security level 0x{sub:02X} not supported")
 
+    def _send_key(self, key: bytes) -> bytes:
+        verdict = self.security.check(key)
+        if verdict is Verdict.GRANTED:
+            self.unlocked = True
+            return bytes([0x67, 0x02])
+        nrc = {
+            Verdict.NO_SEED: NRC.RequestSequenceError,
+            Verdict.WRONG: NRC.InvalidKey,
+            Verdict.EXCEEDED: NRC.ExceedNumberOfAttempts,
+        }[verdict]
+        return self._negative(0x27, nrc, verdict.value)
+
     def _request_download(self, req: bytes) -> bytes:
-        if self.session != 2:
+        if self.session != PROGRAMMING_SESSION:
             return self._negative(0x34, NRC.ConditionsNotCorrect, "download needs the programming session")
         if not self.unlocked:
             return self._negative(0x34, NRC.SecurityAccessDenied, "download needs security access")
@@ -248,44 +288,55 @@ class DiagServer:
         if len(req) < 4 or req[1] != 0x01:
             return self._negative(0x31, NRC.SubFunctionNotSupported, "only startRoutine is supported")
         rid = int.from_bytes(req[2:4], "big")
-        if rid != ROUTINE_ACTIVATE:
+        if rid not in (ROUTINE_ACTIVATE, ROUTINE_CONFIRM):
             return self._negative(0x31, NRC.RequestOutOfRange, f"routine 0x{rid:04X} unknown")
-        if not self.unlocked or self.session != 2:
+        if not self.unlocked or self.session != PROGRAMMING_SESSION:
             return self._negative(
-                0x31, NRC.SecurityAccessDenied, "activation needs the programming session and security access"
+                0x31, NRC.SecurityAccessDenied, "routines need the programming session and security access"
             )
+        if rid == ROUTINE_CONFIRM:
+            reason = self.hooks.confirm()
+            refusal = self._negative(0x31, NRC.ConditionsNotCorrect, reason) if reason else b""
+        else:
+            refusal = self._activate(req[4:5] == b"\x01")
+        if refusal:
+            return refusal
+        self._to_default()  # done: relock, so nothing more is written without a new key
+        return bytes([0x71, 0x01]) + rid.to_bytes(2, "big") + b"\x00"
+
+    def _activate(self, hot: bool) -> bytes:
+        """Verify and hand over the downloaded blob: the negative response, or b"" if taken."""
         if not self._complete or self._blob is None:
             return self._negative(0x31, NRC.RequestSequenceError, "no complete blob downloaded")
-        hot = len(req) > 4 and req[4] == 0x01
         blob = bytes(self._blob)
         try:
-            gains = decode(blob, node_id=self.node_id)
+            gains = decode(blob, node_id=self.node_id, trust=self.hooks.trust)
         except GainFileError as exc:
             self._blob, self._complete = None, False
-            nrc = (
-                NRC.RequestOutOfRange
-                if exc.reason in ("node_id", "grid_hash")
-                else NRC.GeneralProgrammingFailure
-            )
-            return self._negative(0x31, nrc, str(exc))
-        refusal = self.activate(Activation(gains, blob, hot))
+            return self._negative(0x31, _GAIN_NRC.get(exc.reason, NRC.GeneralProgrammingFailure), str(exc))
+        refusal = self.hooks.activate(Activation(gains, blob, hot))
         if refusal:
             return self._negative(0x31, NRC.ConditionsNotCorrect, refusal)
-        self._blob, self._complete = None, False
-        return bytes([0x71, 0x01]) + rid.to_bytes(2, "big") + b"\x00"
+        return b""
+
+    def _did(self, did: int) -> bytes | None:
+        g = self.hooks.active()
+        if did == DID_VERSION:
+            return (g.version if g else 0).to_bytes(2, "big")
+        if did == DID_CHECKSUM:
+            return (short_checksum(g) if g else 0).to_bytes(4, "big")
+        if did == DID_NODE:
+            return bytes([self.node_id])
+        if did == DID_BANK:
+            return bytes([int(self.hooks.pending())])
+        return None
 
     def _read_did(self, req: bytes) -> bytes:
         out = bytearray([0x62])
-        g = self.active()
         for k in range(1, len(req) - 1, 2):
             did = int.from_bytes(req[k : k + 2], "big")
-            if did == DID_VERSION:
-                value = (g.version if g else 0).to_bytes(2, "big")
-            elif did == DID_CHECKSUM:
-                value = (short_checksum(g) if g else 0).to_bytes(4, "big")
-            elif did == DID_NODE:
-                value = bytes([self.node_id])
-            else:
+            value = self._did(did)
+            if value is None:
                 return self._negative(0x22, NRC.RequestOutOfRange, f"DID 0x{did:04X} unknown")
             out += req[k : k + 2] + value
         return bytes(out)

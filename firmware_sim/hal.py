@@ -53,6 +53,11 @@ class ParameterStore(Protocol):
         """Replace the blob atomically: after a crash the old or the new blob is there."""
         ...
 
+    def sibling(self, name: str) -> ParameterStore:
+        """Another blob of the same medium, named ``name`` (the gain bank's other slot, its
+        state, the security-access record)."""
+        ...
+
 
 class MonotonicClock:
     """Wall-clock time base for real-time nodes; ``scale`` simulated seconds per wall second
@@ -105,10 +110,19 @@ class FileParameterStore:
     def write(self, data: bytes) -> None:
         write_atomic(self.path, data)
 
+    def sibling(self, name: str) -> FileParameterStore:
+        """``<path>.<name>``, beside this file."""
+        return FileParameterStore(f"{self.path}.{name}")
+
 
 class MemoryParameterStore:
     def __init__(self, data: bytes | None = None) -> None:
         self.data = data
+        self.siblings: dict[str, MemoryParameterStore] = {}
+
+    def sibling(self, name: str) -> MemoryParameterStore:
+        """The same named sibling every time (a restart with this store finds it again)."""
+        return self.siblings.setdefault(name, MemoryParameterStore())
 
     def read(self) -> bytes | None:
         return self.data

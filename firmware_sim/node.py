@@ -10,6 +10,8 @@ frame, in real time an absolute-deadline timer phase-locked to the measurements.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Literal
 
@@ -20,14 +22,17 @@ from dcmg.contract.bus import BusPort, accept_only, recv_any
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import GainSet
 from dcmg.contract.states import NodeState
+from dcmg.contract.uds import node_key
 from dcmg.contract.wire import Frame, Wire
 from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, warm_up
-from dcmg.firmware_sim.diagnostics import Activation, DiagServer
+from dcmg.firmware_sim.diagnostics import Activation, DiagServer, NodeHooks
 from dcmg.firmware_sim.drivers import Driver, LockstepDriver, RealtimeDriver
-from dcmg.firmware_sim.gain_store import load_gains
+from dcmg.firmware_sim.gain_store import GainBank, check_blob
 from dcmg.firmware_sim.hal import Clock, ParameterStore
 from dcmg.firmware_sim.inputs import Received
 from dcmg.firmware_sim.logic import NodeCounters, NodeLogic, Telemetry, WireLimits
+from dcmg.firmware_sim.probation import Probation
+from dcmg.firmware_sim.security_access import SecurityAccess
 
 __all__ = ["Node", "NodeConfig", "NodeCounters", "wire_limits"]
 
@@ -38,10 +43,15 @@ class NodeConfig:
 
     node_id: int
     mode: Literal["lockstep", "realtime"] = "lockstep"
-    uds_secret: bytes | None = None
-    """Deployment secret for UDS security access; None disables the diagnostic server."""
     secret: bytes | None = None
-    """The installation secret (:mod:`dcmg.contract.secrets`) the node's keys derive from."""
+    """The installation secret (:mod:`dcmg.contract.secrets`) the node's keys derive from;
+    None disables the diagnostic server (no key, no gain download)."""
+    trust: bytes | None = None
+    """The designer's raw Ed25519 public key: gain sets it did not sign are refused, stored
+    or downloaded (None: the checksum alone is checked)."""
+    confirm_after_s: float = 2.0
+    """A gain set activated over a running one is confirmed after this much node time
+    Running without a gain fault, and reverted to the previous set if one occurs first [s]."""
     sync_offset: float = 0.25
     """Real time: ticks run this share of a period after the latest measurement frame
     arrived — the node's timer is phase-locked to the plant's sampling, as a CANopen SYNC
@@ -87,10 +97,16 @@ class Node:
         clock: Clock,
         store: ParameterStore,
         telemetry: Telemetry | None = None,
+        wall: Callable[[], float] = time.monotonic,
     ) -> None:
+        """``wall``: the monotonic wall clock [s] of the UDS timers (S3, the delay timer),
+        which the plant's tick must not move."""
         me = config.node_id
         self.config, self.wire, self.hil, self.net = config, wire, hil_bus, net_bus
         self.clock, self.store = clock, store
+        self.bank = GainBank(store)
+        self.probation = Probation(config.confirm_after_s)
+        self.boot_note = ""
         self.logic = NodeLogic(me, wire_limits(wire, me), telemetry)
         self._meas_id = wire.frame_id(wire.dg_message("Measurement", me))
         self._diag_id = wire.frame_id(wire.dg_message("DiagRequest", me))
@@ -99,16 +115,21 @@ class Node:
         }
         """Frame id → the node that sends it, built once from the DBC."""
         self.diag: DiagServer | None = None
-        if config.uds_secret is not None:
+        if config.secret is not None:
             self.diag = DiagServer(
                 node_id=me,
                 request_id=self._diag_id,
                 response_id=wire.frame_id(wire.dg_message("DiagResponse", me)),
                 bus=net_bus,
-                clock=clock,
-                secret=lambda: config.uds_secret,
-                activate=self.activate,
-                active=lambda: self.logic.gains,
+                security=SecurityAccess(node_key(config.secret, me), store.sibling("uds"), wall),
+                hooks=NodeHooks(
+                    activate=self.activate,
+                    confirm=self.confirm,
+                    active=lambda: self.logic.gains,
+                    pending=lambda: self.probation.active,
+                    trust=config.trust,
+                ),
+                wall=wall,
             )
         self.driver: Driver = (
             LockstepDriver(self, config.consensus_wait_s)
@@ -162,28 +183,80 @@ class Node:
             "faults": [f.name for f in Fault if f and logic.faults & f],
             "counters": {f.name: getattr(logic.counters, f.name) for f in fields(logic.counters)},
             "gain_version": logic.gains.version if logic.gains else 0,
+            "gain_bank": {"on_probation": self.probation.active, "reverts": self.bank.reverts},
+            "uds": self._uds_report(),
+        }
+
+    def _uds_report(self) -> dict:
+        d = self.diag
+        if d is None:
+            return {"enabled": False}
+        return {
+            "enabled": True,
+            "refused": d.refused,
+            "wrong_keys": d.wrong_keys,
+            "s3_timeouts": d.s3_timeouts,
+            "tester_present": d.tester_present,
         }
 
     # --- boot and gains ----------------------------------------------------------------------
     def boot(self) -> None:
-        """Load the gain set from the parameter store and enter WaitingForGains or Ready."""
+        """Load the gain set from the bank (the previous set if the active one was never
+        confirmed) and enter WaitingForGains or Ready."""
         warm_up()
-        self.logic.load(load_gains(self.store, self.config.node_id), self.clock.now())
+        result, self.boot_note = self.bank.boot(self.config.node_id, self.config.trust)
+        self.logic.load(result, self.clock.now())
         self._configure_acceptance()
         self._flush()
 
     def activate(self, request: Activation) -> str:
         """Take a verified gain set (from the diagnostic server): refuse while running unless
         a hot swap is asked for, which is bumpless; store the blob atomically first, so a
-        crash leaves the old or the new set. Returns the refusal, "" when activated."""
+        crash leaves the old or the new set. A set that replaces a good one is on probation
+        (:meth:`check_probation`). Returns the refusal, "" when activated."""
         refusal = self.logic.activation_refusal(request.gains, request.hot_swap)
         if refusal:
             return refusal
-        self.store.write(request.blob)
-        self.logic.activate(request.gains, self.clock.now())
+        on_probation = self.logic.gains is not None
+        self.bank.stage(request.blob, on_probation)
+        if on_probation:
+            self.probation.start()
+        else:
+            self.probation.end()
+        self._take(request.gains)
+        return ""
+
+    def confirm(self) -> str:
+        """Confirm the set on probation now (UDS routine FF01); the refusal, or ""."""
+        if not self.probation.active:
+            return "no gain set on probation"
+        self.bank.confirm()
+        self.probation.end()
+        return ""
+
+    def check_probation(self) -> None:
+        """After a tick: confirm the set on probation once it has run long enough without a
+        gain fault, or go back to the previous set when one occurs."""
+        verdict = self.probation.step(self.logic.state, self.logic.faults, self.clock.now())
+        if verdict == "confirm":
+            self.bank.confirm()
+        elif verdict == "revert":
+            self._revert()
+
+    def _revert(self) -> None:
+        failed = self.logic.gains.version if self.logic.gains else 0
+        previous = check_blob(self.bank.revert(), self.config.node_id, self.config.trust)
+        self.probation.end()
+        if previous.gains is None:
+            self.logic.load(previous, self.clock.now())
+            return
+        self._take(previous.gains)
+        self.logic.gain_refusal = f"gain set version {failed} faulted on probation: reverted"
+
+    def _take(self, gains: GainSet) -> None:
+        self.logic.activate(gains, self.clock.now())
         self._configure_acceptance()
         self._flush()
-        return ""
 
     def accepted_ids(self) -> dict[str, list[int]]:
         """Frame IDs this node reads, per bus ("hil", "net"): its measurement and PlantSync;
@@ -248,14 +321,18 @@ class Node:
             self.on_raw(raw)
             handled += 1
         self.driver.after_poll()
-        if self.diag is not None and not self.diag.idle:
-            self.diag.process()
+        if self.diag is not None:
+            if not self.diag.idle:
+                self.diag.process()
+            self.diag.check_timers()
         return handled
 
     # --- ticks and outputs ---------------------------------------------------------------------
     def run_tick(self, k: int, snapshot: dict[int, Received] | None) -> None:
         """One control tick of the logic now (the driver says which and with what)."""
         self.logic.tick(self.clock.now(), k, snapshot)
+        if self.probation.active:
+            self.check_probation()
         self._flush()
 
     def control_tick(self) -> None:

@@ -170,6 +170,8 @@ class RunPlan:
             if self.recording_id
             else []
         )
+        trust = self.gains_dir / "trust.pub"  # written by `dcmg design --signing-key`
+        rec += ["--trust", str(trust)] if trust.is_file() else []
         return [
             *(sys.executable, "-m", "dcmg", "node", "--id", str(node_id)),
             *("--gains", str(self.gains_dir / f"node{node_id}.json")),

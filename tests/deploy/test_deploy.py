@@ -3,21 +3,21 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import can
 import pytest
 
 from dcmg.contract.gainfile import encode
 from dcmg.contract.states import NodeState
-from dcmg.contract.uds import deployment_secret
 from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.hal import MemoryParameterStore, MonotonicClock
 from dcmg.firmware_sim.node import Node, NodeConfig
 from dcmg.runtime.deploy import DeployError, deploy_blob, verify_readback
 from tests.firmware_sim.conftest import make_gains
+from tests.harness import wait_for
 
-SECRET = deployment_secret("test-secret")
+SECRET = bytes(range(32))
+"""The installation secret of these tests (any 32 bytes)."""
 
 
 class NodeThread:
@@ -26,7 +26,7 @@ class NodeThread:
     def __init__(self, channel: str, node_id: int, blob: bytes | None, mode: str = "lockstep"):
         self.bus = can.Bus(interface="dcmg-loopback", channel=channel)
         self.store = MemoryParameterStore(blob)
-        cfg = NodeConfig(node_id=node_id, mode=mode, uds_secret=SECRET)
+        cfg = NodeConfig(node_id=node_id, mode=mode, secret=SECRET)
         self.node = Node(cfg, Wire(), self.bus, self.bus, MonotonicClock(), self.store)
         self.node.boot()
         self._stop = threading.Event()
@@ -68,7 +68,7 @@ def test_nodes_without_gains_receive_them_and_become_ready(nodes, tester):
     n1, n2 = nodes(1), nodes(2)
     assert n1.node.state == n2.node.state == NodeState.WAITING_FOR_GAINS
     for n, node_id in ((n1, 1), (n2, 2)):
-        blob = encode(make_gains(node_id=node_id))
+        blob = encode(make_gains(node_id=node_id, neighbours=((3 - node_id, 0.5),)))
         back = deploy_blob(tester, node_id, blob, SECRET)
         verify_readback(node_id, blob, back)
         assert n.node.state == NodeState.READY and n.store.read() == blob
@@ -78,7 +78,7 @@ def test_nodes_without_gains_receive_them_and_become_ready(nodes, tester):
 def test_wrong_key_is_refused_and_locks_out(nodes, tester):
     nodes(1)
     blob = encode(make_gains(node_id=1))
-    wrong = deployment_secret("not-the-secret")
+    wrong = bytes(range(1, 33))
     with pytest.raises(DeployError, match=r"security access refused \(NRC 0x35 invalid key\)"):
         deploy_blob(tester, 1, blob, wrong)
     with pytest.raises(DeployError, match="NRC 0x35"):
@@ -128,13 +128,15 @@ def test_running_node_refuses_activation_unless_hot_swap_and_then_does_not_jump(
 
         def tick(k):
             plant.send(wire.encode("DG1_Measurement", {"Voltage": 47.9, "Current": 13.0, "Tick": k}))
-            deadline = time.time() + 2
-            while time.time() < deadline:
-                msg = plant.recv(0.5)
+
+            def command():
+                msg = plant.recv(0.05)
                 f = wire.decode(msg) if msg else None
                 if f is not None and f.name == "DG1_Command" and int(f.signals["Tick"]) == k:
-                    return f.signals["Command"]
-            raise AssertionError("no command")
+                    return (f.signals["Command"],)
+                return None
+
+            return wait_for(command, f"the command of tick {k}")[0]
 
         before = [tick(k) for k in range(1, 30)]
         assert n.node.state == NodeState.RUNNING

@@ -185,12 +185,21 @@ def _refuse_constant(name: str) -> Any:
     raise GainFileError("format", f"gain file: expected finite numbers, found {name}")
 
 
-def _depth(tree: Any) -> int:
-    if isinstance(tree, dict):
-        return 1 + max((_depth(v) for v in tree.values()), default=0)
-    if isinstance(tree, list):
-        return 1 + max((_depth(v) for v in tree), default=0)
-    return 0
+def _deeper_than(tree: Any, limit: int) -> bool:
+    """Whether ``tree`` nests more than ``limit`` levels of objects and arrays (iterative:
+    a hostile file cannot exhaust the stack)."""
+    stack = [(tree, 0)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, dict | list):
+            if depth + 1 > limit:
+                return True
+            children = node.values() if isinstance(node, dict) else node
+            stack.extend((child, depth + 1) for child in children)
+    return False
+
+
+_TOO_DEEP = object()
 
 
 def _parse(data: bytes) -> dict[str, Any]:
@@ -202,14 +211,11 @@ def _parse(data: bytes) -> dict[str, Any]:
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise GainFileError("format", f"gain file is not valid JSON: {exc}") from exc
     except RecursionError:
-        raise GainFileError(
-            "format", f"gain file: expected nesting depth ≤ {MAX_DEPTH}, found deeper"
-        ) from None
+        raw = _TOO_DEEP
+    if raw is _TOO_DEEP or _deeper_than(raw, MAX_DEPTH):
+        raise GainFileError("format", f"gain file: expected nesting depth ≤ {MAX_DEPTH}, found deeper")
     if not isinstance(raw, dict):
         raise GainFileError("format", f"gain file: expected a JSON object, found {type(raw).__name__}")
-    depth = _depth(raw)
-    if depth > MAX_DEPTH:
-        raise GainFileError("format", f"gain file: expected nesting depth ≤ {MAX_DEPTH}, found {depth}")
     return raw
 
 

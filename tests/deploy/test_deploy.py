@@ -12,7 +12,7 @@ from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.hal import MemoryParameterStore, MonotonicClock
 from dcmg.firmware_sim.node import Node, NodeConfig
-from dcmg.runtime.deploy import DeployError, deploy_blob, verify_readback
+from dcmg.runtime.deploy import DeployError, confirm_gains, deploy_blob, verify_readback
 from tests.firmware_sim.conftest import make_gains
 from tests.harness import wait_for
 
@@ -156,3 +156,26 @@ def test_running_node_refuses_activation_unless_hot_swap_and_then_does_not_jump(
         assert abs(after - before[-1]) <= step_before + 0.002  # 2 mV: quantisation plus one tick of drift
     finally:
         plant.shutdown()
+
+
+def test_the_tester_keeps_a_slow_transfer_alive_with_tester_present(nodes, tester):
+    n = nodes(1)
+    now = [0.0]
+
+    def slow_wall():
+        now[0] += 2.5  # every look at the clock: 2.5 s later, as on a slow link
+        return now[0]
+
+    blob = encode(make_gains(node_id=1, neighbours=()))
+    back = deploy_blob(tester, 1, blob, SECRET, wall=slow_wall)
+    assert back.version == 7 and not back.on_probation
+    assert n.node.diag.tester_present >= len(blob) // 254  # about one per block
+    assert n.node.diag.session == 1 and not n.node.diag.unlocked  # relocked after activation
+
+
+def test_a_hot_swap_is_on_probation_until_the_node_confirms_it(nodes, tester):
+    n = nodes(1, encode(make_gains(node_id=1)))
+    back = deploy_blob(tester, 1, encode(make_gains(node_id=1).model_copy(update={"version": 8})), SECRET)
+    assert back.on_probation and n.node.bank.pending
+    confirmed = confirm_gains(tester, 1, SECRET)
+    assert not confirmed.on_probation and not n.node.bank.pending and confirmed.version == 8

@@ -148,7 +148,7 @@ def test_signing_key_files(tmp_path):
     with pytest.raises(SigningKeyError, match="expected a new path, found an existing file"):
         new_signing_key(private)
     os.chmod(private, 0o644)
-    with pytest.raises(SigningKeyError, match="expected mode 0600 .*, found 0644"):
+    with pytest.raises(SigningKeyError, match=r"expected mode 0600 .*, found 0644"):
         load_signing_key(private)
     bad = tmp_path / "bad.pub"
     bad.write_text("not a key")

@@ -50,8 +50,9 @@ class NodeConfig:
     """The designer's raw Ed25519 public key: gain sets it did not sign are refused, stored
     or downloaded (None: the checksum alone is checked)."""
     confirm_after_s: float = 2.0
-    """A gain set activated over a running one is confirmed after this much node time
-    Running without a gain fault, and reverted to the previous set if one occurs first [s]."""
+    """A gain set activated over a running one is confirmed after this many seconds' worth
+    of ticks Running without a gain fault, and reverted to the previous set if one occurs
+    first [s]."""
     sync_offset: float = 0.25
     """Real time: ticks run this share of a period after the latest measurement frame
     arrived — the node's timer is phase-locked to the plant's sampling, as a CANopen SYNC
@@ -237,7 +238,7 @@ class Node:
     def check_probation(self) -> None:
         """After a tick: confirm the set on probation once it has run long enough without a
         gain fault, or go back to the previous set when one occurs."""
-        verdict = self.probation.step(self.logic.state, self.logic.faults, self.clock.now())
+        verdict = self.probation.step(self.logic.state, self.logic.faults, self.logic.period_s)
         if verdict == "confirm":
             self.bank.confirm()
         elif verdict == "revert":

@@ -324,6 +324,14 @@ def test_a_set_still_on_probation_at_a_restart_is_not_booted(rigs):
     assert "version 8 was not confirmed" in restarted.node.boot_note
 
 
+def test_a_tick_jump_does_not_shorten_probation(rigs):
+    rig = running(rigs)
+    assert rig.download(encode(gains(version=8)), hot=True) == ACTIVATED
+    rig.tick += 30_000  # a spoofed measurement 30 s ahead
+    rig.run(1)
+    assert rig.node.probation.active  # one tick is one tick, whatever its number
+
+
 def test_the_confirm_routine_ends_probation_at_once(rigs):
     rig = running(rigs)
     assert rig.download(encode(gains(version=8)), hot=True) == ACTIVATED

@@ -171,13 +171,14 @@ class RunPlan:
             else []
         )
         trust = self.gains_dir / "trust.pub"  # written by `dcmg design --signing-key`
-        rec += ["--trust", str(trust)] if trust.is_file() else []
+        signed = ["--trust", str(trust)] if trust.is_file() else []
         return [
             *(sys.executable, "-m", "dcmg", "node", "--id", str(node_id)),
             *("--gains", str(self.gains_dir / f"node{node_id}.json")),
             *("--mode", self.mode, "--time-scale", str(self.time_scale)),
             *("--report", str(self.folder.node_report(node_id))),
             *("--secret-file", str(self.secret_file)),
+            *signed,
             *self.buses.args(),
             *rec,
         ]

@@ -9,7 +9,10 @@ import os
 
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from dcmg.cli import main
 from dcmg.contract.gainfile import MAX_BYTES, decode, encode
 from dcmg.contract.plausibility import problems
 from dcmg.contract.signing import (
@@ -156,3 +159,50 @@ def test_signing_key_files(tmp_path):
         load_trust_key(bad)
     with pytest.raises(SigningKeyError, match="cannot read it"):
         trust_key(str(tmp_path / "missing.pub"))
+
+
+# --- any input at all ----------------------------------------------------------------------------
+
+ANY_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=40,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=4096))
+def test_any_bytes_are_a_gain_set_or_a_gain_file_error(data):
+    try:
+        decode(data, trust=TRUST)
+    except GainFileError as exc:
+        assert exc.reason in {"format", "schema", "checksum", "signature", "plausibility"}
+
+
+@settings(max_examples=300, deadline=None)
+@given(ANY_JSON, st.integers(0, 50))
+def test_any_json_document_nested_anyhow_is_refused_cleanly(doc, depth):
+    for _ in range(depth):
+        doc = [doc]
+    with pytest.raises(GainFileError):
+        decode(json.dumps({"schema": "dcmg-gains/2", "sha256": "0" * 64, "x": doc}).encode())
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        b"",
+        b"\xff\xfe\x00",
+        b"[" * 5000,
+        b'{"schema":"dcmg-gains/2","k":' + b"[" * 5000 + b"]" * 5000 + b"}",
+        b'{"schema":"dcmg-gains/2","k":NaN}',
+        b"1e999",
+        b'"\\ud800"',
+    ],
+)
+def test_deploy_refuses_hostile_files_with_an_error_and_status_2(tmp_path, capsys, data):
+    bad = tmp_path / "node1.json"
+    bad.write_bytes(data)
+    assert main(["deploy", str(bad), "--interface", "virtual"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: deploy: {bad}: gain file") and "Traceback" not in err

@@ -8,6 +8,8 @@ whole before it is used — write-by-identifier would expose half-written parame
 
     0x10 DiagnosticSessionControl   01 default, 02 programming
     0x3E TesterPresent              00 (0x80: no response): keeps a session alive
+    0x11 ECUReset                   01 hard reset (unlocked, not running): reload the gain
+                                    set from the bank as at power-on (a set on probation reverts)
     0x27 SecurityAccess             01 seed (16 bytes), 02 key = HMAC-SHA256(node's UDS key, seed)[:16];
                                     3 wrong keys start a delay (:mod:`.security_access`)
     0x34 RequestDownload            programming session and unlocked; size ≤ 64 KiB
@@ -86,6 +88,8 @@ class NodeHooks:
     """Confirm the set on probation: "" when confirmed, else the reason."""
     active: Callable[[], GainSet | None]
     pending: Callable[[], bool]
+    reset: Callable[[], str]
+    """Reload the gain set as at power-on: "" when done, else the reason."""
     trust: bytes | None = None
     """The raw Ed25519 key a downloaded set must be signed by (None: checksum only)."""
 
@@ -184,6 +188,7 @@ class DiagServer:
         handler = {
             0x10: self._session,
             0x3E: self._tester_present,
+            0x11: self._ecu_reset,
             0x27: self._security,
             0x34: self._request_download,
             0x36: self._transfer_data,
@@ -210,6 +215,19 @@ class DiagServer:
             return self._negative(0x3E, NRC.SubFunctionNotSupported, "TesterPresent takes sub-function 00")
         self.tester_present += 1
         return b"" if req[1] & 0x80 else bytes([0x7E, 0x00])
+
+    def _ecu_reset(self, req: bytes) -> bytes:
+        if req[1] & 0x7F != 0x01:
+            return self._negative(0x11, NRC.SubFunctionNotSupported, "only hardReset (01) is supported")
+        if not self.unlocked or self.session != PROGRAMMING_SESSION:
+            return self._negative(
+                0x11, NRC.SecurityAccessDenied, "reset needs the programming session and security access"
+            )
+        refusal = self.hooks.reset()
+        if refusal:
+            return self._negative(0x11, NRC.ConditionsNotCorrect, refusal)
+        self._to_default()  # a rebooted server starts in the default session, locked
+        return b"" if req[1] & 0x80 else bytes([0x51, 0x01])
 
     def _security(self, req: bytes) -> bytes:
         sub = req[1] & 0x7F

@@ -128,6 +128,7 @@ class Node:
                     confirm=self.confirm,
                     active=lambda: self.logic.gains,
                     pending=lambda: self.probation.active,
+                    reset=self.reset,
                     trust=config.trust,
                 ),
                 wall=wall,
@@ -233,6 +234,15 @@ class Node:
             return "no gain set on probation"
         self.bank.confirm()
         self.probation.end()
+        return ""
+
+    def reset(self) -> str:
+        """UDS hard reset: reload the gain set from the bank as at power-on (a set still on
+        probation is reverted); refused while the converter runs. The refusal, or ""."""
+        if self.logic.state == NodeState.RUNNING:
+            return "converter running: reset refused"
+        self.probation.end()
+        self.boot()
         return ""
 
     def check_probation(self) -> None:

@@ -348,3 +348,22 @@ def test_the_first_set_is_not_on_probation(rigs):
     rig = rigs()
     assert rig.download(encode(gains())) == ACTIVATED
     assert not rig.node.probation.active and not rig.node.bank.pending
+
+
+def test_a_hard_reset_boots_the_confirmed_set_and_is_refused_while_running(rigs):
+    old = encode(gains())
+    rig = rigs(MemoryParameterStore(old))
+    rig.node.on_raw(rig.wire.encode("PlantSync", {"Running": 0, "Mode": 0, "Tick": 0}))  # plant halted
+    assert rig.download(encode(gains(version=8))) == ACTIVATED
+    assert rig.node.state == NodeState.READY
+    assert rig.node.probation.active and rig.node.gains.version == 8
+    rig.unlock()
+    assert rig.ask(b"\x11\x01") == b"\x51\x01"
+    assert rig.node.gains.version == 7 and rig.store.read() == old and not rig.node.probation.active
+    assert rig.diag.session == 1 and not rig.diag.unlocked
+    assert rig.ask(b"\x11\x01") == negative(NRC_SECURITY_DENIED, 0x11)
+    rig.node.on_raw(rig.wire.encode("PlantSync", {"Running": 1, "Mode": 0, "Tick": 1}))
+    rig.run(20)
+    rig.unlock()
+    assert rig.ask(b"\x11\x01") == negative(NRC_CONDITIONS, 0x11)
+    assert rig.node.state == NodeState.RUNNING

@@ -10,16 +10,17 @@ if __name__ != "dcmg.cli":
     raise ImportError(f"import dcmg.cli, not {__name__}: the cli/ folder is the dcmg.cli package")
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
 from dcmg import __version__
-from dcmg.cli import demo, deploy, design, grid, log, node, plant, secret, simulate, up
+from dcmg.cli import dbc, demo, deploy, design, grid, log, node, plant, secret, simulate, up
 from dcmg.errors import DcmgError
 
 #: The subcommand modules, in the order ``dcmg --help`` lists them. Each provides
 #: ``register(subparsers)`` which adds its parser and sets ``func``.
-SUBCOMMANDS = (grid, design, simulate, up, log, deploy, node, plant, secret, demo)
+SUBCOMMANDS = (grid, design, simulate, up, log, dbc, deploy, node, plant, secret, demo)
 
 EXIT_ERROR = 2
 
@@ -48,6 +49,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    except BrokenPipeError:
+        # The reader of stdout left (`dcmg log decode … | head`): not an error of ours.
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - Python flushes stdout at exit
+        return 0
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

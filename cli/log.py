@@ -1,115 +1,82 @@
-"""``dcmg log``: decode, convert and plot CAN logs (candump .log, Vector .asc and .blf)."""
+"""``dcmg log``: decode, convert and plot CAN logs (candump .log, Vector .asc/.blf, .csv)."""
 
 from __future__ import annotations
 
 import argparse
-import io
-from collections import defaultdict
 from pathlib import Path
 
-import can
-
-from dcmg.atomic import write_atomic
-from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
+
+FORMATS = "candump .log, Vector .asc or .blf, .csv"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("log", help="decode, convert and plot CAN logs")
     actions = parser.add_subparsers(dest="log_command", metavar="ACTION", required=True)
-    dec = actions.add_parser("decode", help="print every frame decoded by signal name")
-    dec.add_argument("file", help="CAN log (.log candump, .asc, .blf, …: python-can's readers)")
+    dec = actions.add_parser("decode", help="print every frame by signal name, with units; UDS decoded")
+    dec.add_argument("file", help=f"CAN log ({FORMATS})")
     dec.add_argument("--limit", type=int, help="stop after this many frames")
     dec.set_defaults(func=run_decode)
     conv = actions.add_parser(
-        "convert", help="convert a CAN log to another format by extension (.asc, .blf, .log, .csv)"
+        "convert", help="convert a CAN log to another format by extension, one channel per bus"
     )
-    conv.add_argument("file", help="CAN log to read (.log, .asc, .blf, …)")
-    conv.add_argument("out", help="file to write; its extension picks the format")
+    conv.add_argument("file", help=f"CAN log to read ({FORMATS})")
+    conv.add_argument("out", help="file to write; its extension (.log, .asc, .blf, .csv) picks the format")
     conv.set_defaults(func=run_convert)
-    plot = actions.add_parser("plot", help="plot signals over time to a PNG")
-    plot.add_argument("file", help="CAN log to read (.log, .asc, .blf, …)")
+    plot = actions.add_parser(
+        "plot", help="plot signals over simulated time (PlantSync tick × period) to a PNG"
+    )
+    plot.add_argument("file", help=f"CAN log to read ({FORMATS})")
     plot.add_argument(
         "--signal",
         action="append",
         required=True,
         help="MESSAGE.SIGNAL, e.g. DG1_Measurement.Voltage (repeatable)",
     )
-    plot.add_argument("--out", default="signals.png", help="PNG to write (default signals.png)")
+    plot.add_argument("--out", help="PNG to write (default: <log name>.plot.png next to the log)")
+    plot.add_argument(
+        "--period-s",
+        type=float,
+        help="control period [s] (default: from the log's PlantStatus simulated time and PlantSync ticks)",
+    )
     plot.set_defaults(func=run_plot)
 
 
-def _reader(path: str):
-    if not Path(path).exists():
-        raise DcmgError(f"log: {path} not found")
-    return can.LogReader(path)
-
-
 def run_decode(args: argparse.Namespace) -> int:
-    wire = Wire()
-    for count, msg in enumerate(_reader(args.file)):
+    from dcmg.runtime.log_decode import LogDecoder
+    from dcmg.runtime.log_formats import read_log
+
+    if args.limit is not None and args.limit < 0:
+        raise DcmgError(f"log decode: --limit expects a count ≥ 0, found {args.limit}")
+    decoder = LogDecoder()
+    for count, msg in enumerate(read_log(args.file)):
         if args.limit is not None and count >= args.limit:
             break
-        frame = wire.decode(msg)
-        if frame is None:
-            print(
-                f"{msg.timestamp:.6f} {msg.channel or '-'} 0x{msg.arbitration_id:03X} (not in the DBC or out of range)"
-            )
-            continue
-        values = " ".join(f"{k}={v:g}" for k, v in frame.signals.items())
-        print(f"{msg.timestamp:.6f} {msg.channel or '-'} {frame.name} {values}")
+        print(decoder.line(msg))
     return 0
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    count = 0
-    with can.Logger(args.out) as writer:
-        for msg in _reader(args.file):
-            writer.on_message_received(msg)
-            count += 1
+    from dcmg.runtime.log_formats import read_log, write_log
+
+    if Path(args.out).resolve() == Path(args.file).resolve():
+        raise DcmgError(f"log convert: the output {args.out} is the input file")
+    count = write_log(read_log(args.file), args.out)
     print(f"wrote {count} frames to {args.out}")
     return 0
 
 
 def run_plot(args: argparse.Namespace) -> int:
-    import matplotlib
+    from dcmg.atomic import write_atomic
+    from dcmg.runtime.log_series import signal_series
+    from dcmg.simulation.plots import signals_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    wire = Wire()
-    wanted = {}
-    for spec in args.signal:
-        if "." not in spec:
-            raise DcmgError(f"log plot: expected MESSAGE.SIGNAL, found {spec!r}")
-        name, sig = spec.split(".", 1)
-        msg = wire.message(name)
-        if sig not in {s.name for s in msg.signals}:
-            raise DcmgError(
-                f"log plot: message {name} has no signal {sig!r}; it has {[s.name for s in msg.signals]}"
-            )
-        wanted.setdefault(name, []).append(sig)
-    series = defaultdict(lambda: ([], []))
-    t0 = None
-    for msg in _reader(args.file):
-        frame = wire.decode(msg)
-        if frame is None or frame.name not in wanted:
-            continue
-        t0 = msg.timestamp if t0 is None else t0
-        for sig in wanted[frame.name]:
-            ts, vs = series[f"{frame.name}.{sig}"]
-            ts.append(msg.timestamp - t0)
-            vs.append(frame.signals[sig])
-    fig, ax = plt.subplots(figsize=(10, 4))
-    for label, (ts, vs) in series.items():
-        ax.plot(ts, vs, lw=0.8, label=label)
-    ax.set_xlabel("log time [s]")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
-    write_atomic(args.out, buf.getvalue())
-    print(f"wrote {args.out} ({sum(len(v[0]) for v in series.values())} points)")
+    if args.period_s is not None and not args.period_s > 0:
+        raise DcmgError(f"log plot: --period-s expects a period > 0 s, found {args.period_s}")
+    out = Path(args.out) if args.out else Path(args.file).with_suffix(".plot.png")
+    series = signal_series(Path(args.file), args.signal, args.period_s)
+    curves = [(f"{s.message}.{s.signal}", s.unit, s.time_s, s.values) for s in series.signals]
+    write_atomic(out, signals_figure(curves, title=Path(args.file).name))
+    points = sum(len(s.time_s) for s in series.signals)
+    print(f"wrote {out} ({points} points over {series.period_s * 1e3:g} ms ticks)")
     return 0

@@ -14,11 +14,11 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-import can
 import numpy as np
 
 from dcmg.contract.busload import bus_load, frame_bits
 from dcmg.contract.wire import Wire
+from dcmg.runtime.log_formats import ChannelNumbers, read_log, write_log
 
 HIL, MICROGRID, SHARED = "HIL I/O link", "microgrid bus", "HIL I/O link and microgrid bus"
 
@@ -64,7 +64,7 @@ class _Frame:
 
 def _frames(path: Path) -> Iterator[_Frame]:
     wire = Wire()
-    for msg in can.LogReader(str(path)):
+    for msg in read_log(path):
         try:
             name = wire.db.get_message_by_frame_id(msg.arbitration_id).name
         except KeyError:
@@ -149,16 +149,11 @@ def vector_channels(roles: Mapping[str, str]) -> dict[str, int]:
 
 
 def export_vector_logs(path: Path, channels: Mapping[str, int]) -> tuple[Path, ...]:
-    """The candump log at ``path`` again as Vector ASC and BLF (python-can's writers), each
-    bus on its channel from ``channels`` (label → 0-based number; others after them)."""
-    numbers = dict(channels)
+    """The candump log at ``path`` again as Vector ASC and BLF, each bus on its channel from
+    ``channels`` (label → 0-based number; other labels after them), absolute timestamps kept."""
     written = []
     for ext in (".asc", ".blf"):
         target = path.with_suffix(ext)
-        with can.Logger(str(target)) as writer:
-            for msg in can.LogReader(str(path)):
-                label = msg.channel or "?"
-                msg.channel = numbers.setdefault(label, len(numbers))
-                writer.on_message_received(msg)
+        write_log(read_log(path), target, ChannelNumbers(dict(channels)))
         written.append(target)
     return tuple(written)

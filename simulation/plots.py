@@ -4,6 +4,7 @@ their limits and saturation intervals shaded (matplotlib, rendered to bytes)."""
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -79,5 +80,31 @@ def tradeoff_figure(points, no_links_spread: float) -> bytes:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def signals_figure(curves: Sequence[tuple[str, str, np.ndarray, np.ndarray]], title: str) -> bytes:
+    """Signals of a CAN log over simulated time: ``curves`` are (label, unit, time [s],
+    values); one panel per unit, its y-axis labelled with it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    units = list(dict.fromkeys(unit for _, unit, _, _ in curves))
+    fig, axes = plt.subplots(len(units), 1, figsize=(10, 3 + 2.5 * len(units)), sharex=True, squeeze=False)
+    for ax, unit in zip(axes[:, 0], units, strict=True):
+        for label, u, t, v in curves:
+            if u == unit:
+                ax.plot(t, v, lw=0.8, label=label)
+        ax.set_ylabel(f"[{unit}]" if unit else "value")
+        ax.legend(loc="best", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("simulated time (PlantSync tick × control period) [s]")
+    axes[0, 0].set_title(title)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
     return buf.getvalue()

@@ -34,44 +34,186 @@ def test_consensus_load_of_16_dgs_at_the_default_period():
     assert load.load <= 0.30
 
 
+T0 = 1_797_000_000.123456
+"""An absolute start [s since the epoch] with µs that a whole-ms format would lose."""
+PERIOD_S = 1e-3
+CHECKSUM = 2_617_540_123
+"""A 32-bit gain checksum that %g would round (2.61754e+09)."""
+#: A UDS ReadDataByIdentifier(0xD002) and its 11-byte positive response over ISO-TP: a single
+#: frame, then first frame, flow control from the tester and one consecutive frame.
+UDS = (
+    ("DG1_DiagRequest", "03 22 d0 02 00 00 00 00"),
+    ("DG1_DiagResponse", "10 0b 62 d0 02 9c 05 ab"),
+    ("DG1_DiagRequest", "30 00 00 00 00 00 00 00"),
+    ("DG1_DiagResponse", "21 cd ef 01 02 03 00 00"),
+)
+
+
+def _status(wire: Wire) -> dict:
+    status = {"State": 2, "SatActive": 0, "GainVersion": 7, "GainChecksum": CHECKSUM}
+    return status | {s.name: 0 for s in wire.message("DG1_Status").signals if s.name.startswith("Fault")}
+
+
+def _two_bus_frames(wire: Wire) -> list[can.Message]:
+    """Ticks 0 … 49 on the HIL link ("hil"), status, plant status and a UDS read on the
+    microgrid bus ("can"), timestamps starting at :data:`T0`."""
+    frames = []
+
+    def add(name, signals, channel, t):
+        msg = wire.encode(name, signals, timestamp=t)
+        msg.channel = channel
+        frames.append(msg)
+
+    for k in range(50):
+        t = T0 + k * 0.0021
+        add("PlantSync", {"Tick": k, "Mode": 0, "Running": 1}, "hil", t)
+        add("DG1_Measurement", {"Voltage": 48.0 + k * 0.001, "Current": 10.0, "Tick": k}, "hil", t + 1e-5)
+        if k % 10 == 9:
+            add("PlantStatus", {"SimTime": k * PERIOD_S, "GridHash": 1}, "can", t + 2e-5)
+            add("DG1_Status", _status(wire), "can", t + 3e-5)
+    for j, (name, data) in enumerate(UDS):
+        msg = can.Message(
+            arbitration_id=wire.frame_id(name),
+            data=bytes.fromhex(data),
+            is_extended_id=False,
+            timestamp=T0 + 1 + j,
+        )
+        msg.channel = "can"
+        frames.append(msg)
+    return frames
+
+
 @pytest.fixture
 def candump(tmp_path):
-    wire = Wire()
     path = tmp_path / "run.log"
     with can.Logger(str(path)) as log:
-        for k in range(50):
-            msg = wire.encode(
-                "DG1_Measurement",
-                {"Voltage": 48.0 + k * 0.001, "Current": 10.0, "Tick": k},
-                timestamp=100.0 + k * 0.001,
-            )
-            msg.channel = "hil"
+        for msg in _two_bus_frames(Wire()):
             log.on_message_received(msg)
     return path
 
 
-@pytest.mark.parametrize("ext", [".asc", ".blf"])
-def test_conversion_to_vector_formats_keeps_every_frame(candump, tmp_path, ext):
-    out = tmp_path / f"run{ext}"
+def _frames(path):
+    from dcmg.runtime.log_formats import read_log
+
+    return [(m.channel, round(m.timestamp, 6), m.arbitration_id, bytes(m.data)) for m in read_log(path)]
+
+
+def test_asc_blf_log_round_trip_keeps_one_channel_per_bus_and_absolute_times(candump, tmp_path):
+    original = _frames(candump)
+    assert {c for c, *_ in original} == {"hil", "can"}
+    chain = [tmp_path / "run.asc", tmp_path / "run.blf", tmp_path / "back.log"]
+    source = candump
+    for target in chain:
+        assert main(["log", "convert", str(source), str(target)]) == 0
+        source = target
+    for path, hil, mg in zip(chain, (0, 0, "can0"), (1, 1, "can1"), strict=True):
+        frames = _frames(path)
+        names = {"hil": hil, "can": mg}
+        assert [(names[c], t, i, d) for c, t, i, d in original] == frames, path.name
+
+
+def test_csv_has_a_channel_column_and_reads_back(candump, tmp_path):
+    out = tmp_path / "run.csv"
     assert main(["log", "convert", str(candump), str(out)]) == 0
-    original = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(candump))]
-    converted = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(out))]
-    assert converted == original and len(original) == 50
+    header, first = out.read_text().splitlines()[:2]
+    assert header.split(",")[:2] == ["timestamp", "channel"]
+    assert first.split(",")[1] == "hil"
+    assert _frames(out) == _frames(candump)
 
 
-def test_decode_prints_signals_by_name(candump, capsys):
-    assert main(["log", "decode", str(candump), "--limit", "2"]) == 0
+def test_a_malformed_csv_line_is_named(candump, tmp_path, capsys):
+    out = tmp_path / "run.csv"
+    assert main(["log", "convert", str(candump), str(out)]) == 0
+    lines = out.read_text().splitlines()
+    lines[3] = lines[3].replace("0x", "0xZZ")
+    out.write_text("\n".join(lines) + "\n")
+    assert main(["log", "decode", str(out)]) == 2
+    assert f"{out}:4: not a CAN frame" in capsys.readouterr().err
+
+
+def test_unknown_log_kinds_and_missing_files_are_errors(tmp_path, capsys):
+    assert main(["log", "decode", str(tmp_path / "x.trc")]) == 2
+    assert "expected a CAN log ending in .log, .asc, .blf, .csv, found '.trc'" in capsys.readouterr().err
+    assert main(["log", "decode", str(tmp_path / "x.log")]) == 2
+    assert "x.log: no such CAN log" in capsys.readouterr().err
+
+
+def test_decode_shows_choices_units_and_exact_integers(candump, capsys):
+    assert main(["log", "decode", str(candump)]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert out[0].endswith("DG1_Measurement Voltage=48 Current=10 Tick=0")
-    assert "Voltage=48.001" in out[1]
+    assert out[0] == f"{T0:.6f} hil PlantSync Tick=0 Mode=Lockstep Running=1"
+    assert out[1].endswith("hil DG1_Measurement Voltage=48.000 V Current=10.000 A Tick=0")
+    status = next(line for line in out if " DG1_Status " in line)
+    assert "State=Ready" in status and f"GainChecksum={CHECKSUM}" in status and "GainVersion=7" in status
+    assert "e+" not in status
 
 
-def test_plot_writes_a_png_and_names_bad_signals(candump, tmp_path, capsys):
-    png = tmp_path / "v.png"
-    assert main(["log", "plot", str(candump), "--signal", "DG1_Measurement.Voltage", "--out", str(png)]) == 0
-    assert png.read_bytes()[:4] == b"\x89PNG"
-    assert main(["log", "plot", str(candump), "--signal", "DG1_Measurement.Volts", "--out", str(png)]) == 2
+def test_decode_follows_the_uds_conversation(candump, capsys):
+    assert main(["log", "decode", str(candump)]) == 0
+    uds = capsys.readouterr().out.splitlines()[-4:]
+    assert uds[0].endswith(
+        "DG1_DiagRequest ISO-TP single frame: UDS request ReadDataByIdentifier (0x22), 3 bytes [22 d0 02]"
+    )
+    assert uds[1].endswith("DG1_DiagResponse ISO-TP first frame of 11 bytes")
+    assert uds[2].endswith("DG1_DiagRequest ISO-TP flow control: continue to send, block size 0, STmin 0 ms")
+    assert uds[3].endswith(
+        "DG1_DiagResponse ISO-TP consecutive frame 1, complete: UDS positive response to ReadDataByIdentifier,"
+        " 11 bytes [62 d0 02 9c 05 ab cd ef 01 02 03]"
+    )
+
+
+def test_decode_names_refused_frames(tmp_path, capsys):
+    path = tmp_path / "bad.log"
+    wire = Wire()
+    with can.Logger(str(path)) as log:
+        msg = wire.encode("DG1_Measurement", {"Voltage": 48.0, "Current": 1.0, "Tick": 1})
+        log.on_message_received(
+            can.Message(arbitration_id=msg.arbitration_id, data=msg.data[:4], is_extended_id=False)
+        )
+        log.on_message_received(can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False))
+    assert main(["log", "decode", str(path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "DG1_Measurement refused (wrong length or a value out of range)" in out[0]
+    assert "0x7FF not in the DBC" in out[1]
+
+
+def test_plot_is_on_simulated_time_with_units(candump):
+    from dcmg.runtime.log_series import signal_series
+
+    series = signal_series(candump, ["DG1_Measurement.Voltage", "DG1_Measurement.Current"])
+    assert series.period_s == PERIOD_S  # from PlantStatus SimTime at its PlantSync tick
+    volts = series.signals[0]
+    assert volts.unit == "V" and series.signals[1].unit == "A"
+    assert volts.time_s.tolist() == [k * PERIOD_S for k in range(50)]  # not the 2.1 ms wall steps
+    assert volts.values[-1] == pytest.approx(48.049)
+
+
+def test_plot_writes_next_to_the_log_and_names_bad_signals(candump, tmp_path, capsys, monkeypatch):
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert main(["log", "plot", str(candump), "--signal", "DG1_Measurement.Voltage"]) == 0
+    png = candump.with_suffix(".plot.png")
+    assert png.read_bytes()[:4] == b"\x89PNG" and str(png) in capsys.readouterr().out
+    assert list(elsewhere.iterdir()) == []
+    assert main(["log", "plot", str(candump), "--signal", "DG1_Measurement.Volts"]) == 2
     assert "message DG1_Measurement has no signal 'Volts'" in capsys.readouterr().err
+
+
+def test_plot_without_plant_sync_says_so(tmp_path, capsys):
+    path = tmp_path / "nosync.log"
+    with can.Logger(str(path)) as log:
+        log.on_message_received(
+            Wire().encode("DG1_Measurement", {"Voltage": 48.0, "Current": 1.0, "Tick": 1})
+        )
+    assert main(["log", "plot", str(path), "--signal", "DG1_Measurement.Voltage"]) == 2
+    assert "has no PlantSync frame" in capsys.readouterr().err
+
+
+def test_the_dbc_path_is_absolute_and_shipped(capsys):
+    assert main(["dbc", "path"]) == 0
+    path = Path(capsys.readouterr().out.strip())
+    assert path.is_absolute() and path.name == "microgrid.dbc" and path.read_text().startswith("VERSION")
 
 
 def test_compose_file_follows_the_compose_specification():

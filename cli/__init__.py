@@ -10,22 +10,46 @@ if __name__ != "dcmg.cli":
     raise ImportError(f"import dcmg.cli, not {__name__}: the cli/ folder is the dcmg.cli package")
 
 import argparse
+import importlib
 import os
 import sys
 from collections.abc import Sequence
 
 from dcmg import __version__
-from dcmg.cli import dbc, demo, deploy, design, grid, log, node, plant, secret, simulate, up
 from dcmg.errors import DcmgError
 
-#: The subcommand modules, in the order ``dcmg --help`` lists them. Each provides
-#: ``register(subparsers)`` which adds its parser and sets ``func``.
-SUBCOMMANDS = (grid, design, simulate, up, log, dbc, deploy, node, plant, secret, demo)
+#: Every subcommand, in the order ``dcmg --help`` lists them: name → (module of dcmg.cli
+#: whose ``register(subparsers)`` adds its parser and sets ``func``, one-line help). Only the
+#: module of the command being run is imported, so ``dcmg --help`` or a ``dcmg node``
+#: process never pays for the designer's, the simulator's or the plant's imports. A test
+#: keeps these help lines equal to the ones the modules register.
+COMMANDS = {
+    "grid": ("grid", "check and show microgrid descriptions"),
+    "design": ("design", "design and certify controller gains and the communication topology"),
+    "simulate": ("simulate", "reference simulation of a scenario with the designed gains"),
+    "compare": ("simulate", "run every controller on a scenario and compare"),
+    "up": ("up", "run a virtual microgrid over CAN (plant + one process per DG)"),
+    "log": ("log", "decode, convert and plot CAN logs"),
+    "dbc": ("dbc", "the CAN database (DBC) every frame follows"),
+    "deploy": ("deploy", "deploy gain files to running nodes over CAN (ISO-TP + UDS)"),
+    "nodes": ("deploy", "list the nodes on the bus from their heartbeats"),
+    "node": ("node", "run one embedded-style DG controller node"),
+    "plant": ("plant", "run the plant process of the virtual microgrid"),
+    "secret": ("secret", "make the installation secret (keys for frames and UDS)"),
+    "demo": ("demo", "design the built-in grid and run it over CAN with the paper's scenario"),
+}
 
 EXIT_ERROR = 2
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_in(argv: Sequence[str]) -> str | None:
+    """The subcommand ``argv`` names (its first word that is not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``dcmg`` parser. With ``argv``, only the module of the command it names is
+    imported and registered (the others are listed by name and help); without, all are."""
     parser = argparse.ArgumentParser(
         prog="dcmg",
         description="Design, certify and run distributed DC-microgrid controllers over CAN.",
@@ -33,15 +57,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"dcmg-hil {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in SUBCOMMANDS:
-        module.register(sub)
+    chosen = None if argv is None else COMMANDS.get(_command_in(argv) or "", (None,))[0]
+    registered: set[str] = set()
+    for name, (module, help_line) in COMMANDS.items():
+        if name in registered:
+            continue
+        if argv is None or module == chosen:
+            importlib.import_module(f"dcmg.cli.{module}").register(sub)
+            registered |= {n for n, (m, _) in COMMANDS.items() if m == module}
+        else:
+            sub.add_parser(name, help=help_line)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``dcmg`` with ``argv`` (default: ``sys.argv[1:]``); returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(list(argv) if argv is not None else None)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except DcmgError as exc:

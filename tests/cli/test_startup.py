@@ -9,6 +9,20 @@ import subprocess
 import sys
 
 HEAVY = ("cvxpy", "rerun", "matplotlib")
+#: What a node process has no use for: the designer, the simulator, the plant model and the
+#: parts of scipy they need (numba loads scipy.linalg itself, for its LAPACK bindings, when
+#: the first compiled kernel runs).
+NOT_IN_A_NODE = (
+    *HEAVY,
+    "scipy.optimize",
+    "scipy.signal",
+    "dcmg.design",
+    "dcmg.simulation",
+    "dcmg.physics.plant",
+    "dcmg.physics.operating_point",
+    "dcmg.cli.up",
+    "dcmg.cli.simulate",
+)
 
 PROBE = """
 import json, sys
@@ -17,9 +31,9 @@ print(json.dumps(sorted(m for m in {heavy!r} if m in sys.modules)))
 """
 
 
-def _heavy_after(body: str) -> list[str]:
+def _heavy_after(body: str, heavy: tuple[str, ...] = HEAVY) -> list[str]:
     proc = subprocess.run(
-        [sys.executable, "-c", PROBE.format(body=body, heavy=HEAVY)],
+        [sys.executable, "-c", PROBE.format(body=body, heavy=heavy)],
         capture_output=True,
         text=True,
         timeout=300,
@@ -43,6 +57,41 @@ for argv in (["--help"], ["up", "--help"], ["log", "--help"], ["grid", "list"]):
 def test_light_commands_leave_the_heavy_packages_out():
     # One process for all of them: each step only adds modules, so none of them took one.
     assert _heavy_after(LIGHT) == []
+
+
+NODE = """
+import sys
+from dcmg.cli import build_parser
+# everything `dcmg node …` imports and runs before it opens its buses
+args = build_parser(["node", "--id", "1", "--gains", "g.json"]).parse_args(["node", "--id", "1", "--gains", "g.json"])
+assert args.func.__module__ == "dcmg.cli.node", args.func
+import dcmg.firmware_sim.node, dcmg.runtime.loopback
+from dcmg.firmware_sim.control_law import warm_up
+warm_up()
+"""
+
+
+def test_a_node_process_imports_only_what_a_node_needs():
+    assert _heavy_after(NODE, NOT_IN_A_NODE) == []
+
+
+def test_a_subcommand_parser_imports_only_its_own_module():
+    assert (
+        _heavy_after(
+            "from dcmg.cli import build_parser; build_parser(['grid', 'list'])",
+            ("dcmg.cli.up", "dcmg.cli.node", "numba"),
+        )
+        == []
+    )
+
+
+def test_the_listed_help_lines_are_the_ones_the_modules_register():
+    from dcmg.cli import COMMANDS, build_parser
+
+    full = build_parser()
+    sub = next(a for a in full._actions if isinstance(a, argparse._SubParsersAction))
+    registered = {c.dest: c.help for c in sub._choices_actions}
+    assert registered == {name: help_line for name, (_, help_line) in COMMANDS.items()}
 
 
 def test_the_probe_sees_a_heavy_import():

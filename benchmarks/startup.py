@@ -1,0 +1,103 @@
+"""Benchmark: how long a user waits for the light commands and for a node to be READY.
+
+Prints the wall time of ``dcmg --help`` and ``dcmg grid list`` (each a fresh process, best
+and median of N), and of a ``dcmg node`` process from its start to its first DGn_Status
+heartbeat with State=Ready on the bus (a loopback hub served from this process; the
+node's gain file from ``--gains DIR``, else designed once into a temporary folder).
+The numba cache is warm after the first node start; the first start is printed apart.
+
+Run: python benchmarks/startup.py [--gains out/design] [--repeat 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from dcmg.contract.states import NodeState
+from dcmg.contract.wire import Wire
+from dcmg.runtime.loopback import Hub, LoopbackBus
+
+DCMG = [str(Path(sys.executable).with_name("dcmg"))]
+
+
+def _command_s(argv: list[str]) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(DCMG + argv, check=True, capture_output=True, timeout=600)
+    return time.perf_counter() - t0
+
+
+def _node_ready_s(gains: Path, folder: Path, run: int) -> float:
+    """Wall time from starting ``dcmg node`` to its first Ready heartbeat on the bus [s]."""
+    sock = str(folder / f"can{run}.sock")
+    hub = Hub(sock)
+    serving = threading.Thread(target=hub.serve, daemon=True)
+    serving.start()
+    wire, bus = Wire(), LoopbackBus(sock)
+    status_id = wire.frame_id("DG1_Status")
+    secret = folder / "secret"
+    if not secret.exists():
+        subprocess.run([*DCMG, "secret", "new", str(secret)], check=True, capture_output=True)
+    argv = [*DCMG, "node", "--id", "1", "--gains", str(gains / "node1.json"), "--secret-file", str(secret)]
+    argv += ["--interface", "dcmg-loopback", "--channel", sock]
+    t0 = time.perf_counter()
+    node = subprocess.Popen(
+        argv,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        while True:
+            msg = bus.recv(timeout=60)
+            if msg is None:
+                raise RuntimeError("the node sent no Ready heartbeat within 60 s")
+            frame = wire.decode(msg) if msg.arbitration_id == status_id else None
+            if frame is not None and frame.signals["State"] == NodeState.READY:
+                return time.perf_counter() - t0
+    finally:
+        node.terminate()
+        node.wait(timeout=60)
+        bus.shutdown()
+        hub.stop()
+        serving.join(timeout=60)
+
+
+def _gains(given: str | None, folder: Path) -> Path:
+    if given:
+        return Path(given)
+    out = folder / "design"
+    subprocess.run([*DCMG, "design", "--out", str(out)], check=True, capture_output=True, timeout=1800)
+    return out
+
+
+def _line(name: str, times: list[float]) -> str:
+    return (
+        f"{name:<28} best {min(times):6.3f} s   median {statistics.median(times):6.3f} s   (n={len(times)})"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--gains", help="design folder with node1.json (default: design one now)")
+    parser.add_argument("--repeat", type=int, default=5, help="runs per figure")
+    args = parser.parse_args()
+    print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (1 min)")
+    print(_line("dcmg --help", [_command_s(["--help"]) for _ in range(args.repeat)]))
+    print(_line("dcmg grid list", [_command_s(["grid", "list"]) for _ in range(args.repeat)]))
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        gains = _gains(args.gains, folder)
+        first = _node_ready_s(gains, folder, 0)
+        print(f"{'dcmg node → READY, first':<28} {first:6.3f} s (numba cache as found)")
+        print(_line("dcmg node → READY", [_node_ready_s(gains, folder, k + 1) for k in range(args.repeat)]))
+
+
+if __name__ == "__main__":
+    main()

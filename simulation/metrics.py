@@ -102,7 +102,8 @@ class RunMetrics:
         return self.windows[-1].sharing_spread
 
 
-def _window_bounds(result: RecordedRun) -> list[tuple[int, int, str]]:
+def window_bounds(result: RecordedRun) -> list[tuple[int, int, str]]:
+    """The run cut at each event: (first tick, end tick, label of the events that open it)."""
     tr = result.traces
     K = tr.t_s.size
     starts = sorted({k for k, _ in tr.event_ticks if k > 0})
@@ -135,7 +136,7 @@ def compute_metrics(result: RecordedRun) -> RunMetrics:
     V_ref = np.array([g.operating_point.V_ref_V for g in result.gains])
     names = [d.name for d in result.grid.dg]
     windows = []
-    for a, b, label in _window_bounds(result):
+    for a, b, label in window_bounds(result):
         dgs = [_dg_window(tr, a, b, i, name, float(V_ref[i]), Ts) for i, name in enumerate(names)]
         pu_end = tr.per_unit[b - 1]
         windows.append(

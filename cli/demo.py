@@ -17,6 +17,7 @@ from dcmg.cli import up as up_cmd
 from dcmg.cli.grid import GRID_HELP, check_summary
 from dcmg.cli.simulate import SCENARIO_HELP
 from dcmg.physics.grid import resolve_grid
+from dcmg.runtime.progress import step
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,23 +36,24 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     print(check_summary(grid))
     t0 = time.perf_counter()
-    design_cmd.run(
-        argparse.Namespace(
-            grid=args.grid,
-            out=str(out / "design"),
-            method="dissipative",
-            graph=None,
-            solver="CLARABEL",
-            samples=100_000,
-            quiet=True,
+    with step("design and certify"):
+        design_cmd.run(
+            argparse.Namespace(
+                grid=args.grid,
+                out=str(out / "design"),
+                method="dissipative",
+                graph=None,
+                solver="CLARABEL",
+                samples=100_000,
+                quiet=True,
+            )
         )
-    )
     design_s = time.perf_counter() - t0
     report = json.loads((out / "design" / "report.json").read_text(encoding="utf-8"))
+    stages_s = sum(report["stage_seconds"].values())
     print(
-        f"design wall time {design_s:.2f} s, certificate and files included (design stages: "
-        + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in report["stage_seconds"].items())
-        + ")"
+        f"design time: {design_s:.2f} s wall in all = design stages {stages_s:.2f} s"
+        f" + certificate and files {design_s - stages_s:.2f} s"
     )
     print(f"design report: {out / 'design' / 'report.md'}")
     print()

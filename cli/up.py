@@ -71,24 +71,27 @@ def announce_buses(buses: BusSetup) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dcmg.runtime.progress import RunProgress, step
     from dcmg.simulation.metrics import compute_metrics, metrics_table
     from dcmg.simulation.plots import run_figure
 
     grid = resolve_grid(args.grid)
-    result = run_microgrid(
-        recording_id=f"{grid.name}-{load_scenario(args.scenario).name}-{uuid.uuid4().hex[:8]}",
-        grid_spec=args.grid,
-        gains_dir=Path(args.gains),
-        scenario=args.scenario,
-        run_dir=Path(args.out),
-        buses=bus_setup(args),
-        mode=args.mode,
-        time_scale=args.time_scale,
-        duration_s=args.duration,
-        bitrate_bps=args.bitrate,
-        on_buses=announce_buses,
-    )
-    metrics = compute_metrics(result)
+    with RunProgress(args.duration or load_scenario(args.scenario).duration_s) as progress:
+        result = run_microgrid(
+            recording_id=f"{grid.name}-{load_scenario(args.scenario).name}-{uuid.uuid4().hex[:8]}",
+            grid_spec=args.grid,
+            gains_dir=Path(args.gains),
+            scenario=args.scenario,
+            run_dir=Path(args.out),
+            buses=bus_setup(args),
+            mode=args.mode,
+            time_scale=args.time_scale,
+            duration_s=args.duration,
+            bitrate_bps=args.bitrate,
+            on_buses=progress.after(announce_buses),
+        )
+    with step("metrics"):
+        metrics = compute_metrics(result)
     folder = RunFolder(result.run_dir)
     if args.viewer and not os.environ.get("DCMG_NO_VIEWER"):
         rerun = Path(sys.executable).with_name("rerun")
@@ -97,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
     summary = summary_data(result, metrics, args.mode)
     write_atomic(folder.path / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     write_atomic(folder.path / "metrics.md", metrics_table(metrics, title).encode())
-    write_atomic(folder.path / "run.png", run_figure(result, f"{grid.name}: {title}"))
+    with step("plot run.png"):
+        write_atomic(folder.path / "run.png", run_figure(result, f"{grid.name}: {title}"))
     print(render_summary(result, metrics, args.mode))
     return 0
 

@@ -19,6 +19,7 @@ import numpy as np
 from dcmg.contract.busload import bus_load, frame_bits
 from dcmg.contract.wire import Wire
 from dcmg.runtime.log_formats import ChannelNumbers, read_log, write_log
+from dcmg.runtime.progress import step
 
 HIL, MICROGRID, SHARED = "HIL I/O link", "microgrid bus", "HIL I/O link and microgrid bus"
 
@@ -154,6 +155,7 @@ def export_vector_logs(path: Path, channels: Mapping[str, int]) -> tuple[Path, .
     written = []
     for ext in (".asc", ".blf"):
         target = path.with_suffix(ext)
-        write_log(read_log(path), target, ChannelNumbers(dict(channels)))
+        with step(f"CAN log as {target.name}"):
+            write_log(read_log(path), target, ChannelNumbers(dict(channels)))
         written.append(target)
     return tuple(written)

@@ -128,14 +128,17 @@ def record_bus_and_topology(
     """Bus load per 100 ms window of the CAN log (per bus and per message kind) and the two
     topologies, as the launcher's own recording."""
     from dcmg.runtime.can_log import bus_windows
+    from dcmg.runtime.progress import step
 
+    with step("bus load per 100 ms for the recording"):
+        windows = bus_windows(can_log, result.control_period_s, bitrate_bps)
     grid = result.grid
     rec = ProcessRecorder(path, recording_id, result.control_period_s)
     names = [d.name for d in grid.dg]
     positions = [d.position or (np.cos(k), np.sin(k)) for k, d in enumerate(grid.dg)]
     lines = [(grid.index_of(ln.from_dg), grid.index_of(ln.to_dg)) for ln in grid.line]
     record_topology(rec, names, positions, lines, communication_links(grid, result.gains))
-    for w in bus_windows(can_log, result.control_period_s, bitrate_bps):
+    for w in windows:
         rec.scalars(f"/bus/{w.label}/frames_per_s", w.ticks, w.frames_per_s)
         rec.scalars(f"/bus/{w.label}/load", w.ticks, w.load)
         for kind, share in w.load_by_message.items():
@@ -178,10 +181,13 @@ def merge(parts: Sequence[Path], out: Path, recording_id: str) -> None:
     """Merge per-process recordings into one file and attach the blueprint."""
     from rerun.chunk import LazyChunkStream, RrdReader
 
-    streams = [RrdReader(str(p)).stream() for p in parts if p.exists()]
-    LazyChunkStream.merge(*streams).write_rrd(
-        str(out), application_id=APPLICATION_ID, recording_id=recording_id
-    )
+    from dcmg.runtime.progress import step
+
+    with step(f"rerun recording {out.name} from {len(parts)} parts"):
+        streams = [RrdReader(str(p)).stream() for p in parts if p.exists()]
+        LazyChunkStream.merge(*streams).write_rrd(
+            str(out), application_id=APPLICATION_ID, recording_id=recording_id
+        )
     bp_path = out.with_suffix(".rbl")
     blueprint().save(APPLICATION_ID, str(bp_path))
 

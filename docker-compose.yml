@@ -1,11 +1,25 @@
 # A virtual microgrid: one plant and four DG controller nodes, each its own container,
-# talking CAN. Two ways to share the bus:
+# talking CAN, with a candump-style logger per bus. Before the first run, make the
+# installation secret every service reads (mounted read-only, passed as --secret-file):
+#   dcmg secret new ./secrets/installation
+# Two ways to share the bus:
 #   - on a Linux host with SocketCAN:  sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0
-#     (and vcan1), then  docker compose up  (host network, interface socketcan);
+#     (and vcan1), then  docker compose up --exit-code-from plant  (host network, socketcan);
 #   - on hosts without vcan:  DCMG_INTERFACE=dcmg-loopback DCMG_CAN=/bus/can.sock DCMG_HIL=/bus/hil.sock
-#     docker compose --profile loopback up  (the loopback hub runs as a service).
-# The commands are the same dcmg subcommands the tests run.
+#     docker compose --profile loopback up --exit-code-from plant  (the loopback hub is a service).
+# `up` returns with the plant's exit status once the scenario has run; then
+#   docker compose run --rm report          # metrics.md, run.png, summary.json, run.rrd, can.asc/.blf
+#   docker compose --profile viewer up viewer   # rerun's web viewer on http://localhost:9090
+# all in ./out/compose. Nodes are healthy once they send Ready (or Running) heartbeats, and
+# the plant starts only then.
 name: dcmg-hil
+
+x-env: &env
+  DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
+  DCMG_CAN: ${DCMG_CAN:-vcan1}
+  DCMG_HIL: ${DCMG_HIL:-vcan0}
+  DCMG_SECRET_FILE: /run/secrets/installation
+  DCMG_RECORDING: dcmg-compose
 
 x-dcmg: &dcmg
   image: dcmg-hil:latest
@@ -15,63 +29,177 @@ x-dcmg: &dcmg
     - gains:/gains
     - bus:/bus
     - ./out:/out
+  secrets:
+    - installation
   environment:
-    DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
-    DCMG_CAN: ${DCMG_CAN:-vcan1}
-    DCMG_HIL: ${DCMG_HIL:-vcan0}
+    <<: *env
+
+# Starts after the design and, in the loopback profile, once the hub's sockets exist.
+x-after-design: &after-design
+  design:
+    condition: service_completed_successfully
+  hub:
+    condition: service_healthy
+    required: false
 
 x-node: &node
   <<: *dcmg
   depends_on:
-    design:
-      condition: service_completed_successfully
-  entrypoint: ["sh", "-c", "exec dcmg node --id $${NODE_ID} --gains /gains/node$${NODE_ID}.json --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}"]
+    <<: *after-design
+  restart: on-failure:3
+  entrypoint:
+    - sh
+    - -c
+    - >-
+      exec dcmg node --id $${NODE_ID} --gains /gains/node$${NODE_ID}.json
+      --secret-file /run/secrets/installation --report /out/compose/node$${NODE_ID}.report.json
+      --rrd /out/compose/rrd_parts/node$${NODE_ID}.rrd --recording-id $${DCMG_RECORDING}
+      --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}
+  healthcheck:
+    # healthy = this node's heartbeat says Ready or Running
+    test:
+      - CMD-SHELL
+      - >-
+        dcmg nodes --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --listen 1
+        | grep -Eq "^ *$${NODE_ID} +(READY|RUNNING) "
+    interval: 5s
+    timeout: 60s
+    retries: 3
+    start_period: 300s
+
+x-logger: &logger
+  <<: *dcmg
+  depends_on:
+    <<: *after-design
+  # python-can's logger closes its file cleanly on SIGINT (KeyboardInterrupt), not on SIGTERM
+  stop_signal: SIGINT
+  healthcheck:
+    test: ["CMD-SHELL", "test -f /out/compose/bus-$${BUS}.log"]
+    interval: 2s
+    timeout: 10s
+    retries: 30
 
 services:
   design:
     <<: *dcmg
-    command: ["design", "--out", "/gains", "--quiet"]
+    # a fresh run folder, then the gains (certified) into the shared volume
+    entrypoint:
+      - sh
+      - -c
+      - rm -rf /out/compose && mkdir -p /out/compose/rrd_parts && exec dcmg design --out /gains --quiet
 
   hub:
     <<: *dcmg
     profiles: ["loopback"]
-    entrypoint: ["python", "-m", "dcmg.runtime.loopback", "/bus/can.sock", "/bus/hil.sock"]
+    restart: on-failure:3
+    entrypoint:
+      - sh
+      - -c
+      - exec python -m dcmg.runtime.loopback "$${DCMG_CAN}" "$${DCMG_HIL}" --stats /out/compose/hub.json
+    healthcheck:
+      test: ["CMD-SHELL", "test -S \"$${DCMG_CAN}\" && test -S \"$${DCMG_HIL}\""]
+      interval: 2s
+      timeout: 10s
+      retries: 30
+
+  log-can:
+    <<: *logger
+    environment:
+      <<: *env
+      BUS: can
+    entrypoint:
+      - sh
+      - -c
+      - exec python -m can.logger -i $${DCMG_INTERFACE} -c $${DCMG_CAN} -f /out/compose/bus-can.log
+
+  log-hil:
+    <<: *logger
+    environment:
+      <<: *env
+      BUS: hil
+    entrypoint:
+      - sh
+      - -c
+      - exec python -m can.logger -i $${DCMG_INTERFACE} -c $${DCMG_HIL} -f /out/compose/bus-hil.log
 
   plant:
     <<: *dcmg
+    restart: "no"
     depends_on:
-      design:
-        condition: service_completed_successfully
-    entrypoint: ["sh", "-c", "exec dcmg plant --gains /gains --scenario builtin:paper_10s --out /out/compose --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}"]
+      dg1: {condition: service_healthy}
+      dg2: {condition: service_healthy}
+      dg3: {condition: service_healthy}
+      dg4: {condition: service_healthy}
+      log-can: {condition: service_healthy}
+      log-hil: {condition: service_healthy}
+    entrypoint:
+      - sh
+      - -c
+      - >-
+        exec dcmg plant --gains /gains --scenario builtin:paper_10s --out /out/compose
+        --secret-file /run/secrets/installation
+        --rrd /out/compose/rrd_parts/plant.rrd --recording-id $${DCMG_RECORDING}
+        --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}
 
   dg1:
     <<: *node
     environment:
+      <<: *env
       NODE_ID: "1"
-      DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
-      DCMG_CAN: ${DCMG_CAN:-vcan1}
-      DCMG_HIL: ${DCMG_HIL:-vcan0}
   dg2:
     <<: *node
     environment:
+      <<: *env
       NODE_ID: "2"
-      DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
-      DCMG_CAN: ${DCMG_CAN:-vcan1}
-      DCMG_HIL: ${DCMG_HIL:-vcan0}
   dg3:
     <<: *node
     environment:
+      <<: *env
       NODE_ID: "3"
-      DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
-      DCMG_CAN: ${DCMG_CAN:-vcan1}
-      DCMG_HIL: ${DCMG_HIL:-vcan0}
   dg4:
     <<: *node
     environment:
+      <<: *env
       NODE_ID: "4"
-      DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
-      DCMG_CAN: ${DCMG_CAN:-vcan1}
-      DCMG_HIL: ${DCMG_HIL:-vcan0}
+
+  # After `up`: the run folder's metrics, plot, summary, Vector logs and merged recording.
+  report:
+    <<: *dcmg
+    profiles: ["report"]
+    restart: "no"
+    entrypoint:
+      - sh
+      - -c
+      - >-
+        exec dcmg report /out/compose --gains /gains --scenario builtin:paper_10s
+        --log /out/compose/bus-hil.log --log /out/compose/bus-can.log --recording-id $${DCMG_RECORDING}
+        --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}
+
+  # rerun's own web viewer on the run's recording: http://localhost:9090
+  viewer:
+    image: dcmg-hil:latest
+    build: .
+    profiles: ["viewer"]
+    volumes:
+      - ./out:/out:ro
+    ports:
+      - "9090:9090"
+      - "9876:9876"
+    entrypoint:
+      - rerun
+      - --serve-web
+      - --bind
+      - 0.0.0.0
+      - --web-viewer-port
+      - "9090"
+      - --port
+      - "9876"
+      - /out/compose/run.rrd
+      - /out/compose/run.rbl
+
+secrets:
+  installation:
+    file: ./secrets/installation
 
 volumes:
   gains:

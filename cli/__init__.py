@@ -29,6 +29,7 @@ COMMANDS = {
     "simulate": ("simulate", "reference simulation of a scenario with the designed gains"),
     "compare": ("simulate", "run every controller on a scenario and compare"),
     "up": ("up", "run a virtual microgrid over CAN (plant + one process per DG)"),
+    "report": ("report", "metrics, plot and recording of a run folder written by separate processes"),
     "log": ("log", "decode, convert and plot CAN logs"),
     "dbc": ("dbc", "the CAN database (DBC) every frame follows"),
     "deploy": ("deploy", "deploy gain files to running nodes over CAN (ISO-TP + UDS)"),

@@ -11,6 +11,7 @@ only hold numbers, and the CSV carries a ``channel`` column (python-can's CSV ha
 from __future__ import annotations
 
 import csv
+import heapq
 import math
 import re
 from collections.abc import Iterable, Iterator
@@ -169,3 +170,10 @@ def _csv_message(path: Path, line_no: int, row: list[str]) -> can.Message:
         )
     except ValueError as exc:
         raise LogFormatError(f"{path}:{line_no}: not a CAN frame ({exc}): {','.join(row)!r}") from exc
+
+
+def merge_logs(paths: Iterable[str | Path], out: str | Path) -> int:
+    """One log of the frames of ``paths`` (one per bus, say), in timestamp order, written to
+    ``out`` in the format its suffix names; returns the frame count."""
+    streams = [read_log(p) for p in paths]
+    return write_log(heapq.merge(*streams, key=lambda m: m.timestamp), out)

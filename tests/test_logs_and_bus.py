@@ -231,6 +231,52 @@ def test_compose_file_follows_the_compose_specification():
         timeout=120,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    text = (ROOT / "docker-compose.yml").read_text()
-    for service in ("plant:", "dg1:", "dg4:", "hub:", "design:"):
-        assert service in text
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    from ruamel.yaml import YAML  # check-jsonschema's YAML reader
+
+    return YAML(typ="safe").load((ROOT / "docker-compose.yml").read_text())
+
+
+CAN_SERVICES = ("hub", "log-can", "log-hil", "plant", "dg1", "dg2", "dg3", "dg4", "report")
+
+
+def test_compose_nodes_are_healthy_when_ready_and_the_plant_waits_for_them(compose):
+    services = compose["services"]
+    for n in range(1, 5):
+        node = services[f"dg{n}"]
+        assert node["environment"]["NODE_ID"] == str(n)
+        assert "(READY|RUNNING)" in node["healthcheck"]["test"][1]
+        assert node["restart"].startswith("on-failure")
+        assert services["plant"]["depends_on"][f"dg{n}"] == {"condition": "service_healthy"}
+        assert node["depends_on"]["hub"] == {"condition": "service_healthy", "required": False}
+    for bus in ("can", "hil"):
+        assert services["plant"]["depends_on"][f"log-{bus}"] == {"condition": "service_healthy"}
+        assert f"-f /out/compose/bus-{bus}.log" in services[f"log-{bus}"]["entrypoint"][-1]
+        assert services[f"log-{bus}"]["stop_signal"] == "SIGINT"
+    assert services["plant"]["restart"] == "no"
+
+
+def test_compose_reads_the_buses_and_the_secret_from_the_environment(compose):
+    services = compose["services"]
+    assert compose["secrets"]["installation"] == {"file": "./secrets/installation"}
+    for name in CAN_SERVICES:
+        service = services[name]
+        assert service["secrets"] == ["installation"], name
+        command = " ".join(service["entrypoint"])
+        assert "$${DCMG_CAN}" in command or "$${DCMG_HIL}" in command, name
+        assert (
+            name == "hub" or "-i $${DCMG_INTERFACE}" in command or "--interface $${DCMG_INTERFACE}" in command
+        )
+        if name not in ("hub", "log-can", "log-hil", "report"):  # these read frames or files only
+            assert "--secret-file /run/secrets/installation" in command, name
+    assert '"$${DCMG_CAN}" "$${DCMG_HIL}"' in services["hub"]["entrypoint"][-1]
+    viewer = services["viewer"]
+    assert "--serve-web" in viewer["entrypoint"] and "9090:9090" in viewer["ports"]
+
+
+def test_the_build_context_leaves_out_the_venv_the_output_and_the_secrets():
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert {".venv/", "out/", "secrets/", ".git/"} <= set(ignored)

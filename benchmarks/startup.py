@@ -5,6 +5,8 @@ and median of N), and of a ``dcmg node`` process from its start to its first DGn
 heartbeat with State=Ready on the bus (a loopback hub served from this process; the
 node's gain file from ``--gains DIR``, else designed once into a temporary folder).
 The numba cache is warm after the first node start; the first start is printed apart.
+Beside each wall time the process's CPU time (user + system): on a loaded machine the
+wall time includes waiting for a CPU, the CPU time is close to what an idle machine takes.
 
 Run: python benchmarks/startup.py [--gains out/design] [--repeat 5]
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -28,14 +31,26 @@ from dcmg.runtime.loopback import Hub, LoopbackBus
 DCMG = [str(Path(sys.executable).with_name("dcmg"))]
 
 
-def _command_s(argv: list[str]) -> float:
-    t0 = time.perf_counter()
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _command_s(argv: list[str]) -> tuple[float, float]:
+    """(wall, CPU) time of one ``dcmg`` process [s]."""
+    cpu0, t0 = _children_cpu_s(), time.perf_counter()
     subprocess.run(DCMG + argv, check=True, capture_output=True, timeout=600)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, _children_cpu_s() - cpu0
 
 
-def _node_ready_s(gains: Path, folder: Path, run: int) -> float:
-    """Wall time from starting ``dcmg node`` to its first Ready heartbeat on the bus [s]."""
+def _cpu_so_far_s(pid: int) -> float:
+    """CPU time (user + system) process ``pid`` has used so far [s] (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _node_ready_s(gains: Path, folder: Path, run: int) -> tuple[float, float]:
+    """(wall, CPU) time from starting ``dcmg node`` to its first Ready heartbeat [s]."""
     sock = str(folder / f"can{run}.sock")
     hub = Hub(sock)
     serving = threading.Thread(target=hub.serve, daemon=True)
@@ -60,7 +75,7 @@ def _node_ready_s(gains: Path, folder: Path, run: int) -> float:
                 raise RuntimeError("the node sent no Ready heartbeat within 60 s")
             frame = wire.decode(msg) if msg.arbitration_id == status_id else None
             if frame is not None and frame.signals["State"] == NodeState.READY:
-                return time.perf_counter() - t0
+                return time.perf_counter() - t0, _cpu_so_far_s(node.pid)
     finally:
         node.terminate()
         node.wait(timeout=60)
@@ -77,9 +92,11 @@ def _gains(given: str | None, folder: Path) -> Path:
     return out
 
 
-def _line(name: str, times: list[float]) -> str:
+def _line(name: str, times: list[tuple[float, float]]) -> str:
+    wall, cpu = [t for t, _ in times], [c for _, c in times]
     return (
-        f"{name:<28} best {min(times):6.3f} s   median {statistics.median(times):6.3f} s   (n={len(times)})"
+        f"{name:<28} wall best {min(wall):6.3f} s, median {statistics.median(wall):6.3f} s;"
+        f"  CPU best {min(cpu):6.3f} s, median {statistics.median(cpu):6.3f} s  (n={len(times)})"
     )
 
 
@@ -94,8 +111,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         gains = _gains(args.gains, folder)
-        first = _node_ready_s(gains, folder, 0)
-        print(f"{'dcmg node → READY, first':<28} {first:6.3f} s (numba cache as found)")
+        print(_line("dcmg node → READY, first", [_node_ready_s(gains, folder, 0)]) + " (cache as found)")
         print(_line("dcmg node → READY", [_node_ready_s(gains, folder, k + 1) for k in range(args.repeat)]))
 
 

@@ -187,7 +187,8 @@ def signals_figure(curves: Sequence[tuple[str, str, np.ndarray, np.ndarray]], ti
         for label, u, t, v in curves:
             if u == unit:
                 ax.plot(t, v, lw=0.8, label=label)
-        ax.set_ylabel(f"[{unit}]" if unit else "value")
+        names = ", ".join(dict.fromkeys(label.rsplit(".", 1)[-1] for label, u, _, _ in curves if u == unit))
+        ax.set_ylabel(f"{names} [{unit}]" if unit else names)
         ax.legend(loc="best", fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("simulated time (PlantSync tick × control period) [s]")

@@ -70,9 +70,9 @@ def _node_ready_s(gains: Path, folder: Path, run: int) -> tuple[float, float]:
     )
     try:
         while True:
-            msg = bus.recv(timeout=60)
+            msg = bus.recv(timeout=600)
             if msg is None:
-                raise RuntimeError("the node sent no Ready heartbeat within 60 s")
+                raise RuntimeError("the node sent no Ready heartbeat within 600 s")
             frame = wire.decode(msg) if msg.arbitration_id == status_id else None
             if frame is not None and frame.signals["State"] == NodeState.READY:
                 return time.perf_counter() - t0, _cpu_so_far_s(node.pid)

@@ -107,7 +107,7 @@ def _options(parser: argparse.ArgumentParser, path: str):
             yield path, action
 
 
-MINE = ("up", "demo", "plant", "design", "simulate", "compare", "log", "deploy", "nodes")
+MINE = ("up", "demo", "plant", "design", "simulate", "compare", "log", "deploy", "nodes", "report", "dbc")
 
 
 def test_every_option_of_these_subcommands_has_help():

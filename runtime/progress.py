@@ -57,10 +57,13 @@ class RunProgress(can.Listener):
         """Follow the PlantStatus frames on this bus (python-can arguments)."""
         if not self.enabled:
             return
-        self._bus = can.Bus(interface=interface, channel=channel)
+        try:
+            self._bus = can.Bus(interface=interface, channel=channel)
+        except (can.CanError, OSError, ValueError, ImportError):
+            return  # the bar is a courtesy: a run goes on without it
         self._bus.set_filters([{"can_id": self._status_id, "can_mask": 0x7FF, "extended": False}])
         self._bar = tqdm(
-            total=self.duration_s, unit="s", desc="lockstep run (simulated time)", file=sys.stderr, leave=True
+            total=self.duration_s, unit="s", desc="run (simulated time)", file=sys.stderr, leave=True
         )
         self._bar.bar_format = (
             "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]"

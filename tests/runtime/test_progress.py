@@ -32,3 +32,9 @@ def test_nothing_is_shown_off_a_terminal(capsys, hub):
     with step("a step"):
         pass
     assert capsys.readouterr().err == ""
+
+
+def test_a_bus_the_bar_cannot_open_leaves_the_run_alone(tmp_path):
+    with RunProgress(10.0, enabled=True) as progress:
+        progress.watch("dcmg-loopback", str(tmp_path / "no-hub.sock"))
+        assert progress.shown_s is None

@@ -119,10 +119,15 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": record.wall_s,
         "missed_commands": record.missed,
         "late_commands": record.late,
+        "duplicate_commands": record.duplicate,
+        "stale_commands": record.stale,
+        "skipped_ticks": record.skipped_ticks,
+        "command_latency_s": record.latency_s,
     }
     write_atomic(out / "plant.json", (json.dumps(info, indent=2) + "\n").encode())
     print(
-        f"plant: {info['ticks']} ticks in {record.wall_s:.2f} s, {record.missed} missed and {record.late} late commands",
+        f"plant: {info['ticks']} ticks in {record.wall_s:.2f} s, {record.missed} missed and {record.late} late commands, "
+        f"{record.duplicate} duplicate, {record.skipped_ticks} skipped ticks",
         file=sys.stderr,
     )
     return 0

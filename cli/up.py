@@ -115,6 +115,10 @@ def summary_data(result: RunResult, metrics, mode: str) -> dict:
         "node_steps_per_s": plant.ticks * result.grid.n_dg / plant.wall_s if plant.wall_s > 0 else None,
         "missed_commands": plant.missed_commands,
         "late_commands": plant.late_commands,
+        "duplicate_commands": plant.duplicate_commands,
+        "skipped_ticks": plant.skipped_ticks,
+        "command_latency_s": dict(plant.command_latency_s or {}),
+        "node_deadline_misses": sum(n.counters.get("deadline_misses", 0) for n in result.nodes),
         "nodes": [dataclasses.asdict(n) for n in result.nodes],
         "rejected_frames": sum(n.rejected_frames for n in result.nodes),
         "hub": None if result.hub is None else [dataclasses.asdict(h) for h in result.hub],
@@ -141,7 +145,9 @@ def render_summary(result: RunResult, metrics, mode: str) -> str:
         [
             f"virtual microgrid {result.grid.name!r}, scenario {result.scenario.name!r}, {mode}:",
             f"  {plant.ticks} ticks in {plant.wall_s:.2f} s wall{steps}, "
-            f"{plant.missed_commands} missed and {plant.late_commands} late commands",
+            f"{plant.missed_commands} missed, {plant.late_commands} late and "
+            f"{plant.duplicate_commands} duplicate commands, {plant.skipped_ticks} skipped ticks"
+            f"{_latency(plant.command_latency_s)}",
             f"  {_node_line(result)}; {_hub_line(result)}",
             *(f"  not reported: {m}" for m in result.missing),
             f"  worst steady-state voltage error {metrics.worst_steady_error_V() * 1e3:.1f} mV; "
@@ -155,6 +161,12 @@ def render_summary(result: RunResult, metrics, mode: str) -> str:
             f"(rerun {folder.run_rrd} {folder.run_rrd.with_suffix('.rbl')})",
         ]
     )
+
+
+def _latency(lat) -> str:
+    if not lat or lat.get("p99") != lat.get("p99"):
+        return ""
+    return f"; command latency p50 {lat['p50'] * 1e3:.3f} ms, p99 {lat['p99'] * 1e3:.3f} ms, max {lat['max'] * 1e3:.3f} ms"
 
 
 def _node_line(result: RunResult) -> str:

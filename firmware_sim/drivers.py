@@ -7,15 +7,18 @@
   are not ordered with each other. Every node then works on the same snapshot one
   consensus period old, whatever the arrival order: deterministic, and the reference
   simulation's semantics.
-- Real time: the node keeps its own absolute-deadline timer, phase-locked to the
-  measurement frames, and uses the latest measurement and the latest consensus values
-  with their age (stale ones are dropped by the logic).
+- Real time: event-driven, as firmware on a receive interrupt. Each new measurement is
+  answered at once with one command for its tick (a batch of queued measurements with
+  one, for the newest); consensus inputs by round as in lockstep, without waiting. No
+  tick is ever answered twice; without measurements a watchdog tick keeps faults, state
+  and status going.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 from dcmg.contract.faults import Fault
@@ -30,7 +33,12 @@ PENDING_POLL_S = 1e-3
 HEARTBEAT_S = 0.1
 """Lockstep: the status frame's period (wall clock) before the plant's first tick."""
 REALTIME_POLL_S = 0.01
-"""Real time: the longest single wait on the buses before the next deadline."""
+"""Real time: the longest single wait on the buses [s, wall clock]."""
+BOOT_WATCHDOG_PERIODS = 5
+"""Real time without gains: a watchdog tick every this many control periods."""
+DEADLINE_SHARE = 0.5
+"""Real time: a tick that sends its command later than this share of a control period
+after its measurement arrived is a deadline miss."""
 
 
 class Driver(Protocol):
@@ -104,51 +112,94 @@ class LockstepDriver:
             self._last_beat = self.wall_clock()
 
 
-class RealtimeDriver:
-    """Ticks on an absolute-deadline timer, the latest consensus values."""
+@dataclass
+class RealtimeCounters:
+    """What the real-time driver saw, beyond the logic's counters (in the node's report)."""
 
-    def __init__(self, node: Node, sync_offset: float) -> None:
+    measurements_superseded: int = 0
+    """Measurements a newer one replaced before the node could tick on them (the node was
+    descheduled): the node ticks once, on the newest."""
+    duplicate_measurements: int = 0
+    """Measurements of a tick the node had already commanded (not ticked again)."""
+    measurement_gaps: int = 0
+    """Ticks of the plant for which no measurement reached the node."""
+    watchdog_ticks: int = 0
+    """Ticks without a new measurement (state, faults and status only, no command)."""
+
+
+class RealtimeDriver:
+    """Event-driven, as firmware on a SYNC/receive interrupt: each new measurement is
+    answered at once with exactly one command for its tick.
+
+    The consensus inputs follow the lockstep rule (the previous round, by Seq) without
+    waiting for late ones. Without measurements a watchdog tick runs every measurement
+    timeout: faults, state and status go on, no command (a command would repeat a tick
+    already answered).
+    """
+
+    def __init__(self, node: Node) -> None:
         self.node = node
-        self.sync_offset = sync_offset
-        self.meas_arrival_s: float | None = None
-        self.deadline_s: float | None = None
+        self.counters = RealtimeCounters()
+        self.pending = False
+        """A measurement arrived whose tick has not run yet."""
+        self.commanded: int | None = None
+        """The plant tick (unwrapped) of the last command sent."""
+        self._last_tick_s = -float("inf")
 
     def on_measurement(self) -> None:
-        meas = self.node.logic.meas
-        self.meas_arrival_s = meas.received_s if meas else None
+        if self.pending:
+            self.counters.measurements_superseded += 1
+        self.pending = True
 
     def poll_timeout(self, timeout: float) -> float:
         return timeout
 
     def after_poll(self) -> None:
-        """Real-time ticks run on the timer, not on arrivals."""
+        """Answer the newest measurement of the poll (one tick for the whole batch)."""
+        if not self.pending:
+            return
+        self.pending = False
+        if self.node.logic.plant_tick.value == self.commanded:
+            self.counters.duplicate_measurements += 1
+            return
+        self.tick()
 
     def tick(self) -> None:
+        """Answer the current measurement, or run a watchdog tick if it was answered."""
         logic = self.node.logic
-        # k numbers the node's own ticks, this one included
-        self.node.run_tick(logic.counters.ticks + 1, dict(logic.inbox.latest))
+        k = logic.plant_tick.value
+        if logic.meas is None or k == self.commanded:
+            self._watchdog_tick(k)
+            return
+        if self.commanded is not None and k > self.commanded + 1:
+            self.counters.measurement_gaps += k - self.commanded - 1
+        self.commanded = k
+        seq = logic.consensus_round(k)
+        self.node.run_tick(k, logic.inbox.round(seq) if seq is not None else None)
+        self._last_tick_s = self.node.clock.now()
+        if self._last_tick_s - logic.meas.received_s > DEADLINE_SHARE * self.node.period_s:
+            logic.counters.deadline_misses += 1
+            logic.faults |= Fault.DEADLINE_MISSED
+
+    def _watchdog_tick(self, k: int) -> None:
+        """Once the measurement is older than its timeout: faults, state and status (the
+        law does not run without a fresh measurement); no command is sent."""
+        logic, now = self.node.logic, self.node.clock.now()
+        if logic.meas is not None and now - logic.meas.received_s <= self.watchdog_s():
+            return
+        self.counters.watchdog_ticks += 1
+        self.node.run_tick(k, None, status_only=True)
+        self._last_tick_s = self.node.clock.now()
+
+    def watchdog_s(self) -> float:
+        """How long the node waits for a measurement before a watchdog tick [s, node time]."""
+        gains = self.node.logic.gains
+        return gains.timeouts.measurement_s if gains else BOOT_WATCHDOG_PERIODS * self.node.period_s
 
     def serve(self) -> None:
-        if self.deadline_s is None:
-            self.deadline_s = self.node.clock.now() + self.node.period_s
-        self.deadline_s = self.step(self.deadline_s)
-
-    def step(self, deadline_s: float) -> float:
-        """Handle frames until ``deadline_s``, run one tick, return the next deadline
-        (absolute deadlines, so jitter does not accumulate into drift)."""
-        node, clock = self.node, self.node.clock
-        while (remaining := deadline_s - clock.now()) > 0:
-            node.poll(min(clock.wall_s(remaining), REALTIME_POLL_S))
-        period = node.period_s
-        if clock.now() - deadline_s > 0.5 * period:
-            node.counters.deadline_misses += 1
-            node.logic.faults |= Fault.DEADLINE_MISSED
-        self.tick()
-        if self.meas_arrival_s is None:
-            return deadline_s + period
-        # phase lock: the next tick is sync_offset after the next expected measurement
-        nxt = self.meas_arrival_s + self.sync_offset * period
-        now = clock.now()
-        while nxt <= now:
-            nxt += period
-        return nxt
+        """Wait for frames; run a watchdog tick when measurements stay away."""
+        clock = self.node.clock
+        wait = self._last_tick_s + self.watchdog_s() - clock.now()
+        self.node.poll(min(max(clock.wall_s(wait), 0.0), REALTIME_POLL_S))
+        if clock.now() - self._last_tick_s > self.watchdog_s():
+            self._watchdog_tick(self.node.logic.plant_tick.value)

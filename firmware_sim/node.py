@@ -42,10 +42,6 @@ class NodeConfig:
     """Deployment secret for UDS security access; None disables the diagnostic server."""
     secret: bytes | None = None
     """The installation secret (:mod:`dcmg.contract.secrets`) the node's keys derive from."""
-    sync_offset: float = 0.25
-    """Real time: ticks run this share of a period after the latest measurement frame
-    arrived — the node's timer is phase-locked to the plant's sampling, as a CANopen SYNC
-    would do, so a command reaches the plant within the period it belongs to."""
     consensus_wait_s: float = 0.5
     """Lockstep: how long (wall clock) a consensus tick waits for the neighbour values of
     the previous consensus round before it runs without the missing ones."""
@@ -113,7 +109,7 @@ class Node:
         self.driver: Driver = (
             LockstepDriver(self, config.consensus_wait_s)
             if config.mode == "lockstep"
-            else RealtimeDriver(self, config.sync_offset)
+            else RealtimeDriver(self)
         )
 
     # --- what a supervisor or a test may read ----------------------------------------------
@@ -156,11 +152,18 @@ class Node:
     def report(self) -> dict:
         """The node's final account, as the launcher reads it (JSON-ready)."""
         logic = self.logic
+        driver_counters = getattr(self.driver, "counters", None)
         return {
             "node_id": logic.node_id,
             "state": logic.state.name,
             "faults": [f.name for f in Fault if f and logic.faults & f],
-            "counters": {f.name: getattr(logic.counters, f.name) for f in fields(logic.counters)},
+            "counters": {
+                **{f.name: getattr(logic.counters, f.name) for f in fields(logic.counters)},
+                **{
+                    f.name: getattr(driver_counters, f.name)
+                    for f in (fields(driver_counters) if driver_counters else ())
+                },
+            },
             "gain_version": logic.gains.version if logic.gains else 0,
         }
 
@@ -253,9 +256,15 @@ class Node:
         return handled
 
     # --- ticks and outputs ---------------------------------------------------------------------
-    def run_tick(self, k: int, snapshot: dict[int, Received] | None) -> None:
-        """One control tick of the logic now (the driver says which and with what)."""
+    def run_tick(self, k: int, snapshot: dict[int, Received] | None, status_only: bool = False) -> None:
+        """One control tick of the logic now (the driver says which and with what);
+        ``status_only`` sends only the status frame (a watchdog tick: no command)."""
         self.logic.tick(self.clock.now(), k, snapshot)
+        if status_only:
+            status = self.wire.dg_message("Status", self.config.node_id)
+            dropped = [o for o in self.logic.outbox if o.name != status]
+            self.logic.outbox[:] = [o for o in self.logic.outbox if o.name == status]
+            self.logic.counters.commands_sent -= sum(o.bus == "hil" for o in dropped)
         self._flush()
 
     def control_tick(self) -> None:

@@ -2,10 +2,11 @@
 
 Per control tick: apply due scenario events, send PlantSync and one DGn_Measurement per
 DG (HIL bus), collect one DGn_Command per DG, integrate one period (lockstep semantics of
-:mod:`dcmg.physics.lockstep`). In lockstep the plant waits for every command of the tick; in real
-time it paces itself by the wall clock (time-scale factor) and takes what has arrived by
-the deadline. A node that misses its deadline is counted and its last command is held
-(or zeroed, by policy). PlantStatus (simulated time, grid hash) goes out every 100 ms.
+:mod:`dcmg.physics.lockstep`). When ticks run and which command each applies is
+:mod:`dcmg.runtime.pacing`'s: in lockstep the plant waits for every command of the tick; in
+real time it paces itself on the monotonic clock (time-scale factor), applies a late
+command one tick later and holds (or zeroes, by policy) a missing one, and counts both.
+PlantStatus (simulated time, grid hash) goes out every 100 ms.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from dcmg.physics.lockstep import LockstepPlant, Quantiser
 from dcmg.physics.model import grid_arrays
 from dcmg.physics.operating_point import solve_operating_point
 from dcmg.physics.scenario import Scenario
+from dcmg.runtime import pacing
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,9 @@ class PlantConfig:
     lockstep_timeout_s: float = 5.0
     """Lockstep: wall time to wait for a tick's commands before counting them missing."""
     status_period_s: float = 0.1
+    spin_s: float = 2e-4
+    """Real time: the plant spins (zero-timeout polls) this long before each tick's start
+    instead of sleeping [s, wall clock]."""
     secret: bytes | None = field(default=None, repr=False)
     """The installation secret (:mod:`dcmg.contract.secrets`) the plant's keys derive from."""
 
@@ -56,6 +61,12 @@ class PlantRecord:
     events: list = field(default_factory=list)
     missed: int = 0
     late: int = 0
+    duplicate: int = 0
+    stale: int = 0
+    skipped_ticks: int = 0
+    """Real time: ticks whose slot had passed before the plant got to them (no frames)."""
+    latency_s: dict = field(default_factory=dict)
+    """p50, p99, max of the time from a tick's measurements to each command [s, wall]."""
     wall_s: float = 0.0
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -139,17 +150,18 @@ class PlantProcess:
             self.wire.encode("PlantStatus", {"SimTime": self.lockstep.time_s, "GridHash": self.hash32})
         )
 
-    def _drain(self, timeout: float, tick16: int, got: dict[int, tuple[float, bool]]) -> None:
+    def drain(self, timeout: float, latch: pacing.CommandLatch | None) -> None:
+        """Handle the frames that arrive within ``timeout`` [s]: commands go to ``latch``
+        (None: before the run), status frames update the nodes' states."""
         for raw in recv_any(self._buses, timeout):
             frame = self.wire.decode(raw)
             if frame is None:
                 continue
             k = self.cmd_names.get(frame.name)
             if k is not None:
-                if int(frame.signals["Tick"]) == tick16:
-                    got[k] = (frame.signals["Command"], bool(frame.signals["Saturated"]))
-                else:
-                    self.record.late += 1
+                if latch is not None:
+                    s = frame.signals
+                    latch.offer(k, int(s["Tick"]), s["Command"], bool(s["Saturated"]), time.perf_counter())
             elif frame.name in self.status_names:
                 self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
 
@@ -158,7 +170,7 @@ class PlantProcess:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and len(self.node_states) < len(self.ids):
             self._announce()
-            self._drain(0.1, -1, {})
+            self.drain(0.1, None)
         missing = sorted(set(self.ids) - set(self.node_states))
         if missing:
             raise NodesSilent(
@@ -170,45 +182,59 @@ class PlantProcess:
     def run(self, duration_s: float | None = None) -> PlantRecord:
         cfg = self.config
         ticks = round((duration_s or self.scenario.duration_s) / cfg.control_period_s)
-        status_every = max(1, round(cfg.status_period_s / cfg.control_period_s))
-        mode = 0 if cfg.mode == "lockstep" else 1
         t0 = time.monotonic()
-        for k in range(ticks):
-            tick16 = k % 65536
-            V, I, events = self.lockstep.sample()
-            self.record.events += [(k, e) for e in events]
-            if k % status_every == 0:
-                self._announce()
-            frames = [self.wire.encode("PlantSync", {"Tick": k, "Mode": mode, "Running": 1})]
-            frames += [
-                self.wire.encode(name, {"Voltage": float(v), "Current": float(i), "Tick": tick16})
-                for name, v, i in zip(self.meas_names, V, I, strict=True)
-            ]
-            send_all(self.hil, frames)
-            got: dict[int, tuple[float, bool]] = {}
-            if cfg.mode == "lockstep":
-                end = time.monotonic() + cfg.lockstep_timeout_s
-                while len(got) < len(self.ids) and time.monotonic() < end:
-                    self._drain(0.05, tick16, got)
-            else:
-                deadline = t0 + (k + 1) * cfg.control_period_s / cfg.time_scale
-                while len(got) < len(self.ids) and (rest := deadline - time.monotonic()) > 0:
-                    self._drain(min(rest, 0.05), tick16, got)
-                while (rest := deadline - time.monotonic()) > 0:
-                    time.sleep(rest)
-            cmds = self.last_cmd.copy() if cfg.missing_policy == "hold" else np.zeros(len(self.ids))
-            sat = np.zeros(len(self.ids), dtype=bool)
-            for idx, (c, s) in got.items():
-                cmds[idx], sat[idx] = c, s
-            self.record.missed += len(self.ids) - len(got)
-            self.last_cmd = cmds
-            self.record.V_V.append(V)
-            self.record.I_t_A.append(I)
-            self.record.I_line_A.append(self.lockstep.state.I_line_A.copy())
-            self.record.command_V.append(cmds.copy())
-            self.record.saturated.append(sat)
-            self.lockstep.advance(cmds)
-            self.record.applied_V.append(self.lockstep.applied.copy())
+        if cfg.mode == "lockstep":
+            latch = pacing.run_lockstep(self, ticks)
+        else:
+            latch, self.record.skipped_ticks = pacing.run_realtime(self, ticks)
         self.record.wall_s = time.monotonic() - t0
-        self.hil.send(self.wire.encode("PlantSync", {"Tick": ticks, "Mode": mode, "Running": 0}))
+        account = latch.account()
+        self.record.missed, self.record.late = account.missed, account.late
+        self.record.duplicate, self.record.stale = account.duplicate, account.stale
+        self.record.latency_s = account.latency_percentiles_s()
+        self.hil.send(self.wire.encode("PlantSync", {"Tick": ticks, "Mode": self._mode, "Running": 0}))
         return self.record
+
+    @property
+    def _mode(self) -> int:
+        return 0 if self.config.mode == "lockstep" else 1
+
+    def send_tick(self, k: int) -> float:
+        """Sample tick ``k`` and send its frames; returns when they went out [s, perf_counter]."""
+        tick16 = k % 65536
+        V, I = self._sample(k)
+        if k % max(1, round(self.config.status_period_s / self.config.control_period_s)) == 0:
+            self._announce()
+        frames = [self.wire.encode("PlantSync", {"Tick": k, "Mode": self._mode, "Running": 1})]
+        frames += [
+            self.wire.encode(name, {"Voltage": float(v), "Current": float(i), "Tick": tick16})
+            for name, v, i in zip(self.meas_names, V, I, strict=True)
+        ]
+        send_all(self.hil, frames)
+        return time.perf_counter()
+
+    def _sample(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        V, I, events = self.lockstep.sample()
+        self.record.events += [(k, e) for e in events]
+        self.record.V_V.append(V)
+        self.record.I_t_A.append(I)
+        self.record.I_line_A.append(self.lockstep.state.I_line_A.copy())
+        return V, I
+
+    def skip_tick(self) -> None:
+        """A tick whose slot passed: sample and integrate with the held commands, no frames."""
+        self._sample(self.lockstep.tick)
+        self.end_tick([None] * len(self.ids))
+
+    def end_tick(self, commands: list[tuple[float, bool] | None]) -> None:
+        """Apply each DG's command (None: the missing-command policy) and integrate."""
+        cmds = self.last_cmd.copy() if self.config.missing_policy == "hold" else np.zeros(len(self.ids))
+        sat = np.zeros(len(self.ids), dtype=bool)
+        for idx, got in enumerate(commands):
+            if got is not None:
+                cmds[idx], sat[idx] = got
+        self.last_cmd = cmds
+        self.record.command_V.append(cmds.copy())
+        self.record.saturated.append(sat)
+        self.lockstep.advance(cmds)
+        self.record.applied_V.append(self.lockstep.applied.copy())

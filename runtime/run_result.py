@@ -77,6 +77,16 @@ class PlantReport:
     """Wall time of the tick loop [s]."""
     missed_commands: int
     late_commands: int
+    duplicate_commands: int = 0
+    skipped_ticks: int = 0
+    """Real time: ticks the plant skipped (their slot had passed)."""
+    command_latency_s: Mapping[str, float] | None = None
+    """p50, p99, max from a tick's measurements to each command [s, wall clock]."""
+
+    @property
+    def deadline_misses(self) -> int:
+        """Commands that did not reach the plant within their tick: missed and late."""
+        return self.missed_commands + self.late_commands
 
 
 @dataclass(frozen=True)
@@ -147,6 +157,11 @@ def read_plant_report(folder: RunFolder) -> PlantReport:
             wall_s=float(data["wall_s"]),
             missed_commands=int(data["missed_commands"]),
             late_commands=int(data["late_commands"]),
+            duplicate_commands=int(data.get("duplicate_commands", 0)),
+            skipped_ticks=int(data.get("skipped_ticks", 0)),
+            command_latency_s={
+                str(k): float(v) for k, v in dict(data.get("command_latency_s") or {}).items()
+            },
         )
     except FileNotFoundError as exc:
         raise RunFolderError(f"run folder {folder.path}: the plant wrote no plant.json") from exc

@@ -116,21 +116,19 @@ def test_missing_measurements_give_the_safe_command_and_a_fault(make_node, teste
     clock = ManualClock()
     node = make_node(gains_bytes, mode="realtime", clock=clock)
     tester.send("DG1_Measurement", {"Voltage": 47.5, "Current": 12.0, "Tick": 1})
-    node.poll(0.0)
-    node.control_tick()
+    node.poll(0.0)  # real time: the measurement is answered at once
     assert node.state == NodeState.RUNNING
     clock.t = 0.010  # 10 control periods later, no new measurement (timeout is 5)
-    node.control_tick()
+    node.control_tick()  # the watchdog tick: fault and status, no second command for tick 1
     assert node.faults & Fault.MEAS_TIMEOUT and node.state == NodeState.FAULT
     frames = tester.collect()
     cmds = [f for f in frames if f.name == "DG1_Command"]
-    assert cmds[-1].signals["Safe"] == 1 and cmds[-1].signals["Command"] == pytest.approx(47.5)
+    assert [c.signals["Tick"] for c in cmds] == [1]
     status = [f for f in frames if f.name == "DG1_Status"][-1].signals
     assert status["State"] == NodeState.FAULT and status["FaultMeasTimeout"] == 1
     # measurements return: the fault clears and control resumes
     tester.send("DG1_Measurement", {"Voltage": 47.6, "Current": 12.0, "Tick": 11})
     node.poll(0.0)
-    node.control_tick()
     assert node.state == NodeState.RUNNING and not node.faults & Fault.MEAS_TIMEOUT
 
 

@@ -1,0 +1,198 @@
+"""When the plant ticks and which command each tick applies: the plant's run loops.
+
+- Lockstep: every tick waits for every node's command of that tick (reproducible bit for
+  bit; the wall clock only bounds a hang).
+- Real time: ticks start on a monotonic-clock schedule (sleep, then a short spin before
+  each start), and a tick's window closes at the next start. A slot that has already passed
+  when the plant gets to it is skipped, not caught up: the physics integrates it with the
+  held commands and no frames go out (as a real plant runs on while its sensor link is
+  silent). A command that arrives after its tick's window closed is applied when the next
+  window closes, as a PWM register written late takes effect at the next period.
+
+:class:`CommandLatch` keeps the honest account of every (DG, tick): on time, late (applied
+one tick later), missed (never arrived in time for either), and the duplicate and stale
+commands that were ignored; with the latency of every command that arrived.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from dcmg.runtime.plant_process import PlantProcess
+
+TICK_MOD = 65536
+"""The command frames' Tick signal wraps at 16 bits."""
+DRAIN_POLL_S = 0.05
+"""The longest single wait on the buses [s, wall clock]."""
+
+
+@dataclass(frozen=True)
+class CommandAccount:
+    """The plant's account of the nodes' commands over a run (counts of (DG, tick) pairs
+    and of frames) and the latency from a tick's measurements to each command [s, wall]."""
+
+    on_time: int
+    late: int
+    """Arrived after their tick's window closed; applied when the next one closed."""
+    missed: int
+    """Never arrived while they could still be applied: the last command was held."""
+    duplicate: int
+    """Second and later commands of a node for one tick (ignored)."""
+    stale: int
+    """Commands for a tick older than the previous one, or for a future one (ignored)."""
+    latency_s: tuple[float, ...]
+
+    def latency_percentiles_s(self) -> dict[str, float]:
+        """p50, p99 and max of the command latency [s]; NaN without commands."""
+        if not self.latency_s:
+            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+        a = np.asarray(self.latency_s)
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+class CommandLatch:
+    """Collects the commands of one tick window at a time, per DG index.
+
+    ``open(tick)`` starts the window of plant tick ``tick`` (its measurements just went
+    out); ``offer`` takes a decoded command; ``close`` returns each DG's command to apply
+    (None: hold) and moves on.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.tick = -1
+        self._sent_s = self._prev_sent_s = 0.0
+        self._on_time: list[tuple[float, bool] | None] = [None] * n
+        self._late: list[tuple[float, bool] | None] = [None] * n
+        self._prev_missing = [False] * n
+        """DG indices whose command of the previous tick had not arrived when it closed."""
+        self._prev_sent = False
+        """The previous tick's measurements went out (it was not skipped)."""
+        self.counts = {"on_time": 0, "late": 0, "missed": 0, "duplicate": 0, "stale": 0}
+        self.latency_s: list[float] = []
+
+    def open(self, tick: int, sent_s: float) -> None:
+        """Start tick ``tick``'s window; its measurements went out at ``sent_s`` [s, wall]."""
+        self._prev_sent_s = self._sent_s
+        self.tick, self._sent_s = tick, sent_s
+
+    @property
+    def complete(self) -> bool:
+        """Every DG's command of the open tick is in."""
+        return all(c is not None for c in self._on_time)
+
+    def offer(self, k: int, tick16: int, command_V: float, saturated: bool, arrived_s: float) -> str:
+        """Take DG ``k``'s command for 16-bit tick ``tick16``; returns how it was counted."""
+        if tick16 == self.tick % TICK_MOD:
+            if self._on_time[k] is not None:
+                return self._count("duplicate")
+            self._on_time[k] = (command_V, saturated)
+            self.latency_s.append(arrived_s - self._sent_s)
+            return self._count("on_time")
+        if tick16 == (self.tick - 1) % TICK_MOD and self._prev_sent:
+            if not self._prev_missing[k] or self._late[k] is not None:
+                return self._count("duplicate")
+            self._late[k] = (command_V, saturated)
+            self.latency_s.append(arrived_s - self._prev_sent_s)
+            self._prev_missing[k] = False
+            return self._count("late")
+        return self._count("stale")
+
+    def _count(self, kind: str) -> str:
+        self.counts[kind] += 1
+        return kind
+
+    def close(self) -> list[tuple[float, bool] | None]:
+        """End the open window: each DG's on-time command, else its previous tick's late
+        one, else None (hold). A previous-tick command still missing now is missed."""
+        out = [on if on is not None else late for on, late in zip(self._on_time, self._late, strict=True)]
+        self.counts["missed"] += sum(self._prev_missing)
+        self._prev_missing = [c is None for c in self._on_time]
+        self._prev_sent = True
+        self._on_time, self._late = [None] * self.n, [None] * self.n
+        return out
+
+    def skip(self) -> None:
+        """A tick whose frames never went out: nothing of it can arrive, nothing is owed."""
+        self.counts["missed"] += sum(self._prev_missing)
+        self._prev_missing, self._prev_sent = [False] * self.n, False
+        self._on_time, self._late = [None] * self.n, [None] * self.n
+
+    def account(self) -> CommandAccount:
+        """The account so far; commands still owed at the end count as missed."""
+        c = self.counts
+        return CommandAccount(
+            on_time=c["on_time"],
+            late=c["late"],
+            missed=c["missed"] + sum(self._prev_missing),
+            duplicate=c["duplicate"],
+            stale=c["stale"],
+            latency_s=tuple(self.latency_s),
+        )
+
+
+class Pacer:
+    """A tick schedule on the monotonic clock: slot k starts at t0 + k·period [s, wall].
+
+    ``wait_until`` sleeps in the bus wait until ``spin_s`` before the instant and spins
+    (zero-timeout polls) for the rest, so a tick starts within microseconds of its slot
+    instead of within the OS's sleep granularity.
+    """
+
+    def __init__(self, period_s: float, spin_s: float, clock=time.perf_counter) -> None:
+        self.period_s, self.spin_s, self.clock = period_s, spin_s, clock
+        self.t0 = clock()
+
+    def start_s(self, k: int) -> float:
+        return self.t0 + k * self.period_s
+
+    def due(self, k: int) -> int:
+        """The slot to run when slot ``k`` is next: ``k`` if it has not ended yet, else the
+        slot now running (the ones in between are skipped)."""
+        now = self.clock()
+        if now < self.start_s(k + 1):
+            return k
+        return max(k, int((now - self.t0) / self.period_s))
+
+    def wait_until(self, t_s: float, poll) -> None:
+        """Call ``poll(timeout)`` until ``t_s``; the last ``spin_s`` with zero timeouts."""
+        while (rest := t_s - self.clock()) > 0:
+            poll(0.0 if rest <= self.spin_s else min(rest - self.spin_s, DRAIN_POLL_S))
+
+
+def run_lockstep(plant: PlantProcess, ticks: int) -> CommandLatch:
+    """Every tick waits for every command of that tick (up to the lockstep timeout)."""
+    latch = CommandLatch(len(plant.ids))
+    for k in range(ticks):
+        latch.open(k, plant.send_tick(k))
+        end = time.monotonic() + plant.config.lockstep_timeout_s
+        while not latch.complete and time.monotonic() < end:
+            plant.drain(DRAIN_POLL_S, latch)
+        plant.end_tick(latch.close())
+    return latch
+
+
+def run_realtime(plant: PlantProcess, ticks: int) -> tuple[CommandLatch, int]:
+    """Ticks on the wall clock; returns the latch and the number of skipped ticks."""
+    cfg = plant.config
+    latch = CommandLatch(len(plant.ids))
+    pacer = Pacer(cfg.control_period_s / cfg.time_scale, cfg.spin_s)
+    k = skipped = 0
+    while k < ticks:
+        due = min(pacer.due(k), ticks)
+        for _ in range(k, due):  # slots already over: integrate with the held commands
+            plant.skip_tick()
+            latch.skip()
+        skipped += due - k
+        if due == ticks:
+            break
+        latch.open(due, plant.send_tick(due))
+        pacer.wait_until(pacer.start_s(due + 1), lambda timeout: plant.drain(timeout, latch))
+        plant.end_tick(latch.close())
+        k = due + 1
+    return latch, skipped

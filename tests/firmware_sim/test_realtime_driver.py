@@ -1,0 +1,50 @@
+"""The real-time driver answers each measurement at once and never commands a tick twice."""
+
+from __future__ import annotations
+
+from dcmg.contract.faults import Fault
+from tests.firmware_sim.conftest import ManualClock
+
+
+def _measure(tester, tick: int) -> None:
+    tester.send("DG1_Measurement", {"Voltage": 47.9, "Current": 12.0, "Tick": tick})
+
+
+def _command_ticks(tester) -> list[int]:
+    return [int(f.signals["Tick"]) for f in tester.collect() if f.name == "DG1_Command"]
+
+
+def test_a_node_never_sends_two_commands_for_one_tick(make_node, tester, gains_bytes):
+    clock = ManualClock()
+    node = make_node(gains_bytes, mode="realtime", clock=clock)
+    _measure(tester, 1)
+    node.poll(0.0)
+    _measure(tester, 1)  # the same tick again (a repeated frame)
+    node.poll(0.0)
+    node.control_tick()  # a timer tick while the measurement is fresh: nothing to answer
+    _measure(tester, 2)
+    _measure(tester, 3)  # the node was away: tick 2's measurement is superseded
+    node.poll(0.0)
+    clock.t = 0.010  # no measurement for longer than the timeout: a watchdog tick
+    node.serve()
+    node.control_tick()
+    assert _command_ticks(tester) == [1, 3]
+    c = node.driver.counters
+    assert (c.duplicate_measurements, c.measurements_superseded, c.measurement_gaps) == (1, 1, 1)
+    assert c.watchdog_ticks >= 1 and node.faults & Fault.MEAS_TIMEOUT
+    counters = node.report()["counters"]
+    assert counters["commands_sent"] == 2 and counters["duplicate_measurements"] == 1
+
+
+def test_a_late_tick_is_a_deadline_miss(make_node, tester, gains_bytes):
+    clock = ManualClock()
+    node = make_node(gains_bytes, mode="realtime", clock=clock)
+    _measure(tester, 1)
+    node.poll(0.0)
+    assert node.counters.deadline_misses == 0
+    _measure(tester, 2)
+    node.on_raw(node.hil.recv(1.0))  # taken in at t = 0 …
+    clock.t = 0.0008  # … answered 0.8 periods later
+    node.driver.after_poll()
+    assert node.counters.deadline_misses == 1 and node.faults & Fault.DEADLINE_MISSED
+    assert _command_ticks(tester) == [1, 2]

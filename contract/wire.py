@@ -18,6 +18,7 @@ import can
 import cantools
 from cantools.database.can import Database, Message
 
+from dcmg.contract.codec import CodecError, compile_messages
 from dcmg.dbc import dbc_path
 from dcmg.errors import DcmgError
 
@@ -59,6 +60,8 @@ class Wire:
         self.db: Database = _load(str(path or dbc_path()))
         self.rejects = RejectCounters()
         self._by_id = {m.frame_id: m for m in self.db.messages}
+        self.codecs = compile_messages(self.db.messages)
+        """Frame id → the codec compiled from the DBC (:mod:`dcmg.contract.codec`)."""
 
     # --- names ---------------------------------------------------------------------------
     @staticmethod
@@ -92,9 +95,10 @@ class Wire:
             Unknown message or signal, missing signal, or a value outside the signal's range.
         """
         msg = self.message(name)
+        codec = self.codecs.get(msg.frame_id)
         try:
-            data = msg.encode(signals, scaling=True, strict=True)
-        except (cantools.database.EncodeError, KeyError, ValueError) as exc:
+            data = codec.encode(signals) if codec else msg.encode(signals, scaling=True, strict=True)
+        except (CodecError, cantools.database.EncodeError, KeyError, ValueError) as exc:
             raise WireError(f"cannot encode {name}: {exc}") from exc
         return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, timestamp=timestamp)
 
@@ -111,6 +115,13 @@ class Wire:
         if len(raw.data) != msg.length or raw.dlc != msg.length or raw.is_remote_frame or raw.is_error_frame:
             self.rejects.wrong_length[msg.name] += 1
             return None
+        codec = self.codecs.get(msg.frame_id)
+        if codec is not None:
+            fast = codec.decode_dict(bytes(raw.data))
+            if fast is None:
+                self.rejects.out_of_range[msg.name] += 1
+                return None
+            return Frame(name=msg.name, signals=fast, timestamp=raw.timestamp)
         try:
             values = msg.decode(bytes(raw.data), decode_choices=False, scaling=True, allow_truncated=False)
         except (cantools.database.DecodeError, ValueError):

@@ -1,41 +1,107 @@
-"""Benchmark: lockstep node-steps per second over the loopback transport for 4, 8 and 16
-DGs, and the frames per second and share of a 500 kbit/s bus the microgrid traffic takes.
+"""Benchmark: the runtime side by side in one invocation, on the loopback transport.
 
-Run: python benchmarks/runtime.py [seconds of simulated time per run, default 2]
+For each grid size: the transport floor (:mod:`transport_floor`: hub, filters, plant-like
+and node-like clients, no codec, law or plant), the lockstep run's node-steps/s and its
+share of that floor, then real-time runs at each time scale with missed / late /
+duplicate command shares, skipped ticks and the command latency p50 / p99 / max. The
+per-tick CPU breakdown (:mod:`tick_cost`) and the load average before and after are
+printed too: on a shared machine every figure is pessimistic.
+
+Run: python benchmarks/runtime.py [--dgs 4,8,16] [--scales 1.0,0.5,0.2] [--seconds 2]
+     [--realtime-seconds 10] [--floor-ticks 3000]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).parent))
+
+import tick_cost
+import transport_floor
+
 from dcmg.cli import main as dcmg
 
 
-def main() -> None:
-    seconds = sys.argv[1] if len(sys.argv) > 1 else "2"
-    print(f"lockstep over dcmg-loopback, {seconds} s simulated per run, T_s = 1 ms")
-    print(
-        f"{'DGs':>4} {'wall [s]':>9} {'node-steps/s':>13} {'microgrid frames/s':>19} {'load @500k':>11} {'HIL frames/s':>13}"
+def load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} CPUs"
+
+
+def design(folder: Path, n: int) -> tuple[str, Path]:
+    grid = "builtin:paper_4dg"
+    if n != 4:
+        grid = str(folder / f"grid{n}.toml")
+        dcmg(["grid", "generate", "--dgs", str(n), "--seed", "1", "--out", grid])
+    out = folder / f"design{n}"
+    dcmg(["design", grid, "--out", str(out), "--samples", "1000", "--quiet"])
+    return grid, out
+
+
+def up(grid: str, gains: Path, out: Path, seconds: str, mode: str, scale: float) -> dict:
+    argv = ["up", grid, "--gains", str(gains), "--duration", seconds, "--out", str(out)]
+    argv += ["--mode", mode, "--time-scale", str(scale)]
+    dcmg(argv)
+    return json.loads((out / "summary.json").read_text())
+
+
+def realtime_row(n: int, scale: float, s: dict) -> str:
+    owed = max(1, s["ticks"] * n)
+    lat = s.get("command_latency_s") or {}
+    ms = [1e3 * lat.get(k, float("nan")) for k in ("p50", "p99", "max")]
+    return (
+        f"{n:>4} {scale:>6g} {100 * s['missed_commands'] / owed:>8.2f}% {100 * s['late_commands'] / owed:>7.2f}% "
+        f"{s.get('duplicate_commands', 0):>5} {s.get('skipped_ticks', 0):>8} {ms[0]:>8.3f} {ms[1]:>8.3f} {ms[2]:>8.3f} "
+        f"{1e3 * s['worst_steady_voltage_error_V']:>9.1f} {100 * s['final_sharing_spread_pu']:>7.2f}%"
     )
-    for n in (4, 8, 16):
-        with tempfile.TemporaryDirectory() as tmp:
-            folder = Path(tmp)
-            grid = "builtin:paper_4dg"
-            if n != 4:
-                grid = str(folder / f"grid{n}.toml")
-                dcmg(["grid", "generate", "--dgs", str(n), "--seed", "1", "--out", grid])
-            design, run = folder / "design", folder / "run"
-            dcmg(["design", grid, "--out", str(design), "--samples", "1000", "--quiet"])
-            dcmg(["up", grid, "--gains", str(design), "--duration", seconds, "--out", str(run)])
-            s = json.loads((run / "summary.json").read_text())
-            bus, hil = s["bus"].get("can", {}), s["bus"].get("hil", {})
-            print(
-                f"{n:>4} {s['run_wall_s']:>9.2f} {s['node_steps_per_s']:>13.0f} {bus.get('frames_per_s', 0):>19.0f} "
-                f"{100 * bus.get('load', 0):>10.1f}% {hil.get('frames_per_s', 0):>13.0f}"
-            )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--dgs", default="4,8,16")
+    p.add_argument("--scales", default="1.0,0.5,0.2")
+    p.add_argument("--seconds", default="2", help="simulated seconds per lockstep run")
+    p.add_argument("--realtime-seconds", default="10", help="simulated seconds per real-time run")
+    p.add_argument("--floor-ticks", type=int, default=3000)
+    args = p.parse_args()
+    sizes = [int(x) for x in args.dgs.split(",")]
+    scales = [float(x) for x in args.scales.split(",")]
+    print(f"runtime benchmark over dcmg-loopback, T_s = 1 ms; {load()}")
+    lockstep, realtime = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        for n in sizes:
+            grid, gains = design(folder, n)
+            if n == sizes[0]:
+                tick_cost.print_costs(gains, 2000)
+            floor = transport_floor.run(n, args.floor_ticks, False)
+            s = up(grid, gains, folder / f"lockstep{n}", args.seconds, "lockstep", 1.0)
+            lockstep.append((n, s["node_steps_per_s"], floor))
+            for scale in scales:
+                realtime.append(
+                    (
+                        n,
+                        scale,
+                        up(grid, gains, folder / f"rt{n}_{scale}", args.realtime_seconds, "realtime", scale),
+                    )
+                )
+    print(f"\nlockstep, {args.seconds} s simulated, next to the transport floor of the same invocation")
+    print(f"{'DGs':>4} {'node-steps/s':>13} {'floor':>8} {'share':>7}")
+    for n, steps, floor in lockstep:
+        print(f"{n:>4} {steps:>13.0f} {floor:>8.0f} {100 * steps / floor:>6.1f}%")
+    print(f"\nreal time, {args.realtime_seconds} s simulated (missed/late: share of the commands owed)")
+    print(
+        f"{'DGs':>4} {'scale':>6} {'missed':>9} {'late':>8} {'dup':>5} {'skipped':>8} "
+        f"{'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'worst mV':>9} {'spread':>8}"
+    )
+    for n, scale, s in realtime:
+        print(realtime_row(n, scale, s))
+    print(f"\n{load()}")
 
 
 if __name__ == "__main__":

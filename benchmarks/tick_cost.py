@@ -1,0 +1,98 @@
+"""Benchmark: the CPU cost of one control tick, piece by piece, in one process (no hub, no
+other process): what a node and the plant spend per tick besides the transport.
+
+The node is the real :class:`~dcmg.firmware_sim.node.Node` (lockstep driver, gains from a
+design folder) on python-can's in-process ``virtual`` bus; the plant is the real
+:class:`~dcmg.runtime.plant_process.PlantProcess`. Each figure is µs per call, the median
+of repeated runs.
+
+Run: python benchmarks/tick_cost.py DESIGN_FOLDER [ticks, default 2000]
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import can
+
+from dcmg.contract.wire import Wire
+from dcmg.firmware_sim.hal import FileParameterStore, TickClock
+from dcmg.firmware_sim.node import Node, NodeConfig
+from dcmg.physics.grid import resolve_grid
+from dcmg.physics.scenario import load_scenario
+from dcmg.runtime.pacing import CommandLatch
+from dcmg.runtime.plant_process import PlantConfig, PlantProcess
+
+
+def _us(fn, n: int) -> float:
+    """Median µs per call of ``fn(i)`` over 5 runs of ``n`` calls."""
+    runs = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        runs.append((time.perf_counter() - t0) / n * 1e6)
+    return statistics.median(runs)
+
+
+def node_costs(design: Path, n: int) -> dict[str, float]:
+    wire = Wire()
+    bus = can.Bus(interface="virtual", channel="tick-cost-node", receive_own_messages=False)
+    sink = can.Bus(interface="virtual", channel="tick-cost-node", receive_own_messages=False)
+    node = Node(NodeConfig(node_id=1), wire, bus, bus, TickClock(), FileParameterStore(design / "node1.json"))
+    node.boot()
+    meas = [
+        wire.encode("DG1_Measurement", {"Voltage": 47.9, "Current": 12.3, "Tick": k % 65536})
+        for k in range(n)
+    ]
+    cmd = {"Command": 48.64, "Tick": 1, "Saturated": 0, "Safe": 0}
+    out = {
+        "decode measurement (Wire.decode)": _us(lambda i: wire.decode(meas[i]), n),
+        "encode command (Wire.encode)": _us(lambda _i: wire.encode("DG1_Command", cmd), n),
+        "whole tick: frame in → command on the bus": _us(lambda i: node.on_raw(meas[i]), n),
+    }
+    while sink.recv(0.0) is not None:
+        pass
+    bus.shutdown()
+    sink.shutdown()
+    return out
+
+
+def plant_costs(n: int) -> dict[str, float]:
+    wire = Wire()
+    bus = can.Bus(interface="virtual", channel="tick-cost-plant", receive_own_messages=False)
+    grid = resolve_grid("builtin:paper_4dg")
+    config = PlantConfig(control_period_s=0.001)
+    plant = PlantProcess(grid, load_scenario("builtin:paper_10s"), wire, bus, bus, config)
+    cmds = [
+        wire.encode(wire.dg_message("Command", i), {"Command": 48.6, "Tick": 0, "Saturated": 0, "Safe": 0})
+        for i in grid.dg_ids
+    ]
+    latch = CommandLatch(len(grid.dg_ids))
+    out = {
+        "sample + encode + send 5 frames (send_tick)": _us(plant.send_tick, n),
+        "decode 4 commands (Wire.decode)": _us(lambda _i: [wire.decode(c) for c in cmds], n),
+        "apply + integrate one period (end_tick)": _us(lambda _i: plant.end_tick(latch.close()), n),
+    }
+    bus.shutdown()
+    return out
+
+
+def print_costs(design: Path, n: int) -> None:
+    print(f"CPU per tick, in one process, µs (median of 5 × {n} ticks)")
+    for who, costs in (("node", node_costs(design, n)), ("plant, 4 DGs", plant_costs(n))):
+        for what, us in costs.items():
+            print(f"  {who:>13}: {what:<45} {us:8.1f}")
+
+
+def main() -> None:
+    if len(sys.argv) < 2:
+        sys.exit("usage: python benchmarks/tick_cost.py DESIGN_FOLDER [ticks]")
+    print_costs(Path(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 2000)
+
+
+if __name__ == "__main__":
+    main()

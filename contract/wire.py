@@ -62,6 +62,7 @@ class Wire:
         self._by_id = {m.frame_id: m for m in self.db.messages}
         self.codecs = compile_messages(self.db.messages)
         """Frame id → the codec compiled from the DBC (:mod:`dcmg.contract.codec`)."""
+        self._codec_by_name = {c.name: c for c in self.codecs.values()}
 
     # --- names ---------------------------------------------------------------------------
     @staticmethod
@@ -94,8 +95,8 @@ class Wire:
         WireError
             Unknown message or signal, missing signal, or a value outside the signal's range.
         """
-        msg = self.message(name)
-        codec = self.codecs.get(msg.frame_id)
+        codec = self._codec_by_name.get(name)
+        msg = codec or self.message(name)
         try:
             data = codec.encode(signals) if codec else msg.encode(signals, scaling=True, strict=True)
         except (CodecError, cantools.database.EncodeError, KeyError, ValueError) as exc:

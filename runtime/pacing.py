@@ -3,11 +3,13 @@
 - Lockstep: every tick waits for every node's command of that tick (reproducible bit for
   bit; the wall clock only bounds a hang).
 - Real time: ticks start on a monotonic-clock schedule (sleep, then a short spin before
-  each start), and a tick's window closes at the next start. A slot that has already passed
-  when the plant gets to it is skipped, not caught up: the physics integrates it with the
-  held commands and no frames go out (as a real plant runs on while its sensor link is
-  silent). A command that arrives after its tick's window closed is applied when the next
-  window closes, as a PWM register written late takes effect at the next period.
+  each start), and a tick's window closes at the next start. When the plant overruns (a
+  slot has already ended when it gets to it), the slots lost are skipped, not caught up:
+  the schedule moves on to the slot now running and the next tick starts there, so an
+  overrun costs its own time once instead of a burst of back-to-back ticks that overruns
+  again. The skipped slots are counted (simulated time then lags the wall clock by them).
+  A command that arrives after its tick's window closed is applied when the next window
+  closes, as a PWM register written late takes effect at the next period.
 
 :class:`CommandLatch` keeps the honest account of every (DG, tick): on time, late (applied
 one tick later), missed (never arrived in time for either), and the duplicate and stale
@@ -71,8 +73,6 @@ class CommandLatch:
         self._late: list[tuple[float, bool] | None] = [None] * n
         self._prev_missing = [False] * n
         """DG indices whose command of the previous tick had not arrived when it closed."""
-        self._prev_sent = False
-        """The previous tick's measurements went out (it was not skipped)."""
         self.counts = {"on_time": 0, "late": 0, "missed": 0, "duplicate": 0, "stale": 0}
         self.latency_s: list[float] = []
 
@@ -94,7 +94,7 @@ class CommandLatch:
             self._on_time[k] = (command_V, saturated)
             self.latency_s.append(arrived_s - self._sent_s)
             return self._count("on_time")
-        if tick16 == (self.tick - 1) % TICK_MOD and self._prev_sent:
+        if tick16 == (self.tick - 1) % TICK_MOD:
             if not self._prev_missing[k] or self._late[k] is not None:
                 return self._count("duplicate")
             self._late[k] = (command_V, saturated)
@@ -113,15 +113,8 @@ class CommandLatch:
         out = [on if on is not None else late for on, late in zip(self._on_time, self._late, strict=True)]
         self.counts["missed"] += sum(self._prev_missing)
         self._prev_missing = [c is None for c in self._on_time]
-        self._prev_sent = True
         self._on_time, self._late = [None] * self.n, [None] * self.n
         return out
-
-    def skip(self) -> None:
-        """A tick whose frames never went out: nothing of it can arrive, nothing is owed."""
-        self.counts["missed"] += sum(self._prev_missing)
-        self._prev_missing, self._prev_sent = [False] * self.n, False
-        self._on_time, self._late = [None] * self.n, [None] * self.n
 
     def account(self) -> CommandAccount:
         """The account so far; commands still owed at the end count as missed."""
@@ -151,13 +144,13 @@ class Pacer:
     def start_s(self, k: int) -> float:
         return self.t0 + k * self.period_s
 
-    def due(self, k: int) -> int:
-        """The slot to run when slot ``k`` is next: ``k`` if it has not ended yet, else the
-        slot now running (the ones in between are skipped)."""
-        now = self.clock()
-        if now < self.start_s(k + 1):
-            return k
-        return max(k, int((now - self.t0) / self.period_s))
+    def align(self, k: int) -> int:
+        """Make slot ``k`` the one now running if it has already ended (the plant overran):
+        the schedule shifts by the slots lost, which are returned (0 on time)."""
+        lost = int((self.clock() - self.start_s(k)) / self.period_s)
+        if lost > 0:
+            self.t0 += lost * self.period_s
+        return max(lost, 0)
 
     def wait_until(self, t_s: float, poll) -> None:
         """Call ``poll(timeout)`` until ``t_s``; the last ``spin_s`` with zero timeouts."""
@@ -178,21 +171,14 @@ def run_lockstep(plant: PlantProcess, ticks: int) -> CommandLatch:
 
 
 def run_realtime(plant: PlantProcess, ticks: int) -> tuple[CommandLatch, int]:
-    """Ticks on the wall clock; returns the latch and the number of skipped ticks."""
+    """Ticks on the wall clock; returns the latch and the number of slots skipped."""
     cfg = plant.config
     latch = CommandLatch(len(plant.ids))
     pacer = Pacer(cfg.control_period_s / cfg.time_scale, cfg.spin_s)
-    k = skipped = 0
-    while k < ticks:
-        due = min(pacer.due(k), ticks)
-        for _ in range(k, due):  # slots already over: integrate with the held commands
-            plant.skip_tick()
-            latch.skip()
-        skipped += due - k
-        if due == ticks:
-            break
-        latch.open(due, plant.send_tick(due))
-        pacer.wait_until(pacer.start_s(due + 1), lambda timeout: plant.drain(timeout, latch))
+    skipped = 0
+    for k in range(ticks):
+        skipped += pacer.align(k)
+        latch.open(k, plant.send_tick(k))
+        pacer.wait_until(pacer.start_s(k + 1), lambda timeout: plant.drain(timeout, latch))
         plant.end_tick(latch.close())
-        k = due + 1
     return latch, skipped

@@ -64,7 +64,7 @@ class PlantRecord:
     duplicate: int = 0
     stale: int = 0
     skipped_ticks: int = 0
-    """Real time: ticks whose slot had passed before the plant got to them (no frames)."""
+    """Real time: schedule slots lost to plant overruns (simulated time lags by them)."""
     latency_s: dict = field(default_factory=dict)
     """p50, p99, max of the time from a tick's measurements to each command [s, wall]."""
     wall_s: float = 0.0
@@ -220,11 +220,6 @@ class PlantProcess:
         self.record.I_t_A.append(I)
         self.record.I_line_A.append(self.lockstep.state.I_line_A.copy())
         return V, I
-
-    def skip_tick(self) -> None:
-        """A tick whose slot passed: sample and integrate with the held commands, no frames."""
-        self._sample(self.lockstep.tick)
-        self.end_tick([None] * len(self.ids))
 
     def end_tick(self, commands: list[tuple[float, bool] | None]) -> None:
         """Apply each DG's command (None: the missing-command policy) and integrate."""

@@ -48,30 +48,21 @@ def test_latch_counts_duplicates_stale_and_missed_commands():
     assert (a.on_time, a.late, a.missed, a.duplicate, a.stale) == (1, 0, 2, 2, 1)
 
 
-def test_latch_owes_nothing_for_a_skipped_tick():
-    latch = CommandLatch(1)
-    latch.open(0, 0.0)
-    latch.close()  # tick 0 missing so far
-    latch.skip()  # tick 1 had no frames: tick 0 is now missed, tick 1 owes nothing
-    latch.open(2, 0.0)
-    assert latch.offer(0, 1, 48.0, False, 0.0) == "stale"
-    assert latch.account().missed == 1
-
-
 def test_pacer_skips_slots_that_have_passed_instead_of_catching_up():
     now = [0.0]
     pacer = Pacer(period_s=0.001, spin_s=0.0, clock=lambda: now[0])
-    assert pacer.due(0) == 0
-    now[0] = 0.0057  # the plant was away for five periods
-    assert pacer.due(1) == 5
+    assert pacer.align(0) == 0
+    now[0] = 0.0057  # slot 1 should have started at 1 ms: the plant was away
+    assert pacer.align(1) == 4  # slots 1 … 4 are lost; slot 1 now runs from 5 ms to 6 ms
+    assert pacer.start_s(2) == pytest.approx(0.006)
     polls = []
 
     def poll(timeout):
         polls.append(timeout)
         now[0] += 0.0002
 
-    pacer.wait_until(pacer.start_s(6), poll)
-    assert now[0] >= 0.006 and len(polls) == 2
+    pacer.wait_until(pacer.start_s(2), poll)
+    assert now[0] >= 0.006 and len(polls) == 2 and pacer.align(2) == 0
 
 
 @pytest.fixture

@@ -47,6 +47,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--bitrate", type=int, default=500_000, help="nominal bitrate for the bus-load figures [bit/s]"
     )
     parser.add_argument("--viewer", action="store_true", help="open the rerun viewer on the run's recording")
+    parser.add_argument(
+        "--max-missed",
+        type=float,
+        metavar="SHARE",
+        help="exit 1 if missed plus late commands exceed this share of the commands owed (e.g. 0.001)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -99,7 +105,19 @@ def run(args: argparse.Namespace) -> int:
     write_atomic(folder.path / "metrics.md", metrics_table(metrics, title).encode())
     write_atomic(folder.path / "run.png", run_figure(result, f"{grid.name}: {title}"))
     print(render_summary(result, metrics, args.mode))
-    return 0
+    return _tolerance(result, args.max_missed)
+
+
+def _tolerance(result: RunResult, max_share: float | None) -> int:
+    """1 (and a line saying so) if missed + late commands exceed ``max_share`` of those owed."""
+    owed = result.plant.ticks * result.grid.n_dg
+    share = result.plant.deadline_misses / owed if owed else 0.0
+    if max_share is None or share <= max_share:
+        return 0
+    print(
+        f"  missed and late commands: {100 * share:.3f} % of {owed}, above the tolerance of {100 * max_share:g} %"
+    )
+    return 1
 
 
 def summary_data(result: RunResult, metrics, mode: str) -> dict:

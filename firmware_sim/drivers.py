@@ -199,7 +199,12 @@ class RealtimeDriver:
     def serve(self) -> None:
         """Wait for frames; run a watchdog tick when measurements stay away."""
         clock = self.node.clock
-        wait = self._last_tick_s + self.watchdog_s() - clock.now()
+        wait = self._quiet_since() + self.watchdog_s() - clock.now()
         self.node.poll(min(max(clock.wall_s(wait), 0.0), REALTIME_POLL_S))
-        if clock.now() - self._last_tick_s > self.watchdog_s():
+        if clock.now() - self._quiet_since() > self.watchdog_s():
             self._watchdog_tick(self.node.logic.plant_tick.value)
+
+    def _quiet_since(self) -> float:
+        """The last tick or measurement [s, node time]: the watchdog counts from there."""
+        meas = self.node.logic.meas
+        return max(self._last_tick_s, meas.received_s if meas else -float("inf"))

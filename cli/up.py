@@ -47,6 +47,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--bitrate", type=int, default=500_000, help="nominal bitrate for the bus-load figures [bit/s]"
     )
     parser.add_argument("--viewer", action="store_true", help="open the rerun viewer on the run's recording")
+    parser.add_argument(
+        "--max-missed",
+        type=float,
+        metavar="SHARE",
+        help="exit 1 if missed plus late commands exceed this share of the commands owed (e.g. 0.001)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -103,7 +109,19 @@ def run(args: argparse.Namespace) -> int:
     with step("plot run.png"):
         write_atomic(folder.path / "run.png", run_figure(result, f"{grid.name}: {title}"))
     print(render_summary(result, metrics, args.mode))
-    return 0
+    return _tolerance(result, args.max_missed)
+
+
+def _tolerance(result: RunResult, max_share: float | None) -> int:
+    """1 (and a line saying so) if missed + late commands exceed ``max_share`` of those owed."""
+    owed = result.plant.ticks * result.grid.n_dg
+    share = result.plant.deadline_misses / owed if owed else 0.0
+    if max_share is None or share <= max_share:
+        return 0
+    print(
+        f"  missed and late commands: {100 * share:.3f} % of {owed}, above the tolerance of {100 * max_share:g} %"
+    )
+    return 1
 
 
 def summary_data(result: RunResult, metrics, mode: str) -> dict:
@@ -119,6 +137,10 @@ def summary_data(result: RunResult, metrics, mode: str) -> dict:
         "node_steps_per_s": plant.ticks * result.grid.n_dg / plant.wall_s if plant.wall_s > 0 else None,
         "missed_commands": plant.missed_commands,
         "late_commands": plant.late_commands,
+        "duplicate_commands": plant.duplicate_commands,
+        "skipped_ticks": plant.skipped_ticks,
+        "command_latency_s": dict(plant.command_latency_s or {}),
+        "node_deadline_misses": sum(n.counters.get("deadline_misses", 0) for n in result.nodes),
         "nodes": [dataclasses.asdict(n) for n in result.nodes],
         "rejected_frames": sum(n.rejected_frames for n in result.nodes),
         "hub": None if result.hub is None else [dataclasses.asdict(h) for h in result.hub],
@@ -145,7 +167,9 @@ def render_summary(result: RunResult, metrics, mode: str) -> str:
         [
             f"virtual microgrid {result.grid.name!r}, scenario {result.scenario.name!r}, {mode}:",
             f"  {plant.ticks} ticks in {plant.wall_s:.2f} s wall{steps}, "
-            f"{plant.missed_commands} missed and {plant.late_commands} late commands",
+            f"{plant.missed_commands} missed, {plant.late_commands} late and "
+            f"{plant.duplicate_commands} duplicate commands, {plant.skipped_ticks} skipped ticks"
+            f"{_latency(plant.command_latency_s)}",
             f"  {_node_line(result)}; {_hub_line(result)}",
             *(f"  not reported: {m}" for m in result.missing),
             f"  worst steady-state voltage error {metrics.worst_steady_error_V() * 1e3:.1f} mV; "
@@ -159,6 +183,12 @@ def render_summary(result: RunResult, metrics, mode: str) -> str:
             f"(rerun {folder.run_rrd} {folder.run_rrd.with_suffix('.rbl')})",
         ]
     )
+
+
+def _latency(lat) -> str:
+    if not lat or lat.get("p99") != lat.get("p99"):
+        return ""
+    return f"; command latency p50 {lat['p50'] * 1e3:.3f} ms, p99 {lat['p99'] * 1e3:.3f} ms, max {lat['max'] * 1e3:.3f} ms"
 
 
 def _node_line(result: RunResult) -> str:

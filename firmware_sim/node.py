@@ -53,10 +53,6 @@ class NodeConfig:
     """A gain set activated over a running one is confirmed after this many seconds' worth
     of ticks Running without a gain fault, and reverted to the previous set if one occurs
     first [s]."""
-    sync_offset: float = 0.25
-    """Real time: ticks run this share of a period after the latest measurement frame
-    arrived — the node's timer is phase-locked to the plant's sampling, as a CANopen SYNC
-    would do, so a command reaches the plant within the period it belongs to."""
     consensus_wait_s: float = 0.5
     """Lockstep: how long (wall clock) a consensus tick waits for the neighbour values of
     the previous consensus round before it runs without the missing ones."""
@@ -136,7 +132,7 @@ class Node:
         self.driver: Driver = (
             LockstepDriver(self, config.consensus_wait_s)
             if config.mode == "lockstep"
-            else RealtimeDriver(self, config.sync_offset)
+            else RealtimeDriver(self)
         )
 
     # --- what a supervisor or a test may read ----------------------------------------------
@@ -179,11 +175,18 @@ class Node:
     def report(self) -> dict:
         """The node's final account, as the launcher reads it (JSON-ready)."""
         logic = self.logic
+        driver_counters = getattr(self.driver, "counters", None)
         return {
             "node_id": logic.node_id,
             "state": logic.state.name,
             "faults": [f.name for f in Fault if f and logic.faults & f],
-            "counters": {f.name: getattr(logic.counters, f.name) for f in fields(logic.counters)},
+            "counters": {
+                **{f.name: getattr(logic.counters, f.name) for f in fields(logic.counters)},
+                **{
+                    f.name: getattr(driver_counters, f.name)
+                    for f in (fields(driver_counters) if driver_counters else ())
+                },
+            },
             "gain_version": logic.gains.version if logic.gains else 0,
             "gain_bank": {"on_probation": self.probation.active, "reverts": self.bank.reverts},
             "uds": self._uds_report(),
@@ -339,11 +342,17 @@ class Node:
         return handled
 
     # --- ticks and outputs ---------------------------------------------------------------------
-    def run_tick(self, k: int, snapshot: dict[int, Received] | None) -> None:
-        """One control tick of the logic now (the driver says which and with what)."""
+    def run_tick(self, k: int, snapshot: dict[int, Received] | None, status_only: bool = False) -> None:
+        """One control tick of the logic now (the driver says which and with what);
+        ``status_only`` sends only the status frame (a watchdog tick: no command)."""
         self.logic.tick(self.clock.now(), k, snapshot)
         if self.probation.active:
             self.check_probation()
+        if status_only:
+            status = self.wire.dg_message("Status", self.config.node_id)
+            dropped = [o for o in self.logic.outbox if o.name != status]
+            self.logic.outbox[:] = [o for o in self.logic.outbox if o.name == status]
+            self.logic.counters.commands_sent -= sum(o.bus == "hil" for o in dropped)
         self._flush()
 
     def control_tick(self) -> None:

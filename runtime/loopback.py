@@ -17,16 +17,22 @@ hub raises ``can.CanOperationError``. Acceptance filters (``can_filters`` /
 is not woken for frames it does not accept. This is a development stand-in: real
 deployments use SocketCAN or a real adapter.
 
+A client opens with one hello byte: ``N`` plain, ``E`` echo own frames, ``L`` lossless
+(a capture tap such as the run's logger: its queue in the hub is :data:`LOSSLESS_QUEUE`
+frames, so a flood delays what it receives instead of dropping it), ``M`` lossless with echo.
+
 Transport record (not a CAN layout): u32 arbitration id | u8 flags | u8 dlc | 8 data bytes.
 A record with the control flag set is addressed to the hub, not forwarded: "filters
-follow" (dlc = their count) or one filter (id, u32 mask in data[0:4], data[4] = 0 any /
-1 standard only / 2 extended only).
+follow" (dlc = their count), one filter (id, u32 mask in data[0:4], data[4] = 0 any /
+1 standard only / 2 extended only), or "sync" (:meth:`LoopbackBus.sync`). The hub answers
+each with an acknowledgement record (control flag, dlc = the kind acknowledged).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import select
 import selectors
 import socket
 import struct
@@ -41,10 +47,17 @@ import can
 RECORD = struct.Struct("<IBB8s")
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
 FLAG_CONTROL, FLAG_ECHO = 0x40, 0x80
-CTRL_FILTERS, CTRL_FILTER = 1, 2
+CTRL_FILTERS, CTRL_FILTER, CTRL_SYNC = 1, 2, 3
 ID = struct.Struct("<I")
 DEFAULT_QUEUE = 20_000
+#: A lossless client's queue in the hub [frames] (≈ 28 MB): a capture tap falls behind
+#: during a flood and catches up; only beyond this are its frames dropped (and counted).
+LOSSLESS_QUEUE = 2_000_000
 ACK = RECORD.pack(0, FLAG_CONTROL, 0, bytes(8))
+SYNC_ACK = RECORD.pack(0, FLAG_CONTROL, CTRL_SYNC, bytes(8))
+#: Reads of each other client a sync may make (64 KiB each) before it is acknowledged.
+SYNC_READS = 256
+HELLO = {b"N": (False, False), b"E": (True, False), b"L": (False, True), b"M": (True, True)}
 
 
 def _address(channel: str):
@@ -112,6 +125,7 @@ class Hub:
     """The bus itself: forwards frames from each client to all the others, in order."""
 
     def __init__(self, channel: str, queue_frames: int = DEFAULT_QUEUE) -> None:
+        """``queue_frames``: each ordinary client's queue in the hub [frames]."""
         self.channel = channel
         self.queue_bytes = queue_frames * RECORD.size
         family, address = _address(channel)
@@ -130,6 +144,7 @@ class Hub:
         self.clients: dict[socket.socket, dict] = {}
         self.frames = 0
         self.dropped = 0
+        self.lossless_queue_bytes = LOSSLESS_QUEUE * RECORD.size
         self._stop = threading.Event()
 
     def stop(self) -> None:
@@ -160,6 +175,7 @@ class Hub:
                 "inbuf": b"",
                 "out": bytearray(),
                 "echo": False,
+                "lossless": False,
                 "hello": False,
                 "accept": None,
                 "pending_filters": None,
@@ -181,15 +197,29 @@ class Hub:
             return
         buf = state["inbuf"] + chunk
         if not state["hello"]:
-            state["echo"] = buf[:1] == b"E"
+            state["echo"], state["lossless"] = HELLO.get(bytes(buf[:1]), (False, False))
             state["hello"] = True
             buf = buf[1:]
         n = len(buf) // RECORD.size * RECORD.size
         records, state["inbuf"] = buf[:n], buf[n:]
         if records and any(records[k + 4] & FLAG_CONTROL for k in range(0, n, RECORD.size)):
-            records = self._take_control(state, records)
+            records, syncs = self._take_control(state, records)
+            if syncs:
+                self._forward(sock, records)
+                records = b""
+                self._read_others(sock)
+                state["out"] += SYNC_ACK * syncs
         if records:
             self._forward(sock, records)
+
+    def _read_others(self, sock: socket.socket) -> None:
+        """Take in everything the other clients have sent so far (a sync's promise: what was
+        on the bus before it is queued for the syncing client before its acknowledgement)."""
+        for other in list(self.clients):
+            for _ in range(SYNC_READS):  # bounded: a client still flooding cannot hold the hub
+                if other is sock or other not in self.clients or not select.select([other], [], [], 0)[0]:
+                    break
+                self._read(other)
 
     def _forward(self, sock: socket.socket, records: bytes) -> None:
         """Queue a client's frames for every client that accepts them (itself if it echoes)."""
@@ -210,20 +240,25 @@ class Hub:
                     continue
             out = ostate["out"]
             size = len(payload)
-            room = max(0, (self.queue_bytes - len(out)) // RECORD.size * RECORD.size)
+            limit = self.lossless_queue_bytes if ostate["lossless"] else self.queue_bytes
+            room = max(0, (limit - len(out)) // RECORD.size * RECORD.size)
             if room < size:
                 self.dropped += (size - room) // RECORD.size
                 payload = payload[:room]
             out += payload
 
     @staticmethod
-    def _take_control(state: dict, records: bytes) -> bytes:
-        """Apply the client's control records (its acceptance filters); return the frames."""
+    def _take_control(state: dict, records: bytes) -> tuple[bytes, int]:
+        """Apply the client's control records (its acceptance filters); return the frames
+        and how many syncs it asked for."""
         frames = []
+        syncs = 0
         for k in range(0, len(records), RECORD.size):
             arb, flags, kind, data = RECORD.unpack_from(records, k)
             if not flags & FLAG_CONTROL:
                 frames.append(records[k : k + RECORD.size])
+            elif kind == CTRL_SYNC:
+                syncs += 1
             elif kind == CTRL_FILTERS:
                 count = data[0] | data[1] << 8
                 state["pending_filters"] = ([], count)
@@ -236,7 +271,7 @@ class Hub:
                 if len(got) == count:
                     state["accept"], state["pending_filters"] = _Acceptance(got), None
                     state["out"] += ACK
-        return b"".join(frames)
+        return b"".join(frames), syncs
 
     def _flush(self) -> None:
         for sock, state in list(self.clients.items()):
@@ -285,6 +320,7 @@ class LoopbackBus(can.BusABC):
         channel: str,
         receive_own_messages: bool = False,
         connect_timeout: float = 5.0,
+        lossless: bool = False,
         **kwargs,
     ) -> None:
         self.channel_info = f"dcmg-loopback hub at {channel}"
@@ -304,11 +340,12 @@ class LoopbackBus(can.BusABC):
                 time.sleep(0.02)
         if family == socket.AF_INET:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.sendall(b"E" if receive_own_messages else b"N")
+        sock.sendall(next(k for k, v in HELLO.items() if v == (bool(receive_own_messages), bool(lossless))))
         self._sock = sock
         self._buf = b""
         self._pending: deque[tuple[can.Message, bool]] = deque()
         self._filters_sent = self._filters_acked = 0
+        self._syncs_sent = self._syncs_acked = 0
         self._closed = False
         super().__init__(channel=channel, **kwargs)
 
@@ -329,6 +366,21 @@ class LoopbackBus(can.BusABC):
                 raise can.CanOperationError(f"loopback hub at {self._channel} did not take the filters")
             self._fill(0.1)
 
+    def sync(self) -> None:
+        """Ask the hub for a sync mark: once :attr:`synced`, every frame other clients had
+        sent before the request has been received by this client (read by whoever reads it,
+        e.g. a :class:`can.Notifier`). A capture uses it to know it holds the whole run."""
+        self._syncs_sent += 1
+        try:
+            self._sock.sendall(RECORD.pack(0, FLAG_CONTROL, CTRL_SYNC, bytes(8)))
+        except OSError as exc:
+            raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+
+    @property
+    def synced(self) -> bool:
+        """Every sync asked for has been answered and read."""
+        return self._syncs_acked >= self._syncs_sent
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:  # noqa: ARG002 - BusABC.send
         if self._closed:
             raise can.CanOperationError("loopback bus is shut down")
@@ -347,12 +399,18 @@ class LoopbackBus(can.BusABC):
             raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
 
     def _fill(self, timeout: float | None) -> None:
-        self._sock.settimeout(timeout)
+        """Read what the hub sent, waiting up to ``timeout`` [s] (None: until something comes).
+        The wait is a ``select``: the socket stays blocking, so a send from another thread
+        never meets EAGAIN while this one polls."""
+        if self._closed:
+            raise can.CanOperationError("loopback bus is shut down")
         try:
+            if timeout is not None and not select.select([self._sock], [], [], max(0.0, timeout))[0]:
+                return
             chunk = self._sock.recv(1 << 16)
-        except (TimeoutError, BlockingIOError):
+        except InterruptedError:
             return
-        except OSError as exc:
+        except (OSError, ValueError) as exc:
             raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
         if not chunk:
             raise can.CanOperationError(f"loopback hub at {self._channel} closed the connection")
@@ -361,7 +419,10 @@ class LoopbackBus(can.BusABC):
         stamp = time.time()
         for arb, flags, dlc, data in RECORD.iter_unpack(buf[:n]):
             if flags & FLAG_CONTROL:
-                self._filters_acked += 1
+                if dlc == CTRL_SYNC:  # a mark in the queue: synced once the frames before it are read
+                    self._pending.append((None, False))
+                else:
+                    self._filters_acked += 1
                 continue
             self._pending.append(
                 (
@@ -387,6 +448,9 @@ class LoopbackBus(can.BusABC):
             self._fill(timeout)
             while not self._pending and self._buf:
                 self._fill(timeout)
+        while self._pending and self._pending[0][0] is None:
+            self._pending.popleft()
+            self._syncs_acked += 1
         if self._pending:
             # Frames that arrived after the hub took this client's filters were filtered
             # there (own echoes too, as SocketCAN does); older ones python-can filters.

@@ -21,7 +21,7 @@ from dcmg.contract.wire import Wire
 from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
-from dcmg.runtime.plant_process import PlantConfig, PlantProcess
+from dcmg.runtime.plant_process import PlantConfig, PlantProcess, PlantRecord
 
 MODES = ("lockstep", "realtime")
 MODE_HELP = (
@@ -100,11 +100,17 @@ def run(args: argparse.Namespace) -> int:
     )
     hil, net = open_buses(args)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    plant = None
+    interrupted = False
     try:
         plant = PlantProcess(grid, scenario, wire, hil, net, config)
         plant.wait_for_nodes()
         print(f"plant: {grid.n_dg} nodes reported; running {scenario.name} in {args.mode}", flush=True)
         record = plant.run(args.duration)
+    except KeyboardInterrupt:  # SIGTERM/SIGINT mid-run: report the ticks that were whole
+        if plant is None:
+            raise
+        interrupted, record = True, whole_ticks(plant.record)
     finally:
         for bus in {id(hil): hil, id(net): net}.values():
             bus.shutdown()
@@ -119,10 +125,22 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": record.wall_s,
         "missed_commands": record.missed,
         "late_commands": record.late,
+        "interrupted": interrupted,
+        **plant.presence.report(),
     }
     write_atomic(out / "plant.json", (json.dumps(info, indent=2) + "\n").encode())
     print(
         f"plant: {info['ticks']} ticks in {record.wall_s:.2f} s, {record.missed} missed and {record.late} late commands",
         file=sys.stderr,
     )
-    return 0
+    return 128 + signal.SIGTERM if interrupted else 0
+
+
+def whole_ticks(record: PlantRecord) -> PlantRecord:
+    """The record cut to the ticks every column holds (a stop may land mid-tick)."""
+    columns = ("V_V", "I_t_A", "I_line_A", "command_V", "saturated", "applied_V")
+    n = min(len(getattr(record, c)) for c in columns)
+    for c in columns:
+        del getattr(record, c)[n:]
+    record.events = [(k, e) for k, e in record.events if k < n]
+    return record

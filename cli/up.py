@@ -8,6 +8,7 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
 import uuid
@@ -18,13 +19,16 @@ from dcmg.cli.grid import GRID_HELP
 from dcmg.cli.plant import MODE_HELP, MODES
 from dcmg.cli.simulate import GAINS_HELP, SCENARIO_HELP
 from dcmg.dbc import dbc_path
+from dcmg.errors import DcmgError
 from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.can_log import HIL
 from dcmg.runtime.launcher import BusSetup, run_microgrid
-from dcmg.runtime.run_result import RunFolder, RunResult
+from dcmg.runtime.run_result import RunFolder, RunResult, Tolerances, tolerance_violations
 
 LOOPBACK = "dcmg-loopback"
+#: The most restarts per node ``--restart-nodes`` may ask for.
+MAX_RESTARTS = 100
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,6 +49,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--bitrate", type=int, default=500_000, help="nominal bitrate for the bus-load figures [bit/s]"
+    )
+    parser.add_argument(
+        "--restart-nodes",
+        type=int,
+        default=0,
+        metavar="N",
+        help="restart a node that dies up to N times (default 0: the run goes on without it)",
+    )
+    parser.add_argument(
+        "--max-missed-pct",
+        type=float,
+        default=1.0,
+        help="tolerance: exit 1 when more than this share of commands was missed [%%] (default 1)",
     )
     parser.add_argument("--viewer", action="store_true", help="open the rerun viewer on the run's recording")
     parser.set_defaults(func=run)
@@ -74,8 +91,13 @@ def run(args: argparse.Namespace) -> int:
     from dcmg.simulation.metrics import compute_metrics, metrics_table
     from dcmg.simulation.plots import run_figure
 
+    if not 0 <= args.restart_nodes <= MAX_RESTARTS:
+        raise DcmgError(f"--restart-nodes: expected 0 … {MAX_RESTARTS}, found {args.restart_nodes}")
+    if not 0.0 <= args.max_missed_pct <= 100.0:  # also refuses NaN
+        raise DcmgError(f"--max-missed-pct: expected 0 … 100, found {args.max_missed_pct}")
     grid = resolve_grid(args.grid)
     result = run_microgrid(
+        restart_nodes=args.restart_nodes,
         recording_id=f"{grid.name}-{load_scenario(args.scenario).name}-{uuid.uuid4().hex[:8]}",
         grid_spec=args.grid,
         gains_dir=Path(args.gains),
@@ -94,12 +116,18 @@ def run(args: argparse.Namespace) -> int:
         rerun = Path(sys.executable).with_name("rerun")
         subprocess.Popen([str(rerun), str(folder.run_rrd), str(folder.run_rrd.with_suffix(".rbl"))])
     title = f"{result.scenario.name} over CAN ({args.mode})"
-    summary = summary_data(result, metrics, args.mode)
+    violations = tolerance_violations(result, Tolerances(max_missed_share=args.max_missed_pct / 100))
+    summary = summary_data(result, metrics, args.mode) | {"tolerance_violations": list(violations)}
     write_atomic(folder.path / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     write_atomic(folder.path / "metrics.md", metrics_table(metrics, title).encode())
     write_atomic(folder.path / "run.png", run_figure(result, f"{grid.name}: {title}"))
     print(render_summary(result, metrics, args.mode))
-    return 0
+    for v in violations:
+        print(f"  out of tolerance: {v}")
+    sup = result.supervision
+    if sup is not None and sup.interrupted:
+        return 128 + signal.Signals[sup.interrupted].value
+    return 1 if violations else 0
 
 
 def summary_data(result: RunResult, metrics, mode: str) -> dict:
@@ -120,12 +148,49 @@ def summary_data(result: RunResult, metrics, mode: str) -> dict:
         "hub": None if result.hub is None else [dataclasses.asdict(h) for h in result.hub],
         "bus": {b.label: dataclasses.asdict(b) for b in result.buses},
         "not_reported": list(result.missing),
+        "missed_by_node": {str(k): v for k, v in plant.missed_by_node.items()},
+        "absences": [list(a) for a in plant.absences],
+        "plant_interrupted": plant.interrupted,
+        "supervision": None if result.supervision is None else dataclasses.asdict(result.supervision),
+        "faults_in_flight": fault_counts(result),
         "worst_steady_voltage_error_V": metrics.worst_steady_error_V(),
         "final_sharing_spread_pu": metrics.final_sharing_spread(),
         "stayed_in_certified_band": metrics.region.stayed_inside,
         "band_exits_forced_by_plant_s": list(metrics.region.forced_by_plant_s),
         "metrics": dataclasses.asdict(metrics),
     }
+
+
+def fault_counts(result: RunResult) -> list[dict]:
+    """Per bus fault rule (summed over the hub's channels): frames matched and acted on."""
+    out: dict[str, dict] = {}
+    for h in result.hub or ():
+        for f in h.faults:
+            row = out.setdefault(
+                str(f["label"]), {"label": f["label"], "kind": f["kind"], "matched": 0, "acted": 0}
+            )
+            row["matched"] += int(f["matched"])
+            row["acted"] += int(f["acted"])
+    return list(out.values())
+
+
+def _supervision_lines(result: RunResult) -> list[str]:
+    sup = result.supervision
+    lines = [
+        f"fault {f['label']}: acted on {f['acted']} of {f['matched']} frames" for f in fault_counts(result)
+    ]
+    if sup is None:
+        return lines
+    lines += [f"{d.process} died (code {d.code}) at tick {d.tick}" for d in sup.deaths]
+    lines += [f"{r.process} restarted at tick {r.tick}" for r in sup.restarts]
+    lines += [f"{a.kind} {a.process} at tick {a.tick}" for a in sup.actions if a.kind == "stop"]
+    lines += [f"{i.label}: {i.frames} frames at tick {i.tick}" for i in sup.injections]
+    lines += [
+        f"node {i} absent from tick {a} to {b if b is not None else 'the end'}"
+        for i, a, b in result.plant.absences
+    ]
+    lines += [f"interrupted by {sup.interrupted}"] if sup.interrupted else []
+    return lines
 
 
 def render_summary(result: RunResult, metrics, mode: str) -> str:
@@ -144,6 +209,7 @@ def render_summary(result: RunResult, metrics, mode: str) -> str:
             f"{plant.missed_commands} missed and {plant.late_commands} late commands",
             f"  {_node_line(result)}; {_hub_line(result)}",
             *(f"  not reported: {m}" for m in result.missing),
+            *(f"  {line}" for line in _supervision_lines(result)),
             f"  worst steady-state voltage error {metrics.worst_steady_error_V() * 1e3:.1f} mV; "
             f"final sharing spread {100 * metrics.final_sharing_spread():.2f} %; {region}",
             *(f"  {_bus_line(b)}" for b in result.buses),

@@ -25,6 +25,16 @@ scenario fits every grid:
     dgs = [1]
     disturbance_A = 2.0       # extra current drawn at the PCC …
     disturbance_s = 0.2       # … for this long
+    [[event]]                 # fault injection over CAN (dcmg up), see FAULTS
+    t_s = 0.5
+    fault = "drop"            # drop | delay | duplicate | corrupt: frames of `message` …
+    message = "DG*_Consensus" # … (a DBC name, * and ? as wildcards) …
+    probability = 0.05        # … each with this probability …
+    fault_s = 1.0             # … for this long (simulated s); delay_s for "delay"
+    [[event]]
+    t_s = 1.0
+    fault = "kill"            # kill | stop | restart a process: node(s) `dgs`, or
+    dgs = [2]                 # process = "plant"; "stop" lasts stop_wall_s (wall clock)
 
 Every number must be finite and inside the range :data:`SCENARIO_RANGES` states for it; the
 file is read within the size and nesting limits of the grid files. A scenario with several
@@ -67,6 +77,26 @@ _SPAN = Range(0.0, MAX_DURATION_S, "s", low_open=True)
 _SCALE = Range(0.0, 100.0, "× nominal")
 _DG_ID = Range(1, MAX_DG_ID, integer=True)
 
+#: Fault kinds on the bus (applied by the loopback hub or sent by an injector) and on the
+#: run's processes (executed by the launcher). Only ``dcmg up`` executes them; the
+#: reference simulation and the plant physics treat them as events without effect.
+BUS_FAULTS = ("drop", "delay", "duplicate", "corrupt", "babble", "replay")
+PROCESS_FAULTS = ("kill", "stop", "restart")
+#: What each fault kind needs besides ``t_s`` (and ``dgs`` or ``process`` for processes).
+FAULT_NEEDS: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "drop": ("message", "probability", "fault_s"),
+        "delay": ("message", "delay_s", "fault_s"),
+        "duplicate": ("message", "probability", "fault_s"),
+        "corrupt": ("message", "probability", "fault_s"),
+        "babble": ("message", "frames"),
+        "replay": ("message", "frames"),
+        "kill": (),
+        "stop": ("stop_wall_s",),
+        "restart": (),
+    }
+)
+
 #: Every number of a scenario file and the values it may take, by location (list indices
 #: left out: ``event.P`` is the constant-power scale of any event).
 SCENARIO_RANGES: Mapping[str, Range] = MappingProxyType(
@@ -83,6 +113,12 @@ SCENARIO_RANGES: Mapping[str, Range] = MappingProxyType(
         "event.line": Range(1, MAX_LINES, integer=True),
         "event.disturbance_A": Range(-1e5, 1e5, "A"),
         "event.disturbance_s": _SPAN,
+        "event.probability": Range(0.0, 1.0),
+        "event.fault_s": _SPAN,
+        "event.delay_s": Range(0.0, 10.0, "s", low_open=True),
+        "event.stop_wall_s": Range(0.0, 600.0, "s", low_open=True),
+        "event.frames": Range(1, 1_000_000, integer=True),
+        "event.seed": Range(0, 2**32 - 1, integer=True),
     }
 )
 
@@ -112,6 +148,21 @@ class Event(Record):
     line_action: Literal["trip", "restore"] | None = None
     disturbance_A: float | None = _q("event.disturbance_A", None, "extra current drawn at the PCC [A]")
     disturbance_s: float | None = _q("event.disturbance_s", None, "how long the disturbance lasts [s]")
+    fault: (
+        Literal["drop", "delay", "duplicate", "corrupt", "babble", "replay", "kill", "stop", "restart"] | None
+    ) = None
+    message: str | None = Field(None, min_length=1, max_length=MAX_NAME_CHARS, pattern=r"^[A-Za-z0-9_*?]+$")
+    """The DBC message(s) a bus fault acts on: a name, ``*`` and ``?`` as wildcards."""
+    probability: float | None = _q("event.probability", None, "share of the frames a fault acts on")
+    fault_s: float | None = _q("event.fault_s", None, "how long a bus fault lasts [s, simulated]")
+    delay_s: float | None = _q("event.delay_s", None, "how long delayed frames are held [s, simulated]")
+    stop_wall_s: float | None = _q(
+        "event.stop_wall_s", None, "how long a stopped process stays stopped [wall s]"
+    )
+    frames: int | None = _q("event.frames", None, "frames a babbling or replaying sender puts out")
+    process: Literal["node", "plant"] | None = None
+    """Which process a process fault hits: the nodes ``dgs`` (default) or the plant."""
+    seed: int = _q("event.seed", 0, "seed of the fault's random choices")
 
     @field_validator("dgs", mode="before")
     @classmethod
@@ -158,13 +209,42 @@ def _event_label(view: FieldView, k: int) -> str:
     return f"event #{k + 1}" + (f" (t = {t:g} s)" if t is not None else "")
 
 
+_FAULT_KEYS = ("message", "probability", "fault_s", "delay_s", "stop_wall_s", "frames", "process")
+
+
+def fault_problems(view: FieldView, k: int, entry: Mapping[str, Any]) -> list[str]:
+    """A fault event's keys: those its kind needs present, the fault keys it does not use absent."""
+    where = _event_label(view, k)
+    kind = entry.get("fault")
+    if kind not in FAULT_NEEDS:
+        used = [key for key in _FAULT_KEYS if entry.get(key) is not None]
+        return [f"{where}: '{key}' belongs to a fault event; expected 'fault' with it" for key in used]
+    needs = FAULT_NEEDS[kind]
+    allowed = set(needs) | ({"process"} if kind in PROCESS_FAULTS else set())
+    problems = [
+        f"{where}: fault {kind!r} expects '{key}', found none" for key in needs if entry.get(key) is None
+    ]
+    problems += [
+        f"{where}: fault {kind!r} does not use '{key}'"
+        for key in _FAULT_KEYS
+        if entry.get(key) is not None and key not in allowed
+    ]
+    if kind in PROCESS_FAULTS and entry.get("process") == "plant" and entry.get("dgs", "all") != "all":
+        problems.append(f"{where}: fault {kind!r} on the plant takes no 'dgs'")
+    if kind == "restart" and entry.get("process") == "plant":
+        problems.append(f"{where}: fault 'restart' acts on nodes only, found process = 'plant'")
+    return problems
+
+
 def pairing_problems(view: FieldView) -> list[str]:
-    """Keys of an event that only make sense together (``line`` and ``line_action``, …)."""
+    """Keys of an event that only make sense together (``line`` and ``line_action``, a
+    fault and what its kind needs, …)."""
     problems = []
     for k in range(view.count("event")):
         entry = view.value("event", k)
         if not isinstance(entry, Mapping):
             continue
+        problems += fault_problems(view, k, entry)
         for a, b in _PAIRS:
             given = [key for key in (a, b) if entry.get(key) is not None]
             if len(given) == 1:

@@ -3,8 +3,10 @@
 Starts, as separate OS processes: the loopback hub (when that transport is chosen), one
 ``dcmg node`` per DG and one ``dcmg plant``; logs every frame of both buses to a candump
 file with python-can's writer; watches the processes — a process that dies early is
-reported with its exit code, everything else is stopped and the run fails; Ctrl-C stops
-everything. No process outlives the launcher. Afterwards it reads what every process
+restarted by policy (or the run goes on without it), the plant's death ends the run;
+the scenario's fault events are executed at their simulated times; SIGTERM/SIGINT stop
+everything and flush the logs. No process outlives the launcher (process groups and
+PDEATHSIG). Afterwards it reads what every process
 reported (:mod:`dcmg.runtime.run_result`), exports the log as ASC/BLF and merges the
 processes' recordings into ``run.rrd``.
 """
@@ -12,6 +14,9 @@ processes' recordings into ``run.rrd``.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -24,19 +29,38 @@ from pathlib import Path
 
 import can
 
+from dcmg.atomic import write_atomic
 from dcmg.contract.gainfile import GainSet
 from dcmg.contract.secrets import installation_secret, new_secret_file
+from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, resolve_grid
 from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.can_log import HIL, MICROGRID, SHARED, export_vector_logs, vector_channels
+from dcmg.runtime.fault_injection import FaultPlan, ProcessAction, fault_plan
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
-from dcmg.runtime.loopback import channel_label
-from dcmg.runtime.run_result import RunFolder, RunResult, read_run
+from dcmg.runtime.injector import Injector, TickWatch
+from dcmg.runtime.loopback import LoopbackBus, channel_label
+from dcmg.runtime.run_result import RunFolder, RunFolderError, RunResult, read_run
+from dcmg.runtime.supervision import ActionDone, SupervisionLog, SupervisionReport
 
 
 class RunFailed(DcmgError, RuntimeError):
     """A process of the virtual microgrid died or the run could not start."""
+
+
+class RunInterrupted(Exception):
+    """SIGTERM or SIGINT reached the launcher; the run stops, writing what it has."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"interrupted by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+PR_SET_PDEATHSIG = 1
+#: How long the logger may take to read the frames still queued for it at the end [s].
+SYNC_WAIT_S = 60.0
+_LIBC = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
 
 
 @dataclass(frozen=True)
@@ -75,7 +99,7 @@ class BusSetup:
             **({self.label(hil): HIL} if hil else {}),
         }
 
-    def open(self, channel: str) -> can.BusABC:
+    def open(self, channel: str, lossless: bool = False) -> can.BusABC:
         """A bus of this setup for the launcher's own logger.
 
         Raises
@@ -85,7 +109,9 @@ class BusSetup:
         """
         try:
             if self.interface == "dcmg-loopback":
-                return can.Bus(interface=self.interface, channel=channel, connect_timeout=10.0)
+                return can.Bus(
+                    interface=self.interface, channel=channel, connect_timeout=10.0, lossless=lossless
+                )
             return can.Bus(interface=self.interface, channel=channel)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise RunFailed(
@@ -93,42 +119,74 @@ class BusSetup:
             ) from exc
 
 
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    """PR_SET_PDEATHSIG: the child gets SIGTERM when the launcher dies, even by SIGKILL."""
+    _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+
 @dataclass
 class Supervisor:
-    """Owns the child processes of a run."""
+    """Owns the child processes of a run: each in its own process group, each told to stop
+    when the launcher dies (PDEATHSIG); a stopped (SIGSTOP) process is continued before it
+    is asked to end."""
 
     run_dir: Path
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    argv: dict[str, list[str]] = field(default_factory=dict)
+    stopped: dict[str, float] = field(default_factory=dict)
+    """Process → monotonic time [s] at which it is to be continued."""
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.run_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
-        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        proc._dcmg_log = log  # type: ignore[attr-defined]
-        self.procs[name] = proc
+        log = open(self.run_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
+        proc = subprocess.Popen(
+            argv,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent if _LIBC is not None else None,
+        )
+        log.close()  # the child holds its own descriptor
+        self.procs[name], self.argv[name] = proc, argv
         return proc
+
+    def restart(self, name: str) -> subprocess.Popen:
+        return self.start(name, self.argv[name])
+
+    def signal(self, name: str, signum: int) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.procs[name].pid, signum)
+
+    def pause(self, name: str, wall_s: float) -> None:
+        self.signal(name, signal.SIGSTOP)
+        self.stopped[name] = time.monotonic() + wall_s
+
+    def resume_due(self) -> None:
+        for name, until in list(self.stopped.items()):
+            if time.monotonic() >= until:
+                self.signal(name, signal.SIGCONT)
+                del self.stopped[name]
 
     def dead(self, except_: set[str] = frozenset()) -> list[tuple[str, int]]:
         return [(n, p.returncode) for n, p in self.procs.items() if n not in except_ and p.poll() is not None]
 
     def stop_all(self, grace_s: float = 30.0, only: set[str] | None = None) -> None:
-        """Stop the processes (all, or those named in ``only``): SIGTERM, then SIGKILL after
-        ``grace_s`` — long enough for a node to write its report and recording on a loaded
-        machine (a killed node reports nothing)."""
+        """Stop the processes (all, or those named in ``only``): SIGTERM (and SIGCONT, should
+        one be stopped), then SIGKILL after ``grace_s`` — long enough for a node to write its
+        report and recording on a loaded machine (a killed node reports nothing)."""
         procs = {n: p for n, p in self.procs.items() if only is None or n in only}
-        for p in procs.values():
+        for name, p in procs.items():
             if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGTERM)
+                self.signal(name, signal.SIGTERM)
+                self.signal(name, signal.SIGCONT)
+                self.stopped.pop(name, None)
         end = time.monotonic() + grace_s
         for p in procs.values():
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=max(0.0, end - time.monotonic()))
-        for p in procs.values():
+        for name, p in procs.items():
             if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
+                self.signal(name, signal.SIGKILL)
                 p.wait()
-            p._dcmg_log.close()  # type: ignore[attr-defined]
 
     def tail(self, name: str, lines: int = 8) -> str:
         path = self.run_dir / f"{name}.log"
@@ -163,6 +221,7 @@ class RunPlan:
     secret_file: Path
     """The installation secret every process of the run shares (a fresh one per run unless
     the caller names one)."""
+    faults: FaultPlan
 
     def node_argv(self, node_id: int) -> list[str]:
         rec = (
@@ -195,6 +254,11 @@ class RunPlan:
         return [
             *(sys.executable, "-m", "dcmg.runtime.loopback", *self.buses.channels()),
             *("--stats", str(self.folder.hub_stats)),
+            *(
+                ("--faults", str(self.folder.fault_rules), "--sync-id", str(Wire().frame_id("PlantSync")))
+                if self.faults.bus_rules
+                else ()
+            ),
         ]
 
 
@@ -208,7 +272,7 @@ def run_microgrid(
     mode: str = "lockstep",
     time_scale: float = 1.0,
     duration_s: float | None = None,
-    kill_node_after_s: tuple[int, float] | None = None,
+    restart_nodes: int = 0,
     recording_id: str | None = None,
     bitrate_bps: int = 500_000,
     on_buses: Callable[[BusSetup], None] | None = None,
@@ -216,21 +280,25 @@ def run_microgrid(
 ) -> RunResult:
     """Run one virtual microgrid to completion; returns what every process reported.
 
-    ``bitrate_bps`` is the nominal bitrate of the bus-load figures. ``on_buses`` is told the
-    buses once they are up (before any node starts), e.g. to say where to attach a logger.
-    ``secret_file`` is the installation secret; without one the run makes its own, fresh,
-    in the run folder (``secret``, mode 0600). ``kill_node_after_s = (id, seconds)`` kills that node's process mid-run (for tests of
-    the supervisor).
+    A node that dies is restarted up to ``restart_nodes`` times; beyond that the run goes on
+    without it (the plant holds its last command). The scenario's fault events are executed
+    (:mod:`dcmg.runtime.fault_injection`). SIGTERM/SIGINT stop every process, the logs are
+    flushed and the result says which signal ended the run. ``bitrate_bps`` is the nominal
+    bitrate of the bus-load figures. ``on_buses`` is told the buses once they are up (before
+    any node starts). ``secret_file`` is the installation secret; without one the run makes
+    its own, fresh, in the run folder (``secret``, mode 0600).
 
     Raises
     ------
     RunFailed
-        Naming the process that died and its exit code, or the bus that would not open.
+        The plant died (what could be written is in the run folder), or a bus would not open.
     """
     grid = resolve_grid(grid_spec)
     gains = load_gain_dir(grid, gains_dir)
     period_s = control_period_s(grid, gains)  # refuse a mismatch before anything starts
-    full = load_scenario(scenario)
+    full = load_scenario(scenario, grid)
+    run_scenario = full.truncated(duration_s) if duration_s is not None else full
+    faults = fault_plan(run_scenario, Wire(), period_s, grid.dg_ids)
     sock_dir = None
     if buses is None:
         buses, sock_dir = default_loopback()
@@ -239,92 +307,165 @@ def run_microgrid(
             f"python-can interface {buses.interface!r}: expected a microgrid bus channel "
             "(--channel, e.g. vcan1), found none"
         )
+    if faults.bus_rules and buses.interface != "dcmg-loopback":
+        raise RunFailed(
+            f"scenario {full.name!r}: faults on frames in flight ({faults.bus_rules[0].label}) need the "
+            f"loopback hub; found python-can interface {buses.interface!r}"
+        )
     folder = RunFolder(run_dir)
     if secret_file is not None:
         installation_secret(str(secret_file))  # a bad secret fails before any process starts
     plan = RunPlan(
         *(grid_spec, grid, gains_dir, gains, period_s, scenario, folder, buses),
-        *(mode, time_scale, duration_s, recording_id, secret_file or folder.secret),
+        *(mode, time_scale, duration_s, recording_id, secret_file or folder.secret, faults),
     )
     try:
-        _launch(plan, kill_node_after_s, on_buses)
+        supervision = _launch(plan, restart_nodes, on_buses)
     finally:
         if sock_dir is not None:
             with contextlib.suppress(OSError):
                 for p in sock_dir.iterdir():
                     p.unlink()
                 sock_dir.rmdir()
-    full = load_scenario(scenario)
-    result = read_run(
-        plan.folder,
-        grid=grid,
-        scenario=full.truncated(duration_s) if duration_s is not None else full,
-        gains=gains,
-        control_period_s=period_s,
-        roles=buses.roles(),
-        bitrate_bps=bitrate_bps,
-        hub=buses.interface == "dcmg-loopback",
-    )
+    write_atomic(folder.supervision, (json.dumps(dataclasses.asdict(supervision), indent=2) + "\n").encode())
+    try:
+        result = read_run(
+            plan.folder,
+            grid=grid,
+            scenario=run_scenario,
+            gains=gains,
+            control_period_s=period_s,
+            roles=buses.roles(),
+            bitrate_bps=bitrate_bps,
+            hub=buses.interface == "dcmg-loopback",
+        )
+    except RunFolderError as exc:
+        raise RunFailed(
+            f"{'; '.join(supervision.problems) or 'the run ended early'}: {exc}; the CAN log, the node "
+            f"reports and supervision.json are in {folder.path}"
+        ) from exc
     _finish(plan, result, bitrate_bps)
     return result
 
 
 def _launch(
-    plan: RunPlan,
-    kill_node_after_s: tuple[int, float] | None,
-    on_buses: Callable[[BusSetup], None] | None,
-) -> None:
+    plan: RunPlan, restart_nodes: int, on_buses: Callable[[BusSetup], None] | None
+) -> SupervisionReport:
     """Start the hub, the logger, the nodes and the plant; supervise until the plant ends."""
     buses, folder = plan.buses, plan.folder
     log_buses: list[can.BusABC] = []
     if buses.interface != "dcmg-loopback":  # a bus that will not open fails before any file is made
         log_buses = [buses.open(ch) for ch in buses.channels()]
-    folder.path.mkdir(parents=True, exist_ok=True)
-    if plan.secret_file == folder.secret:  # the run's own: fresh every time
-        folder.secret.unlink(missing_ok=True)
-        new_secret_file(folder.secret)
+    _prepare_folder(plan)
     sup = Supervisor(folder.path)
+    log = SupervisionLog(restart_limit=restart_nodes)
     logger = notifier = None
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         if buses.interface == "dcmg-loopback":
             sup.start("hub", plan.hub_argv())
-            log_buses = [buses.open(ch) for ch in buses.channels()]
+            log_buses = [buses.open(ch, lossless=True) for ch in buses.channels()]
         if plan.recording_id:
             folder.rrd_parts.mkdir(exist_ok=True)
+        watch = TickWatch(Wire().frame_id("PlantSync"), plan.faults.injections)
         logger = can.Logger(str(folder.can_log))
-        notifier = can.Notifier(log_buses, [logger], timeout=0.05)
+        notifier = can.Notifier(log_buses, [logger, watch], timeout=0.05)
         if on_buses is not None:
             on_buses(buses)
         for i in plan.grid.dg_ids:
             sup.start(f"node{i}", plan.node_argv(i))
-        _supervise(sup, sup.start("plant", plan.plant_argv()), kill_node_after_s)
+        sup.start("plant", plan.plant_argv())
+        with Injector(plan, watch) as injector:
+            _supervise(sup, plan, watch, injector, log)
+    except RunInterrupted as exc:
+        log.interrupted = exc.signum
     finally:
-        # Nodes and plant first, then the logger, the hub last: nobody loses its bus early.
-        sup.stop_all(only={n for n in sup.procs if n != "hub"})
-        if notifier is not None:
-            notifier.stop()
-        if logger is not None:
-            logger.stop()
-        for b in log_buses:
-            with contextlib.suppress(Exception):
-                b.shutdown()
-        sup.stop_all()
+        _stop(sup, log_buses, notifier, logger)
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return log.report(sup)
 
 
-def _supervise(sup: Supervisor, plant: subprocess.Popen, kill_node_after_s: tuple[int, float] | None) -> None:
-    t0 = time.monotonic()
-    killed = False
+def _prepare_folder(plan: RunPlan) -> None:
+    """The run folder without a previous run's results, with this run's secret and fault rules."""
+    folder = plan.folder
+    folder.path.mkdir(parents=True, exist_ok=True)
+    for stale in (folder.plant_report, folder.plant_trace, folder.supervision):
+        stale.unlink(missing_ok=True)
+    if plan.secret_file == folder.secret:  # the run's own: fresh every time
+        folder.secret.unlink(missing_ok=True)
+        new_secret_file(folder.secret)
+    if plan.faults.bus_rules:
+        write_atomic(folder.fault_rules, plan.faults.rules_json().encode())
+
+
+def _on_signal(signum: int, _frame) -> None:
+    for s in (signal.SIGTERM, signal.SIGINT):  # the stop itself is not to be interrupted
+        signal.signal(s, signal.SIG_IGN)
+    raise RunInterrupted(signum)
+
+
+def _stop(sup: Supervisor, log_buses: list[can.BusABC], notifier, logger) -> None:
+    """Nodes and plant first, then the logger once it holds every frame, the hub last."""
+    sup.stop_all(only={n for n in sup.procs if n != "hub"})
+    for b in log_buses:
+        if isinstance(b, LoopbackBus):
+            with contextlib.suppress(can.CanError):
+                b.sync()
+    end = time.monotonic() + SYNC_WAIT_S
+    while notifier is not None and time.monotonic() < end:
+        if all(b.synced for b in log_buses if isinstance(b, LoopbackBus)):
+            break
+        time.sleep(0.01)  # polling the logger thread's progress, not synchronising with a child
+    if notifier is not None:
+        notifier.stop()
+    if logger is not None:
+        logger.stop()
+    for b in log_buses:
+        with contextlib.suppress(Exception):
+            b.shutdown()
+    sup.stop_all()
+
+
+def _supervise(
+    sup: Supervisor, plan: RunPlan, watch: TickWatch, injector: Injector, log: SupervisionLog
+) -> None:
+    """Until the plant ends: execute due faults, restart or give up dead nodes."""
+    actions = sorted(plan.faults.actions, key=lambda a: a.tick)
+    plant = sup.procs["plant"]
     while plant.poll() is None:
         time.sleep(0.05)  # polling the children's exit status, not synchronising with them
-        if kill_node_after_s and not killed and time.monotonic() - t0 > kill_node_after_s[1]:
-            sup.procs[f"node{kill_node_after_s[0]}"].kill()
-            killed = True
-        dead = sup.dead(except_={"plant"})
-        if dead:
-            name, code = dead[0]
-            raise RunFailed(f"{name} exited with code {code} during the run:\n{sup.tail(name)}")
-    if plant.returncode != 0:
-        raise RunFailed(f"plant exited with code {plant.returncode}:\n{sup.tail('plant')}")
+        tick = watch.tick
+        while actions and actions[0].tick <= tick:
+            _act(sup, actions.pop(0), tick, log)
+        injector.due(tick, log)
+        sup.resume_due()
+        for name, code in sup.dead(except_={"plant", *log.gone}):
+            if name == "hub":
+                raise RunFailed(f"the loopback hub exited with code {code} during the run:\n{sup.tail(name)}")
+            log.death(name, code, tick)
+            if log.may_restart(name):
+                sup.restart(name)
+                log.restarted(name, tick)
+    log.plant_code = plant.returncode
+    if plant.returncode not in (0, None) and log.interrupted is None:
+        log.problems.append(f"plant exited with code {plant.returncode}:\n{sup.tail('plant')}")
+
+
+def _act(sup: Supervisor, action: ProcessAction, tick: int, log: SupervisionLog) -> None:
+    """Execute one process fault now (simulated tick ``tick``)."""
+    name = action.process
+    if action.kind == "stop":
+        sup.pause(name, action.stop_wall_s)
+    elif action.kind == "kill":
+        sup.signal(name, signal.SIGKILL)
+    else:  # restart: kill, then start anew at once (outside the restart policy)
+        sup.signal(name, signal.SIGKILL)
+        sup.procs[name].wait()
+        log.death(name, sup.procs[name].returncode, tick, asked=True)
+        sup.restart(name)
+        log.restarted(name, tick, asked=True)
+    log.actions.append(ActionDone(action.kind, name, action.tick, tick, action.stop_wall_s))
 
 
 def _finish(plan: RunPlan, result: RunResult, bitrate_bps: int) -> None:

@@ -124,9 +124,11 @@ class _Acceptance:
 class Hub:
     """The bus itself: forwards frames from each client to all the others, in order."""
 
-    def __init__(self, channel: str, queue_frames: int = DEFAULT_QUEUE) -> None:
-        """``queue_frames``: each ordinary client's queue in the hub [frames]."""
+    def __init__(self, channel: str, queue_frames: int = DEFAULT_QUEUE, faults=None) -> None:
+        """``queue_frames``: each ordinary client's queue in the hub [frames]; ``faults``: the
+        :class:`dcmg.runtime.fault_injection.HubFaults` this hub applies to frames in flight."""
         self.channel = channel
+        self.faults = faults
         self.queue_bytes = queue_frames * RECORD.size
         family, address = _address(channel)
         if family == socket.AF_UNIX:
@@ -223,6 +225,8 @@ class Hub:
 
     def _forward(self, sock: socket.socket, records: bytes) -> None:
         """Queue a client's frames for every client that accepts them (itself if it echoes)."""
+        if self.faults is not None:
+            records = self.faults.apply(records, RECORD.size, _record_id)
         n = len(records)
         self.frames += n // RECORD.size
         for other, ostate in self.clients.items():
@@ -302,6 +306,10 @@ class Hub:
         if family == socket.AF_UNIX:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(address)
+
+
+def _record_id(record: bytes) -> int:
+    return ID.unpack_from(record)[0]
 
 
 def _mark_echo(records: bytes) -> bytes:
@@ -443,14 +451,24 @@ class LoopbackBus(can.BusABC):
             )
         self._buf = buf[n:]
 
+    def _skip_stale(self) -> None:
+        """Pass sync marks, and drop frames from before the hub took the filters that the
+        filters refuse: a client that set its filters late must not read a backlog of
+        refused frames one per call (python-can's ``recv(0)`` returns None on each)."""
+        while self._pending:
+            msg, filtered = self._pending[0]
+            if msg is None:
+                self._syncs_acked += 1
+            elif filtered or self._matches_filters(msg):
+                return
+            self._pending.popleft()
+
     def _recv_internal(self, timeout: float | None):
         if not self._pending:
             self._fill(timeout)
             while not self._pending and self._buf:
                 self._fill(timeout)
-        while self._pending and self._pending[0][0] is None:
-            self._pending.popleft()
-            self._syncs_acked += 1
+        self._skip_stale()
         if self._pending:
             # Frames that arrived after the hub took this client's filters were filtered
             # there (own echoes too, as SocketCAN does); older ones python-can filters.
@@ -474,10 +492,22 @@ def hub_stats(hubs: list[Hub]) -> dict:
                 "label": channel_label(h.channel),
                 "frames": h.frames,
                 "dropped": h.dropped,
+                "faults": [] if h.faults is None else h.faults.stats(),
             }
             for h in hubs
         ]
     }
+
+
+def _hub_faults(args) -> list:
+    """One rule set per channel, sharing one simulated clock (none without ``--faults``)."""
+    if not args.faults:
+        return [None] * len(args.channels)
+    from dcmg.runtime.fault_injection import HubFaults, SimClock
+
+    clock = SimClock(args.sync_id)
+    text = Path(args.faults).read_text(encoding="utf-8")
+    return [HubFaults.from_json(text, clock) for _ in args.channels]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -494,8 +524,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--stats", help="write the frames forwarded and dropped per channel here (JSON) at exit"
     )
+    parser.add_argument("--faults", help="JSON file of fault rules to apply to frames in flight")
+    parser.add_argument(
+        "--sync-id", type=int, default=0x80, help="frame id whose count is the simulated tick (PlantSync)"
+    )
     args = parser.parse_args(argv)
-    hubs = [Hub(c) for c in args.channels]
+    hubs = [Hub(c, faults=f) for c, f in zip(args.channels, _hub_faults(args), strict=True)]
     threads = [threading.Thread(target=h.serve, daemon=True) for h in hubs]
     for t in threads:
         t.start()

@@ -24,6 +24,7 @@ from dcmg.physics.lockstep import LockstepPlant, Quantiser
 from dcmg.physics.model import grid_arrays
 from dcmg.physics.operating_point import solve_operating_point
 from dcmg.physics.scenario import Scenario
+from dcmg.runtime.presence import Presence
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,7 @@ class PlantProcess:
         self.record = PlantRecord()
         self.node_states: dict[int, int] = {}
         self.last_cmd = u_S.copy()
+        self.presence = Presence(tuple(self.ids))
         self._buses = [hil] if hil is net else [hil, net]
         self._configure_acceptance()
 
@@ -187,9 +189,14 @@ class PlantProcess:
             send_all(self.hil, frames)
             got: dict[int, tuple[float, bool]] = {}
             if cfg.mode == "lockstep":
-                end = time.monotonic() + cfg.lockstep_timeout_s
-                while len(got) < len(self.ids) and time.monotonic() < end:
-                    self._drain(0.05, tick16, got)
+                begin = time.monotonic()
+                while (now := time.monotonic()) < begin + cfg.lockstep_timeout_s:
+                    if not self.presence.complete(got):
+                        self._drain(0.05, tick16, got)
+                    elif (probe := begin + self.presence.probe_s(k, got) - now) > 0:
+                        self._drain(probe, tick16, got)  # a short look for absent nodes
+                    else:
+                        break
             else:
                 deadline = t0 + (k + 1) * cfg.control_period_s / cfg.time_scale
                 while len(got) < len(self.ids) and (rest := deadline - time.monotonic()) > 0:
@@ -201,6 +208,7 @@ class PlantProcess:
             for idx, (c, s) in got.items():
                 cmds[idx], sat[idx] = c, s
             self.record.missed += len(self.ids) - len(got)
+            self.presence.update(k, got)
             self.last_cmd = cmds
             self.record.V_V.append(V)
             self.record.I_t_A.append(I)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +21,7 @@ from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid
 from dcmg.physics.scenario import Scenario
 from dcmg.runtime.can_log import BusStatistics, bus_statistics
+from dcmg.runtime.supervision import SupervisionReport
 
 
 class RunFolderError(DcmgError, ValueError):
@@ -51,6 +52,16 @@ class RunFolder:
         return self.path / "secret"
 
     @property
+    def supervision(self) -> Path:
+        """The launcher's account: deaths, restarts, executed faults, an interruption."""
+        return self.path / "supervision.json"
+
+    @property
+    def fault_rules(self) -> Path:
+        """The bus fault rules the loopback hub applies (when the scenario has any)."""
+        return self.path / "faults.json"
+
+    @property
     def hub_stats(self) -> Path:
         return self.path / "hub.json"
 
@@ -77,6 +88,11 @@ class PlantReport:
     """Wall time of the tick loop [s]."""
     missed_commands: int
     late_commands: int
+    interrupted: bool = False
+    """The plant was stopped (SIGTERM/SIGINT) before the scenario's end."""
+    missed_by_node: Mapping[int, int] = field(default_factory=dict)
+    absences: tuple[tuple[int, int, int | None], ...] = ()
+    """(node id, from tick, to tick or None): spans in which the plant did not wait for it."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +118,8 @@ class HubChannel:
     label: str
     frames: int
     dropped: int
+    faults: tuple[Mapping[str, object], ...] = ()
+    """Per fault rule: label, kind, frames matched and acted on."""
 
 
 @dataclass(frozen=True)
@@ -137,6 +155,41 @@ class RunResult:
     buses: tuple[BusStatistics, ...]
     missing: tuple[str, ...]
     """One line per thing a process did not report (a node report, a recording, …)."""
+    supervision: SupervisionReport | None = None
+    """What the launcher did (deaths, restarts, faults); None outside ``dcmg up``."""
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """What a run may leave and still pass."""
+
+    max_missed_share: float = 0.01
+    """Commands missed, as a share of ticks × nodes."""
+    fault_at_end: bool = False
+    """Whether a node may end in Fault."""
+
+
+def tolerance_violations(result: RunResult, tol: Tolerances = Tolerances()) -> tuple[str, ...]:
+    """Where the run left its tolerances (empty: it held them)."""
+    out = []
+    expected = result.plant.ticks * result.grid.n_dg
+    missed = result.plant.missed_commands
+    if expected and missed > tol.max_missed_share * expected:
+        out.append(
+            f"{missed} of {expected} commands missed ({100 * missed / expected:.2f} %); "
+            f"expected at most {100 * tol.max_missed_share:g} %"
+        )
+    if not tol.fault_at_end:
+        out += [
+            f"node {n.node_id} ended in {n.state} [{' '.join(n.faults)}]"
+            for n in result.nodes
+            if n.state == "Fault"
+        ]
+    sup = result.supervision
+    if sup is not None:
+        out += [f"{g} died and was not restarted" for g in sup.gone]
+        out += [f"interrupted by {sup.interrupted}"] if sup.interrupted else []
+    return tuple(out)
 
 
 def read_plant_report(folder: RunFolder) -> PlantReport:
@@ -147,6 +200,11 @@ def read_plant_report(folder: RunFolder) -> PlantReport:
             wall_s=float(data["wall_s"]),
             missed_commands=int(data["missed_commands"]),
             late_commands=int(data["late_commands"]),
+            interrupted=bool(data.get("interrupted", False)),
+            missed_by_node={int(k): int(v) for k, v in dict(data.get("missed_by_node", {})).items()},
+            absences=tuple(
+                (int(i), int(a), None if b is None else int(b)) for i, a, b in data.get("absences", [])
+            ),
         )
     except FileNotFoundError as exc:
         raise RunFolderError(f"run folder {folder.path}: the plant wrote no plant.json") from exc
@@ -188,7 +246,12 @@ def read_hub_stats(path: Path) -> tuple[HubChannel, ...]:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
         return tuple(
-            HubChannel(label=str(c["label"]), frames=int(c["frames"]), dropped=int(c["dropped"]))
+            HubChannel(
+                label=str(c["label"]),
+                frames=int(c["frames"]),
+                dropped=int(c["dropped"]),
+                faults=tuple(dict(f) for f in c.get("faults", [])),
+            )
             for c in data["channels"]
         )
     except FileNotFoundError as exc:
@@ -266,6 +329,14 @@ def read_run(
         except RunFolderError as exc:
             lost.append(str(exc))
     buses = bus_statistics(folder.can_log, roles, plant.ticks * control_period_s, bitrate_bps)
+    supervision = None
+    if folder.supervision.exists():
+        try:
+            supervision = SupervisionReport.from_dict(
+                json.loads(folder.supervision.read_text(encoding="utf-8"))
+            )
+        except (ValueError, KeyError, TypeError) as exc:
+            lost.append(f"{folder.supervision.name}: expected the launcher's account, found {exc!r}")
     return RunResult(
         run_dir=folder.path,
         grid=grid,
@@ -278,4 +349,5 @@ def read_run(
         hub=hub_stats,
         buses=buses,
         missing=tuple(lost),
+        supervision=supervision,
     )

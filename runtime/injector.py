@@ -1,0 +1,90 @@
+"""The launcher's view of simulated time, and the frames it injects on schedule.
+
+:class:`TickWatch` listens on the launcher's capture of the buses: the plant's tick is
+the number of ``PlantSync`` frames seen − 1, and the last frames of every ID a replay
+names are kept. :class:`Injector` is a separate bus client (so the capture logs what it
+sends): at an injection's tick it babbles (``frames`` frames of the first ID, zero data,
+as fast as the bus takes them) or replays the captured frames.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import deque
+
+import can
+
+from dcmg.runtime.fault_injection import Injection
+from dcmg.runtime.supervision import InjectionDone
+
+
+class TickWatch(can.Listener):
+    """Counts PlantSync frames; keeps the recent frames replays will need."""
+
+    def __init__(self, sync_id: int, injections: tuple[Injection, ...]) -> None:
+        self.sync_id = sync_id
+        self.tick = -1
+        self.kept: dict[int, deque] = {}
+        for inj in injections:
+            if inj.kind == "replay":
+                for i in inj.ids:
+                    self.kept[i] = deque(maxlen=max(inj.frames, len(self.kept.get(i, ()))))
+
+    def on_message_received(self, msg: can.Message) -> None:
+        arb = msg.arbitration_id
+        if arb == self.sync_id:
+            self.tick += 1
+        kept = self.kept.get(arb)
+        if kept is not None:
+            kept.append(msg)
+
+    def captured(self, ids: tuple[int, ...]) -> list[can.Message]:
+        frames = [m for i in ids for m in list(self.kept.get(i, ()))]
+        return sorted(frames, key=lambda m: m.timestamp)
+
+
+class Injector:
+    """Sends a plan's injections at their ticks from its own bus clients."""
+
+    def __init__(self, plan, watch: TickWatch) -> None:
+        self.plan, self.watch = plan, watch
+        self.pending = sorted(plan.faults.injections, key=lambda i: i.tick)
+        self.buses: dict[bool, can.BusABC] = {}
+        self.done: list[InjectionDone] = []
+
+    def __enter__(self) -> Injector:
+        if self.pending:
+            setup = self.plan.buses
+            hil = setup.hil_channel or setup.can_channel
+            self.buses = {True: setup.open(hil), False: setup.open(setup.can_channel)}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for bus in {id(b): b for b in self.buses.values()}.values():
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+
+    def due(self, tick: int, log=None) -> None:
+        while self.pending and self.pending[0].tick <= tick:
+            inj = self.pending.pop(0)
+            frames = self._frames(inj)
+            bus = self.buses[inj.hil]
+            many = getattr(bus, "send_many", None)
+            if many is not None:
+                many(frames)
+            else:
+                for f in frames:
+                    bus.send(f)
+            done = InjectionDone(inj.label, tick, len(frames))
+            self.done.append(done)
+            if log is not None:
+                log.injections.append(done)
+
+    def _frames(self, inj: Injection) -> list[can.Message]:
+        if inj.kind == "replay":
+            return [
+                can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False)
+                for m in self.watch.captured(inj.ids)[-inj.frames :]
+            ]
+        length = 8
+        return [can.Message(arbitration_id=inj.ids[0], data=bytes(length), is_extended_id=False)] * inj.frames

@@ -1,0 +1,153 @@
+"""Supervision and fault injection over a lockstep microgrid: every case ends with every
+process gone, every frame in the CAN log and its survival figures in the result."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dcmg.cli import main
+from dcmg.runtime.launcher import run_microgrid
+from dcmg.runtime.run_result import RunResult, tolerance_violations
+from tests.harness import wait_for
+
+
+@pytest.fixture(scope="module")
+def gains_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gains")
+    assert main(["design", "--out", str(out), "--samples", "2000", "--quiet"]) == 0
+    return out
+
+
+def _scenario(tmp_path: Path, duration_s: float, events: str) -> str:
+    path = tmp_path / "faults.toml"
+    path.write_text(f'name = "faults"\nduration_s = {duration_s}\n{events}', encoding="utf-8")
+    return str(path)
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if text in cmd and int(entry.name) != os.getpid():
+                pids.append(int(entry.name))
+    return pids
+
+
+def _log_holds_every_frame(run: RunResult, dropped_in_flight: int = 0) -> None:
+    assert run.hub is not None and all(h.dropped == 0 for h in run.hub)
+    forwarded = sum(h.frames for h in run.hub) - dropped_in_flight
+    assert forwarded == sum(b.frames_in_log for b in run.buses)
+
+
+def test_a_killed_node_is_restarted_and_rejoins(gains_dir, tmp_path):
+    events = '[[event]]\nt_s = 0.3\nfault = "kill"\ndgs = [2]\n'
+    run = run_microgrid(
+        grid_spec=None,
+        gains_dir=gains_dir,
+        scenario=_scenario(tmp_path, 1.0, events),
+        run_dir=tmp_path / "run",
+        restart_nodes=1,
+    )
+    sup = run.supervision
+    assert [(d.process, d.code) for d in sup.deaths] == [("node2", -signal.SIGKILL)]
+    assert [r.process for r in sup.restarts] == ["node2"] and sup.gone == ()
+    assert run.plant.ticks == 1000
+    [(node, start, end)] = run.plant.absences
+    assert node == 2 and start >= 300 and end is not None  # it came back before the end
+    assert run.plant.missed_by_node[2] == run.plant.missed_commands == end - start
+    assert {n.node_id for n in run.nodes} == {1, 2, 3, 4}  # the restarted node reported
+    _log_holds_every_frame(run)
+    assert _processes_mentioning(str(tmp_path)) == []
+
+
+def test_a_dead_node_beyond_the_restart_policy_leaves_a_degraded_run_out_of_tolerance(gains_dir, tmp_path):
+    events = '[[event]]\nt_s = 0.5\nfault = "kill"\ndgs = [3]\n'
+    run = run_microgrid(
+        grid_spec=None, gains_dir=gains_dir, scenario=_scenario(tmp_path, 0.6, events), run_dir=tmp_path / "r"
+    )
+    assert run.supervision.gone == ("node3",) and run.plant.ticks == 600
+    [(node, start, end)] = run.plant.absences
+    assert node == 3 and end is None and run.plant.missed_by_node[3] == 600 - start
+    assert (tmp_path / "r" / "plant_trace.npz").exists()
+    assert any("node3 died and was not restarted" in v for v in tolerance_violations(run))
+    _log_holds_every_frame(run)
+    assert _processes_mentioning(str(tmp_path)) == []
+
+
+def test_the_plant_stopped_for_two_seconds_costs_no_command(gains_dir, tmp_path):
+    events = '[[event]]\nt_s = 0.2\nfault = "stop"\nprocess = "plant"\nstop_wall_s = 2.0\n'
+    run = run_microgrid(
+        grid_spec=None, gains_dir=gains_dir, scenario=_scenario(tmp_path, 0.5, events), run_dir=tmp_path / "r"
+    )
+    [act] = run.supervision.actions
+    assert (act.kind, act.process, act.stop_wall_s) == ("stop", "plant", 2.0)
+    assert run.plant.ticks == 500 and run.plant.missed_commands == 0
+    assert all(n.state != "FAULT" for n in run.nodes) and tolerance_violations(run) == ()
+    _log_holds_every_frame(run)
+    assert _processes_mentioning(str(tmp_path)) == []
+
+
+def test_five_percent_loss_of_consensus_frames_is_survived_and_counted(gains_dir, tmp_path):
+    events = (
+        '[[event]]\nt_s = 0.2\nfault = "drop"\nmessage = "DG*_Consensus"\nprobability = 0.05\n'
+        "fault_s = 0.6\nseed = 7\n"
+    )
+    run = run_microgrid(
+        grid_spec=None, gains_dir=gains_dir, scenario=_scenario(tmp_path, 1.0, events), run_dir=tmp_path / "r"
+    )
+    [rule] = [f for h in run.hub for f in h.faults if f["matched"]]
+    assert rule["kind"] == "drop" and rule["matched"] == 4 * 60  # 4 nodes × 60 rounds in 0.6 s
+    assert 0 < rule["acted"] < rule["matched"] / 4
+    assert run.plant.missed_commands == 0 and tolerance_violations(run) == ()
+    _log_holds_every_frame(run, dropped_in_flight=rule["acted"])
+    assert _processes_mentioning(str(tmp_path)) == []
+
+
+def test_sigterm_to_dcmg_up_stops_every_process_and_writes_the_summary(gains_dir, tmp_path):
+    out = tmp_path / "run"
+    argv = [
+        sys.executable,
+        "-m",
+        "dcmg",
+        "up",
+        "--gains",
+        str(gains_dir),
+        "--duration",
+        "60",
+        "--out",
+        str(out),
+    ]
+    err = tmp_path / "up.err"
+    with err.open("wb") as stderr:
+        up = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=stderr)
+        wait_for(lambda: "running" in _text(out / "plant.log"), "the plant to start ticking", timeout_s=180)
+        up.send_signal(signal.SIGTERM)
+        assert up.wait(timeout=180) == 128 + signal.SIGTERM
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["supervision"]["interrupted"] == "SIGTERM" and summary["plant_interrupted"]
+    assert 0 < summary["ticks"] < 60_000
+    assert sum(h["frames"] for h in summary["hub"]) == sum(
+        b["frames_in_log"] for b in summary["bus"].values()
+    )
+    sock_dir = re.search(r"channel (\S+)/can\.sock", err.read_text()).group(1)
+    assert not Path(sock_dir).exists()
+    assert _processes_mentioning(str(out)) == []
+
+
+def _text(path: Path) -> str:
+    try:
+        return path.read_text(errors="replace")
+    except FileNotFoundError:
+        return ""

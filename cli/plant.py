@@ -114,6 +114,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for bus in {id(hil): hil, id(net): net}.values():
             bus.shutdown()
+    if interrupted and not record.V_V:
+        print("plant: stopped before its first tick; nothing to report", file=sys.stderr)
+        return 128 + signal.SIGTERM
     out = Path(args.out)
     buf = io.BytesIO()
     np.savez(buf, t_s=np.arange(len(record.V_V)) * config.control_period_s, **record.arrays())

@@ -341,7 +341,7 @@ def run_microgrid(
         )
     except RunFolderError as exc:
         raise RunFailed(
-            f"{'; '.join(supervision.problems) or 'the run ended early'}: {exc}; the CAN log, the node "
+            f"{'; '.join(supervision.problems) or _early(supervision)}: {exc}; the CAN log, the node "
             f"reports and supervision.json are in {folder.path}"
         ) from exc
     _finish(plan, result, bitrate_bps)
@@ -383,7 +383,13 @@ def _launch(
         _stop(sup, log_buses, notifier, logger)
         for s, h in previous.items():
             signal.signal(s, h)
-    return log.report(sup)
+    return log.report()
+
+
+def _early(supervision: SupervisionReport) -> str:
+    if supervision.interrupted:
+        return f"interrupted by {supervision.interrupted} before the plant's first tick"
+    return "the run ended early"
 
 
 def _prepare_folder(plan: RunPlan) -> None:
@@ -449,6 +455,7 @@ def _supervise(
                 log.restarted(name, tick)
     log.plant_code = plant.returncode
     if plant.returncode not in (0, None) and log.interrupted is None:
+        log.death("plant", plant.returncode, watch.tick, asked=any(a.process == "plant" for a in log.actions))
         log.problems.append(f"plant exited with code {plant.returncode}:\n{sup.tail('plant')}")
 
 

@@ -6,6 +6,7 @@ Kept as it happens (:class:`SupervisionLog`) and written as ``supervision.json``
 
 from __future__ import annotations
 
+import signal
 from dataclasses import dataclass, field
 
 
@@ -97,9 +98,7 @@ class SupervisionLog:
         self.restarts.append(Restart(process, tick, asked))
         self.gone.discard(process)
 
-    def report(self, _sup=None) -> SupervisionReport:
-        import signal
-
+    def report(self) -> SupervisionReport:
         return SupervisionReport(
             deaths=tuple(self.deaths),
             restarts=tuple(self.restarts),

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from dcmg.cli import main
-from dcmg.runtime.launcher import run_microgrid
+from dcmg.runtime.launcher import RunFailed, run_microgrid
 from dcmg.runtime.run_result import RunResult, tolerance_violations
 from tests.harness import wait_for
 
@@ -45,10 +45,10 @@ def _processes_mentioning(text: str) -> list[int]:
     return pids
 
 
-def _log_holds_every_frame(run: RunResult, dropped_in_flight: int = 0) -> None:
+def _log_holds_every_frame(run: RunResult) -> None:
+    """Every frame the hub forwarded (after the faults in flight) is in the CAN log."""
     assert run.hub is not None and all(h.dropped == 0 for h in run.hub)
-    forwarded = sum(h.frames for h in run.hub) - dropped_in_flight
-    assert forwarded == sum(b.frames_in_log for b in run.buses)
+    assert {h.label: h.frames for h in run.hub} == {b.label: b.frames_in_log for b in run.buses}
 
 
 def test_a_killed_node_is_restarted_and_rejoins(gains_dir, tmp_path):
@@ -86,6 +86,20 @@ def test_a_dead_node_beyond_the_restart_policy_leaves_a_degraded_run_out_of_tole
     assert _processes_mentioning(str(tmp_path)) == []
 
 
+def test_a_killed_plant_fails_the_run_and_leaves_what_could_be_written(gains_dir, tmp_path):
+    events = '[[event]]\nt_s = 0.2\nfault = "kill"\nprocess = "plant"\n'
+    run_dir = tmp_path / "r"
+    with pytest.raises(RunFailed, match=r"(?s)plant exited with code -9.*the plant wrote no plant\.json"):
+        run_microgrid(
+            grid_spec=None, gains_dir=gains_dir, scenario=_scenario(tmp_path, 0.5, events), run_dir=run_dir
+        )
+    sup = json.loads((run_dir / "supervision.json").read_text())
+    assert sup["deaths"][0]["process"] == "plant" and sup["plant_code"] == -signal.SIGKILL
+    assert all((run_dir / f"node{i}.report.json").exists() for i in (1, 2, 3, 4))
+    assert (run_dir / "can.log").stat().st_size > 0 and (run_dir / "hub.json").exists()
+    assert _processes_mentioning(str(tmp_path)) == []
+
+
 def test_the_plant_stopped_for_two_seconds_costs_no_command(gains_dir, tmp_path):
     events = '[[event]]\nt_s = 0.2\nfault = "stop"\nprocess = "plant"\nstop_wall_s = 2.0\n'
     run = run_microgrid(
@@ -111,7 +125,7 @@ def test_five_percent_loss_of_consensus_frames_is_survived_and_counted(gains_dir
     assert rule["kind"] == "drop" and rule["matched"] == 4 * 60  # 4 nodes × 60 rounds in 0.6 s
     assert 0 < rule["acted"] < rule["matched"] / 4
     assert run.plant.missed_commands == 0 and tolerance_violations(run) == ()
-    _log_holds_every_frame(run, dropped_in_flight=rule["acted"])
+    _log_holds_every_frame(run)
     assert _processes_mentioning(str(tmp_path)) == []
 
 
@@ -132,7 +146,7 @@ def test_sigterm_to_dcmg_up_stops_every_process_and_writes_the_summary(gains_dir
     err = tmp_path / "up.err"
     with err.open("wb") as stderr:
         up = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=stderr)
-        wait_for(lambda: "running" in _text(out / "plant.log"), "the plant to start ticking", timeout_s=180)
+        wait_for(lambda: "hil 080#" in _text(out / "can.log"), "the plant to start ticking", timeout_s=180)
         up.send_signal(signal.SIGTERM)
         assert up.wait(timeout=180) == 128 + signal.SIGTERM
     summary = json.loads((out / "summary.json").read_text())

@@ -152,6 +152,7 @@ class PlantProcess:
                     got[k] = (frame.signals["Command"], bool(frame.signals["Saturated"]))
                 else:
                     self.record.late += 1
+                    self.presence.heard(k)
             elif frame.name in self.status_names:
                 self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
 
@@ -189,14 +190,9 @@ class PlantProcess:
             send_all(self.hil, frames)
             got: dict[int, tuple[float, bool]] = {}
             if cfg.mode == "lockstep":
-                begin = time.monotonic()
-                while (now := time.monotonic()) < begin + cfg.lockstep_timeout_s:
-                    if not self.presence.complete(got):
-                        self._drain(0.05, tick16, got)
-                    elif (probe := begin + self.presence.probe_s(k, got) - now) > 0:
-                        self._drain(probe, tick16, got)  # a short look for absent nodes
-                    else:
-                        break
+                end = time.monotonic() + cfg.lockstep_timeout_s
+                while not self.presence.complete(got) and time.monotonic() < end:
+                    self._drain(0.05, tick16, got)
             else:
                 deadline = t0 + (k + 1) * cfg.control_period_s / cfg.time_scale
                 while len(got) < len(self.ids) and (rest := deadline - time.monotonic()) > 0:

@@ -2,22 +2,16 @@
 
 A node that leaves a whole tick's wait (``lockstep_timeout_s``) unanswered is absent —
 dead, stopped or cut off: the plant stops waiting for it, applies its missing-command
-policy every tick, and counts the misses. Every :data:`PROBE_EVERY` ticks the plant
-looks for absent nodes for :data:`PROBE_S` (a dead node costs that much wall time per
-probe, nothing in between); a node is present again as soon as a command of it for the
-current tick arrives (a restarted node rejoins by answering the measurements). Each
-absence is kept as a span of ticks for the summary.
+policy every tick at no wall-clock cost, and counts the misses. A late command of an
+absent node (one for an earlier tick: a restarted node answering again) makes the plant
+wait for it at the next tick; it is present again once its command for the current tick
+arrives. Each absence is kept as a span of ticks for the summary.
 """
 
 from __future__ import annotations
 
 from collections.abc import Container
 from dataclasses import dataclass, field
-
-#: Ticks between two looks for absent nodes.
-PROBE_EVERY = 10
-#: How long one look waits for absent nodes' commands [s, wall clock].
-PROBE_S = 0.005
 
 
 @dataclass(frozen=True)
@@ -36,23 +30,27 @@ class Presence:
 
     node_ids: tuple[int, ...]
     absent: list[bool] = field(init=False)
+    hint: list[bool] = field(init=False)
+    """Absent, but a late command of it came: waited for at the next tick."""
     missed: list[int] = field(init=False)
     spans: list[Absence] = field(init=False, default_factory=list)
     _since: dict[int, int] = field(init=False, default_factory=dict)
+    _heard: list[bool] = field(init=False)
 
     def __post_init__(self) -> None:
         self.absent = [False] * len(self.node_ids)
+        self.hint = [False] * len(self.node_ids)
+        self._heard = [False] * len(self.node_ids)
         self.missed = [0] * len(self.node_ids)
 
     def complete(self, got: Container[int]) -> bool:
         """Every node the plant still waits for has answered."""
-        return all(k in got or gone for k, gone in enumerate(self.absent))
+        return all(k in got or (gone and not self.hint[k]) for k, gone in enumerate(self.absent))
 
-    def probe_s(self, tick: int, got: Container[int]) -> float:
-        """How long tick ``tick`` looks for absent nodes that have not answered [s]."""
-        if tick % PROBE_EVERY or all(k in got or not gone for k, gone in enumerate(self.absent)):
-            return 0.0
-        return PROBE_S
+    def heard(self, k: int) -> None:
+        """A command of node column ``k`` arrived for an earlier tick: if it is absent, wait for it
+        again from the next tick on (it stays absent should it not answer in time)."""
+        self._heard[k] = self.absent[k]
 
     def update(self, tick: int, got: Container[int]) -> None:
         """After tick ``tick``'s wait: who answered (column indices in ``got``)."""
@@ -63,6 +61,7 @@ class Presence:
                     self.absent[k] = False
                 continue
             self.missed[k] += 1
+            self.hint[k], self._heard[k] = self._heard[k], False
             if not self.absent[k]:
                 self.absent[k] = True
                 self._since[k] = tick

@@ -19,11 +19,15 @@ from dcmg.runtime.supervision import InjectionDone
 
 
 class TickWatch(can.Listener):
-    """Counts PlantSync frames; keeps the recent frames replays will need."""
+    """Counts PlantSync frames and each node's status frames; keeps the recent frames
+    replays will need."""
 
-    def __init__(self, sync_id: int, injections: tuple[Injection, ...]) -> None:
+    def __init__(self, sync_id: int, injections: tuple[Injection, ...], status_ids: dict[int, int]) -> None:
         self.sync_id = sync_id
         self.tick = -1
+        self.status_ids = status_ids
+        """Frame id → node id of the nodes' status frames."""
+        self.statuses: dict[int, int] = dict.fromkeys(status_ids.values(), 0)
         self.kept: dict[int, deque] = {}
         for inj in injections:
             if inj.kind == "replay":
@@ -34,6 +38,8 @@ class TickWatch(can.Listener):
         arb = msg.arbitration_id
         if arb == self.sync_id:
             self.tick += 1
+        elif arb in self.status_ids:
+            self.statuses[self.status_ids[arb]] += 1
         kept = self.kept.get(arb)
         if kept is not None:
             kept.append(msg)

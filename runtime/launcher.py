@@ -58,6 +58,8 @@ class RunInterrupted(Exception):
 
 
 PR_SET_PDEATHSIG = 1
+#: Lockstep: the longest the plant is held while a restarted node boots [s, wall clock].
+BOOT_HOLD_S = 60.0
 #: How long the logger may take to read the frames still queued for it at the end [s].
 SYNC_WAIT_S = 60.0
 _LIBC = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
@@ -135,6 +137,9 @@ class Supervisor:
     argv: dict[str, list[str]] = field(default_factory=dict)
     stopped: dict[str, float] = field(default_factory=dict)
     """Process → monotonic time [s] at which it is to be continued."""
+    booting: dict[str, int] = field(default_factory=dict)
+    """Restarted node → status frames seen of it before the restart."""
+    stopped_for_boot: bool = False
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
         log = open(self.run_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
@@ -367,7 +372,9 @@ def _launch(
             log_buses = [buses.open(ch, lossless=True) for ch in buses.channels()]
         if plan.recording_id:
             folder.rrd_parts.mkdir(exist_ok=True)
-        watch = TickWatch(Wire().frame_id("PlantSync"), plan.faults.injections)
+        wire = Wire()
+        status_ids = {wire.frame_id(wire.dg_message("Status", i)): i for i in plan.grid.dg_ids}
+        watch = TickWatch(wire.frame_id("PlantSync"), plan.faults.injections, status_ids)
         logger = can.Logger(str(folder.can_log))
         notifier = can.Notifier(log_buses, [logger, watch], timeout=0.05)
         if on_buses is not None:
@@ -443,7 +450,7 @@ def _supervise(
         time.sleep(0.05)  # polling the children's exit status, not synchronising with them
         tick = watch.tick
         while actions and actions[0].tick <= tick:
-            _act(sup, actions.pop(0), tick, log)
+            _act(sup, plan, watch, actions.pop(0), log)
         injector.due(tick, log)
         sup.resume_due()
         for name, code in sup.dead(except_={"plant", *log.gone}):
@@ -451,17 +458,41 @@ def _supervise(
                 raise RunFailed(f"the loopback hub exited with code {code} during the run:\n{sup.tail(name)}")
             log.death(name, code, tick)
             if log.may_restart(name):
-                sup.restart(name)
+                _restart(sup, plan, watch, name)
                 log.restarted(name, tick)
+        _release_after_boot(sup, watch)
     log.plant_code = plant.returncode
     if plant.returncode not in (0, None) and log.interrupted is None:
         log.death("plant", plant.returncode, watch.tick, asked=any(a.process == "plant" for a in log.actions))
         log.problems.append(f"plant exited with code {plant.returncode}:\n{sup.tail('plant')}")
 
 
-def _act(sup: Supervisor, action: ProcessAction, tick: int, log: SupervisionLog) -> None:
-    """Execute one process fault now (simulated tick ``tick``)."""
-    name = action.process
+def _restart(sup: Supervisor, plan: RunPlan, watch: TickWatch, name: str) -> None:
+    """Start node ``name`` again. In lockstep the plant is held (SIGSTOP) until the new
+    process's first status frame, at most :data:`BOOT_HOLD_S`: a reboot takes the host's
+    wall time, not simulated time, and the simulated world waits for it."""
+    if plan.mode == "lockstep" and sup.procs["plant"].poll() is None:
+        sup.pause("plant", BOOT_HOLD_S)
+        sup.stopped_for_boot = True
+        sup.booting[name] = watch.statuses[int(name.removeprefix("node"))]
+    sup.restart(name)
+
+
+def _release_after_boot(sup: Supervisor, watch: TickWatch) -> None:
+    """Continue the plant once every restarted node has sent a status frame."""
+    for name, seen in list(sup.booting.items()):
+        if watch.statuses[int(name.removeprefix("node"))] > seen:
+            del sup.booting[name]
+    if not sup.booting and "plant" in sup.stopped and sup.stopped_for_boot:
+        sup.stopped["plant"] = time.monotonic()
+        sup.stopped_for_boot = False
+
+
+def _act(
+    sup: Supervisor, plan: RunPlan, watch: TickWatch, action: ProcessAction, log: SupervisionLog
+) -> None:
+    """Execute one process fault now."""
+    name, tick = action.process, watch.tick
     if action.kind == "stop":
         sup.pause(name, action.stop_wall_s)
     elif action.kind == "kill":
@@ -470,7 +501,7 @@ def _act(sup: Supervisor, action: ProcessAction, tick: int, log: SupervisionLog)
         sup.signal(name, signal.SIGKILL)
         sup.procs[name].wait()
         log.death(name, sup.procs[name].returncode, tick, asked=True)
-        sup.restart(name)
+        _restart(sup, plan, watch, name)
         log.restarted(name, tick, asked=True)
     log.actions.append(ActionDone(action.kind, name, action.tick, tick, action.stop_wall_s))
 

@@ -91,13 +91,16 @@ def run(args: argparse.Namespace) -> int:
     from dcmg.simulation.metrics import compute_metrics, metrics_table
     from dcmg.simulation.plots import run_figure
 
-    if not 0 <= args.restart_nodes <= MAX_RESTARTS:
-        raise DcmgError(f"--restart-nodes: expected 0 … {MAX_RESTARTS}, found {args.restart_nodes}")
-    if not 0.0 <= args.max_missed_pct <= 100.0:  # also refuses NaN
-        raise DcmgError(f"--max-missed-pct: expected 0 … 100, found {args.max_missed_pct}")
+    # callers that build their own namespace (dcmg demo) get the options' defaults
+    restart_nodes = getattr(args, "restart_nodes", 0)
+    max_missed_pct = getattr(args, "max_missed_pct", 1.0)
+    if not 0 <= restart_nodes <= MAX_RESTARTS:
+        raise DcmgError(f"--restart-nodes: expected 0 … {MAX_RESTARTS}, found {restart_nodes}")
+    if not 0.0 <= max_missed_pct <= 100.0:  # also refuses NaN
+        raise DcmgError(f"--max-missed-pct: expected 0 … 100, found {max_missed_pct}")
     grid = resolve_grid(args.grid)
     result = run_microgrid(
-        restart_nodes=args.restart_nodes,
+        restart_nodes=restart_nodes,
         recording_id=f"{grid.name}-{load_scenario(args.scenario).name}-{uuid.uuid4().hex[:8]}",
         grid_spec=args.grid,
         gains_dir=Path(args.gains),
@@ -116,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         rerun = Path(sys.executable).with_name("rerun")
         subprocess.Popen([str(rerun), str(folder.run_rrd), str(folder.run_rrd.with_suffix(".rbl"))])
     title = f"{result.scenario.name} over CAN ({args.mode})"
-    violations = tolerance_violations(result, Tolerances(max_missed_share=args.max_missed_pct / 100))
+    violations = tolerance_violations(result, Tolerances(max_missed_share=max_missed_pct / 100))
     summary = summary_data(result, metrics, args.mode) | {"tolerance_violations": list(violations)}
     write_atomic(folder.path / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     write_atomic(folder.path / "metrics.md", metrics_table(metrics, title).encode())

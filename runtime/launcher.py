@@ -307,19 +307,7 @@ def run_microgrid(
     full = load_scenario(scenario, grid)
     run_scenario = full.truncated(duration_s) if duration_s is not None else full
     faults = fault_plan(run_scenario, Wire(), period_s, grid.dg_ids)
-    sock_dir = None
-    if buses is None:
-        buses, sock_dir = default_loopback()
-    elif not buses.channels():
-        raise RunFailed(
-            f"python-can interface {buses.interface!r}: expected a microgrid bus channel "
-            "(--channel, e.g. vcan1), found none"
-        )
-    if faults.bus_rules and buses.interface != "dcmg-loopback":
-        raise RunFailed(
-            f"scenario {full.name!r}: faults on frames in flight ({faults.bus_rules[0].label}) need the "
-            f"loopback hub; found python-can interface {buses.interface!r}"
-        )
+    buses, sock_dir = _buses_for(buses, faults, full.name)
     folder = RunFolder(run_dir)
     if secret_file is not None:
         installation_secret(str(secret_file))  # a bad secret fails before any process starts
@@ -394,6 +382,30 @@ def _launch(
         for s, h in previous.items():
             signal.signal(s, h)
     return log.report()
+
+
+def _buses_for(buses: BusSetup | None, faults: FaultPlan, scenario: str) -> tuple[BusSetup, Path | None]:
+    """The run's buses (a fresh loopback pair when none is given) and the loopback's folder.
+
+    Raises
+    ------
+    RunFailed
+        No microgrid channel, or faults in flight without the loopback hub.
+    """
+    sock_dir = None
+    if buses is None:
+        buses, sock_dir = default_loopback()
+    elif not buses.channels():
+        raise RunFailed(
+            f"python-can interface {buses.interface!r}: expected a microgrid bus channel "
+            "(--channel, e.g. vcan1), found none"
+        )
+    if faults.bus_rules and buses.interface != "dcmg-loopback":
+        raise RunFailed(
+            f"scenario {scenario!r}: faults on frames in flight ({faults.bus_rules[0].label}) need the "
+            f"loopback hub; found python-can interface {buses.interface!r}"
+        )
+    return buses, sock_dir
 
 
 def _early(supervision: SupervisionReport) -> str:

@@ -86,6 +86,10 @@ class CommandLatch:
         """Every DG's command of the open tick is in."""
         return all(c is not None for c in self._on_time)
 
+    def answered(self) -> set[int]:
+        """DG indices whose command of the open tick is in."""
+        return {k for k, c in enumerate(self._on_time) if c is not None}
+
     def offer(self, k: int, tick16: int, command_V: float, saturated: bool, arrived_s: float) -> str:
         """Take DG ``k``'s command for 16-bit tick ``tick16``; returns how it was counted."""
         if tick16 == self.tick % TICK_MOD:
@@ -159,13 +163,15 @@ class Pacer:
 
 
 def run_lockstep(plant: PlantProcess, ticks: int) -> CommandLatch:
-    """Every tick waits for every command of that tick (up to the lockstep timeout)."""
+    """Every tick waits for every command of that tick (up to the lockstep timeout) from
+    every node still present (:mod:`dcmg.runtime.presence`: a dead node costs one timeout)."""
     latch = CommandLatch(len(plant.ids))
     for k in range(ticks):
         latch.open(k, plant.send_tick(k))
         end = time.monotonic() + plant.config.lockstep_timeout_s
-        while not latch.complete and time.monotonic() < end:
+        while not plant.presence.complete(latch.answered()) and time.monotonic() < end:
             plant.drain(DRAIN_POLL_S, latch)
+        plant.presence.update(k, latch.answered())
         plant.end_tick(latch.close())
     return latch
 
@@ -180,5 +186,6 @@ def run_realtime(plant: PlantProcess, ticks: int) -> tuple[CommandLatch, int]:
         skipped += pacer.align(k)
         latch.open(k, plant.send_tick(k))
         pacer.wait_until(pacer.start_s(k + 1), lambda timeout: plant.drain(timeout, latch))
+        plant.presence.update(k, latch.answered())
         plant.end_tick(latch.close())
     return latch, skipped

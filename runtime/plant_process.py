@@ -26,6 +26,7 @@ from dcmg.physics.model import grid_arrays
 from dcmg.physics.operating_point import solve_operating_point
 from dcmg.physics.scenario import Scenario
 from dcmg.runtime import pacing
+from dcmg.runtime.presence import Presence
 
 
 @dataclass(frozen=True)
@@ -131,6 +132,7 @@ class PlantProcess:
         self.record = PlantRecord()
         self.node_states: dict[int, int] = {}
         self.last_cmd = u_S.copy()
+        self.presence = Presence(tuple(self.ids))
         self._buses = [hil] if hil is net else [hil, net]
         self._configure_acceptance()
 
@@ -161,7 +163,11 @@ class PlantProcess:
             if k is not None:
                 if latch is not None:
                     s = frame.signals
-                    latch.offer(k, int(s["Tick"]), s["Command"], bool(s["Saturated"]), time.perf_counter())
+                    kind = latch.offer(
+                        k, int(s["Tick"]), s["Command"], bool(s["Saturated"]), time.perf_counter()
+                    )
+                    if kind in ("late", "stale"):  # an absent node answering again
+                        self.presence.heard(k)
             elif frame.name in self.status_names:
                 self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
 

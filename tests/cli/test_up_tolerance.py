@@ -1,23 +1,22 @@
-"""`dcmg up --max-missed`: a run whose missed plus late commands exceed the share exits 1."""
+"""`dcmg up --max-missed-pct`: a run whose missed commands exceed the share is out of tolerance."""
 
 from __future__ import annotations
 
 from types import SimpleNamespace
 
-from dcmg.cli.up import _tolerance
-from dcmg.runtime.run_result import PlantReport
+from dcmg.runtime.run_result import PlantReport, Tolerances, tolerance_violations
 
 
 def _result(missed: int, late: int):
     plant = PlantReport(ticks=1000, wall_s=1.0, missed_commands=missed, late_commands=late)
-    return SimpleNamespace(plant=plant, grid=SimpleNamespace(n_dg=4))
+    return SimpleNamespace(plant=plant, grid=SimpleNamespace(n_dg=4), nodes=(), supervision=None)
 
 
-def test_misses_above_the_tolerance_exit_1(capsys):
-    assert _tolerance(_result(3, 2), 0.001) == 1  # 5 of 4000 = 0.125 %
-    assert "0.125 % of 4000, above the tolerance of 0.1 %" in capsys.readouterr().out
+def test_misses_above_the_tolerance_are_named():
+    (line,) = tolerance_violations(_result(5, 2), Tolerances(max_missed_share=0.001))
+    assert line == "5 of 4000 commands missed (0.12 %); expected at most 0.1 %"
 
 
-def test_misses_within_the_tolerance_or_without_one_exit_0():
-    assert _tolerance(_result(2, 2), 0.001) == 0
-    assert _tolerance(_result(400, 0), None) == 0
+def test_misses_within_the_tolerance_pass_and_late_commands_are_not_misses():
+    assert tolerance_violations(_result(4, 400), Tolerances(max_missed_share=0.001)) == ()
+    assert _result(4, 400).plant.deadline_misses == 404

@@ -11,6 +11,7 @@ import can
 
 from dcmg.atomic import write_atomic
 from dcmg.cli.secret import add_secret_option
+from dcmg.contract.secoc import INSECURE_HELP, frame_secret
 from dcmg.contract.secrets import installation_secret
 from dcmg.contract.uds import deployment_secret
 from dcmg.contract.wire import Wire
@@ -74,6 +75,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--uds-secret", help="deployment passphrase for UDS security access (default: DCMG_UDS_SECRET)"
     )
     add_secret_option(parser)
+    parser.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
     parser.add_argument(
         "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
     )
@@ -129,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         node_id=args.id,
         mode=args.mode,
         uds_secret=deployment_secret(args.uds_secret),
-        secret=installation_secret(args.secret_file),
+        secret=frame_secret(installation_secret(args.secret_file), args.insecure, f"node {args.id}"),
     )
     node = Node(config, wire, hil, net, clock, store, telemetry)
     stopping = False

@@ -16,6 +16,7 @@ from dcmg.cli.grid import GRID_HELP
 from dcmg.cli.node import add_bus_options, open_buses
 from dcmg.cli.secret import add_secret_option
 from dcmg.cli.simulate import SCENARIO_HELP
+from dcmg.contract.secoc import INSECURE_HELP, frame_secret
 from dcmg.contract.secrets import installation_secret
 from dcmg.contract.wire import Wire
 from dcmg.physics.grid import resolve_grid
@@ -48,6 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default="out/run", help="folder for plant_trace.npz and plant.json")
     parser.add_argument("--rrd", help="write this process's rerun recording here")
     add_secret_option(parser)
+    parser.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
     parser.add_argument(
         "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
     )
@@ -96,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         mode=args.mode,
         time_scale=args.time_scale,
         missing_policy=args.missing,
-        secret=installation_secret(args.secret_file),
+        secret=frame_secret(installation_secret(args.secret_file), args.insecure, "plant"),
     )
     hil, net = open_buses(args)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
@@ -119,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": record.wall_s,
         "missed_commands": record.missed,
         "late_commands": record.late,
+        "refused_frames": record.refused,
     }
     write_atomic(out / "plant.json", (json.dumps(info, indent=2) + "\n").encode())
     print(

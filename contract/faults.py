@@ -2,10 +2,14 @@
 
 Each flag has a cause and a remedy (:data:`FAULT_INFO`). Fatal faults put the node in the
 Fault state with the safe command; the others are reported and the node keeps running.
+Flags in :data:`HEALING` heal as diagnostic trouble codes do: a debounce before they are
+set, an ageing time after which they clear (:class:`FaultMemory`).
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, field
 from enum import IntFlag
 
 
@@ -86,3 +90,54 @@ FATAL = (
 )
 
 FAULT_SIGNALS = tuple(f"Fault{FAULT_INFO[f][0]}" for f in Fault if f != Fault.NONE)
+
+
+@dataclass(frozen=True)
+class Healing:
+    """DTC-style handling of one flag: debounce on the way in, ageing on the way out."""
+
+    confirm_after: int
+    """Failed checks in a row before the flag is set (counter-based debounce)."""
+    age_s: float
+    """The flag clears this long after its last failed check [s, node time]; ``inf``: only a
+    passed check clears it."""
+
+
+#: How each healing flag is set and cleared; the other flags follow their check each tick.
+HEALING: dict[Fault, Healing] = {
+    Fault.FOREIGN_GRID: Healing(confirm_after=2, age_s=math.inf),
+    Fault.MEAS_REJECTED: Healing(confirm_after=1, age_s=1.0),
+    Fault.NEIGHBOUR_REJECTED: Healing(confirm_after=1, age_s=1.0),
+    Fault.DEADLINE_MISSED: Healing(confirm_after=1, age_s=1.0),
+}
+
+
+@dataclass
+class FaultMemory:
+    """Debounce counters and the time of the last failed check, per healing flag."""
+
+    in_row: dict[Fault, int] = field(default_factory=dict)
+    last_failed_s: dict[Fault, float] = field(default_factory=dict)
+
+    def failed(self, flag: Fault, now_s: float) -> bool:
+        """One failed check of ``flag`` at ``now_s``; True once the flag is confirmed."""
+        self.in_row[flag] = self.in_row.get(flag, 0) + 1
+        self.last_failed_s[flag] = now_s
+        return self.in_row[flag] >= HEALING[flag].confirm_after
+
+    def passed(self, flag: Fault) -> None:
+        """One passed check of ``flag``: the debounce starts again."""
+        self.in_row[flag] = 0
+
+    def aged(self, active: Fault, now_s: float) -> Fault:
+        """The flags of ``active`` whose ageing time has passed since their last failed check
+        (a flag set elsewhere, without a failed check here, starts ageing now)."""
+        out = Fault.NONE
+        for flag, rule in HEALING.items():
+            if not active & flag:
+                continue
+            since = self.last_failed_s.setdefault(flag, now_s)
+            if now_s - since > rule.age_s:
+                out |= flag
+                del self.last_failed_s[flag]
+        return out

@@ -4,6 +4,10 @@ The DBC (``dbc/microgrid.dbc``) is loaded once with ``strict=True``. Decoding do
 check ranges, so :meth:`Wire.decode` validates every decoded value against the signal's
 minimum and maximum and refuses the whole frame if one is out of range; refusals and
 unknown frame IDs are counted in :class:`RejectCounters`, never silently used.
+
+Authentication (the ``Mac`` signal) is :mod:`dcmg.contract.secoc`'s business: this codec
+encodes a frame without a MAC as MAC 0, which every keyed receiver rejects, and takes the
+freshness signals (``Tick``, ``Seq``, ``Freshness``) as the low bits of the value given.
 """
 
 from __future__ import annotations
@@ -21,6 +25,10 @@ from cantools.database.can import Database, Message
 from dcmg.dbc import dbc_path
 from dcmg.errors import DcmgError
 
+FRESHNESS_SIGNALS = ("Tick", "Seq", "Freshness")
+"""Signals that carry the low bits of a frame's freshness value (a counter that wraps)."""
+MAC_SIGNAL = "Mac"
+
 
 class WireError(DcmgError, ValueError):
     """A frame could not be encoded (unknown message or signal, or a value out of range)."""
@@ -33,6 +41,9 @@ class Frame:
     name: str
     signals: dict[str, float]
     timestamp: float
+    freshness: int | None = None
+    """The full freshness value the frame was authenticated with (:mod:`dcmg.contract.secoc`);
+    None for frames that carry none or have not been verified."""
 
 
 @dataclass
@@ -93,10 +104,21 @@ class Wire:
         """
         msg = self.message(name)
         try:
-            data = msg.encode(signals, scaling=True, strict=True)
+            data = msg.encode(self._complete(msg, signals), scaling=True, strict=True)
         except (cantools.database.EncodeError, KeyError, ValueError) as exc:
             raise WireError(f"cannot encode {name}: {exc}") from exc
         return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, timestamp=timestamp)
+
+    @staticmethod
+    def _complete(msg: Message, signals: dict[str, Any]) -> dict[str, Any]:
+        """``signals`` with the MAC defaulted to 0 and freshness values cut to their low bits."""
+        out = dict(signals)
+        for sig in msg.signals:
+            if sig.name == MAC_SIGNAL:
+                out.setdefault(MAC_SIGNAL, 0)
+            elif sig.name in FRESHNESS_SIGNALS and _is_count(out.get(sig.name)):
+                out[sig.name] = int(out[sig.name]) % (1 << sig.length)
+        return out
 
     def decode(self, raw: can.Message) -> Frame | None:
         """Decode and range-check a frame; ``None`` (and a count) for unknown IDs and rejects.
@@ -124,6 +146,11 @@ class Wire:
                 self.rejects.out_of_range[msg.name] += 1
                 return None
         return Frame(name=msg.name, signals={k: float(v) for k, v in values.items()}, timestamp=raw.timestamp)
+
+
+def _is_count(value: Any) -> bool:
+    """True for a non-negative whole number (a freshness value), as int or float."""
+    return isinstance(value, int | float) and value >= 0 and float(value).is_integer()
 
 
 @lru_cache(maxsize=4)

@@ -9,7 +9,14 @@ arbitration), from the lockstep sync down to diagnostics:
     0x181…0x190  DGn_Command      node → plant, every control period (HIL bus)
     0x201…0x210  DGn_Consensus    node → peers, every consensus period (microgrid bus)
     0x301…0x310  DGn_Status       node heartbeat (microgrid bus)
+    0x381…0x390  DGn_StatusAuth   freshness and MAC of the node's last status frame
     0x400        PlantStatus      simulated time and grid identity
+    0x401        PlantStatusAuth  freshness and MAC of the last PlantStatus
+
+Every safety-relevant frame carries a truncated AES-CMAC (signal ``Mac``) over its ID, its
+payload and a freshness value whose low bits travel in ``Tick``, ``Seq`` or ``Freshness``
+(:mod:`dcmg.contract.secoc`). Status and PlantStatus use all 8 bytes, so their MAC follows
+in a separate authenticator frame (``…Auth``), as SecOC's secured-PDU collection does.
     0x601…0x610  DGn_DiagRequest  tester → node, ISO-TP (gain transfer, UDS)
     0x681…0x690  DGn_DiagResponse node → tester, ISO-TP
 """
@@ -101,6 +108,21 @@ class Template:
 
 _FLAG = {"minimum": 0, "maximum": 1, "unit": "flag"}
 _TICK16 = {"minimum": 0, "maximum": 65535, "unit": "tick"}
+_MAC24 = Sig(
+    "Mac",
+    40,
+    24,
+    minimum=0,
+    maximum=2**24 - 1,
+    unit="raw",
+    comment="AES-CMAC over id, payload and the full freshness value, truncated to 24 bits",
+)
+_AUTH = (
+    Sig("Freshness", 0, 16, minimum=0, maximum=65535, unit="ms",
+        comment="low 16 bits of the sender's freshness value (milliseconds of wall time, strictly increasing)"),
+    Sig("Mac", 16, 24, minimum=0, maximum=2**24 - 1, unit="raw",
+        comment="AES-CMAC over the authenticated frame's id and payload and the full freshness value, truncated to 24 bits"),
+)  # fmt: skip
 _ISOTP = (
     Sig("IsoTpFrame", 0, 64, minimum=0, maximum=2**64 - 1, unit="raw", comment="raw ISO-TP frame bytes"),
 )
@@ -108,38 +130,45 @@ _ISOTP = (
 #: The per-DG messages, in arbitration order.
 DG_TEMPLATES = (
     Template(
-        "Measurement", 0x100, 6, "Plant", ("me",), 1,
+        "Measurement", 0x100, 8, "Plant", ("me",), 1,
         "Plant → {me}: PCC voltage and converter current sampled at the tick (HIL I/O bus).",
         (
             Sig("Voltage", 0, 16, scale=0.001, minimum=0, maximum=65.0, unit="V",
                 comment="PCC voltage V_i; 1 mV resolution, valid 0 to 65 V"),
             Sig("Current", 16, 16, signed=True, scale=0.002, minimum=-60.0, maximum=60.0, unit="A",
                 comment="converter current I_t,i; 2 mA resolution, valid ±60 A"),
-            Sig("Tick", 32, 16, **_TICK16, comment="control tick the sample belongs to (wraps)"),
+            Sig("Tick", 32, 8, minimum=0, maximum=255, unit="tick",
+                comment="low 8 bits of the control tick the sample belongs to (the freshness value)"),
+            _MAC24,
         ),
     ),
     Template(
-        "Command", 0x180, 5, "me", ("Plant",), 1,
+        "Command", 0x180, 8, "me", ("Plant",), 1,
         "{me} → Plant: VSC voltage command for the tick of the measurement it answers (HIL I/O bus).",
         (
             Sig("Command", 0, 16, scale=0.001, minimum=0, maximum=65.0, unit="V",
                 comment="VSC command after the node's limits; 1 mV resolution, valid 0 to 65 V"),
-            Sig("Tick", 16, 16, **_TICK16, comment="tick of the measurement this command answers"),
+            Sig("Tick", 16, 16, **_TICK16,
+                comment="low 16 bits of the tick of the measurement this command answers (the freshness value)"),
             Sig("Saturated", 32, 1, **_FLAG, comment="1: the unlimited command was outside the VSC limits"),
             Sig("Safe", 33, 1, **_FLAG, comment="1: safe command (node in fault)"),
+            _MAC24,
         ),
     ),
     Template(
-        "Consensus", 0x200, 3, "me", ("peers",), 10,
+        "Consensus", 0x200, 5, "me", ("peers",), 10,
         "{me} → peers: per-unit converter current for consensus (microgrid bus, every consensus period).",
         (
             Sig("PerUnitCurrent", 0, 16, signed=True, scale=1 / 16384, minimum=-1.5, maximum=1.5, unit="pu",
                 comment="I_t,i / P_n,i; 6.1e-5 pu resolution, valid ±1.5 pu"),
-            Sig("Seq", 16, 8, minimum=0, maximum=255, unit="count", comment="sequence counter (wraps)"),
+            Sig("Seq", 16, 4, minimum=0, maximum=15, unit="round",
+                comment="low 4 bits of the consensus round (the freshness value)"),
+            Sig("Mac", 20, 20, minimum=0, maximum=2**20 - 1, unit="raw",
+                comment="AES-CMAC over id, payload and the full round number, truncated to 20 bits"),
         ),
     ),
     Template(
-        "Status", 0x300, 8, "me", ("Plant", "Tester"), 100,
+        "Status", 0x300, 8, "me", ("Plant", "Tester"), 200,
         "{me} heartbeat: state, fault flags, saturation and the active gain set (microgrid bus).",
         (
             Sig("State", 0, 4, minimum=0, maximum=max(STATES), unit="enum", comment="node state machine",
@@ -152,6 +181,11 @@ DG_TEMPLATES = (
             Sig("GainChecksum", 32, 32, minimum=0, maximum=2**32 - 1, unit="hash",
                 comment="first 32 bits of the active gain set's SHA-256"),
         ),
+    ),
+    Template(
+        "StatusAuth", 0x380, 5, "me", ("Plant", "Tester"), 200,
+        "{me} → all: authenticator of {me}'s status frame sent just before (freshness and MAC).",
+        _AUTH,
     ),
     Template(
         "DiagRequest", 0x600, 8, "Tester", ("me",), 0,
@@ -168,12 +202,13 @@ DG_TEMPLATES = (
 #: The plant's broadcast messages: (frame id, name, length, cycle time [ms], comment, signals).
 PLANT_MESSAGES = (
     (
-        0x080, "PlantSync", 5, 1,
-        "Plant → all nodes: start of a control tick; highest priority (HIL I/O bus).",
+        0x080, "PlantSync", 8, 1,
+        "Plant → all nodes: start of a control tick; its full Tick is the freshness value; highest priority (HIL I/O bus).",
         (
             Sig("Tick", 0, 32, minimum=0, maximum=2**32 - 1, unit="tick", comment="control tick number"),
             Sig("Mode", 32, 2, minimum=0, maximum=1, unit="enum", comment="timing mode", choices=MODES),
             Sig("Running", 34, 1, **_FLAG, comment="1: the scenario is running"),
+            _MAC24,
         ),
     ),
     (
@@ -185,6 +220,11 @@ PLANT_MESSAGES = (
             Sig("GridHash", 32, 32, minimum=0, maximum=2**32 - 1, unit="hash",
                 comment="first 32 bits of the grid hash (nodes refuse gains for another grid)"),
         ),
+    ),
+    (
+        0x401, "PlantStatusAuth", 5, 100,
+        "Plant → all: authenticator of the PlantStatus frame sent just before (freshness and MAC).",
+        _AUTH,
     ),
 )  # fmt: skip
 

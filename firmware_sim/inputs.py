@@ -1,5 +1,8 @@
 """The node's inputs with their age: the latest measurement, the plant's tick count, and the
-consensus values by sender and by round."""
+consensus values by sender and by round.
+
+Ticks and rounds here are full values: the wire carries only their low bits, and
+:mod:`dcmg.contract.secoc` rebuilds them when it authenticates the frame."""
 
 from __future__ import annotations
 
@@ -17,33 +20,40 @@ class Received:
 @dataclass(frozen=True)
 class Measurement:
     """The latest sample of the node's PCC: voltage [V], converter current [A], the plant's
-    16-bit tick it belongs to, and when it was received [s, node time]."""
+    tick it belongs to, and when it was received [s, node time]."""
 
     V_V: float
     I_A: float
-    tick16: int
+    tick: int
     received_s: float
 
 
 @dataclass
 class PlantTick:
-    """The plant's tick number, unwrapped from the 16-bit ``Tick`` signal."""
+    """The plant's tick number: of the latest authenticated measurement, or of PlantSync
+    (which carries it in full) if that is newer."""
 
     value: int = 0
-    _last16: int | None = None
+    synced: int = 0
 
-    def update(self, tick16: int) -> int:
-        if self._last16 is None:
-            self.value = tick16
-        else:
-            self.value += (tick16 - self._last16) % 65536
-        self._last16 = tick16
+    def update(self, tick: int) -> int:
+        self.value = tick
         return self.value
+
+    def sync(self, tick: int) -> None:
+        self.synced = max(self.synced, tick)
+
+    @property
+    def reference(self) -> int:
+        """The tick the next measurement should carry, as well as this node knows it."""
+        return max(self.value, self.synced)
 
 
 ROUNDS_KEPT = 4
 """Consensus rounds kept per sender (older ones are dropped): enough for the frames of the
 previous round that arrive after the next one."""
+SEQ_MODULO = 16
+"""The consensus frame's Seq is the round number modulo this (its low 4 bits)."""
 
 
 @dataclass
@@ -63,7 +73,7 @@ class ConsensusInbox:
     def remember(self, sender: int, seq: int, inp: Received) -> None:
         rounds = self.rounds.setdefault(sender, {})
         rounds[seq] = inp
-        for old in [q for q in rounds if (seq - q) % 256 > ROUNDS_KEPT]:
+        for old in [q for q in rounds if (seq - q) % SEQ_MODULO > ROUNDS_KEPT]:
             del rounds[old]
 
     def round(self, seq: int) -> dict[int, Received]:

@@ -16,16 +16,18 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
-from dcmg.contract.faults import FAULT_INFO, Fault
+from dcmg.contract.faults import FAULT_INFO, HEALING, Fault, FaultMemory
 from dcmg.contract.gainfile import GainSet, short_checksum
 from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, bumpless_state, safe_command, step
 from dcmg.firmware_sim.gain_store import LoadResult, grid_matches
-from dcmg.firmware_sim.inputs import ConsensusInbox, Measurement, PlantTick, Received
+from dcmg.firmware_sim.inputs import SEQ_MODULO, ConsensusInbox, Measurement, PlantTick, Received
 from dcmg.firmware_sim.state_machine import GAIN_FAULTS, Action, next_state, transition_actions
 
 Bus = Literal["hil", "net"]
+_AGEING = Fault(sum(f for f, rule in HEALING.items() if rule.age_s != float("inf")))
+"""The flags that clear by ageing."""
 Telemetry = Callable[[int, dict], None]
 EPS_S = 1e-12
 """Slack of every time comparison [s], so a timeout of exactly n periods is not missed by
@@ -44,6 +46,12 @@ class NodeCounters:
     meas_rejected: int = 0
     consensus_rejected: int = 0
     deadline_misses: int = 0
+    mac_rejected: int = 0
+    """Frames whose MAC did not verify (spoofed, corrupted, or replayed from another time)."""
+    replay_rejected: int = 0
+    """Authentic frames not newer than the last one accepted (replays, duplicates)."""
+    wire_rejected: int = 0
+    """Frames of this node's inputs with a wrong DLC, out-of-range values or unknown ids."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,8 @@ class Outgoing:
     bus: Bus
     name: str
     signals: dict
+    freshness: int | None = None
+    """The full freshness value (tick, round) whose low bits the frame carries."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +103,9 @@ class NodeLogic:
     plant_running: bool = True
     stopping: bool = False
     last_status_s: float = -1e9
+    fault_memory: FaultMemory = field(default_factory=FaultMemory)
+    last_round: int = -1
+    """The last consensus round this node published."""
 
     # --- gains ---------------------------------------------------------------------------
     @property
@@ -151,26 +164,38 @@ class NodeLogic:
         self.update_state(now_s)
 
     # --- inputs --------------------------------------------------------------------------
-    def on_measurement(self, V_V: float, I_A: float, tick16: int, now_s: float) -> None:
-        self.meas = Measurement(V_V, I_A, tick16, now_s)
+    def on_measurement(self, V_V: float, I_A: float, tick: int, now_s: float) -> None:
+        self.meas = Measurement(V_V, I_A, tick, now_s)
 
-    def on_consensus(self, sender: int, value: float, seq: int, now_s: float) -> None:
+    def on_consensus(self, sender: int, value: float, round_: int, now_s: float) -> None:
         if sender in self.listen_ids:
-            self.inbox.heard(sender, seq, Received(value, now_s))
+            self.inbox.heard(sender, round_ % SEQ_MODULO, Received(value, now_s))
 
-    def on_plant_status(self, grid_hash32: int) -> None:
+    def on_plant_status(self, grid_hash32: int, now_s: float) -> None:
+        """An authenticated grid announcement: ForeignGrid is confirmed after a debounce and
+        clears as soon as the plant announces this node's grid again."""
         self.announced_grid = grid_hash32
+        if self.gains is None or grid_matches(self.gains, grid_hash32):
+            self.fault_memory.passed(Fault.FOREIGN_GRID)
+            self.faults &= ~Fault.FOREIGN_GRID
+        elif self.fault_memory.failed(Fault.FOREIGN_GRID, now_s):
+            self.faults |= Fault.FOREIGN_GRID
+
+    def current_round(self) -> int | None:
+        """The consensus round of the plant's tick (the reference for neighbours' rounds)."""
+        return self.plant_tick.reference // self.gains.timing.consensus_ticks if self.gains else None
 
     def on_plant_sync(self, running: bool) -> None:
         self.plant_running = running
 
-    def on_rejected(self, fault: Fault) -> None:
-        """A frame of this node's inputs failed its range check (counted, flagged)."""
+    def on_rejected(self, fault: Fault, now_s: float) -> None:
+        """A frame of this node's inputs failed a check (counted; the flag ages out)."""
         if fault == Fault.MEAS_REJECTED:
             self.counters.meas_rejected += 1
         else:
             self.counters.consensus_rejected += 1
-        self.faults |= fault
+        if self.fault_memory.failed(fault, now_s):
+            self.faults |= fault
 
     def consensus_round(self, k: int) -> int | None:
         """Seq of the round consensus tick ``k`` uses (the previous round), or None if ``k``
@@ -178,7 +203,7 @@ class NodeLogic:
         if not self.gains:
             return None
         n_c = self.gains.timing.consensus_ticks
-        return (k // n_c - 1) % 256 if k % n_c == 0 else None
+        return (k // n_c - 1) % SEQ_MODULO if k % n_c == 0 else None
 
     def missing_inputs(self, k: int, now_s: float) -> list[int]:
         """Live neighbours (heard within the stale timeout) whose previous-round value for
@@ -202,6 +227,7 @@ class NodeLogic:
         if snapshot is not None:
             self.usable = dict(snapshot)
         fresh, ages = self._expire(now_s)
+        self.faults &= ~self.fault_memory.aged(self.faults & _AGEING, now_s)
         self._watchdog(now_s)
         self.update_state(now_s)
         meas = self.meas
@@ -211,14 +237,14 @@ class NodeLogic:
         running = self.state == NodeState.RUNNING and self.params is not None
         command, saturated = self._control(meas, fresh) if running else self._safe(meas)
         if running and k % self.gains.timing.consensus_ticks == 0:  # type: ignore[union-attr]
-            self._publish_consensus(k, now_s)
+            self._publish_consensus(now_s)
         signals = {
             "Command": command,
-            "Tick": meas.tick16,
+            "Tick": meas.tick,
             "Saturated": int(saturated),
             "Safe": int(not running),
         }
-        self.outbox.append(Outgoing("hil", Wire.dg_message("Command", self.node_id), signals))
+        self.outbox.append(Outgoing("hil", Wire.dg_message("Command", self.node_id), signals, meas.tick))
         self.counters.commands_sent += 1
         self._status_if_due(now_s)
         if self.telemetry is not None:
@@ -247,7 +273,7 @@ class NodeLogic:
         return fresh, ages
 
     def _watchdog(self, now_s: float) -> None:
-        """Measurement age, and the gain set's grid against the plant's announcement."""
+        """Measurement age (the grid's announcement is checked when it arrives)."""
         meas = self.meas
         timeout = (
             self.gains.timeouts.measurement_s
@@ -258,12 +284,6 @@ class NodeLogic:
             self.faults |= Fault.MEAS_TIMEOUT
         else:
             self.faults &= ~Fault.MEAS_TIMEOUT
-        if (
-            self.gains is not None
-            and self.announced_grid is not None
-            and not grid_matches(self.gains, self.announced_grid)
-        ):
-            self.faults |= Fault.FOREIGN_GRID
 
     def _control(self, meas: Measurement, fresh: dict[int, float]) -> tuple[float, bool]:
         assert self.params is not None
@@ -287,16 +307,18 @@ class NodeLogic:
         self.faults = (self.faults | flag) if outside else (self.faults & ~flag)
 
     # --- outputs -------------------------------------------------------------------------
-    def _publish_consensus(self, k: int, now_s: float) -> None:
+    def _publish_consensus(self, now_s: float) -> None:
         """This node's per-unit current as its neighbours will decode it; Seq is the round
-        number, so a lockstep receiver picks the right snapshot, and this node keeps its own
-        value of the round for both ends of a sharing link to compare the same snapshots."""
+        number (the plant's tick over the consensus period, strictly increasing), so a
+        lockstep receiver picks the right snapshot, and this node keeps its own value of the
+        round for both ends of a sharing link to compare the same snapshots."""
         assert self.output is not None and self.gains is not None
         sent = self.dbc.pu_on_wire(self.output.per_unit_current)
-        seq = (k // self.gains.timing.consensus_ticks) % 256
-        self.inbox.remember(self.node_id, seq, Received(sent, now_s))
+        round_ = max(self.last_round + 1, self.plant_tick.value // self.gains.timing.consensus_ticks)
+        self.last_round = round_
+        self.inbox.remember(self.node_id, round_ % SEQ_MODULO, Received(sent, now_s))
         name = Wire.dg_message("Consensus", self.node_id)
-        self.outbox.append(Outgoing("net", name, {"PerUnitCurrent": sent, "Seq": seq}))
+        self.outbox.append(Outgoing("net", name, {"PerUnitCurrent": sent, "Seq": round_}, round_))
         self.counters.consensus_sent += 1
 
     def _status_if_due(self, now_s: float) -> None:

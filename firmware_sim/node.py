@@ -19,6 +19,7 @@ import numpy as np
 from dcmg.contract.bus import BusPort, accept_only, recv_any
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import GainSet
+from dcmg.contract.secoc import SecOC
 from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Frame, Wire
 from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, warm_up
@@ -31,6 +32,9 @@ from dcmg.firmware_sim.logic import NodeCounters, NodeLogic, Telemetry, WireLimi
 
 __all__ = ["Node", "NodeConfig", "NodeCounters", "wire_limits"]
 
+_WAITING = Frame(name="", signals={}, timestamp=0.0)
+"""Stands for a frame held until its authenticator arrives: neither used nor refused."""
+
 
 @dataclass(frozen=True)
 class NodeConfig:
@@ -41,7 +45,8 @@ class NodeConfig:
     uds_secret: bytes | None = None
     """Deployment secret for UDS security access; None disables the diagnostic server."""
     secret: bytes | None = None
-    """The installation secret (:mod:`dcmg.contract.secrets`) the node's keys derive from."""
+    """The installation secret (:mod:`dcmg.contract.secrets`) the node's keys derive from;
+    None runs the node's frames unauthenticated (the CLI allows that only with --insecure)."""
     sync_offset: float = 0.25
     """Real time: ticks run this share of a period after the latest measurement frame
     arrived — the node's timer is phase-locked to the plant's sampling, as a CANopen SYNC
@@ -92,6 +97,9 @@ class Node:
         self.config, self.wire, self.hil, self.net = config, wire, hil_bus, net_bus
         self.clock, self.store = clock, store
         self.logic = NodeLogic(me, wire_limits(wire, me), telemetry)
+        self.secoc = SecOC(wire, config.secret)
+        self._sync_id = wire.frame_id("PlantSync")
+        self._plant_status_auth_id = wire.frame_id("PlantStatusAuth")
         self._meas_id = wire.frame_id(wire.dg_message("Measurement", me))
         self._diag_id = wire.frame_id(wire.dg_message("DiagRequest", me))
         self._consensus_sender = {
@@ -161,6 +169,7 @@ class Node:
             "state": logic.state.name,
             "faults": [f.name for f in Fault if f and logic.faults & f],
             "counters": {f.name: getattr(logic.counters, f.name) for f in fields(logic.counters)},
+            "authenticated": self.secoc.authenticated,
             "gain_version": logic.gains.version if logic.gains else 0,
         }
 
@@ -189,8 +198,8 @@ class Node:
         """Frame IDs this node reads, per bus ("hil", "net"): its measurement and PlantSync;
         PlantStatus, its diagnostic requests and its in-neighbours' consensus frames."""
         w, me = self.wire, self.config.node_id
-        hil = [self._meas_id, w.frame_id("PlantSync")]
-        net = [w.frame_id("PlantStatus"), self._diag_id]
+        hil = [self._meas_id, self._sync_id]
+        net = [w.frame_id("PlantStatus"), self._plant_status_auth_id, self._diag_id]
         net += [w.frame_id(w.dg_message("Consensus", j)) for j in self.logic.listen_ids if j != me]
         return {"hil": hil, "net": net}
 
@@ -211,32 +220,61 @@ class Node:
         if self.diag is not None and fid == self._diag_id:
             self.diag.feed(raw)
             return
-        frame = self.wire.decode(raw)
+        decoded = self.wire.decode(raw)
+        frame = self._authentic(raw, decoded) if decoded is not None else None
         if frame is None:
+            if decoded is None:
+                self.logic.counters.wire_rejected += 1
             if fid == self._meas_id:
-                self.logic.on_rejected(Fault.MEAS_REJECTED)
+                self.logic.on_rejected(Fault.MEAS_REJECTED, self.clock.now())
             elif self._consensus_sender.get(fid) in self.logic.listen_ids:
-                self.logic.on_rejected(Fault.NEIGHBOUR_REJECTED)
+                self.logic.on_rejected(Fault.NEIGHBOUR_REJECTED, self.clock.now())
             return
         self._on_frame(fid, frame)
 
+    def _authentic(self, raw: can.Message, frame: Frame) -> Frame | None:
+        """``frame`` if its MAC and freshness hold (with its full tick or round), else None
+        (counted). A status frame waits for its authenticator: None, but not refused."""
+        fid = raw.arbitration_id
+        if fid == self._meas_id:
+            reference = self.logic.plant_tick.reference
+        elif fid in self._consensus_sender:
+            reference = self.logic.current_round()
+        else:
+            reference = None
+        before = self.secoc.rejects.as_dict()
+        checked = self.secoc.verify(raw, frame, reference)
+        after = self.secoc.rejects.as_dict()
+        self.logic.counters.mac_rejected += (
+            after["bad_mac"] + after["unpaired"] - before["bad_mac"] - before["unpaired"]
+        )
+        self.logic.counters.replay_rejected += after["replayed"] - before["replayed"]
+        if checked is None and before == after:
+            return _WAITING
+        return checked
+
     def _on_frame(self, fid: int, frame: Frame) -> None:
         sender = self._consensus_sender.get(fid)
+        now = self.clock.now()
+        if frame is _WAITING:
+            return
         if fid == self._meas_id:
             self._on_measurement(frame)
         elif sender is not None:
-            s = frame.signals
-            self.logic.on_consensus(sender, s["PerUnitCurrent"], int(s["Seq"]), self.clock.now())
+            assert frame.freshness is not None
+            self.logic.on_consensus(sender, frame.signals["PerUnitCurrent"], frame.freshness, now)
         elif frame.name == "PlantStatus":
-            self.logic.on_plant_status(int(frame.signals["GridHash"]))
+            self.logic.on_plant_status(int(frame.signals["GridHash"]), now)
         elif frame.name == "PlantSync":
+            self.logic.plant_tick.sync(int(frame.signals["Tick"]))
             self.logic.on_plant_sync(bool(frame.signals["Running"]))
 
     def _on_measurement(self, frame: Frame) -> None:
-        tick16 = int(frame.signals["Tick"])
-        self.clock.follow_tick(self.logic.plant_tick.update(tick16), self.logic.period_s)
+        assert frame.freshness is not None
+        tick = frame.freshness
+        self.clock.follow_tick(self.logic.plant_tick.update(tick), self.logic.period_s)
         s = frame.signals
-        self.logic.on_measurement(s["Voltage"], s["Current"], tick16, self.clock.now())
+        self.logic.on_measurement(s["Voltage"], s["Current"], tick, self.clock.now())
         self.driver.on_measurement()
 
     def poll(self, timeout: float) -> int:
@@ -280,8 +318,7 @@ class Node:
     def _flush(self) -> None:
         """Send what the logic put out, in its order."""
         for out in self.logic.outbox:
-            self._send(self.hil if out.bus == "hil" else self.net, out.name, out.signals)
+            bus = self.hil if out.bus == "hil" else self.net
+            for msg in self.secoc.protect(out.name, out.signals, out.freshness):
+                bus.send(msg)
         self.logic.outbox.clear()
-
-    def _send(self, bus: BusPort, name: str, signals: dict) -> None:
-        bus.send(self.wire.encode(name, signals))

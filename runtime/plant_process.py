@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 
 from dcmg.contract.bus import BusPort, accept_only, recv_any
+from dcmg.contract.secoc import SecOC
 from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, grid_hash
@@ -40,7 +41,8 @@ class PlantConfig:
     """Lockstep: wall time to wait for a tick's commands before counting them missing."""
     status_period_s: float = 0.1
     secret: bytes | None = field(default=None, repr=False)
-    """The installation secret (:mod:`dcmg.contract.secrets`) the plant's keys derive from."""
+    """The installation secret (:mod:`dcmg.contract.secrets`) the plant's keys derive from;
+    None runs the frames unauthenticated (the CLI allows that only with --insecure)."""
 
 
 @dataclass
@@ -57,6 +59,9 @@ class PlantRecord:
     missed: int = 0
     late: int = 0
     wall_s: float = 0.0
+    refused: dict = field(default_factory=dict)
+    """Frames not used, by reason: bad_mac, replayed, unpaired (authentication), wire
+    (DLC, range, unknown id)."""
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -120,6 +125,7 @@ class PlantProcess:
         self.record = PlantRecord()
         self.node_states: dict[int, int] = {}
         self.last_cmd = u_S.copy()
+        self.secoc = SecOC(wire, config.secret)
         self._buses = [hil] if hil is net else [hil, net]
         self._configure_acceptance()
 
@@ -127,6 +133,7 @@ class PlantProcess:
         """The plant reads the nodes' commands (HIL link) and status frames (microgrid bus)."""
         cmd = [self.wire.frame_id(n) for n in self.cmd_names]
         status = [self.wire.frame_id(n) for n in self.status_names]
+        status += [self.wire.frame_id(f"{n}Auth") for n in self.status_names]
         if self.hil is self.net:
             accept_only(self.hil, cmd + status)
         else:
@@ -135,23 +142,29 @@ class PlantProcess:
 
     # --- frames ---------------------------------------------------------------------------
     def _announce(self) -> None:
-        self.net.send(
-            self.wire.encode("PlantStatus", {"SimTime": self.lockstep.time_s, "GridHash": self.hash32})
-        )
+        signals = {"SimTime": self.lockstep.time_s, "GridHash": self.hash32}
+        send_all(self.net, self.secoc.protect("PlantStatus", signals))
 
-    def _drain(self, timeout: float, tick16: int, got: dict[int, tuple[float, bool]]) -> None:
+    def _drain(self, timeout: float, tick: int, got: dict[int, tuple[float, bool]]) -> None:
+        """Take the nodes' frames: commands of ``tick`` (authenticated, one per node: a
+        second one for the same tick is a replay), status frames once authenticated."""
         for raw in recv_any(self._buses, timeout):
-            frame = self.wire.decode(raw)
+            decoded = self.wire.decode(raw)
+            frame = self.secoc.verify(raw, decoded, max(tick, 0)) if decoded is not None else None
             if frame is None:
                 continue
             k = self.cmd_names.get(frame.name)
             if k is not None:
-                if int(frame.signals["Tick"]) == tick16:
+                if frame.freshness == tick:
                     got[k] = (frame.signals["Command"], bool(frame.signals["Saturated"]))
                 else:
                     self.record.late += 1
             elif frame.name in self.status_names:
                 self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
+
+    def refused(self) -> dict[str, int]:
+        """Frames refused so far, by reason."""
+        return {**self.secoc.rejects.as_dict(), "wire": self.wire.rejects.total}
 
     def wait_for_nodes(self, timeout_s: float = 30.0) -> None:
         """Announce the grid and wait until every node has reported a status."""
@@ -174,26 +187,23 @@ class PlantProcess:
         mode = 0 if cfg.mode == "lockstep" else 1
         t0 = time.monotonic()
         for k in range(ticks):
-            tick16 = k % 65536
             V, I, events = self.lockstep.sample()
             self.record.events += [(k, e) for e in events]
             if k % status_every == 0:
                 self._announce()
-            frames = [self.wire.encode("PlantSync", {"Tick": k, "Mode": mode, "Running": 1})]
-            frames += [
-                self.wire.encode(name, {"Voltage": float(v), "Current": float(i), "Tick": tick16})
-                for name, v, i in zip(self.meas_names, V, I, strict=True)
-            ]
+            frames = self.secoc.protect("PlantSync", {"Tick": k, "Mode": mode, "Running": 1}, k)
+            for name, v, i in zip(self.meas_names, V, I, strict=True):
+                frames += self.secoc.protect(name, {"Voltage": float(v), "Current": float(i), "Tick": k}, k)
             send_all(self.hil, frames)
             got: dict[int, tuple[float, bool]] = {}
             if cfg.mode == "lockstep":
                 end = time.monotonic() + cfg.lockstep_timeout_s
                 while len(got) < len(self.ids) and time.monotonic() < end:
-                    self._drain(0.05, tick16, got)
+                    self._drain(0.05, k, got)
             else:
                 deadline = t0 + (k + 1) * cfg.control_period_s / cfg.time_scale
                 while len(got) < len(self.ids) and (rest := deadline - time.monotonic()) > 0:
-                    self._drain(min(rest, 0.05), tick16, got)
+                    self._drain(min(rest, 0.05), k, got)
                 while (rest := deadline - time.monotonic()) > 0:
                     time.sleep(rest)
             cmds = self.last_cmd.copy() if cfg.missing_policy == "hold" else np.zeros(len(self.ids))
@@ -210,5 +220,8 @@ class PlantProcess:
             self.lockstep.advance(cmds)
             self.record.applied_V.append(self.lockstep.applied.copy())
         self.record.wall_s = time.monotonic() - t0
-        self.hil.send(self.wire.encode("PlantSync", {"Tick": ticks, "Mode": mode, "Running": 0}))
+        self.record.refused = self.refused()
+        send_all(
+            self.hil, self.secoc.protect("PlantSync", {"Tick": ticks, "Mode": mode, "Running": 0}, ticks)
+        )
         return self.record

@@ -18,12 +18,15 @@ from dcmg.contract.gainfile import (
     Timing,
     encode,
 )
+from dcmg.contract.secoc import SecOC
 from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.hal import MemoryParameterStore, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
 from tests.harness import Tester
 
 GRID_HASH = "ab" * 32
+SECRET = bytes(range(32))
+"""The installation secret of these tests' nodes and testers (any 32 bytes do)."""
 _channels = itertools.count()
 
 
@@ -56,6 +59,21 @@ def make_gains(
     )
 
 
+class AuthTester(Tester):
+    """A tester that authenticates what it sends as the message's sender would (it holds
+    the installation secret, as the plant and every node do); the freshness value is the
+    frame's ``Tick`` or ``Seq`` as given."""
+
+    def __init__(self, wire: Wire, bus: can.BusABC, secret: bytes | None = SECRET) -> None:
+        super().__init__(wire, bus)
+        self.secoc = SecOC(wire, secret)
+
+    def send(self, name: str, signals: dict) -> None:
+        fresh = signals.get("Tick", signals.get("Seq"))
+        for msg in self.secoc.protect(name, signals, None if fresh is None else int(fresh)):
+            self.bus.send(msg)
+
+
 class ManualClock:
     """A real-time clock a test sets by hand (``t`` simulated seconds)."""
 
@@ -70,6 +88,15 @@ class ManualClock:
 
     def wall_s(self, sim_s: float) -> float:
         return sim_s
+
+
+@pytest.fixture
+def secret_file(tmp_path):
+    """:data:`SECRET` as an installation secret file (mode 0600), for node processes."""
+    path = tmp_path / "secret"
+    path.write_text(SECRET.hex() + "\n", encoding="ascii")
+    path.chmod(0o600)
+    return path
 
 
 @pytest.fixture
@@ -101,11 +128,16 @@ def make_node(wire, channel):
         clock=None,
         filters: bool = True,
         consensus_wait_s: float = 0.5,
+        secret: bytes | None = SECRET,
     ):
         bus = channel()
         node = Node(
             NodeConfig(
-                node_id=node_id, mode=mode, acceptance_filters=filters, consensus_wait_s=consensus_wait_s
+                node_id=node_id,
+                mode=mode,
+                acceptance_filters=filters,
+                consensus_wait_s=consensus_wait_s,
+                secret=secret,
             ),
             wire,
             bus,
@@ -121,7 +153,7 @@ def make_node(wire, channel):
 
 @pytest.fixture
 def tester(wire, channel):
-    return Tester(wire, channel())
+    return AuthTester(wire, channel())
 
 
 @pytest.fixture

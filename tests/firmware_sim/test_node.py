@@ -157,23 +157,37 @@ def test_missing_gain_file(make_node):
     assert node.state == NodeState.WAITING_FOR_GAINS and node.faults & Fault.NO_GAINS
 
 
-def test_foreign_grid_stops_control(make_node, tester, gains_bytes):
+def test_foreign_grid_stops_control_after_a_debounce_and_heals_when_the_grid_returns(
+    make_node, tester, gains_bytes
+):
     node = make_node(gains_bytes)
     tester.send("PlantStatus", {"SimTime": 0.0, "GridHash": 0x12345678})
-    node.poll(0.0)
     _measure(tester, node, 1, 48.0, 12.8)
+    assert not node.faults & Fault.FOREIGN_GRID  # one announcement is not yet confirmed
+    tester.send("PlantStatus", {"SimTime": 0.1, "GridHash": 0x12345678})
+    _measure(tester, node, 2, 48.0, 12.8)
     assert node.faults & Fault.FOREIGN_GRID and node.state == NodeState.FAULT
-    assert tester.expect("DG1_Command")["Safe"] == 1
+    assert [f for f in tester.collect() if f.name == "DG1_Command"][-1].signals["Safe"] == 1
+    tester.send("PlantStatus", {"SimTime": 0.2, "GridHash": HASH32})  # the real plant is back
+    _measure(tester, node, 3, 48.0, 12.8)
+    assert not node.faults & Fault.FOREIGN_GRID and node.state == NodeState.RUNNING
+    assert [f for f in tester.collect() if f.name == "DG1_Command"][-1].signals["Safe"] == 0
 
 
 def test_out_of_range_measurement_is_rejected_and_counted(make_node, tester, wire, gains_bytes):
     node = make_node(gains_bytes)
     msg = wire.message("DG1_Measurement")
-    data = msg.encode({"Voltage": 65.5, "Current": 0.0, "Tick": 1}, strict=False)  # above the 65 V range
+    data = msg.encode(
+        {"Voltage": 65.5, "Current": 0.0, "Tick": 1, "Mac": 0}, strict=False
+    )  # above the 65 V range
     tester.collect()
     tester.send_raw(msg.frame_id, data)
     node.poll(0.0)
-    assert node.counters.meas_rejected == 1 and node.faults & Fault.MEAS_REJECTED
+    assert (
+        node.counters.wire_rejected == 1
+        and node.counters.meas_rejected == 1
+        and node.faults & Fault.MEAS_REJECTED
+    )
     assert wire.rejects.out_of_range["DG1_Measurement"] == 1
     assert not [f for f in tester.collect() if f.name == "DG1_Command"]  # nothing computed from it
 
@@ -181,7 +195,7 @@ def test_out_of_range_measurement_is_rejected_and_counted(make_node, tester, wir
 def test_out_of_range_consensus_is_rejected(make_node, tester, wire, gains_bytes):
     node = make_node(gains_bytes)
     msg = wire.message("DG2_Consensus")
-    tester.send_raw(msg.frame_id, msg.encode({"PerUnitCurrent": 1.9, "Seq": 0}, strict=False))
+    tester.send_raw(msg.frame_id, msg.encode({"PerUnitCurrent": 1.9, "Seq": 0, "Mac": 0}, strict=False))
     node.poll(0.0)
     assert node.counters.consensus_rejected == 1 and node.faults & Fault.NEIGHBOUR_REJECTED
 

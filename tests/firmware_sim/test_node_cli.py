@@ -16,7 +16,7 @@ from dcmg.contract.gainfile import encode
 from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Frame, Wire
 from dcmg.firmware_sim.logic import NodeCounters
-from tests.firmware_sim.conftest import GRID_HASH, make_gains
+from tests.firmware_sim.conftest import GRID_HASH, AuthTester, make_gains
 
 START_S = 120.0
 """How long the node process may take to start (imports under load) [s, wall clock]."""
@@ -40,7 +40,7 @@ def _wait_for(
     )
 
 
-def test_lockstep_node_takes_its_period_from_the_gain_file_and_reports_at_exit(tmp_path, hub):
+def test_lockstep_node_takes_its_period_from_the_gain_file_and_reports_at_exit(tmp_path, hub, secret_file):
     """T_s = 0.5 ms, T_c = 10 ms, stale after 30 ms: DG2, heard once at time 0, is still live
     at tick 60 and stale from tick 61 (with a 1 ms time base it would be stale from tick 31).
     A PlantSync stop before tick 60 and a restart before tick 61 make the node publish its
@@ -51,22 +51,23 @@ def test_lockstep_node_takes_its_period_from_the_gain_file_and_reports_at_exit(t
     path, report = tmp_path / "node1.json", tmp_path / "report.json"
     path.write_bytes(encode(gains))
     argv = ["node", "--id", "1", "--gains", str(path), "--mode", "lockstep", "--report", str(report)]
-    bus_args = ["--interface", "dcmg-loopback", "--channel", hub.channel]
+    bus_args = ["--interface", "dcmg-loopback", "--channel", hub.channel, "--secret-file", str(secret_file)]
     proc = subprocess.Popen(
         [sys.executable, "-m", "dcmg", *argv, *bus_args], stderr=subprocess.PIPE, text=True
     )
     wire, seen = Wire(), []
     tester = can.Bus(interface="dcmg-loopback", channel=hub.channel)
+    auth = AuthTester(wire, tester)
     try:
         _wait_for(tester, wire, "DG1_Status", seen, START_S, State=NodeState.READY)
-        tester.send(wire.encode("PlantStatus", {"SimTime": 0.0, "GridHash": int(GRID_HASH[:8], 16)}))
-        tester.send(wire.encode("DG2_Consensus", {"PerUnitCurrent": 0.9, "Seq": 0}))
+        auth.send("PlantStatus", {"SimTime": 0.0, "GridHash": int(GRID_HASH[:8], 16)})
+        auth.send("DG2_Consensus", {"PerUnitCurrent": 0.9, "Seq": 0})
         status_at = {}
         for tick in range(1, stale_tick + 1):
             if tick in (stale_tick - 1, stale_tick):
                 running = int(tick == stale_tick)
-                tester.send(wire.encode("PlantSync", {"Running": running, "Mode": 0, "Tick": tick}))
-            tester.send(wire.encode("DG1_Measurement", {"Voltage": 48.0, "Current": 12.8, "Tick": tick}))
+                auth.send("PlantSync", {"Running": running, "Mode": 0, "Tick": tick})
+            auth.send("DG1_Measurement", {"Voltage": 48.0, "Current": 12.8, "Tick": tick})
             mark = len(seen)
             _wait_for(tester, wire, "DG1_Command", seen, 30.0, Tick=tick)
             statuses = [f for f in seen[mark:] if f.name == "DG1_Status"]
@@ -85,7 +86,8 @@ def test_lockstep_node_takes_its_period_from_the_gain_file_and_reports_at_exit(t
     assert proc.returncode == 0, err
     assert "node 1: stopped after 61 ticks" in err  # the log line stays
     data = json.loads(report.read_text())
-    assert set(data) == {"node_id", "state", "faults", "counters", "gain_version"}
+    assert set(data) == {"node_id", "state", "faults", "counters", "gain_version", "authenticated"}
+    assert data["authenticated"] is True and data["counters"]["mac_rejected"] == 0
     assert data["node_id"] == 1 and data["state"] == "STOPPED" and data["gain_version"] == 7
     assert "NEIGHBOUR_STALE" in data["faults"]
     assert set(data["counters"]) == {f.name for f in dataclasses.fields(NodeCounters)}

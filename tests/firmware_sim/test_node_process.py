@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -25,11 +26,12 @@ def _status_seen(bus: can.BusABC, wire: Wire) -> bool:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_node_process_stops_cleanly(tmp_path, hub, sig):
+def test_node_process_stops_cleanly(tmp_path, hub, sig, secret_file):
     gains = tmp_path / "node1.json"
     gains.write_bytes(encode(make_gains()))
     watcher = can.Bus(interface="dcmg-loopback", channel=hub.channel)
     node = ["node", "--id", "1", "--gains", str(gains), "--interface", "dcmg-loopback"]
+    node += ["--secret-file", str(secret_file)]
     proc = subprocess.Popen(
         [sys.executable, "-m", "dcmg", *node, "--channel", hub.channel],
         stdout=subprocess.PIPE,
@@ -73,3 +75,16 @@ def test_node_refuses_an_id_outside_the_dbc(tmp_path):
     )
     assert proc.returncode == 2
     assert "node id: expected 1 … 16 (the DBC's DG frames), found 40" in proc.stderr
+
+
+def test_a_node_refuses_to_run_unauthenticated_unless_told(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "DCMG_SECRET_FILE"}
+    argv = ["node", "--id", "1", "--gains", str(tmp_path / "x.json"), "--interface", "virtual"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "dcmg", *argv], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(
+        "error: node 1: expected an installation secret (--secret-file or $DCMG_SECRET_FILE), found none; "
+        "pass --insecure to run without frame authentication"
+    ), proc.stderr

@@ -1,0 +1,248 @@
+"""SecOC-style authentication of the microgrid's frames (AUTOSAR SecOC, profile-1 style).
+
+Every frame whose DBC message has a ``Mac`` signal is authenticated: the MAC is AES-CMAC
+(RFC 4493, ``cryptography``) over the arbitration id, the full freshness value and the
+payload with the MAC field zeroed, truncated to the ``Mac`` signal's width. The key is the
+sender's (:func:`dcmg.contract.secrets.derive_key` with purpose ``"secoc"``; 0 = the plant).
+
+Only the low bits of the freshness value travel (``Tick``, ``Seq``, ``Freshness``); the
+receiver rebuilds the full value as the one nearest to a reference it knows — the plant's
+tick, its own consensus round, its wall clock in ms — so a link that was silent rejoins.
+A frame is used only if its MAC verifies and its freshness value is newer than the last
+one accepted from that frame id: replays, duplicates and spoofs are refused and counted.
+
+A message whose 8 bytes are all payload (DGn_Status, PlantStatus) is followed by an
+authenticator frame (``<name>Auth``: freshness and MAC over the frame before it), as
+SecOC's secured-PDU collection sends an authentic and a cryptographic PDU.
+
+Without a secret the same class runs *unauthenticated*: MAC 0 on send, no MAC check on
+receive, freshness still checked; processes allow that only when asked to (``--insecure``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import can
+from cryptography.hazmat.primitives.ciphers import algorithms
+from cryptography.hazmat.primitives.cmac import CMAC
+
+from dcmg.contract.secrets import ENV_SECRET_FILE, derive_key
+from dcmg.contract.wire import FRESHNESS_SIGNALS, MAC_SIGNAL, Frame, Wire
+from dcmg.errors import SecretError
+
+AUTH_SUFFIX = "Auth"
+PENDING_KEPT = 4
+"""Frames of a secured-PDU collection kept per id while their authenticator is awaited."""
+
+
+def wall_ms() -> int:
+    """Wall-clock milliseconds: the freshness base of frames not paced by the plant's tick."""
+    return time.time_ns() // 1_000_000
+
+
+def rebuild_freshness(low: int, bits: int, reference: int) -> int:
+    """The full freshness value whose low ``bits`` are ``low``, nearest to ``reference``
+    (within −2^(bits−1) … 2^(bits−1) − 1 of it), never negative."""
+    size = 1 << bits
+    half = size >> 1
+    full = reference + ((low - reference + half) % size) - half
+    return full + size if full < 0 else full
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where one protected message carries its MAC and freshness bits (little-endian)."""
+
+    frame_id: int
+    name: str
+    length: int
+    sender: int
+    """Owner of the key: 0 the plant, n node DGn."""
+    mac_start: int
+    mac_bits: int
+    fv_start: int
+    fv_bits: int
+    covers: int | None = None
+    """For an authenticator frame: the id of the frame it authenticates."""
+
+
+@dataclass
+class AuthCounters:
+    """Frames refused by authentication, by reason and message name."""
+
+    bad_mac: Counter = field(default_factory=Counter)
+    """The MAC did not verify: a spoof, a corrupted frame, or a replay from another time."""
+    replayed: Counter = field(default_factory=Counter)
+    """Authentic, but not newer than the last frame accepted: a replay or a duplicate."""
+    unpaired: Counter = field(default_factory=Counter)
+    """An authenticator with no frame waiting for it."""
+
+    @property
+    def total(self) -> int:
+        return sum(sum(c.values()) for c in (self.bad_mac, self.replayed, self.unpaired))
+
+    def as_dict(self) -> dict[str, int]:
+        return {"bad_mac": sum(self.bad_mac.values()), "replayed": sum(self.replayed.values()),
+                "unpaired": sum(self.unpaired.values())}  # fmt: skip
+
+
+def _sender_id(senders: list[str]) -> int | None:
+    name = senders[0] if senders else ""
+    if name == "Plant":
+        return 0
+    if name.startswith("DG") and name[2:].isdigit():
+        return int(name[2:])
+    return None
+
+
+def layouts(wire: Wire) -> dict[int, Layout]:
+    """Every protected message of the DBC by frame id."""
+    out: dict[int, Layout] = {}
+    for msg in wire.db.messages:
+        sigs = {s.name: s for s in msg.signals}
+        sender = _sender_id(msg.senders)
+        fv = next((sigs[n] for n in FRESHNESS_SIGNALS if n in sigs), None)
+        if MAC_SIGNAL not in sigs or sender is None or fv is None:
+            continue
+        covers = wire.frame_id(msg.name[: -len(AUTH_SUFFIX)]) if msg.name.endswith(AUTH_SUFFIX) else None
+        mac = sigs[MAC_SIGNAL]
+        out[msg.frame_id] = Layout(msg.frame_id, msg.name, msg.length, sender, mac.start, mac.length,
+                                   fv.start, fv.length, covers)  # fmt: skip
+    return out
+
+
+class SecOC:
+    """Authenticates what one process sends and verifies what it receives."""
+
+    def __init__(self, wire: Wire, secret: bytes | None, clock_ms: Callable[[], int] = wall_ms) -> None:
+        self.wire, self.secret, self.clock_ms = wire, secret, clock_ms
+        self.layouts = layouts(wire)
+        self.auth_of = {lay.covers: fid for fid, lay in self.layouts.items() if lay.covers is not None}
+        self.rejects = AuthCounters()
+        self._ciphers: dict[int, algorithms.AES] = {}
+        self._last_rx: dict[int, int] = {}
+        self._last_tx: dict[int, int] = {}
+        self._pending: dict[int, deque[tuple[bytes, Frame]]] = {}
+
+    @property
+    def authenticated(self) -> bool:
+        return self.secret is not None
+
+    # --- MAC -----------------------------------------------------------------------------------
+    def mac(self, lay: Layout, freshness: int, payload: bytes) -> int:
+        """The truncated MAC of ``payload`` (MAC field zeroed) as ``lay``'s sender computes it."""
+        cipher = self._ciphers.get(lay.sender)
+        if cipher is None:
+            assert self.secret is not None
+            cipher = self._ciphers[lay.sender] = algorithms.AES(derive_key(self.secret, "secoc", lay.sender))
+        cmac = CMAC(cipher)
+        cmac.update(lay.frame_id.to_bytes(4, "big") + freshness.to_bytes(8, "big") + payload)
+        return int.from_bytes(cmac.finalize(), "big") >> (128 - lay.mac_bits)
+
+    def _signed(self, lay: Layout, data: bytes, freshness: int) -> bytes:
+        """``data`` with its MAC field set (0 when unauthenticated)."""
+        bits = int.from_bytes(data, "little") & ~(((1 << lay.mac_bits) - 1) << lay.mac_start)
+        clean = bits.to_bytes(lay.length, "little")
+        if self.secret is None:
+            return clean
+        return (bits | self.mac(lay, freshness, clean) << lay.mac_start).to_bytes(lay.length, "little")
+
+    def _verifies(self, lay: Layout, data: bytes, freshness: int) -> bool:
+        return self.secret is None or self._signed(lay, data, freshness) == bytes(data)
+
+    # --- send ----------------------------------------------------------------------------------
+    def protect(self, name: str, signals: dict, freshness: int | None = None) -> list[can.Message]:
+        """The frames that carry ``name``: the frame itself with its MAC, then, for a
+        secured-PDU collection, its authenticator. ``freshness`` is the full value whose low
+        bits the frame carries (the tick, the round); collections use the wall clock."""
+        msg = self.wire.encode(name, signals)
+        lay = self.layouts.get(msg.arbitration_id)
+        if lay is not None:
+            if freshness is None:
+                raise ValueError(f"{name}: expected a freshness value, found none")
+            msg.data = bytearray(self._signed(lay, bytes(msg.data), freshness))
+        auth_id = self.auth_of.get(msg.arbitration_id)
+        if auth_id is None or self.secret is None:
+            return [msg]
+        auth = self.layouts[auth_id]
+        fv = max(self._last_tx.get(auth_id, -1) + 1, self.clock_ms())
+        self._last_tx[auth_id] = fv
+        cover = replace(auth, frame_id=msg.arbitration_id, length=len(msg.data))
+        tag = self.mac(cover, fv, bytes(msg.data))
+        return [msg, self.wire.encode(auth.name, {"Freshness": fv, "Mac": tag})]
+
+    # --- receive -------------------------------------------------------------------------------
+    def verify(self, raw: can.Message, frame: Frame, reference: int | None = None) -> Frame | None:
+        """``frame`` (decoded from ``raw``) with its full freshness if it may be used, else
+        None (counted). ``reference``: the receiver's estimate of the sender's freshness
+        value (default: the last accepted); authenticators use the wall clock."""
+        fid = raw.arbitration_id
+        if fid in self.auth_of:
+            return self._hold(fid, raw, frame)
+        lay = self.layouts.get(fid)
+        if lay is None:
+            return frame
+        if lay.covers is not None:
+            return self._release(lay, raw) if self.secret is not None else None
+        low = (int.from_bytes(raw.data, "little") >> lay.fv_start) & ((1 << lay.fv_bits) - 1)
+        ref = reference if reference is not None else self._last_rx.get(fid, low)
+        fv = low if lay.fv_bits >= 32 else rebuild_freshness(low, lay.fv_bits, ref)
+        if not self._verifies(lay, bytes(raw.data), fv):
+            self.rejects.bad_mac[lay.name] += 1
+            return None
+        if not self._fresh(fid, fv, lay.name):
+            return None
+        return replace(frame, freshness=fv)
+
+    def _fresh(self, fid: int, fv: int, name: str) -> bool:
+        """Accept ``fv`` for ``fid`` if newer than the last accepted one (and remember it)."""
+        last = self._last_rx.get(fid)
+        if last is not None and fv <= last:
+            self.rejects.replayed[name] += 1
+            return False
+        self._last_rx[fid] = fv
+        return True
+
+    def _hold(self, fid: int, raw: can.Message, frame: Frame) -> Frame | None:
+        """A frame of a secured-PDU collection: kept until its authenticator arrives."""
+        if self.secret is None:
+            return frame
+        self._pending.setdefault(fid, deque(maxlen=PENDING_KEPT)).append((bytes(raw.data), frame))
+        return None
+
+    def _release(self, lay: Layout, raw: can.Message) -> Frame | None:
+        """An authenticator: the waiting frame it authenticates, if any does."""
+        assert lay.covers is not None
+        signals = self.wire.message(lay.name).decode(bytes(raw.data), decode_choices=False)
+        fv = rebuild_freshness(int(signals["Freshness"]), lay.fv_bits, self.clock_ms())
+        waiting = self._pending.get(lay.covers)
+        if not waiting:
+            self.rejects.unpaired[lay.name] += 1
+            return None
+        for k in range(len(waiting) - 1, -1, -1):
+            data, frame = waiting[k]
+            cover = replace(lay, frame_id=lay.covers, length=len(data))
+            if self.mac(cover, fv, data) == int(signals[MAC_SIGNAL]):
+                del waiting[k]
+                return replace(frame, freshness=fv) if self._fresh(lay.frame_id, fv, lay.name) else None
+        self.rejects.bad_mac[lay.name] += 1
+        return None
+
+
+INSECURE_HELP = "run without frame authentication when no secret is given (a test bench only)"
+
+
+def frame_secret(secret: bytes | None, insecure: bool, who: str) -> bytes | None:
+    """The secret a process authenticates its frames with; without one it refuses to run
+    unless ``insecure`` says so (a process that silently ran unauthenticated would accept
+    any frame on the bus)."""
+    if secret is None and not insecure:
+        raise SecretError(
+            f"{who}: expected an installation secret (--secret-file or ${ENV_SECRET_FILE}), found none; "
+            "pass --insecure to run without frame authentication"
+        )
+    return secret

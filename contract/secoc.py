@@ -79,15 +79,25 @@ class AuthCounters:
     replayed: Counter = field(default_factory=Counter)
     """Authentic, but not newer than the last frame accepted: a replay or a duplicate."""
     unpaired: Counter = field(default_factory=Counter)
-    """An authenticator with no frame waiting for it."""
+    """A frame of a secured-PDU collection that no authenticator vouched for (dropped when
+    a newer one was authenticated), or an authenticator with no frame waiting for it."""
 
     @property
     def total(self) -> int:
         return sum(sum(c.values()) for c in (self.bad_mac, self.replayed, self.unpaired))
 
     def as_dict(self) -> dict[str, int]:
+        """Totals by reason."""
         return {"bad_mac": sum(self.bad_mac.values()), "replayed": sum(self.replayed.values()),
                 "unpaired": sum(self.unpaired.values())}  # fmt: skip
+
+    def by_message(self) -> dict[str, dict[str, int]]:
+        """Reason → message name → count (JSON-ready)."""
+        return {
+            "bad_mac": dict(self.bad_mac),
+            "replayed": dict(self.replayed),
+            "unpaired": dict(self.unpaired),
+        }
 
 
 def _sender_id(senders: list[str]) -> int | None:
@@ -211,7 +221,10 @@ class SecOC:
         """A frame of a secured-PDU collection: kept until its authenticator arrives."""
         if self.secret is None:
             return frame
-        self._pending.setdefault(fid, deque(maxlen=PENDING_KEPT)).append((bytes(raw.data), frame))
+        waiting = self._pending.setdefault(fid, deque(maxlen=PENDING_KEPT))
+        if len(waiting) == PENDING_KEPT:
+            self.rejects.unpaired[frame.name] += 1  # the oldest waited in vain
+        waiting.append((bytes(raw.data), frame))
         return None
 
     def _release(self, lay: Layout, raw: can.Message) -> Frame | None:
@@ -227,7 +240,8 @@ class SecOC:
             data, frame = waiting[k]
             cover = replace(lay, frame_id=lay.covers, length=len(data))
             if self.mac(cover, fv, data) == int(signals[MAC_SIGNAL]):
-                del waiting[k]
+                self.rejects.unpaired[frame.name] += len(waiting) - 1  # what nobody vouched for
+                waiting.clear()
                 return replace(frame, freshness=fv) if self._fresh(lay.frame_id, fv, lay.name) else None
         self.rejects.bad_mac[lay.name] += 1
         return None

@@ -57,6 +57,15 @@ class RejectCounters:
     out_of_range: Counter = field(default_factory=Counter)
     malformed: Counter = field(default_factory=Counter)
 
+    def by_reason(self) -> dict[str, dict[str, int] | int]:
+        """Reason → message name → count (unknown ids: a count), JSON-ready."""
+        return {
+            "unknown_id": self.unknown_id,
+            "wrong_length": dict(self.wrong_length),
+            "out_of_range": dict(self.out_of_range),
+            "malformed": dict(self.malformed),
+        }
+
     @property
     def total(self) -> int:
         counted = (self.wrong_length, self.out_of_range, self.malformed)

@@ -170,6 +170,7 @@ class Node:
             "faults": [f.name for f in Fault if f and logic.faults & f],
             "counters": {f.name: getattr(logic.counters, f.name) for f in fields(logic.counters)},
             "authenticated": self.secoc.authenticated,
+            "refused_frames": {**self.secoc.rejects.by_message(), **self.wire.rejects.by_reason()},
             "gain_version": logic.gains.version if logic.gains else 0,
         }
 

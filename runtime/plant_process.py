@@ -162,9 +162,9 @@ class PlantProcess:
             elif frame.name in self.status_names:
                 self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
 
-    def refused(self) -> dict[str, int]:
-        """Frames refused so far, by reason."""
-        return {**self.secoc.rejects.as_dict(), "wire": self.wire.rejects.total}
+    def refused(self) -> dict[str, dict[str, int] | int]:
+        """Frames refused so far: reason → message name → count."""
+        return {**self.secoc.rejects.by_message(), **self.wire.rejects.by_reason()}
 
     def wait_for_nodes(self, timeout_s: float = 30.0) -> None:
         """Announce the grid and wait until every node has reported a status."""

@@ -62,7 +62,7 @@ def test_conversion_to_vector_formats_keeps_every_frame(candump, tmp_path, ext):
 def test_decode_prints_signals_by_name(candump, capsys):
     assert main(["log", "decode", str(candump), "--limit", "2"]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert out[0].endswith("DG1_Measurement Voltage=48 Current=10 Tick=0")
+    assert out[0].endswith("DG1_Measurement Voltage=48 Current=10 Tick=0 Mac=0")
     assert "Voltage=48.001" in out[1]
 
 

@@ -19,11 +19,16 @@ def _measurement(wire: Wire) -> can.Message:
 
 def test_a_frame_of_the_dbc_length_decodes(wire: Wire) -> None:
     frame = wire.decode(_measurement(wire))
-    assert frame is not None and frame.signals["Tick"] == 7
+    assert frame is not None and frame.signals["Tick"] == 7 and frame.signals["Mac"] == 0
     assert wire.rejects.total == 0
 
 
-@pytest.mark.parametrize("length", [0, 5, 7, 8])
+def test_freshness_signals_carry_the_low_bits_of_the_value_given(wire: Wire) -> None:
+    msg = wire.encode("DG1_Measurement", {"Voltage": 48.0, "Current": 2.0, "Tick": 30007})
+    assert wire.decode(msg).signals["Tick"] == 30007 % 256
+
+
+@pytest.mark.parametrize("length", [0, 5, 6, 7])
 def test_a_frame_of_another_length_is_refused_and_counted(wire: Wire, length: int) -> None:
     good = bytes(_measurement(wire).data)
     data = (good + bytes(8))[:length]

@@ -15,7 +15,7 @@ from cantools.database.can import Message, Signal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcmg.contract.wire import Wire, WireError
+from dcmg.contract.wire import FRESHNESS_SIGNALS, MAC_SIGNAL, Wire, WireError
 
 WIRE = Wire()
 MESSAGES = sorted(WIRE.db.messages, key=lambda m: m.frame_id)
@@ -70,11 +70,16 @@ def test_in_range_values_survive_the_round_trip_soak(case):
     check_round_trip(*case)
 
 
+WRAPS = (*FRESHNESS_SIGNALS, MAC_SIGNAL)
+"""Signals that take any whole number: freshness values wrap to their low bits, and a MAC
+(when it is given) is as wide as its field."""
+
+
 @st.composite
 def one_value_out_of_range(draw) -> tuple[Message, str, dict[str, float | int]]:
     """A message, the name of one of its signals, and values with that one out of range."""
-    msg, values = draw(message_and_values())
-    sig = draw(st.sampled_from(msg.signals))
+    msg, values = draw(message_and_values().filter(lambda c: any(s.name not in WRAPS for s in c[0].signals)))
+    sig = draw(st.sampled_from([s for s in msg.signals if s.name not in WRAPS]))
     step = max(sig.scale, 1e-9 * max(abs(sig.minimum), abs(sig.maximum)))
     beyond = draw(st.floats(step, 1e6 * step + 1e3, allow_nan=False))
     values[sig.name] = sig.maximum + beyond if draw(st.booleans()) else sig.minimum - beyond
@@ -95,8 +100,23 @@ def test_a_missing_signal_is_refused(case, data):
     msg, values = case
     dropped = data.draw(st.sampled_from(sorted(values)))
     del values[dropped]
+    if dropped == MAC_SIGNAL:  # a frame without a MAC is sent with MAC 0
+        assert WIRE.decode(WIRE.encode(msg.name, values)).signals[MAC_SIGNAL] == 0
+        return
     with pytest.raises(WireError, match=f'"{dropped}" is required'):
         WIRE.encode(msg.name, values)
+
+
+@FAST
+@given(message_and_values())
+def test_freshness_values_wrap_to_their_low_bits(case):
+    msg, values = case
+    fresh = [s for s in msg.signals if s.name in FRESHNESS_SIGNALS]
+    for sig in fresh:
+        values[sig.name] = int(values[sig.name]) + (1 << sig.length) * 3
+    frame = WIRE.decode(WIRE.encode(msg.name, values))
+    for sig in fresh:
+        assert frame.signals[sig.name] == values[sig.name] % (1 << sig.length)
 
 
 #: Any classic CAN frame: the DBC's IDs, their neighbours and extended IDs, 0 … 8 bytes.

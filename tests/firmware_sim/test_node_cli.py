@@ -86,7 +86,15 @@ def test_lockstep_node_takes_its_period_from_the_gain_file_and_reports_at_exit(t
     assert proc.returncode == 0, err
     assert "node 1: stopped after 61 ticks" in err  # the log line stays
     data = json.loads(report.read_text())
-    assert set(data) == {"node_id", "state", "faults", "counters", "gain_version", "authenticated"}
+    assert set(data) == {
+        "node_id",
+        "state",
+        "faults",
+        "counters",
+        "gain_version",
+        "authenticated",
+        "refused_frames",
+    }
     assert data["authenticated"] is True and data["counters"]["mac_rejected"] == 0
     assert data["node_id"] == 1 and data["state"] == "STOPPED" and data["gain_version"] == 7
     assert "NEIGHBOUR_STALE" in data["faults"]

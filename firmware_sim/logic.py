@@ -46,11 +46,13 @@ class NodeCounters:
     meas_rejected: int = 0
     consensus_rejected: int = 0
     deadline_misses: int = 0
-    mac_rejected: int = 0
+    # The *_refused counts overlap meas_rejected / consensus_rejected (a refused measurement
+    # is counted in both): they say why, the *_rejected ones which input.
+    mac_refused: int = 0
     """Frames whose MAC did not verify (spoofed, corrupted, or replayed from another time)."""
-    replay_rejected: int = 0
+    replay_refused: int = 0
     """Authentic frames not newer than the last one accepted (replays, duplicates)."""
-    wire_rejected: int = 0
+    wire_refused: int = 0
     """Frames of this node's inputs with a wrong DLC, out-of-range values or unknown ids."""
 
 

@@ -225,7 +225,7 @@ class Node:
         frame = self._authentic(raw, decoded) if decoded is not None else None
         if frame is None:
             if decoded is None:
-                self.logic.counters.wire_rejected += 1
+                self.logic.counters.wire_refused += 1
             if fid == self._meas_id:
                 self.logic.on_rejected(Fault.MEAS_REJECTED, self.clock.now())
             elif self._consensus_sender.get(fid) in self.logic.listen_ids:
@@ -246,10 +246,10 @@ class Node:
         before = self.secoc.rejects.as_dict()
         checked = self.secoc.verify(raw, frame, reference)
         after = self.secoc.rejects.as_dict()
-        self.logic.counters.mac_rejected += (
+        self.logic.counters.mac_refused += (
             after["bad_mac"] + after["unpaired"] - before["bad_mac"] - before["unpaired"]
         )
-        self.logic.counters.replay_rejected += after["replayed"] - before["replayed"]
+        self.logic.counters.replay_refused += after["replayed"] - before["replayed"]
         if checked is None and before == after:
             return _WAITING
         return checked

@@ -184,7 +184,7 @@ def test_out_of_range_measurement_is_rejected_and_counted(make_node, tester, wir
     tester.send_raw(msg.frame_id, data)
     node.poll(0.0)
     assert (
-        node.counters.wire_rejected == 1
+        node.counters.wire_refused == 1
         and node.counters.meas_rejected == 1
         and node.faults & Fault.MEAS_REJECTED
     )

@@ -32,7 +32,7 @@ def test_a_spoofed_measurement_is_refused_counted_and_not_acted_on(make_node, te
     _measure(tester, node, 1)
     assert len(_commands(tester)) == 1
     _measure(spoofer, node, 2, V=30.0)
-    assert _commands(tester) == [] and node.counters.mac_rejected == 1
+    assert _commands(tester) == [] and node.counters.mac_refused == 1
     assert node.faults & Fault.MEAS_REJECTED and node.logic.meas.V_V == 48.0
     _measure(tester, node, 2)
     assert [c["Tick"] for c in _commands(tester)] == [2]
@@ -42,7 +42,7 @@ def test_an_unauthenticated_frame_is_refused(make_node, tester, wire, gains_byte
     node = make_node(gains_bytes)
     tester.bus.send(wire.encode("DG1_Measurement", {"Voltage": 48.0, "Current": 1.0, "Tick": 1}))  # MAC 0
     node.poll(0.0)
-    assert node.counters.mac_rejected == 1 and _commands(tester) == []
+    assert node.counters.mac_refused == 1 and _commands(tester) == []
 
 
 def test_replays_and_duplicates_are_refused(make_node, tester, gains_bytes):
@@ -57,7 +57,7 @@ def test_replays_and_duplicates_are_refused(make_node, tester, gains_bytes):
     for msg in captured:  # the same authentic frames again
         tester.bus.send(msg)
     node.poll(0.0)
-    assert node.counters.replay_rejected == 2 and _commands(tester) == []
+    assert node.counters.replay_refused == 2 and _commands(tester) == []
     assert node.logic.plant_tick.value == 2
 
 
@@ -66,7 +66,7 @@ def test_a_spoofed_tick_jump_does_not_move_the_node_s_time(make_node, tester, sp
     _measure(tester, node, 5)
     spoofer.send("PlantSync", {"Tick": 5 + 30000, "Mode": 0, "Running": 1})
     _measure(spoofer, node, 5 + 30000)
-    assert node.logic.plant_tick.reference == 5 and node.counters.mac_rejected == 2
+    assert node.logic.plant_tick.reference == 5 and node.counters.mac_refused == 2
     _measure(tester, node, 6)
     assert [c["Tick"] for c in _commands(tester)] == [5, 6]
 
@@ -77,7 +77,7 @@ def test_a_spoofed_foreign_grid_is_ignored(make_node, tester, spoofer, gains_byt
         spoofer.send("PlantStatus", {"SimTime": t * 0.1, "GridHash": 0})
         _measure(tester, node, t + 1)
     assert not node.faults & Fault.FOREIGN_GRID and node.state == NodeState.RUNNING
-    assert node.counters.mac_rejected == 3
+    assert node.counters.mac_refused == 3
 
 
 def test_a_spoofed_consensus_value_is_not_used(make_node, tester, spoofer, gains_bytes):
@@ -85,7 +85,7 @@ def test_a_spoofed_consensus_value_is_not_used(make_node, tester, spoofer, gains
     tester.send("DG2_Consensus", {"PerUnitCurrent": 0.75, "Seq": 0})
     spoofer.send("DG2_Consensus", {"PerUnitCurrent": 1.5, "Seq": 0})
     node.poll(0.0)
-    assert node.counters.mac_rejected == 1 and node.faults & Fault.NEIGHBOUR_REJECTED
+    assert node.counters.mac_refused == 1 and node.faults & Fault.NEIGHBOUR_REJECTED
     n_c = node.gains.timing.consensus_ticks
     _measure(tester, node, n_c)
     assert node.output.neighbours_used == 1
@@ -110,4 +110,4 @@ def test_a_node_without_a_secret_runs_unauthenticated(make_node, wire, channel, 
     _measure(plain, node, 1)
     _measure(plain, node, 1)  # freshness still holds: the duplicate is dropped
     assert [c["Tick"] for c in _commands(plain)] == [1]
-    assert node.counters.replay_rejected == 1 and node.report()["authenticated"] is False
+    assert node.counters.replay_refused == 1 and node.report()["authenticated"] is False

@@ -95,7 +95,7 @@ def test_lockstep_node_takes_its_period_from_the_gain_file_and_reports_at_exit(t
         "authenticated",
         "refused_frames",
     }
-    assert data["authenticated"] is True and data["counters"]["mac_rejected"] == 0
+    assert data["authenticated"] is True and data["counters"]["mac_refused"] == 0
     assert data["node_id"] == 1 and data["state"] == "STOPPED" and data["gain_version"] == 7
     assert "NEIGHBOUR_STALE" in data["faults"]
     assert set(data["counters"]) == {f.name for f in dataclasses.fields(NodeCounters)}

@@ -19,6 +19,7 @@ x-dcmg: &dcmg
     DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
     DCMG_CAN: ${DCMG_CAN:-vcan1}
     DCMG_HIL: ${DCMG_HIL:-vcan0}
+    DCMG_SECRET_FILE: /gains/secret   # the installation secret, made once by the design service
 
 x-node: &node
   <<: *dcmg
@@ -30,7 +31,7 @@ x-node: &node
 services:
   design:
     <<: *dcmg
-    command: ["design", "--out", "/gains", "--quiet"]
+    entrypoint: ["sh", "-c", "test -e /gains/secret || dcmg secret new /gains/secret; exec dcmg design --out /gains --quiet"]
 
   hub:
     <<: *dcmg
@@ -51,6 +52,7 @@ services:
       DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
       DCMG_CAN: ${DCMG_CAN:-vcan1}
       DCMG_HIL: ${DCMG_HIL:-vcan0}
+      DCMG_SECRET_FILE: /gains/secret
   dg2:
     <<: *node
     environment:
@@ -58,6 +60,7 @@ services:
       DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
       DCMG_CAN: ${DCMG_CAN:-vcan1}
       DCMG_HIL: ${DCMG_HIL:-vcan0}
+      DCMG_SECRET_FILE: /gains/secret
   dg3:
     <<: *node
     environment:
@@ -65,6 +68,7 @@ services:
       DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
       DCMG_CAN: ${DCMG_CAN:-vcan1}
       DCMG_HIL: ${DCMG_HIL:-vcan0}
+      DCMG_SECRET_FILE: /gains/secret
   dg4:
     <<: *node
     environment:
@@ -72,6 +76,7 @@ services:
       DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
       DCMG_CAN: ${DCMG_CAN:-vcan1}
       DCMG_HIL: ${DCMG_HIL:-vcan0}
+      DCMG_SECRET_FILE: /gains/secret
 
 volumes:
   gains:

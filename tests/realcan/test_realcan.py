@@ -150,7 +150,8 @@ def test_tick_paced_traffic_equals_the_loopback_run(realcan, capture, db):
         db.get_message_by_frame_id(i).name for (_, i) in capture.per_bus_and_id().elements()
     )
     by_name_loop = Counter(db.get_message_by_frame_id(i).name for (_, i) in loopback.elements())
-    paced_by_ticks = [n for n in by_name_real if not n.endswith("_Status") and n != "PlantStatus"]
+    wall_paced = ("_Status", "_StatusAuth", "PlantStatus", "PlantStatusAuth")
+    paced_by_ticks = [n for n in by_name_real if not n.endswith(wall_paced)]
     assert {n: by_name_real[n] for n in paced_by_ticks} == {n: by_name_loop[n] for n in paced_by_ticks}
     ticks = realcan.plant("socketcan")["ticks"]
     for i in DG_IDS:  # one measurement and exactly one command per node and tick
@@ -190,11 +191,13 @@ def _expected_filters(realcan, db) -> Counter:
         want[(HIL, _frame_id(db, f"DG{i}_Measurement"))] += 1
         want[(HIL, _frame_id(db, "PlantSync"))] += 1
         want[(NET, _frame_id(db, "PlantStatus"))] += 1
+        want[(NET, _frame_id(db, "PlantStatusAuth"))] += 1
         want[(NET, _frame_id(db, f"DG{i}_DiagRequest"))] += 1
         for j in listen - {i}:
             want[(NET, _frame_id(db, f"DG{j}_Consensus"))] += 1
         want[(HIL, _frame_id(db, f"DG{i}_Command"))] += 1  # the plant's
         want[(NET, _frame_id(db, f"DG{i}_Status"))] += 1  # the plant's
+        want[(NET, _frame_id(db, f"DG{i}_StatusAuth"))] += 1  # the plant's
     return want
 
 

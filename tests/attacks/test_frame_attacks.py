@@ -89,7 +89,12 @@ def _plant_refused(run: RunResult) -> dict:
 
 
 def _listeners_of(run: RunResult, sender: int) -> list[int]:
-    return [g.node_id for g in run.gains if sender in {n.node_id for n in g.in_neighbours}]
+    """The nodes that read ``sender``'s consensus frames (consensus and sharing links)."""
+    return [
+        g.node_id
+        for g in run.gains
+        if sender in {n.node_id for n in (*g.in_neighbours, *g.secondary_neighbours)} and g.node_id != sender
+    ]
 
 
 def test_the_spoofs_run_survives(spoofed, baseline):
@@ -137,14 +142,13 @@ def test_an_over_long_frame_is_refused(spoofed):
 
 def test_replayed_consensus_frames_are_refused(replayed, baseline):
     run, att = replayed
-    replays = [m for m in att.captured if 0x201 <= m.arbitration_id <= 0x204]
-    assert len(replays) >= 4 * ATTACK_TICK // 10 - 4
+    assert att.sent >= 4 * ATTACK_TICK // 10 - 4  # every node's frames of the first rounds
     assert_survived(run, baseline)
     total = 0
     for node in run.nodes:
         refused = _node_refused(run, node.node_id)
         total += sum(refused["bad_mac"].values()) + sum(refused["replayed"].values())
-    assert total >= len(replays)  # each is heard by at least one node, which refuses it
+    assert total >= att.sent  # each is heard by at least one node, which refuses it
 
 
 def test_floods_on_diagnostic_and_unused_ids_lose_nothing(flooded, baseline):

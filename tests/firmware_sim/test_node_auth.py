@@ -111,3 +111,18 @@ def test_a_node_without_a_secret_runs_unauthenticated(make_node, wire, channel, 
     _measure(plain, node, 1)  # freshness still holds: the duplicate is dropped
     assert [c["Tick"] for c in _commands(plain)] == [1]
     assert node.counters.replay_refused == 1 and node.report()["authenticated"] is False
+
+
+def test_a_stale_neighbour_rejoins_with_its_first_frame_after_a_long_silence(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes, consensus_wait_s=0.0)
+    n_c = node.gains.timing.consensus_ticks
+    tester.send("DG2_Consensus", {"PerUnitCurrent": 0.75, "Seq": 0})
+    for tick in range(1, 40 * n_c):  # 40 rounds of silence: more than Seq's 16
+        _measure(tester, node, tick)
+    assert node.faults & Fault.NEIGHBOUR_STALE and node.state == NodeState.RUNNING  # local loop
+    assert node.output.neighbours_used == 0
+    back = 40 * n_c
+    tester.send("DG2_Consensus", {"PerUnitCurrent": 0.7, "Seq": back // n_c - 1})  # the previous round
+    _measure(tester, node, back)
+    assert node.counters.mac_refused == 0 and not node.faults & Fault.NEIGHBOUR_STALE
+    assert node.output.neighbours_used == 1 and node.logic.usable[2].value == pytest.approx(0.7, abs=1e-4)

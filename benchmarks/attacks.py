@@ -16,10 +16,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dcmg.cli import main as dcmg  # noqa: E402
-from dcmg.runtime.run_result import RunFolder  # noqa: E402
-from tests.attacks.conftest import Attacker, run_with, sharing_spread  # noqa: E402
-from tests.attacks.test_frame_attacks import _floods, _replay, _spoofs  # noqa: E402
+from dcmg.cli import main as dcmg
+from dcmg.runtime.run_result import RunFolder
+from tests.attacks.conftest import Attacker, run_with, sharing_spread
+from tests.attacks.test_frame_attacks import _floods, _replay, _spoofs
 
 
 def _totals(refused: dict) -> dict[str, int]:

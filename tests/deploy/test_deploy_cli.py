@@ -31,6 +31,7 @@ def test_deploy_to_node_processes_booted_without_gains(hub, tmp_path, capsys):
                         "dcmg-loopback",
                         "--channel",
                         hub.channel,
+                        "--insecure",  # UDS is under test here, not the frames' MACs
                     ],
                     stdout=subprocess.PIPE,
                     stderr=subprocess.STDOUT,

@@ -138,8 +138,8 @@ def test_bus_statistics_name_each_bus_by_its_role_at_the_given_bitrate(run_folde
     assert buses["vcan0"].role == HIL and buses["vcan1"].role == MICROGRID
     assert buses["vcan0"].frames == K and buses["vcan1"].frames == K // 10
     assert buses["vcan0"].frames_per_s == pytest.approx(1000.0)
-    # DG1_Measurement has 6 data bytes: 48 + 47 + ⌊81/4⌋ = 115 bits, 1000 frames/s on 250 kbit/s.
-    assert buses["vcan0"].load == pytest.approx(1000 * 115 / 250_000)
+    # DG1_Measurement has 8 data bytes: 64 + 47 + ⌊97/4⌋ = 135 bits, 1000 frames/s on 250 kbit/s.
+    assert buses["vcan0"].load == pytest.approx(1000 * 135 / 250_000)
     assert buses["vcan0"].bitrate_bps == 250_000
 
 
@@ -175,7 +175,7 @@ def test_the_summary_says_what_was_not_reported(run_folder, grid, gains):
     text = render_summary(result, compute_metrics(result), "lockstep")
     assert "not reported: node 3 wrote no report (node3.report.json)" in text
     assert "node 2 RUNNING [NEIGHBOUR_STALE]" in text
-    assert "HIL I/O link vcan0 (measurements and commands): 1000 frames/s, 46.0 % of 250 kbit/s" in text
+    assert "HIL I/O link vcan0 (measurements and commands): 1000 frames/s, 54.0 % of 250 kbit/s" in text
     assert "microgrid bus vcan1: 100 frames/s" in text and "500 kbit/s" not in text
 
 

@@ -78,24 +78,26 @@ class AuthCounters:
     """The MAC did not verify: a spoof, a corrupted frame, or a replay from another time."""
     replayed: Counter = field(default_factory=Counter)
     """Authentic, but not newer than the last frame accepted: a replay or a duplicate."""
+    implausible: Counter = field(default_factory=Counter)
+    """Authentic and newer, but further ahead of the receiver's reference than its window."""
     unpaired: Counter = field(default_factory=Counter)
     """A frame of a secured-PDU collection that no authenticator vouched for (dropped when
     a newer one was authenticated), or an authenticator with no frame waiting for it."""
 
     @property
     def total(self) -> int:
-        return sum(sum(c.values()) for c in (self.bad_mac, self.replayed, self.unpaired))
+        return sum(self.as_dict().values())
 
     def as_dict(self) -> dict[str, int]:
         """Totals by reason."""
-        return {"bad_mac": sum(self.bad_mac.values()), "replayed": sum(self.replayed.values()),
-                "unpaired": sum(self.unpaired.values())}  # fmt: skip
+        return {k: sum(v.values()) for k, v in self.by_message().items()}
 
     def by_message(self) -> dict[str, dict[str, int]]:
         """Reason → message name → count (JSON-ready)."""
         return {
             "bad_mac": dict(self.bad_mac),
             "replayed": dict(self.replayed),
+            "implausible": dict(self.implausible),
             "unpaired": dict(self.unpaired),
         }
 
@@ -186,10 +188,13 @@ class SecOC:
         return [msg, self.wire.encode(auth.name, {"Freshness": fv, "Mac": tag})]
 
     # --- receive -------------------------------------------------------------------------------
-    def verify(self, raw: can.Message, frame: Frame, reference: int | None = None) -> Frame | None:
+    def verify(
+        self, raw: can.Message, frame: Frame, reference: int | None = None, window: int | None = None
+    ) -> Frame | None:
         """``frame`` (decoded from ``raw``) with its full freshness if it may be used, else
         None (counted). ``reference``: the receiver's estimate of the sender's freshness
-        value (default: the last accepted); authenticators use the wall clock."""
+        value (default: the last accepted); authenticators use the wall clock. ``window``:
+        how far ahead of ``reference`` a full-width freshness value may be (a tick jump)."""
         fid = raw.arbitration_id
         if fid in self.auth_of:
             return self._hold(fid, raw, frame)
@@ -203,6 +208,9 @@ class SecOC:
         fv = low if lay.fv_bits >= 32 else rebuild_freshness(low, lay.fv_bits, ref)
         if not self._verifies(lay, bytes(raw.data), fv):
             self.rejects.bad_mac[lay.name] += 1
+            return None
+        if window is not None and reference is not None and fv > reference + window:
+            self.rejects.implausible[lay.name] += 1
             return None
         if not self._fresh(fid, fv, lay.name):
             return None

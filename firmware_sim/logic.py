@@ -52,6 +52,8 @@ class NodeCounters:
     """Frames whose MAC did not verify (spoofed, corrupted, or replayed from another time)."""
     replay_refused: int = 0
     """Authentic frames not newer than the last one accepted (replays, duplicates)."""
+    tick_refused: int = 0
+    """Authentic PlantSync frames whose tick jumped beyond the window."""
     wire_refused: int = 0
     """Frames of this node's inputs with a wrong DLC, out-of-range values or unknown ids."""
 

@@ -32,6 +32,9 @@ from dcmg.firmware_sim.logic import NodeCounters, NodeLogic, Telemetry, WireLimi
 
 __all__ = ["Node", "NodeConfig", "NodeCounters", "wire_limits"]
 
+TICK_WINDOW = 1000
+"""How many ticks ahead of the node's time an authentic PlantSync may be (the plant's tick
+never jumps; a node that starts late takes its first PlantSync whatever its tick)."""
 _WAITING = Frame(name="", signals={}, timestamp=0.0)
 """Stands for a frame held until its authenticator arrives: neither used nor refused."""
 
@@ -237,19 +240,24 @@ class Node:
         """``frame`` if its MAC and freshness hold (with its full tick or round), else None
         (counted). A status frame waits for its authenticator: None, but not refused."""
         fid = raw.arbitration_id
+        ticks = self.logic.plant_tick
+        window = None
         if fid == self._meas_id:
-            reference = self.logic.plant_tick.reference
+            reference = ticks.reference
         elif fid in self._consensus_sender:
             reference = self.logic.current_round()
+        elif fid == self._sync_id and ticks.reference > 0:  # the first one sets the time
+            reference, window = ticks.reference, TICK_WINDOW
         else:
             reference = None
         before = self.secoc.rejects.as_dict()
-        checked = self.secoc.verify(raw, frame, reference)
+        checked = self.secoc.verify(raw, frame, reference, window)
         after = self.secoc.rejects.as_dict()
         self.logic.counters.mac_refused += (
             after["bad_mac"] + after["unpaired"] - before["bad_mac"] - before["unpaired"]
         )
         self.logic.counters.replay_refused += after["replayed"] - before["replayed"]
+        self.logic.counters.tick_refused += after["implausible"] - before["implausible"]
         if checked is None and before == after:
             return _WAITING
         return checked

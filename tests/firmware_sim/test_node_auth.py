@@ -126,3 +126,15 @@ def test_a_stale_neighbour_rejoins_with_its_first_frame_after_a_long_silence(mak
     _measure(tester, node, back)
     assert node.counters.mac_refused == 0 and not node.faults & Fault.NEIGHBOUR_STALE
     assert node.output.neighbours_used == 1 and node.logic.usable[2].value == pytest.approx(0.7, abs=1e-4)
+
+
+def test_an_authentic_tick_jump_is_refused_and_the_plant_s_time_goes_on(make_node, tester, gains_bytes):
+    node = make_node(gains_bytes)
+    tester.send("PlantSync", {"Tick": 5, "Mode": 0, "Running": 1})
+    _measure(tester, node, 5)
+    tester.send("PlantSync", {"Tick": 5 + 30000, "Mode": 0, "Running": 1})  # signed, but implausible
+    node.poll(0.0)
+    assert node.counters.tick_refused == 1 and node.logic.plant_tick.reference == 5
+    tester.send("PlantSync", {"Tick": 6, "Mode": 0, "Running": 1})
+    _measure(tester, node, 6)
+    assert node.logic.plant_tick.synced == 6 and [c["Tick"] for c in _commands(tester)] == [5, 6]

@@ -11,6 +11,7 @@ import can
 
 from dcmg.atomic import write_atomic
 from dcmg.cli.secret import add_secret_option, add_trust_option
+from dcmg.contract.secoc import INSECURE_HELP, frame_secret
 from dcmg.contract.secrets import installation_secret
 from dcmg.contract.signing import trust_key
 from dcmg.contract.wire import Wire
@@ -72,6 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_secret_option(parser)
     add_trust_option(parser)
+    parser.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
     parser.add_argument(
         "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
     )
@@ -126,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     config = NodeConfig(
         node_id=args.id,
         mode=args.mode,
-        secret=installation_secret(args.secret_file),
+        secret=frame_secret(installation_secret(args.secret_file), args.insecure, f"node {args.id}"),
         trust=trust_key(args.trust),
     )
     node = Node(config, wire, hil, net, clock, store, telemetry)

@@ -18,6 +18,7 @@ from typing import Literal
 import numpy as np
 
 from dcmg.contract.bus import BusPort, accept_only, recv_any
+from dcmg.contract.secoc import SecOC
 from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, grid_hash
@@ -46,7 +47,8 @@ class PlantConfig:
     """Real time: the plant spins (zero-timeout polls) this long before each tick's start
     instead of sleeping [s, wall clock]."""
     secret: bytes | None = field(default=None, repr=False)
-    """The installation secret (:mod:`dcmg.contract.secrets`) the plant's keys derive from."""
+    """The installation secret (:mod:`dcmg.contract.secrets`) the plant's keys derive from;
+    None runs the frames unauthenticated (the CLI allows that only with --insecure)."""
 
 
 @dataclass
@@ -69,6 +71,9 @@ class PlantRecord:
     latency_s: dict = field(default_factory=dict)
     """p50, p99, max of the time from a tick's measurements to each command [s, wall]."""
     wall_s: float = 0.0
+    refused: dict = field(default_factory=dict)
+    """Frames not used, by reason: bad_mac, replayed, unpaired (authentication), wire
+    (DLC, range, unknown id)."""
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -133,6 +138,7 @@ class PlantProcess:
         self.node_states: dict[int, int] = {}
         self.last_cmd = u_S.copy()
         self.presence = Presence(tuple(self.ids))
+        self.secoc = SecOC(wire, config.secret)
         self._buses = [hil] if hil is net else [hil, net]
         self._configure_acceptance()
 
@@ -140,6 +146,7 @@ class PlantProcess:
         """The plant reads the nodes' commands (HIL link) and status frames (microgrid bus)."""
         cmd = [self.wire.frame_id(n) for n in self.cmd_names]
         status = [self.wire.frame_id(n) for n in self.status_names]
+        status += [self.wire.frame_id(f"{n}Auth") for n in self.status_names]
         if self.hil is self.net:
             accept_only(self.hil, cmd + status)
         else:
@@ -148,28 +155,33 @@ class PlantProcess:
 
     # --- frames ---------------------------------------------------------------------------
     def _announce(self) -> None:
-        self.net.send(
-            self.wire.encode("PlantStatus", {"SimTime": self.lockstep.time_s, "GridHash": self.hash32})
-        )
+        signals = {"SimTime": self.lockstep.time_s, "GridHash": self.hash32}
+        send_all(self.net, self.secoc.protect("PlantStatus", signals))
 
     def drain(self, timeout: float, latch: pacing.CommandLatch | None) -> None:
-        """Handle the frames that arrive within ``timeout`` [s]: commands go to ``latch``
-        (None: before the run), status frames update the nodes' states."""
+        """Handle the frames that arrive within ``timeout`` [s]: commands (authenticated,
+        one per node and tick: a second one is a replay) go to ``latch`` (None: before the
+        run), status frames, once authenticated, update the nodes' states."""
+        tick = max(latch.tick, 0) if latch is not None else 0
         for raw in recv_any(self._buses, timeout):
-            frame = self.wire.decode(raw)
+            decoded = self.wire.decode(raw)
+            frame = self.secoc.verify(raw, decoded, tick) if decoded is not None else None
             if frame is None:
                 continue
             k = self.cmd_names.get(frame.name)
             if k is not None:
                 if latch is not None:
                     s = frame.signals
-                    kind = latch.offer(
-                        k, int(s["Tick"]), s["Command"], bool(s["Saturated"]), time.perf_counter()
-                    )
+                    fresh16 = int(frame.freshness) % pacing.TICK_MOD
+                    kind = latch.offer(k, fresh16, s["Command"], bool(s["Saturated"]), time.perf_counter())
                     if kind in ("late", "stale"):  # an absent node answering again
                         self.presence.heard(k)
             elif frame.name in self.status_names:
                 self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
+
+    def refused(self) -> dict[str, dict[str, int] | int]:
+        """Frames refused so far: reason → message name → count."""
+        return {**self.secoc.rejects.by_message(), **self.wire.rejects.by_reason()}
 
     def wait_for_nodes(self, timeout_s: float = 30.0) -> None:
         """Announce the grid and wait until every node has reported a status."""
@@ -198,7 +210,9 @@ class PlantProcess:
         self.record.missed, self.record.late = account.missed, account.late
         self.record.duplicate, self.record.stale = account.duplicate, account.stale
         self.record.latency_s = account.latency_percentiles_s()
-        self.hil.send(self.wire.encode("PlantSync", {"Tick": ticks, "Mode": self._mode, "Running": 0}))
+        self.record.refused = self.refused()
+        end = {"Tick": ticks, "Mode": self._mode, "Running": 0}
+        send_all(self.hil, self.secoc.protect("PlantSync", end, ticks))
         return self.record
 
     @property
@@ -207,15 +221,12 @@ class PlantProcess:
 
     def send_tick(self, k: int) -> float:
         """Sample tick ``k`` and send its frames; returns when they went out [s, perf_counter]."""
-        tick16 = k % 65536
         V, I = self._sample(k)
         if k % max(1, round(self.config.status_period_s / self.config.control_period_s)) == 0:
             self._announce()
-        frames = [self.wire.encode("PlantSync", {"Tick": k, "Mode": self._mode, "Running": 1})]
-        frames += [
-            self.wire.encode(name, {"Voltage": float(v), "Current": float(i), "Tick": tick16})
-            for name, v, i in zip(self.meas_names, V, I, strict=True)
-        ]
+        frames = self.secoc.protect("PlantSync", {"Tick": k, "Mode": self._mode, "Running": 1}, k)
+        for name, v, i in zip(self.meas_names, V, I, strict=True):
+            frames += self.secoc.protect(name, {"Voltage": float(v), "Current": float(i), "Tick": k}, k)
         send_all(self.hil, frames)
         return time.perf_counter()
 

@@ -66,7 +66,10 @@ def test_a_killed_node_is_restarted_and_rejoins(gains_dir, tmp_path):
     assert run.plant.ticks == 1000
     [(node, start, end)] = run.plant.absences
     assert node == 2 and start >= 300 and end is not None  # it came back before the end
-    assert run.plant.missed_by_node[2] == run.plant.missed_commands == end - start
+    # every tick of the absence went without node 2's on-time command: the plant's account
+    # splits them into missed ones and the one applied a tick late when it came back
+    assert run.plant.missed_by_node[2] == end - start
+    assert run.plant.missed_commands + run.plant.late_commands == end - start
     assert {n.node_id for n in run.nodes} == {1, 2, 3, 4}  # the restarted node reported
     _log_holds_every_frame(run)
     assert _processes_mentioning(str(tmp_path)) == []

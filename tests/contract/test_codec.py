@@ -95,9 +95,9 @@ def test_wrong_signals_and_values_are_refused_with_the_signal_named():
     with pytest.raises(CodecError, match='signal "Tick" is required'):
         codec.encode({"Command": 48.0})
     with pytest.raises(CodecError, match=r'signal "Command" of DG1_Command: expected 0 … 65\.0, found 70\.0'):
-        codec.encode({"Command": 70.0, "Tick": 1, "Saturated": 0, "Safe": 0})
+        codec.encode({"Command": 70.0, "Tick": 1, "Saturated": 0, "Safe": 0, "Mac": 0})
     with pytest.raises(CodecError, match="expected a number"):
-        codec.encode({"Command": "48", "Tick": 1, "Saturated": 0, "Safe": 0})
+        codec.encode({"Command": "48", "Tick": 1, "Saturated": 0, "Safe": 0, "Mac": 0})
 
 
 def test_the_wire_counts_an_out_of_range_frame_through_the_compiled_codec():

@@ -1,0 +1,52 @@
+"""Soak: a long real-time run with 4 DGs; prints memory and CPU per process, first vs last window.
+
+    python benchmarks/soak.py --minutes 60          # the issue's hour (opt-in)
+    python benchmarks/soak.py --minutes 2           # what the test suite runs
+
+Uses the built-in grid; designs it first unless --gains names a gain folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from dcmg.runtime.soak import soak, steady_scenario
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--minutes", type=float, default=60.0, help="simulated = wall minutes (time scale 1)")
+    parser.add_argument("--gains", help="gain folder (default: design the built-in grid)")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="dcmg-soak-") as tmp:
+        work = Path(tmp)
+        gains = Path(args.gains) if args.gains else work / "gains"
+        if not args.gains:
+            subprocess.run(
+                [sys.executable, "-m", "dcmg", "design", "--out", str(gains), "--quiet"], check=True
+            )
+        duration_s = 60.0 * args.minutes
+        result = soak(
+            gains, work / "run", duration_s, scenario=steady_scenario(work / "soak.toml", duration_s)
+        )
+    print(
+        f"soak: {args.minutes:g} min real time, 4 DGs, load average {os.getloadavg()[0]:.1f}; exit {result.exit_code}"
+    )
+    print(f"{'process':>9} {'RSS first':>10} {'RSS last':>9} {'growth':>8} {'CPU first':>10} {'CPU last':>9}")
+    for p in result.processes:
+        print(
+            f"{p.name:>9} {p.rss_first_MiB:>8.1f} M {p.rss_last_MiB:>7.1f} M {p.rss_growth_MiB:>+6.1f} M"
+            f" {100 * p.cpu_share_first:>8.1f} % {100 * p.cpu_share_last:>7.1f} %"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

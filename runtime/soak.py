@@ -1,0 +1,145 @@
+"""Long real-time runs: does any process grow in memory or in CPU per simulated second?
+
+Samples every process of one ``dcmg up`` run from ``/proc`` (resident memory, CPU time) while
+it runs, and compares the first window after the warm-up with the last. A leak, or a tick
+whose cost grows (a catch-up loop that never ends), shows as growth; steady work does not.
+Linux only (``/proc``). ``benchmarks/soak.py`` prints the figures; a 2-minute version runs in
+the test suite.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from dcmg.errors import DcmgError
+
+PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
+CLOCK_TICKS_PER_S = os.sysconf("SC_CLK_TCK")
+
+
+class SoakError(DcmgError, RuntimeError):
+    """The soak run could not be started or sampled."""
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One process at one instant: resident memory [bytes] and CPU time so far [s]."""
+
+    wall_s: float
+    rss_bytes: int
+    cpu_s: float
+
+
+@dataclass(frozen=True)
+class ProcessSoak:
+    """What one process did between the first and the last window of the run."""
+
+    name: str
+    rss_first_MiB: float
+    rss_last_MiB: float
+    cpu_share_first: float
+    """CPU seconds per wall second in the first window (1.0 = one core busy)."""
+    cpu_share_last: float
+
+    @property
+    def rss_growth_MiB(self) -> float:
+        return self.rss_last_MiB - self.rss_first_MiB
+
+
+@dataclass(frozen=True)
+class SoakResult:
+    duration_s: float
+    exit_code: int
+    processes: tuple[ProcessSoak, ...]
+
+
+def _read(pid: int) -> tuple[str, Sample] | None:
+    """The process's role (from its command line) and a sample; None once it has gone."""
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        statm = Path(f"/proc/{pid}/statm").read_text().split()
+    except (OSError, IndexError):
+        return None
+    args = [a.decode(errors="replace") for a in cmdline if a]
+    cpu_s = (int(stat[11]) + int(stat[12])) / CLOCK_TICKS_PER_S  # utime + stime
+    return _role(args), Sample(time.monotonic(), int(statm[1]) * PAGE_BYTES, cpu_s)
+
+
+def _role(args: list[str]) -> str:
+    if "node" in args and "--id" in args:
+        return f"node{args[args.index('--id') + 1]}"
+    if "plant" in args:
+        return "plant"
+    if any(a.endswith("loopback") for a in args):
+        return "hub"
+    return "launcher"
+
+
+def _members(run_dir: Path) -> list[int]:
+    """Pids of the processes whose command line names ``run_dir``."""
+    key = str(run_dir).encode()
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if key in (entry / "cmdline").read_bytes():
+                    pids.append(int(entry.name))
+            except OSError:
+                continue
+    return pids
+
+
+def soak(
+    gains_dir: Path, run_dir: Path, duration_s: float, *, scenario: Path, every_s: float = 2.0
+) -> SoakResult:
+    """Run ``dcmg up --mode realtime`` for ``duration_s`` and sample its processes."""
+    argv = [sys.executable, "-m", "dcmg", "up", "--gains", str(gains_dir), "--scenario", str(scenario)]
+    argv += ["--mode", "realtime", "--out", str(run_dir), "--max-missed-pct", "100"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    series: dict[str, list[Sample]] = {}
+    while proc.poll() is None:
+        for pid in _members(run_dir):
+            got = _read(pid)
+            if got is not None:
+                series.setdefault(got[0], []).append(got[1])
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=every_s)
+    if proc.returncode not in (0, 1):
+        raise SoakError(
+            f"dcmg up: expected exit status 0 or 1, found {proc.returncode}: {proc.stderr.read()[-2000:]}"
+        )
+    return SoakResult(duration_s, proc.returncode, tuple(_summarise(n, s) for n, s in sorted(series.items())))
+
+
+def _summarise(name: str, samples: list[Sample]) -> ProcessSoak:
+    """First window: the second fifth of the samples (after start-up); last: the last fifth."""
+    n = len(samples)
+    if n < 10:
+        raise SoakError(f"{name}: expected at least 10 samples, found {n} (run too short)")
+    first, last = samples[n // 5 : 2 * n // 5], samples[4 * n // 5 :]
+
+    def share(w: list[Sample]) -> float:
+        return (w[-1].cpu_s - w[0].cpu_s) / max(w[-1].wall_s - w[0].wall_s, 1e-9)
+
+    def rss(w: list[Sample]) -> float:
+        return max(s.rss_bytes for s in w) / 2**20
+
+    return ProcessSoak(name, rss(first), rss(last), share(first), share(last))
+
+
+def steady_scenario(path: Path, duration_s: float, step_every_s: float = 10.0) -> Path:
+    """A scenario of ``duration_s`` whose current loads step on and off every ``step_every_s``."""
+    lines = [f'name = "soak"\nduration_s = {duration_s}\n\n[initial]\nZ = 1.0\nI = 0.0\nP = 0.0\n']
+    t, on = step_every_s, True
+    while t < duration_s:
+        lines.append(f"[[event]]\nt_s = {t}\nI = {1.0 if on else 0.0}\n")
+        t, on = t + step_every_s, not on
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return path

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
+from typing import ClassVar
 
 import can
 
@@ -18,6 +20,7 @@ from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
+from dcmg.runtime.columns import Column
 
 
 class BusOpenError(DcmgError, RuntimeError):
@@ -81,8 +84,45 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+class TelemetryColumns:
+    """The node's per-tick internals for its recording, as numeric columns: 8 bytes a value
+    instead of a dict a tick, so an hour at 1 kHz stays in tens of MB."""
+
+    ENTITIES: ClassVar[dict[str, str]] = {
+        "integrator_Vs": "integrator",
+        "u_L": "u_L",
+        "u_G": "u_G",
+        "u_unlimited": "u_unlimited",
+        "state": "state",
+        "rejected": "rejected",
+        "saturated": "saturated",
+    }
+    """Telemetry row key → the rerun entity under /node/dgN."""
+
+    def __init__(self) -> None:
+        self.ticks = Column(int)
+        self.values = {key: Column() for key in self.ENTITIES}
+        self.ages: dict[int, Column] = {}
+        """Neighbour id → the age of its last value [s] (NaN before it was first heard)."""
+
+    def __call__(self, tick: int, row: dict) -> None:
+        n = len(self.ticks)
+        self.ticks.append(tick)
+        for key, column in self.values.items():
+            column.append(float(row[key]))
+        for j, age in row["neighbour_ages_s"].items():
+            if j not in self.ages:
+                self.ages[j] = Column()
+                for _ in range(n):
+                    self.ages[j].append(math.nan)
+            self.ages[j].append(age)
+        for column in self.ages.values():
+            if len(column) == n:
+                column.append(math.nan)
+
+
 def record_node(
-    path: str, recording_id: str, node_id: int, period_s: float, rows: list[tuple[int, dict]]
+    path: str, recording_id: str, node_id: int, period_s: float, telemetry: TelemetryColumns
 ) -> None:
     """The node's internals as rerun columns (written once, at exit)."""
     import numpy as np
@@ -90,22 +130,13 @@ def record_node(
     from dcmg.runtime.recording import ProcessRecorder
 
     rec = ProcessRecorder(path, recording_id, period_s)
-    if rows:
-        ticks = np.array([t for t, _ in rows])
+    if len(telemetry.ticks):
+        ticks = np.asarray(telemetry.ticks)
         base = f"/node/dg{node_id}"
-        for key, entity in (
-            ("integrator_Vs", "integrator"),
-            ("u_L", "u_L"),
-            ("u_G", "u_G"),
-            ("u_unlimited", "u_unlimited"),
-            ("state", "state"),
-            ("rejected", "rejected"),
-        ):
-            rec.scalars(f"{base}/{entity}", ticks, np.array([float(r[key]) for _, r in rows]))
-        rec.scalars(f"{base}/saturated", ticks, np.array([float(r["saturated"]) for _, r in rows]))
-        neighbours = sorted({j for _, r in rows for j in r["neighbour_ages_s"]})
-        for j in neighbours:
-            ages = np.array([r["neighbour_ages_s"].get(j, np.nan) for _, r in rows], dtype=float)
+        for key, entity in TelemetryColumns.ENTITIES.items():
+            rec.scalars(f"{base}/{entity}", ticks, np.asarray(telemetry.values[key]))
+        for j in sorted(telemetry.ages):
+            ages = np.asarray(telemetry.ages[j])
             rec.scalars(f"{base}/neighbour_age/dg{j}", ticks, np.where(np.isinf(ages), np.nan, ages))
     rec.close()
 
@@ -123,8 +154,7 @@ def run(args: argparse.Namespace) -> int:
     store = FileParameterStore(args.gains)
     # lockstep time is the plant's tick × the gain file's control period
     clock = TickClock() if args.mode == "lockstep" else MonotonicClock(args.time_scale)
-    rows: list[tuple[int, dict]] = []
-    telemetry = (lambda tick, row: rows.append((tick, row))) if args.rrd else None
+    telemetry = TelemetryColumns() if args.rrd else None
     config = NodeConfig(
         node_id=args.id,
         mode=args.mode,
@@ -153,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
         if args.report:
             write_report(args.report, node)
     if args.rrd:
-        record_node(args.rrd, args.recording_id, args.id, node.period_s, rows)
+        record_node(args.rrd, args.recording_id, args.id, node.period_s, telemetry)
     c = node.counters
     print(
         f"node {args.id}: stopped after {c.ticks} ticks, {c.commands_sent} commands, "

@@ -27,6 +27,7 @@ from dcmg.physics.model import grid_arrays
 from dcmg.physics.operating_point import solve_operating_point
 from dcmg.physics.scenario import Scenario
 from dcmg.runtime import pacing
+from dcmg.runtime.columns import Column
 from dcmg.runtime.presence import Presence
 
 
@@ -55,12 +56,12 @@ class PlantConfig:
 class PlantRecord:
     """What the plant saw, per tick."""
 
-    V_V: list = field(default_factory=list)
-    I_t_A: list = field(default_factory=list)
-    I_line_A: list = field(default_factory=list)
-    command_V: list = field(default_factory=list)
-    applied_V: list = field(default_factory=list)
-    saturated: list = field(default_factory=list)
+    V_V: Column = field(default_factory=Column)
+    I_t_A: Column = field(default_factory=Column)
+    I_line_A: Column = field(default_factory=Column)
+    command_V: Column = field(default_factory=Column)
+    applied_V: Column = field(default_factory=Column)
+    saturated: Column = field(default_factory=lambda: Column(bool))
     events: list = field(default_factory=list)
     missed: int = 0
     late: int = 0

@@ -141,8 +141,8 @@ def test_unknown_log_kinds_and_missing_files_are_errors(tmp_path, capsys):
 def test_decode_shows_choices_units_and_exact_integers(candump, capsys):
     assert main(["log", "decode", str(candump)]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert out[0] == f"{T0:.6f} hil PlantSync Tick=0 Mode=Lockstep Running=1"
-    assert out[1].endswith("hil DG1_Measurement Voltage=48.000 V Current=10.000 A Tick=0")
+    assert out[0] == f"{T0:.6f} hil PlantSync Tick=0 Mode=Lockstep Running=1 Mac=0"
+    assert out[1].endswith("hil DG1_Measurement Voltage=48.000 V Current=10.000 A Tick=0 Mac=0")
     status = next(line for line in out if " DG1_Status " in line)
     assert "State=Ready" in status and f"GainChecksum={CHECKSUM}" in status and "GainVersion=7" in status
     assert "e+" not in status

@@ -8,6 +8,7 @@ import can
 import pytest
 
 from dcmg.contract.gainfile import encode
+from dcmg.contract.secoc import SecOC
 from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.hal import MemoryParameterStore, MonotonicClock
@@ -123,11 +124,15 @@ def test_gains_for_another_node_are_refused(nodes, tester):
 def test_running_node_refuses_activation_unless_hot_swap_and_then_does_not_jump(nodes, tester, hub):
     n = nodes(1, encode(make_gains(node_id=1)))
     wire = Wire()
+    plant_secoc = SecOC(wire, SECRET)  # the plant's frames, authenticated as the plant sends them
     plant = can.Bus(interface="dcmg-loopback", channel=hub.channel)
     try:
 
         def tick(k):
-            plant.send(wire.encode("DG1_Measurement", {"Voltage": 47.9, "Current": 13.0, "Tick": k}))
+            for frame in plant_secoc.protect(
+                "DG1_Measurement", {"Voltage": 47.9, "Current": 13.0, "Tick": k}, k
+            ):
+                plant.send(frame)
 
             def command():
                 msg = plant.recv(0.05)

@@ -17,6 +17,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import encode
+from dcmg.contract.secoc import SecOC
 from dcmg.contract.signing import raw_public
 from dcmg.contract.states import NodeState
 from dcmg.contract.uds import S3_SERVER_S, access_key, node_key
@@ -64,6 +65,13 @@ class Rig:
         self.node.boot()
         self.diag = self.node.diag
         self.tick = 0
+        self.secoc = SecOC(self.wire, SECRET)
+        """Signs the plant's frames as the plant does."""
+
+    def plant_frame(self, name: str, signals: dict) -> can.Message:
+        """``name`` authenticated as the plant sends it (freshness: its tick)."""
+        (frame,) = self.secoc.protect(name, signals, int(signals["Tick"]))
+        return frame
 
     def close(self) -> None:
         self.bus.shutdown()
@@ -100,7 +108,7 @@ class Rig:
         for _ in range(ticks):
             self.tick += 1
             self.node.on_raw(
-                self.wire.encode("DG1_Measurement", {"Voltage": V, "Current": I, "Tick": self.tick})
+                self.plant_frame("DG1_Measurement", {"Voltage": V, "Current": I, "Tick": self.tick})
             )
 
 
@@ -353,7 +361,7 @@ def test_the_first_set_is_not_on_probation(rigs):
 def test_a_hard_reset_boots_the_confirmed_set_and_is_refused_while_running(rigs):
     old = encode(gains())
     rig = rigs(MemoryParameterStore(old))
-    rig.node.on_raw(rig.wire.encode("PlantSync", {"Running": 0, "Mode": 0, "Tick": 0}))  # plant halted
+    rig.node.on_raw(rig.plant_frame("PlantSync", {"Running": 0, "Mode": 0, "Tick": 0}))  # plant halted
     assert rig.download(encode(gains(version=8))) == ACTIVATED
     assert rig.node.state == NodeState.READY
     assert rig.node.probation.active and rig.node.gains.version == 8
@@ -362,7 +370,7 @@ def test_a_hard_reset_boots_the_confirmed_set_and_is_refused_while_running(rigs)
     assert rig.node.gains.version == 7 and rig.store.read() == old and not rig.node.probation.active
     assert rig.diag.session == 1 and not rig.diag.unlocked
     assert rig.ask(b"\x11\x01") == negative(NRC_SECURITY_DENIED, 0x11)
-    rig.node.on_raw(rig.wire.encode("PlantSync", {"Running": 1, "Mode": 0, "Tick": 1}))
+    rig.node.on_raw(rig.plant_frame("PlantSync", {"Running": 1, "Mode": 0, "Tick": 1}))
     rig.run(20)
     rig.unlock()
     assert rig.ask(b"\x11\x01") == negative(NRC_CONDITIONS, 0x11)

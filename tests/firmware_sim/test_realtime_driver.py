@@ -30,10 +30,11 @@ def test_a_node_never_sends_two_commands_for_one_tick(make_node, tester, gains_b
     node.control_tick()
     assert _command_ticks(tester) == [1, 3]
     c = node.driver.counters
-    assert (c.duplicate_measurements, c.measurements_superseded, c.measurement_gaps) == (1, 1, 1)
+    # the repeated frame is a replay: its freshness refuses it before the driver sees it
+    assert (c.duplicate_measurements, c.measurements_superseded, c.measurement_gaps) == (0, 1, 1)
     assert c.watchdog_ticks >= 1 and node.faults & Fault.MEAS_TIMEOUT
     counters = node.report()["counters"]
-    assert counters["commands_sent"] == 2 and counters["duplicate_measurements"] == 1
+    assert counters["commands_sent"] == 2 and counters["replay_refused"] == 1
 
 
 def test_a_late_tick_is_a_deadline_miss(make_node, tester, gains_bytes):

@@ -39,10 +39,12 @@ def main() -> int:
     print(
         f"soak: {args.minutes:g} min real time, 4 DGs, load average {os.getloadavg()[0]:.1f}; exit {result.exit_code}"
     )
-    print(f"{'process':>9} {'RSS first':>10} {'RSS last':>9} {'growth':>8} {'CPU first':>10} {'CPU last':>9}")
+    print(
+        f"{'process':>9} {'RSS first':>10} {'RSS last':>9} {'growth':>11} {'CPU first':>10} {'CPU last':>9}"
+    )
     for p in result.processes:
         print(
-            f"{p.name:>9} {p.rss_first_MiB:>8.1f} M {p.rss_last_MiB:>7.1f} M {p.rss_growth_MiB:>+6.1f} M"
+            f"{p.name:>9} {p.rss_first_MiB:>8.1f} M {p.rss_last_MiB:>7.1f} M {p.growth_kiB_per_s:>+6.0f} KiB/s"
             f" {100 * p.cpu_share_first:>8.1f} % {100 * p.cpu_share_last:>7.1f} %"
         )
     return 0

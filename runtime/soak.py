@@ -46,10 +46,18 @@ class ProcessSoak:
     cpu_share_first: float
     """CPU seconds per wall second in the first window (1.0 = one core busy)."""
     cpu_share_last: float
+    window_gap_s: float
+    """Wall time between the two windows' centres [s]."""
 
     @property
     def rss_growth_MiB(self) -> float:
         return self.rss_last_MiB - self.rss_first_MiB
+
+    @property
+    def growth_kiB_per_s(self) -> float:
+        """Resident-memory growth per second of the run [KiB/s] (a recording grows by its
+        rows; a leak grows faster)."""
+        return 1024.0 * self.rss_growth_MiB / self.window_gap_s
 
 
 @dataclass(frozen=True)
@@ -115,15 +123,25 @@ def soak(
         raise SoakError(
             f"dcmg up: expected exit status 0 or 1, found {proc.returncode}: {proc.stderr.read()[-2000:]}"
         )
-    return SoakResult(duration_s, proc.returncode, tuple(_summarise(n, s) for n, s in sorted(series.items())))
+    start_s = min(samples[0].wall_s for name, samples in series.items() if name == "plant")
+    return SoakResult(
+        duration_s,
+        proc.returncode,
+        tuple(_summarise(n, s, start_s, duration_s) for n, s in sorted(series.items()) if n != "launcher"),
+    )
 
 
-def _summarise(name: str, samples: list[Sample]) -> ProcessSoak:
-    """First window: the second fifth of the samples (after start-up); last: the last fifth."""
-    n = len(samples)
-    if n < 10:
-        raise SoakError(f"{name}: expected at least 10 samples, found {n} (run too short)")
-    first, last = samples[n // 5 : 2 * n // 5], samples[4 * n // 5 :]
+def _summarise(name: str, samples: list[Sample], start_s: float, duration_s: float) -> ProcessSoak:
+    """First window: 20–40 % of the run after the plant started; last: 70–90 % (the
+    start-up before and the post-processing after stay out of both)."""
+
+    def window(a: float, b: float) -> list[Sample]:
+        w = [s for s in samples if start_s + a * duration_s <= s.wall_s <= start_s + b * duration_s]
+        if len(w) < 2:
+            raise SoakError(
+                f"{name}: expected at least 2 samples from {a:.0%} to {b:.0%} of the run, found {len(w)}"
+            )
+        return w
 
     def share(w: list[Sample]) -> float:
         return (w[-1].cpu_s - w[0].cpu_s) / max(w[-1].wall_s - w[0].wall_s, 1e-9)
@@ -131,7 +149,8 @@ def _summarise(name: str, samples: list[Sample]) -> ProcessSoak:
     def rss(w: list[Sample]) -> float:
         return max(s.rss_bytes for s in w) / 2**20
 
-    return ProcessSoak(name, rss(first), rss(last), share(first), share(last))
+    first, last = window(0.2, 0.4), window(0.7, 0.9)
+    return ProcessSoak(name, rss(first), rss(last), share(first), share(last), 0.5 * duration_s)
 
 
 def steady_scenario(path: Path, duration_s: float, step_every_s: float = 10.0) -> Path:

@@ -18,8 +18,9 @@ from dcmg.runtime.soak import soak, steady_scenario
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="samples /proc")
 
 SOAK_S = 120.0
-NODE_GROWTH_MIB = 8.0
-"""A node keeps one telemetry row per tick for its recording; beyond that, nothing may grow."""
+GROWTH_KIB_PER_S = {"hub": 16.0, "node": 256.0, "plant": 1024.0}
+"""Resident-memory growth allowed per second of a 1 kHz run: a node's recording keeps
+≈ 80 B a tick and the plant's trace ≈ 330 B (numeric columns); a dict a tick was ≈ 2.9 KiB."""
 
 
 @pytest.fixture(scope="module")
@@ -33,11 +34,9 @@ def test_two_minutes_of_real_time_leave_every_process_its_size(gains_dir, tmp_pa
     result = soak(
         gains_dir, tmp_path / "run", SOAK_S, scenario=steady_scenario(tmp_path / "soak.toml", SOAK_S)
     )
-    names = {p.name for p in result.processes}
-    assert {"node1", "node2", "node3", "node4", "plant", "hub"} <= names
+    assert {p.name for p in result.processes} == {"node1", "node2", "node3", "node4", "plant", "hub"}
     for p in result.processes:
         print(
-            f"{p.name}: RSS {p.rss_first_MiB:.1f} → {p.rss_last_MiB:.1f} MiB, CPU {p.cpu_share_first:.2f} → {p.cpu_share_last:.2f}"
+            f"{p.name}: RSS {p.rss_first_MiB:.1f} → {p.rss_last_MiB:.1f} MiB ({p.growth_kiB_per_s:+.0f} KiB/s)"
         )
-    hub = next(p for p in result.processes if p.name == "hub")
-    assert hub.rss_growth_MiB < NODE_GROWTH_MIB
+        assert p.growth_kiB_per_s < GROWTH_KIB_PER_S[p.name.rstrip("0123456789")], p

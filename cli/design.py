@@ -69,16 +69,29 @@ def run(args: argparse.Namespace) -> int:
     require(certificate)  # never write uncertified gains
     gains = gain_sets(result, certificate)
     data = report_data(result, certificate, gains)
+    data["network_certificate"] = result.network_certificate
+    data["warnings"] = list(result.warnings)
     out.mkdir(parents=True, exist_ok=True)
     for gs in gains:
         write_atomic(out / f"node{gs.node_id}.json", encode(gs))
     write_atomic(out / "report.json", (json.dumps(data, indent=2) + "\n").encode())
-    write_atomic(out / "report.md", report_markdown(data).encode())
+    write_atomic(out / "report.md", with_warnings(report_markdown(data), result.warnings).encode())
     write_atomic(out / "topology.png", topology_png(result))
     if getattr(args, "tradeoff", False):
         write_tradeoff(result, out)
+    for note in result.warnings:
+        print(f"warning: weaker design than asked: {note}", file=sys.stderr)
     print(summary_line(data, out))
     return 0
+
+
+def with_warnings(markdown: str, warnings: tuple[str, ...]) -> str:
+    """The report with a warnings section right under its title when the designer backed off."""
+    if not warnings:
+        return markdown
+    title, _, rest = markdown.partition("\n")
+    notes = "\n".join(f"- **{w}**" for w in warnings)
+    return f"{title}\n\n## Warnings: a weaker design than asked\n\n{notes}\n{rest}"
 
 
 def summary_line(data: dict, out: Path) -> str:
@@ -86,7 +99,8 @@ def summary_line(data: dict, out: Path) -> str:
     cert = data["certificate"]
     return (
         f"design {data['method']} for grid {data['grid']['name']!r}: certified "
-        f"(γ = {data['network']['gamma']:.4g}, slowest pole {cert['slowest_pole_per_s']:.3g} 1/s, "
+        f"({data.get('network_certificate', 'compositional')} certificate, "
+        f"{len(data.get('warnings', []))} back-off warnings; γ = {data['network']['gamma']:.4g}, slowest pole {cert['slowest_pole_per_s']:.3g} 1/s, "
         f"{len(data['sharing_layer']['links']) if data.get('sharing_layer') else 0} sharing links); design stages {total:.2f} s; "
         f"{data['grid']['dgs']} gain files and report in {out}/"
     )

@@ -195,18 +195,16 @@ def certify(result: DesignResult, samples: int = 100_000, seed: int = 0) -> Cert
     for k, (ln, ind) in enumerate(zip(result.grid.line, result.lines, strict=True)):
         lam = float(np.linalg.eigvalsh(line_lmi_matrix(ln.R_ohm, ln.L_H, ind)).min())
         checks.append(_check(f"line {k + 1} ({ln.name}): line LMI λ_min", lam, -1e-12, ">="))
-    lam = float(
-        np.linalg.eigvalsh(
-            global_lmi_matrix(result.network, result.global_options, result.global_design)
-        ).min()
-    )
-    checks.append(_check("network LMI λ_min", lam, 0.0, ">"))
+    checks += network_checks(result)
 
     net = linear_network(result)
     eig = np.linalg.eigvals(net.A)
     slowest = float(np.max(eig.real))
     checks.append(_check("linearised closed loop: max Re λ", slowest, 0.0, "<"))
     gamma = result.global_design.gamma
+    whole = result.global_design.whole_network
+    if whole is not None and whole.links:
+        gamma = np.inf  # the layer's certificate bounds another output; its own H∞ check follows
     if slowest < 0:
         peak, _ = hinf_norm(net.A, net.B_w, result.global_options.weight_voltage * net.C_z)
     else:
@@ -230,6 +228,24 @@ def certify(result: DesignResult, samples: int = 100_000, seed: int = 0) -> Cert
         worst_sampled_margin=worst,
         **extra,  # type: ignore[arg-type]
     )
+
+
+def network_checks(result: DesignResult) -> list[Check]:
+    """The compositional network LMI, or the whole-network certificate the designer fell back to."""
+    whole = result.global_design.whole_network
+    if whole is None:
+        M = global_lmi_matrix(result.network, result.global_options, result.global_design)
+        return [_check("network LMI λ_min", float(np.linalg.eigvalsh(M).min()), 0.0, ">")]
+    M = certificate_matrix(whole)
+    return [
+        _check(
+            "whole-network LMI λ_max (compositional LMI infeasible)",
+            float(np.linalg.eigvalsh((M + M.T) / 2).max()),
+            0.0,
+            "<",
+        ),
+        _check("whole-network storage λ_min", float(np.linalg.eigvalsh(whole.P).min()), 0.0, ">"),
+    ]
 
 
 def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Generator):
@@ -323,7 +339,7 @@ def sharing_dissipation_margin(result: DesignResult, samples: int, rng: np.rando
     op, arr, grid = result.operating_point, result.arrays, result.grid
     A, Ku = net.A(a), net.Ku(a)
     theta = sec.theta
-    env = grid.design.load_envelope
+    env = result.certified_envelope
     V_e = op.V_ref_V
     lo_h, hi_h = op.headroom_low_V, op.headroom_high_V
     region = np.minimum(lo_h, hi_h) / (1.0 - theta)

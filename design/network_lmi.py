@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cvxpy as cp
 import numpy as np
@@ -39,6 +40,9 @@ from dcmg.design.lines import LineIndices
 from dcmg.design.local import LocalDesign
 from dcmg.errors import InfeasibleDesign
 from dcmg.physics.model import FloatArray
+
+if TYPE_CHECKING:
+    from dcmg.design.secondary import SecondaryDesign
 
 ACCEPTED = ("optimal", "optimal_inaccurate")
 
@@ -83,6 +87,9 @@ class GlobalDesign:
     communication_cost: float
     status: str
     solve_time_s: float
+    whole_network: SecondaryDesign | None = None
+    """The whole-network certificate used instead of this LMI when it has no solution
+    (``status`` is then ``"whole-network"``, :mod:`dcmg.design.whole_network`)."""
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,10 @@ from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
 from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
 from dcmg.design.sectors import cpl_sector
+from dcmg.design.whole_network import STATUS as WHOLE_NETWORK
+from dcmg.design.whole_network import certify_whole_network, no_layer_network, whole_network_design
 from dcmg.errors import InfeasibleDesign
-from dcmg.physics.grid import Grid, distance, grid_hash
+from dcmg.physics.grid import Grid, LoadEnvelope, distance, grid_hash
 from dcmg.physics.model import GridArrays, grid_arrays
 from dcmg.physics.operating_point import OperatingPoint, solve_operating_point
 
@@ -50,8 +52,21 @@ class DesignResult:
     local_options: LocalOptions
     global_options: GlobalOptions
     secondary: SecondaryDesign | None = None
-    """The distributed sharing layer (None when the grid turns it off)."""
+    """The distributed sharing layer (None when the grid turns it off or the back-off drops it)."""
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+    """Every back-off step the designer took (:data:`BACKOFF_ORDER`): a weaker design than asked."""
+    load_envelope: LoadEnvelope | None = None
+    """The load envelope actually certified (None: the grid's own)."""
+
+    @property
+    def certified_envelope(self) -> LoadEnvelope:
+        return self.grid.design.load_envelope if self.load_envelope is None else self.load_envelope
+
+    @property
+    def network_certificate(self) -> str:
+        """Which certificate covers the loop without the layer: "compositional" or "whole-network"."""
+        return "whole-network" if self.global_design.status == WHOLE_NETWORK else "compositional"
 
 
 def local_options_for(grid: Grid, solver: str = "CLARABEL") -> LocalOptions:
@@ -83,9 +98,11 @@ def link_costs(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     return allowed, cost
 
 
-def dg_plants(grid: Grid, arrays: GridArrays, op: OperatingPoint) -> tuple[DGPlant, ...]:
+def dg_plants(
+    grid: Grid, arrays: GridArrays, op: OperatingPoint, envelope: LoadEnvelope | None = None
+) -> tuple[DGPlant, ...]:
     band = (grid.voltage.min_V, grid.voltage.max_V)
-    env = grid.design.load_envelope
+    env = grid.design.load_envelope if envelope is None else envelope
     plants = tuple(
         DGPlant(
             name=d.name,
@@ -156,15 +173,20 @@ def run_design(
         incidence=arrays.incidence, dg=tuple(local), lines=lines, allowed=allowed, link_cost=cost
     )
     t = clock()
-    glob = design_global(net, gopts)
+    glob, failed = compositional(net, gopts)
     seconds["global LMI"] = clock() - t
     report("global LMI", 1, 1)
-    secondary = None
+    secondary, envelope, notes = None, None, []
     if grid.design.sharing_layer and grid.n_dg > 1:
         t = clock()
-        secondary = sharing_layer(grid, arrays, plants, tuple(local), lopts.saturation_theta)
+        secondary, envelope, plants, notes = backed_off_layer(grid, arrays, op, plants, tuple(local), lopts)
         seconds["sharing layer"] = clock() - t
         report("sharing layer", 1, 1)
+    if glob is None:
+        t = clock()
+        glob, note = whole_network(grid, arrays, plants, tuple(local), secondary, gopts, lopts, failed)
+        notes.insert(0, note)
+        seconds["whole-network certificate"] = clock() - t
     return DesignResult(
         method=METHOD,
         grid=grid,
@@ -180,6 +202,101 @@ def run_design(
         global_options=gopts,
         secondary=secondary,
         stage_seconds=seconds,
+        warnings=tuple(notes),
+        load_envelope=envelope,
+    )
+
+
+def compositional(net: NetworkData, gopts: GlobalOptions) -> tuple[GlobalDesign | None, str]:
+    """(the compositional network LMI's design, "") or (None, why it failed)."""
+    try:
+        return design_global(net, gopts), ""
+    except InfeasibleDesign as exc:
+        return None, str(exc)
+
+
+def whole_network(
+    grid, arrays, plants, local, secondary, gopts: GlobalOptions, lopts: LocalOptions, failed: str
+):
+    """(GlobalDesign, warning) when the compositional LMI failed: the sharing layer's
+    certificate (one storage over the whole loop that runs), or without the layer the
+    whole-network certificate of the local loops at the nominal loads
+    (:mod:`dcmg.design.whole_network`).
+
+    Raises
+    ------
+    InfeasibleDesign
+        When neither certifies the loop, with both reasons.
+    """
+    if secondary is not None:
+        cert, which = secondary, "the sharing layer's whole-loop certificate"
+    else:
+        nominal = tuple(replace(p, envelope=None) for p in plants)
+        model = no_layer_network(
+            nominal, local, arrays.incidence, arrays.R_line_ohm, arrays.L_line_H, gopts.weight_voltage
+        )
+        try:
+            cert = certify_whole_network(model, lopts.saturation_theta)
+        except InfeasibleDesign as exc:
+            raise InfeasibleDesign(f"{failed}; fall-back: {exc}") from exc
+        which = "the whole-network certificate of the local loops"
+    note = (
+        f"network: the compositional network LMI has no solution ({failed}); the loop is certified by {which} "
+        f"instead (one storage over all states, γ = {cert.gamma:.4g}, θ = {cert.theta:g}); it does not compose: "
+        "a change to any DG or line needs a new design"
+    )
+    return whole_network_design(cert, grid.n_dg, len(grid.line)), note
+
+
+BACKOFF_ORDER = ("smaller envelope", "slower layer", "no layer")
+"""What the designer gives up, in this order, when the sharing layer cannot be certified."""
+ENVELOPE_SHRINK = 0.5
+"""Each envelope back-off halves the envelope's distance from the nominal loads."""
+SLOWER_SCALES = tuple(2.0**k for k in range(-10, -3))
+"""Gain scales s = k_P / k_ref of the slower layer (the default search starts at 2⁻⁶)."""
+
+
+def narrowed(env: LoadEnvelope, share: float) -> LoadEnvelope:
+    """The envelope with its distance from the nominal loads (1, 1, 1) scaled by ``share``."""
+    return LoadEnvelope(
+        impedance_min=1.0 - share * (1.0 - env.impedance_min),
+        power_min=1.0 - share * (1.0 - env.power_min),
+        power_max=1.0 + share * (env.power_max - 1.0),
+    )
+
+
+def backed_off_layer(grid, arrays, op, plants, local, lopts: LocalOptions):
+    """(secondary or None, certified envelope or None, plants, warnings): the sharing layer as
+    asked, else the first step of :data:`BACKOFF_ORDER` that certifies, each one named.
+    The local gains stay those placed for the grid's own envelope."""
+    theta = lopts.saturation_theta
+    try:
+        return sharing_layer(grid, arrays, plants, local, theta), None, plants, []
+    except InfeasibleDesign as exc:
+        reasons = [f"as asked: {exc}"]
+    env = narrowed(grid.design.load_envelope, ENVELOPE_SHRINK)
+    small = dg_plants(grid, arrays, op, env)
+    try:
+        sec = sharing_layer(grid, arrays, small, local, theta)
+        return sec, env, small, [_backoff_note("smaller envelope", reasons, f"certified envelope {env}")]
+    except InfeasibleDesign as exc:
+        reasons.append(f"smaller envelope ({env}): {exc}")
+    try:
+        sec = sharing_layer(grid, arrays, plants, local, theta, scales=SLOWER_SCALES)
+        return (
+            sec,
+            None,
+            plants,
+            [_backoff_note("slower layer", reasons, f"k_P = {sec.gains.k_P_V_per_pu:.3g} V/pu")],
+        )
+    except InfeasibleDesign as exc:
+        reasons.append(f"slower layer: {exc}")
+    return None, None, plants, [_backoff_note("no layer", reasons, "currents are not shared by the layer")]
+
+
+def _backoff_note(step: str, reasons: list[str], what: str) -> str:
+    return f"sharing layer backed off to '{step}' ({what}); the stronger designs failed: " + "; ".join(
+        reasons
     )
 
 
@@ -224,6 +341,7 @@ def sharing_layer(
     local: tuple[LocalDesign, ...],
     theta: float,
     cost_weight: float | None = None,
+    scales: tuple[float, ...] | None = None,
 ) -> SecondaryDesign:
     """Gains, links and certificate of the secondary layer over the links the graph mode allows.
 
@@ -246,6 +364,8 @@ def sharing_layer(
         cost_gamma=grid.design.cost_gamma,
         cost_weight=grid.design.link_cost_weight if cost_weight is None else cost_weight,
     )
+    if scales is not None:
+        options = replace(options, search=replace(options.search, scales=scales))
     return design_secondary(
         plants,
         local,

@@ -8,7 +8,6 @@ import pytest
 
 from dcmg.design.certificate import certify
 from dcmg.design.pipeline import run_design
-from dcmg.errors import InfeasibleDesign
 from dcmg.physics.grid import load_grid
 
 GRIDS = Path(__file__).parent / "data" / "grids"
@@ -35,8 +34,15 @@ def test_radial_cable_feeder_certifies() -> None:
     assert cert.passed, cert.failures()
 
 
-def test_stiff_ring_names_the_compositional_limit() -> None:
+@pytest.mark.slow
+def test_stiff_ring_falls_back_to_the_whole_network_certificate_and_says_so() -> None:
     """0.004–0.03 Ω lines cannot absorb the DGs' input-feedforward shortage (ν_V = −2 mΩ):
-    the compositional network LMI is infeasible and says so (docs/theory.md §6.4)."""
-    with pytest.raises(InfeasibleDesign, match="global LMI"):
-        run_design(load_grid(GRIDS / "ring12.toml"))
+    the compositional network LMI is infeasible, so the designer certifies the loop by the
+    whole-loop storage instead and names that in its warnings (docs/theory.md §6.4)."""
+    result = run_design(load_grid(GRIDS / "ring12.toml"))
+    assert result.network_certificate == "whole-network"
+    assert result.global_design.whole_network is not None
+    assert any("compositional network LMI has no solution" in w for w in result.warnings)
+    cert = certify(result, samples=5_000)
+    assert cert.passed, cert.failures()
+    assert any(c.name.startswith("whole-network LMI") for c in cert.checks)

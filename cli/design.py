@@ -33,6 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--solver", default="CLARABEL", help="cvxpy solver (results are re-checked numerically)"
     )
+    parser.add_argument(
+        "--objective",
+        choices=("printed", "scripts"),
+        default="printed",
+        help="operating-point objective: the paper's α_I·I_s (printed) or the authors' scripts' 0.1·I_s²",
+    )
     parser.add_argument("--samples", type=int, default=100_000, help="sampled dissipation checks per DG")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument(
@@ -64,7 +70,9 @@ def run(args: argparse.Namespace) -> int:
 
         return run_paper(grid, out, args.solver, progress)
 
-    result = run_design(grid, solver=args.solver.upper(), progress=progress)
+    result = run_design(
+        grid, solver=args.solver.upper(), progress=progress, objective=getattr(args, "objective", "printed")
+    )
     certificate = certify(result, samples=args.samples)
     require(certificate)  # never write uncertified gains
     gains = gain_sets(result, certificate)

@@ -230,7 +230,7 @@ def classify_modes(net: ExtendedNetwork, A: FloatArray, threshold: float = 0.9) 
 
 
 def sampled_monodromy(
-    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int, delivered: bool = True
 ) -> FloatArray:
     """The loop as the nodes run it, over one consensus period (n_c control ticks).
 
@@ -243,6 +243,8 @@ def sampled_monodromy(
     equilibrium slope and the dead-zone at zero (unsaturated).
 
     Lifted state: [x_p, v (N), u_pending (N), ξ (N), y_published (N), y_usable (N)].
+    ``delivered=False``: this period's consensus frames are lost, every node keeps using the
+    snapshot it had (the published one is still replaced by a new one).
     """
     N, lay = net.N, net.layout
     nx = lay.size
@@ -262,7 +264,9 @@ def sampled_monodromy(
     Lap = sum((w * link_laplacian(N, i, j) for w, (i, j) in zip(a, net.links, strict=True)), np.zeros((N, N)))
     k_V = K_full[dg, lay.V]
     Kp = K_full[:, plant]
-    k_I_loc = np.diag(K_full[dg, lay.v])
+    # the integrator gain per V·s (a scaled model, :func:`dcmg.design.secondary.scaled`, holds
+    # it per scaled unit; its v-row coefficient on V undoes the scaling: 1 in physical units)
+    k_I_loc = np.diag(K_full[dg, lay.v] * net.A0[lay.v, lay.V])
     sizes = [npl, N, N, N, N, N]
     off = np.cumsum([0, *sizes])
     nz = int(off[-1])
@@ -274,7 +278,7 @@ def sampled_monodromy(
     def tick(consensus: bool) -> FloatArray:
         # S: at a consensus tick the published snapshot becomes usable
         S = np.eye(nz)
-        if consensus:
+        if consensus and delivered:
             blk(S, 5, 5, 0 * Z)
             blk(S, 5, 4, Z)
         # T: one tick with ũ = K_p x_p + k_I v − k_V δ, δ = ξ − k_P Lap y_usable

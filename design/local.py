@@ -52,6 +52,10 @@ RHO_KEEP_LADDER = (1.0, 0.5, 0.25)
 
 AW_HALVINGS = 11
 """Smallest anti-windup gain tried: K_aw,0 / 2^11."""
+AW_DOUBLINGS = 4
+"""Largest anti-windup gain tried after the halvings: K_aw,0 · 2^4. A slow control period
+gives a slow integral pole ω_i, so a back-calculation gain K_aw,0 = ω_i / |k_I| that the
+saturated loop needs faster."""
 
 
 @dataclass(frozen=True)
@@ -361,7 +365,7 @@ def _anti_windup_search(
     rho_target: float,
     poles: FloatArray,
 ) -> tuple[LocalDesign | None, str, float]:
-    """The first K_aw = K_aw,0 / 2^k (k = 0, 1, … 11, K_aw,0 from back-calculation) whose
+    """The first K_aw = K_aw,0 / 2^k (k = 0, 1, … 11, then −1 … −4; K_aw,0 from back-calculation) whose
     certified ρ_V reaches ``rho_target`` [S]; returns the checked design (or None), the last
     solver status and the solver time [s].
 
@@ -369,7 +373,7 @@ def _anti_windup_search(
     always an interval (docs/theory.md §6.0)."""
     K_aw0 = default_anti_windup(lmis.K, lmis.options)
     status, elapsed = "not solved", 0.0
-    for k in range(AW_HALVINGS + 1):
+    for k in (*range(AW_HALVINGS + 1), *range(-1, -AW_DOUBLINGS - 1, -1)):
         design, status, dt = _certify_anti_windup(lmis, K_aw0 * 0.5**k, rho_target, poles)
         elapsed += dt
         if design is not None:

@@ -98,6 +98,26 @@ def link_costs(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     return allowed, cost
 
 
+OBJECTIVES = {"printed": (1e-3, 1.0), "scripts": (0.1, 2.0)}
+"""(α_I, exponent e) of the operating point's α_I I_s^e term: the paper as printed, or the
+authors' scripts (0.1 I_s², docs/theory.md §2, E20)."""
+
+
+def operating_point(grid: Grid, arrays: GridArrays, names: tuple[str, ...], objective: str) -> OperatingPoint:
+    """Th. "Equilibrium" with the objective named by ``objective`` (a key of :data:`OBJECTIVES`)."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective: expected one of {sorted(OBJECTIVES)}, found {objective!r}")
+    weight, exponent = OBJECTIVES[objective]
+    return solve_operating_point(
+        arrays,
+        grid.voltage.min_V,
+        grid.voltage.max_V,
+        weight_sharing=weight,
+        dg_names=names,
+        sharing_exponent=exponent,
+    )
+
+
 def dg_plants(
     grid: Grid, arrays: GridArrays, op: OperatingPoint, envelope: LoadEnvelope | None = None
 ) -> tuple[DGPlant, ...]:
@@ -133,6 +153,7 @@ def run_design(
     solver: str = "CLARABEL",
     progress: Progress | None = None,
     clock: Callable[[], float] = time.perf_counter,
+    objective: str = "printed",
 ) -> DesignResult:
     """Design and certify (by the LMIs; the independent check is :func:`certify`).
 
@@ -149,7 +170,7 @@ def run_design(
     t = clock()
     arrays = grid_arrays(grid)
     names = tuple(d.name for d in grid.dg)
-    op = solve_operating_point(arrays, grid.voltage.min_V, grid.voltage.max_V, dg_names=names)
+    op = operating_point(grid, arrays, names, objective)
     seconds["operating point"] = clock() - t
     report("operating point", 1, 1)
 

@@ -518,8 +518,17 @@ def minimum_spanning_tree(N: int, links: tuple[tuple[int, int], ...], costs: Flo
     return a
 
 
+CONSENSUS_BANDWIDTH = 2.5
+"""ω_c T_c: the voltage-loop speed [rad/s × T_c] above which the layer's gain unit falls
+with the square of the sampling rate (:func:`gain_units`)."""
+
+
 def gain_units(
-    local: tuple[LocalDesign, ...], plants: tuple[DGPlant, ...], R_line_ohm: FloatArray, L_line_H: FloatArray
+    local: tuple[LocalDesign, ...],
+    plants: tuple[DGPlant, ...],
+    R_line_ohm: FloatArray,
+    L_line_H: FloatArray,
+    consensus_period_s: float | None = None,
 ) -> tuple[float, float]:
     """(k_ref [V/pu], ω_ref [1/s]): the grid's own scale for the sharing layer's gains.
 
@@ -530,13 +539,21 @@ def gain_units(
     slowest local pole (the voltage loops' integral action), the scale of the PI zero. On the
     built-in grid k_ref ≈ 39 V/pu (inductive lines); on a grid of resistive µH lines it is the
     line resistance times the rating (≈ 6.5 V/pu on the Tucci-style grid).
+
+    With the consensus period T_c given, voltage loops faster than ω_c = 2.5 / T_c (fast
+    control periods) scale k_ref by (ω_c / ω_v)²: the layer's snapshot is held for T_c
+    while the voltage loops follow in 1/ω_v, and the stable k_P was measured to fall in
+    proportion to T_s (built-in grid, T_s = 0.1 … 1 ms: 0.70, 1.66, 3.15, 7.50 V/pu).
     """
     poles = [np.abs(d.poles_per_s) for d in local]
     w_v = float(np.median([np.median(p) for p in poles]))
     w_ref = float(np.median([p.min() for p in poles]))
     Z = np.abs(np.asarray(R_line_ohm) + 1j * w_v * np.asarray(L_line_H))
     P_n = float(np.median([p.rated_current_A for p in plants]))
-    return float(np.median(Z)) * P_n, w_ref
+    slow = (
+        1.0 if consensus_period_s is None else min(1.0, (CONSENSUS_BANDWIDTH / consensus_period_s / w_v) ** 2)
+    )
+    return float(np.median(Z)) * P_n * slow, w_ref
 
 
 def fit_gains(
@@ -603,7 +620,7 @@ def design_secondary(
 
     # gains for every candidate link, topology for those gains, gains again for the topology
     T = options.control_period_s
-    k_ref, w_ref = gain_units(local, plants, R_line_ohm, L_line_H)
+    k_ref, w_ref = gain_units(local, plants, R_line_ohm, L_line_H, options.consensus_period_s)
 
     def fit(links, weights):
         def evaluate(g: SecondaryGains) -> tuple[float, float]:

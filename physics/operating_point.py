@@ -185,8 +185,10 @@ def solve_operating_point(
     weight_voltage: float = 1.0,
     weight_sharing: float = 1e-3,
     dg_names: tuple[str, ...] | None = None,
+    sharing_exponent: float = 1.0,
 ) -> OperatingPoint:
-    """Solve Th. "Equilibrium" for the grid's current loads.
+    """Solve Th. "Equilibrium" for the grid's current loads (objective term α_I I_s^e,
+    e = ``sharing_exponent``: 1 as printed, 2 in the authors' scripts).
 
     Parameters
     ----------
@@ -218,7 +220,9 @@ def solve_operating_point(
     lo, hi, lo_why, hi_why = _admissible_interval(curve, band)
 
     def objective(s: float) -> float:
-        return float(weight_voltage * np.sum((curve(s) - grid.V_ref_V) ** 2) + weight_sharing * s)
+        return float(
+            weight_voltage * np.sum((curve(s) - grid.V_ref_V) ** 2) + weight_sharing * s**sharing_exponent
+        )
 
     s_opt = _minimise_on(objective, lo, hi)
     return _finish(grid, s_opt, objective(s_opt), (lo, hi), (lo_why, hi_why))

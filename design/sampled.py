@@ -1,0 +1,212 @@
+"""Discrete-time Lyapunov certificate of the sampled loop as the nodes run it.
+
+The map over one consensus period (:func:`dcmg.design.extended.sampled_monodromy`: exact ZOH
+of the plant at T_s, one tick of computation delay, forward-Euler integrators, the consensus
+snapshot held for one period) is taken at the load-envelope corners (every CPL at the low,
+the nominal and the high end of its sector). A consensus period whose frames are lost keeps
+the old snapshot; a run with at most m consecutive lost periods is a sequence of blocks
+M_ok M_lostʲ, j = 0 … m. The certificate is one P ≻ 0 per (T_s, T_c) with
+
+    Mᵀ P M − P ≺ 0   for every corner and every block,
+
+so it holds while the loads switch between corners and the frames are lost in any pattern
+of at most m in a row. T_s and T_c get a P each: a node runs at one fixed pair, and the
+lifted states of different pairs do not describe the same instants. The conserved Σξ
+(symmetric links) is projected out first. P is taken from a discrete Lyapunov equation of
+one map when that already satisfies every inequality, else from the LMI (cvxpy); either
+way it is accepted only by the eigenvalue check here.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, replace
+
+import cvxpy as cp
+import numpy as np
+from scipy.linalg import matrix_balance, null_space, solve_discrete_lyapunov
+
+from dcmg.design.extended import ExtendedNetwork, SecondaryGains, sampled_monodromy
+from dcmg.physics.model import FloatArray
+
+T_S_FACTORS = (0.5, 0.75, 1.0, 1.25)
+"""Control periods checked, as multiples of the designed one."""
+T_C_RANGE_S = (5e-3, 10e-3, 20e-3)
+"""Consensus periods checked [s] (rounded to whole control ticks)."""
+LOST_FRAMES = 3
+"""Consecutive consensus periods whose frames may all be lost."""
+MARGIN_T_S_FACTORS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+MARGIN_T_C_S = (2.5e-3, 5e-3, 10e-3, 20e-3, 30e-3, 50e-3)
+MAX_LOST = 6
+
+
+@dataclass(frozen=True)
+class SampledCase:
+    """One (T_s, T_c, lost frames) case of the certificate."""
+
+    T_s: float
+    """Control period [s]."""
+    T_c: float
+    """Consensus period [s] (a whole number of control ticks)."""
+    lost_frames: int
+    passed: bool
+    contraction: float
+    """max over maps of √λ_max(P⁻¹ Mᵀ P M): the worst per-block shrink of √(xᵀPx) (< 1 certifies)."""
+    decay_per_s: float
+    """log(contraction) / (block length), the slowest certified decay [1/s]."""
+    method: str
+    """"lyapunov equation" or "lmi" (how P was found), or "none"."""
+
+
+@dataclass(frozen=True)
+class SampledCertificate:
+    """The box of the certificate and the margins around the design point."""
+
+    cases: tuple[SampledCase, ...]
+    """Every (T_s, T_c) of the box with :data:`LOST_FRAMES` lost frames."""
+    T_s_range_s: tuple[float, float]
+    """Contiguous certified control periods at the designed T_c (0 lost) [s]."""
+    T_c_range_s: tuple[float, float]
+    """Contiguous certified consensus periods at the designed T_s (0 lost) [s]."""
+    lost_frames: int
+    """Most consecutive lost consensus frames certified at the design point."""
+    worst_decay_per_s: float
+    """Slowest certified decay over the box [1/s]."""
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.cases)
+
+
+def _reduction(N: int, n_lifted: int) -> FloatArray:
+    """Orthonormal columns spanning the lifted states with Σξ = 0 (ξ is the 4th of the six
+    blocks [x_p, v, u, ξ, y_pub, y_use], each of N but the first)."""
+    npl = n_lifted - 5 * N
+    E = np.eye(n_lifted)
+    xi = slice(npl + 3 * N, npl + 4 * N)
+    U = null_space(np.ones((1, N)))
+    keep = np.concatenate([np.arange(0, xi.start), np.arange(xi.stop, n_lifted)])
+    return np.hstack([E[:, keep[: xi.start]], E[:, xi] @ U, E[:, keep[xi.start :]]])
+
+
+def case_maps(
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int, lost: int
+) -> list[FloatArray]:
+    """The block maps M_ok M_lostʲ (j = 0 … lost) at every envelope corner, Σξ projected out."""
+    maps = []
+    for slope in (net.cpl_low_S, net.cpl_nominal_S, net.cpl_high_S):
+        at = replace(net, cpl_nominal_S=slope)
+        ok = sampled_monodromy(at, a, gains, T_s, n_c)
+        E = _reduction(net.N, ok.shape[0])
+        ok_r = E.T @ ok @ E
+        gone = E.T @ sampled_monodromy(at, a, gains, T_s, n_c, delivered=False) @ E
+        block = ok_r
+        for _ in range(lost + 1):
+            maps.append(block)
+            block = block @ gone
+    return maps
+
+
+def contraction(P: FloatArray, maps: list[FloatArray]) -> float:
+    """max over maps of √λ_max(P⁻¹ Mᵀ P M) (inf unless P ≻ 0)."""
+    w, V = np.linalg.eigh((P + P.T) / 2)
+    if w.min() <= 0:
+        return float("inf")
+    R = V / np.sqrt(w)  # Rᵀ P R = I
+    Ri = (V * np.sqrt(w)).T
+    worst = 0.0
+    for M in maps:
+        S = Ri @ M @ R
+        worst = max(worst, float(np.linalg.norm(S, 2)))
+    return worst
+
+
+def common_storage(maps: list[FloatArray], solver: str = "CLARABEL") -> tuple[FloatArray | None, str]:
+    """(P, how) with every map contractive in xᵀPx, or (None, "none")."""
+    _, (scale, _) = matrix_balance(maps[len(maps) // 2], permute=False, separate=True)
+    D, Di = np.diag(scale), np.diag(1.0 / scale)
+    hat = [Di @ M @ D for M in maps]
+    I = np.eye(hat[0].shape[0])
+    candidates = [M for M in hat if max(abs(np.linalg.eigvals(M))) < 1.0]
+    for M in sorted(candidates, key=lambda M: -max(abs(np.linalg.eigvals(M)))):
+        try:
+            P = solve_discrete_lyapunov(M.T, I)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        if contraction(P, hat) < 1.0:
+            return Di @ P @ Di, "lyapunov equation"
+    P = _lmi_storage(hat, solver)
+    if P is not None and contraction(P, hat) < 1.0:
+        return Di @ P @ Di, "lmi"
+    return None, "none"
+
+
+def _lmi_storage(maps: list[FloatArray], solver: str) -> FloatArray | None:
+    n = maps[0].shape[0]
+    P = cp.Variable((n, n), symmetric=True)
+    eye = np.eye(n)
+    cons = [P >> eye] + [M.T @ P @ M - P << -1e-6 * eye for M in maps]
+    problem = cp.Problem(cp.Minimize(cp.trace(P) / n), cons)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=solver)
+    except cp.SolverError:
+        return None
+    return None if P.value is None else (P.value + P.value.T) / 2
+
+
+def certify_case(
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, T_c: float, lost: int
+) -> SampledCase:
+    """The certificate at one (T_s, T_c) with up to ``lost`` consecutive lost frames."""
+    n_c = max(1, round(T_c / T_s))
+    maps = case_maps(net, a, gains, T_s, n_c, lost)
+    P, how = common_storage(maps)
+    rho = contraction(P, maps) if P is not None else float("inf")
+    # the per-block contraction bounds the decay over the shortest block (one period)
+    decay = float(np.log(rho) / (n_c * T_s)) if np.isfinite(rho) and rho > 0 else float("inf")
+    return SampledCase(T_s, n_c * T_s, lost, bool(rho < 1.0), rho, decay, how)
+
+
+def _contiguous(values: tuple[float, ...], ok: list[bool], centre: float) -> tuple[float, float]:
+    """The largest run of ``ok`` values around ``centre`` ((nan, nan) if the centre fails)."""
+    k = int(np.argmin(np.abs(np.asarray(values) - centre)))
+    if not ok[k]:
+        return float("nan"), float("nan")
+    lo = hi = k
+    while lo > 0 and ok[lo - 1]:
+        lo -= 1
+    while hi < len(values) - 1 and ok[hi + 1]:
+        hi += 1
+    return values[lo], values[hi]
+
+
+def sampled_certificate(
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, T_c: float
+) -> SampledCertificate:
+    """The certificate over the box T_s × :data:`T_S_FACTORS`, :data:`T_C_RANGE_S`, with
+    :data:`LOST_FRAMES` lost frames, and the margins around the design point (T_s, T_c)."""
+    cases = tuple(
+        certify_case(net, a, gains, T_s * f, t_c, LOST_FRAMES) for f in T_S_FACTORS for t_c in T_C_RANGE_S
+    )
+    ts = tuple(T_s * f for f in MARGIN_T_S_FACTORS)
+    ts_ok = [certify_case(net, a, gains, t, T_c, 0).passed for t in ts]
+    tc = tuple(t for t in sorted({*MARGIN_T_C_S, T_c}) if t >= T_s)
+    tc_ok = [certify_case(net, a, gains, T_s, t, 0).passed for t in tc]
+    lost = -1
+    while lost < MAX_LOST and certify_case(net, a, gains, T_s, T_c, lost + 1).passed:
+        lost += 1
+    return SampledCertificate(
+        cases=cases,
+        T_s_range_s=_contiguous(ts, ts_ok, T_s),
+        T_c_range_s=_contiguous(tc, tc_ok, T_c),
+        lost_frames=lost,
+        worst_decay_per_s=max(c.decay_per_s for c in cases),
+    )
+
+
+def stale_link_timeout_s(lost_frames: int, T_c: float) -> float:
+    """The node's stale-link timeout [s]: a link is held through the certified number of
+    lost frames and dropped when one more is missing, (m + 1) T_c (at least one period)."""
+    return (max(lost_frames, 0) + 1) * T_c

@@ -96,11 +96,16 @@ def vertex_radii(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArra
 
 
 def choose_bandwidth(
-    arrays: GridArrays, plants: Sequence[DGPlant], base: LocalOptions, T_s: float
+    arrays: GridArrays,
+    plants: Sequence[DGPlant],
+    base: LocalOptions,
+    T_s: float,
+    period_factors: tuple[float, ...] = (1.0,),
 ) -> LocalOptions:
     """The options of the first candidate of :data:`BANDWIDTH_CANDIDATES` whose gains
     (placed for the envelope's worst corner) keep the sampled loop stable at both ends of
-    the envelope.
+    the envelope, at every control period T_s × ``period_factors`` (the sampled
+    certificate's range, :mod:`dcmg.design.sampled`).
 
     Raises
     ------
@@ -115,7 +120,7 @@ def choose_bandwidth(
         except InfeasibleDesign as exc:
             tried.append(f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: {exc}")
             continue
-        radii = vertex_radii(arrays, plants, gains, T_s)
+        radii = np.max([vertex_radii(arrays, plants, gains, T_s * f) for f in period_factors], axis=0)
         if np.all(radii < 1.0):
             return options
         tried.append(

@@ -18,6 +18,7 @@ from dcmg.design.envelope import choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
+from dcmg.design.sampled import T_S_FACTORS
 from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
 from dcmg.design.sectors import cpl_sector
 from dcmg.design.whole_network import STATUS as WHOLE_NETWORK
@@ -177,7 +178,7 @@ def run_design(
     plants = dg_plants(grid, arrays, op)
     if local_options is None:
         t = clock()
-        lopts = choose_bandwidth(arrays, plants, lopts, grid.design.control_period_s)
+        lopts = choose_bandwidth(arrays, plants, lopts, grid.design.control_period_s, T_S_FACTORS)
         seconds["load envelope"] = clock() - t
         report("load envelope", 1, 1)
     t = clock()

@@ -5,16 +5,17 @@ of the plant at T_s, one tick of computation delay, forward-Euler integrators, t
 snapshot held for one period) is taken at the load-envelope corners (every CPL at the low,
 the nominal and the high end of its sector). A consensus period whose frames are lost keeps
 the old snapshot; a run with at most m consecutive lost periods is a sequence of blocks
-M_ok M_lostʲ, j = 0 … m. The certificate is one P ≻ 0 per (T_s, T_c) with
+M_ok M_lostʲ, j = 0 … m. At the design point (T_s, T_c) the certificate is one P ≻ 0 with
 
     Mᵀ P M − P ≺ 0   for every corner and every block,
 
 so it holds while the loads switch between corners and the frames are lost in any pattern
-of at most m in a row. T_s and T_c get a P each: a node runs at one fixed pair, and the
-lifted states of different pairs do not describe the same instants. The conserved Σξ
-(symmetric links) is projected out first. P is taken from a discrete Lyapunov equation of
-one map when that already satisfies every inequality, else from the LMI (cvxpy); either
-way it is accepted only by the eigenvalue check here.
+of at most m in a row. P is taken from the discrete Lyapunov equation of one map when that
+already satisfies every inequality, else from the LMI (cvxpy). Over the box of other
+(T_s, T_c) each map gets its own P (a frozen corner and a periodic loss pattern): the
+common-P LMI costs O(n⁶) and a node runs at one fixed pair, whose lifted states do not
+describe the same instants as another pair's. The conserved Σξ (symmetric links) is
+projected out first. Every P is accepted only by the eigenvalue check here.
 """
 
 from __future__ import annotations
@@ -53,9 +54,9 @@ class SampledCase:
     contraction: float
     """max over maps of √λ_max(P⁻¹ Mᵀ P M): the worst per-block shrink of √(xᵀPx) (< 1 certifies)."""
     decay_per_s: float
-    """log(contraction) / (block length), the slowest certified decay [1/s]."""
+    """log(largest spectral radius of the maps) / T_c: the slowest sampled mode [1/s]."""
     method: str
-    """"lyapunov equation" or "lmi" (how P was found), or "none"."""
+    """"lyapunov equation" or "lmi" (how the common P was found), "per map", or "none"."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,8 @@ class SampledCertificate:
     """The box of the certificate and the margins around the design point."""
 
     cases: tuple[SampledCase, ...]
-    """Every (T_s, T_c) of the box with :data:`LOST_FRAMES` lost frames."""
+    """The design point with one common P, then every (T_s, T_c) of the box, all with
+    :data:`LOST_FRAMES` lost frames."""
     T_s_range_s: tuple[float, float]
     """Contiguous certified control periods at the designed T_c (0 lost) [s]."""
     T_c_range_s: tuple[float, float]
@@ -83,7 +85,7 @@ def _reduction(N: int, n_lifted: int) -> FloatArray:
     blocks [x_p, v, u, ξ, y_pub, y_use], each of N but the first)."""
     npl = n_lifted - 5 * N
     E = np.eye(n_lifted)
-    xi = slice(npl + 3 * N, npl + 4 * N)
+    xi = slice(npl + 2 * N, npl + 3 * N)
     U = null_space(np.ones((1, N)))
     keep = np.concatenate([np.arange(0, xi.start), np.arange(xi.stop, n_lifted)])
     return np.hstack([E[:, keep[: xi.start]], E[:, xi] @ U, E[:, keep[xi.start :]]])
@@ -121,24 +123,47 @@ def contraction(P: FloatArray, maps: list[FloatArray]) -> float:
     return worst
 
 
-def common_storage(maps: list[FloatArray], solver: str = "CLARABEL") -> tuple[FloatArray | None, str]:
-    """(P, how) with every map contractive in xᵀPx, or (None, "none")."""
+def _balance(maps: list[FloatArray]) -> tuple[FloatArray, FloatArray]:
+    """(D, D⁻¹): one diagonal similarity that balances the middle map (units of V, A, pu)."""
     _, (scale, _) = matrix_balance(maps[len(maps) // 2], permute=False, separate=True)
-    D, Di = np.diag(scale), np.diag(1.0 / scale)
+    return np.diag(scale), np.diag(1.0 / scale)
+
+
+def _own_storage(M: FloatArray) -> FloatArray | None:
+    """P of Mᵀ P M − P = −I (None unless M is Schur stable)."""
+    if max(abs(np.linalg.eigvals(M))) >= 1.0:
+        return None
+    try:
+        return solve_discrete_lyapunov(M.T, np.eye(M.shape[0]))
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+
+
+def common_storage(maps: list[FloatArray], solver: str = "CLARABEL") -> tuple[FloatArray | None, str]:
+    """(P, how) with every map contractive in xᵀPx, or (None, "none"): the Lyapunov
+    equation of each map tried as a common P first, then the LMI."""
+    D, Di = _balance(maps)
     hat = [Di @ M @ D for M in maps]
-    I = np.eye(hat[0].shape[0])
-    candidates = [M for M in hat if max(abs(np.linalg.eigvals(M))) < 1.0]
-    for M in sorted(candidates, key=lambda M: -max(abs(np.linalg.eigvals(M)))):
-        try:
-            P = solve_discrete_lyapunov(M.T, I)
-        except (np.linalg.LinAlgError, ValueError):
-            continue
-        if contraction(P, hat) < 1.0:
+    for M in hat:
+        P = _own_storage(M)
+        if P is not None and contraction(P, hat) < 1.0:
             return Di @ P @ Di, "lyapunov equation"
     P = _lmi_storage(hat, solver)
     if P is not None and contraction(P, hat) < 1.0:
         return Di @ P @ Di, "lmi"
     return None, "none"
+
+
+def per_map_contraction(maps: list[FloatArray]) -> float:
+    """max over maps of the contraction of each map in its own Lyapunov storage (inf if one
+    map is not Schur stable)."""
+    D, Di = _balance(maps)
+    worst = 0.0
+    for M in maps:
+        hat = Di @ M @ D
+        P = _own_storage(hat)
+        worst = max(worst, float("inf") if P is None else contraction(P, [hat]))
+    return worst
 
 
 def _lmi_storage(maps: list[FloatArray], solver: str) -> FloatArray | None:
@@ -157,15 +182,28 @@ def _lmi_storage(maps: list[FloatArray], solver: str) -> FloatArray | None:
 
 
 def certify_case(
-    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, T_c: float, lost: int
+    net: ExtendedNetwork,
+    a: FloatArray,
+    gains: SecondaryGains,
+    T_s: float,
+    T_c: float,
+    lost: int,
+    common: bool = False,
 ) -> SampledCase:
-    """The certificate at one (T_s, T_c) with up to ``lost`` consecutive lost frames."""
+    """The certificate at one (T_s, T_c) with up to ``lost`` consecutive lost frames.
+
+    ``common``: one P for every corner and lost-frame block (switching loads, any loss
+    pattern); else one P per map (each frozen corner and periodic loss pattern), the
+    cheap check used across the box because the common-P LMI costs O(n⁶)."""
     n_c = max(1, round(T_c / T_s))
     maps = case_maps(net, a, gains, T_s, n_c, lost)
-    P, how = common_storage(maps)
-    rho = contraction(P, maps) if P is not None else float("inf")
-    # the per-block contraction bounds the decay over the shortest block (one period)
-    decay = float(np.log(rho) / (n_c * T_s)) if np.isfinite(rho) and rho > 0 else float("inf")
+    if common:
+        P, how = common_storage(maps)
+        rho = contraction(P, maps) if P is not None else float("inf")
+    else:
+        rho, how = per_map_contraction(maps), "per map"
+    radius = max(float(max(abs(np.linalg.eigvals(M)))) for M in maps)
+    decay = float(np.log(radius) / (n_c * T_s)) if radius > 0 else float("-inf")
     return SampledCase(T_s, n_c * T_s, lost, bool(rho < 1.0), rho, decay, how)
 
 
@@ -187,9 +225,9 @@ def sampled_certificate(
 ) -> SampledCertificate:
     """The certificate over the box T_s × :data:`T_S_FACTORS`, :data:`T_C_RANGE_S`, with
     :data:`LOST_FRAMES` lost frames, and the margins around the design point (T_s, T_c)."""
-    cases = tuple(
-        certify_case(net, a, gains, T_s * f, t_c, LOST_FRAMES) for f in T_S_FACTORS for t_c in T_C_RANGE_S
-    )
+    design_point = certify_case(net, a, gains, T_s, T_c, LOST_FRAMES, common=True)
+    box = [certify_case(net, a, gains, T_s * f, t_c, LOST_FRAMES) for f in T_S_FACTORS for t_c in T_C_RANGE_S]
+    cases = (design_point, *box)
     ts = tuple(T_s * f for f in MARGIN_T_S_FACTORS)
     ts_ok = [certify_case(net, a, gains, t, T_c, 0).passed for t in ts]
     tc = tuple(t for t in sorted({*MARGIN_T_C_S, T_c}) if t >= T_s)

@@ -559,7 +559,8 @@ def gain_units(
 def fit_gains(
     evaluate, k_ref: float, w_ref: float, search: GainSearch
 ) -> tuple[SecondaryGains, float, float]:
-    """The gains whose sampled loop decays fastest at the worst end of the load envelope.
+    """The gains whose sampled loop decays fastest at the worst end of the load envelope
+    (and, through ``evaluate``, over the periods of :func:`robust_periods`).
 
     ``evaluate(gains) -> (nominal, worst)`` decay [1/s]. Unstable gains rank after every
     stable one, by how unstable they are. Returns (gains, nominal, worst).
@@ -582,6 +583,21 @@ def fit_gains(
         r = min((max(r / f, lo), r, min(r * f, hi)), key=lambda x: key(s, x))
     nominal, worst = seen[(s, r)]
     return SecondaryGains(k_ref * s, k_ref * s * w_ref * r), nominal, worst
+
+
+ROBUST_T_C_S = (5e-3, 20e-3)
+"""Consensus periods [s] the gains must also keep stable (the sampled certificate's range)."""
+ROBUST_T_S_FACTOR = 1.25
+"""Longest control period the gains must also keep stable, × the designed one."""
+
+
+def robust_periods(T_s: float, T_c: float) -> tuple[tuple[float, int], ...]:
+    """(T_s, consensus ticks) pairs besides the design point that the gain fit holds stable:
+    the ends of :data:`ROBUST_T_C_S` at T_s, and the design T_c at T_s × :data:`ROBUST_T_S_FACTOR`."""
+    pairs = [(T_s, max(1, round(t_c / T_s))) for t_c in ROBUST_T_C_S]
+    slow = T_s * ROBUST_T_S_FACTOR
+    pairs.append((slow, max(1, round(T_c / slow))))
+    return tuple(pairs)
 
 
 def design_secondary(
@@ -622,9 +638,15 @@ def design_secondary(
     T = options.control_period_s
     k_ref, w_ref = gain_units(local, plants, R_line_ohm, L_line_H, options.consensus_period_s)
 
+    periods = robust_periods(T, options.consensus_period_s)
+
     def fit(links, weights):
         def evaluate(g: SecondaryGains) -> tuple[float, float]:
-            return envelope_decays_per_s(build(g, links), weights, g, T, n_c)
+            net = build(g, links)
+            nominal, worst = envelope_decays_per_s(net, weights, g, T, n_c)
+            for t_s, ticks in periods:
+                worst = max(worst, envelope_decays_per_s(net, weights, g, t_s, ticks)[1])
+            return nominal, worst
 
         return fit_gains(evaluate, k_ref, w_ref, options.search)
 

@@ -79,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
     data = report_data(result, certificate, gains)
     data["network_certificate"] = result.network_certificate
     data["warnings"] = list(result.warnings)
+    data["sampled_certificate"] = sampled_margins(result)
     out.mkdir(parents=True, exist_ok=True)
     for gs in gains:
         write_atomic(out / f"node{gs.node_id}.json", encode(gs))
@@ -91,6 +92,30 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: weaker design than asked: {note}", file=sys.stderr)
     print(summary_line(data, out))
     return 0
+
+
+def sampled_margins(result) -> dict | None:
+    """The discrete-time certificate of the sampled loop with the layer and its margins
+    (:mod:`dcmg.design.sampled`), for the report; None without the layer."""
+    if result.secondary is None:
+        return None
+    from dcmg.design.certificate import rebuilt_network
+    from dcmg.design.sampled import sampled_certificate, stale_link_timeout_s
+
+    d = result.grid.design
+    sec = result.secondary
+    cert = sampled_certificate(
+        rebuilt_network(result), sec.weights, sec.gains, d.control_period_s, d.consensus_period_s
+    )
+    return {
+        "passed": cert.passed,
+        "T_s_range_s": list(cert.T_s_range_s),
+        "T_c_range_s": list(cert.T_c_range_s),
+        "lost_frames": cert.lost_frames,
+        "worst_decay_per_s": cert.worst_decay_per_s,
+        "stale_link_s": stale_link_timeout_s(cert.lost_frames, d.consensus_period_s),
+        "cases": [dataclasses.asdict(c) for c in cert.cases],
+    }
 
 
 def with_warnings(markdown: str, warnings: tuple[str, ...]) -> str:

@@ -176,13 +176,10 @@ def run_design(
     report("operating point", 1, 1)
 
     plants = dg_plants(grid, arrays, op)
-    if local_options is None:
-        t = clock()
-        lopts = choose_bandwidth(arrays, plants, lopts, grid.design.control_period_s, T_S_FACTORS)
-        seconds["load envelope"] = clock() - t
-        report("load envelope", 1, 1)
     t = clock()
-    local, lopts = design_locals(plants, lopts, lambda done: report("local LMIs", done, len(plants)))
+    local, lopts, period_notes = locals_for_range(
+        arrays, plants, lopts, grid.design.control_period_s, local_options is None, report
+    )
     seconds["local LMIs"] = clock() - t
 
     t = clock()
@@ -198,10 +195,11 @@ def run_design(
     glob, failed = compositional(net, gopts)
     seconds["global LMI"] = clock() - t
     report("global LMI", 1, 1)
-    secondary, envelope, notes = None, None, []
+    secondary, envelope, notes = None, None, list(period_notes)
     if grid.design.sharing_layer and grid.n_dg > 1:
         t = clock()
-        secondary, envelope, plants, notes = backed_off_layer(grid, arrays, op, plants, tuple(local), lopts)
+        secondary, envelope, plants, more = backed_off_layer(grid, arrays, op, plants, tuple(local), lopts)
+        notes += more
         seconds["sharing layer"] = clock() - t
         report("sharing layer", 1, 1)
     if glob is None:
@@ -326,6 +324,29 @@ LOCAL_THETA_LADDER = (0.5, 0.3)
 """Regional dead-zone sectors tried, in order, after the configured one when a DG's local
 LMI has no anti-windup gain for it: a smaller θ certifies a smaller command region
 (headroom / (1 − θ)), measured necessary at a 0.1 ms control period (ω_n = 2.5 krad/s)."""
+
+
+def locals_for_range(arrays, plants, lopts: LocalOptions, T_s: float, choose: bool, report):
+    """(local designs, options, warnings): with ``choose``, the voltage-loop bandwidth is
+    first chosen stable over the control periods T_s × :data:`T_S_FACTORS` (the sampled
+    certificate's range); when no local design certifies with it (a slower loop needs a
+    stronger anti-windup, measured on the generated 8-DG grid), at T_s alone, with a warning."""
+    progress = lambda done: report("local LMIs", done, len(plants))  # noqa: E731 - one-line adapter
+    if not choose:
+        return (*design_locals(plants, lopts, progress), [])
+    try:
+        robust = choose_bandwidth(arrays, plants, lopts, T_s, T_S_FACTORS)
+        report("load envelope", 1, 1)
+        return (*design_locals(plants, robust, progress), [])
+    except InfeasibleDesign as exc:
+        reason = str(exc).splitlines()[0]
+    plain = choose_bandwidth(arrays, plants, lopts, T_s)
+    report("load envelope", 1, 1)
+    note = (
+        f"voltage loops: no bandwidth stable over T_s × {T_S_FACTORS} certifies locally ({reason}); "
+        f"placed for T_s = {T_s:g} s only, so the sampled certificate's T_s range is narrower"
+    )
+    return (*design_locals(plants, plain, progress), [note])
 
 
 def design_locals(

@@ -1,0 +1,104 @@
+"""The discrete-time certificate of the sampled loop (design/sampled.py, issue #16)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dcmg.design.certificate import rebuilt_network
+from dcmg.design.extended import sampled_decay_per_s, sampled_monodromy
+from dcmg.design.pipeline import narrowed, run_design
+from dcmg.design.sampled import _reduction, case_maps, sampled_certificate, stale_link_timeout_s
+from dcmg.design.secondary import scaled
+from dcmg.physics.grid import LoadEnvelope, builtin_grid, with_design
+
+
+@pytest.fixture(scope="module")
+def default_result():
+    return run_design(builtin_grid())
+
+
+def test_sampled_decay_is_the_same_on_the_scaled_and_the_physical_model(default_result) -> None:
+    """The integrator gain per V·s is recovered from a scaled model (it was off by 100×)."""
+    sec = default_result.secondary
+    phys = rebuilt_network(default_result)
+    for net in (phys, scaled(phys), sec.network):
+        got = sampled_decay_per_s(net, sec.weights, sec.gains, 1e-3, 10)
+        assert got == pytest.approx(sampled_decay_per_s(phys, sec.weights, sec.gains, 1e-3, 10), rel=1e-9)
+
+
+def test_the_conserved_sum_of_the_layer_states_is_projected_out(default_result) -> None:
+    sec = default_result.secondary
+    net = rebuilt_network(default_result)
+    M = sampled_monodromy(net, sec.weights, sec.gains, 1e-3, 10)
+    assert np.min(np.abs(np.linalg.eigvals(M) - 1.0)) < 1e-9  # Σξ is conserved
+    E = _reduction(net.N, M.shape[0])
+    assert np.allclose(E.T @ E, np.eye(E.shape[1]))
+    assert np.min(np.abs(np.linalg.eigvals(E.T @ M @ E) - 1.0)) > 1e-6
+
+
+def test_a_lost_frame_keeps_the_old_snapshot(default_result) -> None:
+    sec = default_result.secondary
+    net = rebuilt_network(default_result)
+    ok = sampled_monodromy(net, sec.weights, sec.gains, 1e-3, 10)
+    lost = sampled_monodromy(net, sec.weights, sec.gains, 1e-3, 10, delivered=False)
+    assert not np.allclose(ok, lost)
+    assert len(case_maps(net, sec.weights, sec.gains, 1e-3, 10, 3)) == 3 * 4  # corners × blocks
+
+
+def test_stale_link_timeout_follows_the_lost_frame_margin() -> None:
+    assert stale_link_timeout_s(3, 10e-3) == pytest.approx(40e-3)
+    assert stale_link_timeout_s(-1, 10e-3) == pytest.approx(10e-3)
+
+
+def test_envelope_back_off_halves_the_distance_from_nominal() -> None:
+    env = narrowed(LoadEnvelope(impedance_min=0.0, power_min=0.0, power_max=2.0), 0.5)
+    assert (env.impedance_min, env.power_min, env.power_max) == (0.5, 0.5, 1.5)
+
+
+def assert_targets(result) -> None:
+    """T_c 5–20 ms, T_s 0.5–1.25 × the designed one, 3 consecutive lost consensus frames."""
+    sec, d = result.secondary, result.grid.design
+    cert = sampled_certificate(
+        rebuilt_network(result), sec.weights, sec.gains, d.control_period_s, d.consensus_period_s
+    )
+    assert cert.passed, [c for c in cert.cases if not c.passed]
+    assert cert.lost_frames >= 3
+    assert cert.T_c_range_s[0] <= 5e-3 and cert.T_c_range_s[1] >= 20e-3
+    assert (
+        cert.T_s_range_s[0] <= 0.5 * d.control_period_s and cert.T_s_range_s[1] >= 1.25 * d.control_period_s
+    )
+
+
+@pytest.mark.slow
+def test_default_grid_keeps_the_sampled_certificate_over_the_box(default_result) -> None:
+    assert_targets(default_result)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dgs", [8, 16])
+def test_generated_grids_keep_the_sampled_certificate_over_the_box(dgs) -> None:
+    from dcmg.physics.generate import random_grid
+
+    assert_targets(run_design(random_grid(dgs, seed=1)))
+
+
+@pytest.mark.parametrize("period_s", [0.5e-3, 1e-3])
+def test_builtin_grid_certifies_at_the_usual_control_periods(period_s) -> None:
+    from dcmg.design.certificate import certify
+
+    result = run_design(with_design(builtin_grid(), control_period_s=period_s))
+    cert = certify(result, samples=5_000)
+    assert cert.passed, cert.failures()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("period_s", [0.05e-3, 0.1e-3, 0.2e-3, 2e-3])
+def test_builtin_grid_certifies_at_fast_and_slow_control_periods(period_s) -> None:
+    from dcmg.design.certificate import certify
+
+    result = run_design(with_design(builtin_grid(), control_period_s=period_s))
+    cert = certify(result, samples=5_000)
+    assert cert.passed, cert.failures()
+    assert result.secondary is not None
+    assert not result.warnings, result.warnings

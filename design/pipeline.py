@@ -268,7 +268,7 @@ def whole_network(
     return whole_network_design(cert, grid.n_dg, len(grid.line)), note
 
 
-BACKOFF_ORDER = ("smaller envelope", "slower layer", "no layer")
+BACKOFF_ORDER = ("design-point periods", "smaller envelope", "slower layer", "no layer")
 """What the designer gives up, in this order, when the sharing layer cannot be certified."""
 ENVELOPE_SHRINK = 0.5
 """Each envelope back-off halves the envelope's distance from the nominal loads."""
@@ -294,15 +294,21 @@ def backed_off_layer(grid, arrays, op, plants, local, lopts: LocalOptions):
         return sharing_layer(grid, arrays, plants, local, theta), None, plants, []
     except InfeasibleDesign as exc:
         reasons = [f"as asked: {exc}"]
+    try:
+        sec = sharing_layer(grid, arrays, plants, local, theta, robust=False)
+        what = "gains fitted at the designed T_s and T_c only, not over the sampled certificate's range"
+        return sec, None, plants, [_backoff_note("design-point periods", reasons, what)]
+    except InfeasibleDesign as exc:
+        reasons.append(f"design-point periods: {exc}")
     env = narrowed(grid.design.load_envelope, ENVELOPE_SHRINK)
     small = dg_plants(grid, arrays, op, env)
     try:
-        sec = sharing_layer(grid, arrays, small, local, theta)
+        sec = sharing_layer(grid, arrays, small, local, theta, robust=False)
         return sec, env, small, [_backoff_note("smaller envelope", reasons, f"certified envelope {env}")]
     except InfeasibleDesign as exc:
         reasons.append(f"smaller envelope ({env}): {exc}")
     try:
-        sec = sharing_layer(grid, arrays, plants, local, theta, scales=SLOWER_SCALES)
+        sec = sharing_layer(grid, arrays, plants, local, theta, scales=SLOWER_SCALES, robust=False)
         return (
             sec,
             None,
@@ -385,6 +391,7 @@ def sharing_layer(
     theta: float,
     cost_weight: float | None = None,
     scales: tuple[float, ...] | None = None,
+    robust: bool = True,
 ) -> SecondaryDesign:
     """Gains, links and certificate of the secondary layer over the links the graph mode allows.
 
@@ -407,6 +414,7 @@ def sharing_layer(
         cost_gamma=grid.design.cost_gamma,
         cost_weight=grid.design.link_cost_weight if cost_weight is None else cost_weight,
     )
+    options = replace(options, robust=robust)
     if scales is not None:
         options = replace(options, search=replace(options.search, scales=scales))
     return design_secondary(

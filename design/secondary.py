@@ -101,6 +101,8 @@ class SecondaryOptions:
     """w_c: weight of the communication cost Σ c_l a_l against c_γ γ²."""
     performance: Performance = field(default_factory=Performance)
     search: GainSearch = field(default_factory=lambda: GainSearch())
+    robust: bool = True
+    """Fit the gains stable also over :func:`robust_periods` (else at the design point only)."""
 
 
 @dataclass(frozen=True)
@@ -638,7 +640,7 @@ def design_secondary(
     T = options.control_period_s
     k_ref, w_ref = gain_units(local, plants, R_line_ohm, L_line_H, options.consensus_period_s)
 
-    periods = robust_periods(T, options.consensus_period_s)
+    periods = robust_periods(T, options.consensus_period_s) if options.robust else ()
 
     def fit(links, weights):
         def evaluate(g: SecondaryGains) -> tuple[float, float]:

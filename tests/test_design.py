@@ -48,8 +48,9 @@ def test_poles_are_where_they_were_placed(default_design):
     )
     for plant, d in zip(result.plants, result.local, strict=True):
         A, _, B = plant_matrices(plant, plant.load_sector.high_S)  # the envelope's worst corner
-        got = np.sort_complex(np.linalg.eigvals(A + B @ d.K[None, :]))
-        np.testing.assert_allclose(got, wanted, rtol=1e-8)
+        # the characteristic polynomial: a double pole (ζ = 1) is ill-conditioned as eigenvalues
+        got = np.poly(A + B @ d.K[None, :])
+        np.testing.assert_allclose(got, np.real(np.poly(wanted)), rtol=1e-8)
         assert np.array_equal(place_gains(plant, opts), d.K)
 
 

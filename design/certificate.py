@@ -109,7 +109,9 @@ def sampled_dissipation_margin(
     v_lo, v_hi = plant.cpl.band_V
     Vt = rng.uniform(v_lo - V_ref_V, v_hi - V_ref_V, samples)
     It = rng.normal(0.0, plant.rated_current_A, samples)
-    vt = rng.normal(0.0, 0.2, samples)
+    # the integrator's spread follows its gain, so fast loops (k_I ∝ ω_n³) still sample the region
+    region = max(headroom_low_V, headroom_high_V) / (1.0 - design.theta)
+    vt = rng.normal(0.0, min(0.2, region / max(abs(float(design.K[2])), 1e-12)), samples)
     iota = rng.normal(0.0, plant.rated_current_A, samples)
     uG = rng.normal(0.0, 5.0, samples)
     x = np.vstack([Vt, It, vt])
@@ -141,6 +143,8 @@ def sampled_dissipation_margin(
         - design.rho[1] * y[1] ** 2
     )
     scale = np.sum(x**2, axis=0) + np.sum(u**2, axis=0)
+    if scale.size == 0:
+        return float("-inf")  # no sample inside the certified region: nothing was checked
     return float(np.min((supply - Sdot) / scale))
 
 

@@ -37,6 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--solver", default="CLARABEL", help="cvxpy solver (results are re-checked numerically)"
     )
+    parser.add_argument(
+        "--objective",
+        choices=("printed", "scripts"),
+        default="printed",
+        help="operating-point objective: the paper's α_I·I_s (printed) or the authors' scripts' 0.1·I_s²",
+    )
     parser.add_argument("--samples", type=int, default=100_000, help="sampled dissipation checks per DG")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument(
@@ -44,6 +50,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help=f"sign every gain file with this Ed25519 key (from `dcmg secret signing-key`; default: "
         f"${ENV_SIGNING_KEY}) and write its public key to {TRUST_FILE} beside them; neither: unsigned",
+    )
+    parser.add_argument(
+        "--sampled-margins",
+        action="store_true",
+        help="also certify the sampled loop in discrete time over a range of control and consensus "
+        "periods and lost consensus frames, and report the margins (slow: about a minute for 4 DGs)",
     )
     parser.add_argument(
         "--tradeoff",
@@ -76,18 +88,25 @@ def run(args: argparse.Namespace) -> int:
 
         return run_paper(grid, out, args.solver, progress)
 
-    result = run_design(grid, solver=args.solver.upper(), progress=progress)
+    result = run_design(
+        grid, solver=args.solver.upper(), progress=progress, objective=getattr(args, "objective", "printed")
+    )
     certificate = certify(result, samples=args.samples)
     require(certificate)  # never write uncertified gains
     gains = gain_sets(result, certificate)
     data = report_data(result, certificate, gains)
+    data["network_certificate"] = result.network_certificate
+    data["warnings"] = list(result.warnings)
+    data["sampled_certificate"] = sampled_margins(result) if getattr(args, "sampled_margins", False) else None
     out.mkdir(parents=True, exist_ok=True)
     write_gain_files(out, gains, signing_key)
     write_atomic(out / "report.json", (json.dumps(data, indent=2) + "\n").encode())
-    write_atomic(out / "report.md", report_markdown(data).encode())
+    write_atomic(out / "report.md", with_warnings(report_markdown(data), result.warnings).encode())
     write_atomic(out / "topology.png", topology_png(result))
     if getattr(args, "tradeoff", False):
         write_tradeoff(result, out)
+    for note in result.warnings:
+        print(f"warning: weaker design than asked: {note}", file=sys.stderr)
     print(summary_line(data, out))
     return 0
 
@@ -103,12 +122,46 @@ def write_gain_files(out: Path, gains, signing_key) -> None:
         (out / TRUST_FILE).unlink(missing_ok=True)
 
 
+def sampled_margins(result) -> dict | None:
+    """The discrete-time certificate of the sampled loop with the layer and its margins
+    (:mod:`dcmg.design.sampled`), for the report; None without the layer."""
+    if result.secondary is None:
+        return None
+    from dcmg.design.certificate import rebuilt_network
+    from dcmg.design.sampled import sampled_certificate, stale_link_timeout_s
+
+    d = result.grid.design
+    sec = result.secondary
+    cert = sampled_certificate(
+        rebuilt_network(result), sec.weights, sec.gains, d.control_period_s, d.consensus_period_s
+    )
+    return {
+        "passed": cert.passed,
+        "T_s_range_s": list(cert.T_s_range_s),
+        "T_c_range_s": list(cert.T_c_range_s),
+        "lost_frames": cert.lost_frames,
+        "worst_decay_per_s": cert.worst_decay_per_s,
+        "stale_link_s": stale_link_timeout_s(cert.lost_frames, d.consensus_period_s),
+        "cases": [dataclasses.asdict(c) for c in cert.cases],
+    }
+
+
+def with_warnings(markdown: str, warnings: tuple[str, ...]) -> str:
+    """The report with a warnings section right under its title when the designer backed off."""
+    if not warnings:
+        return markdown
+    title, _, rest = markdown.partition("\n")
+    notes = "\n".join(f"- **{w}**" for w in warnings)
+    return f"{title}\n\n## Warnings: a weaker design than asked\n\n{notes}\n{rest}"
+
+
 def summary_line(data: dict, out: Path) -> str:
     total = sum(data["stage_seconds"].values())
     cert = data["certificate"]
     return (
         f"design {data['method']} for grid {data['grid']['name']!r}: certified "
-        f"(γ = {data['network']['gamma']:.4g}, slowest pole {cert['slowest_pole_per_s']:.3g} 1/s, "
+        f"({data.get('network_certificate', 'compositional')} certificate, "
+        f"{len(data.get('warnings', []))} back-off warnings; γ = {data['network']['gamma']:.4g}, slowest pole {cert['slowest_pole_per_s']:.3g} 1/s, "
         f"{len(data['sharing_layer']['links']) if data.get('sharing_layer') else 0} sharing links); design stages {total:.2f} s; "
         f"{data['grid']['dgs']} gain files and report in {out}/"
     )

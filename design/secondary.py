@@ -101,6 +101,8 @@ class SecondaryOptions:
     """w_c: weight of the communication cost Σ c_l a_l against c_γ γ²."""
     performance: Performance = field(default_factory=Performance)
     search: GainSearch = field(default_factory=lambda: GainSearch())
+    robust: bool = True
+    """Fit the gains stable also over :func:`robust_periods` (else at the design point only)."""
 
 
 @dataclass(frozen=True)
@@ -518,8 +520,17 @@ def minimum_spanning_tree(N: int, links: tuple[tuple[int, int], ...], costs: Flo
     return a
 
 
+CONSENSUS_BANDWIDTH = 2.5
+"""ω_c T_c: the voltage-loop speed [rad/s × T_c] above which the layer's gain unit falls
+with the square of the sampling rate (:func:`gain_units`)."""
+
+
 def gain_units(
-    local: tuple[LocalDesign, ...], plants: tuple[DGPlant, ...], R_line_ohm: FloatArray, L_line_H: FloatArray
+    local: tuple[LocalDesign, ...],
+    plants: tuple[DGPlant, ...],
+    R_line_ohm: FloatArray,
+    L_line_H: FloatArray,
+    consensus_period_s: float | None = None,
 ) -> tuple[float, float]:
     """(k_ref [V/pu], ω_ref [1/s]): the grid's own scale for the sharing layer's gains.
 
@@ -530,19 +541,28 @@ def gain_units(
     slowest local pole (the voltage loops' integral action), the scale of the PI zero. On the
     built-in grid k_ref ≈ 39 V/pu (inductive lines); on a grid of resistive µH lines it is the
     line resistance times the rating (≈ 6.5 V/pu on the Tucci-style grid).
+
+    With the consensus period T_c given, voltage loops faster than ω_c = 2.5 / T_c (fast
+    control periods) scale k_ref by (ω_c / ω_v)²: the layer's snapshot is held for T_c
+    while the voltage loops follow in 1/ω_v, and the stable k_P was measured to fall in
+    proportion to T_s (built-in grid, T_s = 0.1 … 1 ms: 0.70, 1.66, 3.15, 7.50 V/pu).
     """
     poles = [np.abs(d.poles_per_s) for d in local]
     w_v = float(np.median([np.median(p) for p in poles]))
     w_ref = float(np.median([p.min() for p in poles]))
     Z = np.abs(np.asarray(R_line_ohm) + 1j * w_v * np.asarray(L_line_H))
     P_n = float(np.median([p.rated_current_A for p in plants]))
-    return float(np.median(Z)) * P_n, w_ref
+    slow = (
+        1.0 if consensus_period_s is None else min(1.0, (CONSENSUS_BANDWIDTH / consensus_period_s / w_v) ** 2)
+    )
+    return float(np.median(Z)) * P_n * slow, w_ref
 
 
 def fit_gains(
     evaluate, k_ref: float, w_ref: float, search: GainSearch
 ) -> tuple[SecondaryGains, float, float]:
-    """The gains whose sampled loop decays fastest at the worst end of the load envelope.
+    """The gains whose sampled loop decays fastest at the worst end of the load envelope
+    (and, through ``evaluate``, over the periods of :func:`robust_periods`).
 
     ``evaluate(gains) -> (nominal, worst)`` decay [1/s]. Unstable gains rank after every
     stable one, by how unstable they are. Returns (gains, nominal, worst).
@@ -565,6 +585,21 @@ def fit_gains(
         r = min((max(r / f, lo), r, min(r * f, hi)), key=lambda x: key(s, x))
     nominal, worst = seen[(s, r)]
     return SecondaryGains(k_ref * s, k_ref * s * w_ref * r), nominal, worst
+
+
+ROBUST_T_C_S = (5e-3, 20e-3)
+"""Consensus periods [s] the gains must also keep stable (the sampled certificate's range)."""
+ROBUST_T_S_FACTOR = 1.25
+"""Longest control period the gains must also keep stable, × the designed one."""
+
+
+def robust_periods(T_s: float, T_c: float) -> tuple[tuple[float, int], ...]:
+    """(T_s, consensus ticks) pairs besides the design point that the gain fit holds stable:
+    the ends of :data:`ROBUST_T_C_S` at T_s, and the design T_c at T_s × :data:`ROBUST_T_S_FACTOR`."""
+    pairs = [(T_s, max(1, round(t_c / T_s))) for t_c in ROBUST_T_C_S]
+    slow = T_s * ROBUST_T_S_FACTOR
+    pairs.append((slow, max(1, round(T_c / slow))))
+    return tuple(pairs)
 
 
 def design_secondary(
@@ -603,11 +638,17 @@ def design_secondary(
 
     # gains for every candidate link, topology for those gains, gains again for the topology
     T = options.control_period_s
-    k_ref, w_ref = gain_units(local, plants, R_line_ohm, L_line_H)
+    k_ref, w_ref = gain_units(local, plants, R_line_ohm, L_line_H, options.consensus_period_s)
+
+    periods = robust_periods(T, options.consensus_period_s) if options.robust else ()
 
     def fit(links, weights):
         def evaluate(g: SecondaryGains) -> tuple[float, float]:
-            return envelope_decays_per_s(build(g, links), weights, g, T, n_c)
+            net = build(g, links)
+            nominal, worst = envelope_decays_per_s(net, weights, g, T, n_c)
+            for t_s, ticks in periods:
+                worst = max(worst, envelope_decays_per_s(net, weights, g, t_s, ticks)[1])
+            return nominal, worst
 
         return fit_gains(evaluate, k_ref, w_ref, options.search)
 

@@ -64,8 +64,10 @@ def run(args: argparse.Namespace) -> int:
 
         return run_paper(grid, out, args.solver, progress)
 
+    from dcmg.simulation.oracle import oracle_checks
+
     result = run_design(grid, solver=args.solver.upper(), progress=progress)
-    certificate = certify(result, samples=args.samples)
+    certificate = certify(result, samples=args.samples, oracle=oracle_checks)
     require(certificate)  # never write uncertified gains
     gains = gain_sets(result, certificate)
     data = report_data(result, certificate, gains)

@@ -13,8 +13,10 @@ A design is certified only when every check passes:
 - the linearised networked closed loop is Hurwitz, and its H∞ norm from w to z does not
   exceed the certified γ;
 - the sampled-data loop (ZOH, one tick of delay) is stable at the control period;
-- with the sharing layer: the designer's model equals one rebuilt from the grid and the local
-  designs; its network LMI is negative definite and its storage positive
+- with an oracle (``certify(…, oracle=…)``, :mod:`dcmg.simulation.oracle`): the designer's
+  model agrees with a numerical linearisation of the plant step and the node's law, and the
+  sampled loop rebuilt from that linearisation is stable at every envelope corner;
+- with the sharing layer: its network LMI is negative definite and its storage positive
   definite at the returned values; V̇ + zᵀz − γ²|w|² ≤ 0 on 10⁵ random samples with the
   true CPL secant and the true dead-zone inside the certified region (computed from the
   dynamics, not from the S-procedure form); the linearised loop with the layer is Hurwitz
@@ -25,11 +27,13 @@ A design is certified only when every check passes:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from dcmg.contract.gainfile import Timing
+from dcmg.design.designer_loop import DesignerLoop, designer_loop
 from dcmg.design.extended import ExtendedNetwork, build_extended, classify_modes, sampled_decay_per_s
 from dcmg.design.linear import build_linear_network, hinf_norm, largest_stable_period, sampled_spectral_radius
 from dcmg.design.lines import line_lmi_matrix
@@ -159,8 +163,15 @@ def dc_consistency(plant: DGPlant, design: LocalDesign) -> float:
     return worst
 
 
-def certify(result: DesignResult, samples: int = 100_000, seed: int = 0) -> Certificate:
-    """Run every check on a design result (see the module docstring)."""
+Oracle = Callable[[DesignResult, DesignerLoop], tuple["Check", ...]]
+"""An independent check of the designer's model against the code that runs."""
+
+
+def certify(
+    result: DesignResult, samples: int = 100_000, seed: int = 0, oracle: Oracle | None = None
+) -> Certificate:
+    """Run every check on a design result (see the module docstring); ``oracle`` adds the
+    independent model check (design/ cannot import it: the caller passes it)."""
     rng = np.random.default_rng(seed)
     checks: list[Check] = []
     op = result.operating_point
@@ -221,6 +232,8 @@ def certify(result: DesignResult, samples: int = 100_000, seed: int = 0) -> Cert
         sec_checks, extra = sharing_layer_checks(result, samples, rng)
         checks += sec_checks
         slowest = float(extra.pop("slowest_per_s"))  # the loop as deployed, with the layer
+    if oracle is not None:
+        checks += oracle(result, designer_loop(result))
     return Certificate(
         checks=tuple(checks),
         slowest_pole_per_s=slowest,
@@ -239,17 +252,6 @@ def sharing_layer_checks(result: DesignResult, samples: int, rng: np.random.Gene
     phys = rebuilt_network(result)
     net, a = scaled(phys), sec.weights
     checks = []
-    same = all(
-        np.allclose(getattr(net, k), getattr(sec.network, k), rtol=1e-12, atol=0.0)
-        for k in ("A0", "Ku0", "B_q", "B_phi", "B_w", "C_z", "C_V")
-    ) and all(
-        np.allclose(x, y, rtol=1e-12, atol=0.0) for x, y in zip(net.A_link, sec.network.A_link, strict=True)
-    )
-    checks.append(
-        _check(
-            "sharing layer: designer's model equals the model rebuilt from the grid", float(same), 1.0, ">="
-        )
-    )
     sec = dataclasses.replace(sec, network=net)  # everything below uses the rebuilt model
     M = certificate_matrix(sec)
     checks.append(

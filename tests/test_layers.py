@@ -61,6 +61,12 @@ def test_the_shipped_tree_keeps_every_contract() -> None:
             "Runtime: nodes and designer",
         ),
         ("simulation/metrics.py", "import design.local  # noqa", "Namespace: floors only"),
+        ("simulation/oracle.py", "from dcmg.design import extended  # noqa", "Oracle: shares nothing"),
+        (
+            "simulation/oracle.py",
+            "from dcmg.physics.blocks import assemble  # noqa",
+            "Oracle: shares nothing",
+        ),
     ],
 )
 def test_a_deliberate_violation_breaks_its_contract(

@@ -1,0 +1,80 @@
+"""The designer's continuous-time loop as plain matrices, handed to an independent oracle.
+
+The oracle (``dcmg.simulation.oracle``) compares this model with a numerical linearisation
+of the code that runs; it reads only these fields and imports none of the builders. The
+designer's model is the one its own checks use: the extended network with the sharing
+layer (impedance loads in ``A``, the CPL as an input through ``B_i``), or the linear network
+without it (the CPL as its tangent conductance −P/V_r² in ``A``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dcmg.design.extended import build_extended
+from dcmg.design.linear import build_linear_network
+from dcmg.design.pipeline import DesignResult
+from dcmg.physics.blocks import FloatArray, Layout
+
+
+@dataclass(frozen=True)
+class DesignerLoop:
+    """ẋ = A x + B_u (u − ũ) + B_i w_v with ũ = K_u x, over x = [DG and line states, η]."""
+
+    A: FloatArray
+    """Closed loop with every local and sharing feedback, unsaturated [SI units]."""
+    B_u: FloatArray
+    """∂ẋ/∂u: the VSC command into the converter-current rows [1/H]."""
+    B_i: FloatArray
+    """∂ẋ/∂w_v: current injected at each PCC [1/F]."""
+    K_u: FloatArray
+    """N × n: the unsaturated command ũ = K_u x [V per state unit]."""
+    layout: Layout
+    """Where V, I_t, v and I_l sit among the first ``layout.size`` states."""
+    U: FloatArray | None
+    """ξ = U η for the sharing layer's integrals (None: no sharing layer, no η states)."""
+    cpl_as_conductance: bool
+    """True when ``A`` holds each CPL as its tangent conductance at V_r."""
+
+
+def designer_loop(result: DesignResult) -> DesignerLoop:
+    """The designer's model of ``result``'s loop, built by the designer's own builders."""
+    arr, sec = result.arrays, result.secondary
+    if sec is None:
+        op = result.operating_point
+        net = build_linear_network(
+            arr.incidence,
+            arr.R_t_ohm,
+            arr.L_t_H,
+            arr.C_t_F,
+            arr.Y_load_S - arr.P_load_W / op.V_ref_V**2,
+            arr.R_line_ohm,
+            arr.L_line_H,
+            np.vstack([d.K for d in result.local]),
+        )
+        N = arr.n_dg
+        return DesignerLoop(net.A, net.B_u, net.B_w[:, :N], net.K, net.layout, None, True)
+    ext = build_extended(
+        result.plants,
+        result.local,
+        arr.incidence,
+        arr.R_line_ohm,
+        arr.L_line_H,
+        sec.links,
+        sec.gains,
+        sec.performance,
+    )
+    n = ext.n_phys
+    B_u = ext.B_phi[:n].copy()
+    B_u[ext.layout.v] = 0.0  # the anti-windup path is φ's, not the command's
+    return DesignerLoop(
+        A=ext.A(sec.weights)[:n, :n],
+        B_u=B_u,
+        B_i=ext.B_q[:n],
+        K_u=ext.Ku(sec.weights)[:, :n],
+        layout=ext.layout,
+        U=ext.U,
+        cpl_as_conductance=False,
+    )

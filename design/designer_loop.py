@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dcmg.design.extended import build_extended
 from dcmg.design.linear import build_linear_network
 from dcmg.design.pipeline import DesignResult
+from dcmg.design.secondary import _scaling
 from dcmg.physics.blocks import FloatArray, Layout
 
 
@@ -56,24 +56,17 @@ def designer_loop(result: DesignResult) -> DesignerLoop:
         )
         N = arr.n_dg
         return DesignerLoop(net.A, net.B_u, net.B_w[:, :N], net.K, net.layout, None, True)
-    ext = build_extended(
-        result.plants,
-        result.local,
-        arr.incidence,
-        arr.R_line_ohm,
-        arr.L_line_H,
-        sec.links,
-        sec.gains,
-        sec.performance,
-    )
+    ext = sec.network  # the model the sharing layer's LMI was solved on, in its scaled states
+    t = _scaling(ext)
+    T, Ti = np.diag(t), np.diag(1.0 / t)
     n = ext.n_phys
-    B_u = ext.B_phi[:n].copy()
+    B_u = (T @ ext.B_phi)[:n]
     B_u[ext.layout.v] = 0.0  # the anti-windup path is φ's, not the command's
     return DesignerLoop(
-        A=ext.A(sec.weights)[:n, :n],
+        A=(T @ ext.A(sec.weights) @ Ti)[:n, :n],
         B_u=B_u,
-        B_i=ext.B_q[:n],
-        K_u=ext.Ku(sec.weights)[:, :n],
+        B_i=(T @ ext.B_q)[:n],
+        K_u=(ext.Ku(sec.weights) @ Ti)[:, :n],
         layout=ext.layout,
         U=ext.U,
         cpl_as_conductance=False,

@@ -10,7 +10,9 @@ import pytest
 import dcmg.design.extended as extended
 from dcmg.design.certificate import certify
 from dcmg.design.designer_loop import designer_loop
+from dcmg.design.extended import SecondaryGains
 from dcmg.design.pipeline import DesignResult, run_design
+from dcmg.design.secondary import scaled
 from dcmg.physics.blocks import Network
 from dcmg.physics.generate import random_grid
 from dcmg.physics.grid import resolve_grid, with_design
@@ -43,6 +45,18 @@ def test_certify_with_the_oracle_adds_its_checks(default_design: DesignResult) -
     assert not any("equals the model rebuilt" in c.name for c in cert.checks)
 
 
+def _designed_on(result: DesignResult, gains: SecondaryGains | None = None) -> DesignResult:
+    """``result`` with the sharing layer's model rebuilt by the designer's builder as it is
+    now (patched by the caller), optionally with other gains (which the gain files carry)."""
+    sec, arr = result.secondary, result.arrays
+    assert sec is not None
+    gains = gains or sec.gains
+    net = extended.build_extended(
+        result.plants, result.local, arr.incidence, arr.R_line_ohm, arr.L_line_H, sec.links, gains
+    )
+    return dataclasses.replace(result, secondary=dataclasses.replace(sec, network=scaled(net), gains=gains))
+
+
 def test_a_wrong_line_sign_in_the_designer_is_caught(
     default_design: DesignResult, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -57,23 +71,24 @@ def test_a_wrong_line_sign_in_the_designer_is_caught(
         return dataclasses.replace(net, A=A)
 
     monkeypatch.setattr(extended, "assemble", wrong)
-    check = _model_check(oracle_checks(default_design, designer_loop(default_design)))
+    result = _designed_on(default_design)
+    check = _model_check(oracle_checks(result, designer_loop(result)))
     assert not check.passed
     assert check.value > 1e-3
     assert "plant Φ" in check.detail
 
 
-def test_a_wrong_sharing_gain_sign_in_the_designer_is_caught(default_design: DesignResult) -> None:
+def test_gain_files_other_than_the_designed_model_are_caught(default_design: DesignResult) -> None:
+    """The nodes get sharing gains of the opposite sign to those the model was designed with."""
     sec = default_design.secondary
     assert sec is not None
     flipped = dataclasses.replace(
         sec.gains, k_P_V_per_pu=-sec.gains.k_P_V_per_pu, k_I_V_per_pu_s=-sec.gains.k_I_V_per_pu_s
     )
-    model = designer_loop(
-        dataclasses.replace(default_design, secondary=dataclasses.replace(sec, gains=flipped))
-    )
-    check = _model_check(oracle_checks(default_design, model))
+    result = dataclasses.replace(default_design, secondary=dataclasses.replace(sec, gains=flipped))
+    check = _model_check(oracle_checks(result, designer_loop(result)))
     assert not check.passed, check
+    assert "command" in check.detail or "integr" in check.detail
 
 
 def test_an_unstable_sampled_loop_fails_the_oracle(default_design: DesignResult) -> None:
@@ -84,7 +99,7 @@ def test_an_unstable_sampled_loop_fails_the_oracle(default_design: DesignResult)
     loud = dataclasses.replace(
         sec.gains, k_P_V_per_pu=30 * sec.gains.k_P_V_per_pu, k_I_V_per_pu_s=30 * sec.gains.k_I_V_per_pu_s
     )
-    result = dataclasses.replace(default_design, secondary=dataclasses.replace(sec, gains=loud))
+    result = _designed_on(default_design, loud)
     checks = oracle_checks(result, designer_loop(result))
     assert _model_check(checks).passed
     radius = [c for c in checks if "spectral radius" in c.name]

@@ -98,10 +98,10 @@ def test_the_certificate_rejects_a_wrong_sharing_gain(result):
     from dcmg.design.secondary import scaled
 
     bad = dataclasses.replace(sec, network=scaled(tampered))
-    cert = certify(dataclasses.replace(result, secondary=bad), samples=10_000)
-    assert "sharing layer: designer's model equals the model rebuilt from the grid" in {
-        c.name for c in cert.failures()
-    }
+    from dcmg.simulation.oracle import oracle_checks
+
+    cert = certify(dataclasses.replace(result, secondary=bad), samples=10_000, oracle=oracle_checks)
+    assert any("designer's model vs the linearised running code" in c.name for c in cert.failures())
 
 
 def test_tradeoff_report_has_both_graph_modes_and_beats_no_communication(result):

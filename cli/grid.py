@@ -8,7 +8,18 @@ from collections.abc import Callable
 
 from dcmg.cli.table import format_table
 from dcmg.errors import DcmgError
-from dcmg.physics.generate import DG_COUNT, SEED
+from dcmg.physics.generate import (
+    BAND,
+    DG_COUNT,
+    FAMILIES,
+    LINE_CLASSES,
+    NOMINAL_V,
+    RATING_SPREAD,
+    REFERENCE_SPREAD,
+    SEED,
+    VSC_FLOOR,
+    VSC_HEADROOM,
+)
 from dcmg.physics.grid import (
     BUILTIN_DEFAULT,
     GRID_RANGES,
@@ -69,7 +80,33 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--seed", type=integer_in(SEED), default=0, help="random seed (the same seed gives the same grid)"
     )
     gen.add_argument("--out", help="file to write (default: standard output)")
+    _family_options(gen)
     gen.set_defaults(func=run_generate)
+
+
+def _family_options(gen: argparse.ArgumentParser) -> None:
+    """The corpus options of ``grid generate`` (physics/generate.py checks every value)."""
+    gen.add_argument("--family", choices=FAMILIES, default="meshed", help="topology family (default: meshed)")
+    gen.add_argument(
+        "--lines",
+        choices=tuple(LINE_CLASSES),
+        default="lv",
+        help="line class: " + ", ".join(f"{k} {r[0]}–{r[1]} Ω" for k, (r, _) in LINE_CLASSES.items()),
+    )
+    numbers = (
+        ("--rating-spread", 1.5, f"largest over smallest rating, in {RATING_SPREAD}"),
+        (
+            "--reference-spread",
+            0.0,
+            f"per-DG references within ± this fraction of nominal, in {REFERENCE_SPREAD}",
+        ),
+        ("--band", 0.05, f"each DG's band: its reference ± this fraction, in {BAND}"),
+        ("--nominal-V", 48.0, f"nominal voltage [V], in {NOMINAL_V}"),
+        ("--vsc-headroom", 0.25, f"highest VSC command: reference × (1 + this), in {VSC_HEADROOM}"),
+        ("--vsc-floor", 0.0, f"lowest VSC command: reference × this, in {VSC_FLOOR}"),
+    )
+    for flag, default, text in numbers:
+        gen.add_argument(flag, type=float, default=default, help=f"{text} (default {default:g})")
 
 
 def run_check(args: argparse.Namespace) -> int:
@@ -101,10 +138,20 @@ def run_ranges(args: argparse.Namespace) -> int:  # noqa: ARG001 - set_defaults 
 
 def run_generate(args: argparse.Namespace) -> int:
     from dcmg.atomic import write_atomic
-    from dcmg.physics.generate import random_grid
+    from dcmg.physics.generate import GenerateOptions, random_grid
     from dcmg.physics.grid import grid_to_toml
 
-    text = grid_to_toml(random_grid(args.dgs, seed=args.seed))
+    options = GenerateOptions(
+        family=args.family,
+        lines=args.lines,
+        rating_spread=args.rating_spread,
+        reference_spread=args.reference_spread,
+        band=args.band,
+        nominal_V=args.nominal_V,
+        vsc_headroom=args.vsc_headroom,
+        vsc_floor=args.vsc_floor,
+    )
+    text = grid_to_toml(random_grid(args.dgs, seed=args.seed, options=options))
     if args.out:
         try:
             write_atomic(args.out, text.encode())

@@ -29,10 +29,12 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import eigh, expm, null_space, solve_discrete_lyapunov
+from scipy.optimize import root
 
 from dcmg.contract.gainfile import GainSet
 from dcmg.design.certificate import Certificate, Check
 from dcmg.design.export import gain_sets
+from dcmg.errors import CertificateError
 from dcmg.firmware_sim.control_law import LawParams, LawState, bumpless_state, law_kernel, pack
 from dcmg.physics.model import grid_arrays
 from dcmg.physics.plant import Loads, Plant, PlantState
@@ -99,6 +101,8 @@ class LoopFigures:
     """log(spectral radius)/T_c over every mode [1/s]."""
     movable_decay_per_s: float
     """The same without the mesh modes [1/s]."""
+    max_shift_V: float
+    """Largest |δ| the sharing layer needs at this corner's steady state [V]."""
     lyapunov_contraction: float
     """max zᵀMᵀPMz / zᵀPz with P solving Mᵀ P M − P = −I: the storage zᵀPz shrinks at least
     by this factor every consensus period (< 1 certifies; inf when no P exists)."""
@@ -111,6 +115,8 @@ class OracleReport:
     corners: tuple[LoopFigures, ...]
     control_period_s: float
     consensus_period_s: float
+    shift_limit_V: float
+    """The sharing layer's reference-shift limit in the gain files [V]."""
 
     @property
     def max_difference(self) -> float:
@@ -149,14 +155,14 @@ def plant_jacobian(plant: Plant, state: PlantState, u_V: FloatArray, loads: Load
 
 
 def law_jacobian(
-    params: LawParams, index: dict[int, int], point: tuple[float, float, float], y_pu: FloatArray
+    params: LawParams, index: dict[int, int], point: tuple[float, float, float, float], y_pu: FloatArray
 ) -> LawJacobian:
     """Central differences of one :func:`law_kernel` tick at ``point`` = (V [V], I_t [A],
-    command u [V]): the integrator set so that the law commands u there, every snapshot
-    fresh and equal to the per-unit currents ``y_pu`` of the point (by DG index)."""
-    V_V, I_A, u_V = point
+    command u [V], ξ [V]): the integrator set so that the law commands u there, every
+    snapshot fresh and equal to the per-unit currents ``y_pu`` of the point (by DG index)."""
+    V_V, I_A, u_V, xi_V = point
     p = pack(params)
-    state = bumpless_state(params, LawState(), V_V, I_A, u_V)
+    state = bumpless_state(params, LawState(xi_V=xi_V), V_V, I_A, u_V)
     M = len(p.listen_ids)
     have = np.ones(M, dtype=np.bool_)
 
@@ -205,24 +211,77 @@ class Point:
     y_pu: FloatArray
 
 
+def sharing_groups(gains: tuple[GainSet, ...]) -> list[list[int]]:
+    """DG indices of each connected group of the sharing layer's links (singletons included)."""
+    index = {g.node_id: k for k, g in enumerate(gains)}
+    group = list(range(len(gains)))
+
+    def root(k: int) -> int:
+        while group[k] != k:
+            k = group[k]
+        return k
+
+    for k, g in enumerate(gains):
+        for link in g.secondary_neighbours:
+            if link.node_id in index:
+                group[root(index[link.node_id])] = root(k)
+    out: dict[int, list[int]] = {}
+    for k in range(len(gains)):
+        out.setdefault(root(k), []).append(k)
+    return list(out.values())
+
+
+def equilibrium_V(plant: Plant, gains: tuple[GainSet, ...], loads: Loads) -> FloatArray:
+    """The PCC voltages [V] the loop settles at under ``loads``: within each group of the
+    sharing layer the per-unit currents are equal and the reference shifts sum to zero
+    (Σ ξ is conserved from rest); a DG without links sits at its reference.
+
+    Raises
+    ------
+    CertificateError
+        When no such steady state is found (naming the loads).
+    """
+    V_ref = np.array([g.operating_point.V_ref_V for g in gains])
+    rated = np.array([g.operating_point.rated_current_A for g in gains])
+    groups = sharing_groups(gains)
+
+    def residual(V: FloatArray) -> FloatArray:
+        y = plant.dc_steady_state(V, loads).I_t_A / rated
+        out = []
+        for grp in groups:
+            out += [y[k] - y[grp[0]] for k in grp[1:]]
+            out.append(float(np.sum(V[grp] - V_ref[grp])) / float(np.mean(V_ref[grp])))
+        return np.array(out)
+
+    sol = root(residual, V_ref, method="hybr")
+    if not sol.success or np.max(np.abs(residual(sol.x))) > 1e-9:
+        raise CertificateError(f"oracle: no steady state of the loop under loads {loads}: {sol.message}")
+    return sol.x
+
+
 def operating_point(plant: Plant, gains: tuple[GainSet, ...], loads: Loads) -> Point:
-    """The DC steady state with every PCC at its reference (what the integrators restore)
-    under ``loads``, and the command that holds it (u = V + R_t I_t)."""
-    V = np.array([g.operating_point.V_ref_V for g in gains])
+    """The DC steady state the loop settles at under ``loads`` (:func:`equilibrium_V`) and the
+    command that holds it (u = V + R_t I_t)."""
+    V = equilibrium_V(plant, gains, loads)
     state = plant.dc_steady_state(V, loads)
     u = V + plant.grid.R_t_ohm * state.I_t_A
     rated = np.array([g.operating_point.rated_current_A for g in gains])
     return Point(loads, state, u, state.I_t_A / rated)
 
 
+def reference_shift_V(gains: tuple[GainSet, ...], point: Point) -> FloatArray:
+    """δ = V − V_r of every DG at ``point`` [V] (the sharing layer's integral there)."""
+    return point.state.V_V - np.array([g.operating_point.V_ref_V for g in gains])
+
+
 def laws_at(gains: tuple[GainSet, ...], point: Point) -> list[LawJacobian]:
     index = {g.node_id: k for k, g in enumerate(gains)}
-    s = point.state
+    s, shift = point.state, reference_shift_V(gains, point)
     return [
         law_jacobian(
             LawParams.from_gains(g),
             index,
-            (float(s.V_V[k]), float(s.I_t_A[k]), float(point.command_V[k])),
+            (float(s.V_V[k]), float(s.I_t_A[k]), float(point.command_V[k]), float(shift[k])),
             point.y_pu,
         )
         for k, g in enumerate(gains)
@@ -283,7 +342,13 @@ def conserved(law: NetworkLaw, nx: int, tol: float = 1e-12) -> FloatArray:
 
 
 def loop_figures(
-    M: FloatArray, ell: FloatArray, cycles: FloatArray, lines: slice, T_c: float, corner: Corner
+    M: FloatArray,
+    ell: FloatArray,
+    cycles: FloatArray,
+    lines: slice,
+    T_c: float,
+    corner: Corner,
+    shift_V: float,
 ) -> LoopFigures:
     """Spectral radius, decay with and without mesh modes, and the discrete Lyapunov
     certificate of the lifted loop ``M`` restricted to the complement of the conserved
@@ -307,7 +372,9 @@ def loop_figures(
         P = (P + P.T) / 2
         if np.linalg.eigvalsh(P).min() > 0.0:
             lyap = float(eigh(Mr.T @ P @ Mr, P, eigvals_only=True).max())
-    return LoopFigures(corner, rho, float(np.log(rho) / T_c), float(np.log(max(rho_m, 1e-300)) / T_c), lyap)
+    return LoopFigures(
+        corner, rho, float(np.log(rho) / T_c), float(np.log(max(rho_m, 1e-300)) / T_c), shift_V, lyap
+    )
 
 
 def envelope_corners(result) -> tuple[Corner, ...]:
@@ -425,8 +492,10 @@ def oracle_report(result, model: DesignerModel, substeps: int = PLANT_SUBSTEPS) 
         law = network_law(laws_at(gains, pt), lay.size, lay.V, lay.I_t)
         M = lifted_loop(plant_jacobian(plant, pt.state, pt.command_V, loads), law, n_c)
         lines = slice(int(lay.I_l[0]), int(lay.I_l[-1]) + 1) if lay.I_l.size else slice(0, 0)
-        figures.append(loop_figures(M, conserved(law, lay.size), cycles, lines, n_c * T_s, c))
-    return OracleReport(diffs, tuple(figures), T_s, n_c * T_s)
+        shift = float(np.max(np.abs(reference_shift_V(gains, pt))))
+        figures.append(loop_figures(M, conserved(law, lay.size), cycles, lines, n_c * T_s, c, shift))
+    limit = min(g.limits.secondary_limit_V for g in gains)
+    return OracleReport(diffs, tuple(figures), T_s, n_c * T_s, limit)
 
 
 def oracle_checks(result, model: DesignerModel) -> tuple[Check, ...]:
@@ -446,6 +515,15 @@ def oracle_checks(result, model: DesignerModel) -> tuple[Check, ...]:
     ]
     for f in rep.corners:
         where = f"impedance ×{f.corner.impedance:g}, CPL ×{f.corner.power:g}"
+        checks.append(
+            Check(
+                f"oracle: steady reference shift inside its limit ({where})",
+                f.max_shift_V < rep.shift_limit_V,
+                f.max_shift_V,
+                rep.shift_limit_V,
+                "<",
+            )
+        )
         checks.append(
             Check(
                 f"oracle: sampled loop spectral radius ({where})",

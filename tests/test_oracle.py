@@ -40,7 +40,7 @@ def test_the_designer_agrees_with_the_running_code(default_design: DesignResult)
 def test_certify_with_the_oracle_adds_its_checks(default_design: DesignResult) -> None:
     cert = certify(default_design, samples=2_000, oracle=oracle_checks)
     names = [c.name for c in cert.checks if c.name.startswith("oracle:")]
-    assert len(names) == 11, names  # model check + 2 per corner
+    assert len(names) == 16, names  # model check + 3 per corner
     assert cert.passed, cert.failures()
     assert not any("equals the model rebuilt" in c.name for c in cert.checks)
 

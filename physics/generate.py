@@ -5,7 +5,7 @@ ranges of the paper's grid (filters, ZIP loads, ratings) and of low-voltage DC l
 (0.02–0.08 Ω, about 9 mH); its topology is a minimum spanning tree over random positions
 plus each DG's nearest extra neighbour. The other families (:class:`GenerateOptions`) give
 radial feeders (trees along a feeder), rings and meshes (rings with chords), lines from
-1 mΩ to 2 Ω and 1 µH to 10 mH, ratings spread up to ×100 (filters scaled with the rating),
+1 mΩ to 2 Ω and 1 µH to 10 mH (per section of a grid of up to 8 DGs), ratings spread up to ×100 (filters scaled with the rating),
 per-DG references, and VSC limits set per DG from its reference.
 """
 
@@ -228,6 +228,14 @@ def _dg(k: int, pos: np.ndarray, ref: float, rating: float, opt: GenerateOptions
     }
 
 
+def section_scale(family: str, n_dg: int) -> float:
+    """Line impedances shrink with the number of sections: the line classes are for up to
+    8 DGs; more DGs split the same feeder length (×8/N). Without it a
+    64-DG ring or feeder has no operating point inside its band (measured: `benchmarks/corpus.py`)."""
+    del family  # every family alike: meshes over the same area have shorter lines too
+    return min(1.0, 8.0 / n_dg)
+
+
 def family_grid(n_dg: int, seed: int, opt: GenerateOptions, name: str | None = None) -> Grid:
     """A grid of ``opt.family`` with the spreads of ``opt`` (options already validated)."""
     rng = np.random.default_rng(seed)
@@ -236,7 +244,7 @@ def family_grid(n_dg: int, seed: int, opt: GenerateOptions, name: str | None = N
     base = 500.0 * (opt.nominal_V / 48.0)
     ratings = base * np.exp(rng.uniform(0.0, np.log(opt.rating_spread), n_dg))
     (r_lo, r_hi), (l_lo, l_hi) = LINE_CLASSES[opt.lines]
-    lv = (opt.nominal_V / 48.0) ** 2
+    lv = (opt.nominal_V / 48.0) ** 2 * section_scale(opt.family, n_dg)
     lines = [
         {
             "from": a + 1,

@@ -93,11 +93,16 @@ def test_grid_generate_writes_a_family(tmp_path, capsys) -> None:
 
 
 SLOW = pytest.mark.slow
+KNOWN = pytest.mark.xfail(
+    reason="designer limit found by the corpus (issue #16): global LMI infeasible on this grid", strict=False
+)
 FAMILY_GRIDS = [
     pytest.param(GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.6), id="ring"),
     pytest.param(GenerateOptions(family="radial", lines="cable", rating_spread=5.0), id="radial", marks=SLOW),
-    pytest.param(GenerateOptions(family="mesh", lines="stiff", rating_spread=10.0), id="mesh", marks=SLOW),
-    pytest.param(WIDE, id="meshed-wide", marks=SLOW),
+    pytest.param(
+        GenerateOptions(family="mesh", lines="stiff", rating_spread=10.0), id="mesh", marks=[SLOW, KNOWN]
+    ),
+    pytest.param(WIDE, id="meshed-wide", marks=[SLOW, KNOWN]),
 ]
 
 

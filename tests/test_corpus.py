@@ -35,16 +35,17 @@ def test_a_mesh_is_a_ring_with_chords() -> None:
 @pytest.mark.parametrize("lines", sorted(LINE_CLASSES))
 def test_line_impedances_stay_in_their_class(lines: str) -> None:
     (r_lo, r_hi), (l_lo, l_hi) = LINE_CLASSES[lines]
-    grid = random_grid(40, seed=5, options=GenerateOptions(family="mesh", lines=lines))
-    R = np.array([ln.R_ohm for ln in grid.line])
-    L = np.array([ln.L_H for ln in grid.line])
-    assert r_lo <= R.min() and R.max() <= r_hi
-    assert l_lo <= L.min() and L.max() <= l_hi
+    for n, scale in ((8, 1.0), (40, 0.2)):  # beyond 8 DGs the sections shrink ×8/N
+        grid = random_grid(n, seed=5, options=GenerateOptions(family="mesh", lines=lines))
+        R = np.array([ln.R_ohm for ln in grid.line]) / scale
+        L = np.array([ln.L_H for ln in grid.line]) / scale
+        assert r_lo * (1 - 1e-12) <= R.min() and R.max() <= r_hi * (1 + 1e-12)
+        assert l_lo * (1 - 1e-12) <= L.min() and L.max() <= l_hi * (1 + 1e-12)
 
 
 def test_the_wide_class_spans_milliohms_to_ohms() -> None:
-    R = np.array([ln.R_ohm for s in range(4) for ln in random_grid(64, seed=s, options=WIDE).line])
-    L = np.array([ln.L_H for s in range(4) for ln in random_grid(64, seed=s, options=WIDE).line])
+    R = np.array([ln.R_ohm for s in range(8) for ln in random_grid(8, seed=s, options=WIDE).line])
+    L = np.array([ln.L_H for s in range(8) for ln in random_grid(8, seed=s, options=WIDE).line])
     assert R.min() < 0.005 and R.max() > 0.5
     assert L.min() < 5e-6 and L.max() > 2e-3
 

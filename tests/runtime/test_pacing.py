@@ -100,11 +100,15 @@ def test_plant_applies_a_late_command_at_the_next_tick_and_counts_it(plant_and_n
     nodes.send(_command(wire, 1, 0, 50.0))  # tick 0's command, after its window closed
     for dg in (2, 3, 4):
         nodes.send(_command(wire, dg, 1, 48.5))
-    nodes.send(_command(wire, 2, 1, 40.0))  # a second command for one tick: ignored
-    while not (latch.counts["late"] and latch.counts["duplicate"]):
-        plant.drain(1.0, latch)
+    nodes.send(_command(wire, 2, 1, 40.0))  # a second command for one tick: a replay
+    for _ in range(200):  # the frames are queued already; the bound only ends a failure
+        if latch.counts["late"] and latch.counts["on_time"] == 6 and plant.refused()["replayed"]:
+            break
+        plant.drain(0.05, latch)
     plant.end_tick(latch.close())
     assert list(plant.record.command_V[1]) == [50.0, 48.5, 48.5, 48.5]
     a = latch.account()
-    # DG1's command of tick 1 is still owed when the account is drawn: missed
-    assert (a.late, a.duplicate, a.on_time, a.missed) == (1, 1, 6, 1)
+    # DG1's command of tick 1 is still owed when the account is drawn: missed; the second
+    # command of DG2 never reaches the latch: its freshness refuses it as a replay
+    assert (a.late, a.duplicate, a.on_time, a.missed) == (1, 0, 6, 1)
+    assert plant.refused()["replayed"] == {"DG2_Command": 1}

@@ -15,7 +15,13 @@ import pytest
 from dcmg.cli import main
 from dcmg.runtime.soak import soak, steady_scenario
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="samples /proc")
+# slow: the 2-minute run itself plus about 3 minutes of `dcmg up` post-processing (1.2 million
+# frames into statistics, ASC, BLF and the merged recording): 6.3 min here, which the CI
+# budget does not hold yet. Measured: hub +0, nodes +27…31, plant +112 KiB/s.
+pytestmark = [
+    pytest.mark.skipif(not sys.platform.startswith("linux"), reason="samples /proc"),
+    pytest.mark.slow,
+]
 
 SOAK_S = 120.0
 GROWTH_KIB_PER_S = {"hub": 16.0, "node": 256.0, "plant": 1024.0}

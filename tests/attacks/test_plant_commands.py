@@ -10,6 +10,7 @@ from dcmg.contract.secoc import SecOC
 from dcmg.contract.wire import Wire
 from dcmg.physics.grid import builtin_grid
 from dcmg.physics.scenario import load_scenario
+from dcmg.runtime.pacing import CommandLatch
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess
 from tests.firmware_sim.conftest import SECRET
 from tests.harness import wait_for
@@ -42,15 +43,17 @@ def test_one_command_per_node_and_tick(plant_and_node):
     bus.send(_command(node, 7, 48.5))
     bus.send(_command(node, 7, 30.0))  # a second one, authentic, for the same tick
     bus.send(_command(node, 6, 40.0))  # late
-    got: dict[int, tuple[float, bool]] = {}
+    latch = CommandLatch(len(plant.ids))
+    latch.open(7, 0.0)
 
     def drained() -> bool:
-        plant._drain(0.01, 7, got)
+        plant.drain(0.01, latch)
         refused = plant.refused()
         return sum(refused["bad_mac"].values()) + sum(refused["replayed"].values()) == 3
 
     wait_for(drained, "the plant to take the four commands")
-    assert got == {0: (pytest.approx(48.5, abs=1e-3), False)}
+    applied = latch.close()
+    assert applied[0] == (pytest.approx(48.5, abs=1e-3), False) and applied[1:] == [None] * (len(applied) - 1)
     refused = plant.refused()
     assert refused["bad_mac"] == {"DG1_Command": 1}
     assert refused["replayed"] == {"DG1_Command": 2}  # the second one and the older one

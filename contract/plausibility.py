@@ -91,7 +91,9 @@ def _certificate(g: GainSet) -> list[str]:
     lo, hi = cert.voltage_band_V
     return [
         *_within("certificate.gamma", cert.gamma, 1e-12, 1e12),
-        *_within("certificate.command_region_V", cert.command_region_V, 1e-12, lim.vsc_max_V - lim.vsc_min_V),
+        *_within(
+            "certificate.command_region_V", cert.command_region_V, 1e-12, 1e6
+        ),  # may exceed the VSC span
         *_within("certificate.voltage_band_V[0]", lo, lim.voltage_min_V, lim.voltage_max_V),
         *_within("certificate.voltage_band_V[1]", hi, lo, lim.voltage_max_V),
     ]

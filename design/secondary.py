@@ -33,6 +33,7 @@ certifies the chosen topology (docs/theory.md §6 says why not alternating LMI s
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import partial
 
 import numpy as np
 from scipy.linalg import schur, solve
@@ -624,17 +625,12 @@ def design_secondary(
         control_period_s=options.control_period_s, consensus_period_s=options.consensus_period_s
     ).consensus_ticks
 
+    network = partial(
+        build_extended, plants, local, incidence, R_line_ohm, L_line_H, performance=options.performance
+    )
+
     def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
-        return build_extended(
-            plants,
-            local,
-            incidence,
-            R_line_ohm,
-            L_line_H,
-            links,
-            gains,
-            performance=options.performance,
-        )
+        return network(links, gains)
 
     # gains for every candidate link, topology for those gains, gains again for the topology
     T = options.control_period_s

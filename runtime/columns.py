@@ -29,6 +29,12 @@ class Column:
         self._rows[self._n] = values
         self._n += 1
 
+    def __getitem__(self, k: int) -> np.ndarray:
+        """Row ``k`` (negative from the end), as the column holds it."""
+        if not -self._n <= k < self._n:
+            raise IndexError(f"row {k} of a column of {self._n}")
+        return self._rows[k % self._n]
+
     def __len__(self) -> int:
         return self._n
 

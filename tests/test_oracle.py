@@ -79,11 +79,12 @@ def test_a_wrong_line_sign_in_the_designer_is_caught(
 
 
 def test_gain_files_other_than_the_designed_model_are_caught(default_design: DesignResult) -> None:
-    """The nodes get sharing gains of the opposite sign to those the model was designed with."""
+    """The nodes get sharing gains twice those the model was designed with (plausible
+    values: only the comparison with the designed model can see it)."""
     sec = default_design.secondary
     assert sec is not None
     flipped = dataclasses.replace(
-        sec.gains, k_P_V_per_pu=-sec.gains.k_P_V_per_pu, k_I_V_per_pu_s=-sec.gains.k_I_V_per_pu_s
+        sec.gains, k_P_V_per_pu=2 * sec.gains.k_P_V_per_pu, k_I_V_per_pu_s=2 * sec.gains.k_I_V_per_pu_s
     )
     result = dataclasses.replace(default_design, secondary=dataclasses.replace(sec, gains=flipped))
     check = _model_check(oracle_checks(result, designer_loop(result)))

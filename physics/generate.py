@@ -37,9 +37,6 @@ BAND = Range(0.01, 0.2)
 NOMINAL_V = Range(12.0, 1500.0, "V")
 VSC_HEADROOM = Range(0.05, 2.0)
 """A DG's highest VSC command: its reference × (1 + this), ±20 % per DG."""
-COMMAND_MAX_V = 65.0
-"""The highest command the wire carries (the DBC's DGn_Command range): a VSC limit above it
-could never be commanded."""
 VSC_FLOOR = Range(0.0, 0.9)
 """A DG's lowest VSC command: its reference × this."""
 
@@ -221,7 +218,7 @@ def _dg(k: int, pos: np.ndarray, ref: float, rating: float, opt: GenerateOptions
         "rating_W": float(rating),
         "reference_V": float(ref),
         "vsc_min_V": float(opt.vsc_floor * ref),
-        "vsc_max_V": float(min(ref * (1.0 + head), COMMAND_MAX_V)),
+        "vsc_max_V": float(ref * (1.0 + head)),
         "position": [float(pos[k, 0]), float(pos[k, 1])],
         "load": {
             "R_ohm": float(ref / (0.6 * total)),

@@ -98,7 +98,11 @@ KNOWN = pytest.mark.xfail(
     reason="designer limit found by the corpus (issue #16): global LMI infeasible on this grid", strict=False
 )
 FAMILY_GRIDS = [
-    pytest.param(GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.6), id="ring"),
+    # headroom 0.25 (±20 %): every VSC limit stays within the wire's 65 V command range, which the
+    # gain files' plausibility check holds them to
+    pytest.param(
+        GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.25), id="ring"
+    ),
     pytest.param(GenerateOptions(family="radial", lines="cable", rating_spread=5.0), id="radial", marks=SLOW),
     pytest.param(
         GenerateOptions(family="mesh", lines="stiff", rating_spread=10.0), id="mesh", marks=[SLOW, KNOWN]

@@ -29,8 +29,9 @@ def test_default_design_certifies_the_sharing_layer(result):
     assert result.secondary is not None and len(result.secondary.links) >= 3
     # the gains are fitted for the worst end of the load envelope: there, every mode the nodes
     # can move decays faster than −10 1/s in the sampled loop (−6.4 1/s with the fixed
-    # (10, 100) of the earlier candidate list); at nominal load, faster than −9.5 1/s in
-    # continuous time and −10 1/s sampled
+    # (10, 100) of the earlier candidate list); at nominal load, faster than −9 1/s in
+    # continuous time (−9.40 since the gains are also held stable over T_c 5–20 ms and
+    # 1.25 × T_s) and −10 1/s sampled
     sec, a = result.secondary, result.arrays
     T_s = result.grid.design.control_period_s
     n_c = round(result.grid.design.consensus_period_s / T_s)
@@ -39,7 +40,7 @@ def test_default_design_certifies_the_sharing_layer(result):
     )
     _, worst = envelope_decays_per_s(phys, sec.weights, sec.gains, T_s, n_c)
     assert worst <= -10.0
-    assert cert.slowest_controllable_pole_per_s <= -9.5
+    assert cert.slowest_controllable_pole_per_s <= -9.0
     assert cert.sharing_sampled_decay_per_s <= -10.0
 
 

@@ -104,6 +104,11 @@ class _AscWriter(can.ASCWriter):
     """python-can's ASC writer with the measurement start on a whole millisecond, so that
     the header's ms date plus the lines' µs offsets give back each absolute timestamp."""
 
+    def _format_header_datetime(self, dt: datetime) -> str:
+        """The header date with its milliseconds as three digits: python-can writes 58 ms as
+        ".58", which its own reader takes for 580 ms."""
+        return dt.strftime(self.FORMAT_DATE.format(f"{dt.microsecond // 1000 % 1000:03d}"))
+
     def log_event(self, message: str, timestamp: float | None = None) -> None:
         if not self.header_written and timestamp is not None:
             start = math.floor(timestamp * 1e3) / 1e3

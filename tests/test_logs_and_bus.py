@@ -280,3 +280,18 @@ def test_compose_reads_the_buses_and_the_secret_from_the_environment(compose):
 def test_the_build_context_leaves_out_the_venv_the_output_and_the_secrets():
     ignored = (ROOT / ".dockerignore").read_text().split()
     assert {".venv/", "out/", "secrets/", ".git/"} <= set(ignored)
+
+
+def test_an_asc_start_with_fewer_than_100_ms_comes_back_exactly(tmp_path):
+    """The header's milliseconds are written with three digits (58 ms is ".058", not ".58")."""
+    import can
+
+    from dcmg.runtime.log_formats import read_log, write_log
+
+    stamp = 1797452431.058294
+    frame = can.Message(
+        timestamp=stamp, arbitration_id=0x304, data=b"\x02\x00", is_extended_id=False, channel=0
+    )
+    write_log([frame], tmp_path / "x.asc")
+    (back,) = list(read_log(tmp_path / "x.asc"))
+    assert round(back.timestamp, 6) == round(stamp, 6)

@@ -105,7 +105,7 @@ def test_a_huge_number_is_refused_as_not_finite():
         (("operating_point", "V_ref_V"), 60.0, r"operating_point.V_ref_V: expected 45.6 … 50.4"),
         (("timing", "control_period_s"), 1e-9, r"timing.control_period_s: expected 1e-05 … 10"),
         (("timeouts", "stale_link_s"), 1e-4, r"timeouts.stale_link_s: expected 0.01 … 60"),
-        (("certificate", "command_region_V"), 500.0, r"certificate.command_region_V: expected"),
+        (("certificate", "command_region_V"), 2e6, r"certificate.command_region_V: expected"),
         (("certificate", "gamma"), 1e30, r"certificate.gamma: expected"),
     ],
 )

@@ -349,6 +349,16 @@ def bumpless_state(
     return LawState(integrator_Vs=v, xi_V=state.xi_V)
 
 
+def start_state(params: LawParams, V_V: float, I_t_A: float) -> LawState:
+    """The law state with which a node takes over a converter running at its operating point:
+    the integrator is solved (:func:`bumpless_state`) so the first local command is u_S, the
+    command the design's equilibrium needs. Starting from v = 0 instead makes the first
+    command u_S + k_V e + k_C (I_t − I_t,ref): with the initial loads away from the design's
+    nominal ones, measured on the built-in grid, that is the VSC limit (60 V) and a start-up
+    excursion to 56 V, outside the 45.6–50.4 V band for 0.1 s before any load event."""
+    return bumpless_state(params, LawState(), V_V, I_t_A, params.u_S_V)
+
+
 def safe_command(V_V: float, vsc_min_V: float, vsc_max_V: float) -> float:
     """The command of a node without closed-loop control (no gains, or a fatal fault): the
     measured PCC voltage, so the converter drives no voltage across its filter and its

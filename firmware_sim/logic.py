@@ -20,7 +20,15 @@ from dcmg.contract.faults import FAULT_INFO, HEALING, Fault, FaultMemory
 from dcmg.contract.gainfile import GainSet, short_checksum
 from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Wire
-from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, bumpless_state, safe_command, step
+from dcmg.firmware_sim.control_law import (
+    LawOutput,
+    LawParams,
+    LawState,
+    bumpless_state,
+    safe_command,
+    start_state,
+    step,
+)
 from dcmg.firmware_sim.gain_store import LoadResult, grid_matches
 from dcmg.firmware_sim.inputs import SEQ_MODULO, ConsensusInbox, Measurement, PlantTick, Received
 from dcmg.firmware_sim.state_machine import GAIN_FAULTS, Action, next_state, transition_actions
@@ -95,6 +103,9 @@ class NodeLogic:
     params: LawParams | None = None
     gain_refusal: str = ""
     law_state: LawState = field(default_factory=LawState)
+    law_started: bool = False
+    """False until the first control tick with the current gains: that tick starts the law
+    at the operating point (:func:`start_state`)."""
     output: LawOutput | None = None
     counters: NodeCounters = field(default_factory=NodeCounters)
     meas: Measurement | None = None
@@ -126,7 +137,7 @@ class NodeLogic:
         self.params = LawParams.from_gains(result.gains) if result.gains else None
         self.gain_refusal = result.reason
         self.faults = (self.faults & ~GAIN_FAULTS) | result.fault
-        self.law_state = LawState()
+        self.law_state, self.law_started = LawState(), False
         self.update_state(now_s)
 
     def activation_refusal(self, gains: GainSet, hot_swap: bool) -> str:
@@ -145,7 +156,7 @@ class NodeLogic:
             u_local = self.output.unlimited_V - self.output.u_G_V
             self.law_state = bumpless_state(new, self.law_state, self.meas.V_V, self.meas.I_A, u_local)
         else:
-            self.law_state = LawState()
+            self.law_state, self.law_started = LawState(), False
         self.gains, self.params, self.gain_refusal = gains, new, ""
         self.faults &= ~(GAIN_FAULTS | Fault.FOREIGN_GRID)
         self.update_state(now_s)
@@ -291,6 +302,8 @@ class NodeLogic:
 
     def _control(self, meas: Measurement, fresh: dict[int, float]) -> tuple[float, bool]:
         assert self.params is not None
+        if not self.law_started:
+            self.law_state, self.law_started = start_state(self.params, meas.V_V, meas.I_A), True
         self.output, self.law_state = step(self.params, self.law_state, meas.V_V, meas.I_A, fresh)
         self._check_region(meas.V_V, self.output)
         return self.output.command_V, self.output.saturated

@@ -23,7 +23,7 @@ import numpy as np
 from dcmg.contract.gainfile import GainSet
 from dcmg.contract.wire import Wire
 from dcmg.firmware_sim import droop_law
-from dcmg.firmware_sim.control_law import LawOutput, LawParams, law_all, pack_all
+from dcmg.firmware_sim.control_law import LawOutput, LawParams, law_all, pack_all, start_state
 from dcmg.physics.grid import Grid, with_design
 from dcmg.physics.lockstep import LockstepPlant, Quantiser
 from dcmg.physics.model import FloatArray
@@ -205,6 +205,8 @@ def _run_proposed(run: _Run, params: list[LawParams], record: Traces) -> None:
         if run.options.sharing == "redispatch" and (applied_events or k == 0):
             params = _redispatch(run.grid, plant, params)
             S, LINKS, SOURCE = pack_all(params, ids)
+        if k == 0:  # each node takes over its converter at the operating point
+            v[:] = [start_state(p, V[i], I[i]).integrator_Vs for i, p in enumerate(params)]
         if k % n_c == 0:
             snapshot[:], fresh[:] = published, have_published
         law_all(S, LINKS, SOURCE, snapshot, fresh, v, xi, V, I, k, law_out)

@@ -83,13 +83,30 @@ def test_sharing_is_lost_after_load_changes_without_a_remedy(gains):
     assert metrics.windows[2].sharing_spread > 0.05  # after the Z loads go at 4 s
 
 
+def _regulated_from_s(traces, V_ref_V, a: int, b: int) -> float:
+    """Time after tick ``a`` from which, up to tick ``b``, every voltage stays within 0.05 V
+    of its reference and the per-unit spread under 1 % [s] (inf: never)."""
+    err_V = np.abs(traces.V_V[a:b] - V_ref_V).max(axis=1)
+    spread = np.ptp(traces.per_unit[a:b], axis=1)
+    bad = np.flatnonzero((err_V >= 0.05) | (spread >= 0.01))
+    if bad.size and bad[-1] == b - a - 1:
+        return np.inf
+    return (bad[-1] + 1 if bad.size else 0) * float(traces.t_s[1] - traces.t_s[0])
+
+
 @pytest.mark.parametrize("scenario", ["paper_10s", "cpl_double"])
 def test_designed_sharing_layer_shares_within_one_percent_after_every_event(gains, scenario):
-    """The designed secondary layer: per-unit spread < 1 % and mean voltage within 0.1 %
-    at the end of every window; voltages back within 0.05 V of their references."""
+    """The designed secondary layer (issue #16): no band exit before the first event;
+    within 0.5 s of every event the voltages are within 0.05 V of their references and the
+    per-unit spread is under 1 %, and stay so; mean voltage within 0.1 % at every window's end."""
     grid = builtin_grid()
     result = simulate(grid, gains, load_scenario(f"builtin:{scenario}"))
     metrics = compute_metrics(result)
+    assert metrics.region.first_exit_s is None or metrics.region.first_exit_s >= 1.0  # the first event
+    tr, V_ref = result.traces, np.array([g.operating_point.V_ref_V for g in gains])
+    starts = sorted({k for k, _ in tr.event_ticks if k > 0})
+    for a, b, w in zip(starts, [*starts[1:], tr.t_s.size], metrics.windows[1:], strict=True):
+        assert _regulated_from_s(tr, V_ref, a, b) <= 0.5, w.label
     for w in metrics.windows:
         assert w.sharing_spread < 0.01, w.label
         assert w.mean_voltage_error < 0.048, w.label
@@ -104,14 +121,18 @@ def test_sensors_saturate_at_the_dbc_range_instead_of_failing():
 
 def test_redispatch_restores_most_of_the_sharing(gains):
     """Remedy (a): re-solving the operating point at each event; the slow inter-DG mode
-    (about −0.1 1/s) keeps the spread from reaching zero within the 1 s windows."""
+    (about −0.1 1/s) keeps the spread from reaching zero within the 1 s windows. Measured
+    with the start at the operating point: 0.054–0.069 after the events against
+    0.089–0.205 without it."""
     from dcmg.simulation.reference import SimOptions
 
     grid = builtin_grid()
     scenario = load_scenario("builtin:paper_10s")
     plain = compute_metrics(simulate(grid, gains, scenario, SimOptions(sharing="none")))
     fixed = compute_metrics(simulate(grid, gains, scenario, SimOptions(sharing="redispatch")))
-    assert fixed.windows[2].sharing_spread < 0.5 * plain.windows[2].sharing_spread
+    for w_fixed, w_plain in zip(fixed.windows[1:], plain.windows[1:], strict=True):
+        assert w_fixed.sharing_spread < 0.7 * w_plain.sharing_spread, w_fixed.label
+    assert fixed.windows[-1].sharing_spread < 0.5 * plain.windows[-1].sharing_spread
     assert all(w.mean_voltage_error < 0.048 for w in fixed.windows)  # 0.1 % of 48 V
 
 

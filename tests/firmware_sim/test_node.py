@@ -9,7 +9,7 @@ import pytest
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import encode
 from dcmg.contract.states import NodeState
-from dcmg.firmware_sim.control_law import LawParams, LawState, step
+from dcmg.firmware_sim.control_law import LawParams, LawState, start_state, step
 from tests.firmware_sim.conftest import GRID_HASH, ManualClock, make_gains
 
 HASH32 = int(GRID_HASH[:8], 16)
@@ -35,8 +35,8 @@ def test_commands_equal_the_control_law(make_node, tester, gains_bytes):
     node.poll(0.0)
     params = LawParams.from_gains(make_gains())
     n_c = node.gains.timing.consensus_ticks
-    state = LawState()
     samples = [(47.9, 13.0), (47.95, 13.2), (48.02, 12.9), (48.1, 12.5), (47.99, 12.8)]
+    state = start_state(params, *samples[0])  # the first control tick starts at the operating point
     # lockstep: from consensus tick n_c on, the values of round 0 (Seq 0) are used
     for tick, (V, I) in enumerate(samples, start=n_c):
         _measure(tester, node, tick, V, I)

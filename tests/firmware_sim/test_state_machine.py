@@ -29,7 +29,9 @@ def test_every_state_change_publishes_and_leaving_running_releases_the_output():
 def test_a_node_leaving_running_no_longer_reports_saturation(make_node, tester, gains_bytes):
     """The exit action runs before the entry action's status frame."""
     node = make_node(gains_bytes)
-    tester.send("DG1_Measurement", {"Voltage": 20.0, "Current": 12.8, "Tick": 1})  # far below: saturates
+    tester.send("DG1_Measurement", {"Voltage": 48.0, "Current": 12.8, "Tick": 1})  # starts the law
+    node.poll(0.0)
+    tester.send("DG1_Measurement", {"Voltage": 20.0, "Current": 12.8, "Tick": 2})  # far below: saturates
     node.poll(0.0)
     assert node.state == NodeState.RUNNING and node.output.saturated
     node.stop()

@@ -22,6 +22,41 @@ DATA = Path(__file__).parent / "data"
 LEAK_GRACE_S = 20.0
 
 
+#: Certificate samples of the shared default-grid design (as the runtime tests always used).
+SHARED_SAMPLES = 2000
+
+
+@pytest.fixture(scope="session")
+def default_gains_dir(tmp_path_factory) -> Path:
+    """``dcmg design`` of the built-in default grid, run once per session: node<N>.json,
+    report.json, report.md, topology.png. Shared by every test that only reads it (a test
+    that edits gain files copies them first)."""
+    from dcmg.cli import main
+
+    out = tmp_path_factory.mktemp("default_gains")
+    assert main(["design", "--out", str(out), "--samples", str(SHARED_SAMPLES), "--quiet"]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def default_design():
+    """The designer's result for the built-in default grid, computed once per session (frozen
+    dataclasses: tests derive broken variants with ``dataclasses.replace``, never in place)."""
+    from dcmg.design.pipeline import run_design
+    from dcmg.physics.grid import builtin_grid
+
+    return run_design(builtin_grid())
+
+
+@pytest.fixture(scope="session")
+def default_gain_sets(default_design):
+    """The default design's certified gain sets (``SHARED_SAMPLES`` samples), once per session."""
+    from dcmg.design.certificate import certify
+    from dcmg.design.export import gain_sets
+
+    return gain_sets(default_design, certify(default_design, samples=SHARED_SAMPLES))
+
+
 @pytest.fixture
 def default_grid_data() -> dict:
     """The built-in default grid as a freshly parsed (mutable) TOML table."""

@@ -15,19 +15,18 @@ from dcmg.design.local import place_gains, plant_matrices
 from dcmg.design.pipeline import run_design
 from dcmg.errors import CertificateError
 from dcmg.physics.generate import random_grid
-from dcmg.physics.grid import builtin_grid
 
 SAMPLES = 20_000
 
 
 @pytest.fixture(scope="module")
-def default_design():
-    result = run_design(builtin_grid())
-    return result, certify(result, samples=SAMPLES)
+def certified(default_design):
+    """The session's default design (tests/conftest.py) and its certificate at SAMPLES."""
+    return default_design, certify(default_design, samples=SAMPLES)
 
 
-def test_default_grid_is_certified(default_design):
-    result, cert = default_design
+def test_default_grid_is_certified(certified):
+    result, cert = certified
     assert cert.passed, [c.name for c in cert.failures()]
     assert cert.slowest_pole_per_s < 0
     assert cert.hinf_norm <= cert.gamma
@@ -39,8 +38,8 @@ def test_default_grid_is_certified(default_design):
         assert d.K_aw > 0
 
 
-def test_poles_are_where_they_were_placed(default_design):
-    result, _ = default_design
+def test_poles_are_where_they_were_placed(certified):
+    result, _ = certified
     opts = result.local_options
     wn, z, wi = opts.natural_frequency_per_s, opts.damping, opts.integral_pole_per_s
     wanted = np.sort_complex(
@@ -54,8 +53,8 @@ def test_poles_are_where_they_were_placed(default_design):
         assert np.array_equal(place_gains(plant, opts), d.K)
 
 
-def test_certificate_rejects_sign_flipped_gains(default_design):
-    result, _ = default_design
+def test_certificate_rejects_sign_flipped_gains(certified):
+    result, _ = certified
     flipped = tuple(dataclasses.replace(d, K=-d.K) for d in result.local)
     broken = dataclasses.replace(result, local=flipped)
     cert = certify(broken, samples=SAMPLES)
@@ -66,8 +65,8 @@ def test_certificate_rejects_sign_flipped_gains(default_design):
         require(cert)
 
 
-def test_certificate_rejects_optimistic_indices(default_design):
-    result, _ = default_design
+def test_certificate_rejects_optimistic_indices(certified):
+    result, _ = certified
     optimistic = tuple(dataclasses.replace(d, rho=d.rho * np.array([5.0, 1.0])) for d in result.local)
     cert = certify(dataclasses.replace(result, local=optimistic), samples=SAMPLES)
     failed = [c.name for c in cert.failures()]
@@ -79,8 +78,8 @@ def test_certificate_rejects_optimistic_indices(default_design):
         assert any("sampled dissipation" in n for n in mine), (plant.name, failed)
 
 
-def test_certificate_rejects_an_optimistic_gamma(default_design):
-    result, _ = default_design
+def test_certificate_rejects_an_optimistic_gamma(certified):
+    result, _ = certified
     glob = dataclasses.replace(result.global_design, gamma=result.global_design.gamma / 10)
     cert = certify(dataclasses.replace(result, global_design=glob), samples=SAMPLES)
     assert any("network LMI" in c.name for c in cert.failures())
@@ -101,10 +100,10 @@ def test_line_indices_are_the_front_of_the_lemma(nu):
     assert rho.value == pytest.approx(ind.rho_ohm, rel=1e-5, abs=1e-7)
 
 
-def test_sampled_data_loop_loses_stability_at_long_periods(default_design):
+def test_sampled_data_loop_loses_stability_at_long_periods(certified):
     from dcmg.design.certificate import linear_network
 
-    result, cert = default_design
+    result, cert = certified
     net = linear_network(result)
     assert sampled_spectral_radius(net, result.grid.design.control_period_s) < 1
     assert sampled_spectral_radius(net, 3 * cert.largest_stable_period_s) > 1

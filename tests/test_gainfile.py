@@ -8,17 +8,15 @@ import json
 import pytest
 
 from dcmg.atomic import write_atomic
-from dcmg.cli import main
 from dcmg.contract.gainfile import SCHEMA, Timing, checksum, decode, encode, short_checksum
 from dcmg.errors import GainFileError
 from dcmg.physics.grid import builtin_grid, grid_hash
 
 
 @pytest.fixture(scope="module")
-def design_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("design")
-    assert main(["design", "--out", str(out), "--samples", "5000", "--quiet"]) == 0
-    return out
+def design_dir(default_gains_dir):
+    """The session's `dcmg design` of the default grid (tests/conftest.py), read only."""
+    return default_gains_dir
 
 
 def test_cli_writes_one_file_per_node_and_a_report(design_dir):

@@ -6,9 +6,6 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import pytest
 
-from dcmg.design.certificate import certify
-from dcmg.design.export import gain_sets
-from dcmg.design.pipeline import run_design
 from dcmg.physics.grid import builtin_grid
 from dcmg.physics.scenario import load_scenario
 from dcmg.simulation.metrics import window_bounds
@@ -17,12 +14,8 @@ from dcmg.simulation.reference import simulate
 
 
 @pytest.fixture(scope="module")
-def result():
-    grid = builtin_grid()
-    design = run_design(grid)
-    return simulate(
-        grid, gain_sets(design, certify(design, samples=2000)), load_scenario("builtin:paper_10s")
-    )
+def result(default_gain_sets):
+    return simulate(builtin_grid(), default_gain_sets, load_scenario("builtin:paper_10s"))
 
 
 @pytest.fixture

@@ -6,9 +6,6 @@ import numpy as np
 import pytest
 
 from dcmg.contract.wire import Wire
-from dcmg.design.certificate import certify
-from dcmg.design.export import gain_sets
-from dcmg.design.pipeline import run_design
 from dcmg.errors import ScenarioError
 from dcmg.physics.grid import builtin_grid
 from dcmg.physics.lockstep import Quantiser
@@ -18,9 +15,9 @@ from dcmg.simulation.reference import simulate
 
 
 @pytest.fixture(scope="module")
-def gains():
-    result = run_design(builtin_grid())
-    return gain_sets(result, certify(result, samples=2000))
+def gains(default_gain_sets):
+    """The session's certified default gain sets (tests/conftest.py)."""
+    return default_gain_sets
 
 
 def test_quantiser_rounds_exactly_like_the_dbc_codec():

@@ -16,7 +16,6 @@ import can
 import numpy as np
 import pytest
 
-from dcmg.cli import main
 from dcmg.contract.bus import accept_only, recv_any
 from dcmg.contract.wire import Wire
 from dcmg.runtime.launcher import BusSetup, run_microgrid
@@ -100,10 +99,9 @@ def run_with(gains_dir: Path, run_dir: Path, attacker: Attacker | None) -> RunRe
 
 
 @pytest.fixture(scope="session")
-def attack_gains(tmp_path_factory):
-    out = tmp_path_factory.mktemp("attack_gains")
-    assert main(["design", "--out", str(out), "--samples", "2000", "--quiet"]) == 0
-    return out
+def attack_gains(default_gains_dir):
+    """The session's `dcmg design` of the default grid (tests/conftest.py), read only."""
+    return default_gains_dir
 
 
 @pytest.fixture(scope="session")

@@ -11,15 +11,14 @@ import numpy as np
 import pytest
 
 from dcmg.design.export import topology_png
-from dcmg.design.pipeline import run_design
-from dcmg.physics.grid import builtin_grid
 
 SHARING_COLOUR = "#55a868"
 
 
 @pytest.fixture(scope="module")
-def design():
-    return run_design(builtin_grid())
+def design(default_design):
+    """The session's default design (tests/conftest.py)."""
+    return default_design
 
 
 def test_the_communication_panel_draws_every_sharing_link(design, monkeypatch):

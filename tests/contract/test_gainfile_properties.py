@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from functools import lru_cache
 from typing import Any
 
 import pytest
@@ -29,22 +28,20 @@ from dcmg.errors import GainFileError
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-@lru_cache(maxsize=1)
+#: The session's certified default gain sets (tests/conftest.py), set before the first example.
+_GAINS: list[tuple[GainSet, ...]] = []
+
+
 def design_gains() -> tuple[GainSet, ...]:
     """The default grid's certified gain sets, as `dcmg design` writes them."""
-    from dcmg.design.certificate import certify
-    from dcmg.design.export import gain_sets
-    from dcmg.design.pipeline import run_design
-    from dcmg.physics.grid import builtin_grid
-
-    result = run_design(builtin_grid())
-    return gain_sets(result, certify(result, samples=2_000))
+    assert _GAINS, "the module fixture _designed_once has not run"
+    return _GAINS[0]
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _designed_once():
-    """Run the design before the first example (outside hypothesis' timing)."""
-    design_gains()
+def _designed_once(default_gain_sets):
+    """Take the session's design before the first example (outside hypothesis' timing)."""
+    _GAINS[:] = [default_gain_sets]
 
 
 def paths(tree: Any, prefix: tuple = ()) -> list[tuple]:

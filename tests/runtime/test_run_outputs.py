@@ -17,23 +17,22 @@ from dcmg.physics.grid import builtin_grid
 from dcmg.runtime.gain_files import load_gain_dir
 from dcmg.runtime.log_formats import read_log, write_log
 from dcmg.runtime.recording import scalar_series
+from tests.runtime.conftest import UP_BITRATE_BPS, UP_DURATION_S
 
-DURATION = 1.2  # the paper scenario's first event (1 s) and 0.2 s after it
+DURATION = UP_DURATION_S  # the paper scenario's first event (1 s) and 0.2 s after it
 T_S = 1e-3
 
 
 @pytest.fixture(scope="module")
-def gains_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("gains")
-    assert main(["design", "--out", str(out), "--samples", "2000", "--quiet"]) == 0
-    return out
+def gains_dir(default_gains_dir):
+    """The session's `dcmg design` of the default grid (tests/conftest.py), read only."""
+    return default_gains_dir
 
 
 @pytest.fixture(scope="module")
-def run(gains_dir, tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("up") / "run"
-    assert main(["up", "--gains", str(gains_dir), "--duration", str(DURATION), "--out", str(folder)]) == 0
-    return folder
+def run(default_up_run) -> Path:
+    """The session's ``dcmg up`` folder (tests/runtime/conftest.py), read only."""
+    return default_up_run.folder
 
 
 def _expected_window(trace, integrator, V_ref, rated_A, a: int, b: int) -> tuple[list[dict], float, float]:
@@ -113,6 +112,7 @@ def test_report_rebuilds_the_run_folder_from_per_bus_logs(run, gains_dir, tmp_pa
     for bus in ("hil", "can"):
         (folder / f"bus-{bus}.log").write_text("".join(line for line in lines if f") {bus} " in line))
     argv = ["report", str(folder), "--gains", str(gains_dir), "--duration", str(DURATION)]
+    argv += ["--bitrate", str(UP_BITRATE_BPS)]  # as the run was made
     argv += ["--interface", "dcmg-loopback", "--channel", "/bus/can.sock", "--hil-channel", "/bus/hil.sock"]
     argv += [
         "--log",

@@ -13,17 +13,15 @@ from pathlib import Path
 
 import pytest
 
-from dcmg.cli import main
 from dcmg.runtime.launcher import RunFailed, run_microgrid
 from dcmg.runtime.run_result import RunResult, tolerance_violations
 from tests.harness import wait_for
 
 
 @pytest.fixture(scope="module")
-def gains_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("gains")
-    assert main(["design", "--out", str(out), "--samples", "2000", "--quiet"]) == 0
-    return out
+def gains_dir(default_gains_dir):
+    """The session's `dcmg design` of the default grid (tests/conftest.py), read only."""
+    return default_gains_dir
 
 
 def _scenario(tmp_path: Path, duration_s: float, events: str) -> str:

@@ -23,15 +23,15 @@ from dcmg.runtime.gain_files import load_gain_dir
 from dcmg.runtime.launcher import run_microgrid
 from dcmg.runtime.run_result import RunResult
 from dcmg.simulation.reference import simulate
+from tests.runtime.conftest import UP_DURATION_S
 
 DURATION = 1.2  # covers the paper scenario's first event (1 s)
 
 
 @pytest.fixture(scope="module")
-def gains_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("gains")
-    assert main(["design", "--out", str(out), "--samples", "2000", "--quiet"]) == 0
-    return out
+def gains_dir(default_gains_dir):
+    """The session's `dcmg design` of the default grid (tests/conftest.py), read only."""
+    return default_gains_dir
 
 
 def _run(gains_dir: Path, run_dir: Path) -> RunResult:
@@ -117,14 +117,13 @@ def test_demo_runs_design_and_the_grid_over_can(tmp_path, capsys):
         assert (tmp_path / name).exists(), name
 
 
-def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, capsys):
+def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, default_up_run):
+    """On the session's ``dcmg up`` run (tests/runtime/conftest.py, at 250 kbit/s)."""
     from dcmg.runtime.recording import BLUEPRINT_ORIGINS, entity_rows, graph_edges, scalar_series
 
-    run = tmp_path / "up"
-    argv = ["up", "--gains", str(gains_dir), "--duration", str(DURATION), "--out", str(run)]
-    assert main([*argv, "--bitrate", "250000"]) == 0
+    run = default_up_run.folder
     rows = entity_rows(run / "run.rrd")
-    ticks = round(DURATION / 1e-3)
+    ticks = round(UP_DURATION_S / 1e-3)
     for i in range(1, 5):
         for base in ("/voltage", "/per_unit", "/current", "/command", "/applied"):
             assert rows[f"{base}/dg{i}"] == ticks, (base, i)
@@ -155,9 +154,8 @@ def test_up_leaves_a_rerun_recording_with_every_entity(gains_dir, tmp_path, caps
     for ext in (".asc", ".blf"):  # each bus its own channel: the HIL link 1, the microgrid bus 2
         vector = Counter(m.channel for m in can.LogReader(str(run / f"can{ext}")))
         assert vector == {0: per_bus["hil"], 1: per_bus["can"]}, ext
-    captured = capsys.readouterr()
-    out = captured.out
-    assert "watch with: python -m can.logger -i dcmg-loopback -c /" in captured.err
+    out = default_up_run.out
+    assert "watch with: python -m can.logger -i dcmg-loopback -c /" in default_up_run.err
     assert "rerun recording" in out
     assert "HIL I/O link hil" in out and "microgrid bus can" in out
     assert "% of 250 kbit/s" in out and "500 kbit/s" not in out

@@ -82,8 +82,14 @@ class Attacker:
                 bus.shutdown()
 
 
-def run_with(gains_dir: Path, run_dir: Path, attacker: Attacker | None) -> RunResult:
-    """One lockstep run of the paper scenario, with ``attacker`` on its buses."""
+def run_with(gains_dir: Path, run_dir: Path, *attackers: Attacker) -> RunResult:
+    """One lockstep run of the paper scenario, with ``attackers`` on its buses (each its own
+    hub clients, thread and count of frames sent)."""
+
+    def on_buses(buses: BusSetup) -> None:
+        for attacker in attackers:
+            attacker.on_buses(buses)
+
     try:
         return run_microgrid(
             grid_spec=None,
@@ -91,10 +97,10 @@ def run_with(gains_dir: Path, run_dir: Path, attacker: Attacker | None) -> RunRe
             scenario="builtin:paper_10s",
             run_dir=run_dir,
             duration_s=DURATION_S,
-            on_buses=attacker.on_buses if attacker else None,
+            on_buses=on_buses if attackers else None,
         )
     finally:
-        if attacker is not None:
+        for attacker in attackers:
             attacker.close()
 
 
@@ -107,7 +113,7 @@ def attack_gains(default_gains_dir):
 @pytest.fixture(scope="session")
 def baseline(attack_gains, tmp_path_factory) -> RunResult:
     """The no-attack run every probe is compared with."""
-    return run_with(attack_gains, tmp_path_factory.mktemp("baseline"), None)
+    return run_with(attack_gains, tmp_path_factory.mktemp("baseline"))
 
 
 def sharing_spread(run: RunResult) -> float:

@@ -3,8 +3,10 @@ refused and counted, no process dies, nothing is lost from can.log, and regulati
 (voltages within 0.05 V of the no-attack run 0.5 s after the attack began, sharing spread
 below 1 %).
 
-Three attacked runs share the probes: the spoofs run (forged PlantStatus, consensus,
-measurement, command, tick jump, wrong DLC, all at once), the replay run and the flood run.
+Two attacked runs share the probes: the spoofs run (forged PlantStatus, consensus,
+measurement, command, tick jump, wrong DLC, all at once) and the replay-and-floods run (two
+attackers, each with its own count: the replay's refusals are counted on consensus frames,
+which the floods never send).
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from tests.attacks.conftest import ATTACK_TICK, Attacker, assert_survived, run_w
 
 SPOOF_TICKS = 200
 """How many ticks the spoofs run attacks (200 frames of each kind)."""
+CONSENSUS_IDS = tuple(range(0x201, 0x205))
+"""DG1…DG4_Consensus, the frames the replay captures and sends again."""
 
 
 def _spoofs(att: Attacker, tick: int) -> None:
@@ -69,15 +73,12 @@ def spoofed(attack_gains, tmp_path_factory) -> tuple[RunResult, Attacker]:
 
 
 @pytest.fixture(scope="module")
-def replayed(attack_gains, tmp_path_factory) -> tuple[RunResult, Attacker]:
-    att = Attacker(_replay, capture_ids=tuple(range(0x201, 0x205)))
-    return run_with(attack_gains, tmp_path_factory.mktemp("replay"), att), att
-
-
-@pytest.fixture(scope="module")
-def flooded(attack_gains, tmp_path_factory) -> tuple[RunResult, Attacker]:
-    att = Attacker(_floods)
-    return run_with(attack_gains, tmp_path_factory.mktemp("floods"), att), att
+def replayed_and_flooded(attack_gains, tmp_path_factory) -> tuple[RunResult, Attacker, Attacker]:
+    """The replay and the floods in one run, each from its own attacker: the floods send no
+    consensus frame and the replay is counted on consensus frames only, so neither probe's
+    figures include the other's frames."""
+    replay, floods = Attacker(_replay, capture_ids=CONSENSUS_IDS), Attacker(_floods)
+    return run_with(attack_gains, tmp_path_factory.mktemp("replay_floods"), replay, floods), replay, floods
 
 
 def _node_refused(run: RunResult, node_id: int) -> dict:
@@ -140,18 +141,20 @@ def test_an_over_long_frame_is_refused(spoofed):
         assert _node_refused(run, node_id)["wrong_length"]["DG2_Consensus"] == 1
 
 
-def test_replayed_consensus_frames_are_refused(replayed, baseline):
-    run, att = replayed
+def test_replayed_consensus_frames_are_refused(replayed_and_flooded, baseline):
+    run, att, _ = replayed_and_flooded
     assert att.sent >= 4 * ATTACK_TICK // 10 - 4  # every node's frames of the first rounds
+    assert {m.arbitration_id for m in att.captured} == set(CONSENSUS_IDS)
     assert_survived(run, baseline)
     total = 0
     for node in run.nodes:
         refused = _node_refused(run, node.node_id)
-        total += sum(refused["bad_mac"].values()) + sum(refused["replayed"].values())
+        for kind in ("bad_mac", "replayed"):
+            total += sum(n for name, n in refused[kind].items() if name.endswith("_Consensus"))
     assert total >= att.sent  # each is heard by at least one node, which refuses it
 
 
-def test_floods_on_diagnostic_and_unused_ids_lose_nothing(flooded, baseline):
-    run, att = flooded
+def test_floods_on_diagnostic_and_unused_ids_lose_nothing(replayed_and_flooded, baseline):
+    run, _, att = replayed_and_flooded
     assert att.sent == 1500
     assert_survived(run, baseline)

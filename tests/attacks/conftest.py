@@ -16,7 +16,6 @@ import can
 import numpy as np
 import pytest
 
-from dcmg.cli import main
 from dcmg.contract.bus import accept_only, recv_any
 from dcmg.contract.wire import Wire
 from dcmg.runtime.launcher import BusSetup, run_microgrid
@@ -83,8 +82,14 @@ class Attacker:
                 bus.shutdown()
 
 
-def run_with(gains_dir: Path, run_dir: Path, attacker: Attacker | None) -> RunResult:
-    """One lockstep run of the paper scenario, with ``attacker`` on its buses."""
+def run_with(gains_dir: Path, run_dir: Path, *attackers: Attacker) -> RunResult:
+    """One lockstep run of the paper scenario, with ``attackers`` on its buses (each its own
+    hub clients, thread and count of frames sent)."""
+
+    def on_buses(buses: BusSetup) -> None:
+        for attacker in attackers:
+            attacker.on_buses(buses)
+
     try:
         return run_microgrid(
             grid_spec=None,
@@ -92,24 +97,23 @@ def run_with(gains_dir: Path, run_dir: Path, attacker: Attacker | None) -> RunRe
             scenario="builtin:paper_10s",
             run_dir=run_dir,
             duration_s=DURATION_S,
-            on_buses=attacker.on_buses if attacker else None,
+            on_buses=on_buses if attackers else None,
         )
     finally:
-        if attacker is not None:
+        for attacker in attackers:
             attacker.close()
 
 
 @pytest.fixture(scope="session")
-def attack_gains(tmp_path_factory):
-    out = tmp_path_factory.mktemp("attack_gains")
-    assert main(["design", "--out", str(out), "--samples", "2000", "--quiet"]) == 0
-    return out
+def attack_gains(default_gains_dir):
+    """The session's `dcmg design` of the default grid (tests/conftest.py), read only."""
+    return default_gains_dir
 
 
 @pytest.fixture(scope="session")
 def baseline(attack_gains, tmp_path_factory) -> RunResult:
     """The no-attack run every probe is compared with."""
-    return run_with(attack_gains, tmp_path_factory.mktemp("baseline"), None)
+    return run_with(attack_gains, tmp_path_factory.mktemp("baseline"))
 
 
 def sharing_spread(run: RunResult) -> float:

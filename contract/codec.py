@@ -17,6 +17,7 @@ import math
 import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 from cantools.database.can import Message
@@ -98,9 +99,9 @@ class SignalLayout:
 class MessageCodec:
     """Encode and decode one message's payload by its compiled layout.
 
-    The decode and encode functions are generated once per message from the layout (the
-    way :mod:`dataclasses` builds ``__init__``): straight-line code with the DBC's constants
-    bound, no loop, no per-signal call.
+    The decode and encode functions are generated once per message from the layout, at
+    their first use (the way :mod:`dataclasses` builds ``__init__``): straight-line code
+    with the DBC's constants bound, no loop, no per-signal call.
     """
 
     def __init__(self, message: Message, signals: Sequence[SignalLayout], big_endian: bool) -> None:
@@ -110,14 +111,25 @@ class MessageCodec:
         self.signals = tuple(signals)
         self.names = tuple(s.name for s in self.signals)
         self._names = frozenset(self.names)
-        packer = None if big_endian else _aligned_struct(self.signals, self.length)
-        order = "big" if big_endian else "little"
-        self.decode = _build_decode(self.signals, packer, order, as_dict=False)
+        self._packer = None if big_endian else _aligned_struct(self.signals, self.length)
+        self._order = "big" if big_endian else "little"
+
+    # Generated at first use (a process uses a few of the DBC's messages), then plain
+    # attributes: a call costs no more than a method's.
+    @cached_property
+    def decode(self):
         """``decode(data)``: the physical values in :attr:`names` order, None if one is out
         of its range. ``data`` must be :attr:`length` bytes (the caller checks the DLC)."""
-        self.decode_dict = _build_decode(self.signals, packer, order, as_dict=True)
+        return _build_decode(self.signals, self._packer, self._order, as_dict=False)
+
+    @cached_property
+    def decode_dict(self):
         """``decode_dict(data)``: the same as {name: value}."""
-        self._encode = _build_encode(self.signals, packer, order, self.length, self.name)
+        return _build_decode(self.signals, self._packer, self._order, as_dict=True)
+
+    @cached_property
+    def _encode(self):
+        return _build_encode(self.signals, self._packer, self._order, self.length, self.name)
 
     def encode(self, values: Mapping[str, Any]) -> bytes:
         """The payload of these physical values (exactly the message's signals)."""

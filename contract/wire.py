@@ -1,6 +1,9 @@
 """Encode and decode CAN frames by message and signal name, from the DBC only.
 
-The DBC (``dbc/microgrid.dbc``) is loaded once with ``strict=True``. Decoding does not
+The DBC (``dbc/microgrid.dbc``) is loaded once with ``strict=True``; the parsed database is
+kept in a cache file keyed by the SHA-256 of the DBC's bytes and the cantools and Python
+versions (:func:`dbc_cache_dir`), so a process that starts later — every node of a run —
+reads it in tens of milliseconds instead of parsing the text again. Decoding does not
 check ranges, so :meth:`Wire.decode` validates every decoded value against the signal's
 minimum and maximum and refuses the whole frame if one is out of range; refusals and
 unknown frame IDs are counted in :class:`RejectCounters`, never silently used.
@@ -12,6 +15,11 @@ freshness signals (``Tick``, ``Seq``, ``Freshness``) as the low bits of the valu
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import os
+import pickle
+import sys
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -22,6 +30,7 @@ import can
 import cantools
 from cantools.database.can import Database, Message
 
+from dcmg.atomic import write_atomic
 from dcmg.contract.codec import CodecError, compile_messages
 from dcmg.dbc import dbc_path
 from dcmg.errors import DcmgError
@@ -175,6 +184,39 @@ def _is_count(value: Any) -> bool:
     return isinstance(value, int | float) and value >= 0 and float(value).is_integer()
 
 
+def dbc_cache_dir() -> Path:
+    """Where the parsed DBC is cached: ``$DCMG_CACHE_DIR``, else ``$XDG_CACHE_HOME/dcmg-hil``,
+    else ``~/.cache/dcmg-hil``. A folder that cannot be written only costs the parse."""
+    given = os.environ.get("DCMG_CACHE_DIR")
+    if given:
+        return Path(given)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "dcmg-hil"
+
+
 @lru_cache(maxsize=4)
 def _load(path: str) -> Database:
-    return cantools.database.load_file(path, strict=True)
+    """The parsed DBC at ``path``, from the cache when the cache holds this very text."""
+    text = Path(path).read_bytes()
+    tag = f"{cantools.__version__}/{sys.version_info[:3]}/".encode()
+    key = hashlib.sha256(tag + text).hexdigest()
+    cached = dbc_cache_dir() / f"dbc-{key[:32]}.pickle"
+    db = _cached(cached, key)
+    if db is None:
+        db = cantools.database.load_file(path, strict=True)
+        # the key inside as well: a file that is renamed or cut short is not taken; in a
+        # read-only home the DBC is parsed every time
+        with contextlib.suppress(OSError):
+            write_atomic(cached, pickle.dumps((key, db), protocol=pickle.HIGHEST_PROTOCOL))
+    return db
+
+
+def _cached(file: Path, key: str) -> Database | None:
+    """The database cached in ``file`` if it holds ``key``'s, else None. The cache is the
+    user's own folder, trusted as numba's cache of compiled code is."""
+    try:
+        with file.open("rb") as handle:
+            stored_key, db = pickle.load(handle)
+    except (OSError, EOFError, ValueError, TypeError, AttributeError, ImportError, pickle.UnpicklingError):
+        return None
+    return db if stored_key == key and isinstance(db, Database) else None

@@ -147,7 +147,8 @@ SCALARS = (
 
 @dataclass(frozen=True)
 class PackedLaw:
-    """A :class:`LawParams` as the compiled kernel takes it."""
+    """A :class:`LawParams` as the kernel takes it: NumPy arrays for the compiled kernel, the
+    same numbers as tuples of floats for the Python one (:func:`step`, a node's tick)."""
 
     scalars: np.ndarray
     """The parameters named in :data:`SCALARS`, in that order."""
@@ -155,19 +156,24 @@ class PackedLaw:
     links: np.ndarray
     """One row per listened node: (k_ij [V/pu], k_P,ij [V/pu], k_I,ij [V/(pu·s)], 1 if
     the node is a consensus in-neighbour else 0)."""
+    scalar_tuple: tuple[float, ...]
+    """:attr:`scalars` as Python floats."""
+    link_rows: tuple[tuple[float, float, float, float], ...]
+    """:attr:`links` as Python floats, row by row."""
 
 
 @lru_cache(maxsize=1024)
 def pack(params: LawParams) -> PackedLaw:
     ids = params.listen_ids
-    links = np.zeros((len(ids), 4))
-    row = {j: m for m, j in enumerate(ids)}
+    rows = {j: [0.0, 0.0, 0.0, 0.0] for j in ids}
     for j, k in params.neighbour_gains:
-        links[row[j], 0], links[row[j], 3] = k, 1.0
+        rows[j][0], rows[j][3] = float(k), 1.0
     for j, k_P, k_I in params.secondary_gains:
-        links[row[j], 1], links[row[j], 2] = k_P, k_I
-    scalars = np.array([getattr(params, name) for name in SCALARS], dtype=float)
-    return PackedLaw(scalars, ids, links)
+        rows[j][1], rows[j][2] = float(k_P), float(k_I)
+    scalars = tuple(float(getattr(params, name)) for name in SCALARS)
+    link_rows = tuple(tuple(rows[j]) for j in ids)
+    links = np.array(link_rows, dtype=float).reshape(len(ids), 4)
+    return PackedLaw(np.array(scalars, dtype=float), ids, links, scalars, link_rows)  # type: ignore[arg-type]
 
 
 @jit
@@ -201,13 +207,14 @@ def law_kernel(s, links, y_nb, have_nb, y_own, have_own, v, xi, V, I):
     e_I = 0.0
     u_G = 0.0
     used = 0
-    for m in range(links.shape[0]):
+    for m in range(len(links)):  # len and [m][c]: the same code runs on tuples, as Python
         if have_nb[m]:
+            row = links[m]
             d = y_sent - y_nb[m]
-            e_P += links[m, 1] * d
-            e_I += links[m, 2] * d
-            if links[m, 3] != 0.0:
-                u_G += links[m, 0] * (y - y_nb[m])
+            e_P += row[1] * d
+            e_I += row[2] * d
+            if row[3] != 0.0:
+                u_G += row[0] * (y - y_nb[m])
                 used += 1
     delta = min(max(xi - e_P, -lim), lim)
     u_sat, u, u_L, phi, v_next = local_loop(s, v, V, I, delta, u_G)
@@ -261,7 +268,8 @@ def pack_all(params: list[LawParams], ids: list[int]) -> tuple[np.ndarray, np.nd
 
 def warm_up() -> None:
     """Load the compiled law now (a pure call on dummy values), as firmware initialises
-    before it enables its control interrupt: the first tick is then on time."""
+    before it enables its control interrupt: a reference simulation's first tick then does
+    not wait for numba. (A node runs the law as Python, :func:`step`: nothing to load.)"""
     law_kernel(
         np.ones(len(SCALARS)),
         np.zeros((1, 4)),
@@ -283,14 +291,16 @@ def step(
     node's own snapshot under its id); a missing neighbour contributes nothing (the caller
     has already expired stale inputs)."""
     p = pack(params)
-    y_nb = np.array([neighbour_pu.get(j, 0.0) for j in p.listen_ids], dtype=float)
-    have = np.array([j in neighbour_pu for j in p.listen_ids], dtype=np.bool_)
+    ids = p.listen_ids
     own = neighbour_pu.get(params.node_id)
-    u_sat, u, u_L, u_G, phi, y, used, v_next, xi_next = law_kernel(
-        p.scalars,
-        p.links,
-        y_nb,
-        have,
+    # The law as Python: one node's tick is a few dozen float operations, cheaper than the
+    # compiled kernel's argument unboxing, and a node process never loads numba. Bit for bit
+    # the compiled kernel's (no fast-math; a test checks).
+    u_sat, u, u_L, u_G, phi, y, used, v_next, xi_next = law_kernel.python(
+        p.scalar_tuple,
+        p.link_rows,
+        [neighbour_pu.get(j, 0.0) for j in ids],
+        [j in neighbour_pu for j in ids],
         0.0 if own is None else float(own),
         own is not None,
         state.integrator_Vs,
@@ -316,8 +326,13 @@ def local_step(
 ) -> tuple[LawOutput, LawState]:
     """One tick of the local voltage loop alone, tracking V_r + ``reference_shift_V``: no
     consensus term and no sharing layer (ξ is kept as it is). The droop baseline's loop."""
-    u_sat, u, u_L, phi, v_next = local_loop(
-        pack(params).scalars, state.integrator_Vs, float(V_V), float(I_t_A), float(reference_shift_V), 0.0
+    u_sat, u, u_L, phi, v_next = local_loop.python(
+        pack(params).scalar_tuple,
+        state.integrator_Vs,
+        float(V_V),
+        float(I_t_A),
+        float(reference_shift_V),
+        0.0,
     )
     out = LawOutput(
         command_V=u_sat,

@@ -16,7 +16,6 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 import can
-import numpy as np
 
 from dcmg.contract.bus import BusPort, accept_only, recv_any
 from dcmg.contract.faults import Fault
@@ -25,7 +24,7 @@ from dcmg.contract.secoc import SecOC
 from dcmg.contract.states import NodeState
 from dcmg.contract.uds import node_key
 from dcmg.contract.wire import Frame, Wire
-from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, warm_up
+from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState
 from dcmg.firmware_sim.diagnostics import Activation, DiagServer, NodeHooks
 from dcmg.firmware_sim.drivers import Driver, LockstepDriver, RealtimeDriver
 from dcmg.firmware_sim.gain_store import GainBank, check_blob
@@ -77,9 +76,9 @@ def wire_limits(wire: Wire, node_id: int) -> WireLimits:
     pu = wire.message(wire.dg_message("Consensus", node_id)).get_signal_by_name("PerUnitCurrent")
 
     def pu_on_wire(y_pu: float) -> float:
-        # clipped to the DBC's range and rounded to its resolution, so this node's own
-        # snapshot equals what its neighbours decode
-        return float(np.rint(min(max(y_pu, pu.minimum), pu.maximum) / pu.scale) * pu.scale)
+        # clipped to the DBC's range and rounded to its resolution (half to even, as the
+        # codec), so this node's own snapshot equals what its neighbours decode
+        return float(round(min(max(y_pu, pu.minimum), pu.maximum) / pu.scale) * pu.scale)
 
     return WireLimits(
         period_s=wire.message(wire.dg_message("Measurement", node_id)).cycle_time / 1000,
@@ -221,7 +220,6 @@ class Node:
     def boot(self) -> None:
         """Load the gain set from the bank (the previous set if the active one was never
         confirmed) and enter WaitingForGains or Ready."""
-        warm_up()
         result, self.boot_note = self.bank.boot(self.config.node_id, self.config.trust)
         self.logic.load(result, self.clock.now())
         self._configure_acceptance()

@@ -3,14 +3,16 @@ other process): what a node and the plant spend per tick besides the transport.
 
 The node is the real :class:`~dcmg.firmware_sim.node.Node` (lockstep driver, gains from a
 design folder) on python-can's in-process ``virtual`` bus; the plant is the real
-:class:`~dcmg.runtime.plant_process.PlantProcess`. Each figure is µs per call, the median
-of repeated runs.
+:class:`~dcmg.runtime.plant_process.PlantProcess`. Each figure is µs of this process's CPU
+time per call (``time.process_time``: usable on a loaded machine, where wall time also
+counts the waits for a CPU), the median of repeated runs.
 
 Run: python benchmarks/tick_cost.py DESIGN_FOLDER [ticks, default 2000]
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import sys
 import time
@@ -28,13 +30,13 @@ from dcmg.runtime.plant_process import PlantConfig, PlantProcess
 
 
 def _us(fn, n: int) -> float:
-    """Median µs per call of ``fn(i)`` over 5 runs of ``n`` calls."""
+    """Median CPU µs per call of ``fn(i)`` over 5 runs of ``n`` calls."""
     runs = []
     for _ in range(5):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for i in range(n):
             fn(i)
-        runs.append((time.perf_counter() - t0) / n * 1e6)
+        runs.append((time.process_time() - t0) / n * 1e6)
     return statistics.median(runs)
 
 
@@ -82,7 +84,9 @@ def plant_costs(n: int) -> dict[str, float]:
 
 
 def print_costs(design: Path, n: int) -> None:
-    print(f"CPU per tick, in one process, µs (median of 5 × {n} ticks)")
+    print(
+        f"CPU per tick, in one process, µs of CPU time (median of 5 × {n} ticks); load {os.getloadavg()[0]:.1f}"
+    )
     for who, costs in (("node", node_costs(design, n)), ("plant, 4 DGs", plant_costs(n))):
         for what, us in costs.items():
             print(f"  {who:>13}: {what:<45} {us:8.1f}")

@@ -9,13 +9,14 @@ import subprocess
 import sys
 
 HEAVY = ("cvxpy", "rerun", "matplotlib")
-#: What a node process has no use for: the designer, the simulator, the plant model and the
-#: parts of scipy they need (numba loads scipy.linalg itself, for its LAPACK bindings, when
-#: the first compiled kernel runs).
+#: What a node process has no use for: the designer, the simulator, the plant model, scipy,
+#: and numba with LLVM (a node runs the control law as Python; numba alone would load
+#: scipy.linalg for its LAPACK bindings as the first kernel runs).
 NOT_IN_A_NODE = (
     *HEAVY,
-    "scipy.optimize",
-    "scipy.signal",
+    "numba",
+    "llvmlite",
+    "scipy",
     "dcmg.design",
     "dcmg.simulation",
     "dcmg.physics.plant",
@@ -66,13 +67,44 @@ from dcmg.cli import build_parser
 args = build_parser(["node", "--id", "1", "--gains", "g.json"]).parse_args(["node", "--id", "1", "--gains", "g.json"])
 assert args.func.__module__ == "dcmg.cli.node", args.func
 import dcmg.firmware_sim.node, dcmg.runtime.loopback
-from dcmg.firmware_sim.control_law import warm_up
-warm_up()
+from dcmg.firmware_sim.control_law import LawParams, LawState, step
+# one tick of the law, as a running node computes it
+params = LawParams(48.0, 10.0, 48.5, 20.0, -0.5, -1.0, -40.0, 1.0, 0.0, 96.0, 1e-3, 2.4, ((2, 1.0),), ((2, 0.5, 3.0),), 1)
+step(params, LawState(), 47.9, 12.0, {2: 0.4, 1: 0.5})
 """
 
 
 def test_a_node_process_imports_only_what_a_node_needs():
     assert _heavy_after(NODE, NOT_IN_A_NODE) == []
+
+
+def test_a_node_loads_the_dbc_from_its_cache(tmp_path, monkeypatch):
+    """The parsed DBC is kept in a cache keyed by the DBC's hash: a later process reads it
+    instead of parsing, a damaged or foreign cache file is parsed anew, and both give the
+    same database."""
+    import pickle
+
+    import cantools
+
+    from dcmg.contract import wire
+
+    def no_parse(*_args, **_kwargs):
+        raise AssertionError("the DBC was parsed although the cache holds it")
+
+    monkeypatch.setenv("DCMG_CACHE_DIR", str(tmp_path))
+    wire._load.cache_clear()
+    parsed = wire.Wire().db.as_dbc_string()
+    (cached,) = tmp_path.glob("dbc-*.pickle")
+    wire._load.cache_clear()
+    with monkeypatch.context() as m:
+        m.setattr(cantools.database, "load_file", no_parse)
+        assert wire.Wire().db.as_dbc_string() == parsed
+    cached.write_bytes(cached.read_bytes()[:100])  # cut short: parsed again and rewritten
+    wire._load.cache_clear()
+    assert wire.Wire().db.as_dbc_string() == parsed
+    key = pickle.loads(cached.read_bytes())[0]
+    assert wire._cached(cached, key) is not None and wire._cached(cached, "another DBC's key") is None
+    wire._load.cache_clear()
 
 
 def test_a_subcommand_parser_imports_only_its_own_module():

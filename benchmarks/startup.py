@@ -1,12 +1,16 @@
-"""Benchmark: how long a user waits for the light commands and for a node to be READY.
+"""Benchmark: how long a user waits for the light commands, for a node to be READY and for
+the plant to announce the grid.
 
 Prints the wall time of ``dcmg --help`` and ``dcmg grid list`` (each a fresh process, best
-and median of N), and of a ``dcmg node`` process from its start to its first DGn_Status
-heartbeat with State=Ready on the bus (a loopback hub served from this process; the
-node's gain file from ``--gains DIR``, else designed once into a temporary folder).
-The numba cache is warm after the first node start; the first start is printed apart.
-Beside each wall time the process's CPU time (user + system): on a loaded machine the
-wall time includes waiting for a CPU, the CPU time is close to what an idle machine takes.
+and median of N), of a ``dcmg node`` process from its start to its first DGn_Status
+heartbeat with State=Ready on the bus, and of a ``dcmg plant`` process from its start to
+its first PlantStatus frame (its model built and its kernels loaded, waiting for the nodes)
+— over a loopback hub served from this process, the gain files from ``--gains DIR``, else
+designed once into a temporary folder. Caches (numba's compiled kernels, the parsed DBC)
+are warm after the first start; the first start is printed apart. Beside each wall time
+the process's CPU time (user + system): on a loaded machine the wall time includes
+waiting for a CPU, the CPU time is close to what an idle machine takes. Each line ends
+with issue #19's target (measured idle, wall).
 
 Run: python benchmarks/startup.py [--gains out/design] [--repeat 5]
 """
@@ -49,39 +53,53 @@ def _cpu_so_far_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _node_ready_s(gains: Path, folder: Path, run: int) -> tuple[float, float]:
-    """(wall, CPU) time from starting ``dcmg node`` to its first Ready heartbeat [s]."""
+def _is_ready(wire: Wire, msg) -> bool:
+    frame = wire.decode(msg) if msg.arbitration_id == wire.frame_id("DG1_Status") else None
+    return frame is not None and frame.signals["State"] == NodeState.READY
+
+
+def _is_announce(wire: Wire, msg) -> bool:
+    return msg.arbitration_id == wire.frame_id("PlantStatus")
+
+
+def _started_s(argv: list[str], folder: Path, run: int, seen) -> tuple[float, float]:
+    """(wall, CPU) time from starting ``dcmg argv…`` on a fresh loopback bus to the first
+    frame for which ``seen(wire, msg)`` holds [s]."""
     sock = str(folder / f"can{run}.sock")
     hub = Hub(sock)
     serving = threading.Thread(target=hub.serve, daemon=True)
     serving.start()
     wire, bus = Wire(), LoopbackBus(sock)
-    status_id = wire.frame_id("DG1_Status")
     secret = folder / "secret"
     if not secret.exists():
         subprocess.run([*DCMG, "secret", "new", str(secret)], check=True, capture_output=True)
-    argv = [*DCMG, "node", "--id", "1", "--gains", str(gains / "node1.json"), "--secret-file", str(secret)]
-    argv += ["--interface", "dcmg-loopback", "--channel", sock]
+    argv = [*DCMG, *argv, "--secret-file", str(secret), "--interface", "dcmg-loopback", "--channel", sock]
     t0 = time.perf_counter()
-    node = subprocess.Popen(
-        argv,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         while True:
             msg = bus.recv(timeout=600)
             if msg is None:
-                raise RuntimeError("the node sent no Ready heartbeat within 600 s")
-            frame = wire.decode(msg) if msg.arbitration_id == status_id else None
-            if frame is not None and frame.signals["State"] == NodeState.READY:
-                return time.perf_counter() - t0, _cpu_so_far_s(node.pid)
+                raise RuntimeError(f"{argv[1]}: the awaited frame did not come within 600 s")
+            if seen(wire, msg):
+                return time.perf_counter() - t0, _cpu_so_far_s(proc.pid)
     finally:
-        node.terminate()
-        node.wait(timeout=60)
+        proc.terminate()
+        proc.wait(timeout=60)
         bus.shutdown()
         hub.stop()
         serving.join(timeout=60)
+
+
+def _node_ready_s(gains: Path, folder: Path, run: int) -> tuple[float, float]:
+    """(wall, CPU) time from starting ``dcmg node`` to its first Ready heartbeat [s]."""
+    return _started_s(["node", "--id", "1", "--gains", str(gains / "node1.json")], folder, run, _is_ready)
+
+
+def _plant_announces_s(gains: Path, folder: Path, run: int) -> tuple[float, float]:
+    """(wall, CPU) time from starting ``dcmg plant`` to its first PlantStatus frame [s]."""
+    argv = ["plant", "--gains", str(gains), "--out", str(folder / f"plant{run}")]
+    return _started_s(argv, folder, 100 + run, _is_announce)
 
 
 def _gains(given: str | None, folder: Path) -> Path:
@@ -92,11 +110,17 @@ def _gains(given: str | None, folder: Path) -> Path:
     return out
 
 
+TARGETS_S = {"dcmg --help": 0.5, "dcmg grid list": 0.5, "dcmg node → READY": 1.5}
+"""Issue #19's targets [s, wall, on this machine when idle]."""
+
+
 def _line(name: str, times: list[tuple[float, float]]) -> str:
     wall, cpu = [t for t, _ in times], [c for _, c in times]
+    target = next((t for key, t in TARGETS_S.items() if name.startswith(key)), None)
     return (
-        f"{name:<28} wall best {min(wall):6.3f} s, median {statistics.median(wall):6.3f} s;"
+        f"{name:<30} wall best {min(wall):6.3f} s, median {statistics.median(wall):6.3f} s;"
         f"  CPU best {min(cpu):6.3f} s, median {statistics.median(cpu):6.3f} s  (n={len(times)})"
+        + (f"  target < {target:g} s" if target is not None else "  (no target)")
     )
 
 
@@ -111,8 +135,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         gains = _gains(args.gains, folder)
-        print(_line("dcmg node → READY, first", [_node_ready_s(gains, folder, 0)]) + " (cache as found)")
-        print(_line("dcmg node → READY", [_node_ready_s(gains, folder, k + 1) for k in range(args.repeat)]))
+        for name, measure in (
+            ("dcmg node → READY", _node_ready_s),
+            ("dcmg plant → PlantStatus", _plant_announces_s),
+        ):
+            print(_line(f"{name}, first", [measure(gains, folder, 0)]) + " (caches as found)")
+            print(_line(name, [measure(gains, folder, k + 1) for k in range(args.repeat)]))
+    print(f"load average after: {os.getloadavg()[0]:.2f} (1 min)")
 
 
 if __name__ == "__main__":

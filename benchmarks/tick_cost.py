@@ -20,6 +20,8 @@ from pathlib import Path
 
 import can
 
+from dcmg.contract.secoc import SecOC
+from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.hal import FileParameterStore, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
@@ -28,42 +30,66 @@ from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.pacing import CommandLatch
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess
 
+RUNS = 5
 
-def _us(fn, n: int) -> float:
-    """Median CPU µs per call of ``fn(i)`` over 5 runs of ``n`` calls."""
+
+def _us(fn, n: int) -> tuple[float, float]:
+    """(best, median) CPU µs per call of ``fn(i)`` over :data:`RUNS` runs of ``n`` calls;
+    ``i`` counts on across the runs (0 … RUNS·n − 1), so frames stay fresh. On a loaded
+    machine the best run is the steadier figure (other processes also slow a CPU's caches)."""
     runs = []
-    for _ in range(5):
+    for r in range(RUNS):
         t0 = time.process_time()
-        for i in range(n):
+        for i in range(r * n, (r + 1) * n):
             fn(i)
         runs.append((time.process_time() - t0) / n * 1e6)
-    return statistics.median(runs)
+    return min(runs), statistics.median(runs)
 
 
-def node_costs(design: Path, n: int) -> dict[str, float]:
-    wire = Wire()
-    bus = can.Bus(interface="virtual", channel="tick-cost-node", receive_own_messages=False)
-    sink = can.Bus(interface="virtual", channel="tick-cost-node", receive_own_messages=False)
-    node = Node(NodeConfig(node_id=1), wire, bus, bus, TickClock(), FileParameterStore(design / "node1.json"))
+def _node(design: Path, secret: bytes | None, channel: str) -> tuple[Node, can.BusABC, can.BusABC]:
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    sink = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    config = NodeConfig(node_id=1, secret=secret)
+    node = Node(config, Wire(), bus, bus, TickClock(), FileParameterStore(design / "node1.json"))
     node.boot()
+    return node, bus, sink
+
+
+def _whole_tick(design: Path, n: int, secret: bytes | None) -> tuple[float, float]:
+    """CPU µs of one measurement frame in → the node's tick → its frames on the bus, the
+    measurements authenticated as the plant sends them when ``secret`` is given."""
+    node, bus, sink = _node(design, secret, f"tick-cost-node-{secret is not None}")
+    plant = SecOC(node.wire, secret)
     meas = [
-        wire.encode("DG1_Measurement", {"Voltage": 47.9, "Current": 12.3, "Tick": k % 65536})
-        for k in range(n)
+        plant.protect("DG1_Measurement", {"Voltage": 47.9, "Current": 12.3, "Tick": k}, k)[0]
+        for k in range(1, RUNS * n + 1)
     ]
-    cmd = {"Command": 48.64, "Tick": 1, "Saturated": 0, "Safe": 0}
-    out = {
-        "decode measurement (Wire.decode)": _us(lambda i: wire.decode(meas[i]), n),
-        "encode command (Wire.encode)": _us(lambda _i: wire.encode("DG1_Command", cmd), n),
-        "whole tick: frame in → command on the bus": _us(lambda i: node.on_raw(meas[i]), n),
-    }
+    us = _us(lambda i: node.on_raw(meas[i]), n)
+    assert node.counters.ticks == RUNS * n and node.counters.meas_rejected == 0, node.counters
+    assert node.state == NodeState.RUNNING, node.state
     while sink.recv(0.0) is not None:
         pass
     bus.shutdown()
     sink.shutdown()
-    return out
+    return us
 
 
-def plant_costs(n: int) -> dict[str, float]:
+def node_costs(design: Path, n: int) -> dict[str, tuple[float, float]]:
+    wire = Wire()
+    meas = [
+        wire.encode("DG1_Measurement", {"Voltage": 47.9, "Current": 12.3, "Tick": k % 65536})
+        for k in range(RUNS * n)
+    ]
+    cmd = {"Command": 48.64, "Tick": 1, "Saturated": 0, "Safe": 0}
+    return {
+        "decode measurement (Wire.decode)": _us(lambda i: wire.decode(meas[i]), n),
+        "encode command (Wire.encode)": _us(lambda _i: wire.encode("DG1_Command", cmd), n),
+        "whole tick, unauthenticated (--insecure)": _whole_tick(design, n, None),
+        "whole tick, SecOC verify + protect": _whole_tick(design, n, bytes(range(32))),
+    }
+
+
+def plant_costs(n: int) -> dict[str, tuple[float, float]]:
     wire = Wire()
     bus = can.Bus(interface="virtual", channel="tick-cost-plant", receive_own_messages=False)
     grid = resolve_grid("builtin:paper_4dg")
@@ -84,12 +110,12 @@ def plant_costs(n: int) -> dict[str, float]:
 
 
 def print_costs(design: Path, n: int) -> None:
-    print(
-        f"CPU per tick, in one process, µs of CPU time (median of 5 × {n} ticks); load {os.getloadavg()[0]:.1f}"
-    )
+    print(f"CPU per tick, in one process: µs of CPU time, best and median of {RUNS} × {n} ticks")
+    print(f"load average {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} CPUs")
     for who, costs in (("node", node_costs(design, n)), ("plant, 4 DGs", plant_costs(n))):
-        for what, us in costs.items():
-            print(f"  {who:>13}: {what:<45} {us:8.1f}")
+        for what, (best, median) in costs.items():
+            print(f"  {who:>13}: {what:<45} best {best:7.1f}  median {median:7.1f}")
+    print(f"load average after {os.getloadavg()[0]:.1f}")
 
 
 def main() -> None:

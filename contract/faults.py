@@ -27,6 +27,26 @@ class Fault(IntFlag):
     OUTSIDE_CERTIFIED_REGION = 1 << 9
     INTERNAL = 1 << 10
 
+    # A node's tick combines flags a dozen times: enum's own & and | build each result through
+    # Enum.__call__ (≈ 1 µs apiece). These return the same members, looked up directly; a
+    # test checks them against enum's on every combination.
+    def __and__(self, other):
+        if not isinstance(other, int):
+            return NotImplemented
+        value = self._value_ & int(other)
+        member = Fault._value2member_map_.get(value)
+        return member if member is not None else Fault(value)
+
+    def __or__(self, other):
+        if not isinstance(other, int):
+            return NotImplemented
+        value = self._value_ | int(other)
+        member = Fault._value2member_map_.get(value)
+        return member if member is not None else Fault(value)
+
+    __rand__ = __and__
+    __ror__ = __or__
+
 
 #: (DBC signal suffix, cause, remedy) per flag, in bit order.
 FAULT_INFO: dict[Fault, tuple[str, str, str]] = {
@@ -133,6 +153,8 @@ class FaultMemory:
         """The flags of ``active`` whose ageing time has passed since their last failed check
         (a flag set elsewhere, without a failed check here, starts ageing now)."""
         out = Fault.NONE
+        if not active:  # the common case, every tick
+            return out
         for flag, rule in HEALING.items():
             if not active & flag:
                 continue

@@ -214,7 +214,7 @@ class SecOC:
             return None
         if not self._fresh(fid, fv, lay.name):
             return None
-        return replace(frame, freshness=fv)
+        return Frame(frame.name, frame.signals, frame.timestamp, fv)  # dataclasses.replace, without its cost
 
     def _fresh(self, fid: int, fv: int, name: str) -> bool:
         """Accept ``fv`` for ``fid`` if newer than the last accepted one (and remember it)."""

@@ -92,6 +92,10 @@ class Wire:
         self.codecs = compile_messages(self.db.messages)
         """Frame id → the codec compiled from the DBC (:mod:`dcmg.contract.codec`)."""
         self._codec_by_name = {c.name: c for c in self.codecs.values()}
+        self._rx = {m.frame_id: (m, m.name, m.length) for m in self.db.messages}
+        """Frame id → (message, name, length): cantools' properties read once, not per frame."""
+        self._completions: dict[str, tuple[bool, tuple[tuple[str, int], ...]]] = {}
+        """Message name → (has a MAC, (freshness signal, its modulus)…), at first encode."""
 
     # --- names ---------------------------------------------------------------------------
     @staticmethod
@@ -127,21 +131,26 @@ class Wire:
         codec = self._codec_by_name.get(name)
         msg = codec or self.message(name)
         try:
-            full = self._complete(self.message(name), signals)
+            full = self._complete(name, signals)
             data = codec.encode(full) if codec else msg.encode(full, scaling=True, strict=True)
         except (CodecError, cantools.database.EncodeError, KeyError, ValueError) as exc:
             raise WireError(f"cannot encode {name}: {exc}") from exc
         return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, timestamp=timestamp)
 
-    @staticmethod
-    def _complete(msg: Message, signals: dict[str, Any]) -> dict[str, Any]:
+    def _complete(self, name: str, signals: dict[str, Any]) -> dict[str, Any]:
         """``signals`` with the MAC defaulted to 0 and freshness values cut to their low bits."""
+        how = self._completions.get(name)
+        if how is None:
+            msg = self.message(name)
+            names = [s.name for s in msg.signals]
+            cuts = tuple((s.name, 1 << s.length) for s in msg.signals if s.name in FRESHNESS_SIGNALS)
+            how = self._completions[name] = (MAC_SIGNAL in names, cuts)
         out = dict(signals)
-        for sig in msg.signals:
-            if sig.name == MAC_SIGNAL:
-                out.setdefault(MAC_SIGNAL, 0)
-            elif sig.name in FRESHNESS_SIGNALS and _is_count(out.get(sig.name)):
-                out[sig.name] = int(out[sig.name]) % (1 << sig.length)
+        if how[0]:
+            out.setdefault(MAC_SIGNAL, 0)
+        for signal, modulus in how[1]:
+            if _is_count(out.get(signal)):
+                out[signal] = int(out[signal]) % modulus
         return out
 
     def decode(self, raw: can.Message) -> Frame | None:
@@ -150,20 +159,21 @@ class Wire:
         A frame is used only if its length is exactly the DBC's: a longer one is not "the
         same frame with padding" but a frame this contract does not define.
         """
-        msg = self._by_id.get(raw.arbitration_id)
-        if msg is None or raw.is_extended_id:
+        known = self._rx.get(raw.arbitration_id)
+        if known is None or raw.is_extended_id:
             self.rejects.unknown_id += 1
             return None
-        if len(raw.data) != msg.length or raw.dlc != msg.length or raw.is_remote_frame or raw.is_error_frame:
-            self.rejects.wrong_length[msg.name] += 1
+        msg, name, length = known
+        if len(raw.data) != length or raw.dlc != length or raw.is_remote_frame or raw.is_error_frame:
+            self.rejects.wrong_length[name] += 1
             return None
-        codec = self.codecs.get(msg.frame_id)
+        codec = self.codecs.get(raw.arbitration_id)
         if codec is not None:
             fast = codec.decode_dict(bytes(raw.data))
             if fast is None:
-                self.rejects.out_of_range[msg.name] += 1
+                self.rejects.out_of_range[name] += 1
                 return None
-            return Frame(name=msg.name, signals=fast, timestamp=raw.timestamp)
+            return Frame(name, fast, raw.timestamp)
         try:
             values = msg.decode(bytes(raw.data), decode_choices=False, scaling=True, allow_truncated=False)
         except (cantools.database.DecodeError, ValueError):

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -70,10 +70,15 @@ class LawParams:
     one consensus period ago, used so that both ends of a secondary link compare the same
     snapshots (and Σ δ stays zero)."""
 
-    @property
+    @cached_property
     def listen_ids(self) -> tuple[int, ...]:
-        """Every node whose per-unit current this node uses."""
+        """Every node whose per-unit current this node uses (read every tick: computed once)."""
         return tuple(sorted({j for j, _ in self.neighbour_gains} | {j for j, *_ in self.secondary_gains}))
+
+    @cached_property
+    def packed(self) -> PackedLaw:
+        """:func:`pack` of these parameters, kept: a node's tick does not hash them again."""
+        return pack(self)
 
     @classmethod
     def from_gains(cls, gains: GainSet) -> LawParams:
@@ -290,7 +295,7 @@ def step(
     """One control tick. ``neighbour_pu`` holds only *fresh* neighbour values (and this
     node's own snapshot under its id); a missing neighbour contributes nothing (the caller
     has already expired stale inputs)."""
-    p = pack(params)
+    p = params.packed
     ids = p.listen_ids
     own = neighbour_pu.get(params.node_id)
     # The law as Python: one node's tick is a few dozen float operations, cheaper than the
@@ -327,7 +332,7 @@ def local_step(
     """One tick of the local voltage loop alone, tracking V_r + ``reference_shift_V``: no
     consensus term and no sharing layer (ξ is kept as it is). The droop baseline's loop."""
     u_sat, u, u_L, phi, v_next = local_loop.python(
-        pack(params).scalar_tuple,
+        params.packed.scalar_tuple,
         state.integrator_Vs,
         float(V_V),
         float(I_t_A),

@@ -20,7 +20,7 @@ import can
 from dcmg.contract.bus import BusPort, accept_only, recv_any
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import GainSet
-from dcmg.contract.secoc import SecOC
+from dcmg.contract.secoc import AuthCounters, SecOC
 from dcmg.contract.states import NodeState
 from dcmg.contract.uds import node_key
 from dcmg.contract.wire import Frame, Wire
@@ -86,6 +86,16 @@ def wire_limits(wire: Wire, node_id: int) -> WireLimits:
         command_min_V=command.minimum,
         command_max_V=command.maximum,
         pu_on_wire=pu_on_wire,
+    )
+
+
+def _tally(rejects: AuthCounters) -> tuple[int, int, int, int]:
+    """(bad MAC, replayed, implausible, unpaired) frames refused so far."""
+    return (
+        rejects.bad_mac.total(),
+        rejects.replayed.total(),
+        rejects.implausible.total(),
+        rejects.unpaired.total(),
     )
 
 
@@ -335,16 +345,16 @@ class Node:
             reference, window = ticks.reference, TICK_WINDOW
         else:
             reference = None
-        before = self.secoc.rejects.as_dict()
+        rejects = self.secoc.rejects
+        before = _tally(rejects)
         checked = self.secoc.verify(raw, frame, reference, window)
-        after = self.secoc.rejects.as_dict()
-        self.logic.counters.mac_refused += (
-            after["bad_mac"] + after["unpaired"] - before["bad_mac"] - before["unpaired"]
-        )
-        self.logic.counters.replay_refused += after["replayed"] - before["replayed"]
-        self.logic.counters.tick_refused += after["implausible"] - before["implausible"]
-        if checked is None and before == after:
-            return _WAITING
+        after = _tally(rejects)
+        if after == before:
+            return _WAITING if checked is None else checked
+        counters = self.logic.counters
+        counters.mac_refused += after[0] + after[3] - before[0] - before[3]
+        counters.replay_refused += after[1] - before[1]
+        counters.tick_refused += after[2] - before[2]
         return checked
 
     def _on_frame(self, fid: int, frame: Frame) -> None:

@@ -12,8 +12,10 @@ per-DG references, and VSC limits set per DG from its reference.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:  # imported where a grid is generated: `dcmg grid list` needs no numpy
+    import numpy as np
 
 from dcmg.errors import GridConfigError
 from dcmg.physics.grid import MAX_DG_ID, Grid, Range, parse_grid
@@ -91,6 +93,8 @@ def random_grid(
     GridConfigError
         When ``n_dg``, ``seed`` or an option is outside its range (every problem at once).
     """
+    import numpy as np
+
     source = f"random_grid({n_dg!r}, seed={seed!r})"
     problems = [
         f"{what}: expected {allowed.expected()}, found {value!r}"
@@ -157,6 +161,8 @@ def random_grid(
 
 def _spanning_tree(dist: np.ndarray) -> list[tuple[int, int]]:
     """Prim's minimum spanning tree over a dense distance matrix."""
+    import numpy as np
+
     n = dist.shape[0]
     inside = np.zeros(n, dtype=bool)
     inside[0] = True
@@ -175,11 +181,15 @@ def _spanning_tree(dist: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _log_uniform(rng: np.random.Generator, lo: float, hi: float, size: int | None = None):
+    import numpy as np
+
     return np.exp(rng.uniform(np.log(lo), np.log(hi), size))
 
 
 def _positions_and_edges(family: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, list]:
     """DG positions in the unit square and the physical lines of ``family`` (connected)."""
+    import numpy as np
+
     if family == "radial":  # DGs along a feeder, each on the tree of its nearest upstream DGs
         pos = np.column_stack([np.sort(rng.uniform(0.0, 1.0, n)), rng.normal(0.5, 0.08, n)])
         return pos, _spanning_tree(np.linalg.norm(pos[:, None] - pos[None], axis=2))
@@ -238,6 +248,8 @@ def section_scale(family: str, n_dg: int) -> float:
 
 def family_grid(n_dg: int, seed: int, opt: GenerateOptions, name: str | None = None) -> Grid:
     """A grid of ``opt.family`` with the spreads of ``opt`` (options already validated)."""
+    import numpy as np
+
     rng = np.random.default_rng(seed)
     pos, edges = _positions_and_edges(opt.family, n_dg, rng)
     refs = opt.nominal_V * (1.0 + rng.uniform(-opt.reference_spread, opt.reference_spread, n_dg))

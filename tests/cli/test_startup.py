@@ -78,6 +78,13 @@ def test_a_node_process_imports_only_what_a_node_needs():
     assert _heavy_after(NODE, NOT_IN_A_NODE) == []
 
 
+def test_grid_list_imports_no_numerics():
+    """Listing the shipped grids validates their descriptions, nothing more: numpy is
+    imported where a grid is generated, numba where a kernel runs."""
+    body = "from dcmg.cli import main; main(['grid', 'list'])"
+    assert _heavy_after(body, ("numpy", "numba", "scipy")) == []
+
+
 def test_a_node_loads_the_dbc_from_its_cache(tmp_path, monkeypatch):
     """The parsed DBC is kept in a cache keyed by the DBC's hash: a later process reads it
     instead of parsing, a damaged or foreign cache file is parsed anew, and both give the

@@ -31,6 +31,8 @@ from dcmg.physics.grid import (
 )
 
 GRID_HELP = f"microgrid file (TOML) or builtin:NAME; default builtin:{BUILTIN_DEFAULT}"
+SCENARIO_HELP = "scenario file (TOML of timed events) or builtin:NAME; default builtin:paper_10s"
+"""Here, not in ``dcmg.cli.simulate``: the plant's parser takes it without the simulator."""
 
 
 def integer_in(allowed: Range) -> Callable[[str], int]:

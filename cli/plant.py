@@ -12,10 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from dcmg.atomic import write_atomic
-from dcmg.cli.grid import GRID_HELP
+from dcmg.cli.grid import GRID_HELP, SCENARIO_HELP
 from dcmg.cli.node import add_bus_options, open_buses
 from dcmg.cli.secret import add_secret_option
-from dcmg.cli.simulate import SCENARIO_HELP
 from dcmg.contract.secoc import INSECURE_HELP, frame_secret
 from dcmg.contract.secrets import installation_secret
 from dcmg.contract.wire import Wire

@@ -78,6 +78,20 @@ def test_a_node_process_imports_only_what_a_node_needs():
     assert _heavy_after(NODE, NOT_IN_A_NODE) == []
 
 
+PLANT = """
+from dcmg.cli import build_parser
+args = build_parser(["plant", "--gains", "g"]).parse_args(["plant", "--gains", "g"])
+assert args.func.__module__ == "dcmg.cli.plant", args.func
+import dcmg.runtime.plant_process, dcmg.runtime.loopback
+"""
+
+
+def test_a_plant_process_imports_no_simulator_and_no_designer():
+    """The plant needs the grid's model (scipy, numba), not the reference simulation, its
+    metrics and plots, nor the designer."""
+    assert _heavy_after(PLANT, (*HEAVY, "dcmg.simulation", "dcmg.design", "dcmg.cli.simulate")) == []
+
+
 def test_grid_list_imports_no_numerics():
     """Listing the shipped grids validates their descriptions, nothing more: numpy is
     imported where a grid is generated, numba where a kernel runs."""

@@ -1,6 +1,9 @@
 """Encode and decode CAN frames by message and signal name, from the DBC only.
 
-The DBC (``dbc/microgrid.dbc``) is loaded once with ``strict=True``. Decoding does not
+The DBC (``dbc/microgrid.dbc``) is loaded once with ``strict=True``; the parsed database is
+kept in a cache file keyed by the SHA-256 of the DBC's bytes and the cantools and Python
+versions (:func:`dbc_cache_dir`), so a process that starts later — every node of a run —
+reads it in tens of milliseconds instead of parsing the text again. Decoding does not
 check ranges, so :meth:`Wire.decode` validates every decoded value against the signal's
 minimum and maximum and refuses the whole frame if one is out of range; refusals and
 unknown frame IDs are counted in :class:`RejectCounters`, never silently used.
@@ -12,6 +15,11 @@ freshness signals (``Tick``, ``Seq``, ``Freshness``) as the low bits of the valu
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import os
+import pickle
+import sys
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -22,6 +30,7 @@ import can
 import cantools
 from cantools.database.can import Database, Message
 
+from dcmg.atomic import write_atomic
 from dcmg.contract.codec import CodecError, compile_messages
 from dcmg.dbc import dbc_path
 from dcmg.errors import DcmgError
@@ -83,6 +92,10 @@ class Wire:
         self.codecs = compile_messages(self.db.messages)
         """Frame id → the codec compiled from the DBC (:mod:`dcmg.contract.codec`)."""
         self._codec_by_name = {c.name: c for c in self.codecs.values()}
+        self._rx = {m.frame_id: (m, m.name, m.length) for m in self.db.messages}
+        """Frame id → (message, name, length): cantools' properties read once, not per frame."""
+        self._completions: dict[str, tuple[bool, tuple[tuple[str, int], ...]]] = {}
+        """Message name → (has a MAC, (freshness signal, its modulus)…), at first encode."""
 
     # --- names ---------------------------------------------------------------------------
     @staticmethod
@@ -118,21 +131,26 @@ class Wire:
         codec = self._codec_by_name.get(name)
         msg = codec or self.message(name)
         try:
-            full = self._complete(self.message(name), signals)
+            full = self._complete(name, signals)
             data = codec.encode(full) if codec else msg.encode(full, scaling=True, strict=True)
         except (CodecError, cantools.database.EncodeError, KeyError, ValueError) as exc:
             raise WireError(f"cannot encode {name}: {exc}") from exc
         return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, timestamp=timestamp)
 
-    @staticmethod
-    def _complete(msg: Message, signals: dict[str, Any]) -> dict[str, Any]:
+    def _complete(self, name: str, signals: dict[str, Any]) -> dict[str, Any]:
         """``signals`` with the MAC defaulted to 0 and freshness values cut to their low bits."""
+        how = self._completions.get(name)
+        if how is None:
+            msg = self.message(name)
+            names = [s.name for s in msg.signals]
+            cuts = tuple((s.name, 1 << s.length) for s in msg.signals if s.name in FRESHNESS_SIGNALS)
+            how = self._completions[name] = (MAC_SIGNAL in names, cuts)
         out = dict(signals)
-        for sig in msg.signals:
-            if sig.name == MAC_SIGNAL:
-                out.setdefault(MAC_SIGNAL, 0)
-            elif sig.name in FRESHNESS_SIGNALS and _is_count(out.get(sig.name)):
-                out[sig.name] = int(out[sig.name]) % (1 << sig.length)
+        if how[0]:
+            out.setdefault(MAC_SIGNAL, 0)
+        for signal, modulus in how[1]:
+            if _is_count(out.get(signal)):
+                out[signal] = int(out[signal]) % modulus
         return out
 
     def decode(self, raw: can.Message) -> Frame | None:
@@ -141,20 +159,21 @@ class Wire:
         A frame is used only if its length is exactly the DBC's: a longer one is not "the
         same frame with padding" but a frame this contract does not define.
         """
-        msg = self._by_id.get(raw.arbitration_id)
-        if msg is None or raw.is_extended_id:
+        known = self._rx.get(raw.arbitration_id)
+        if known is None or raw.is_extended_id:
             self.rejects.unknown_id += 1
             return None
-        if len(raw.data) != msg.length or raw.dlc != msg.length or raw.is_remote_frame or raw.is_error_frame:
-            self.rejects.wrong_length[msg.name] += 1
+        msg, name, length = known
+        if len(raw.data) != length or raw.dlc != length or raw.is_remote_frame or raw.is_error_frame:
+            self.rejects.wrong_length[name] += 1
             return None
-        codec = self.codecs.get(msg.frame_id)
+        codec = self.codecs.get(raw.arbitration_id)
         if codec is not None:
             fast = codec.decode_dict(bytes(raw.data))
             if fast is None:
-                self.rejects.out_of_range[msg.name] += 1
+                self.rejects.out_of_range[name] += 1
                 return None
-            return Frame(name=msg.name, signals=fast, timestamp=raw.timestamp)
+            return Frame(name, fast, raw.timestamp)
         try:
             values = msg.decode(bytes(raw.data), decode_choices=False, scaling=True, allow_truncated=False)
         except (cantools.database.DecodeError, ValueError):
@@ -175,6 +194,39 @@ def _is_count(value: Any) -> bool:
     return isinstance(value, int | float) and value >= 0 and float(value).is_integer()
 
 
+def dbc_cache_dir() -> Path:
+    """Where the parsed DBC is cached: ``$DCMG_CACHE_DIR``, else ``$XDG_CACHE_HOME/dcmg-hil``,
+    else ``~/.cache/dcmg-hil``. A folder that cannot be written only costs the parse."""
+    given = os.environ.get("DCMG_CACHE_DIR")
+    if given:
+        return Path(given)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "dcmg-hil"
+
+
 @lru_cache(maxsize=4)
 def _load(path: str) -> Database:
-    return cantools.database.load_file(path, strict=True)
+    """The parsed DBC at ``path``, from the cache when the cache holds this very text."""
+    text = Path(path).read_bytes()
+    tag = f"{cantools.__version__}/{sys.version_info[:3]}/".encode()
+    key = hashlib.sha256(tag + text).hexdigest()
+    cached = dbc_cache_dir() / f"dbc-{key[:32]}.pickle"
+    db = _cached(cached, key)
+    if db is None:
+        db = cantools.database.load_file(path, strict=True)
+        # the key inside as well: a file that is renamed or cut short is not taken; in a
+        # read-only home the DBC is parsed every time
+        with contextlib.suppress(OSError):
+            write_atomic(cached, pickle.dumps((key, db), protocol=pickle.HIGHEST_PROTOCOL))
+    return db
+
+
+def _cached(file: Path, key: str) -> Database | None:
+    """The database cached in ``file`` if it holds ``key``'s, else None. The cache is the
+    user's own folder, trusted as numba's cache of compiled code is."""
+    try:
+        with file.open("rb") as handle:
+            stored_key, db = pickle.load(handle)
+    except (OSError, EOFError, ValueError, TypeError, AttributeError, ImportError, pickle.UnpicklingError):
+        return None
+    return db if stored_key == key and isinstance(db, Database) else None

@@ -16,16 +16,15 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 import can
-import numpy as np
 
 from dcmg.contract.bus import BusPort, accept_only, recv_any
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import GainSet
-from dcmg.contract.secoc import SecOC
+from dcmg.contract.secoc import AuthCounters, SecOC
 from dcmg.contract.states import NodeState
 from dcmg.contract.uds import node_key
 from dcmg.contract.wire import Frame, Wire
-from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState, warm_up
+from dcmg.firmware_sim.control_law import LawOutput, LawParams, LawState
 from dcmg.firmware_sim.diagnostics import Activation, DiagServer, NodeHooks
 from dcmg.firmware_sim.drivers import Driver, LockstepDriver, RealtimeDriver
 from dcmg.firmware_sim.gain_store import GainBank, check_blob
@@ -77,9 +76,9 @@ def wire_limits(wire: Wire, node_id: int) -> WireLimits:
     pu = wire.message(wire.dg_message("Consensus", node_id)).get_signal_by_name("PerUnitCurrent")
 
     def pu_on_wire(y_pu: float) -> float:
-        # clipped to the DBC's range and rounded to its resolution, so this node's own
-        # snapshot equals what its neighbours decode
-        return float(np.rint(min(max(y_pu, pu.minimum), pu.maximum) / pu.scale) * pu.scale)
+        # clipped to the DBC's range and rounded to its resolution (half to even, as the
+        # codec), so this node's own snapshot equals what its neighbours decode
+        return float(round(min(max(y_pu, pu.minimum), pu.maximum) / pu.scale) * pu.scale)
 
     return WireLimits(
         period_s=wire.message(wire.dg_message("Measurement", node_id)).cycle_time / 1000,
@@ -87,6 +86,16 @@ def wire_limits(wire: Wire, node_id: int) -> WireLimits:
         command_min_V=command.minimum,
         command_max_V=command.maximum,
         pu_on_wire=pu_on_wire,
+    )
+
+
+def _tally(rejects: AuthCounters) -> tuple[int, int, int, int]:
+    """(bad MAC, replayed, implausible, unpaired) frames refused so far."""
+    return (
+        rejects.bad_mac.total(),
+        rejects.replayed.total(),
+        rejects.implausible.total(),
+        rejects.unpaired.total(),
     )
 
 
@@ -221,7 +230,6 @@ class Node:
     def boot(self) -> None:
         """Load the gain set from the bank (the previous set if the active one was never
         confirmed) and enter WaitingForGains or Ready."""
-        warm_up()
         result, self.boot_note = self.bank.boot(self.config.node_id, self.config.trust)
         self.logic.load(result, self.clock.now())
         self._configure_acceptance()
@@ -337,16 +345,16 @@ class Node:
             reference, window = ticks.reference, TICK_WINDOW
         else:
             reference = None
-        before = self.secoc.rejects.as_dict()
+        rejects = self.secoc.rejects
+        before = _tally(rejects)
         checked = self.secoc.verify(raw, frame, reference, window)
-        after = self.secoc.rejects.as_dict()
-        self.logic.counters.mac_refused += (
-            after["bad_mac"] + after["unpaired"] - before["bad_mac"] - before["unpaired"]
-        )
-        self.logic.counters.replay_refused += after["replayed"] - before["replayed"]
-        self.logic.counters.tick_refused += after["implausible"] - before["implausible"]
-        if checked is None and before == after:
-            return _WAITING
+        after = _tally(rejects)
+        if after == before:
+            return _WAITING if checked is None else checked
+        counters = self.logic.counters
+        counters.mac_refused += after[0] + after[3] - before[0] - before[3]
+        counters.replay_refused += after[1] - before[1]
+        counters.tick_refused += after[2] - before[2]
         return checked
 
     def _on_frame(self, fid: int, frame: Frame) -> None:

@@ -14,6 +14,7 @@ from dcmg.cli.grid import GRID_HELP, SCENARIO_HELP
 from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.gain_files import load_gain_dir
+from dcmg.simulation.comparison import COMPARED_RUNS, comparison_row, comparison_table
 from dcmg.simulation.metrics import compute_metrics, metrics_table
 from dcmg.simulation.plots import run_figure
 from dcmg.simulation.reference import CONTROLLERS, SHARING, SimOptions, hard_graph_gains, simulate
@@ -112,22 +113,12 @@ def run_compare(args: argparse.Namespace) -> int:
     gains = load_gain_dir(grid, args.gains)
     scenario = load_scenario(args.scenario)
     out = Path(args.out)
-    rows = [
-        "| controller | worst steady err [V] | worst end-of-window spread [pu] | final spread [pu] | max peak dev [V] | max peak ∫ [V·s] | sat [s] |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    runs = [(c, "design", c) for c in CONTROLLERS]
-    runs += [("proposed", "none", "proposed-no-sharing"), ("proposed", "redispatch", "proposed-redispatch")]
-    for controller, sharing, label in runs:
-        m = _run_one(grid, gains, scenario, controller, out, sharing, label)["metrics"]
-        peak = max(d.peak_deviation_V for w in m.windows for d in w.dgs)
-        integ = max(d.peak_integrator_Vs for w in m.windows for d in w.dgs)
-        sat = sum(d.saturated_s for w in m.windows for d in w.dgs)
+    rows = []
+    for controller, sharing, label in COMPARED_RUNS:
         rows.append(
-            f"| {label} | {m.worst_steady_error_V():.4f} | {max(w.sharing_spread for w in m.windows):.4f} "
-            f"| {m.final_sharing_spread():.4f} | {peak:.3f} | {integ:.4f} | {sat:.3f} |"
+            comparison_row(label, _run_one(grid, gains, scenario, controller, out, sharing, label)["metrics"])
         )
-    table = "\n".join(rows) + "\n"
+    table = comparison_table(rows)
     write_atomic(out / "comparison.md", table.encode())
     print(table)
     return 0

@@ -44,12 +44,13 @@ class BusStatistics:
 
 @dataclass(frozen=True)
 class BusWindows:
-    """One bus in fixed wall-clock windows of the log (for the recording)."""
+    """One bus in windows of simulated time (a fixed number of ticks; for the recording)."""
 
     label: str
     ticks: np.ndarray
     """Control tick at the start of each window."""
     frames_per_s: np.ndarray
+    """Per simulated second of each window."""
     load: np.ndarray
     load_by_message: Mapping[str, np.ndarray]
     """Message kind ("Measurement", "Consensus", …) → its share of the bitrate [1]."""
@@ -112,33 +113,52 @@ def bus_statistics(
 def bus_windows(
     path: Path, period_s: float, bitrate_bps: int, window_s: float = 0.1
 ) -> tuple[BusWindows, ...]:
-    """Frames per second and load per ``window_s`` window of the log, per bus."""
+    """Frames per simulated second and load per ``window_s`` of simulated time, per bus.
+
+    A frame belongs to the tick of the PlantSync before it (the n-th PlantSync starts tick
+    n − 1), so a window is ``window_s / period_s`` ticks whatever the wall clock did: in
+    lockstep a slow tick is still one tick. Frames before the first PlantSync and from the
+    last on (the plant's halt; nodes waiting for the plant, or stopping) belong to no tick
+    and are left out, as in :func:`bus_statistics`.
+    """
+    ticks_per_window = max(1, round(window_s / period_s))
     per: dict[str, dict[int, Counter]] = {}
-    t0 = None
-    for f in _frames(path):
-        t0 = f.timestamp if t0 is None else t0
-        w = int((f.timestamp - t0) / window_s)
+    for tick, f in _frames_by_tick(list(_frames(path))):
+        w = tick // ticks_per_window
         per.setdefault(f.label, {}).setdefault(w, Counter())[(f.name.split("_")[-1], f.dlc)] += 1
-    ticks_per_window = round(window_s / period_s)
+    span_s = ticks_per_window * period_s
     out = []
     for label, windows in sorted(per.items()):
         idx = sorted(windows)
 
         def share(w: int, kind: str | None = None, windows=windows) -> float:
             bits = sum(c * frame_bits(dlc) for (k, dlc), c in windows[w].items() if kind in (None, k))
-            return bits / window_s / bitrate_bps
+            return bits / span_s / bitrate_bps
 
         kinds = sorted({k for w in idx for (k, _) in windows[w]})
         out.append(
             BusWindows(
                 label=label,
                 ticks=np.array(idx, dtype=np.int64) * ticks_per_window,
-                frames_per_s=np.array([sum(windows[w].values()) for w in idx]) / window_s,
+                frames_per_s=np.array([sum(windows[w].values()) for w in idx]) / span_s,
                 load=np.array([share(w) for w in idx]),
                 load_by_message={k: np.array([share(w, k) for w in idx]) for k in kinds},
             )
         )
     return tuple(out)
+
+
+def _frames_by_tick(frames: list[_Frame]) -> Iterator[tuple[int, _Frame]]:
+    """(tick, frame) for the frames from the first PlantSync up to the last, in log order.
+    The last is the plant's halt (Running 0, sent once the last tick's commands are in): it
+    closes the last tick and starts none."""
+    syncs = [i for i, f in enumerate(frames) if f.name == "PlantSync"]
+    if not syncs:
+        return
+    tick = -1
+    for f in frames[syncs[0] : syncs[-1]]:
+        tick += f.name == "PlantSync"
+        yield tick, f
 
 
 def vector_channels(roles: Mapping[str, str]) -> dict[str, int]:

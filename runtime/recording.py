@@ -125,12 +125,12 @@ def communication_links(grid: Grid, gains: Sequence[GainSet]) -> list[tuple[int,
 def record_bus_and_topology(
     path: Path, recording_id: str, result: RunResult, can_log: Path, bitrate_bps: int
 ) -> None:
-    """Bus load per 100 ms window of the CAN log (per bus and per message kind) and the two
+    """Bus load per 100 ms of simulated time in the CAN log (per bus and per message kind) and the two
     topologies, as the launcher's own recording."""
     from dcmg.runtime.can_log import bus_windows
     from dcmg.runtime.progress import step
 
-    with step("bus load per 100 ms for the recording"):
+    with step("bus load per 100 ms (simulated) for the recording"):
         windows = bus_windows(can_log, result.control_period_s, bitrate_bps)
     grid = result.grid
     rec = ProcessRecorder(path, recording_id, result.control_period_s)

@@ -31,7 +31,8 @@ LOCKSTEP_IDLE_POLL_S = 0.05
 PENDING_POLL_S = 1e-3
 """Lockstep: while a tick waits for consensus inputs, polls wait at most this long."""
 HEARTBEAT_S = 0.1
-"""Lockstep: the status frame's period (wall clock) before the plant's first tick."""
+"""Lockstep: the status frame's period (wall clock) until the plant's first PlantSync; from
+then on status frames are paced by ticks (the logic's status period)."""
 REALTIME_POLL_S = 0.01
 """Real time: the longest single wait on the buses [s, wall clock]."""
 BOOT_WATCHDOG_PERIODS = 5
@@ -107,7 +108,8 @@ class LockstepDriver:
     def serve(self) -> None:
         """Poll the buses; until the plant ticks, send the status frame now and then."""
         self.node.poll(LOCKSTEP_IDLE_POLL_S)
-        if self.node.counters.ticks == 0 and self.wall_clock() - self._last_beat > HEARTBEAT_S:
+        waiting = self.node.counters.ticks == 0 and not self.node.logic.plant_synced
+        if waiting and self.wall_clock() - self._last_beat > HEARTBEAT_S:
             self.node.heartbeat()
             self._last_beat = self.wall_clock()
 

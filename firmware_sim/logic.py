@@ -105,6 +105,8 @@ class NodeLogic:
     """The consensus values the law uses until the next consensus tick."""
     announced_grid: int | None = None
     plant_running: bool = True
+    plant_synced: bool = False
+    """An authentic PlantSync has arrived: the plant ticks, so time is its ticks."""
     stopping: bool = False
     last_status_s: float = -1e9
     fault_memory: FaultMemory = field(default_factory=FaultMemory)
@@ -191,6 +193,7 @@ class NodeLogic:
 
     def on_plant_sync(self, running: bool) -> None:
         self.plant_running = running
+        self.plant_synced = True
 
     def on_rejected(self, fault: Fault, now_s: float) -> None:
         """A frame of this node's inputs failed a check (counted; the flag ages out)."""

@@ -113,7 +113,9 @@ run_socketcan() {
     start_capture || return 1
     snapshot_filters &
     local snap=$!
-    timed socketcan dcmg up --gains "$GAINS" --scenario "$SCENARIO" --interface socketcan \
+    # DCMG_REALCAN_IMPORTTIME=1: every process of this run logs its imports (python
+    # -X importtime) into its own log in the run folder (socketcan.err for `dcmg up`).
+    PYTHONPROFILEIMPORTTIME="${DCMG_REALCAN_IMPORTTIME:-}" timed socketcan dcmg up --gains "$GAINS" --scenario "$SCENARIO" --interface socketcan \
         --channel vcan1 --hil-channel vcan0 --out "$OUT/socketcan" \
         >"$OUT/socketcan.out" 2>"$OUT/socketcan.err"
     local status=$?
@@ -127,6 +129,7 @@ main() {
     exec 3>&1
     mkdir -p "$OUT" "$MPLCONFIGDIR" || exit 1
     : >"$OUT/steps.tsv"
+    touch "$OUT/session-start"
     local start=$SECONDS failed=0 began
     began=$(date +%s.%N)
     run_socketcan || failed=1
@@ -137,6 +140,8 @@ main() {
         --channel vcan9 --hil-channel vcan0 --out "$OUT/missing" >"$OUT/missing.out" 2>"$OUT/missing.err"
     printf '%s\t%s\t%s\t%s\t%s\n' total "$failed" "$((SECONDS - start))" "$began" "$(date +%s.%N)" \
         >>"$OUT/steps.tsv"
+    # Anything numba wrote here was compiled under emulation: the host's warm-up missed it.
+    say "numba cache files written in this session: $(find "$OUT/numba" -newer "$OUT/session-start" -type f 2>/dev/null | wc -l)"
     say "done after $((SECONDS - start)) s"
     return "$failed"
 }

@@ -8,6 +8,7 @@ import json
 from collections import Counter
 from pathlib import Path
 
+import can
 import cantools
 import numpy as np
 import pytest
@@ -144,24 +145,59 @@ def test_candump_saw_what_the_launcher_logged(realcan, capture):
     assert launcher == capture.per_bus_and_id()
 
 
+def _in_run(frames, sync_id: int) -> list:
+    """The frames from the plant's first PlantSync to its last (its halt), in order."""
+    idx = [k for k, f in enumerate(frames) if f[1] == sync_id]
+    return frames[idx[0] : idx[-1] + 1] if idx else []
+
+
 def test_tick_paced_traffic_equals_the_loopback_run(realcan, capture, db):
-    loopback = launcher_log_counts(realcan.out / "loopback" / "can.log")
-    by_name_real = Counter(
-        db.get_message_by_frame_id(i).name for (_, i) in capture.per_bus_and_id().elements()
-    )
-    by_name_loop = Counter(db.get_message_by_frame_id(i).name for (_, i) in loopback.elements())
-    wall_paced = ("_Status", "_StatusAuth", "PlantStatus", "PlantStatusAuth")
-    paced_by_ticks = [n for n in by_name_real if not n.endswith(wall_paced)]
-    assert {n: by_name_real[n] for n in paced_by_ticks} == {n: by_name_loop[n] for n in paced_by_ticks}
+    # From the plant's first PlantSync to its halt every frame is paced by ticks (the
+    # nodes' heartbeat timer stops at the first PlantSync), so the two runs send the same
+    # frames; before it, the heartbeats of nodes waiting for the plant are wall-clock paced.
+    sync_id = _frame_id(db, "PlantSync")
+    real = [(f.channel, f.frame_id) for f in sorted(capture.frames, key=lambda f: f.timestamp_s)]
+    loop = [(m.channel, m.arbitration_id) for m in can.LogReader(str(realcan.out / "loopback" / "can.log"))]
+    by_name_real = Counter(db.get_message_by_frame_id(i).name for _, i in _in_run(real, sync_id))
+    by_name_loop = Counter(db.get_message_by_frame_id(i).name for _, i in _in_run(loop, sync_id))
+    assert by_name_real == by_name_loop
     ticks = realcan.plant("socketcan")["ticks"]
     for i in DG_IDS:  # one measurement and exactly one command per node and tick
         assert by_name_real[f"DG{i}_Measurement"] == by_name_real[f"DG{i}_Command"] == ticks
-    status_real = sum(c for n, c in by_name_real.items() if n.endswith("_Status"))
-    status_loop = sum(c for n, c in by_name_loop.items() if n.endswith("_Status"))
+    waiting_real = len(real) - sum(by_name_real.values())
+    waiting_loop = len(loop) - sum(by_name_loop.values())
     realcan.note(
-        f"status frames (wall-clock paced): {status_real} over socketcan, {status_loop} over the loopback hub; "
-        f"PlantStatus {by_name_real['PlantStatus']} / {by_name_loop['PlantStatus']}"
+        f"in the run (first PlantSync to the halt): {sum(by_name_real.values())} frames over socketcan and "
+        f"over the loopback hub, status frames {sum(c for n, c in by_name_real.items() if 'Status' in n)}; "
+        f"outside it (wall-clock heartbeats while waiting): {waiting_real} / {waiting_loop}"
     )
+
+
+def test_plant_sync_is_one_per_tick_and_the_halt(realcan, capture, db):
+    # PlantSync Running 1 starts each tick; one more, Running 0 with Tick = ticks, is the
+    # plant's halt: it closes the last tick and tells the nodes the plant stopped.
+    ticks = realcan.plant("socketcan")["ticks"]
+    sync = [f for f in capture.frames if f.frame_id == _frame_id(db, "PlantSync")]
+    decoded = [db.decode_message(f.frame_id, f.data) for f in sync]
+    running = [d for d in decoded if d["Running"] == 1]
+    assert [int(d["Tick"]) for d in running] == list(range(ticks))
+    assert [(int(d["Tick"]), d["Running"]) for d in decoded[len(running) :]] == [(ticks, 0)]
+
+
+def test_bus_load_figures_agree_with_the_loopback_run(realcan, steps):
+    # The same scenario gives the same figures per bus role, whatever the bus is called.
+    assert steps["socketcan"].status == steps["loopback"].status == 0
+    real = json.loads((realcan.out / "socketcan" / "summary.json").read_text())["bus"]
+    loop = json.loads((realcan.out / "loopback" / "summary.json").read_text())["bus"]
+    assert {b["label"]: b["role"] for b in real.values()} == {HIL: "HIL I/O link", NET: "microgrid bus"}
+    by_role = {b["role"]: b for b in loop.values()}
+    for bus in real.values():
+        other = by_role[bus["role"]]
+        assert (bus["frames"], bus["load"]) == (other["frames"], other["load"]), bus["role"]
+        realcan.note(
+            f"{bus['label']} ({bus['role']}): {bus['frames']} frames in the run, {bus['load']:.1%} of "
+            f"{bus['bitrate_bps']} bit/s, as over the loopback hub ({other['label']})"
+        )
 
 
 def test_plant_traces_are_equal_bit_for_bit(realcan, steps):

@@ -157,7 +157,8 @@ def test_tick_paced_traffic_equals_the_loopback_run(realcan, capture, db):
     # frames; before it, the heartbeats of nodes waiting for the plant are wall-clock paced.
     sync_id = _frame_id(db, "PlantSync")
     real = [(f.channel, f.frame_id) for f in sorted(capture.frames, key=lambda f: f.timestamp_s)]
-    loop = [(m.channel, m.arbitration_id) for m in can.LogReader(str(realcan.out / "loopback" / "can.log"))]
+    logged = sorted(can.LogReader(str(realcan.out / "loopback" / "can.log")), key=lambda m: m.timestamp)
+    loop = [(m.channel, m.arbitration_id) for m in logged]
     by_name_real = Counter(db.get_message_by_frame_id(i).name for _, i in _in_run(real, sync_id))
     by_name_loop = Counter(db.get_message_by_frame_id(i).name for _, i in _in_run(loop, sync_id))
     assert by_name_real == by_name_loop
@@ -178,7 +179,7 @@ def test_plant_sync_is_one_per_tick_and_the_halt(realcan, capture, db):
     # plant's halt: it closes the last tick and tells the nodes the plant stopped.
     ticks = realcan.plant("socketcan")["ticks"]
     sync = [f for f in capture.frames if f.frame_id == _frame_id(db, "PlantSync")]
-    decoded = [db.decode_message(f.frame_id, f.data) for f in sync]
+    decoded = [db.decode_message(f.frame_id, f.data, decode_choices=False) for f in sync]
     running = [d for d in decoded if d["Running"] == 1]
     assert [int(d["Tick"]) for d in running] == list(range(ticks))
     assert [(int(d["Tick"]), d["Running"]) for d in decoded[len(running) :]] == [(ticks, 0)]

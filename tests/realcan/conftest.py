@@ -79,7 +79,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         return
     skip = pytest.mark.skip(reason="real CAN stack: pass --realcan (VM) or --realcan-native (vcan host)")
     for item in items:
-        if "realcan" in item.keywords:
+        # The marker, not item.keywords: keywords hold every folder name above the test,
+        # and a checkout in a folder called "realcan" would skip the whole suite.
+        if item.get_closest_marker("realcan") is not None:
             item.add_marker(skip)
 
 

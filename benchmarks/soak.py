@@ -24,6 +24,7 @@ def main() -> int:
     )
     parser.add_argument("--minutes", type=float, default=60.0, help="simulated = wall minutes (time scale 1)")
     parser.add_argument("--gains", help="gain folder (default: design the built-in grid)")
+    parser.add_argument("--samples", help="append every /proc sample to this CSV (name,wall_s,rss_B,cpu_s)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="dcmg-soak-") as tmp:
         work = Path(tmp)
@@ -34,7 +35,8 @@ def main() -> int:
             )
         duration_s = 60.0 * args.minutes
         result = soak(
-            gains, work / "run", duration_s, scenario=steady_scenario(work / "soak.toml", duration_s)
+            gains, work / "run", duration_s, scenario=steady_scenario(work / "soak.toml", duration_s),
+            samples_csv=Path(args.samples) if args.samples else None,
         )
     print(
         f"soak: {args.minutes:g} min real time, 4 DGs, load average {os.getloadavg()[0]:.1f}; exit {result.exit_code}"

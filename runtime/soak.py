@@ -105,20 +105,30 @@ def _members(run_dir: Path) -> list[int]:
 
 
 def soak(
-    gains_dir: Path, run_dir: Path, duration_s: float, *, scenario: Path, every_s: float = 2.0
+    gains_dir: Path,
+    run_dir: Path,
+    duration_s: float,
+    *,
+    scenario: Path,
+    every_s: float = 2.0,
+    samples_csv: Path | None = None,
 ) -> SoakResult:
-    """Run ``dcmg up --mode realtime`` for ``duration_s`` and sample its processes."""
+    """Run ``dcmg up --mode realtime`` for ``duration_s`` and sample its processes (every
+    sample also appended to ``samples_csv``: name, wall [s], RSS [bytes], CPU [s])."""
     argv = [sys.executable, "-m", "dcmg", "up", "--gains", str(gains_dir), "--scenario", str(scenario)]
     argv += ["--mode", "realtime", "--out", str(run_dir), "--max-missed-pct", "100"]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     series: dict[str, list[Sample]] = {}
-    while proc.poll() is None:
-        for pid in _members(run_dir):
-            got = _read(pid)
-            if got is not None:
-                series.setdefault(got[0], []).append(got[1])
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout=every_s)
+    with open(samples_csv or os.devnull, "a", encoding="utf-8") as csv:
+        while proc.poll() is None:
+            for pid in _members(run_dir):
+                got = _read(pid)
+                if got is not None:
+                    series.setdefault(got[0], []).append(got[1])
+                    csv.write(f"{got[0]},{got[1].wall_s:.3f},{got[1].rss_bytes},{got[1].cpu_s:.2f}\n")
+            csv.flush()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=every_s)
     if proc.returncode not in (0, 1):
         raise SoakError(
             f"dcmg up: expected exit status 0 or 1, found {proc.returncode}: {proc.stderr.read()[-2000:]}"

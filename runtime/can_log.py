@@ -18,7 +18,8 @@ import numpy as np
 
 from dcmg.contract.busload import bus_load, frame_bits
 from dcmg.contract.wire import Wire
-from dcmg.runtime.log_formats import ChannelNumbers, read_log, write_log
+from dcmg.runtime.log_columns import AscOut, BlfOut, FrameColumns, NotCanonical, chunks
+from dcmg.runtime.log_formats import ChannelNumbers, _AscWriter, read_log, write_log
 from dcmg.runtime.progress import step
 
 HIL, MICROGRID, SHARED = "HIL I/O link", "microgrid bus", "HIL I/O link and microgrid bus"
@@ -73,15 +74,42 @@ def _frames(path: Path) -> Iterator[_Frame]:
         yield _Frame(msg.timestamp, msg.channel or "?", name, msg.dlc)
 
 
-def bus_statistics(
-    path: Path, roles: Mapping[str, str], duration_s: float, bitrate_bps: int
-) -> tuple[BusStatistics, ...]:
-    """Frames and load per bus of the log at ``path`` over ``duration_s`` of simulated time.
+class _Names:
+    """Message name per frame id (the DBC's, else ``0x…``), as arrays for a chunk's ids."""
 
-    Only the frames from the first to the last PlantSync count: the heartbeats nodes send
-    while they wait for the plant (and after it has stopped) belong to no simulated time,
-    and counted against it they inflated the load several times over on a short run.
-    """
+    def __init__(self) -> None:
+        self.db = Wire().db
+        self.names: list[str] = []
+        self._index: dict[int, int] = {}
+
+    def name(self, arbitration_id: int) -> str:
+        try:
+            return self.db.get_message_by_frame_id(arbitration_id).name
+        except KeyError:
+            return f"0x{arbitration_id:X}"
+
+    def of(self, ids: np.ndarray) -> np.ndarray:
+        """Index into :attr:`names` of every frame id in ``ids``."""
+        uniq, inverse = np.unique(ids, return_inverse=True)
+        for i in uniq.tolist():
+            if i not in self._index:
+                self._index[i] = len(self.names)
+                self.names.append(self.name(i))
+        return np.array([self._index[i] for i in uniq.tolist()], dtype=np.int64)[inverse]
+
+
+@dataclass(frozen=True)
+class _Counted:
+    """What the statistics need of a log: frames per message name and bus in the run, all
+    frames per bus, and the DLC of each message (the last one seen in the run)."""
+
+    counts: dict[str, Counter]
+    totals: Counter
+    dlc: dict[str, int]
+
+
+def _count_messages(path: Path) -> _Counted:
+    """The reference: python-can's reader, frame by frame."""
     frames = list(_frames(path))
     sync = [f.timestamp for f in frames if f.name == "PlantSync"]
     start, end = (sync[0], sync[-1]) if sync else (float("-inf"), float("inf"))
@@ -92,15 +120,72 @@ def bus_statistics(
         if start <= f.timestamp <= end:
             counts.setdefault(f.label, Counter())[f.name] += 1
             dlc[f.name] = f.dlc
+    return _Counted(counts, totals, dlc)
+
+
+def _count_columns(path: Path) -> _Counted:
+    """The same from the log's columns (:mod:`dcmg.runtime.log_columns`): 13 bytes a frame
+    are kept until the run's first and last PlantSync are known."""
+    names, labels = _Names(), _Labels()
+    parts = []
+    for c in chunks(path):
+        parts.append((c.timestamp, labels.of(c), names.of(c.arbitration_id), c.dlc))
+    if not parts:
+        return _Counted({}, Counter(), {})
+    stamp, label, name, dlc = (np.concatenate(col) for col in zip(*parts, strict=True))
+    del parts
+    sync = stamp[name == names.names.index("PlantSync")] if "PlantSync" in names.names else stamp[:0]
+    inside = (sync[0] <= stamp) & (stamp <= sync[-1]) if len(sync) else np.ones(len(stamp), dtype=bool)
+    totals = Counter(
+        dict(zip(labels.labels, np.bincount(label, minlength=len(labels.labels)).tolist(), strict=True))
+    )
+    counts: dict[str, Counter] = {}
+    key = label[inside] * len(names.names) + name[inside]
+    for k, n in zip(*np.unique(key, return_counts=True), strict=True):
+        counts.setdefault(labels.labels[k // len(names.names)], Counter())[
+            names.names[k % len(names.names)]
+        ] = n
+    named, dlc_in = name[inside][::-1], dlc[inside][::-1]
+    last = dict(zip(*np.unique(named, return_index=True), strict=True))
+    return _Counted(counts, +totals, {names.names[n]: int(dlc_in[k]) for n, k in last.items()})
+
+
+class _Labels:
+    """Bus labels over the chunks of one log: chunk label index → one index for the log."""
+
+    def __init__(self) -> None:
+        self.labels: list[str] = []
+
+    def of(self, c: FrameColumns) -> np.ndarray:
+        for label in c.labels:
+            if label not in self.labels:
+                self.labels.append(label)
+        return np.array([self.labels.index(label) for label in c.labels], dtype=np.int64)[c.label]
+
+
+def bus_statistics(
+    path: Path, roles: Mapping[str, str], duration_s: float, bitrate_bps: int
+) -> tuple[BusStatistics, ...]:
+    """Frames and load per bus of the log at ``path`` over ``duration_s`` of simulated time.
+
+    Only the frames from the first to the last PlantSync count: the heartbeats nodes send
+    while they wait for the plant (and after it has stopped) belong to no simulated time,
+    and counted against it they inflated the load several times over on a short run.
+    """
+    try:
+        counted = _count_columns(path)
+    except NotCanonical:
+        counted = _count_messages(path)
     out = []
-    for label in sorted(totals):
-        load = bus_load(counts.get(label, Counter()), dlc, duration_s, bitrate_bps)
+    for label in sorted(counted.totals):
+        counts = counted.counts.get(label, Counter())
+        load = bus_load(counts, counted.dlc, duration_s, bitrate_bps)
         out.append(
             BusStatistics(
                 label=label,
                 role=roles.get(label, f"unknown bus (not {', '.join(sorted(roles))})"),
-                frames=sum(counts.get(label, Counter()).values()),
-                frames_in_log=totals[label],
+                frames=sum(counts.values()),
+                frames_in_log=counted.totals[label],
                 frames_per_s=load.frames_per_s,
                 load=load.load,
                 bitrate_bps=bitrate_bps,
@@ -109,16 +194,64 @@ def bus_statistics(
     return tuple(out)
 
 
-def bus_windows(
-    path: Path, period_s: float, bitrate_bps: int, window_s: float = 0.1
-) -> tuple[BusWindows, ...]:
-    """Frames per second and load per ``window_s`` window of the log, per bus."""
-    per: dict[str, dict[int, Counter]] = {}
+_Windows = dict[str, dict[int, Counter]]
+"""Bus label → window index → (message kind, DLC) → frames."""
+
+
+def _windows_of_messages(path: Path, window_s: float) -> _Windows:
+    per: _Windows = {}
     t0 = None
     for f in _frames(path):
         t0 = f.timestamp if t0 is None else t0
         w = int((f.timestamp - t0) / window_s)
         per.setdefault(f.label, {}).setdefault(w, Counter())[(f.name.split("_")[-1], f.dlc)] += 1
+    return per
+
+
+class _WindowCounter:
+    """:func:`_windows_of_messages` from columns, a chunk at a time (counts only)."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s, self.t0 = window_s, None
+        self.names, self.labels = _Names(), _Labels()
+        self.per: _Windows = {}
+
+    def add(self, c: FrameColumns) -> None:
+        if not len(c):
+            return
+        self.t0 = float(c.timestamp[0]) if self.t0 is None else self.t0
+        w = np.trunc((c.timestamp - self.t0) / self.window_s).astype(np.int64)
+        name, label = self.names.of(c.arbitration_id), self.labels.of(c)
+        n_names, n_labels, w0 = len(self.names.names), len(self.labels.labels), int(w.min())
+        key = (((w - w0) * n_labels + label) * n_names + name) * 9 + c.dlc
+        uniq, counts = np.unique(key, return_counts=True)
+        dlc, rest = uniq % 9, uniq // 9
+        name_of, rest = rest % n_names, rest // n_names
+        label_of, window = rest % n_labels, rest // n_labels + w0
+        kinds = [n.split("_")[-1] for n in self.names.names]
+        for win, lab, nm, d, n in zip(
+            *(a.tolist() for a in (window, label_of, name_of, dlc, counts)), strict=True
+        ):
+            self.per.setdefault(self.labels.labels[lab], {}).setdefault(win, Counter())[(kinds[nm], d)] += n
+
+
+def bus_windows(
+    path: Path, period_s: float, bitrate_bps: int, window_s: float = 0.1
+) -> tuple[BusWindows, ...]:
+    """Frames per second and load per ``window_s`` window of the log, per bus."""
+    counter = _WindowCounter(window_s)
+    try:
+        for c in chunks(path):
+            counter.add(c)
+        per = counter.per
+    except NotCanonical:
+        per = _windows_of_messages(path, window_s)
+    return windows_from_counts(per, period_s, bitrate_bps, window_s)
+
+
+def windows_from_counts(
+    per: _Windows, period_s: float, bitrate_bps: int, window_s: float
+) -> tuple[BusWindows, ...]:
     ticks_per_window = round(window_s / period_s)
     out = []
     for label, windows in sorted(per.items()):
@@ -152,10 +285,41 @@ def vector_channels(roles: Mapping[str, str]) -> dict[str, int]:
 def export_vector_logs(path: Path, channels: Mapping[str, int]) -> tuple[Path, ...]:
     """The candump log at ``path`` again as Vector ASC and BLF, each bus on its channel from
     ``channels`` (label → 0-based number; other labels after them), absolute timestamps kept."""
-    written = []
-    for ext in (".asc", ".blf"):
-        target = path.with_suffix(ext)
-        with step(f"CAN log as {target.name}"):
-            write_log(read_log(path), target, ChannelNumbers(dict(channels)))
-        written.append(target)
-    return tuple(written)
+    _export(path, channels, None)
+    return path.with_suffix(".asc"), path.with_suffix(".blf")
+
+
+def export_and_window(
+    path: Path, channels: Mapping[str, int], period_s: float, bitrate_bps: int, window_s: float = 0.1
+) -> tuple[BusWindows, ...]:
+    """:func:`export_vector_logs` and :func:`bus_windows` in one pass over the log."""
+    counter = _WindowCounter(window_s)
+    per = _export(path, channels, counter)
+    if per is None:
+        per = _windows_of_messages(path, window_s)
+    return windows_from_counts(per, period_s, bitrate_bps, window_s)
+
+
+def _export(path: Path, channels: Mapping[str, int], counter: _WindowCounter | None) -> _Windows | None:
+    """ASC and BLF (and the window counts) from the log's columns; a log the fast path does
+    not take is written again by python-can (and None returned for the counts)."""
+    numbers = ChannelNumbers(dict(channels))
+    with step(f"CAN log as {path.with_suffix('.asc').name} and {path.with_suffix('.blf').name}"):
+        asc, blf = (
+            AscOut(path.with_suffix(".asc"), numbers, _AscWriter),
+            BlfOut(path.with_suffix(".blf"), numbers),
+        )
+        try:
+            for c in chunks(path):
+                asc.add(c)
+                blf.add(c)
+                if counter is not None:
+                    counter.add(c)
+        except NotCanonical:
+            for ext in (".asc", ".blf"):
+                write_log(read_log(path), path.with_suffix(ext), ChannelNumbers(dict(channels)))
+            return None
+        finally:
+            asc.close()
+            blf.close()
+    return None if counter is None else counter.per

@@ -36,7 +36,14 @@ from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, resolve_grid
 from dcmg.physics.scenario import load_scenario
-from dcmg.runtime.can_log import HIL, MICROGRID, SHARED, export_vector_logs, vector_channels
+from dcmg.runtime.can_log import (
+    HIL,
+    MICROGRID,
+    SHARED,
+    export_and_window,
+    export_vector_logs,
+    vector_channels,
+)
 from dcmg.runtime.fault_injection import FaultPlan, ProcessAction, fault_plan
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.injector import Injector, TickWatch
@@ -524,11 +531,19 @@ def _act(
 def _finish(plan: RunPlan, result: RunResult, bitrate_bps: int) -> None:
     """The log as ASC/BLF; with a recording, the bus statistics and topologies joined to the
     processes' recordings in ``run.rrd`` (with its blueprint ``run.rbl``)."""
-    export_vector_logs(plan.folder.can_log, vector_channels(plan.buses.roles()))
-    if plan.recording_id:
+    channels = vector_channels(plan.buses.roles())
+    if not plan.recording_id:
+        export_vector_logs(plan.folder.can_log, channels)
+    else:
         from dcmg.runtime.recording import merge, record_bus_and_topology
 
+        windows = export_and_window(plan.folder.can_log, channels, result.control_period_s, bitrate_bps)
         record_bus_and_topology(
-            plan.folder.rrd_parts / "bus.rrd", plan.recording_id, result, plan.folder.can_log, bitrate_bps
+            plan.folder.rrd_parts / "bus.rrd",
+            plan.recording_id,
+            result,
+            plan.folder.can_log,
+            bitrate_bps,
+            windows,
         )
         merge(sorted(plan.folder.rrd_parts.glob("*.rrd")), plan.folder.run_rrd, plan.recording_id)

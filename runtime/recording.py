@@ -123,15 +123,17 @@ def communication_links(grid: Grid, gains: Sequence[GainSet]) -> list[tuple[int,
 
 
 def record_bus_and_topology(
-    path: Path, recording_id: str, result: RunResult, can_log: Path, bitrate_bps: int
+    path: Path, recording_id: str, result: RunResult, can_log: Path, bitrate_bps: int, windows=None
 ) -> None:
     """Bus load per 100 ms window of the CAN log (per bus and per message kind) and the two
-    topologies, as the launcher's own recording."""
+    topologies, as the launcher's own recording. ``windows``: the log's
+    :func:`~dcmg.runtime.can_log.bus_windows` if already counted (default: counted here)."""
     from dcmg.runtime.can_log import bus_windows
     from dcmg.runtime.progress import step
 
-    with step("bus load per 100 ms for the recording"):
-        windows = bus_windows(can_log, result.control_period_s, bitrate_bps)
+    if windows is None:
+        with step("bus load per 100 ms for the recording"):
+            windows = bus_windows(can_log, result.control_period_s, bitrate_bps)
     grid = result.grid
     rec = ProcessRecorder(path, recording_id, result.control_period_s)
     names = [d.name for d in grid.dg]

@@ -35,19 +35,23 @@ def main() -> int:
             )
         duration_s = 60.0 * args.minutes
         result = soak(
-            gains, work / "run", duration_s, scenario=steady_scenario(work / "soak.toml", duration_s),
+            gains,
+            work / "run",
+            duration_s,
+            scenario=steady_scenario(work / "soak.toml", duration_s),
             samples_csv=Path(args.samples) if args.samples else None,
         )
     print(
-        f"soak: {args.minutes:g} min real time, 4 DGs, load average {os.getloadavg()[0]:.1f}; exit {result.exit_code}"
+        f"soak: {args.minutes:g} min real time, 4 DGs, load average {os.getloadavg()[0]:.1f}; exit {result.exit_code}; "
+        f"post-processing {result.post_processing_s:.0f} s wall; orphans: {', '.join(result.orphans) or 'none'}"
     )
     print(
-        f"{'process':>9} {'RSS first':>10} {'RSS last':>9} {'growth':>11} {'CPU first':>10} {'CPU last':>9}"
+        f"{'process':>9} {'RSS first':>10} {'RSS last':>9} {'growth':>11} {'slope':>11} {'CPU first':>10} {'CPU last':>9}"
     )
     for p in result.processes:
         print(
             f"{p.name:>9} {p.rss_first_MiB:>8.1f} M {p.rss_last_MiB:>7.1f} M {p.growth_kiB_per_s:>+6.0f} KiB/s"
-            f" {100 * p.cpu_share_first:>8.1f} % {100 * p.cpu_share_last:>7.1f} %"
+            f" {p.rss_slope_kiB_per_s:>+6.1f} KiB/s {100 * p.cpu_share_first:>8.1f} % {100 * p.cpu_share_last:>7.1f} %"
         )
     return 0
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 from dcmg.cli.node import open_bus
@@ -13,9 +12,11 @@ from dcmg.contract.gainfile import decode
 from dcmg.contract.secrets import ENV_SECRET_FILE, installation_secret
 from dcmg.contract.signing import trust_key
 from dcmg.contract.states import NodeState
-from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError, GainFileError
 from dcmg.runtime.deploy import deploy_blob, verify_readback
+
+#: The longest ``dcmg nodes --listen`` [s].
+MAX_LISTEN_S = 3600.0
 
 
 def add_microgrid_bus_options(parser: argparse.ArgumentParser) -> None:
@@ -39,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     dep.set_defaults(func=run_deploy)
     nodes = sub.add_parser("nodes", help="list the nodes on the bus from their heartbeats")
     nodes.add_argument("--listen", type=float, default=1.0, help="how long to listen for heartbeats [s]")
+    add_secret_option(nodes)
     add_microgrid_bus_options(nodes)
     nodes.set_defaults(func=run_nodes)
 
@@ -93,26 +95,39 @@ def run_deploy(args: argparse.Namespace) -> int:
 
 
 def run_nodes(args: argparse.Namespace) -> int:
-    wire = Wire()
+    """The nodes heard, one line each; exit 1 if none was heard or, with the secret, if a
+    node's status did not verify (it is listed as unauthenticated, its claims not shown)."""
+    from dcmg.runtime.discovery import listen_for_status
+
+    if not args.listen > 0 or args.listen > MAX_LISTEN_S:  # also refuses NaN
+        raise DcmgError(f"--listen: expected more than 0 and at most {MAX_LISTEN_S:g} s, found {args.listen}")
+    secret = installation_secret(args.secret_file)
     bus = open_bus(args.interface, args.channel, args.bitrate)
-    seen: dict[int, dict] = {}
-    end = time.monotonic() + args.listen
     try:
-        while time.monotonic() < end:
-            msg = bus.recv(0.05)
-            frame = wire.decode(msg) if msg is not None else None
-            if frame is not None and frame.name.endswith("_Status"):
-                seen[int(frame.name[2 : frame.name.index("_")])] = frame.signals
+        seen = listen_for_status(bus, args.listen, secret)
     finally:
         bus.shutdown()
-    if not seen:
+    if not seen.nodes:
         print(f"no node heartbeat within {args.listen:g} s")
         return 1
     print(f"{'id':>3}  {'state':<16} {'gain version':>12}  checksum  faults")
-    for node_id in sorted(seen):
-        s = seen[node_id]
-        faults = [k.removeprefix("Fault") for k, v in s.items() if k.startswith("Fault") and v]
-        print(
-            f"{node_id:>3}  {NodeState(int(s['State'])).name:<16} {int(s['GainVersion']):>12}  {int(s['GainChecksum']):08x}  {', '.join(faults) or '-'}"
-        )
-    return 0
+    for node in seen.nodes:
+        print(_node_row(node, seen.secret_given))
+    if not seen.secret_given:
+        print(f"status not verified: no installation secret (--secret-file or ${ENV_SECRET_FILE})")
+    for reason, by_name in seen.refused.items():
+        names = ", ".join(f"{n} {c}" for n, c in sorted(by_name.items()))
+        print(f"refused ({reason.replace('_', ' ')}): {sum(by_name.values())} frames: {names}")
+    return 1 if seen.unauthenticated() else 0
+
+
+def _node_row(node, secret_given: bool) -> str:
+    s = node.signals
+    if s is None:
+        return f"{node.node_id:>3}  {'unauthenticated':<16} {'-':>12}  {'-':<8}  - ({node.frames} status frames, none verified)"
+    faults = [k.removeprefix("Fault") for k, v in s.items() if k.startswith("Fault") and v]
+    claimed = "" if secret_given else " (claimed)"
+    return (
+        f"{node.node_id:>3}  {NodeState(int(s['State'])).name:<16} {int(s['GainVersion']):>12}  "
+        f"{int(s['GainChecksum']):08x}  {', '.join(faults) or '-'}{claimed}"
+    )

@@ -17,6 +17,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from dcmg.errors import DcmgError
 
 PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
@@ -48,6 +50,9 @@ class ProcessSoak:
     cpu_share_last: float
     window_gap_s: float
     """Wall time between the two windows' centres [s]."""
+    rss_slope_kiB_per_s: float = 0.0
+    """Least-squares slope of the resident set over 20–90 % of the run [KiB/s]: steady work
+    gives about 0, a kept trace its bytes per second, a leak more."""
 
     @property
     def rss_growth_MiB(self) -> float:
@@ -65,6 +70,10 @@ class SoakResult:
     duration_s: float
     exit_code: int
     processes: tuple[ProcessSoak, ...]
+    orphans: tuple[str, ...] = ()
+    """Processes of the run still alive once ``dcmg up`` had exited (role and pid)."""
+    post_processing_s: float = 0.0
+    """Wall time from the plant's exit to ``dcmg up``'s (statistics, logs, plots) [s]."""
 
 
 def _read(pid: int) -> tuple[str, Sample] | None:
@@ -118,6 +127,32 @@ def soak(
     argv = [sys.executable, "-m", "dcmg", "up", "--gains", str(gains_dir), "--scenario", str(scenario)]
     argv += ["--mode", "realtime", "--out", str(run_dir), "--max-missed-pct", "100"]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    series = _sample_until_exit(proc, run_dir, every_s, samples_csv)
+    if proc.returncode not in (0, 1):
+        raise SoakError(
+            f"dcmg up: expected exit status 0 or 1, found {proc.returncode}: {proc.stderr.read()[-2000:]}"
+        )
+    orphans = tuple(f"{got[0]} (pid {pid})" for pid in _members(run_dir) if (got := _read(pid)) is not None)
+    plant = series.get("plant")
+    if not plant:
+        raise SoakError(f"{run_dir}: expected samples of the plant process, found none")
+    return SoakResult(
+        duration_s,
+        proc.returncode,
+        tuple(
+            _summarise(n, s, plant[0].wall_s, duration_s)
+            for n, s in sorted(series.items())
+            if n != "launcher"
+        ),
+        orphans,
+        series["launcher"][-1].wall_s - plant[-1].wall_s if "launcher" in series else 0.0,
+    )
+
+
+def _sample_until_exit(
+    proc: subprocess.Popen, run_dir: Path, every_s: float, samples_csv: Path | None
+) -> dict[str, list[Sample]]:
+    """Every process of the run every ``every_s`` until ``proc`` exits, by role."""
     series: dict[str, list[Sample]] = {}
     with open(samples_csv or os.devnull, "a", encoding="utf-8") as csv:
         while proc.poll() is None:
@@ -129,16 +164,7 @@ def soak(
             csv.flush()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.wait(timeout=every_s)
-    if proc.returncode not in (0, 1):
-        raise SoakError(
-            f"dcmg up: expected exit status 0 or 1, found {proc.returncode}: {proc.stderr.read()[-2000:]}"
-        )
-    start_s = min(samples[0].wall_s for name, samples in series.items() if name == "plant")
-    return SoakResult(
-        duration_s,
-        proc.returncode,
-        tuple(_summarise(n, s, start_s, duration_s) for n, s in sorted(series.items()) if n != "launcher"),
-    )
+    return series
 
 
 def _summarise(name: str, samples: list[Sample], start_s: float, duration_s: float) -> ProcessSoak:
@@ -159,8 +185,10 @@ def _summarise(name: str, samples: list[Sample], start_s: float, duration_s: flo
     def rss(w: list[Sample]) -> float:
         return max(s.rss_bytes for s in w) / 2**20
 
-    first, last = window(0.2, 0.4), window(0.7, 0.9)
-    return ProcessSoak(name, rss(first), rss(last), share(first), share(last), 0.5 * duration_s)
+    first, last, span = window(0.2, 0.4), window(0.7, 0.9), window(0.2, 0.9)
+    wall = np.array([s.wall_s for s in span])
+    slope = np.polyfit(wall - wall[0], np.array([s.rss_bytes for s in span]) / 1024.0, 1)[0]
+    return ProcessSoak(name, rss(first), rss(last), share(first), share(last), 0.5 * duration_s, float(slope))
 
 
 def steady_scenario(path: Path, duration_s: float, step_every_s: float = 10.0) -> Path:

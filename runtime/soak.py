@@ -139,11 +139,7 @@ def soak(
     return SoakResult(
         duration_s,
         proc.returncode,
-        tuple(
-            _summarise(n, s, plant[0].wall_s, duration_s)
-            for n, s in sorted(series.items())
-            if n != "launcher"
-        ),
+        tuple(_summarise(n, s, plant[0].wall_s, duration_s) for n, s in sorted(series.items())),
         orphans,
         series["launcher"][-1].wall_s - plant[-1].wall_s if "launcher" in series else 0.0,
     )

@@ -1,9 +1,12 @@
-"""The 2-minute soak: a real-time run of 4 DGs whose processes do not grow.
+"""The soak: a real-time run of 4 DGs whose processes neither grow nor slow down, and leave
+no process behind.
 
-The hour-long version is ``python benchmarks/soak.py --minutes 60`` (opt-in). What is
-asserted is memory (resident set, first window after start-up vs the last) and that the
-processes stay alive to the end; CPU figures are printed for the benchmark's reader, not
-asserted (the suite runs on loaded machines).
+The 2-minute version runs in the default suite (issue #17: "CI runs a 2-minute version");
+a 10-minute one is ``-m slow``; the hour is ``python benchmarks/soak.py --minutes 60``.
+Asserted per process: the least-squares slope of its resident set over 20–90 % of the run
+against a bound per role, and its CPU per wall second in the last window against the first
+(a tick whose cost grows, such as a catch-up loop, shows there); no orphan once ``dcmg up``
+has exited. The bounds come from measured runs (docs/security.md, "Soak") with margin.
 """
 
 from __future__ import annotations
@@ -15,18 +18,20 @@ import pytest
 from dcmg.cli import main
 from dcmg.runtime.soak import soak, steady_scenario
 
-# slow: the 2-minute run itself plus about 3 minutes of `dcmg up` post-processing (1.2 million
-# frames into statistics, ASC, BLF and the merged recording): 6.3 min here, which the CI
-# budget does not hold yet. Measured: hub +0, nodes +27…31, plant +112 KiB/s.
-pytestmark = [
-    pytest.mark.skipif(not sys.platform.startswith("linux"), reason="samples /proc"),
-    pytest.mark.slow,
-]
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="samples /proc")
 
-SOAK_S = 120.0
-GROWTH_KIB_PER_S = {"hub": 16.0, "node": 256.0, "plant": 1024.0}
-"""Resident-memory growth allowed per second of a 1 kHz run: a node's recording keeps
-≈ 80 B a tick and the plant's trace ≈ 330 B (numeric columns); a dict a tick was ≈ 2.9 KiB."""
+PLANT_TRACE_B_PER_TICK = 164
+"""What the plant must keep per tick for its trace and recording: 20 float64 (V, I, line
+currents, command, applied for 4 DGs and 4 lines) and 4 saturation flags; 160 KiB/s at 1 kHz."""
+SLOPE_KIB_PER_S = {"hub": 16.0, "launcher": 16.0, "node": 64.0, "plant": 256.0}
+"""RSS slope allowed per role [KiB/s]. Measured (2026-12, this 2-core machine, 1 kHz real
+time): hub +0.1, launcher +0.3, nodes +13 (load 20) … +31 (load 3), plant +66 (load 20) …
++112 (load 3), the plant at most its trace's 160 KiB/s. A dict per tick (the old trace,
+≈ 2.9 KiB a tick) would be ≈ 2 900 KiB/s."""
+CPU_GROWTH = 1.5
+CPU_SLACK = 0.03
+"""The last window's CPU share may be at most 1.5 × the first's + 0.03 cores (measured:
+equal within ±10 % on a shared machine; the catch-up loop of issue #17 grew 7000×)."""
 
 
 @pytest.fixture(scope="module")
@@ -36,13 +41,33 @@ def gains_dir(tmp_path_factory):
     return out
 
 
-def test_two_minutes_of_real_time_leave_every_process_its_size(gains_dir, tmp_path):
-    result = soak(
-        gains_dir, tmp_path / "run", SOAK_S, scenario=steady_scenario(tmp_path / "soak.toml", SOAK_S)
-    )
-    assert {p.name for p in result.processes} == {"node1", "node2", "node3", "node4", "plant", "hub"}
+def _check(result) -> None:
+    assert result.orphans == (), f"processes left behind: {result.orphans}"
+    assert {p.name for p in result.processes} == {
+        "node1",
+        "node2",
+        "node3",
+        "node4",
+        "plant",
+        "hub",
+        "launcher",
+    }
     for p in result.processes:
         print(
-            f"{p.name}: RSS {p.rss_first_MiB:.1f} → {p.rss_last_MiB:.1f} MiB ({p.growth_kiB_per_s:+.0f} KiB/s)"
+            f"{p.name}: RSS {p.rss_first_MiB:.1f} → {p.rss_last_MiB:.1f} MiB, slope {p.rss_slope_kiB_per_s:+.1f} "
+            f"KiB/s; CPU {100 * p.cpu_share_first:.1f} → {100 * p.cpu_share_last:.1f} %"
         )
-        assert p.growth_kiB_per_s < GROWTH_KIB_PER_S[p.name.rstrip("0123456789")], p
+        assert p.rss_slope_kiB_per_s < SLOPE_KIB_PER_S[p.name.rstrip("0123456789")], p
+        assert p.cpu_share_last <= CPU_GROWTH * p.cpu_share_first + CPU_SLACK, p
+    print(f"post-processing {result.post_processing_s:.0f} s wall")
+
+
+def test_two_minutes_of_real_time_neither_grow_nor_slow_any_process(gains_dir, tmp_path):
+    result = soak(gains_dir, tmp_path / "run", 120.0, scenario=steady_scenario(tmp_path / "soak.toml", 120.0))
+    _check(result)
+
+
+@pytest.mark.slow
+def test_ten_minutes_of_real_time_neither_grow_nor_slow_any_process(gains_dir, tmp_path):
+    result = soak(gains_dir, tmp_path / "run", 600.0, scenario=steady_scenario(tmp_path / "soak.toml", 600.0))
+    _check(result)

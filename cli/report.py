@@ -79,16 +79,18 @@ def _write(folder, result, buses, args: argparse.Namespace):
     """Everything ``dcmg up`` writes after a run; returns the metrics."""
     from dcmg.atomic import write_atomic
     from dcmg.cli.up import summary_data
-    from dcmg.runtime.can_log import export_vector_logs, vector_channels
+    from dcmg.runtime.can_log import export_and_window, vector_channels
     from dcmg.runtime.progress import step
     from dcmg.runtime.recording import merge, record_bus_and_topology
     from dcmg.simulation.metrics import compute_metrics, metrics_table
     from dcmg.simulation.plots import run_figure
 
-    export_vector_logs(folder.can_log, vector_channels(buses.roles()))
+    windows = export_and_window(
+        folder.can_log, vector_channels(buses.roles()), result.control_period_s, args.bitrate
+    )
     folder.rrd_parts.mkdir(exist_ok=True)
     record_bus_and_topology(
-        folder.rrd_parts / "bus.rrd", args.recording_id, result, folder.can_log, args.bitrate
+        folder.rrd_parts / "bus.rrd", args.recording_id, result, folder.can_log, args.bitrate, windows
     )
     merge(sorted(folder.rrd_parts.glob("*.rrd")), folder.run_rrd, args.recording_id)
     with step("metrics"):

@@ -141,12 +141,13 @@ def _count_columns(path: Path) -> _Counted:
     )
     counts: dict[str, Counter] = {}
     key = label[inside] * len(names.names) + name[inside]
-    for k, n in zip(*np.unique(key, return_counts=True), strict=True):
+    uniq, number = np.unique(key, return_counts=True)
+    for k, n in zip(uniq.tolist(), number.tolist(), strict=True):
         counts.setdefault(labels.labels[k // len(names.names)], Counter())[
             names.names[k % len(names.names)]
         ] = n
     named, dlc_in = name[inside][::-1], dlc[inside][::-1]
-    last = dict(zip(*np.unique(named, return_index=True), strict=True))
+    last = dict(zip(*(a.tolist() for a in np.unique(named, return_index=True)), strict=True))
     return _Counted(counts, +totals, {names.names[n]: int(dlc_in[k]) for n, k in last.items()})
 
 

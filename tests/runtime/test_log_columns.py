@@ -3,6 +3,8 @@ the same bus statistics, the same 100 ms windows, the same ASC lines and the sam
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import random
 
 import can
@@ -63,6 +65,8 @@ def test_columns_equal_python_cans_messages(candump):
 def test_statistics_and_windows_equal_the_frame_by_frame_path(candump):
     fast, slow = can_log._count_columns(candump), can_log._count_messages(candump)
     assert (fast.counts, fast.totals, fast.dlc) == (slow.counts, slow.totals, slow.dlc)
+    stats = can_log.bus_statistics(candump, ROLES, 2.0, 500_000)
+    json.dumps([dataclasses.asdict(b) for b in stats])  # plain numbers, as summary.json needs
     counter = can_log._WindowCounter(0.1)
     for c in log_columns.chunks(candump):
         counter.add(c)

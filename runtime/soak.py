@@ -163,6 +163,24 @@ def _sample_until_exit(
     return series
 
 
+def summarise_samples(samples_csv: Path, duration_s: float) -> tuple[ProcessSoak, ...]:
+    """The per-process figures of a soak from its samples file (``soak(samples_csv=…)``), for
+    a run that was interrupted or is still going (its windows must have passed)."""
+    series: dict[str, list[Sample]] = {}
+    for line_no, line in enumerate(Path(samples_csv).read_text(encoding="utf-8").splitlines(), start=1):
+        try:
+            name, wall, rss, cpu = line.split(",")
+            series.setdefault(name, []).append(Sample(float(wall), int(rss), float(cpu)))
+        except ValueError as exc:
+            raise SoakError(
+                f"{samples_csv}:{line_no}: expected name,wall_s,rss_B,cpu_s, found {line!r}"
+            ) from exc
+    if not series.get("plant"):
+        raise SoakError(f"{samples_csv}: expected samples of the plant process, found none")
+    start = series["plant"][0].wall_s
+    return tuple(_summarise(n, s, start, duration_s) for n, s in sorted(series.items()))
+
+
 def _summarise(name: str, samples: list[Sample], start_s: float, duration_s: float) -> ProcessSoak:
     """First window: 20–40 % of the run after the plant started; last: 70–90 % (the
     start-up before and the post-processing after stay out of both)."""

@@ -28,6 +28,8 @@ from dcmg.errors import DcmgError
 CHUNK_BYTES = 16 * 2**20
 MAX_LABEL = 16
 """Longest bus label of the fast path [bytes]."""
+MAX_LABELS = 64
+"""Most bus labels in one chunk of the fast path."""
 _HEX = np.full(256, -1, dtype=np.int16)
 for _k, _c in enumerate(b"0123456789ABCDEF"):
     _HEX[_c] = _k
@@ -163,12 +165,18 @@ def _labels(a: np.ndarray, first: np.ndarray, stop: np.ndarray) -> tuple[np.ndar
     if np.any(stop - first == 0):
         raise NotCanonical("a line has no bus label")
     del mask
-    keys = np.ascontiguousarray(chars.astype(np.uint8)).view(f"S{MAX_LABEL}")[:, 0]
-    uniq, index = np.unique(keys, return_inverse=True)
-    labels = tuple(u.lstrip(b"\0").decode("ascii", errors="replace") for u in uniq)
+    words = np.ascontiguousarray(chars.astype(np.uint8)).view(np.uint64)  # (n, 2): one label a row
+    index = np.full(len(words), -1, dtype=np.int64)
+    labels: list[str] = []
+    while (left := np.flatnonzero(index < 0)).size:  # a few labels: one vectorised pass each
+        row = words[left[0]]
+        index[np.all(words == row, axis=1)] = len(labels)
+        labels.append(row.tobytes().lstrip(b"\0").decode("ascii", errors="replace"))
+        if len(labels) > MAX_LABELS:
+            raise NotCanonical(f"more than {MAX_LABELS} bus labels in one chunk")
     if any(label.isdigit() for label in labels):
         raise NotCanonical("a bus label is a number")
-    return index.astype(np.int64), labels
+    return index, tuple(labels)
 
 
 def _timestamps(a: np.ndarray, first: np.ndarray, stop: np.ndarray) -> np.ndarray:

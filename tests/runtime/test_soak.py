@@ -28,6 +28,9 @@ SLOPE_KIB_PER_S = {"hub": 16.0, "launcher": 16.0, "node": 64.0, "plant": 256.0}
 time): hub +0.1, launcher +0.3, nodes +13 (load 20) … +31 (load 3), plant +66 (load 20) …
 +112 (load 3), the plant at most its trace's 160 KiB/s. A dict per tick (the old trace,
 ≈ 2.9 KiB a tick) would be ≈ 2 900 KiB/s."""
+STEP_S = 30.0
+"""Load steps every 30 s: the metrics simulate the plant once per step after the run, so
+fewer steps keep the test's post-processing short; the processes' work per tick is the same."""
 CPU_GROWTH = 1.5
 CPU_SLACK = 0.03
 """The last window's CPU share may be at most 1.5 × the first's + 0.03 cores (measured:
@@ -37,7 +40,7 @@ equal within ±10 % on a shared machine; the catch-up loop of issue #17 grew 700
 @pytest.fixture(scope="module")
 def gains_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("gains")
-    assert main(["design", "--out", str(out), "--samples", "2000", "--quiet"]) == 0
+    assert main(["design", "--out", str(out), "--samples", "1000", "--quiet"]) == 0
     return out
 
 
@@ -63,11 +66,15 @@ def _check(result) -> None:
 
 
 def test_two_minutes_of_real_time_neither_grow_nor_slow_any_process(gains_dir, tmp_path):
-    result = soak(gains_dir, tmp_path / "run", 120.0, scenario=steady_scenario(tmp_path / "soak.toml", 120.0))
+    result = soak(
+        gains_dir, tmp_path / "run", 120.0, scenario=steady_scenario(tmp_path / "soak.toml", 120.0, STEP_S)
+    )
     _check(result)
 
 
 @pytest.mark.slow
 def test_ten_minutes_of_real_time_neither_grow_nor_slow_any_process(gains_dir, tmp_path):
-    result = soak(gains_dir, tmp_path / "run", 600.0, scenario=steady_scenario(tmp_path / "soak.toml", 600.0))
+    result = soak(
+        gains_dir, tmp_path / "run", 600.0, scenario=steady_scenario(tmp_path / "soak.toml", 600.0, STEP_S)
+    )
     _check(result)

@@ -18,7 +18,8 @@ import numpy as np
 
 from dcmg.contract.busload import bus_load, frame_bits
 from dcmg.contract.wire import Wire
-from dcmg.runtime.log_formats import ChannelNumbers, read_log, write_log
+from dcmg.runtime.log_columns import AscOut, BlfOut, FrameColumns, NotCanonical, chunks
+from dcmg.runtime.log_formats import ChannelNumbers, _AscWriter, read_log, write_log
 from dcmg.runtime.progress import step
 
 HIL, MICROGRID, SHARED = "HIL I/O link", "microgrid bus", "HIL I/O link and microgrid bus"
@@ -74,15 +75,42 @@ def _frames(path: Path) -> Iterator[_Frame]:
         yield _Frame(msg.timestamp, msg.channel or "?", name, msg.dlc)
 
 
-def bus_statistics(
-    path: Path, roles: Mapping[str, str], duration_s: float, bitrate_bps: int
-) -> tuple[BusStatistics, ...]:
-    """Frames and load per bus of the log at ``path`` over ``duration_s`` of simulated time.
+class _Names:
+    """Message name per frame id (the DBC's, else ``0x…``), as arrays for a chunk's ids."""
 
-    Only the frames from the first to the last PlantSync count: the heartbeats nodes send
-    while they wait for the plant (and after it has stopped) belong to no simulated time,
-    and counted against it they inflated the load several times over on a short run.
-    """
+    def __init__(self) -> None:
+        self.db = Wire().db
+        self.names: list[str] = []
+        self._index: dict[int, int] = {}
+
+    def name(self, arbitration_id: int) -> str:
+        try:
+            return self.db.get_message_by_frame_id(arbitration_id).name
+        except KeyError:
+            return f"0x{arbitration_id:X}"
+
+    def of(self, ids: np.ndarray) -> np.ndarray:
+        """Index into :attr:`names` of every frame id in ``ids``."""
+        uniq, inverse = np.unique(ids, return_inverse=True)
+        for i in uniq.tolist():
+            if i not in self._index:
+                self._index[i] = len(self.names)
+                self.names.append(self.name(i))
+        return np.array([self._index[i] for i in uniq.tolist()], dtype=np.int64)[inverse]
+
+
+@dataclass(frozen=True)
+class _Counted:
+    """What the statistics need of a log: frames per message name and bus in the run, all
+    frames per bus, and the DLC of each message (the last one seen in the run)."""
+
+    counts: dict[str, Counter]
+    totals: Counter
+    dlc: dict[str, int]
+
+
+def _count_messages(path: Path) -> _Counted:
+    """The reference: python-can's reader, frame by frame."""
     frames = list(_frames(path))
     sync = [f.timestamp for f in frames if f.name == "PlantSync"]
     start, end = (sync[0], sync[-1]) if sync else (float("-inf"), float("inf"))
@@ -93,21 +121,178 @@ def bus_statistics(
         if start <= f.timestamp <= end:
             counts.setdefault(f.label, Counter())[f.name] += 1
             dlc[f.name] = f.dlc
+    return _Counted(counts, totals, dlc)
+
+
+def _count_columns(path: Path) -> _Counted:
+    """The same from the log's columns (:mod:`dcmg.runtime.log_columns`): 13 bytes a frame
+    are kept until the run's first and last PlantSync are known."""
+    names, labels = _Names(), _Labels()
+    parts = []
+    for c in chunks(path):
+        parts.append((c.timestamp, labels.of(c), names.of(c.arbitration_id), c.dlc))
+    if not parts:
+        return _Counted({}, Counter(), {})
+    stamp, label, name, dlc = (np.concatenate(col) for col in zip(*parts, strict=True))
+    del parts
+    sync = stamp[name == names.names.index("PlantSync")] if "PlantSync" in names.names else stamp[:0]
+    inside = (sync[0] <= stamp) & (stamp <= sync[-1]) if len(sync) else np.ones(len(stamp), dtype=bool)
+    totals = Counter(
+        dict(zip(labels.labels, np.bincount(label, minlength=len(labels.labels)).tolist(), strict=True))
+    )
+    counts: dict[str, Counter] = {}
+    key = label[inside] * len(names.names) + name[inside]
+    uniq, number = np.unique(key, return_counts=True)
+    for k, n in zip(uniq.tolist(), number.tolist(), strict=True):
+        counts.setdefault(labels.labels[k // len(names.names)], Counter())[
+            names.names[k % len(names.names)]
+        ] = n
+    named, dlc_in = name[inside][::-1], dlc[inside][::-1]
+    last = dict(zip(*(a.tolist() for a in np.unique(named, return_index=True)), strict=True))
+    return _Counted(counts, +totals, {names.names[n]: int(dlc_in[k]) for n, k in last.items()})
+
+
+class _Labels:
+    """Bus labels over the chunks of one log: chunk label index → one index for the log."""
+
+    def __init__(self) -> None:
+        self.labels: list[str] = []
+
+    def of(self, c: FrameColumns) -> np.ndarray:
+        for label in c.labels:
+            if label not in self.labels:
+                self.labels.append(label)
+        return np.array([self.labels.index(label) for label in c.labels], dtype=np.int64)[c.label]
+
+
+def bus_statistics(
+    path: Path, roles: Mapping[str, str], duration_s: float, bitrate_bps: int
+) -> tuple[BusStatistics, ...]:
+    """Frames and load per bus of the log at ``path`` over ``duration_s`` of simulated time.
+
+    Only the frames from the first to the last PlantSync count: the heartbeats nodes send
+    while they wait for the plant (and after it has stopped) belong to no simulated time,
+    and counted against it they inflated the load several times over on a short run.
+    """
+    try:
+        counted = _count_columns(path)
+    except NotCanonical:
+        counted = _count_messages(path)
     out = []
-    for label in sorted(totals):
-        load = bus_load(counts.get(label, Counter()), dlc, duration_s, bitrate_bps)
+    for label in sorted(counted.totals):
+        counts = counted.counts.get(label, Counter())
+        load = bus_load(counts, counted.dlc, duration_s, bitrate_bps)
         out.append(
             BusStatistics(
                 label=label,
                 role=roles.get(label, f"unknown bus (not {', '.join(sorted(roles))})"),
-                frames=sum(counts.get(label, Counter()).values()),
-                frames_in_log=totals[label],
+                frames=sum(counts.values()),
+                frames_in_log=counted.totals[label],
                 frames_per_s=load.frames_per_s,
                 load=load.load,
                 bitrate_bps=bitrate_bps,
             )
         )
     return tuple(out)
+
+
+_Windows = dict[str, dict[int, Counter]]
+"""Bus label → window index → (message kind, DLC) → frames."""
+
+
+def _frames_by_tick(frames: list[_Frame]) -> Iterator[tuple[int, _Frame]]:
+    """(tick, frame) for the frames from the first PlantSync up to the last, in log order.
+    The last is the plant's halt (Running 0, sent once the last tick's commands are in): it
+    closes the last tick and starts none."""
+    syncs = [i for i, f in enumerate(frames) if f.name == "PlantSync"]
+    if not syncs:
+        return
+    tick = -1
+    for f in frames[syncs[0] : syncs[-1]]:
+        tick += f.name == "PlantSync"
+        yield tick, f
+
+
+def _windows_of_messages(path: Path, period_s: float, window_s: float) -> _Windows:
+    """The reference: python-can's reader, frame by frame, windows of ticks."""
+    ticks_per_window = _ticks_per_window(period_s, window_s)
+    per: _Windows = {}
+    for tick, f in _frames_by_tick(list(_frames(path))):
+        per.setdefault(f.label, {}).setdefault(tick // ticks_per_window, Counter())[
+            (f.name.split("_")[-1], f.dlc)
+        ] += 1
+    return per
+
+
+def _ticks_per_window(period_s: float, window_s: float) -> int:
+    return max(1, round(window_s / period_s))
+
+
+class _WindowCounter:
+    """:func:`_windows_of_messages` from columns, a chunk at a time (counts only).
+
+    A frame's tick is the number of PlantSyncs up to and including it, minus one, counted
+    across chunks. The frames of the latest tick are also kept apart (:attr:`tail`): when
+    the log ends, that tick is the plant's halt and its frames are taken out again."""
+
+    def __init__(self, period_s: float, window_s: float) -> None:
+        self.ticks_per_window = _ticks_per_window(period_s, window_s)
+        self.names, self.labels = _Names(), _Labels()
+        self.per: _Windows = {}
+        self.syncs = 0
+        self.tail: _Windows = {}
+
+    def add(self, c: FrameColumns) -> None:
+        if not len(c):
+            return
+        name, label = self.names.of(c.arbitration_id), self.labels.of(c)
+        sync = self.names.names.index("PlantSync") if "PlantSync" in self.names.names else -1
+        tick = self.syncs - 1 + np.cumsum(name == sync)
+        last = int(tick[-1])
+        self.tail = {} if last > self.syncs - 1 else self.tail
+        self.syncs = last + 1
+        inside = tick >= 0
+        self._count(self.per, tick[inside], label[inside], name[inside], c.dlc[inside])
+        latest = tick == last
+        self._count(
+            self.tail,
+            tick[latest & inside],
+            label[latest & inside],
+            name[latest & inside],
+            c.dlc[latest & inside],
+        )
+
+    def _count(self, into: _Windows, tick, label, name, dlc) -> None:
+        if not len(tick):
+            return
+        w = tick // self.ticks_per_window
+        n_names, n_labels, w0 = len(self.names.names), len(self.labels.labels), int(w.min())
+        key = (((w - w0) * n_labels + label) * n_names + name) * 9 + dlc
+        uniq, counts = np.unique(key, return_counts=True)
+        d, rest = uniq % 9, uniq // 9
+        name_of, rest = rest % n_names, rest // n_names
+        label_of, window = rest % n_labels, rest // n_labels + w0
+        kinds = [n.split("_")[-1] for n in self.names.names]
+        for win, lab, nm, dd, n in zip(
+            *(a.tolist() for a in (window, label_of, name_of, d, counts)), strict=True
+        ):
+            into.setdefault(self.labels.labels[lab], {}).setdefault(win, Counter())[(kinds[nm], dd)] += n
+
+    def result(self) -> _Windows:
+        """The counts without the frames from the last PlantSync on (see the class)."""
+        for label, windows in self.tail.items():
+            for w, counts in windows.items():
+                left = self.per[label][w]
+                left.subtract(counts)
+                left = +left
+                if left:
+                    self.per[label][w] = left
+                else:
+                    del self.per[label][w]
+            if not self.per[label]:
+                del self.per[label]
+        self.tail = {}
+        return self.per
 
 
 def bus_windows(
@@ -121,11 +306,21 @@ def bus_windows(
     last on (the plant's halt; nodes waiting for the plant, or stopping) belong to no tick
     and are left out, as in :func:`bus_statistics`.
     """
-    ticks_per_window = max(1, round(window_s / period_s))
-    per: dict[str, dict[int, Counter]] = {}
-    for tick, f in _frames_by_tick(list(_frames(path))):
-        w = tick // ticks_per_window
-        per.setdefault(f.label, {}).setdefault(w, Counter())[(f.name.split("_")[-1], f.dlc)] += 1
+    counter = _WindowCounter(period_s, window_s)
+    try:
+        for c in chunks(path):
+            counter.add(c)
+        per = counter.result()
+    except NotCanonical:
+        per = _windows_of_messages(path, period_s, window_s)
+    return windows_from_counts(per, period_s, bitrate_bps, window_s)
+
+
+def windows_from_counts(
+    per: _Windows, period_s: float, bitrate_bps: int, window_s: float
+) -> tuple[BusWindows, ...]:
+    """:class:`BusWindows` per bus from the frame counts of each window of ticks."""
+    ticks_per_window = _ticks_per_window(period_s, window_s)
     span_s = ticks_per_window * period_s
     out = []
     for label, windows in sorted(per.items()):
@@ -148,19 +343,6 @@ def bus_windows(
     return tuple(out)
 
 
-def _frames_by_tick(frames: list[_Frame]) -> Iterator[tuple[int, _Frame]]:
-    """(tick, frame) for the frames from the first PlantSync up to the last, in log order.
-    The last is the plant's halt (Running 0, sent once the last tick's commands are in): it
-    closes the last tick and starts none."""
-    syncs = [i for i, f in enumerate(frames) if f.name == "PlantSync"]
-    if not syncs:
-        return
-    tick = -1
-    for f in frames[syncs[0] : syncs[-1]]:
-        tick += f.name == "PlantSync"
-        yield tick, f
-
-
 def vector_channels(roles: Mapping[str, str]) -> dict[str, int]:
     """Bus label → 0-based channel number for ASC/BLF (written 1-based): the HIL I/O link
     first, then the microgrid bus, so each bus keeps its own channel as CANoe expects."""
@@ -172,10 +354,41 @@ def vector_channels(roles: Mapping[str, str]) -> dict[str, int]:
 def export_vector_logs(path: Path, channels: Mapping[str, int]) -> tuple[Path, ...]:
     """The candump log at ``path`` again as Vector ASC and BLF, each bus on its channel from
     ``channels`` (label → 0-based number; other labels after them), absolute timestamps kept."""
-    written = []
-    for ext in (".asc", ".blf"):
-        target = path.with_suffix(ext)
-        with step(f"CAN log as {target.name}"):
-            write_log(read_log(path), target, ChannelNumbers(dict(channels)))
-        written.append(target)
-    return tuple(written)
+    _export(path, channels, None)
+    return path.with_suffix(".asc"), path.with_suffix(".blf")
+
+
+def export_and_window(
+    path: Path, channels: Mapping[str, int], period_s: float, bitrate_bps: int, window_s: float = 0.1
+) -> tuple[BusWindows, ...]:
+    """:func:`export_vector_logs` and :func:`bus_windows` in one pass over the log."""
+    counter = _WindowCounter(period_s, window_s)
+    per = _export(path, channels, counter)
+    if per is None:
+        per = _windows_of_messages(path, period_s, window_s)
+    return windows_from_counts(per, period_s, bitrate_bps, window_s)
+
+
+def _export(path: Path, channels: Mapping[str, int], counter: _WindowCounter | None) -> _Windows | None:
+    """ASC and BLF (and the window counts) from the log's columns; a log the fast path does
+    not take is written again by python-can (and None returned for the counts)."""
+    numbers = ChannelNumbers(dict(channels))
+    with step(f"CAN log as {path.with_suffix('.asc').name} and {path.with_suffix('.blf').name}"):
+        asc, blf = (
+            AscOut(path.with_suffix(".asc"), numbers, _AscWriter),
+            BlfOut(path.with_suffix(".blf"), numbers),
+        )
+        try:
+            for c in chunks(path):
+                asc.add(c)
+                blf.add(c)
+                if counter is not None:
+                    counter.add(c)
+        except NotCanonical:
+            for ext in (".asc", ".blf"):
+                write_log(read_log(path), path.with_suffix(ext), ChannelNumbers(dict(channels)))
+            return None
+        finally:
+            asc.close()
+            blf.close()
+    return None if counter is None else counter.result()

@@ -113,6 +113,9 @@ def run(args: argparse.Namespace) -> int:
             raise
         interrupted, record = True, whole_ticks(plant.record)
     finally:
+        # the outputs below are written whole: a SIGTERM now would lose the run, and the
+        # launcher's grace, then SIGKILL, bounds how long writing them may take
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         for bus in {id(hil): hil, id(net): net}.values():
             bus.shutdown()
     if interrupted and not record.V_V:
@@ -122,8 +125,6 @@ def run(args: argparse.Namespace) -> int:
     buf = io.BytesIO()
     np.savez(buf, t_s=np.arange(len(record.V_V)) * config.control_period_s, **record.arrays())
     write_atomic(out / "plant_trace.npz", buf.getvalue())
-    if args.rrd:
-        record_plant(args.rrd, args.recording_id, grid, scenario, config.control_period_s, record)
     info = {
         "ticks": len(record.V_V),
         "wall_s": record.wall_s,
@@ -138,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
         "refused_frames": record.refused,
     }
     write_atomic(out / "plant.json", (json.dumps(info, indent=2) + "\n").encode())
+    if args.rrd:  # last: the slowest output, and the only one the run folder can do without
+        record_plant(args.rrd, args.recording_id, grid, scenario, config.control_period_s, record)
     print(
         f"plant: {info['ticks']} ticks in {record.wall_s:.2f} s, {record.missed} missed and {record.late} late commands, "
         f"{record.duplicate} duplicate, {record.skipped_ticks} skipped ticks",

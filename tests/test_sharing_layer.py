@@ -106,6 +106,7 @@ def test_the_certificate_rejects_a_wrong_sharing_gain(result):
     assert any("designer's model vs the linearised running code" in c.name for c in cert.failures())
 
 
+@pytest.mark.slow  # a known failure that costs 150 s of the default suite (session 7)
 @pytest.mark.xfail(
     strict=False,
     reason="#16: the layer's gains are now fitted stable over T_c 5–20 ms and 1.25 × T_s; with them the "
@@ -187,6 +188,7 @@ def test_screened_topology_search_stays_close_to_the_exhaustive_one(result, monk
     assert abs(len(screened.links) - len(exhaustive.links)) <= 1
 
 
+@pytest.mark.slow  # a known failure (see above)
 @pytest.mark.xfail(
     strict=False,
     reason="#16: the layer's gains are now fitted stable over T_c 5–20 ms and 1.25 × T_s; with them the "

@@ -20,6 +20,13 @@ COMMAND_RANGE_V = (0.0, 65.0)
 """The DBC's Command and Voltage signal range [V]: limits outside it cannot be sent."""
 MAX_K_V = 100.0
 """|k_V| bound [V/V]."""
+K_V_PASSIVE_LIMIT = 1.0
+"""k_V must stay below this [V/V]. The unsaturated loop's characteristic polynomial
+L C s³ + (L g + C c) s² + (g c + 1 − k_V) s − k_I has all coefficients positive only if
+1 − k_V > 0 (Routh–Hurwitz), so k_V ≥ 1 never stabilises; 0 < k_V < 1 does when the
+current gain damps the loop — the designer writes such gains for grids with a stiff load
+(e.g. a Tucci-style grid: k_V ≈ +0.7 … +0.96), so the bound is the physical one, not
+the sign."""
 MAX_K_C_OHM = 1000.0
 """|k_C| bound [V/A]."""
 MAX_K_I_PER_S = 1.0e5
@@ -44,10 +51,18 @@ def _within(name: str, value: float, low: float, high: float) -> list[str]:
     return [f"{name}: expected {low:g} … {high:g}, found {value:g}"]
 
 
+def _below_passive_limit(k_V: float) -> list[str]:
+    if -MAX_K_V <= k_V < K_V_PASSIVE_LIMIT:
+        return []
+    return [
+        f"controller.k_V: expected -{MAX_K_V:g} ≤ k_V < {K_V_PASSIVE_LIMIT:g} (1 − k_V > 0), found {k_V:g}"
+    ]
+
+
 def _controller(g: GainSet) -> list[str]:
     c = g.controller
     return [
-        *_within("controller.k_V", c.k_V, -MAX_K_V, 0.0),
+        *_below_passive_limit(c.k_V),
         *_within("controller.k_C_ohm", c.k_C_ohm, -MAX_K_C_OHM, 0.0),
         *_within("controller.k_I_per_s", c.k_I_per_s, -MAX_K_I_PER_S, -1e-12),
         *_within("controller.K_aw", c.K_aw, 0.0, MAX_K_AW),

@@ -98,7 +98,7 @@ def test_a_huge_number_is_refused_as_not_finite():
 @pytest.mark.parametrize(
     ("path", "value", "message"),
     [
-        (("controller", "k_V"), 5.0, r"controller.k_V: expected -100 … 0, found 5"),
+        (("controller", "k_V"), 5.0, r"controller.k_V: expected -100 ≤ k_V < 1 \(1 − k_V > 0\), found 5"),
         (("controller", "k_I_per_s"), 80.0, r"controller.k_I_per_s: expected -100000 …"),
         (("controller", "k_C_ohm"), -1e6, r"controller.k_C_ohm: expected -1000 … 0"),
         (("limits", "vsc_max_V"), 600.0, r"limits.vsc_max_V: expected 1e-09 … 65, found 600"),
@@ -113,6 +113,19 @@ def test_implausible_gains_are_refused_naming_the_field(path, value, message):
     raw = json.loads(encode(make_gains()))
     raw[path[0]][path[1]] = value
     with pytest.raises(GainFileError, match=message) as info:
+        decode(rechecksummed(raw))
+    assert info.value.reason == "plausibility"
+
+
+@pytest.mark.parametrize("k_V", [-3.0, 0.0, 0.96, 1.0, 1.5])
+def test_k_V_is_bounded_by_the_passivity_limit_not_by_its_sign(k_V):
+    # 1 − k_V > 0 is necessary for a stable loop; the designer writes 0 < k_V < 1 for stiff grids
+    raw = json.loads(encode(make_gains()))
+    raw["controller"]["k_V"] = k_V
+    if k_V < 1.0:
+        assert decode(rechecksummed(raw)).controller.k_V == k_V
+        return
+    with pytest.raises(GainFileError, match=r"controller\.k_V: expected -100 ≤ k_V < 1") as info:
         decode(rechecksummed(raw))
     assert info.value.reason == "plausibility"
 

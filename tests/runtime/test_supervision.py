@@ -147,7 +147,13 @@ def test_sigterm_to_dcmg_up_stops_every_process_and_writes_the_summary(gains_dir
     err = tmp_path / "up.err"
     with err.open("wb") as stderr:
         up = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=stderr)
-        wait_for(lambda: "hil 080#" in _text(out / "can.log"), "the plant to start ticking", timeout_s=180)
+        # the second PlantSync opens tick 1: tick 0 is whole, so the plant has a tick to report (a
+        # SIGTERM between the first PlantSync and the end of tick 0 is "stopped before its first tick")
+        wait_for(
+            lambda: _text(out / "can.log").count("hil 080#") >= 2,
+            "the plant's first whole tick",
+            timeout_s=180,
+        )
         up.send_signal(signal.SIGTERM)
         assert up.wait(timeout=180) == 128 + signal.SIGTERM
     summary = json.loads((out / "summary.json").read_text())

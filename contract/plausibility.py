@@ -18,6 +18,17 @@ if TYPE_CHECKING:
 
 COMMAND_RANGE_V = (0.0, 65.0)
 """The DBC's Command and Voltage signal range [V]: limits outside it cannot be sent."""
+
+
+def commandable_V(vsc_min_V: float, vsc_max_V: float) -> tuple[float, float]:
+    """The VSC limits a node can command over the wire [V]: the converter's own limits
+    inside :data:`COMMAND_RANGE_V`. A converter rated beyond the range (a 0–80 V
+    converter on a 48 V grid) saturates, as the loop runs, at the range's end; the
+    designer certifies and the gain file carries these limits."""
+    lo, hi = COMMAND_RANGE_V
+    return max(vsc_min_V, lo), min(vsc_max_V, hi)
+
+
 MAX_K_V = 100.0
 """|k_V| bound [V/V]."""
 K_V_PASSIVE_LIMIT = 1.0

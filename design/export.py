@@ -20,7 +20,7 @@ from dcmg.contract.gainfile import (
     Timing,
     checksum,
 )
-from dcmg.contract.plausibility import problems
+from dcmg.contract.plausibility import commandable_V, problems
 from dcmg.design.certificate import Certificate
 from dcmg.design.pipeline import DesignResult
 from dcmg.errors import CertificateError
@@ -91,13 +91,14 @@ MEASUREMENT_TIMEOUT_PERIODS = 5
 
 
 def node_limits(grid: Grid, dg: DG) -> Limits:
-    """DG ``dg``'s command limits and the sharing layer's reference-shift limit: the half
+    """DG ``dg``'s command limits (within the wire's command range) and the sharing layer's reference-shift limit: the half
     band around the grid's nominal reference, so a shifted reference stays inside the
     band (the same limit at every node, so both ends of a link clip alike)."""
     v = grid.voltage
+    vsc_min_V, vsc_max_V = commandable_V(dg.vsc_min_V, dg.vsc_max_V)
     return Limits(
-        vsc_min_V=dg.vsc_min_V,
-        vsc_max_V=dg.vsc_max_V,
+        vsc_min_V=vsc_min_V,
+        vsc_max_V=vsc_max_V,
         voltage_min_V=v.min_V,
         voltage_max_V=v.max_V,
         secondary_limit_V=min(v.reference_V - v.min_V, v.max_V - v.reference_V),

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from dcmg.contract.plausibility import COMMAND_RANGE_V, commandable_V
 from dcmg.design.envelope import choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
@@ -104,6 +105,32 @@ OBJECTIVES = {"printed": (1e-3, 1.0), "scripts": (0.1, 2.0)}
 authors' scripts (0.1 I_s², docs/theory.md §2, E20)."""
 
 
+def within_command_range(grid: Grid, arrays: GridArrays) -> tuple[GridArrays, list[str]]:
+    """The arrays with each VSC's limits inside the wire's command range
+    (:func:`~dcmg.contract.plausibility.commandable_V`) and a note per DG clipped: the
+    node cannot command beyond the range, so the loop that runs saturates there.
+
+    Raises
+    ------
+    InfeasibleDesign
+        When the grid's voltage band itself lies beyond the range: no node could command it.
+    """
+    lo_V, hi_V = COMMAND_RANGE_V
+    if grid.voltage.max_V > hi_V:
+        raise InfeasibleDesign(
+            f"grid {grid.name!r}: voltage band {grid.voltage.min_V:g} … {grid.voltage.max_V:g} V; expected "
+            f"within the CAN command and measurement range {lo_V:g} … {hi_V:g} V of dbc/microgrid.dbc"
+        )
+    limits = [commandable_V(lo, hi) for lo, hi in zip(arrays.vsc_min_V, arrays.vsc_max_V, strict=True)]
+    lo, hi = (np.array(v, dtype=float) for v in zip(*limits, strict=True))
+    notes = [
+        f"{d.name}: VSC limits {a:g} … {b:g} V designed as {c:g} … {e:g} V, the CAN command range"
+        for d, a, b, c, e in zip(grid.dg, arrays.vsc_min_V, arrays.vsc_max_V, lo, hi, strict=True)
+        if (a, b) != (c, e)
+    ]
+    return replace(arrays, vsc_min_V=lo, vsc_max_V=hi), notes
+
+
 def operating_point(grid: Grid, arrays: GridArrays, names: tuple[str, ...], objective: str) -> OperatingPoint:
     """Th. "Equilibrium" with the objective named by ``objective`` (a key of :data:`OBJECTIVES`)."""
     if objective not in OBJECTIVES:
@@ -169,7 +196,7 @@ def run_design(
     gopts = global_options or global_options_for(grid, solver)
 
     t = clock()
-    arrays = grid_arrays(grid)
+    arrays, range_notes = within_command_range(grid, grid_arrays(grid))
     names = tuple(d.name for d in grid.dg)
     op = operating_point(grid, arrays, names, objective)
     seconds["operating point"] = clock() - t
@@ -195,7 +222,7 @@ def run_design(
     glob, failed = compositional(net, gopts)
     seconds["global LMI"] = clock() - t
     report("global LMI", 1, 1)
-    secondary, envelope, notes = None, None, list(period_notes)
+    secondary, envelope, notes = None, None, [*range_notes, *period_notes]
     if grid.design.sharing_layer and grid.n_dg > 1:
         t = clock()
         secondary, envelope, plants, more = backed_off_layer(grid, arrays, op, plants, tuple(local), lopts)

@@ -93,6 +93,15 @@ def test_grid_generate_writes_a_family(tmp_path, capsys) -> None:
     assert "vsc_floor: expected a value in [0, 0.9], found 2.0" in err
 
 
+def test_a_grid_beyond_the_wire_s_voltage_range_is_refused_by_name() -> None:
+    from dcmg.errors import InfeasibleDesign
+    from dcmg.physics.generate import family_grid
+
+    grid = family_grid(4, 3, GenerateOptions(nominal_V=380.0))
+    with pytest.raises(InfeasibleDesign, match=r"voltage band 361 … 399 V; expected within the CAN command"):
+        run_design(grid)
+
+
 SLOW = pytest.mark.slow
 KNOWN = pytest.mark.xfail(
     reason="designer limit found by the corpus (issue #16): global LMI infeasible on this grid", strict=False

@@ -64,6 +64,12 @@ def pytest_configure(config: pytest.Config) -> None:
     config.stash[REPORT] = []
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
+    """``-n auto`` (the suite's default) runs the real-CAN tests in this process: one VM
+    boot or one pair of vcan interfaces per session, not one per worker."""
+    return 0 if _mode(config) is not None else None
+
+
 def _mode(config: pytest.Config) -> str | None:
     if config.getoption("--realcan-from", default=None):
         return "from"

@@ -49,6 +49,17 @@ def default_design():
 
 
 @pytest.fixture(scope="session")
+def generated_8dg():
+    """(grid, design) of the generated meshed 8-DG grid ``random_grid(8, seed=1)``, designed
+    once per session (tests of it carry ``xdist_group("generated_8dg")``: one worker designs it)."""
+    from dcmg.design.pipeline import run_design
+    from dcmg.physics.generate import random_grid
+
+    grid = random_grid(8, seed=1)
+    return grid, run_design(grid)
+
+
+@pytest.fixture(scope="session")
 def default_gain_sets(default_design):
     """The default design's certified gain sets (``SHARED_SAMPLES`` samples), once per session."""
     from dcmg.design.certificate import certify

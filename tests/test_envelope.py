@@ -9,9 +9,8 @@ from dcmg.design.certificate import certify
 from dcmg.design.envelope import BANDWIDTH_CANDIDATES, candidate_options, envelope_sector, vertex_radii
 from dcmg.design.export import gain_sets
 from dcmg.design.local import place_gains
-from dcmg.design.pipeline import local_options_for, run_design
+from dcmg.design.pipeline import local_options_for
 from dcmg.design.sectors import CplSector
-from dcmg.physics.generate import random_grid
 from dcmg.physics.scenario import load_scenario
 from dcmg.simulation.metrics import compute_metrics
 from dcmg.simulation.reference import simulate
@@ -30,12 +29,12 @@ def test_envelope_sector_adds_the_lost_impedance_load_and_scales_the_cpl():
 
 
 @pytest.fixture(scope="module")
-def eight():
-    grid = random_grid(8, seed=1)
-    result = run_design(grid)
+def eight(generated_8dg):
+    grid, result = generated_8dg
     return grid, result, certify(result, samples=4000)
 
 
+@pytest.mark.xdist_group("generated_8dg")
 def test_generated_grid_rejects_the_underdamped_loop_over_the_envelope(eight):
     """On the generated 8-DG grid the default voltage loop (ζ = 0.7), placed for the worst
     corner, is unstable in the sampled loop with every CPL doubled and no impedance load;
@@ -50,6 +49,7 @@ def test_generated_grid_rejects_the_underdamped_loop_over_the_envelope(eight):
     assert np.all(vertex_radii(result.arrays, result.plants, good, T_s) < 1.0)
 
 
+@pytest.mark.xdist_group("generated_8dg")
 def test_generated_grid_is_certified_over_the_envelope_and_shares_with_the_cpls_doubled(eight):
     grid, result, cert = eight
     assert cert.passed, [c.name for c in cert.failures()]

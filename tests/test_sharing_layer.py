@@ -128,17 +128,16 @@ def test_tradeoff_report_has_both_graph_modes_and_beats_no_communication(result)
     assert "| hard |" in tradeoff_markdown(points, none, "paper_10s")
 
 
-def test_generated_8_dg_grid_shares_within_one_percent():
+@pytest.mark.xdist_group("generated_8dg")
+def test_generated_8_dg_grid_shares_within_one_percent(generated_8dg):
     """A generated meshed 8-DG grid: certified, and the paper scenario shares within 1 %
     with the average voltage within 0.1 % after every event."""
     from dcmg.design.export import gain_sets
-    from dcmg.physics.generate import random_grid
     from dcmg.physics.scenario import load_scenario
     from dcmg.simulation.metrics import compute_metrics
     from dcmg.simulation.reference import simulate
 
-    grid = random_grid(8, seed=1)
-    design = run_design(grid)
+    grid, design = generated_8dg
     cert = certify(design, samples=20_000)
     assert cert.passed, cert.failures()
     assert cert.mesh_modes_per_s  # meshed: the line loops keep their own slow modes

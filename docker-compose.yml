@@ -7,6 +7,7 @@
 #     (and vcan1), then  docker compose up --exit-code-from plant  (host network, socketcan);
 #   - on hosts without vcan:  DCMG_INTERFACE=dcmg-loopback DCMG_CAN=/bus/can.sock DCMG_HIL=/bus/hil.sock
 #     docker compose --profile loopback up --exit-code-from plant  (the loopback hub is a service).
+# The scenario is DCMG_SCENARIO (default builtin:paper_10s; a file under ./out is /out/… inside).
 # `up` returns with the plant's exit status once the scenario has run; then
 #   docker compose run --rm report          # metrics.md, run.png, summary.json, run.rrd, can.asc/.blf
 #   docker compose --profile viewer up viewer   # rerun's web viewer on http://localhost:9090
@@ -15,6 +16,7 @@
 name: dcmg-hil
 
 x-env: &env
+  DCMG_SCENARIO: ${DCMG_SCENARIO:-builtin:paper_10s}
   DCMG_INTERFACE: ${DCMG_INTERFACE:-socketcan}
   DCMG_CAN: ${DCMG_CAN:-vcan1}
   DCMG_HIL: ${DCMG_HIL:-vcan0}
@@ -136,7 +138,7 @@ services:
       - sh
       - -c
       - >-
-        exec dcmg plant --gains /gains --scenario builtin:paper_10s --out /out/compose
+        exec dcmg plant --gains /gains --scenario $${DCMG_SCENARIO} --out /out/compose
         --secret-file /run/secrets/installation
         --rrd /out/compose/rrd_parts/plant.rrd --recording-id $${DCMG_RECORDING}
         --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}
@@ -171,7 +173,7 @@ services:
       - sh
       - -c
       - >-
-        exec dcmg report /out/compose --gains /gains --scenario builtin:paper_10s
+        exec dcmg report /out/compose --gains /gains --scenario $${DCMG_SCENARIO}
         --log /out/compose/bus-hil.log --log /out/compose/bus-can.log --recording-id $${DCMG_RECORDING}
         --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}
 

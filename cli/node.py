@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
+import os
 import signal
 import sys
-from typing import ClassVar
+from pathlib import Path
 
 import can
 
@@ -20,7 +20,7 @@ from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
-from dcmg.runtime.columns import Column
+from dcmg.runtime.telemetry_spool import TelemetrySpool, read_spool
 
 
 class BusOpenError(DcmgError, RuntimeError):
@@ -68,7 +68,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--time-scale", type=float, default=1.0, help="real time: simulated s per wall s (as the plant's)"
     )
-    parser.add_argument("--rrd", help="write this node's rerun recording here at exit")
+    parser.add_argument(
+        "--rrd",
+        help="write this node's rerun recording here at exit (its telemetry is spooled to disk "
+        "beside it, as NAME.spool, while it runs)",
+    )
     parser.add_argument(
         "--report",
         metavar="PATH",
@@ -84,61 +88,51 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-class TelemetryColumns:
-    """The node's per-tick internals for its recording, as numeric columns: 8 bytes a value
-    instead of a dict a tick, so an hour at 1 kHz stays in tens of MB."""
-
-    ENTITIES: ClassVar[dict[str, str]] = {
-        "integrator_Vs": "integrator",
-        "u_L": "u_L",
-        "u_G": "u_G",
-        "u_unlimited": "u_unlimited",
-        "state": "state",
-        "rejected": "rejected",
-        "saturated": "saturated",
-    }
-    """Telemetry row key → the rerun entity under /node/dgN."""
-
-    def __init__(self) -> None:
-        self.ticks = Column(int)
-        self.values = {key: Column() for key in self.ENTITIES}
-        self.ages: dict[int, Column] = {}
-        """Neighbour id → the age of its last value [s] (NaN before it was first heard)."""
-
-    def __call__(self, tick: int, row: dict) -> None:
-        n = len(self.ticks)
-        self.ticks.append(tick)
-        for key, column in self.values.items():
-            column.append(float(row[key]))
-        for j, age in row["neighbour_ages_s"].items():
-            if j not in self.ages:
-                self.ages[j] = Column()
-                for _ in range(n):
-                    self.ages[j].append(math.nan)
-            self.ages[j].append(age)
-        for column in self.ages.values():
-            if len(column) == n:
-                column.append(math.nan)
+ENTITIES = {
+    "integrator_Vs": "integrator",
+    "u_L": "u_L",
+    "u_G": "u_G",
+    "u_unlimited": "u_unlimited",
+    "state": "state",
+    "rejected": "rejected",
+    "saturated": "saturated",
+}
+"""Telemetry row key → the rerun entity under /node/dgN (the spool's columns, in order)."""
 
 
-def record_node(
-    path: str, recording_id: str, node_id: int, period_s: float, telemetry: TelemetryColumns
-) -> None:
-    """The node's internals as rerun columns (written once, at exit)."""
+def spool_path(rrd: str | Path) -> Path:
+    """Where a node spools its telemetry while it runs: beside its recording, ``nodeN.spool``."""
+    return Path(rrd).with_suffix(".spool")
+
+
+def record_node(path: str | Path, recording_id: str, node_id: int, period_s: float, spool: Path) -> None:
+    """The node's internals as rerun columns, converted from its spool at exit a batch at a
+    time (the exit holds one batch, not the run). The recording appears at ``path`` only when
+    whole, and the spool is then removed; a damaged spool raises
+    :class:`~dcmg.runtime.telemetry_spool.TelemetrySpoolError` naming it, and is kept."""
     import numpy as np
 
     from dcmg.runtime.recording import ProcessRecorder
 
-    rec = ProcessRecorder(path, recording_id, period_s)
-    if len(telemetry.ticks):
-        ticks = np.asarray(telemetry.ticks)
-        base = f"/node/dg{node_id}"
-        for key, entity in TelemetryColumns.ENTITIES.items():
-            rec.scalars(f"{base}/{entity}", ticks, np.asarray(telemetry.values[key]))
-        for j in sorted(telemetry.ages):
-            ages = np.asarray(telemetry.ages[j])
-            rec.scalars(f"{base}/neighbour_age/dg{j}", ticks, np.where(np.isinf(ages), np.nan, ages))
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    rec = ProcessRecorder(partial, recording_id, period_s)
+    base = f"/node/dg{node_id}"
+    try:
+        for batch in read_spool(spool, tuple(ENTITIES)):
+            for key, entity in ENTITIES.items():
+                rec.scalars(f"{base}/{entity}", batch.ticks, batch.values[key])
+            for j, ages in sorted(batch.ages.items()):
+                rec.scalars(
+                    f"{base}/neighbour_age/dg{j}", batch.ticks, np.where(np.isinf(ages), np.nan, ages)
+                )
+    except BaseException:
+        rec.close()
+        partial.unlink(missing_ok=True)
+        raise
     rec.close()
+    os.replace(partial, path)
+    spool.unlink()
 
 
 def write_report(path: str, node: Node) -> None:
@@ -154,13 +148,13 @@ def run(args: argparse.Namespace) -> int:
     store = FileParameterStore(args.gains)
     # lockstep time is the plant's tick × the gain file's control period
     clock = TickClock() if args.mode == "lockstep" else MonotonicClock(args.time_scale)
-    telemetry = TelemetryColumns() if args.rrd else None
     config = NodeConfig(
         node_id=args.id,
         mode=args.mode,
         secret=frame_secret(installation_secret(args.secret_file), args.insecure, f"node {args.id}"),
         trust=trust_key(args.trust),
     )
+    telemetry = TelemetrySpool(spool_path(args.rrd), tuple(ENTITIES)) if args.rrd else None
     node = Node(config, wire, hil, net, clock, store, telemetry)
     stopping = False
 
@@ -180,10 +174,14 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(s, handler)
         for bus in {id(hil): hil, id(net): net}.values():
             bus.shutdown()
-        if args.report:
-            write_report(args.report, node)
+        try:
+            if args.report:
+                write_report(args.report, node)
+        finally:
+            if telemetry is not None:
+                telemetry.close()  # the ticks still in RAM, kept even if the run failed
     if args.rrd:
-        record_node(args.rrd, args.recording_id, args.id, node.period_s, telemetry)
+        record_node(args.rrd, args.recording_id, args.id, node.period_s, telemetry.path)
     c = node.counters
     print(
         f"node {args.id}: stopped after {c.ticks} ticks, {c.commands_sent} commands, "

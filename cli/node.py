@@ -126,6 +126,7 @@ def record_node(path: str | Path, recording_id: str, node_id: int, period_s: flo
                 rec.scalars(
                     f"{base}/neighbour_age/dg{j}", batch.ticks, np.where(np.isinf(ages), np.nan, ages)
                 )
+            rec.stream.flush()  # into the file now: rerun's queue would otherwise grow to the run
     except BaseException:
         rec.close()
         partial.unlink(missing_ok=True)

@@ -132,7 +132,11 @@ def read_spool(path: str | Path, keys: Sequence[str], batch_ticks: int | None = 
     and the byte offset of what is wrong."""
     path = Path(path)
     batch_ticks = BATCH_TICKS if batch_ticks is None else batch_ticks
-    with path.open("rb") as f:
+    try:
+        f = path.open("rb")
+    except OSError as exc:
+        raise TelemetrySpoolError(f"telemetry spool {path}: cannot read it ({exc})") from exc
+    with f:
         _read_header(f, path, tuple(keys))
         pending: list[tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]] = []
         rows = 0

@@ -184,3 +184,10 @@ def test_a_spool_that_cannot_be_created_says_where(tmp_path):
     with pytest.raises(TelemetrySpoolError, match="cannot create it") as info:
         TelemetrySpool(tmp_path / "missing" / "node1.spool", KEYS)
     assert str(tmp_path / "missing" / "node1.spool") in str(info.value)
+
+
+def test_a_missing_spool_is_refused_by_name(tmp_path):
+    rrd = tmp_path / "node1.rrd"
+    with pytest.raises(TelemetrySpoolError, match="cannot read it") as info:
+        record_node(rrd, "rid", 1, PERIOD_S, spool_path(rrd))
+    assert str(spool_path(rrd)) in str(info.value) and list(tmp_path.iterdir()) == []

@@ -156,6 +156,10 @@ def run(args: argparse.Namespace) -> int:
         trust=trust_key(args.trust),
     )
     telemetry = TelemetrySpool(spool_path(args.rrd), tuple(ENTITIES)) if args.rrd else None
+    if telemetry is not None and telemetry.kept is not None:
+        print(
+            f"node {args.id}: kept an earlier process's telemetry spool as {telemetry.kept}", file=sys.stderr
+        )
     node = Node(config, wire, hil, net, clock, store, telemetry)
     stopping = False
 

@@ -57,6 +57,9 @@ class TelemetrySpool:
 
     ``keys``: the row's numeric entries, each stored as float64; ``row[AGES_KEY]`` maps
     neighbour id → age [s]. Call :meth:`close` at exit: it writes the last, partial chunk.
+    A spool already at ``path`` (an earlier process's that died before its exit converted
+    it, as a restarted node finds it) is not overwritten: it is renamed ``NAME.spool.K``
+    and named in ``kept``.
     """
 
     def __init__(self, path: str | Path, keys: Sequence[str], chunk_ticks: int = CHUNK_TICKS) -> None:
@@ -67,6 +70,7 @@ class TelemetrySpool:
         self._ages: dict[int, np.ndarray] = {}
         self._n = 0
         self.ticks_written = 0
+        self.kept = set_aside(self.path)
         header = json.dumps({"format": FORMAT, "keys": list(self.keys), "chunk_ticks": chunk_ticks})
         try:
             self._file = self.path.open("wb")
@@ -113,6 +117,18 @@ class TelemetrySpool:
         if self._n:
             self._write_chunk()
         self._file.close()
+
+
+def set_aside(path: Path) -> Path | None:
+    """Rename the file at ``path`` to the first free ``path.K`` (K = 1, 2, …); None if none."""
+    if not path.exists():
+        return None
+    k = 1
+    while path.with_name(f"{path.name}.{k}").exists():
+        k += 1
+    kept = path.with_name(f"{path.name}.{k}")
+    path.rename(kept)
+    return kept
 
 
 @dataclass(frozen=True)

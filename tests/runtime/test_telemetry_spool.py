@@ -191,3 +191,17 @@ def test_a_missing_spool_is_refused_by_name(tmp_path):
     with pytest.raises(TelemetrySpoolError, match="cannot read it") as info:
         record_node(rrd, "rid", 1, PERIOD_S, spool_path(rrd))
     assert str(spool_path(rrd)) in str(info.value) and list(tmp_path.iterdir()) == []
+
+
+def test_a_restarted_node_keeps_the_spool_its_dead_predecessor_left(tmp_path):
+    path = tmp_path / "node1.spool"
+    first = _spool(path, 300)
+    assert first.kept is None
+    second = _spool(path, 10)
+    third = _spool(path, 20)
+    assert (second.kept, third.kept) == (tmp_path / "node1.spool.1", tmp_path / "node1.spool.2")
+    assert [sum(len(b.ticks) for b in read_spool(p, KEYS)) for p in (second.kept, third.kept, path)] == [
+        300,
+        10,
+        20,
+    ]

@@ -28,9 +28,9 @@ SLOPE_KIB_PER_S = {"hub": 16.0, "launcher": 32.0, "node": 16.0, "plant": 256.0}
 time, load 20–29): over 2 minutes hub +0.1 … +1.8, launcher +5.3 … +11.8 (its logger
 warming up: +0.2 over the hour), plant +60 … +63 (+112 at load 3); the plant at most its
 trace's 160 KiB/s. A dict per tick (the old trace, ≈ 2.9 KiB a tick) would be ≈ 2 900 KiB/s.
-Nodes, their telemetry spooled to disk (load 3–9, two runs): −0.0 … +0.1 KiB/s (before
+Nodes, their telemetry spooled to disk (load 3–9, three runs): −0.0 … +0.1 KiB/s (before
 the spool +118.8 idle); their bound is the hub's, a flat process's noise with margin. At
-load 3–9 the plant measured +325 and +352 (docs/security.md, "Soak": its columns' doubling
+load 3–9 the plant measured +325 … +411 (docs/security.md, "Soak": its columns' doubling
 at tick 65 536 lands inside the window when it keeps real time)."""
 STEP_S = 30.0
 """Load steps every 30 s: the metrics simulate the plant once per step after the run, so

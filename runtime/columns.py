@@ -19,11 +19,24 @@ class Column:
         self.dtype = np.dtype(dtype)
         self._rows: np.ndarray | None = None
         self._n = 0
+        self._first_rows = FIRST_ROWS
+
+    def reserve(self, rows: int) -> None:
+        """Room for ``rows`` rows before the first append (a run that knows its length):
+        the array is allocated once, and its pages are touched only as rows are written, so
+        the resident memory grows by the rows' bytes and never in a doubling step."""
+        if self._rows is None:
+            self._first_rows = max(FIRST_ROWS, rows)
+
+    @property
+    def capacity(self) -> int:
+        """Rows the allocated array holds (0 before the first append)."""
+        return 0 if self._rows is None else len(self._rows)
 
     def append(self, row) -> None:
         values = np.asarray(row, dtype=self.dtype)
         if self._rows is None:
-            self._rows = np.empty((FIRST_ROWS, *values.shape), dtype=self.dtype)
+            self._rows = np.empty((self._first_rows, *values.shape), dtype=self.dtype)
         elif self._n == len(self._rows):
             self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
         self._rows[self._n] = values

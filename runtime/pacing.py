@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dcmg.runtime.columns import Column
+
 if TYPE_CHECKING:
     from dcmg.runtime.plant_process import PlantProcess
 
@@ -47,13 +49,14 @@ class CommandAccount:
     """Second and later commands of a node for one tick (ignored)."""
     stale: int
     """Commands for a tick older than the previous one, or for a future one (ignored)."""
-    latency_s: tuple[float, ...]
+    latency_s: np.ndarray
+    """Every arrived command's latency, in arrival order [s]."""
 
     def latency_percentiles_s(self) -> dict[str, float]:
         """p50, p99 and max of the command latency [s]; NaN without commands."""
-        if not self.latency_s:
-            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
         a = np.asarray(self.latency_s)
+        if not a.size:
+            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
         return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
@@ -65,7 +68,10 @@ class CommandLatch:
     (None: hold) and moves on.
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, ticks: int = 0) -> None:
+        """``n`` DGs; ``ticks``: the run's length, to reserve the latency column for it (8 bytes
+        a command, allocated once: a list of floats took 32 and grew the plant's memory by
+        125 KiB/s at 1 kHz with 4 DGs, measured by the soak)."""
         self.n = n
         self.tick = -1
         self._sent_s = self._prev_sent_s = 0.0
@@ -74,7 +80,8 @@ class CommandLatch:
         self._prev_missing = [False] * n
         """DG indices whose command of the previous tick had not arrived when it closed."""
         self.counts = {"on_time": 0, "late": 0, "missed": 0, "duplicate": 0, "stale": 0}
-        self.latency_s: list[float] = []
+        self.latency_s = Column()
+        self.latency_s.reserve(n * ticks)
 
     def open(self, tick: int, sent_s: float) -> None:
         """Start tick ``tick``'s window; its measurements went out at ``sent_s`` [s, wall]."""
@@ -129,7 +136,7 @@ class CommandLatch:
             missed=c["missed"] + sum(self._prev_missing),
             duplicate=c["duplicate"],
             stale=c["stale"],
-            latency_s=tuple(self.latency_s),
+            latency_s=np.asarray(self.latency_s),
         )
 
 
@@ -165,7 +172,7 @@ class Pacer:
 def run_lockstep(plant: PlantProcess, ticks: int) -> CommandLatch:
     """Every tick waits for every command of that tick (up to the lockstep timeout) from
     every node still present (:mod:`dcmg.runtime.presence`: a dead node costs one timeout)."""
-    latch = CommandLatch(len(plant.ids))
+    latch = CommandLatch(len(plant.ids), ticks)
     for k in range(ticks):
         latch.open(k, plant.send_tick(k))
         end = time.monotonic() + plant.config.lockstep_timeout_s
@@ -179,7 +186,7 @@ def run_lockstep(plant: PlantProcess, ticks: int) -> CommandLatch:
 def run_realtime(plant: PlantProcess, ticks: int) -> tuple[CommandLatch, int]:
     """Ticks on the wall clock; returns the latch and the number of slots skipped."""
     cfg = plant.config
-    latch = CommandLatch(len(plant.ids))
+    latch = CommandLatch(len(plant.ids), ticks)
     pacer = Pacer(cfg.control_period_s / cfg.time_scale, cfg.spin_s)
     skipped = 0
     for k in range(ticks):

@@ -76,6 +76,12 @@ class PlantRecord:
     """Frames not used, by reason: bad_mac, replayed, unpaired (authentication), wire
     (DLC, range, unknown id)."""
 
+    def reserve(self, ticks: int) -> None:
+        """Room for a run of ``ticks`` ticks in every per-tick column (no doubling step in
+        the resident memory during the run: the soak measures its slope)."""
+        for column in (self.V_V, self.I_t_A, self.I_line_A, self.command_V, self.applied_V, self.saturated):
+            column.reserve(ticks)
+
     def arrays(self) -> dict[str, np.ndarray]:
         return {
             "V_V": np.array(self.V_V),
@@ -201,6 +207,7 @@ class PlantProcess:
     def run(self, duration_s: float | None = None) -> PlantRecord:
         cfg = self.config
         ticks = round((duration_s or self.scenario.duration_s) / cfg.control_period_s)
+        self.record.reserve(ticks)
         t0 = time.monotonic()
         if cfg.mode == "lockstep":
             latch = pacing.run_lockstep(self, ticks)

@@ -36,3 +36,17 @@ def test_a_cut_keeps_the_first_rows_and_appends_after_them():
     ]
     with pytest.raises(TypeError, match="del column"):
         del column[1]
+
+
+def test_a_reserved_column_is_allocated_once_for_the_run_and_still_grows_beyond_it():
+    ticks = 5 * FIRST_ROWS + 3  # a run's length, as the plant knows it at the start
+    column = Column()
+    column.reserve(ticks)
+    capacities = set()
+    for k in range(ticks):
+        column.append([k, -k])
+        capacities.add(column.capacity)
+    assert capacities == {ticks}  # one allocation: no doubling step in the resident memory
+    column.append([0, 0])
+    assert column.capacity == 2 * ticks and len(column) == ticks + 1
+    assert np.asarray(column)[ticks - 1].tolist() == [ticks - 1, -(ticks - 1)]

@@ -20,9 +20,10 @@ from dcmg.runtime.soak import soak, steady_scenario
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="samples /proc")
 
-PLANT_TRACE_B_PER_TICK = 164
+PLANT_TRACE_B_PER_TICK = 164 + 4 * 8
 """What the plant must keep per tick for its trace and recording: 20 float64 (V, I, line
-currents, command, applied for 4 DGs and 4 lines) and 4 saturation flags; 160 KiB/s at 1 kHz."""
+currents, command, applied for 4 DGs and 4 lines), 4 saturation flags and 4 command
+latencies (float64); 191 KiB/s at 1 kHz."""
 SLOPE_KIB_PER_S = {"hub": 16.0, "launcher": 32.0, "node": 16.0, "plant": 256.0}
 """RSS slope allowed per role [KiB/s]. Measured (2026-12, this 2-core machine, 1 kHz real
 time, load 20–29): over 2 minutes hub +0.1 … +1.8, launcher +5.3 … +11.8 (its logger
@@ -31,7 +32,8 @@ trace's 160 KiB/s. A dict per tick (the old trace, ≈ 2.9 KiB a tick) would be 
 Nodes, their telemetry spooled to disk (load 3–9, three runs): −0.0 … +0.1 KiB/s (before
 the spool +118.8 idle); their bound is the hub's, a flat process's noise with margin. At
 load 3–9 the plant measured +325 … +411 (docs/security.md, "Soak": its columns' doubling
-at tick 65 536 lands inside the window when it keeps real time)."""
+at tick 65 536 lands inside the window when it keeps real time); with its columns reserved
+for the run and the latencies as float64 (196 B a tick, 191 KiB/s): +228.5 at load 4."""
 STEP_S = 30.0
 """Load steps every 30 s: the metrics simulate the plant once per step after the run, so
 fewer steps keep the test's post-processing short; the processes' work per tick is the same."""

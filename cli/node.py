@@ -141,6 +141,19 @@ def write_report(path: str, node: Node) -> None:
     write_atomic(path, (json.dumps(node.report(), indent=2) + "\n").encode("utf-8"))
 
 
+def _serve(node: Node, stopped) -> can.CanError | None:
+    """Serve until ``stopped()``, then stop the node; returns the error when the bus went away
+    instead (a hub stopped first, an adapter unplugged): nothing can be sent then, so the
+    node is not stopped on the bus, only its report and recording are written."""
+    try:
+        while not stopped():
+            node.serve()
+        node.stop()
+    except can.CanError as exc:
+        return exc
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     wire = Wire()
     if not 1 <= args.id <= wire.max_nodes():
@@ -171,9 +184,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         node.boot()
         print(f"node {args.id}: {node.state.name} {node.gain_refusal} {node.boot_note}".rstrip(), flush=True)
-        while not stopping:
-            node.serve()
-        node.stop()
+        lost_bus = _serve(node, lambda: stopping)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -194,4 +205,10 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
+    if lost_bus is not None:
+        print(
+            f"node {args.id}: stopped: the CAN bus was lost ({lost_bus}); report and recording written",
+            file=sys.stderr,
+        )
+        return 1
     return 0

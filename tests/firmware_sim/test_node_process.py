@@ -88,3 +88,28 @@ def test_a_node_refuses_to_run_unauthenticated_unless_told(tmp_path):
         "error: node 1: expected an installation secret (--secret-file or $DCMG_SECRET_FILE), found none; "
         "pass --insecure to run without frame authentication"
     ), proc.stderr
+
+
+def test_a_node_whose_bus_goes_away_stops_with_a_message_and_its_report(tmp_path, hub, secret_file):
+    """The hub stopped under a running node (compose stopping it first, an adapter pulled):
+    exit 1 naming the lost bus, the report written, no traceback."""
+    gains = tmp_path / "node1.json"
+    gains.write_bytes(encode(make_gains()))
+    report = tmp_path / "node1.report.json"
+    node = ["node", "--id", "1", "--gains", str(gains), "--interface", "dcmg-loopback"]
+    node += ["--secret-file", str(secret_file), "--report", str(report), "--channel", hub.channel]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dcmg", *node], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("node 1: READY"), line
+        hub.stop()
+        _out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, err
+    assert "node 1: stopped: the CAN bus was lost" in err and "Traceback" not in err
+    assert report.exists()

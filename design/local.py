@@ -28,6 +28,13 @@ Certificate. With K and K_aw fixed the storage xᵀPx, the per-channel IF-OFP in
 *regional* sector φ(φ + θ ũ) ≤ 0, which holds while |(1 − θ) ũ| ≤ headroom of the VSC
 command; θ = 1 is the global sector, for which no positive output index exists with
 integral action (docs/theory.md §4.3), so the certificate is regional, like the CPL's.
+
+Numerics (docs/theory.md §4.3). The saturated LMI is solved for its largest slack t
+(LMI ≼ −t·I at both vertices) with ρ_V held at its floor, and a K_aw is accepted when
+t ≥ ε and the assembled matrix passes the eigenvalue check at ε/2: the decision rests on
+an optimum value Clarabel reaches to 1e-8, not on whether an "inaccurate" point of a
+degenerate problem happens to pass. The LMI is scaled so that its rows are of one size at
+every control period: time by ω_i, the dead-zone by the size of the gain row.
 """
 
 from __future__ import annotations
@@ -45,6 +52,20 @@ from dcmg.physics.blocks import FloatArray, Layout, Network, assemble
 
 #: Solver statuses that may be used (always followed by the independent check).
 ACCEPTED = ("optimal", "optimal_inaccurate")
+
+NU_G = -10.0
+"""Fixed input-feedforward index of the consensus port u_G [pu/V] (a large shortage). The
+default design has no consensus channel (docs/theory.md §4.4); left free, ν_G and ρ_G only
+add negative terms on their own rows, so a slack-maximising solve drives them to whatever
+bound they are given, along a flat face of optima that differs from machine to machine."""
+RHO_G = -1e3
+"""Fixed output-feedback index of the consensus output y_s [V/pu] (the bound it had)."""
+P_BOUNDS = (1e-6, 1e4)
+"""Bounds on the eigenvalues of the scaled storage matrix (a normalisation, not active at
+the optimum when the time scale follows ω_i: measured λ(P) ≈ 1e-3 … 1e-2)."""
+SLACK_CAP = 1.0
+"""Upper bound on the slack t (scaled units): keeps the slack problem bounded whatever the
+data; the fixed line-port shortage caps it far below anyway (t ≤ 100 |ν_V| / ω_b)."""
 
 #: Shares of ``rho_keep`` tried in turn: a stiff DG may hold half its best ρ_V only without
 #: saturation (on the generated 32-DG grid a quarter of it certifies).
@@ -97,10 +118,13 @@ class LocalOptions:
     """Fixed input-feedforward index of the line port (a tiny shortage) [Ω]."""
     rho_keep: float = 0.5
     """Share of the best output index ρ_V kept when the anti-windup gain is enlarged."""
-    time_scale_per_s: float = 100.0
-    """ω_b used to scale the LMI (does not change the problem)."""
-    margin: float = 1e-6
-    """Strictness margin of the LMIs on the state and dead-zone rows (scaled units)."""
+    time_scale_per_s: float | None = None
+    """ω_b used to scale the LMI [rad/s] (does not change the problem, only its conditioning);
+    None: the integral pole ω_i, which balances the integrator row against the others at
+    every control period (docs/theory.md §4.3)."""
+    margin: float = 1e-5
+    """Strictness ε of the LMIs (scaled units): the saturated LMI is accepted only with a
+    certified slack t ≥ ε, and re-checked with ε/2 (:func:`local_lmi_violation`)."""
     solver: str = "CLARABEL"
     """cvxpy solver name; every result is re-checked numerically whatever the solver."""
 
@@ -153,10 +177,15 @@ def output_matrix(dg: DGPlant) -> FloatArray:
     return np.vstack([LAYOUT.picker(LAYOUT.V), LAYOUT.picker(LAYOUT.I_t) / dg.rated_current_A])
 
 
+def time_scale_per_s(options: LocalOptions) -> float:
+    """ω_b of the scaled LMI [rad/s]: the option, else the integral pole ω_i."""
+    return options.integral_pole_per_s if options.time_scale_per_s is None else options.time_scale_per_s
+
+
 def _time_scaling(options: LocalOptions) -> FloatArray:
     """T: scaled state = T x, the integrator scaled by ω_b (see :func:`_lmi`)."""
     t = np.ones(LAYOUT.size)
-    t[LAYOUT.v] = options.time_scale_per_s
+    t[LAYOUT.v] = time_scale_per_s(options)
     return np.diag(t)
 
 
@@ -208,10 +237,11 @@ def _lmi(
 ):
     """The local dissipativity LMI (scaled), built with ``lib`` = cvxpy or numpy.
 
-    Rows: scaled state (3), ports ι and u_G (2, scaled by ``PORT_SCALE``), dead-zone (1).
-    The quadratic form is  Ṡ − s(u, y) + 2τ·(−φ (φ + θ ũ))  in scaled time.
+    Rows: scaled state (3), ports ι and u_G (2, scaled by ``PORT_SCALE``), dead-zone (1),
+    the dead-zone in units of s_φ = :func:`dead_zone_scale` (φ = s_φ φ̂). The quadratic form is
+    Ṡ − s(u, y) + 2τ·(−φ (φ + θ ũ))  in scaled time; ``tau`` is τ̂ = s_φ² τ.
     """
-    w = options.time_scale_per_s
+    w = time_scale_per_s(options)
     T = _time_scaling(options)
     Ti = np.linalg.inv(T)
     D = np.diag(PORT_SCALE)
@@ -228,12 +258,22 @@ def _lmi(
     xx = P @ A_s + A_s.T @ P + Cy_s.T @ diag(rho) @ Cy_s / w
     xu = P @ Bu_s - 0.5 * Cy_s.T @ D / w
     uu = D @ diag(nu) @ D / w
-    xphi = P @ Baw0_s - K_aw * (P @ e_v) - tau * theta * K_s.T  # K_aw may be a cvxpy Parameter
+    s_phi = dead_zone_scale(K, options)
+    xphi = s_phi * (P @ Baw0_s - K_aw * (P @ e_v)) - tau * theta * K_s.T / s_phi  # K_aw: maybe a Parameter
+    uphi = -tau * theta * eG / s_phi
     phiphi = -2 * tau * np.ones((1, 1))
     if lib is cp:
         phiphi = cp.reshape(-2 * tau, (1, 1), order="C")
-        return cp.bmat([[xx, xu, xphi], [xu.T, uu, -tau * theta * eG], [xphi.T, -tau * theta * eG.T, phiphi]])
-    return np.block([[xx, xu, xphi], [xu.T, uu, -tau * theta * eG], [xphi.T, -tau * theta * eG.T, phiphi]])
+        return cp.bmat([[xx, xu, xphi], [xu.T, uu, uphi], [xphi.T, uphi.T, phiphi]])
+    return np.block([[xx, xu, xphi], [xu.T, uu, uphi], [xphi.T, uphi.T, phiphi]])
+
+
+def dead_zone_scale(K: FloatArray, options: LocalOptions) -> float:
+    """s_φ = ‖K T⁻¹‖ [V per unit of scaled state]: the dead-zone row of the LMI in units of the
+    command's own size. Unscaled, that row is τθK while its diagonal is −2τ; with the gains of a
+    fast loop (|k_I| ≈ 6.6e5 V/(V·s) at 0.05 ms) τ must shrink to ~1e-7 and with it the whole
+    row (docs/theory.md §4.3). A congruence: the certified set does not change."""
+    return float(np.linalg.norm(K @ np.linalg.inv(_time_scaling(options))))
 
 
 def _certify(
@@ -243,35 +283,40 @@ def _certify(
     options: LocalOptions,
     rho_V_min: float | cp.Parameter | None,
     saturation: bool = True,
-    margins: cp.Parameter | None = None,
+    slack: cp.Variable | None = None,
 ):
-    """Constraints of the local LMI for fixed gains, and its variables (P scaled).
-    ``margins``: a Parameter standing for :func:`_margins` (saturated LMI only)."""
+    """Constraints of the local LMI for fixed gains, and its variables (P scaled, ρ_V, τ).
+
+    ``slack``: a variable t with LMI ≼ −t·I at both vertices (the saturated search);
+    None: LMI ≼ −diag(:func:`_margins`)."""
     P = cp.Variable((3, 3), symmetric=True, name="P")
-    nu_G = cp.Variable(name="nu_G")
-    rho = cp.Variable(2, name="rho")
+    rho_V = cp.Variable(name="rho_V")
     tau = cp.Variable(name="tau")
-    cons = [P >> 1e-4 * np.eye(3), P << 1e4 * np.eye(3), tau >= 0, tau <= 1e4, nu_G <= -1e-6, nu_G >= -1e3]
-    cons += [rho >= -1e3, rho <= 1e3]
+    lo, hi = P_BOUNDS
+    cons = [P >> lo * np.eye(3), P << hi * np.eye(3), tau >= 0, tau <= 1e4, rho_V >= -1e3, rho_V <= 1e3]
     if rho_V_min is not None:
-        cons.append(rho[0] >= rho_V_min)
-    nu = cp.hstack([options.nu_V_ohm, nu_G])
+        cons.append(rho_V >= rho_V_min)
+    if slack is not None:
+        cons.append(slack <= SLACK_CAP)
+    nu = np.array([options.nu_V_ohm, NU_G])
+    rho = cp.hstack([rho_V, RHO_G])
     for gamma in (dg.cpl.low_S, dg.cpl.high_S):
         lmi = _lmi(
             dg, K, K_aw if saturation else 0.0, gamma, options, P, nu, rho, tau if saturation else 0.0, cp
         )
         if not saturation:
             lmi = lmi[:5, :5]
-        strict = -np.diag(_margins(options, lmi.shape[0])) if margins is None else -cp.diag(margins)
+        size = lmi.shape[0]
+        strict = -np.diag(_margins(options, size)) if slack is None else -slack * np.eye(size)
         cons.append((lmi + lmi.T) / 2 << strict)
-    return cons, P, nu_G, rho, tau
+    return cons, P, rho_V, tau
 
 
 def _margins(options: LocalOptions, size: int) -> FloatArray:
     """Strictness margins per row: ε on the state and dead-zone rows, a tenth of the fixed
     line-port shortage on the port rows (strictness must not fight the shortage itself)."""
     eps = options.margin
-    port = 0.1 * abs(options.nu_V_ohm) * PORT_SCALE[0] ** 2 / options.time_scale_per_s
+    port = 0.1 * abs(options.nu_V_ohm) * PORT_SCALE[0] ** 2 / time_scale_per_s(options)
     m = np.full(size, eps)
     m[3:5] = min(eps, port)
     return m
@@ -284,7 +329,8 @@ def local_lmi_matrix(dg: DGPlant, design: LocalDesign, gamma_S: float, options: 
     """
     Ti = np.linalg.inv(_time_scaling(options))
     P_s = Ti.T @ design.P @ Ti
-    return _lmi(dg, design.K, design.K_aw, gamma_S, options, P_s, design.nu, design.rho, design.tau, np)
+    tau_s = design.tau * dead_zone_scale(design.K, options) ** 2
+    return _lmi(dg, design.K, design.K_aw, gamma_S, options, P_s, design.nu, design.rho, tau_s, np)
 
 
 def local_lmi_violation(dg: DGPlant, design: LocalDesign, options: LocalOptions) -> float:
@@ -302,11 +348,12 @@ def _solve(cons, objective, solver: str = "CLARABEL") -> tuple[str, float]:
 
 
 def _solve_problem(problem: cp.Problem, solver: str = "CLARABEL") -> tuple[str, float]:
-    """Solve; returns the status and the solver's own time [s]. Clarabel is retried with ten
-    times its default static regularisation when it stops on a numerical error (measured on
-    stiff DGs whose u_G output index sits near its bound)."""
-    tight = {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10}
-    attempts = (tight, {**tight, "static_regularization_constant": 1e-7}) if solver == "CLARABEL" else ({},)
+    """Solve at the solver's default tolerances (Clarabel: 1e-8); returns the status and the
+    solver's own time [s]. Clarabel is retried with ten times its default static
+    regularisation when it stops on a numerical error. Tolerances of 1e-10, used before,
+    are below what Clarabel reaches on these problems and made it stop "inaccurate"
+    (docs/theory.md §4.3); the decisions need far less (slack ≥ ε = 1e-5)."""
+    attempts = ({}, {"static_regularization_constant": 1e-7}) if solver == "CLARABEL" else ({},)
     for settings in attempts:
         try:
             with warnings.catch_warnings():  # "may be inaccurate": every result is re-checked
@@ -322,8 +369,9 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
     """Place the gains, choose the anti-windup gain and certify the DG's dissipativity.
 
     The anti-windup gain starts from back-calculation (:func:`default_anti_windup`) and is
-    halved until the certified ρ_V keeps ``rho_keep`` of its value without saturation (then
-    the shares of :data:`RHO_KEEP_LADDER` of it).
+    halved until the saturated LMI, with ρ_V kept at ``rho_keep`` of its best value without
+    saturation (then the shares of :data:`RHO_KEEP_LADDER` of it), has a certified slack
+    t ≥ ε (``options.margin``).
 
     Raises
     ------
@@ -336,15 +384,15 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
     elapsed = 0.0
 
     # Best ρ_V of the unsaturated loop: the reference for the anti-windup trade-off.
-    cons, _, _, rho, _ = _certify(dg, K, 0.0, options, None, saturation=False)
-    status, dt = _solve(cons, cp.Maximize(rho[0]), options.solver)
+    cons, _, rho_V, _ = _certify(dg, K, 0.0, options, None, saturation=False)
+    status, dt = _solve(cons, cp.Maximize(rho_V), options.solver)
     elapsed += dt
-    if status not in ACCEPTED or rho.value is None or rho.value[0] <= 0:
+    if status not in ACCEPTED or rho_V.value is None or rho_V.value <= 0:
         raise InfeasibleDesign(
             f"{dg.name}: no positive output index ρ_V even without saturation (status {status!r}); "
             f"the load conductance {dg.Y_load_S:.4g} S minus the CPL's {dg.cpl.high_S:.4g} S is too small"
         )
-    best_rho = float(rho.value[0])
+    best_rho = float(rho_V.value)
     status = "not solved"
     lmis = _AntiWindupLmis(dg, K, options)
     for share in RHO_KEEP_LADDER:
@@ -354,9 +402,10 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
         if design is not None:
             return dataclasses.replace(design, solve_time_s=elapsed)
     raise InfeasibleDesign(
-        f"{dg.name}: no anti-windup gain down to {default_anti_windup(K, options) * 0.5**AW_HALVINGS:.3g} keeps ρ_V ≥ "
-        f"{rho_target:.4g} S under the regional dead-zone sector θ = {options.saturation_theta:g} "
-        f"(last status {status!r})"
+        f"{dg.name}: no anti-windup gain from {default_anti_windup(K, options) * 2.0**AW_DOUBLINGS:.3g} down to "
+        f"{default_anti_windup(K, options) * 0.5**AW_HALVINGS:.3g} keeps ρ_V ≥ {rho_target:.4g} S with a "
+        f"certified slack ≥ {options.margin:g} under the regional dead-zone sector "
+        f"θ = {options.saturation_theta:g} (last status {status!r}, best slack {lmis.best_slack:.3g})"
     )
 
 
@@ -366,8 +415,8 @@ def _anti_windup_search(
     poles: FloatArray,
 ) -> tuple[LocalDesign | None, str, float]:
     """The first K_aw = K_aw,0 / 2^k (k = 0, 1, … 11, then −1 … −4; K_aw,0 from back-calculation) whose
-    certified ρ_V reaches ``rho_target`` [S]; returns the checked design (or None), the last
-    solver status and the solver time [s].
+    saturated LMI with ρ_V ≥ ``rho_target`` [S] has a certified slack ≥ ε; returns the checked
+    design (or None), the last solver status and the solver time [s].
 
     The halvings are stepped through one at a time because the certified set in k is not
     always an interval (docs/theory.md §6.0)."""
@@ -382,53 +431,59 @@ def _anti_windup_search(
 
 
 class _AntiWindupLmis:
-    """The saturated local LMI of one DG with K_aw, the ρ_V floor and the strictness margins
-    as cvxpy Parameters, compiled once per DG: canonicalisation costs many times a solve,
-    and the anti-windup search solves it 5–10 times per DG (docs/theory.md §6.0)."""
+    """The saturated local LMI of one DG with K_aw and the ρ_V floor as cvxpy Parameters,
+    compiled once per DG (canonicalisation costs many times a solve, and the anti-windup
+    search may solve it up to 16 times per DG, docs/theory.md §6.0). The objective is the
+    largest slack t with LMI ≼ −t·I at both CPL vertices: a well-posed problem whose
+    optimum is unique and strictly inside the certified set (docs/theory.md §4.3)."""
 
     def __init__(self, dg: DGPlant, K: FloatArray, options: LocalOptions) -> None:
         self.dg, self.K, self.options = dg, K, options
         self.K_aw = cp.Parameter(nonneg=True, name="K_aw")
         self.rho_min = cp.Parameter(name="rho_V_min")
-        self.margins = cp.Parameter(6, nonneg=True, name="margins")
-        cons, P, nu_G, rho, tau = _certify(dg, K, self.K_aw, options, self.rho_min, margins=self.margins)
-        self.built = (cp.Problem(cp.Maximize(rho[1] + nu_G), cons), P, nu_G, rho, tau)
+        self.slack = cp.Variable(name="slack")
+        cons, self.P, self.rho_V, self.tau = _certify(
+            dg, K, self.K_aw, options, self.rho_min, slack=self.slack
+        )
+        self.problem = cp.Problem(cp.Maximize(self.slack), cons)
+        self.best_slack = -np.inf
+        """Largest slack found so far over the K_aw tried (for the error message)."""
 
-    def problem(self, strictness: float):
-        opts = dataclasses.replace(self.options, margin=self.options.margin * strictness)
-        self.margins.value = _margins(opts, 6)
-        return self.built
+    def solve(self, K_aw: float, rho_target: float) -> tuple[str, float, float]:
+        """(status, slack t* or −inf, solver time [s]) at this K_aw and ρ_V floor [S]."""
+        self.K_aw.value, self.rho_min.value = K_aw, rho_target
+        status, dt = _solve_problem(self.problem, self.options.solver)
+        if status not in ACCEPTED or self.slack.value is None or self.P.value is None:
+            return status, -np.inf, dt
+        slack = float(self.slack.value)
+        self.best_slack = max(self.best_slack, slack)
+        return status, slack, dt
 
 
 def _certify_anti_windup(
     lmis: _AntiWindupLmis, K_aw: float, rho_target: float, poles: FloatArray
 ) -> tuple[LocalDesign | None, str, float]:
-    """The certified design with this K_aw and ρ_V ≥ ``rho_target`` (strictness ×1, ×10,
-    ×100 when the solver's point misses the numerical check), or None."""
-    dg, K, options = lmis.dg, lmis.K, lmis.options
-    lmis.K_aw.value, lmis.rho_min.value = K_aw, rho_target
-    status, elapsed = "not solved", 0.0
-    for strictness in (1.0, 10.0, 100.0):
-        problem, P, nu_G, rho, tau = lmis.problem(strictness)
-        status, dt = _solve_problem(problem, options.solver)
-        elapsed += dt
-        if status not in ACCEPTED or P.value is None:
-            break  # more strictness will not help
-        T = _time_scaling(options)
-        design = LocalDesign(
-            name=dg.name,
-            K=K,
-            K_aw=K_aw,
-            P=T.T @ P.value @ T,
-            nu=np.array([options.nu_V_ohm, float(nu_G.value)]),
-            rho=np.asarray(rho.value, dtype=float),
-            tau=float(tau.value),
-            theta=options.saturation_theta,
-            command_region_V=dg.headroom_V / (1.0 - options.saturation_theta),
-            poles_per_s=poles,
-            solve_time_s=elapsed,
-        )
-        # Accept only what the numerical check confirms strictly (half the margin).
-        if local_lmi_violation(dg, design, options) < 0:
-            return design, status, elapsed
+    """The certified design with this K_aw and ρ_V ≥ ``rho_target``, or None: accepted when
+    the certified slack is at least ε and the numerical check (ε/2) confirms the point."""
+    dg, options = lmis.dg, lmis.options
+    status, slack, elapsed = lmis.solve(K_aw, rho_target)
+    if slack < options.margin:
+        return None, status, elapsed
+    T = _time_scaling(options)
+    design = LocalDesign(
+        name=dg.name,
+        K=lmis.K,
+        K_aw=K_aw,
+        P=T.T @ lmis.P.value @ T,
+        nu=np.array([options.nu_V_ohm, NU_G]),
+        rho=np.array([float(lmis.rho_V.value), RHO_G]),
+        tau=float(lmis.tau.value) / dead_zone_scale(lmis.K, options) ** 2,
+        theta=options.saturation_theta,
+        command_region_V=dg.headroom_V / (1.0 - options.saturation_theta),
+        poles_per_s=poles,
+        solve_time_s=elapsed,
+    )
+    # Never accept what the independent check refuses.
+    if local_lmi_violation(dg, design, options) < 0:
+        return design, status, elapsed
     return None, status, elapsed

@@ -126,3 +126,63 @@ def test_network_lmi_solves_beyond_forty_dgs():
     glob = result.global_design
     assert glob.p.sum() + glob.p_bar.sum() > 1e3  # the old normalisation could not hold it
     assert np.linalg.eigvalsh(global_lmi_matrix(result.network, result.global_options, glob)).min() > 0
+
+
+def _search_log(result):
+    """(DG, K_aw, status, slack) of every saturated local solve when the DGs are designed again."""
+    import dcmg.design.local as local
+
+    log = []
+    solve = local._AntiWindupLmis.solve
+
+    def spy(self, K_aw, rho_target):
+        out = solve(self, K_aw, rho_target)
+        log.append((self.dg.name, K_aw, out[0], out[1]))
+        return out
+
+    local._AntiWindupLmis.solve = spy
+    try:
+        again = [local.design_local(p, result.local_options) for p in result.plants]
+    finally:
+        local._AntiWindupLmis.solve = solve
+    return again, log
+
+
+def test_local_solves_are_optimal_and_decided_far_from_the_threshold(default_design):
+    """Issue #16: every saturated local solve of the built-in grid was 'optimal_inaccurate' and
+    K_aw was decided by eigenvalue checks at the 1e-6 level, so another CPU picked other gains.
+    Now each solve must be 'optimal', no slack may lie near the acceptance threshold ε, and the
+    same gains come out again."""
+    from dcmg.design.local import local_lmi_matrix, local_lmi_violation
+
+    result = default_design
+    again, log = _search_log(result)
+    eps = result.local_options.margin
+    assert log and all(status == "optimal" for _, _, status, _ in log), log
+    assert all(abs(slack - eps) > 0.5 * eps for *_, slack in log), log
+    for plant, d, d2 in zip(result.plants, result.local, again, strict=True):
+        assert d2.K_aw == d.K_aw and np.array_equal(d2.K, d.K)
+        violation = local_lmi_violation(plant, d, result.local_options)
+        norm = max(
+            np.linalg.norm(local_lmi_matrix(plant, d, g, result.local_options), 2)
+            for g in (plant.cpl.low_S, plant.cpl.high_S)
+        )
+        assert -violation / norm >= 1e-4, (plant.name, violation, norm)
+
+
+def test_the_dead_zone_scaling_is_a_congruence(default_design):
+    """Scaling the dead-zone row (and τ with it) must not change what is certified: the LMI
+    assembled with s_φ = 1 has the same inertia at the design's point."""
+    from unittest import mock
+
+    import dcmg.design.local as local
+
+    result = default_design
+    for plant, d in zip(result.plants, result.local, strict=True):
+        M = local.local_lmi_matrix(plant, d, plant.cpl.high_S, result.local_options)
+        with mock.patch.object(local, "dead_zone_scale", return_value=1.0):
+            M1 = local.local_lmi_matrix(plant, d, plant.cpl.high_S, result.local_options)
+        s = local.dead_zone_scale(d.K, result.local_options)
+        assert s > 1.0
+        S = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, s])
+        np.testing.assert_allclose(S @ M1 @ S, M, rtol=1e-12, atol=1e-15)

@@ -98,26 +98,44 @@ def test_builtin_grid_certifies_at_the_usual_control_periods(period_s) -> None:
     assert cert.passed, cert.failures()
 
 
+@pytest.fixture(scope="module")
+def designs_by_period():
+    """run_design of the built-in grid at a control period [s], computed once per module."""
+    cache: dict[float, object] = {}
+
+    def design(period_s: float):
+        if period_s not in cache:
+            cache[period_s] = run_design(with_design(builtin_grid(), control_period_s=period_s))
+        return cache[period_s]
+
+    return design
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "period_s",
-    [
-        0.05e-3,
-        0.1e-3,
-        0.2e-3,
-        pytest.param(
-            2e-3,
-            marks=pytest.mark.xfail(
-                strict=True, reason="measured: DG1 has no anti-windup gain at θ = 0.3 (ω_n = 125 rad/s)"
-            ),
-        ),
-    ],
-)
-def test_builtin_grid_certifies_at_fast_and_slow_control_periods(period_s) -> None:
+@pytest.mark.parametrize("period_s", [0.05e-3, 0.1e-3, 0.2e-3, 2e-3])
+def test_builtin_grid_certifies_at_fast_and_slow_control_periods(period_s, designs_by_period) -> None:
+    """Issue #16: 0.05 … 2 ms. The local LMIs certify at the configured dead-zone sector at
+    every period (they fell to θ = 0.3 at 0.05–0.2 ms and failed at 2 ms on solver noise,
+    docs/theory.md §4.3.1), and the independent certificate passes."""
     from dcmg.design.certificate import certify
 
-    result = run_design(with_design(builtin_grid(), control_period_s=period_s))
+    result = designs_by_period(period_s)
     cert = certify(result, samples=5_000)
     assert cert.passed, cert.failures()
     assert result.secondary is not None
+    assert result.local_options.saturation_theta == 0.75
+    if period_s < 2e-3:
+        assert not result.warnings, result.warnings
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured at 2 ms: the sampled loop at 1.25 T_s is unstable at the heavy end of the load envelope "
+    "for every bandwidth candidate of design/envelope.py (spectral radius 1.005 … 1.11), so the voltage loops "
+    "are placed for T_s alone; and no layer gains keep the sampled loop stable over the full envelope (best "
+    "worst-case decay +21 1/s), so the layer backs off to a smaller envelope",
+)
+def test_builtin_grid_at_2ms_needs_no_back_off(designs_by_period) -> None:
+    result = designs_by_period(2e-3)
     assert not result.warnings, result.warnings

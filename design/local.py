@@ -29,7 +29,7 @@ Certificate. With K and K_aw fixed the storage xᵀPx, the per-channel IF-OFP in
 command; θ = 1 is the global sector, for which no positive output index exists with
 integral action (docs/theory.md §4.3), so the certificate is regional, like the CPL's.
 
-Numerics (docs/theory.md §4.3). The saturated LMI is solved for its largest slack t
+Numerics (docs/theory.md §4.3.1). The saturated LMI is solved for its largest slack t
 (LMI ≼ −t·I at both vertices) with ρ_V held at its floor, and a K_aw is accepted when
 t ≥ ε and the assembled matrix passes the eigenvalue check at ε/2: the decision rests on
 an optimum value Clarabel reaches to 1e-8, not on whether an "inaccurate" point of a
@@ -61,8 +61,8 @@ bound they are given, along a flat face of optima that differs from machine to m
 RHO_G = -1e3
 """Fixed output-feedback index of the consensus output y_s [V/pu] (the bound it had)."""
 P_BOUNDS = (1e-6, 1e4)
-"""Bounds on the eigenvalues of the scaled storage matrix (a normalisation, not active at
-the optimum when the time scale follows ω_i: measured λ(P) ≈ 1e-3 … 1e-2)."""
+"""Bounds on the eigenvalues of the scaled storage matrix (a normalisation; a floor of 1e-4,
+used before, was active at 0.05 ms and halved the best ρ_V there, docs/theory.md §4.3.1)."""
 SLACK_CAP = 1.0
 """Upper bound on the slack t (scaled units): keeps the slack problem bounded whatever the
 data; the fixed line-port shortage caps it far below anyway (t ≤ 100 |ν_V| / ω_b)."""
@@ -121,7 +121,7 @@ class LocalOptions:
     time_scale_per_s: float | None = None
     """ω_b used to scale the LMI [rad/s] (does not change the problem, only its conditioning);
     None: the integral pole ω_i, which balances the integrator row against the others at
-    every control period (docs/theory.md §4.3)."""
+    every control period (docs/theory.md §4.3.1)."""
     margin: float = 1e-5
     """Strictness ε of the LMIs (scaled units): the saturated LMI is accepted only with a
     certified slack t ≥ ε, and re-checked with ε/2 (:func:`local_lmi_violation`)."""
@@ -272,7 +272,7 @@ def dead_zone_scale(K: FloatArray, options: LocalOptions) -> float:
     """s_φ = ‖K T⁻¹‖ [V per unit of scaled state]: the dead-zone row of the LMI in units of the
     command's own size. Unscaled, that row is τθK while its diagonal is −2τ; with the gains of a
     fast loop (|k_I| ≈ 6.6e5 V/(V·s) at 0.05 ms) τ must shrink to ~1e-7 and with it the whole
-    row (docs/theory.md §4.3). A congruence: the certified set does not change."""
+    row (docs/theory.md §4.3.1). A congruence: the certified set does not change."""
     return float(np.linalg.norm(K @ np.linalg.inv(_time_scaling(options))))
 
 

@@ -204,8 +204,9 @@ def run_design(
 
     plants = dg_plants(grid, arrays, op)
     t = clock()
+    base = lopts
     local, lopts, period_notes = locals_for_range(
-        arrays, plants, lopts, grid.design.control_period_s, local_options is None, report
+        arrays, plants, base, grid.design.control_period_s, local_options is None, report
     )
     seconds["local LMIs"] = clock() - t
 
@@ -214,26 +215,20 @@ def run_design(
     seconds["line indices"] = clock() - t
     report("line indices", 1, 1)
 
-    allowed, cost = link_costs(grid)
-    net = NetworkData(
-        incidence=arrays.incidence, dg=tuple(local), lines=lines, allowed=allowed, link_cost=cost
+    stages = network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, clock, report)
+    if stages.backed_off and local_options is None and not period_notes:
+        local, lopts, stages, period_notes = _milder_backoff_at_T_s(
+            grid, arrays, op, plants, lines, base, gopts, clock, report, (local, lopts, stages), seconds
+        )
+    seconds |= stages.seconds
+    notes = [*range_notes, *period_notes, *stages.notes]
+    glob, secondary, envelope, plants, net = (
+        stages.glob,
+        stages.secondary,
+        stages.envelope,
+        stages.plants,
+        stages.net,
     )
-    t = clock()
-    glob, failed = compositional(net, gopts)
-    seconds["global LMI"] = clock() - t
-    report("global LMI", 1, 1)
-    secondary, envelope, notes = None, None, [*range_notes, *period_notes]
-    if grid.design.sharing_layer and grid.n_dg > 1:
-        t = clock()
-        secondary, envelope, plants, more = backed_off_layer(grid, arrays, op, plants, tuple(local), lopts)
-        notes += more
-        seconds["sharing layer"] = clock() - t
-        report("sharing layer", 1, 1)
-    if glob is None:
-        t = clock()
-        glob, note = whole_network(grid, arrays, plants, tuple(local), secondary, gopts, lopts, failed)
-        notes.insert(0, note)
-        seconds["whole-network certificate"] = clock() - t
     return DesignResult(
         method=METHOD,
         grid=grid,
@@ -252,6 +247,83 @@ def run_design(
         warnings=tuple(notes),
         load_envelope=envelope,
     )
+
+
+def _milder_backoff_at_T_s(grid, arrays, op, plants, lines, base, gopts, clock, report, robust, seconds):
+    """(local, options, stages, period notes): the bandwidth stable over the T_s range made
+    the layer back off; the one placed for T_s alone is taken when its back-off is milder
+    (measured on the generated 8-DG grid: 'smaller envelope', whose Z×0 window then ended
+    1.33 V off, against 'design-point periods' over the whole envelope) — the envelope is
+    worth more than the T_s range."""
+    local, lopts, stages = robust
+    t = clock()
+    plain_opts = choose_bandwidth(arrays, plants, base, grid.design.control_period_s)
+    plain, plain_opts = design_locals(plants, plain_opts, lambda _done: None)
+    alt = network_and_layer(grid, arrays, op, plants, plain, lines, plain_opts, gopts, clock, report)
+    seconds["local LMIs at T_s only"] = clock() - t
+    if alt.backoff_rank >= stages.backoff_rank:
+        return local, lopts, stages, []
+    note = (
+        "voltage loops: placed for T_s only, so the sampled certificate's T_s range is narrower: "
+        f"with the bandwidth stable over T_s × {T_S_FACTORS} the sharing layer backed off "
+        f"({stages.layer_notes[0].split(';')[0]})"
+    )
+    return plain, plain_opts, alt, [note]
+
+
+@dataclass(frozen=True)
+class Stages:
+    """The network LMI and the sharing layer for one set of local designs."""
+
+    net: NetworkData
+    glob: GlobalDesign
+    secondary: SecondaryDesign | None
+    envelope: LoadEnvelope | None
+    plants: tuple[DGPlant, ...]
+    notes: tuple[str, ...]
+    layer_notes: tuple[str, ...]
+    """The sharing layer's back-off notes (empty: certified as asked)."""
+    seconds: dict[str, float]
+
+    @property
+    def backed_off(self) -> bool:
+        return bool(self.layer_notes)
+
+    @property
+    def backoff_rank(self) -> int:
+        """0: the layer as asked; else 1 + the step's index in :data:`BACKOFF_ORDER`."""
+        for k, step in enumerate(BACKOFF_ORDER):
+            if any(f"backed off to '{step}'" in n for n in self.layer_notes):
+                return k + 1
+        return 0
+
+
+def network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, clock, report) -> Stages:
+    """The compositional network LMI, the sharing layer (backed off as needed) and, when the
+    compositional LMI fails, the whole-network certificate, for these local designs."""
+    seconds: dict[str, float] = {}
+    allowed, cost = link_costs(grid)
+    net = NetworkData(
+        incidence=arrays.incidence, dg=tuple(local), lines=lines, allowed=allowed, link_cost=cost
+    )
+    t = clock()
+    glob, failed = compositional(net, gopts)
+    seconds["global LMI"] = clock() - t
+    report("global LMI", 1, 1)
+    secondary, envelope, notes, layer_notes = None, None, [], []
+    if grid.design.sharing_layer and grid.n_dg > 1:
+        t = clock()
+        secondary, envelope, plants, layer_notes = backed_off_layer(
+            grid, arrays, op, plants, tuple(local), lopts
+        )
+        seconds["sharing layer"] = clock() - t
+        report("sharing layer", 1, 1)
+    if glob is None:
+        t = clock()
+        glob, note = whole_network(grid, arrays, plants, tuple(local), secondary, gopts, lopts, failed)
+        notes.append(note)
+        seconds["whole-network certificate"] = clock() - t
+    return Stages(net, glob, secondary, envelope, plants, (*notes, *layer_notes), tuple(layer_notes), seconds)
 
 
 def compositional(net: NetworkData, gopts: GlobalOptions) -> tuple[GlobalDesign | None, str]:

@@ -205,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
-    if lost_bus is not None:
+    if lost_bus is not None and not stopping:  # asked to stop and the bus went too: a stop
         print(
             f"node {args.id}: stopped: the CAN bus was lost ({lost_bus}); report and recording written",
             file=sys.stderr,

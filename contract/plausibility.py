@@ -32,12 +32,13 @@ def commandable_V(vsc_min_V: float, vsc_max_V: float) -> tuple[float, float]:
 MAX_K_V = 100.0
 """|k_V| bound [V/V]."""
 K_V_PASSIVE_LIMIT = 1.0
-"""k_V must stay below this [V/V]. The unsaturated loop's characteristic polynomial
-L C s³ + (L g + C c) s² + (g c + 1 − k_V) s − k_I has all coefficients positive only if
-1 − k_V > 0 (Routh–Hurwitz), so k_V ≥ 1 never stabilises; 0 < k_V < 1 does when the
-current gain damps the loop — the designer writes such gains for grids with a stiff load
-(e.g. a Tucci-style grid: k_V ≈ +0.7 … +0.96), so the bound is the physical one, not
-the sign."""
+"""k_V must stay below this [V/V]: the converter with its voltage feedback stays passive
+(the designer's pole placement needs 1 − k_V > 0, ``design.local.place_gains``). The
+unsaturated loop's polynomial L C s³ + (L g + C c) s² + (g c + 1 − k_V) s − k_I, with g the
+net load conductance and c = R_t − k_C, has positive coefficients for k_V < 1 + g c, so
+1 − k_V > 0 is what stability needs at no load; 0 < k_V < 1 does stabilise when the current
+gain damps the loop — the designer writes such gains for grids with stiff filters (the
+Tucci-style grid: k_V ≈ +0.7 … +0.96). The bound is that limit, not the sign."""
 MAX_K_C_OHM = 1000.0
 """|k_C| bound [V/A]."""
 MAX_K_I_PER_S = 1.0e5

@@ -433,7 +433,7 @@ def _anti_windup_search(
 class _AntiWindupLmis:
     """The saturated local LMI of one DG with K_aw and the ρ_V floor as cvxpy Parameters,
     compiled once per DG (canonicalisation costs many times a solve, and the anti-windup
-    search may solve it up to 16 times per DG, docs/theory.md §6.0). The objective is the
+    search may solve it up to 16 times per share of :data:`RHO_KEEP_LADDER`, 48 per DG, docs/theory.md §6.0). The objective is the
     largest slack t with LMI ≼ −t·I at both CPL vertices: a well-posed problem whose
     optimum is unique and strictly inside the certified set (docs/theory.md §4.3)."""
 

@@ -257,18 +257,29 @@ def _milder_backoff_at_T_s(grid, arrays, op, plants, lines, base, gopts, clock, 
     worth more than the T_s range."""
     local, lopts, stages = robust
     t = clock()
-    plain_opts = choose_bandwidth(arrays, plants, base, grid.design.control_period_s)
-    plain, plain_opts = design_locals(plants, plain_opts, lambda _done: None)
-    alt = network_and_layer(grid, arrays, op, plants, plain, lines, plain_opts, gopts, clock, report)
-    seconds["local LMIs at T_s only"] = clock() - t
-    if alt.backoff_rank >= stages.backoff_rank:
+    try:
+        plain_opts = choose_bandwidth(arrays, plants, base, grid.design.control_period_s)
+        plain, plain_opts = design_locals(plants, plain_opts, lambda _done: None)
+        seconds["local LMIs at T_s only"] = clock() - t
+        alt = network_and_layer(grid, arrays, op, plants, plain, lines, plain_opts, gopts, clock, report)
+    except InfeasibleDesign:  # the range design stands as it is
         return local, lopts, stages, []
+    if _weakness(alt, plain_opts) >= _weakness(stages, lopts):
+        seconds |= {f"{k} (T_s only, not taken)": v for k, v in alt.seconds.items()}
+        return local, lopts, stages, []
+    seconds |= {f"{k} (range bandwidth, not taken)": v for k, v in stages.seconds.items()}
     note = (
         "voltage loops: placed for T_s only, so the sampled certificate's T_s range is narrower: "
         f"with the bandwidth stable over T_s × {T_S_FACTORS} the sharing layer backed off "
         f"({stages.layer_notes[0].split(';')[0]})"
     )
     return plain, plain_opts, alt, [note]
+
+
+def _weakness(stages: Stages, lopts: LocalOptions) -> tuple[int, bool, float]:
+    """What a design gave up, compared in order: the layer's back-off step, the whole-network
+    certificate instead of the compositional one, a smaller dead-zone sector θ."""
+    return stages.backoff_rank, stages.glob.whole_network is not None, -lopts.saturation_theta
 
 
 @dataclass(frozen=True)
@@ -283,6 +294,8 @@ class Stages:
     notes: tuple[str, ...]
     layer_notes: tuple[str, ...]
     """The sharing layer's back-off notes (empty: certified as asked)."""
+    backoff_step: str | None
+    """The step of :data:`BACKOFF_ORDER` the layer backed off to (None: as asked)."""
     seconds: dict[str, float]
 
     @property
@@ -292,10 +305,7 @@ class Stages:
     @property
     def backoff_rank(self) -> int:
         """0: the layer as asked; else 1 + the step's index in :data:`BACKOFF_ORDER`."""
-        for k, step in enumerate(BACKOFF_ORDER):
-            if any(f"backed off to '{step}'" in n for n in self.layer_notes):
-                return k + 1
-        return 0
+        return 0 if self.backoff_step is None else 1 + BACKOFF_ORDER.index(self.backoff_step)
 
 
 def network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, clock, report) -> Stages:
@@ -310,10 +320,10 @@ def network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, cloc
     glob, failed = compositional(net, gopts)
     seconds["global LMI"] = clock() - t
     report("global LMI", 1, 1)
-    secondary, envelope, notes, layer_notes = None, None, [], []
+    secondary, envelope, notes, layer_notes, step = None, None, [], [], None
     if grid.design.sharing_layer and grid.n_dg > 1:
         t = clock()
-        secondary, envelope, plants, layer_notes = backed_off_layer(
+        secondary, envelope, plants, layer_notes, step = backed_off_layer(
             grid, arrays, op, plants, tuple(local), lopts
         )
         seconds["sharing layer"] = clock() - t
@@ -323,7 +333,9 @@ def network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, cloc
         glob, note = whole_network(grid, arrays, plants, tuple(local), secondary, gopts, lopts, failed)
         notes.append(note)
         seconds["whole-network certificate"] = clock() - t
-    return Stages(net, glob, secondary, envelope, plants, (*notes, *layer_notes), tuple(layer_notes), seconds)
+    return Stages(
+        net, glob, secondary, envelope, plants, (*notes, *layer_notes), tuple(layer_notes), step, seconds
+    )
 
 
 def compositional(net: NetworkData, gopts: GlobalOptions) -> tuple[GlobalDesign | None, str]:
@@ -385,25 +397,33 @@ def narrowed(env: LoadEnvelope, share: float) -> LoadEnvelope:
 
 
 def backed_off_layer(grid, arrays, op, plants, local, lopts: LocalOptions):
-    """(secondary or None, certified envelope or None, plants, warnings): the sharing layer as
-    asked, else the first step of :data:`BACKOFF_ORDER` that certifies, each one named.
+    """(secondary or None, certified envelope or None, plants, warnings, step or None): the
+    sharing layer as asked, else the first step of :data:`BACKOFF_ORDER` that certifies, each
+    one named.
     The local gains stay those placed for the grid's own envelope."""
     theta = lopts.saturation_theta
     try:
-        return sharing_layer(grid, arrays, plants, local, theta), None, plants, []
+        return sharing_layer(grid, arrays, plants, local, theta), None, plants, [], None
     except InfeasibleDesign as exc:
         reasons = [f"as asked: {exc}"]
     try:
         sec = sharing_layer(grid, arrays, plants, local, theta, robust=False)
         what = "gains fitted at the designed T_s and T_c only, not over the sampled certificate's range"
-        return sec, None, plants, [_backoff_note("design-point periods", reasons, what)]
+        return (
+            sec,
+            None,
+            plants,
+            [_backoff_note("design-point periods", reasons, what)],
+            "design-point periods",
+        )
     except InfeasibleDesign as exc:
         reasons.append(f"design-point periods: {exc}")
     env = narrowed(grid.design.load_envelope, ENVELOPE_SHRINK)
     small = dg_plants(grid, arrays, op, env)
     try:
         sec = sharing_layer(grid, arrays, small, local, theta, robust=False)
-        return sec, env, small, [_backoff_note("smaller envelope", reasons, f"certified envelope {env}")]
+        note = _backoff_note("smaller envelope", reasons, f"certified envelope {env}")
+        return sec, env, small, [note], "smaller envelope"
     except InfeasibleDesign as exc:
         reasons.append(f"smaller envelope ({env}): {exc}")
     try:
@@ -413,10 +433,17 @@ def backed_off_layer(grid, arrays, op, plants, local, lopts: LocalOptions):
             None,
             plants,
             [_backoff_note("slower layer", reasons, f"k_P = {sec.gains.k_P_V_per_pu:.3g} V/pu")],
+            "slower layer",
         )
     except InfeasibleDesign as exc:
         reasons.append(f"slower layer: {exc}")
-    return None, None, plants, [_backoff_note("no layer", reasons, "currents are not shared by the layer")]
+    return (
+        None,
+        None,
+        plants,
+        [_backoff_note("no layer", reasons, "currents are not shared by the layer")],
+        "no layer",
+    )
 
 
 def _backoff_note(step: str, reasons: list[str], what: str) -> str:

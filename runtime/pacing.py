@@ -19,7 +19,7 @@ commands that were ignored; with the latency of every command that arrived.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -49,8 +49,8 @@ class CommandAccount:
     """Second and later commands of a node for one tick (ignored)."""
     stale: int
     """Commands for a tick older than the previous one, or for a future one (ignored)."""
-    latency_s: np.ndarray
-    """Every arrived command's latency, in arrival order [s]."""
+    latency_s: np.ndarray = field(compare=False)
+    """Every arrived command's latency, in arrival order [s] (left out of ``==``)."""
 
     def latency_percentiles_s(self) -> dict[str, float]:
         """p50, p99 and max of the command latency [s]; NaN without commands."""

@@ -35,6 +35,10 @@ SPOOL_MAGIC = b"DCMGTLM1"
 CHUNK_MAGIC = b"TLMC"
 FORMAT = 1
 CHUNK_TICKS = 1024
+MAX_NEIGHBOURS = 64
+"""Most neighbour-age columns a chunk may hold (the DBC has 16 DGs): a bound for a corrupt header."""
+MAX_HEADER_BYTES = 65_536
+"""Largest JSON header read."""
 """Ticks a node holds in RAM before it appends them to the spool (≈ 1 s at 1 kHz)."""
 BATCH_TICKS = 65536
 """Ticks :func:`read_spool` joins into one batch (≈ 6 MiB with three neighbours)."""
@@ -153,10 +157,10 @@ def read_spool(path: str | Path, keys: Sequence[str], batch_ticks: int | None = 
     except OSError as exc:
         raise TelemetrySpoolError(f"telemetry spool {path}: cannot read it ({exc})") from exc
     with f:
-        _read_header(f, path, tuple(keys))
+        chunk_ticks = _read_header(f, path, tuple(keys))
         pending: list[tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]] = []
         rows = 0
-        for chunk in _chunks(f, path, len(keys)):
+        for chunk in _chunks(f, path, len(keys), chunk_ticks):
             pending.append(chunk)
             rows += len(chunk[0])
             if rows >= batch_ticks:
@@ -166,17 +170,19 @@ def read_spool(path: str | Path, keys: Sequence[str], batch_ticks: int | None = 
             yield _join(pending, keys)
 
 
-def _read_header(f, path: Path, keys: tuple[str, ...]) -> None:
+def _read_header(f, path: Path, keys: tuple[str, ...]) -> int:
+    """Checks the spool's header; returns its ticks per chunk."""
     head = f.read(len(SPOOL_MAGIC) + _U32.size)
     if len(head) < len(SPOOL_MAGIC) + _U32.size or head[: len(SPOOL_MAGIC)] != SPOOL_MAGIC:
         raise TelemetrySpoolError(
             f"telemetry spool {path}: expected it to start with {SPOOL_MAGIC!r}, found {head[:8]!r}"
         )
     (size,) = _U32.unpack(head[len(SPOOL_MAGIC) :])
-    text = f.read(size)
+    text = f.read(min(size, MAX_HEADER_BYTES))
     try:
         header = json.loads(text.decode())
         found = (header["format"], tuple(header["keys"]))
+        chunk_ticks = int(header["chunk_ticks"])
     except (UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
         raise TelemetrySpoolError(
             f"telemetry spool {path}: expected a JSON header of {size} bytes, found {text[:60]!r} ({exc})"
@@ -186,6 +192,7 @@ def _read_header(f, path: Path, keys: tuple[str, ...]) -> None:
             f"telemetry spool {path}: expected format {FORMAT} with columns {list(keys)}, "
             f"found format {found[0]} with columns {list(found[1])}"
         )
+    return chunk_ticks
 
 
 def _exact(f, size: int, path: Path, what: str, offset: int) -> bytes:
@@ -198,7 +205,7 @@ def _exact(f, size: int, path: Path, what: str, offset: int) -> bytes:
     return data
 
 
-def _chunks(f, path: Path, n_keys: int):
+def _chunks(f, path: Path, n_keys: int, chunk_ticks: int):
     """(ticks, values[n_keys, n], {id: ages}) of each chunk, checked against its CRC."""
     while True:
         offset = f.tell()
@@ -214,6 +221,11 @@ def _chunks(f, path: Path, n_keys: int):
         if magic != CHUNK_MAGIC:
             raise TelemetrySpoolError(
                 f"telemetry spool {path}: expected a chunk ({CHUNK_MAGIC!r}) at byte {offset}, found {magic!r}"
+            )
+        if not (0 < n <= chunk_ticks and 0 <= m <= MAX_NEIGHBOURS):
+            raise TelemetrySpoolError(
+                f"telemetry spool {path}: chunk at byte {offset}: expected 1 … {chunk_ticks} ticks and "
+                f"0 … {MAX_NEIGHBOURS} neighbours, found {n} and {m} (corrupt header)"
             )
         ids = np.frombuffer(_exact(f, m * _ID.itemsize, path, "neighbour ids", offset), dtype=_ID)
         size = n * _TICK.itemsize + (n_keys + m) * n * _VALUE.itemsize

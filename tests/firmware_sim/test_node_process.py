@@ -97,7 +97,9 @@ def test_a_node_whose_bus_goes_away_stops_with_a_message_and_its_report(tmp_path
     gains.write_bytes(encode(make_gains()))
     report = tmp_path / "node1.report.json"
     node = ["node", "--id", "1", "--gains", str(gains), "--interface", "dcmg-loopback"]
+    rrd = tmp_path / "node1.rrd"
     node += ["--secret-file", str(secret_file), "--report", str(report), "--channel", hub.channel]
+    node += ["--rrd", str(rrd)]
     proc = subprocess.Popen(
         [sys.executable, "-m", "dcmg", *node], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -112,4 +114,5 @@ def test_a_node_whose_bus_goes_away_stops_with_a_message_and_its_report(tmp_path
             proc.wait()
     assert proc.returncode == 1, err
     assert "node 1: stopped: the CAN bus was lost" in err and "Traceback" not in err
-    assert report.exists()
+    assert report.exists() and rrd.stat().st_size > 0
+    assert not list(tmp_path.glob("*.spool*"))  # the spool became the recording

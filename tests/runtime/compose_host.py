@@ -171,14 +171,20 @@ class Stack:
 
     # --- running ------------------------------------------------------------------------
     def _environ(self, service: Service) -> dict[str, str]:
+        """What a container's process sees: the service's own environment, not the caller's
+        (Compose interpolates from the caller's, it does not pass it on), with PATH and HOME
+        so that this interpreter's ``dcmg`` and ``python`` run."""
         path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
-        return {**os.environ, "PATH": path, **service.env}
+        return {"PATH": path, "HOME": os.environ.get("HOME", "/root"), **service.env}
 
     def _spawn(self, service: Service) -> subprocess.Popen:
-        log = (self.logs / f"{service.name}.log").open("ab")
-        return subprocess.Popen(
-            ["sh", "-c", service.command], env=self._environ(service), stdout=log, stderr=subprocess.STDOUT
-        )
+        with (self.logs / f"{service.name}.log").open("ab") as log:  # the child keeps its own descriptor
+            return subprocess.Popen(
+                ["sh", "-c", service.command],
+                env=self._environ(service),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
 
     def start(self, name: str) -> None:
         service = self.services[name]

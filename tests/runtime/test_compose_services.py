@@ -39,7 +39,7 @@ UP_TIMEOUT_S = 900.0
 
 
 def _project(tmp_path: Path, compose_text: str) -> tuple[Path, Path]:
-    project = tmp_path / "project"
+    project = tmp_path / "p"  # short: the loopback sockets live in it (AF_UNIX paths ≤ 107 bytes)
     project.mkdir()
     compose = project / "docker-compose.yml"
     compose.write_text(compose_text, encoding="utf-8")

@@ -148,6 +148,9 @@ def _damage(kind: str, path) -> None:
         data[-17] ^= 0x40
     elif kind == "not a spool":
         data[:8] = b"RRF2\x00\x00\x00\x00"
+    elif kind == "huge tick count":  # the first chunk's row count (after the magic) → 2³¹
+        at = data.index(b"TLMC") + 4
+        data[at : at + 4] = (2**31).to_bytes(4, "little")
     path.write_bytes(bytes(data))
 
 
@@ -158,6 +161,7 @@ def _damage(kind: str, path) -> None:
         ("cut in a chunk header", "bytes of a chunk header, found 6"),
         ("flipped byte", "CRC-32"),
         ("not a spool", "expected it to start with"),
+        ("huge tick count", r"expected 1 … 64 ticks and 0 … 64 neighbours, found 2147483648"),
     ],
 )
 def test_a_damaged_spool_is_refused_by_name_and_kept(tmp_path, kind, says):

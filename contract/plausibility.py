@@ -1,8 +1,8 @@
 """Plausibility of a gain set: what a node checks before it stores or runs one.
 
 The schema says every number is finite and of the right type; this says the numbers fit
-together and lie inside the envelope the designer produces: stabilising signs and bounded
-magnitudes of the gains, an operating point inside its own limits, a certified region and
+together and lie inside the envelope the designer produces: k_V below the passivity
+limit, stabilising signs and bounded magnitudes of the other gains, an operating point inside its own limits, a certified region and
 band inside the limits, timeouts of at least one period. A node cannot re-run the design,
 but it can refuse a set no design would have written — a sign flip, a gain off by orders
 of magnitude, a band that does not contain its reference. The designer checks its own

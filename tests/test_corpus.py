@@ -107,8 +107,8 @@ KNOWN = pytest.mark.xfail(
     reason="designer limit found by the corpus (issue #16): global LMI infeasible on this grid", strict=False
 )
 FAMILY_GRIDS = [
-    # headroom 0.25 (±20 %): every VSC limit stays within the wire's 65 V command range, which the
-    # gain files' plausibility check holds them to
+    # headroom 0.25 (±20 %): every VSC limit within the wire's 65 V command range, so the grid is
+    # designed with its own limits (beyond the range the designer clips them, with a warning)
     pytest.param(
         GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.25), id="ring"
     ),

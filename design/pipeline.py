@@ -300,7 +300,7 @@ class Stages:
 
     @property
     def backed_off(self) -> bool:
-        return bool(self.layer_notes)
+        return self.backoff_step is not None
 
     @property
     def backoff_rank(self) -> int:

@@ -3,7 +3,8 @@
 For each grid size: the transport floor (:mod:`transport_floor`: hub, filters, plant-like
 and node-like clients, no codec, law or plant), the lockstep run's node-steps/s and its
 share of that floor, then real-time runs at each time scale with missed / late /
-duplicate command shares, skipped ticks and the command latency p50 / p99 / max. The
+duplicate command shares, skipped ticks and the command latency p50 / p99 / max, and each
+run's CPU per tick by process (the plant's tick loop, the nodes, the hub threads). The
 per-tick CPU breakdown (:mod:`tick_cost`) and the load average before and after are
 printed too: on a shared machine every figure is pessimistic.
 
@@ -57,8 +58,18 @@ def realtime_row(n: int, scale: float, s: dict) -> str:
     return (
         f"{n:>4} {scale:>6g} {100 * s['missed_commands'] / owed:>8.2f}% {100 * s['late_commands'] / owed:>7.2f}% "
         f"{s.get('duplicate_commands', 0):>5} {s.get('skipped_ticks', 0):>8} {ms[0]:>8.3f} {ms[1]:>8.3f} {ms[2]:>8.3f} "
-        f"{1e3 * s['worst_steady_voltage_error_V']:>9.1f} {100 * s['final_sharing_spread_pu']:>7.2f}%"
+        f"{1e3 * s['worst_steady_voltage_error_V']:>9.1f} {100 * s['final_sharing_spread_pu']:>7.2f}%  "
+        f"{cpu_row(s.get('cpu_per_tick_us') or {})}"
     )
+
+
+def cpu_row(cpu: dict) -> str:
+    """The run's CPU per tick by process (summary.json's cpu_per_tick_us)."""
+    nodes = [v for v in (cpu.get("nodes") or {}).values() if v is not None]
+    hubs = " ".join(f"{k} {v:.0f}" for k, v in (cpu.get("hub") or {}).items() if v is not None)
+    plant = cpu.get("plant")
+    node = sum(nodes) / len(nodes) if nodes else float("nan")
+    return f"{plant if plant is not None else float('nan'):6.0f} {node:6.0f}   {hubs}"
 
 
 def main() -> None:
@@ -81,7 +92,7 @@ def main() -> None:
                 tick_cost.print_costs(gains, 2000)
             floor = transport_floor.run(n, args.floor_ticks, False)
             s = up(grid, gains, folder / f"lockstep{n}", args.seconds, "lockstep", 1.0)
-            lockstep.append((n, s["node_steps_per_s"], floor))
+            lockstep.append((n, s["node_steps_per_s"], floor, s.get("cpu_per_tick_us") or {}))
             for scale in scales:
                 realtime.append(
                     (
@@ -91,13 +102,15 @@ def main() -> None:
                     )
                 )
     print(f"\nlockstep, {args.seconds} s simulated, next to the transport floor of the same invocation")
-    print(f"{'DGs':>4} {'node-steps/s':>13} {'floor':>8} {'share':>7}")
-    for n, steps, floor in lockstep:
-        print(f"{n:>4} {steps:>13.0f} {floor:>8.0f} {100 * steps / floor:>6.1f}%")
+    print(
+        f"{'DGs':>4} {'node-steps/s':>13} {'floor':>8} {'share':>7}   CPU per tick [µs]: plant, node mean, hubs"
+    )
+    for n, steps, floor, cpu in lockstep:
+        print(f"{n:>4} {steps:>13.0f} {floor:>8.0f} {100 * steps / floor:>6.1f}%   {cpu_row(cpu)}")
     print(f"\nreal time, {args.realtime_seconds} s simulated (missed/late: share of the commands owed)")
     print(
         f"{'DGs':>4} {'scale':>6} {'missed':>9} {'late':>8} {'dup':>5} {'skipped':>8} "
-        f"{'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'worst mV':>9} {'spread':>8}"
+        f"{'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'worst mV':>9} {'spread':>8}  CPU/tick µs: plant, node, hubs"
     )
     for n, scale, s in realtime:
         print(realtime_row(n, scale, s))

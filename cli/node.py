@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 import can
@@ -136,9 +137,11 @@ def record_node(path: str | Path, recording_id: str, node_id: int, period_s: flo
     spool.unlink()
 
 
-def write_report(path: str, node: Node) -> None:
-    """The node's final account as JSON, written atomically (a reader never sees half)."""
-    write_atomic(path, (json.dumps(node.report(), indent=2) + "\n").encode("utf-8"))
+def write_report(path: str, node: Node, cpu_s: float | None = None) -> None:
+    """The node's final account as JSON, written atomically (a reader never sees half);
+    ``cpu_s``: the process's CPU time while it served the buses [s]."""
+    report = node.report() | ({} if cpu_s is None else {"cpu_s": cpu_s})
+    write_atomic(path, (json.dumps(report, indent=2) + "\n").encode("utf-8"))
 
 
 def _serve(node: Node, stopped) -> can.CanError | None:
@@ -181,9 +184,11 @@ def run(args: argparse.Namespace) -> int:
         stopping = True
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    cpu0 = None
     try:
         node.boot()
         print(f"node {args.id}: {node.state.name} {node.gain_refusal} {node.boot_note}".rstrip(), flush=True)
+        cpu0 = time.process_time()
         lost_bus = _serve(node, lambda: stopping)
     finally:
         for s, handler in previous.items():
@@ -192,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
             bus.shutdown()
         try:
             if args.report:
-                write_report(args.report, node)
+                write_report(args.report, node, time.process_time() - cpu0 if cpu0 is not None else None)
         finally:
             if telemetry is not None:
                 telemetry.close()  # the ticks still in RAM, kept even if the run failed

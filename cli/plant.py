@@ -128,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
     info = {
         "ticks": len(record.V_V),
         "wall_s": record.wall_s,
+        "loop_cpu_s": record.loop_cpu_s,
         "missed_commands": record.missed,
         "late_commands": record.late,
         "duplicate_commands": record.duplicate,

@@ -153,6 +153,7 @@ def summary_data(result: RunResult, metrics, mode: str) -> dict:
         "duplicate_commands": plant.duplicate_commands,
         "skipped_ticks": plant.skipped_ticks,
         "command_latency_s": dict(plant.command_latency_s or {}),
+        "cpu_per_tick_us": cpu_per_tick_us(result),
         "node_deadline_misses": sum(n.counters.get("deadline_misses", 0) for n in result.nodes),
         "nodes": [dataclasses.asdict(n) for n in result.nodes],
         "rejected_frames": sum(n.rejected_frames for n in result.nodes),
@@ -170,6 +171,30 @@ def summary_data(result: RunResult, metrics, mode: str) -> dict:
         "band_exits_forced_by_plant_s": list(metrics.region.forced_by_plant_s),
         "metrics": dataclasses.asdict(metrics),
     }
+
+
+def cpu_per_tick_us(result: RunResult) -> dict:
+    """Each process's CPU time per plant tick [µs]: the plant's tick loop, every node while it
+    served, each hub channel's thread (None where a process did not report it)."""
+    ticks = max(result.plant.ticks, 1)
+
+    def per_tick(cpu_s: float | None) -> float | None:
+        return None if cpu_s is None else 1e6 * cpu_s / ticks
+
+    return {
+        "plant": per_tick(result.plant.loop_cpu_s),
+        "nodes": {str(n.node_id): per_tick(n.cpu_s) for n in result.nodes},
+        "hub": {h.label: per_tick(h.cpu_s) for h in result.hub or ()},
+    }
+
+
+def _cpu_line(result: RunResult) -> str:
+    cpu = cpu_per_tick_us(result)
+    nodes = [v for v in cpu["nodes"].values() if v is not None]
+    parts = [f"plant {cpu['plant']:.0f}"] if cpu["plant"] is not None else []
+    parts += [f"nodes {sum(nodes) / len(nodes):.0f} (max {max(nodes):.0f})"] if nodes else []
+    parts += [f"hub {label} {v:.0f}" for label, v in cpu["hub"].items() if v is not None]
+    return f"CPU per tick [µs]: {', '.join(parts)}" if parts else "CPU per tick: not reported"
 
 
 def fault_counts(result: RunResult) -> list[dict]:
@@ -221,6 +246,7 @@ def render_summary(result: RunResult, metrics, mode: str) -> str:
             f"{plant.duplicate_commands} duplicate commands, {plant.skipped_ticks} skipped ticks"
             f"{_latency(plant.command_latency_s)}",
             f"  {_node_line(result)}; {_hub_line(result)}",
+            f"  {_cpu_line(result)}",
             *(f"  not reported: {m}" for m in result.missing),
             *(f"  {line}" for line in _supervision_lines(result)),
             f"  worst steady-state voltage error {metrics.worst_steady_error_V() * 1e3:.1f} mV; "

@@ -17,6 +17,14 @@ class BusPort(Protocol):
     def recv(self, timeout: float | None = None) -> can.Message | None: ...
 
 
+class BatchPort(Protocol):
+    """A bus that hands over every frame it holds in one call (the loopback transport)."""
+
+    def recv_batch(self, timeout: float | None) -> list[can.Message]:
+        """Every frame available, waiting up to ``timeout`` [s] for the first."""
+        ...
+
+
 def accept_only(bus: BusPort, frame_ids: list[int]) -> None:
     """Program ``bus``'s acceptance filters to exactly these standard frame IDs, where the
     bus has filters (python-can: SocketCAN kernel filters, the loopback hub's, an adapter's)."""
@@ -30,19 +38,15 @@ def recv_any(buses: list[BusPort], timeout: float) -> list[can.Message]:
     drains without waiting. Uses ``select`` on the buses' file descriptors when they have
     them (SocketCAN, the loopback transport), otherwise polls."""
     out: list[can.Message] = []
-    fds = []
-    for bus in buses:
-        try:
-            fd = bus.fileno()  # type: ignore[attr-defined]
-        except (AttributeError, NotImplementedError):
-            fd = -1
-        fds.append(fd)
+    fds = [_fileno(bus) for bus in buses]
     if len(buses) > 1 and all(fd >= 0 for fd in fds):
         ready, _, _ = select.select(fds, [], [], timeout)
         for bus, fd in zip(buses, fds, strict=True):
             if fd in ready:
                 _drain_into(bus, out)
         return out
+    if len(buses) == 1 and hasattr(buses[0], "recv_batch"):
+        return buses[0].recv_batch(timeout)  # type: ignore[attr-defined]
     first = buses[0].recv(timeout if len(buses) == 1 else 0.0)
     if first is not None:
         out.append(first)
@@ -56,7 +60,19 @@ def recv_any(buses: list[BusPort], timeout: float) -> list[can.Message]:
     return out
 
 
+def _fileno(bus: BusPort) -> int:
+    """The bus's file descriptor to wait on, or -1 if it has none."""
+    try:
+        return bus.fileno()  # type: ignore[attr-defined]
+    except (AttributeError, NotImplementedError):
+        return -1
+
+
 def _drain_into(bus: BusPort, out: list[can.Message]) -> None:
+    batch = getattr(bus, "recv_batch", None)
+    if batch is not None:
+        out += batch(0.0)
+        return
     while True:
         msg = bus.recv(0.0)
         if msg is None:

@@ -21,6 +21,7 @@ receive, freshness still checked; processes allow that only when asked to (``--i
 
 from __future__ import annotations
 
+import struct
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -35,6 +36,8 @@ from dcmg.contract.wire import FRESHNESS_SIGNALS, MAC_SIGNAL, Frame, Wire
 from dcmg.errors import SecretError
 
 AUTH_SUFFIX = "Auth"
+_HEADER = struct.Struct(">IQ")
+"""What the MAC covers before the payload: the arbitration id and the full freshness value."""
 PENDING_KEPT = 4
 """Frames of a secured-PDU collection kept per id while their authenticator is awaited."""
 
@@ -83,6 +86,15 @@ class AuthCounters:
     unpaired: Counter = field(default_factory=Counter)
     """A frame of a secured-PDU collection that no authenticator vouched for (dropped when
     a newer one was authenticated), or an authenticator with no frame waiting for it."""
+
+    refused: int = 0
+    """Every refusal so far, whatever the reason: one integer a receiver compares before
+    and after a frame to know whether it was refused, without summing the counters."""
+
+    def refuse(self, reason: str, name: str, frames: int = 1) -> None:
+        """Count ``frames`` frames of message ``name`` refused for ``reason``."""
+        getattr(self, reason)[name] += frames
+        self.refused += frames
 
     @property
     def total(self) -> int:
@@ -135,7 +147,9 @@ class SecOC:
         self.layouts = layouts(wire)
         self.auth_of = {lay.covers: fid for fid, lay in self.layouts.items() if lay.covers is not None}
         self.rejects = AuthCounters()
-        self._ciphers: dict[int, algorithms.AES] = {}
+        self._cmacs: dict[int, CMAC] = {}
+        """Per key owner: a CMAC keyed once, copied for each MAC (a copy costs a third of a
+        new CMAC object, measured with timeit: 0.5 µs against 1.6 µs)."""
         self._last_rx: dict[int, int] = {}
         self._last_tx: dict[int, int] = {}
         self._pending: dict[int, deque[tuple[bytes, Frame]]] = {}
@@ -147,12 +161,14 @@ class SecOC:
     # --- MAC -----------------------------------------------------------------------------------
     def mac(self, lay: Layout, freshness: int, payload: bytes) -> int:
         """The truncated MAC of ``payload`` (MAC field zeroed) as ``lay``'s sender computes it."""
-        cipher = self._ciphers.get(lay.sender)
-        if cipher is None:
+        keyed = self._cmacs.get(lay.sender)
+        if keyed is None:
             assert self.secret is not None
-            cipher = self._ciphers[lay.sender] = algorithms.AES(derive_key(self.secret, "secoc", lay.sender))
-        cmac = CMAC(cipher)
-        cmac.update(lay.frame_id.to_bytes(4, "big") + freshness.to_bytes(8, "big") + payload)
+            keyed = self._cmacs[lay.sender] = CMAC(
+                algorithms.AES(derive_key(self.secret, "secoc", lay.sender))
+            )
+        cmac = keyed.copy()
+        cmac.update(_HEADER.pack(lay.frame_id, freshness) + payload)
         return int.from_bytes(cmac.finalize(), "big") >> (128 - lay.mac_bits)
 
     def _signed(self, lay: Layout, data: bytes, freshness: int) -> bytes:
@@ -207,10 +223,10 @@ class SecOC:
         ref = reference if reference is not None else self._last_rx.get(fid, low)
         fv = low if lay.fv_bits >= 32 else rebuild_freshness(low, lay.fv_bits, ref)
         if not self._verifies(lay, bytes(raw.data), fv):
-            self.rejects.bad_mac[lay.name] += 1
+            self.rejects.refuse("bad_mac", lay.name)
             return None
         if window is not None and reference is not None and fv > reference + window:
-            self.rejects.implausible[lay.name] += 1
+            self.rejects.refuse("implausible", lay.name)
             return None
         if not self._fresh(fid, fv, lay.name):
             return None
@@ -220,7 +236,7 @@ class SecOC:
         """Accept ``fv`` for ``fid`` if newer than the last accepted one (and remember it)."""
         last = self._last_rx.get(fid)
         if last is not None and fv <= last:
-            self.rejects.replayed[name] += 1
+            self.rejects.refuse("replayed", name)
             return False
         self._last_rx[fid] = fv
         return True
@@ -231,7 +247,7 @@ class SecOC:
             return frame
         waiting = self._pending.setdefault(fid, deque(maxlen=PENDING_KEPT))
         if len(waiting) == PENDING_KEPT:
-            self.rejects.unpaired[frame.name] += 1  # the oldest waited in vain
+            self.rejects.refuse("unpaired", frame.name)  # the oldest waited in vain
         waiting.append((bytes(raw.data), frame))
         return None
 
@@ -242,16 +258,16 @@ class SecOC:
         fv = rebuild_freshness(int(signals["Freshness"]), lay.fv_bits, self.clock_ms())
         waiting = self._pending.get(lay.covers)
         if not waiting:
-            self.rejects.unpaired[lay.name] += 1
+            self.rejects.refuse("unpaired", lay.name)
             return None
         for k in range(len(waiting) - 1, -1, -1):
             data, frame = waiting[k]
             cover = replace(lay, frame_id=lay.covers, length=len(data))
             if self.mac(cover, fv, data) == int(signals[MAC_SIGNAL]):
-                self.rejects.unpaired[frame.name] += len(waiting) - 1  # what nobody vouched for
+                self.rejects.refuse("unpaired", frame.name, len(waiting) - 1)  # what nobody vouched for
                 waiting.clear()
                 return replace(frame, freshness=fv) if self._fresh(lay.frame_id, fv, lay.name) else None
-        self.rejects.bad_mac[lay.name] += 1
+        self.rejects.refuse("bad_mac", lay.name)
         return None
 
 

@@ -64,6 +64,12 @@ class ConsensusInbox:
     latest: dict[int, Received] = field(default_factory=dict)
     rounds: dict[int, dict[int, Received]] = field(default_factory=dict)
     """sender → Seq → value."""
+    since_s: float = 0.0
+    """When this node began to listen to its neighbours (its gains' activation) [s, node
+    time]: a neighbour never heard has been silent since then, not forever. A lockstep
+    node so waits for the first round's values like any other (with "never heard" counted
+    as stale, the first consensus tick ran without a neighbour whose frame was merely late,
+    and two lockstep runs differed)."""
 
     def heard(self, sender: int, seq: int, inp: Received) -> None:
         """A neighbour's frame: its latest value and its value of round ``seq``."""
@@ -84,6 +90,6 @@ class ConsensusInbox:
         return seq in self.rounds.get(sender, {})
 
     def age_s(self, sender: int, now_s: float) -> float:
-        """How long ago ``sender`` was last heard [s]; infinite if never."""
+        """How long ago ``sender`` was last heard, or since :attr:`since_s` if never [s]."""
         heard = self.latest.get(sender)
-        return now_s - heard.received_s if heard else float("inf")
+        return now_s - (heard.received_s if heard else self.since_s)

@@ -123,6 +123,9 @@ class NodeLogic:
     fault_memory: FaultMemory = field(default_factory=FaultMemory)
     last_round: int = -1
     """The last consensus round this node published."""
+    _steady_inputs: tuple | None = field(default=None, repr=False, compare=False)
+    """The state machine's last inputs if they left the state as it was (the next tick with
+    the same inputs needs no step)."""
 
     # --- gains ---------------------------------------------------------------------------
     @property
@@ -140,6 +143,7 @@ class NodeLogic:
         self.gain_refusal = result.reason
         self.faults = (self.faults & ~GAIN_FAULTS) | result.fault
         self.law_state, self.law_started = LawState(), False
+        self.inbox.since_s = now_s
         self.update_state(now_s)
 
     def activation_refusal(self, gains: GainSet, hot_swap: bool) -> str:
@@ -160,6 +164,7 @@ class NodeLogic:
         else:
             self.law_state, self.law_started = LawState(), False
         self.gains, self.params, self.gain_refusal = gains, new, ""
+        self.inbox.since_s = now_s
         self.faults &= ~(GAIN_FAULTS | Fault.FOREIGN_GRID)
         self.update_state(now_s)
         self.publish_status(now_s)
@@ -167,9 +172,11 @@ class NodeLogic:
     def update_state(self, now_s: float) -> None:
         """Step the state machine and run the transition's exit and entry actions."""
         previous = self.state
-        self.state = next_state(
-            self.state, self.faults, self.gains is not None, self.plant_running, self.stopping
-        )
+        inputs = (previous, self.faults, self.gains is not None, self.plant_running, self.stopping)
+        if inputs == self._steady_inputs:  # the state machine is a function of these: no change
+            return
+        self.state = next_state(*inputs)
+        self._steady_inputs = inputs if self.state == previous else None
         actions = transition_actions(previous, self.state)
         if actions & Action.RELEASE_OUTPUT:
             self.output = None

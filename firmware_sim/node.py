@@ -123,6 +123,7 @@ class Node:
         self.boot_note = ""
         self.logic = NodeLogic(me, wire_limits(wire, me), telemetry)
         self.secoc = SecOC(wire, config.secret)
+        self._refusals_seen = _tally(self.secoc.rejects)
         self._sync_id = wire.frame_id("PlantSync")
         self._plant_status_auth_id = wire.frame_id("PlantStatusAuth")
         self._meas_id = wire.frame_id(wire.dg_message("Measurement", me))
@@ -346,16 +347,21 @@ class Node:
         else:
             reference = None
         rejects = self.secoc.rejects
-        before = _tally(rejects)
+        before = rejects.refused
         checked = self.secoc.verify(raw, frame, reference, window)
-        after = _tally(rejects)
-        if after == before:
+        if rejects.refused == before:
             return _WAITING if checked is None else checked
-        counters = self.logic.counters
-        counters.mac_refused += after[0] + after[3] - before[0] - before[3]
-        counters.replay_refused += after[1] - before[1]
-        counters.tick_refused += after[2] - before[2]
+        self._count_refusals()
         return checked
+
+    def _count_refusals(self) -> None:
+        """Carry what authentication refused since the last call into the node's counters."""
+        now, seen = _tally(self.secoc.rejects), self._refusals_seen
+        counters = self.logic.counters
+        counters.mac_refused += now[0] + now[3] - seen[0] - seen[3]
+        counters.replay_refused += now[1] - seen[1]
+        counters.tick_refused += now[2] - seen[2]
+        self._refusals_seen = now
 
     def _on_frame(self, fid: int, frame: Frame) -> None:
         sender = self._consensus_sender.get(fid)

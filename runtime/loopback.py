@@ -111,6 +111,13 @@ class _Acceptance:
         exact = all(mask == 0x7FF and mode == 1 for _, mask, mode in filters)
         self.standard_ids = frozenset(i & 0x7FF for i, _, _ in filters) if exact else None
 
+    def keep(self, heads: list[tuple[int, int]]) -> list[int]:
+        """Indices of the records (id, flags) this client accepts."""
+        ids = self.standard_ids
+        if ids is not None:
+            return [i for i, (arb, flags) in enumerate(heads) if arb in ids and not flags & FLAG_EXTENDED]
+        return [i for i, (arb, flags) in enumerate(heads) if self.accepts(arb, flags)]
+
     def accepts(self, arb: int, flags: int) -> bool:
         ext = bool(flags & FLAG_EXTENDED)
         if self.standard_ids is not None:
@@ -148,12 +155,15 @@ class Hub:
         self.dropped = 0
         self.lossless_queue_bytes = LOSSLESS_QUEUE * RECORD.size
         self._stop = threading.Event()
+        self.cpu_s = 0.0
+        """CPU time of the thread that served this hub [s] (``time.thread_time``), at its end."""
 
     def stop(self) -> None:
         self._stop.set()
 
     def serve(self, duration_s: float | None = None) -> None:
         end = None if duration_s is None else time.monotonic() + duration_s
+        cpu0 = time.thread_time()
         while not self._stop.is_set() and (end is None or time.monotonic() < end):
             for key, events in self.selector.select(timeout=0.05):
                 sock = key.fileobj
@@ -162,6 +172,7 @@ class Hub:
                 elif events & selectors.EVENT_READ:
                     self._read(sock)
             self._flush()
+        self.cpu_s = time.thread_time() - cpu0
         self.close()
 
     def _accept(self) -> None:
@@ -227,21 +238,21 @@ class Hub:
         """Queue a client's frames for every client that accepts them (itself if it echoes)."""
         if self.faults is not None:
             records = self.faults.apply(records, RECORD.size, _record_id)
-        n = len(records)
-        self.frames += n // RECORD.size
+        n, rec = len(records), RECORD.size
+        self.frames += n // rec
+        heads = [(ID.unpack_from(records, k)[0], records[k + 4]) for k in range(0, n, rec)]
+        """(id, flags) of each record, read once for all the clients' filters."""
         for other, ostate in self.clients.items():
             if other is sock and not ostate["echo"]:
                 continue
             payload = records if other is not sock else _mark_echo(records)
             accept = ostate["accept"]
             if accept is not None:
-                payload = b"".join(
-                    payload[k : k + RECORD.size]
-                    for k in range(0, n, RECORD.size)
-                    if accept.accepts(ID.unpack_from(payload, k)[0], payload[k + 4])
-                )
-                if not payload:
+                keep = accept.keep(heads)
+                if not keep:
                     continue
+                if len(keep) < len(heads):
+                    payload = b"".join(payload[i * rec : (i + 1) * rec] for i in keep)
             out = ostate["out"]
             size = len(payload)
             limit = self.lossless_queue_bytes if ostate["lossless"] else self.queue_bytes
@@ -475,6 +486,34 @@ class LoopbackBus(can.BusABC):
             return self._pending.popleft()
         return None, False
 
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's ``recv``, with a short way for a frame the hub already filtered and
+        that is waiting here (``BusABC.recv`` costs a loop, a filter check and a log call
+        per frame; a capture tap reads every frame of the bus this way)."""
+        pending = self._pending
+        if pending:
+            msg, filtered = pending[0]
+            if filtered and msg is not None:
+                pending.popleft()
+                return msg
+        return super().recv(timeout)
+
+    def recv_batch(self, timeout: float | None) -> list[can.Message]:
+        """Every frame received so far, waiting up to ``timeout`` [s] (None: forever) for the
+        first: one ``select`` and one read for a whole batch, where ``recv`` makes a call per
+        frame and one more to find the queue empty (:func:`dcmg.contract.bus.recv_any`)."""
+        if not self._pending:
+            self._fill(timeout)  # a record split across reads completes on a later call
+        out: list[can.Message] = []
+        pending = self._pending
+        while pending:
+            msg, filtered = pending.popleft()
+            if msg is None:
+                self._syncs_acked += 1
+            elif filtered or self._matches_filters(msg):
+                out.append(msg)
+        return out
+
     def shutdown(self) -> None:
         if not self._closed:
             self._closed = True
@@ -492,6 +531,7 @@ def hub_stats(hubs: list[Hub]) -> dict:
                 "label": channel_label(h.channel),
                 "frames": h.frames,
                 "dropped": h.dropped,
+                "cpu_s": h.cpu_s,
                 "faults": [] if h.faults is None else h.faults.stats(),
             }
             for h in hubs

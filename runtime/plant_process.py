@@ -72,6 +72,8 @@ class PlantRecord:
     latency_s: dict = field(default_factory=dict)
     """p50, p99, max of the time from a tick's measurements to each command [s, wall]."""
     wall_s: float = 0.0
+    loop_cpu_s: float = 0.0
+    """CPU time of this process during the tick loop [s] (``time.process_time``)."""
     refused: dict = field(default_factory=dict)
     """Frames not used, by reason: bad_mac, replayed, unpaired (authentication), wire
     (DLC, range, unknown id)."""
@@ -208,12 +210,13 @@ class PlantProcess:
         cfg = self.config
         ticks = round((duration_s or self.scenario.duration_s) / cfg.control_period_s)
         self.record.reserve(ticks)
-        t0 = time.monotonic()
+        t0, cpu0 = time.monotonic(), time.process_time()
         if cfg.mode == "lockstep":
             latch = pacing.run_lockstep(self, ticks)
         else:
             latch, self.record.skipped_ticks = pacing.run_realtime(self, ticks)
         self.record.wall_s = time.monotonic() - t0
+        self.record.loop_cpu_s = time.process_time() - cpu0
         account = latch.account()
         self.record.missed, self.record.late = account.missed, account.late
         self.record.duplicate, self.record.stale = account.duplicate, account.stale

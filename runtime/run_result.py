@@ -98,6 +98,8 @@ class PlantReport:
     missed_by_node: Mapping[int, int] = field(default_factory=dict)
     absences: tuple[tuple[int, int, int | None], ...] = ()
     """(node id, from tick, to tick or None): spans in which the plant did not wait for it."""
+    loop_cpu_s: float | None = None
+    """The plant process's CPU time during the tick loop [s] (None: not reported)."""
 
     @property
     def deadline_misses(self) -> int:
@@ -114,6 +116,8 @@ class NodeReport:
     faults: tuple[str, ...]
     counters: Mapping[str, int]
     gain_version: int
+    cpu_s: float | None = None
+    """The node process's CPU time while it served the buses [s] (None: not reported)."""
 
     @property
     def rejected_frames(self) -> int:
@@ -130,6 +134,8 @@ class HubChannel:
     dropped: int
     faults: tuple[Mapping[str, object], ...] = ()
     """Per fault rule: label, kind, frames matched and acted on."""
+    cpu_s: float | None = None
+    """CPU time of the hub thread that served this channel [s] (None: not reported)."""
 
 
 @dataclass(frozen=True)
@@ -220,6 +226,7 @@ def read_plant_report(folder: RunFolder) -> PlantReport:
             absences=tuple(
                 (int(i), int(a), None if b is None else int(b)) for i, a, b in data.get("absences", [])
             ),
+            loop_cpu_s=None if data.get("loop_cpu_s") is None else float(data["loop_cpu_s"]),
         )
     except FileNotFoundError as exc:
         raise RunFolderError(f"run folder {folder.path}: the plant wrote no plant.json") from exc
@@ -244,6 +251,7 @@ def read_node_report(path: Path, node_id: int) -> NodeReport:
             faults=tuple(str(f) for f in data["faults"]),
             counters={str(k): int(v) for k, v in dict(data["counters"]).items()},
             gain_version=int(data["gain_version"]),
+            cpu_s=None if data.get("cpu_s") is None else float(data["cpu_s"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise RunFolderError(
@@ -266,6 +274,7 @@ def read_hub_stats(path: Path) -> tuple[HubChannel, ...]:
                 frames=int(c["frames"]),
                 dropped=int(c["dropped"]),
                 faults=tuple(dict(f) for f in c.get("faults", [])),
+                cpu_s=None if c.get("cpu_s") is None else float(c["cpu_s"]),
             )
             for c in data["channels"]
         )

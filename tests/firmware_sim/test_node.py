@@ -52,7 +52,10 @@ def test_consensus_frame_precedes_the_command_every_consensus_period(make_node, 
     node = make_node(gains_bytes)
     tester.collect()
     order = []
+    n_c = node.gains.timing.consensus_ticks
     for tick in range(1, 21):
+        if tick % n_c == 0:  # the neighbour's previous round, which the consensus tick uses
+            tester.send("DG2_Consensus", {"PerUnitCurrent": 0.8, "Seq": tick // n_c - 1})
         _measure(tester, node, tick, 48.0, 12.8)
         order += [f.name for f in tester.collect() if f.name in ("DG1_Consensus", "DG1_Command")]
     cons = [i for i, n in enumerate(order) if n == "DG1_Consensus"]
@@ -60,6 +63,24 @@ def test_consensus_frame_precedes_the_command_every_consensus_period(make_node, 
     assert all(order[i + 1] == "DG1_Command" for i in cons)
     value = next(f for f in tester.seen if f.name == "DG1_Consensus").signals["PerUnitCurrent"]
     assert value == pytest.approx(12.8 / 16.0, abs=1e-4)
+
+
+def test_a_late_first_round_is_waited_for_not_skipped(make_node, tester, gains_bytes):
+    """A neighbour never heard yet is silent since this node's gains were activated, not
+    forever: the first consensus tick waits for its round-0 value as for any other round
+    (it ran without it, and lockstep runs differed when that frame was merely late)."""
+    node = make_node(gains_bytes)
+    n_c = node.gains.timing.consensus_ticks
+    for tick in range(1, n_c):
+        _measure(tester, node, tick, 48.0, 12.8)
+    tester.collect()
+    _measure(tester, node, n_c, 48.0, 12.8)  # DG2's round 0 is not in: the tick waits
+    assert "DG1_Command" not in [f.name for f in tester.collect()]
+    assert not node.faults & Fault.NEIGHBOUR_STALE
+    tester.send("DG2_Consensus", {"PerUnitCurrent": 0.9, "Seq": 0})
+    node.poll(0.0)
+    assert "DG1_Command" in [f.name for f in tester.collect()]
+    assert node.output.neighbours_used == 1
 
 
 def test_stale_neighbour_is_dropped_and_flagged(make_node, tester, gains_bytes):

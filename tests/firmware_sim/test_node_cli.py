@@ -96,7 +96,9 @@ def test_lockstep_node_takes_its_period_from_the_gain_file_and_reports_at_exit(t
         "uds",
         "authenticated",
         "refused_frames",
+        "cpu_s",
     }
+    assert 0 < data["cpu_s"] < 60  # the process's CPU time while it served [s]
     assert data["authenticated"] is True and data["counters"]["mac_refused"] == 0
     assert data["node_id"] == 1 and data["state"] == "STOPPED" and data["gain_version"] == 7
     assert "NEIGHBOUR_STALE" in data["faults"]

@@ -184,6 +184,7 @@ class Stack:
                 env=self._environ(service),
                 stdout=log,
                 stderr=subprocess.STDOUT,
+                preexec_fn=_default_signals,
             )
 
     def start(self, name: str) -> None:
@@ -313,3 +314,11 @@ class Stack:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
+
+
+def _default_signals() -> None:
+    """A container's first process starts with every signal at its default action; a process
+    started from a background job would inherit SIGINT and SIGQUIT ignored (and python-can's
+    logger, stopped by SIGINT, would never stop)."""
+    for sig in (signal.SIGINT, signal.SIGQUIT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_DFL)

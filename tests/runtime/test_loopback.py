@@ -89,6 +89,37 @@ def test_filters(hub):
         b.shutdown()
 
 
+def test_one_write_is_split_by_every_client_s_own_filters(hub):
+    """Several frames in one write (as the plant sends a tick), three clients with different
+    acceptance filters: each receives exactly the frames it accepts, in order, and a client
+    without filters all of them (the filter of one client once leaked into the next's)."""
+    exact = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (0x80, 0x102)]
+    masked = [{"can_id": 0x100, "can_mask": 0x7F0}]  # 0x100 … 0x10F, either id type
+    a = _bus(hub)
+    receivers = {
+        "exact": _bus(hub, can_filters=exact),
+        "masked": _bus(hub, can_filters=masked),
+        "all": _bus(hub),
+    }
+    ids = [0x80, 0x101, 0x102, 0x103, 0x104, 0x200]
+    expected = {"exact": [0x80, 0x102], "masked": [0x101, 0x102, 0x103, 0x104], "all": ids}
+    try:
+        wait_for(lambda: len(hub.clients) == 4, "four clients")
+        for _ in range(3):  # the second write finds the clients' queues used by the first
+            a.send_many([_msg(i) for i in ids])
+        for name, bus in receivers.items():
+            got = []
+            while len(got) < 3 * len(expected[name]):
+                msg = bus.recv(RECV_S)
+                assert msg is not None, (name, got)
+                got.append(msg.arbitration_id)
+            assert got == 3 * expected[name], name  # in order: a leaked frame shows here
+    finally:
+        a.shutdown()
+        for bus in receivers.values():
+            bus.shutdown()
+
+
 def test_slow_receiver_queue_is_bounded_and_drops_are_counted(hub):
     a, slow = _bus(hub), _bus(hub)
     try:
@@ -151,6 +182,10 @@ def test_python_can_logger_records_from_the_hub(hub, tmp_path):
         [sys.executable, "-m", "can.logger", "-i", "dcmg-loopback", "-c", hub.channel, "-f", str(log)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
+        # python-can's logger stops on KeyboardInterrupt: give it Ctrl-C's default action even
+        # when this test runs with SIGINT ignored (a background job of a non-interactive
+        # shell inherits SIG_IGN, and so would the logger: it then never stops)
+        preexec_fn=_default_sigint,
     )
     try:
         wait_for(lambda: _running(proc) and hub.clients, "python-can's logger to connect to the hub")
@@ -166,6 +201,10 @@ def test_python_can_logger_records_from_the_hub(hub, tmp_path):
         _, err = proc.communicate(timeout=60)
     lines = [line for line in log.read_text().splitlines() if "#AA" in line]
     assert [line.split()[2] for line in lines] == [f"{0x101 + k:03X}#AA" for k in range(5)], err
+
+
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _running(proc: subprocess.Popen) -> bool:

@@ -2,10 +2,13 @@
 
 A design is certified only when every check passes:
 
-- every local LMI, assembled at the returned values, is negative definite (both CPL
+- every local LMI, assembled at the returned values over the ports the design certifies
+  (ι → Ṽ, and u_G → y_s only with the consensus port), is negative definite (both CPL
   vertices), and every storage matrix is positive definite;
 - every line LMI is positive semidefinite;
-- the network LMI, assembled at the returned values, is positive definite;
+- the network LMI, assembled at the returned values, is positive definite; it sums every
+  term of every DG's certified supply, so a −ρ_G y_s² credit with no consensus channel to
+  pay it fails here (docs/theory.md §4.3.2);
 - per DG, the dissipation inequality Ṡ ≤ s(u, y) holds on ≥ 10⁵ random samples with the
   *true* CPL current and the *true* dead-zone (inside the certified region), and on as
   many samples with arbitrary members of both sectors;
@@ -117,7 +120,8 @@ def sampled_dissipation_margin(
     region = max(headroom_low_V, headroom_high_V) / (1.0 - design.theta)
     vt = rng.normal(0.0, min(0.2, region / max(abs(float(design.K[2])), 1e-12)), samples)
     iota = rng.normal(0.0, plant.rated_current_A, samples)
-    uG = rng.normal(0.0, 5.0, samples)
+    # no consensus port: u_G = 0 (the supply the design claims is s_V(ι, Ṽ) alone)
+    uG = rng.normal(0.0, 5.0, samples) if design.consensus_port else np.zeros(samples)
     x = np.vstack([Vt, It, vt])
     u_cmd = design.K @ x + uG
     th = design.theta
@@ -153,15 +157,17 @@ def sampled_dissipation_margin(
 
 
 def dc_consistency(plant: DGPlant, design: LocalDesign) -> float:
-    """Smallest eigenvalue of the supply's quadratic form on DC steady states (≥ 0 needed)."""
+    """Smallest eigenvalue of the supply's quadratic form on DC steady states (≥ 0 needed),
+    over the ports the design certifies."""
     worst = np.inf
+    n = design.ports
     for gamma in (plant.cpl.low_S, plant.cpl.high_S):
         A, b_iota, B = plant_matrices(plant, gamma)
         Acl = A + B @ design.K[None, :]
-        Bu = np.hstack([b_iota, B])
-        G0 = -output_matrix(plant) @ np.linalg.solve(Acl, Bu)
-        X11 = -np.diag(design.nu)
-        X22 = -np.diag(design.rho)
+        Bu = np.hstack([b_iota, B])[:, :n]
+        G0 = -output_matrix(plant)[:n] @ np.linalg.solve(Acl, Bu)
+        X11 = -np.diag(design.nu[:n])
+        X22 = -np.diag(design.rho[:n])
         form = X11 + 0.5 * (G0 + G0.T) + G0.T @ X22 @ G0
         worst = min(worst, float(np.linalg.eigvalsh(form).min()))
     return worst

@@ -54,12 +54,14 @@ from dcmg.physics.blocks import FloatArray, Layout, Network, assemble
 ACCEPTED = ("optimal", "optimal_inaccurate")
 
 NU_G = -10.0
-"""Fixed input-feedforward index of the consensus port u_G [pu/V] (a large shortage). The
-default design has no consensus channel (docs/theory.md §4.4); left free, ν_G and ρ_G only
-add negative terms on their own rows, so a slack-maximising solve drives them to whatever
-bound they are given, along a flat face of optima that differs from machine to machine."""
+"""Fixed input-feedforward index of the consensus port u_G [pu/V] (a large shortage), used
+only with ``LocalOptions.consensus_port``. Left free, ν_G and ρ_G only add negative terms on
+their own rows, so a slack-maximising solve drives them to whatever bound they are given,
+along a flat face of optima that differs from machine to machine."""
 RHO_G = -1e3
-"""Fixed output-feedback index of the consensus output y_s [V/pu] (the bound it had)."""
+"""Fixed output-feedback index of the consensus output y_s [V/pu], used only with
+``LocalOptions.consensus_port``: a supply credit |ρ_G| y_s² that the network LMI must pay
+(it keeps the y_s rows then, docs/theory.md §4.3.2)."""
 P_BOUNDS = (1e-6, 1e4)
 """Bounds on the eigenvalues of the scaled storage matrix (a normalisation; a floor of 1e-4,
 used before, was active at 0.05 ms and halved the best ρ_V there, docs/theory.md §4.3.1)."""
@@ -127,6 +129,12 @@ class LocalOptions:
     certified slack t ≥ ε, and re-checked with ε/2 (:func:`local_lmi_violation`)."""
     solver: str = "CLARABEL"
     """cvxpy solver name; every result is re-checked numerically whatever the solver."""
+    consensus_port: bool = False
+    """Certify the consensus port u_G → y_s too (with the fixed indices :data:`NU_G`,
+    :data:`RHO_G`), as the network LMI's consensus channel (``GlobalOptions.consensus``)
+    needs. False (the default design, no channel): u_G = 0, and the DG is certified for the
+    supply s_V(ι, Ṽ) alone, with no y_s term the network would have to pay (docs/theory.md
+    §4.3.2)."""
 
 
 @dataclass(frozen=True)
@@ -141,9 +149,11 @@ class LocalDesign:
     P: FloatArray
     """Storage matrix in physical coordinates, S = xᵀ P x [J-like units]."""
     nu: FloatArray
-    """[ν_V (Ω), ν_G (1/V·pu)]: input-feedforward indices (negative: shortage)."""
+    """[ν_V (Ω), ν_G (pu/V)]: input-feedforward indices (negative: shortage); ν_G = 0 without
+    the consensus port."""
     rho: FloatArray
-    """[ρ_V (S), ρ_G (V/pu)]: output-feedback indices."""
+    """[ρ_V (S), ρ_G (V/pu)]: output-feedback indices; ρ_G = 0 without the consensus port (the
+    supply has no y_s term)."""
     tau: float
     """S-procedure multiplier of the dead-zone sector."""
     theta: float
@@ -153,6 +163,14 @@ class LocalDesign:
     poles_per_s: FloatArray
     """Eigenvalues of the unsaturated loop at the worst CPL slope [1/s]."""
     solve_time_s: float
+    consensus_port: bool = False
+    """Whether the certificate covers the consensus port u_G → y_s (else u_G = 0 and the
+    supply is s_V(ι, Ṽ) alone)."""
+
+    @property
+    def ports(self) -> int:
+        """Number of certified ports: 1 (ι → Ṽ) or 2 (and u_G → y_s)."""
+        return 2 if self.consensus_port else 1
 
 
 #: State order of the DG error subsystem, x = [Ṽ, Ĩ_t, ṽ].
@@ -175,6 +193,11 @@ def plant_matrices(dg: DGPlant, gamma_S: float) -> tuple[FloatArray, FloatArray,
 def output_matrix(dg: DGPlant) -> FloatArray:
     """C_y with y = [Ṽ, Ĩ_t / P_n] = C_y x."""
     return np.vstack([LAYOUT.picker(LAYOUT.V), LAYOUT.picker(LAYOUT.I_t) / dg.rated_current_A])
+
+
+def port_count(options: LocalOptions) -> int:
+    """Ports the local LMI certifies: ι → Ṽ, and u_G → y_s with ``options.consensus_port``."""
+    return 2 if options.consensus_port else 1
 
 
 def time_scale_per_s(options: LocalOptions) -> float:
@@ -234,25 +257,28 @@ def _lmi(
     rho,
     tau,
     lib,
+    ports: int = 2,
 ):
     """The local dissipativity LMI (scaled), built with ``lib`` = cvxpy or numpy.
 
-    Rows: scaled state (3), ports ι and u_G (2, scaled by ``PORT_SCALE``), dead-zone (1),
-    the dead-zone in units of s_φ = :func:`dead_zone_scale` (φ = s_φ φ̂). The quadratic form is
-    Ṡ − s(u, y) + 2τ·(−φ (φ + θ ũ))  in scaled time; ``tau`` is τ̂ = s_φ² τ.
+    Rows: scaled state (3), the ports (scaled by ``PORT_SCALE``): ι, and u_G when
+    ``ports`` = 2, dead-zone (1), the dead-zone in units of s_φ = :func:`dead_zone_scale`
+    (φ = s_φ φ̂). The quadratic form is Ṡ − s(u, y) + 2τ·(−φ (φ + θ ũ))  in scaled time;
+    ``tau`` is τ̂ = s_φ² τ; ``nu`` and ``rho`` have one entry per port. With ``ports`` = 1
+    there is no u_G (ũ = K x) and no y_s in the supply: s = s_V(ι, Ṽ).
     """
     w = time_scale_per_s(options)
     T = _time_scaling(options)
     Ti = np.linalg.inv(T)
-    D = np.diag(PORT_SCALE)
+    D = np.diag(PORT_SCALE[:ports])
     K_s = K[None, :] @ Ti
-    Cy_s = output_matrix(dg) @ Ti
+    Cy_s = output_matrix(dg)[:ports] @ Ti
     A, b_iota, B = plant_matrices(dg, gamma_S)
     A_s = T @ (A + B @ K[None, :]) @ Ti / w
-    Bu_s = T @ np.hstack([b_iota, B]) / w @ D
+    Bu_s = T @ np.hstack([b_iota, B][:ports]) / w @ D
     Baw0_s = T @ B / w  # the dead-zone through the converter; ṽ̇ gets −K_aw φ: below
     e_v = LAYOUT.picker(LAYOUT.v).T
-    eG = D @ np.array([[0.0], [1.0]])
+    eG = D @ np.array([[0.0], [1.0]])[:ports]
     theta = options.saturation_theta
     diag = cp.diag if lib is cp else np.diag
     xx = P @ A_s + A_s.T @ P + Cy_s.T @ diag(rho) @ Cy_s / w
@@ -287,8 +313,8 @@ def _certify(
 ):
     """Constraints of the local LMI for fixed gains, and its variables (P scaled, ρ_V, τ).
 
-    ``slack``: a variable t with LMI ≼ −t·I at both vertices (the saturated search);
-    None: LMI ≼ −diag(:func:`_margins`)."""
+    ``slack``: a variable t with LMI ≼ −t·diag(m)/ε at both vertices, m = :func:`_margins`
+    (the saturated search: t ≥ ε is LMI ≼ −diag(m)); None: LMI ≼ −diag(m)."""
     P = cp.Variable((3, 3), symmetric=True, name="P")
     rho_V = cp.Variable(name="rho_V")
     tau = cp.Variable(name="tau")
@@ -298,44 +324,121 @@ def _certify(
         cons.append(rho_V >= rho_V_min)
     if slack is not None:
         cons.append(slack <= SLACK_CAP)
-    nu = np.array([options.nu_V_ohm, NU_G])
-    rho = cp.hstack([rho_V, RHO_G])
+    ports = port_count(options)
+    nu, rho_fixed = _port_indices(options)
+    rho = cp.hstack([rho_V, *rho_fixed[1:]])
+    margins = _margins(dg, K, options, nu, rho_fixed)
     for gamma in (dg.cpl.low_S, dg.cpl.high_S):
         lmi = _lmi(
-            dg, K, K_aw if saturation else 0.0, gamma, options, P, nu, rho, tau if saturation else 0.0, cp
+            dg,
+            K,
+            K_aw if saturation else 0.0,
+            gamma,
+            options,
+            P,
+            nu,
+            rho,
+            tau if saturation else 0.0,
+            cp,
+            ports,
         )
         if not saturation:
-            lmi = lmi[:5, :5]
-        size = lmi.shape[0]
-        strict = -np.diag(_margins(options, size)) if slack is None else -slack * np.eye(size)
+            lmi = lmi[: 3 + ports, : 3 + ports]
+        m = margins[: lmi.shape[0]]
+        strict = -np.diag(m) if slack is None else -slack * np.diag(m / options.margin)
         cons.append((lmi + lmi.T) / 2 << strict)
     return cons, P, rho_V, tau
 
 
-def _margins(options: LocalOptions, size: int) -> FloatArray:
-    """Strictness margins per row: ε on the state and dead-zone rows, a tenth of the fixed
-    line-port shortage on the port rows (strictness must not fight the shortage itself)."""
+def _port_indices(options: LocalOptions) -> tuple[FloatArray, FloatArray]:
+    """(ν, ρ) of the certified ports, ρ_V = 0 as a placeholder: [ν_V], [0] without the
+    consensus port, [ν_V, ν_G], [0, ρ_G] with it."""
+    if options.consensus_port:
+        return np.array([options.nu_V_ohm, NU_G]), np.array([0.0, RHO_G])
+    return np.array([options.nu_V_ohm]), np.array([0.0])
+
+
+STATE_MARGIN_SHARE = 0.25
+"""Share of the DC strictness bound (:func:`dc_strictness_bound`) asked of the state rows."""
+
+
+def dc_strictness_bound(dg: DGPlant, K: FloatArray, options: LocalOptions, nu, rho) -> float:
+    """Largest uniform strictness t (scaled units) any storage can give the local LMI, set by
+    the DC steady state of a constant line injection ι (docs/theory.md §4.3.2).
+
+    There ẋ = 0, so Ṡ = 0 for every storage, while the state is x_ss = −A_cl⁻¹ b_ι ι ≠ 0
+    (the integrator holds the command that drives Ĩ_t = −ι) and Ṽ = 0 (integral action): the
+    form equals −s(ι, y_ss) = −(|ν_V| ι² − ρ_G y_s²) − … . LMI ≼ −t·I therefore needs
+    t ≤ s_dc / |v_ss|², v_ss = [T x_ss, ι/10 A, 0, …] in the LMI's scaled units. Without the
+    consensus port's credit −ρ_G y_s² (|ρ_G| ≈ 3.6 Ω·P_n² on the default grid) this is a few
+    1e-6 on the default grid, below ε; the state rows are therefore asked for a share of it.
+    ``nu``, ``rho``: the port indices (ρ_V unused: Ṽ_ss = 0 up to rounding, and its term is
+    kept exactly below)."""
+    w = time_scale_per_s(options)
+    T = _time_scaling(options)
+    ports = len(nu)
+    worst = np.inf
+    for gamma in (dg.cpl.low_S, dg.cpl.high_S):
+        A, b_iota, B = plant_matrices(dg, gamma)
+        x_ss = -np.linalg.solve(A + B @ K[None, :], b_iota)[:, 0] * PORT_SCALE[0]  # per scaled ι
+        y_ss = output_matrix(dg)[:ports] @ x_ss
+        u = np.zeros(ports)
+        u[0] = PORT_SCALE[0]
+        supply = float(u @ y_ss - u @ (np.asarray(nu) * u) - y_ss @ (np.asarray(rho) * y_ss))
+        worst = min(worst, supply / w / (float(np.sum((T @ x_ss) ** 2)) + 1.0))
+    return max(worst, 0.0)
+
+
+def _margins(dg: DGPlant, K: FloatArray, options: LocalOptions, nu, rho) -> FloatArray:
+    """Strictness margins per row (state, ports, dead-zone): ε on the dead-zone row, a tenth of
+    the fixed line-port shortage (at most ε) on the port rows (strictness must not fight the
+    shortage itself), and on the state rows ε or :data:`STATE_MARGIN_SHARE` of
+    :func:`dc_strictness_bound`, whichever is smaller (strictness must not ask more of the
+    states than the supply pays at DC)."""
     eps = options.margin
+    ports = len(nu)
     port = 0.1 * abs(options.nu_V_ohm) * PORT_SCALE[0] ** 2 / time_scale_per_s(options)
-    m = np.full(size, eps)
-    m[3:5] = min(eps, port)
+    state = min(eps, STATE_MARGIN_SHARE * dc_strictness_bound(dg, K, options, nu, rho))
+    m = np.full(3 + ports + 1, eps)
+    m[:3] = state
+    m[3 : 3 + ports] = min(eps, port)
     return m
 
 
-def local_lmi_matrix(dg: DGPlant, design: LocalDesign, gamma_S: float, options: LocalOptions) -> FloatArray:
-    """The assembled local LMI at the design's values (numpy), for the independent check.
+def design_margins(dg: DGPlant, design: LocalDesign, options: LocalOptions) -> FloatArray:
+    """The margins of :func:`_margins` for a design's own ports and indices."""
+    ports = design.ports
+    return _margins(dg, design.K, options, design.nu[:ports], design.rho[:ports])
 
-    A certified design has ``max eig(M + diag(margins)/2) < 0``.
+
+def local_lmi_matrix(dg: DGPlant, design: LocalDesign, gamma_S: float, options: LocalOptions) -> FloatArray:
+    """The assembled local LMI at the design's values (numpy), for the independent check:
+    over the ports the design certifies (:attr:`LocalDesign.ports`), with its own indices.
+
+    A certified design has ``max eig(M + diag(design_margins)/2) < 0``.
     """
     Ti = np.linalg.inv(_time_scaling(options))
     P_s = Ti.T @ design.P @ Ti
     tau_s = design.tau * dead_zone_scale(design.K, options) ** 2
-    return _lmi(dg, design.K, design.K_aw, gamma_S, options, P_s, design.nu, design.rho, tau_s, np)
+    ports = design.ports
+    return _lmi(
+        dg,
+        design.K,
+        design.K_aw,
+        gamma_S,
+        options,
+        P_s,
+        design.nu[:ports],
+        design.rho[:ports],
+        tau_s,
+        np,
+        ports,
+    )
 
 
 def local_lmi_violation(dg: DGPlant, design: LocalDesign, options: LocalOptions) -> float:
     """max over both CPL vertices of λ_max(M + ½·diag(margins)); negative means certified."""
-    half = 0.5 * np.diag(_margins(options, 6))
+    half = 0.5 * np.diag(design_margins(dg, design, options))
     return max(
         float(np.linalg.eigvalsh(local_lmi_matrix(dg, design, g, options) + half).max())
         for g in (dg.cpl.low_S, dg.cpl.high_S)
@@ -365,7 +468,9 @@ def _solve_problem(problem: cp.Problem, solver: str = "CLARABEL") -> tuple[str, 
     return "solver_error", 0.0
 
 
-def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDesign:
+def design_local(
+    dg: DGPlant, options: LocalOptions = LocalOptions(), shares: tuple[float, ...] = RHO_KEEP_LADDER
+) -> LocalDesign:
     """Place the gains, choose the anti-windup gain and certify the DG's dissipativity.
 
     The anti-windup gain starts from back-calculation (:func:`default_anti_windup`) and is
@@ -395,7 +500,7 @@ def design_local(dg: DGPlant, options: LocalOptions = LocalOptions()) -> LocalDe
     best_rho = float(rho_V.value)
     status = "not solved"
     lmis = _AntiWindupLmis(dg, K, options)
-    for share in RHO_KEEP_LADDER:
+    for share in shares:
         rho_target = share * options.rho_keep * best_rho
         design, status, dt = _anti_windup_search(lmis, rho_target, poles)
         elapsed += dt
@@ -475,13 +580,14 @@ def _certify_anti_windup(
         K=lmis.K,
         K_aw=K_aw,
         P=T.T @ lmis.P.value @ T,
-        nu=np.array([options.nu_V_ohm, NU_G]),
-        rho=np.array([float(lmis.rho_V.value), RHO_G]),
+        nu=np.array([options.nu_V_ohm, NU_G if options.consensus_port else 0.0]),
+        rho=np.array([float(lmis.rho_V.value), RHO_G if options.consensus_port else 0.0]),
         tau=float(lmis.tau.value) / dead_zone_scale(lmis.K, options) ** 2,
         theta=options.saturation_theta,
         command_region_V=dg.headroom_V / (1.0 - options.saturation_theta),
         poles_per_s=poles,
         solve_time_s=elapsed,
+        consensus_port=options.consensus_port,
     )
     # Never accept what the independent check refuses.
     if local_lmi_violation(dg, design, options) < 0:

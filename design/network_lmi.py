@@ -22,6 +22,12 @@ of size 4N + 2L (the paper's W is 6N + 3L + more). Every other row is fixed, so 
 subsystem other than the consensus inputs needs ν < 0, and no slack matrix is used: a
 solver "success" must pass the eigenvalue check of :func:`global_lmi_matrix`.
 
+The sum is over exactly the supplies the local LMIs proved: each DG's −ρ_G y_s² is in Φ
+whenever ρ_G ≠ 0, with or without the consensus channel, and the y_s rows are dropped only
+when no DG's supply has a y_s term and there is no channel (u_G = 0). A DG certified with the
+consensus credit (ρ_G < 0) but composed without the channel therefore leaves +p|ρ_G| on a
+y_s diagonal of Φ that nothing pays, and the LMI fails, as it must (docs/theory.md §4.3.2).
+
 Topology: the objective adds Σ c_ij |Q_ij| (link costs from distance, halved for physical
 neighbours) to c_γ γ², with iteratively re-weighted ℓ1 to reach true zeros; links below a
 threshold are pruned and the gains re-optimised on the remaining support.
@@ -60,10 +66,11 @@ class GlobalOptions:
     gamma_sq_max: float = 1e3
     """γ̄: upper bound on γ²."""
     consensus: bool = False
-    """Co-design the consensus channel u_G ← y_s. Off by default: with per-channel
-    (diagonal) supply rates the DG's consensus output has no positive index (ρ_G ≈ −7 …
-    −24 V/pu measured, because injected line current reaches the converter current 1:1 at
-    DC), so the LMI is infeasible with it; without it the network is certified."""
+    """Co-design the consensus channel u_G ← y_s (the local designs must certify the consensus
+    port, ``LocalOptions.consensus_port``). Off by default: with per-channel (diagonal)
+    supply rates the DG's consensus output has no positive index (ρ_G ≈ −7 … −24 V/pu
+    measured, because injected line current reaches the converter current 1:1 at DC), so the
+    LMI is infeasible with it; without it the network is certified."""
     reweight_iterations: int = 3
     prune_relative: float = 1e-3
     """Links with |k_ij| below this share of the largest |k| are removed."""
@@ -126,7 +133,8 @@ def _he(X):
 def _phi(net: NetworkData, options: GlobalOptions, p, p_bar, Q, gamma_sq, lib):
     """Φ: the quadratic form Σ p s + zᵀz − γ² wᵀw without the Schur-complemented part.
 
-    Without the consensus channel the y_s rows and columns are dropped by the caller.
+    Every DG's supply enters with every term its local LMI has, −ρ_G y_s² included; the
+    caller drops the y_s rows and columns only when they are all zero (:func:`pays_y_s`).
     """
     B = net.incidence
     N, L = B.shape
@@ -145,7 +153,7 @@ def _phi(net: NetworkData, options: GlobalOptions, p, p_bar, Q, gamma_sq, lib):
         F_iota.T @ diag(mul(p, nu_V)) @ F_iota
         + 0.5 * _he(F_iota.T @ diag(p) @ S_V)
         - S_V.T @ diag(mul(p, rho_V)) @ S_V
-        - (S_s.T @ diag(mul(p, rho_G)) @ S_s if options.consensus else 0)
+        - (S_s.T @ diag(mul(p, rho_G)) @ S_s if pays_y_s(net, options) else 0)
         + F_ubar.T @ diag(mul(p_bar, nu_l)) @ F_ubar
         + 0.5 * _he(F_ubar.T @ diag(p_bar) @ S_I)
         - S_I.T @ diag(mul(p_bar, rho_l)) @ S_I
@@ -166,15 +174,26 @@ def global_lmi_matrix(net: NetworkData, options: GlobalOptions, design: GlobalDe
     nu_G = np.array([-d.nu[1] for d in net.dg])
     phi = _phi(net, options, design.p, design.p_bar, design.Q, design.gamma**2, np)
     if not options.consensus:
-        keep = _kept_rows(N, L)
+        keep = _kept_rows(net, options)
         return -phi[np.ix_(keep, keep)]
     top = np.hstack([np.diag(design.p * nu_G), design.Q @ S_s])
     return np.vstack([top, np.hstack([(design.Q @ S_s).T, -phi])])
 
 
-def _kept_rows(N: int, L: int) -> np.ndarray:
-    """Rows of v without the y_s block (used when there is no consensus channel)."""
+def pays_y_s(net: NetworkData, options: GlobalOptions) -> bool:
+    """Whether the network LMI has y_s rows: with the consensus channel, or when any DG's
+    certified supply has a y_s term (ρ_G ≠ 0), which the sum must then carry."""
+    return options.consensus or any(d.rho[1] != 0.0 for d in net.dg)
+
+
+def _kept_rows(net: NetworkData, options: GlobalOptions) -> np.ndarray:
+    """Rows of v the LMI keeps without the consensus channel: all of them when some DG's
+    supply has a y_s term (:func:`pays_y_s`), else all but the y_s block (u_G = 0 and no
+    supply term reads y_s)."""
+    N, L = net.incidence.shape
     block = np.repeat(np.arange(len(_PORTS)), _port_sizes(N, L))
+    if pays_y_s(net, options):
+        return np.arange(block.size)
     return np.flatnonzero(block != _PORTS.index("s"))
 
 
@@ -195,7 +214,7 @@ def _solve_once(net: NetworkData, options: GlobalOptions, weights: FloatArray, s
     if options.consensus:
         W = cp.bmat([[cp.diag(cp.multiply(p, nu_G)), Q @ S_s], [(Q @ S_s).T, -phi]])
     else:
-        keep = _kept_rows(N, L)
+        keep = _kept_rows(net, options)
         W = -phi[keep][:, keep]
         cons.append(off == 0)
     cons.append((W + W.T) / 2 >> options.margin * np.eye(W.shape[0]))
@@ -270,6 +289,12 @@ def design_global(net: NetworkData, options: GlobalOptions = GlobalOptions()) ->
 def _design_global(net: NetworkData, options: GlobalOptions) -> GlobalDesign:
     """One co-design at the given margin (not yet checked)."""
     N = net.incidence.shape[0]
+    if options.consensus and not all(d.consensus_port for d in net.dg):
+        raise InfeasibleDesign(
+            "global LMI: the consensus channel needs every DG's local certificate to cover the "
+            "consensus port u_G → y_s (LocalOptions.consensus_port); "
+            f"{', '.join(d.name for d in net.dg if not d.consensus_port)} certified without it"
+        )
     support = net.allowed.copy()
     weights = np.ones((N, N))
     elapsed = 0.0
@@ -286,14 +311,11 @@ def _design_global(net: NetworkData, options: GlobalOptions) -> GlobalDesign:
     if result is None:
         raise InfeasibleDesign(f"global LMI: solver status {status!r} with every allowed link available")
     # Prune weak links, re-optimise γ on the remaining support (no ℓ1 cost).
-    p, p_bar, Q, _ = result
-    nu_G = np.array([-d.nu[1] for d in net.dg])
-    k = -(Q / (p * nu_G)[:, None])
-    np.fill_diagonal(k, 0.0)
-    kmax = np.abs(k).max()
-    keep = (np.abs(k) > options.prune_relative * kmax) if kmax > 1e-9 else np.zeros_like(k, dtype=bool)
     polished = None
     if options.consensus:
+        k = _consensus_gains(net, result[0], result[2])
+        kmax = np.abs(k).max()
+        keep = (np.abs(k) > options.prune_relative * kmax) if kmax > 1e-9 else np.zeros_like(k, dtype=bool)
         polish = GlobalOptions(**{**options.__dict__, "reweight_iterations": 1})
         status, polished, dt = _solve_once(net, polish, np.zeros((N, N)), keep.astype(float))
         elapsed += dt
@@ -301,11 +323,8 @@ def _design_global(net: NetworkData, options: GlobalOptions) -> GlobalDesign:
         result = polished
         support = keep.astype(float)
     p, p_bar, Q, gamma_sq = result
-    k = -(Q / (p * nu_G)[:, None])
-    np.fill_diagonal(k, 0.0)
+    k = _consensus_gains(net, p, Q) if options.consensus else np.zeros((N, N))
     k[support == 0] = 0.0
-    if not options.consensus:
-        k[:] = 0.0
     links = tuple((i, j) for i in range(N) for j in range(N) if i != j and k[i, j] != 0.0)
     design = GlobalDesign(
         consensus_gain=k,
@@ -319,3 +338,11 @@ def _design_global(net: NetworkData, options: GlobalOptions) -> GlobalDesign:
         solve_time_s=elapsed,
     )
     return design
+
+
+def _consensus_gains(net: NetworkData, p: FloatArray, Q: FloatArray) -> FloatArray:
+    """k = −diag(p |ν_G|)⁻¹ Q off the diagonal [V/pu] (Q = diag(p |ν_G|) M)."""
+    nu_G = np.array([-d.nu[1] for d in net.dg])
+    k = -(Q / (p * nu_G)[:, None])
+    np.fill_diagonal(k, 0.0)
+    return k

@@ -17,7 +17,7 @@ import numpy as np
 from dcmg.contract.plausibility import COMMAND_RANGE_V, commandable_V
 from dcmg.design.envelope import choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
-from dcmg.design.local import DGPlant, LocalDesign, LocalOptions, design_local
+from dcmg.design.local import RHO_KEEP_LADDER, DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
 from dcmg.design.sampled import T_S_FACTORS
 from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
@@ -192,8 +192,10 @@ def run_design(
     """
     report = progress or (lambda stage, done, total: None)  # noqa: ARG005 - progress(stage, done, total)
     seconds: dict[str, float] = {}
-    lopts = local_options or local_options_for(grid, solver)
     gopts = global_options or global_options_for(grid, solver)
+    # the local LMIs certify the consensus port only when the network LMI uses the channel:
+    # otherwise u_G = 0 and the DG supply has no y_s term to pay (docs/theory.md §4.3.2)
+    lopts = local_options or replace(local_options_for(grid, solver), consensus_port=gopts.consensus)
 
     t = clock()
     arrays, range_notes = within_command_range(grid, grid_arrays(grid))
@@ -484,8 +486,15 @@ def locals_for_range(arrays, plants, lopts: LocalOptions, T_s: float, choose: bo
 def design_locals(
     plants: tuple[DGPlant, ...], options: LocalOptions, progress: Callable[[int], None]
 ) -> tuple[list[LocalDesign], LocalOptions]:
-    """Every DG's local design at one dead-zone sector θ: the configured one, else the first
-    of :data:`LOCAL_THETA_LADDER` below it that certifies every DG.
+    """Every DG's local design at one dead-zone sector θ: the largest of the configured one
+    and :data:`LOCAL_THETA_LADDER` below it at which every DG keeps ρ_V at its full share
+    (``rho_keep`` of its unsaturated best), else the first θ at which every DG certifies with
+    a smaller share of :data:`~dcmg.design.local.RHO_KEEP_LADDER`.
+
+    ρ_V before θ: the network LMI needs the line-port index (its γ grows like 1/ρ_V), and with
+    the supply s_V alone (no consensus credit, docs/theory.md §4.3.2) a large θ costs ρ_V: on
+    the tucci6 grid θ = 0.75 keeps at most a quarter of it, and the network LMI then has no
+    solution, while θ = 0.5 keeps half.
 
     Raises
     ------
@@ -493,20 +502,32 @@ def design_locals(
         From the smallest θ tried, naming the DG that fails.
     """
     ladder = (options.saturation_theta, *(t for t in LOCAL_THETA_LADDER if t < options.saturation_theta))
-    for theta in ladder[:-1]:
+    first, rest = RHO_KEEP_LADDER[:1], RHO_KEEP_LADDER[1:]
+    held: dict[float, list[LocalDesign]] = {}
+    for theta in ladder:  # the full share of ρ_V on every DG
+        opts = replace(options, saturation_theta=theta)
+        held[theta] = []
         try:
-            return _locals_at(plants, replace(options, saturation_theta=theta), progress)
+            for plant in plants:
+                held[theta].append(design_local(plant, opts, first))
+                progress(len(held[theta]))
         except InfeasibleDesign:
             continue
-    return _locals_at(plants, replace(options, saturation_theta=ladder[-1]), progress)
-
-
-def _locals_at(plants, options: LocalOptions, progress) -> tuple[list[LocalDesign], LocalOptions]:
-    local = []
-    for plant in plants:
-        local.append(design_local(plant, options))
-        progress(len(local))
-    return local, options
+        return held[theta], opts
+    failure: InfeasibleDesign | None = None
+    for theta in ladder:  # smaller shares; the DGs that held the full share keep their design
+        opts = replace(options, saturation_theta=theta)
+        local = list(held[theta])
+        try:
+            for k, plant in enumerate(plants[len(local) :]):
+                local.append(design_local(plant, opts, rest if k == 0 else RHO_KEEP_LADDER))
+                progress(len(local))
+        except InfeasibleDesign as exc:
+            failure = exc
+            continue
+        return local, opts
+    assert failure is not None
+    raise failure
 
 
 def sharing_layer(

@@ -153,21 +153,27 @@ def test_local_solves_are_optimal_and_decided_far_from_the_threshold(default_des
     K_aw was decided by eigenvalue checks at the 1e-6 level, so another CPU picked other gains.
     Now each solve must be 'optimal', no slack may lie near the acceptance threshold ε, and the
     same gains come out again."""
-    from dcmg.design.local import local_lmi_matrix, local_lmi_violation
+    from dcmg.design.local import design_margins, local_lmi_matrix, local_lmi_violation
 
     result = default_design
     again, log = _search_log(result)
     eps = result.local_options.margin
     assert log and all(status == "optimal" for _, _, status, _ in log), log
-    assert all(abs(slack - eps) > 0.5 * eps for *_, slack in log), log
+    # 0.1 ε = 1e-6: a hundred times what Clarabel's 1e-8 tolerances leave on the slack
+    assert all(abs(slack - eps) > 0.1 * eps for *_, slack in log), log
     for plant, d, d2 in zip(result.plants, result.local, again, strict=True):
         assert d2.K_aw == d.K_aw and np.array_equal(d2.K, d.K)
         violation = local_lmi_violation(plant, d, result.local_options)
-        norm = max(
-            np.linalg.norm(local_lmi_matrix(plant, d, g, result.local_options), 2)
-            for g in (plant.cpl.low_S, plant.cpl.high_S)
+        # accepted at LMI ≼ −diag(m), checked at −½ diag(m): the point clears the check by
+        # about the other half (not by a share of ‖M‖: without the consensus credit the DC
+        # steady state bounds every storage's strictness, docs/theory.md §4.3.2)
+        assert -violation >= 0.4 * design_margins(plant, d, result.local_options).min(), (
+            plant.name,
+            violation,
         )
-        assert -violation / norm >= 1e-4, (plant.name, violation, norm)
+        assert (
+            np.linalg.eigvalsh(local_lmi_matrix(plant, d, plant.cpl.high_S, result.local_options)).max() < 0
+        )
 
 
 def test_the_dead_zone_scaling_is_a_congruence(default_design):
@@ -184,5 +190,5 @@ def test_the_dead_zone_scaling_is_a_congruence(default_design):
             M1 = local.local_lmi_matrix(plant, d, plant.cpl.high_S, result.local_options)
         s = local.dead_zone_scale(d.K, result.local_options)
         assert s > 1.0
-        S = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, s])
+        S = np.diag([*np.ones(M.shape[0] - 1), s])  # the dead-zone row is the last
         np.testing.assert_allclose(S @ M1 @ S, M, rtol=1e-12, atol=1e-15)

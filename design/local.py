@@ -13,6 +13,11 @@ x = [Ṽ, Ĩ_t, ṽ] (V, A, V·s) and is seen through *power-conjugate ports*:
 with γ ∈ [a, b] the CPL's secant conductance on the voltage band (its two vertices are
 enough: the LMI is affine in γ) and φ the VSC dead-zone around u_S.
 
+The consensus port (u_G → y_s) is certified only with ``LocalOptions.consensus_port``, for
+the network LMI's consensus channel. Without it (the default) u_G = 0 and the certified
+supply is s_V(ι, Ṽ) alone: a y_s term in it would be a credit the network LMI cannot pay
+(docs/theory.md §4.3.2).
+
 Gains. K = [k_V, k_C, k_I] places the three poles of the unsaturated loop (ι = u_G = 0,
 worst CPL slope b) at −ω_i and −ζω_n ± jω_n√(1−ζ²):
 
@@ -30,10 +35,11 @@ command; θ = 1 is the global sector, for which no positive output index exists 
 integral action (docs/theory.md §4.3), so the certificate is regional, like the CPL's.
 
 Numerics (docs/theory.md §4.3.1). The saturated LMI is solved for its largest slack t
-(LMI ≼ −t·I at both vertices) with ρ_V held at its floor, and a K_aw is accepted when
-t ≥ ε and the assembled matrix passes the eigenvalue check at ε/2: the decision rests on
-an optimum value Clarabel reaches to 1e-8, not on whether an "inaccurate" point of a
-degenerate problem happens to pass. The LMI is scaled so that its rows are of one size at
+(LMI ≼ −t·diag(m)/ε at both vertices, m the per-row margins) with ρ_V held at its floor,
+and a K_aw is accepted when t ≥ ε and the assembled matrix passes the eigenvalue check at
+½·diag(m): the decision rests on an optimum value Clarabel reaches to 1e-8, not on whether
+an "inaccurate" point of a degenerate problem happens to pass. The state rows' margin is
+capped by what the supply pays at the DC steady state (:func:`dc_strictness_bound`). The LMI is scaled so that its rows are of one size at
 every control period: time by ω_i, the dead-zone by the size of the gain row.
 """
 
@@ -475,8 +481,8 @@ def design_local(
 
     The anti-windup gain starts from back-calculation (:func:`default_anti_windup`) and is
     halved until the saturated LMI, with ρ_V kept at ``rho_keep`` of its best value without
-    saturation (then the shares of :data:`RHO_KEEP_LADDER` of it), has a certified slack
-    t ≥ ε (``options.margin``).
+    saturation (then the further ``shares`` of it, by default :data:`RHO_KEEP_LADDER`), has
+    a certified slack t ≥ ε (``options.margin``).
 
     Raises
     ------
@@ -539,7 +545,7 @@ class _AntiWindupLmis:
     """The saturated local LMI of one DG with K_aw and the ρ_V floor as cvxpy Parameters,
     compiled once per DG (canonicalisation costs many times a solve, and the anti-windup
     search may solve it up to 16 times per share of :data:`RHO_KEEP_LADDER`, 48 per DG, docs/theory.md §6.0). The objective is the
-    largest slack t with LMI ≼ −t·I at both CPL vertices: a well-posed problem whose
+    largest slack t with LMI ≼ −t·diag(m)/ε at both CPL vertices: a well-posed problem whose
     optimum is unique and strictly inside the certified set (docs/theory.md §4.3)."""
 
     def __init__(self, dg: DGPlant, K: FloatArray, options: LocalOptions) -> None:

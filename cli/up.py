@@ -183,6 +183,7 @@ def cpu_per_tick_us(result: RunResult) -> dict:
 
     return {
         "plant": per_tick(result.plant.loop_cpu_s),
+        "launcher": per_tick(result.supervision.cpu_s if result.supervision else None),
         "nodes": {str(n.node_id): per_tick(n.cpu_s) for n in result.nodes},
         "hub": {h.label: per_tick(h.cpu_s) for h in result.hub or ()},
     }
@@ -194,6 +195,7 @@ def _cpu_line(result: RunResult) -> str:
     parts = [f"plant {cpu['plant']:.0f}"] if cpu["plant"] is not None else []
     parts += [f"nodes {sum(nodes) / len(nodes):.0f} (max {max(nodes):.0f})"] if nodes else []
     parts += [f"hub {label} {v:.0f}" for label, v in cpu["hub"].items() if v is not None]
+    parts += [f"launcher (CAN log capture) {cpu['launcher']:.0f}"] if cpu["launcher"] is not None else []
     return f"CPU per tick [µs]: {', '.join(parts)}" if parts else "CPU per tick: not reported"
 
 

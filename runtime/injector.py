@@ -34,6 +34,10 @@ class TickWatch(can.Listener):
                 for i in inj.ids:
                     self.kept[i] = deque(maxlen=max(inj.frames, len(self.kept.get(i, ()))))
 
+    def frame_ids(self) -> list[int]:
+        """The frames the watch reads: PlantSync, the status frames, those replays keep."""
+        return sorted({self.sync_id, *self.status_ids, *self.kept})
+
     def on_message_received(self, msg: can.Message) -> None:
         arb = msg.arbitration_id
         if arb == self.sync_id:

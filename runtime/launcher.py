@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
+import heapq
 import json
 import os
 import signal
@@ -30,6 +31,7 @@ from pathlib import Path
 import can
 
 from dcmg.atomic import write_atomic
+from dcmg.contract.bus import accept_only
 from dcmg.contract.gainfile import GainSet
 from dcmg.contract.secrets import installation_secret, new_secret_file
 from dcmg.contract.wire import Wire
@@ -47,7 +49,7 @@ from dcmg.runtime.can_log import (
 from dcmg.runtime.fault_injection import FaultPlan, ProcessAction, fault_plan
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.injector import Injector, TickWatch
-from dcmg.runtime.loopback import LoopbackBus, channel_label
+from dcmg.runtime.loopback import LoopbackBus, capture_path, channel_label, read_capture
 from dcmg.runtime.run_result import RunFolder, RunFolderError, RunResult, read_run
 from dcmg.runtime.supervision import ActionDone, SupervisionLog, SupervisionReport
 
@@ -269,6 +271,7 @@ class RunPlan:
         return [
             *(sys.executable, "-m", "dcmg.runtime.loopback", *self.buses.channels()),
             *("--stats", str(self.folder.hub_stats)),
+            *("--capture-dir", str(self.folder.capture_dir)),
             *(
                 ("--faults", str(self.folder.fault_rules), "--sync-id", str(Wire().frame_id("PlantSync")))
                 if self.faults.bus_rules
@@ -363,18 +366,22 @@ def _launch(
     sup = Supervisor(folder.path)
     log = SupervisionLog(restart_limit=restart_nodes)
     logger = notifier = None
+    cpu0 = time.process_time()
     previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        if buses.interface == "dcmg-loopback":
-            sup.start("hub", plan.hub_argv())
-            log_buses = [buses.open(ch, lossless=True) for ch in buses.channels()]
-        if plan.recording_id:
-            folder.rrd_parts.mkdir(exist_ok=True)
         wire = Wire()
         status_ids = {wire.frame_id(wire.dg_message("Status", i)): i for i in plan.grid.dg_ids}
         watch = TickWatch(wire.frame_id("PlantSync"), plan.faults.injections, status_ids)
-        logger = can.Logger(str(folder.can_log))
-        notifier = can.Notifier(log_buses, [logger, watch], timeout=0.05)
+        if buses.interface == "dcmg-loopback":  # the hub captures the buses: the watch reads its frames only
+            _fresh_capture(folder)
+            sup.start("hub", plan.hub_argv())
+            log_buses = [buses.open(ch, lossless=True) for ch in buses.channels()]
+            for bus in log_buses:
+                accept_only(bus, watch.frame_ids())
+        if plan.recording_id:
+            folder.rrd_parts.mkdir(exist_ok=True)
+        logger = None if buses.interface == "dcmg-loopback" else can.Logger(str(folder.can_log))
+        notifier = can.Notifier(log_buses, [watch] + ([logger] if logger else []), timeout=0.05)
         if on_buses is not None:
             on_buses(buses)
         for i in plan.grid.dg_ids:
@@ -386,6 +393,9 @@ def _launch(
         log.interrupted = exc.signum
     finally:
         _stop(sup, log_buses, notifier, logger)
+        log.cpu_s = time.process_time() - cpu0
+        if buses.interface == "dcmg-loopback":
+            _capture_to_log(folder, buses)
         for s, h in previous.items():
             signal.signal(s, h)
     return log.report()
@@ -432,6 +442,28 @@ def _prepare_folder(plan: RunPlan) -> None:
         new_secret_file(folder.secret)
     if plan.faults.bus_rules:
         write_atomic(folder.fault_rules, plan.faults.rules_json().encode())
+
+
+def _fresh_capture(folder: RunFolder) -> None:
+    """An empty capture folder for the hub (a previous run's capture removed)."""
+    folder.capture_dir.mkdir(exist_ok=True)
+    for old in folder.capture_dir.glob("*.cap"):
+        old.unlink()
+
+
+def _capture_to_log(folder: RunFolder, buses: BusSetup) -> None:
+    """The hub's captures, merged by receive time, as the run's candump log ``can.log``
+    (python-can's writer, as a logger client would have written it); the captures are
+    removed once the log is whole."""
+    paths = {buses.label(ch): capture_path(folder.capture_dir, ch) for ch in buses.channels()}
+    streams = [read_capture(p, label) for label, p in paths.items() if p.exists()]
+    with can.Logger(str(folder.can_log)) as writer:
+        for msg in heapq.merge(*streams, key=lambda m: m.timestamp):
+            writer.on_message_received(msg)
+    for p in paths.values():
+        p.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        folder.capture_dir.rmdir()
 
 
 def _on_signal(signum: int, _frame) -> None:

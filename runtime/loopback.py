@@ -40,6 +40,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -58,6 +59,11 @@ SYNC_ACK = RECORD.pack(0, FLAG_CONTROL, CTRL_SYNC, bytes(8))
 #: Reads of each other client a sync may make (64 KiB each) before it is acknowledged.
 SYNC_READS = 256
 HELLO = {b"N": (False, False), b"E": (True, False), b"L": (False, True), b"M": (True, True)}
+STAMP = struct.Struct("<d")
+CAPTURE_RECORD_SIZE = STAMP.size + RECORD.size
+"""A capture file's record: the hub's receive time [s, Unix time], then the transport record."""
+CAPTURE_FLUSH_BYTES = 1 << 16
+"""The hub writes its capture when this much is buffered (and when it stops)."""
 
 
 def _address(channel: str):
@@ -131,10 +137,17 @@ class _Acceptance:
 class Hub:
     """The bus itself: forwards frames from each client to all the others, in order."""
 
-    def __init__(self, channel: str, queue_frames: int = DEFAULT_QUEUE, faults=None) -> None:
+    def __init__(
+        self, channel: str, queue_frames: int = DEFAULT_QUEUE, faults=None, capture: str | Path | None = None
+    ) -> None:
         """``queue_frames``: each ordinary client's queue in the hub [frames]; ``faults``: the
-        :class:`dcmg.runtime.fault_injection.HubFaults` this hub applies to frames in flight."""
+        :class:`dcmg.runtime.fault_injection.HubFaults` this hub applies to frames in flight;
+        ``capture``: a file the hub writes every frame it forwards to, with its receive time,
+        in bus order (the run's CAN log, taken where no client can fall behind:
+        :func:`read_capture`)."""
         self.channel = channel
+        self._capture = None if capture is None else open(capture, "wb")  # noqa: SIM115 - closed in close()
+        self._capture_buf = bytearray()
         self.faults = faults
         self.queue_bytes = queue_frames * RECORD.size
         family, address = _address(channel)
@@ -240,6 +253,8 @@ class Hub:
             records = self.faults.apply(records, RECORD.size, _record_id)
         n, rec = len(records), RECORD.size
         self.frames += n // rec
+        if self._capture is not None and n:
+            self._capture_frames(records)
         heads = [(ID.unpack_from(records, k)[0], records[k + 4]) for k in range(0, n, rec)]
         """(id, flags) of each record, read once for all the clients' filters."""
         for other, ostate in self.clients.items():
@@ -261,6 +276,18 @@ class Hub:
                 self.dropped += (size - room) // RECORD.size
                 payload = payload[:room]
             out += payload
+
+    def _capture_frames(self, records: bytes) -> None:
+        stamp = STAMP.pack(time.time())
+        rec = RECORD.size
+        self._capture_buf += b"".join(stamp + records[k : k + rec] for k in range(0, len(records), rec))
+        if len(self._capture_buf) >= CAPTURE_FLUSH_BYTES:
+            self._write_capture()
+
+    def _write_capture(self) -> None:
+        if self._capture is not None and self._capture_buf:
+            self._capture.write(self._capture_buf)
+            self._capture_buf.clear()
 
     @staticmethod
     def _take_control(state: dict, records: bytes) -> tuple[bytes, int]:
@@ -308,6 +335,9 @@ class Hub:
         sock.close()
 
     def close(self) -> None:
+        if self._capture is not None:
+            self._write_capture()
+            self._capture.close()
         for sock in list(self.clients):
             self._drop_client(sock)
         with contextlib.suppress(KeyError, ValueError):
@@ -522,6 +552,36 @@ class LoopbackBus(can.BusABC):
         super().shutdown()
 
 
+def capture_path(folder: str | Path, channel: str) -> Path:
+    """Where the hub of ``channel`` writes its capture in ``folder``."""
+    return Path(folder) / f"{channel_label(channel)}.cap"
+
+
+def read_capture(path: str | Path, label: str) -> Iterator[can.Message]:
+    """The frames of a hub's capture file in bus order, as received messages of channel
+    ``label`` stamped with the hub's receive time. A record cut short at the end (a hub
+    killed while writing) is left out."""
+    with Path(path).open("rb") as f:
+        while chunk := f.read(CAPTURE_RECORD_SIZE * 4096):
+            whole = len(chunk) // CAPTURE_RECORD_SIZE * CAPTURE_RECORD_SIZE
+            for k in range(0, whole, CAPTURE_RECORD_SIZE):
+                (stamp,) = STAMP.unpack_from(chunk, k)
+                arb, flags, dlc, data = RECORD.unpack_from(chunk, k + STAMP.size)
+                yield can.Message(
+                    timestamp=stamp,
+                    arbitration_id=arb,
+                    is_extended_id=bool(flags & FLAG_EXTENDED),
+                    is_remote_frame=bool(flags & FLAG_REMOTE),
+                    is_error_frame=bool(flags & FLAG_ERROR),
+                    dlc=dlc,
+                    data=data[: min(dlc, 8)],
+                    channel=label,
+                    check=False,
+                )
+            if whole < len(chunk):
+                return
+
+
 def hub_stats(hubs: list[Hub]) -> dict:
     """What each hub forwarded and dropped, per channel (the run folder's ``hub.json``)."""
     return {
@@ -566,10 +626,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--faults", help="JSON file of fault rules to apply to frames in flight")
     parser.add_argument(
+        "--capture-dir", help="write every forwarded frame of each channel to DIR/<label>.cap (read_capture)"
+    )
+    parser.add_argument(
         "--sync-id", type=int, default=0x80, help="frame id whose count is the simulated tick (PlantSync)"
     )
     args = parser.parse_args(argv)
-    hubs = [Hub(c, faults=f) for c, f in zip(args.channels, _hub_faults(args), strict=True)]
+    hubs = [
+        Hub(c, faults=f, capture=capture_path(args.capture_dir, c) if args.capture_dir else None)
+        for c, f in zip(args.channels, _hub_faults(args), strict=True)
+    ]
     threads = [threading.Thread(target=h.serve, daemon=True) for h in hubs]
     for t in threads:
         t.start()

@@ -66,6 +66,12 @@ class RunFolder:
         return self.path / "hub.json"
 
     @property
+    def capture_dir(self) -> Path:
+        """Where the loopback hub writes each bus's frames while the run lasts (turned into
+        ``can.log`` when the hub has stopped, then removed)."""
+        return self.path / "capture"
+
+    @property
     def run_rrd(self) -> Path:
         """The merged recording of every process; its blueprint is ``run.rbl`` beside it."""
         return self.path / "run.rrd"

@@ -57,6 +57,9 @@ class SupervisionReport:
     """The signal that stopped the run (e.g. ``SIGTERM``), None if it ran to its end."""
     plant_code: int | None = None
     problems: tuple[str, ...] = ()
+    cpu_s: float | None = None
+    """The launcher's CPU time while the run's processes ran [s]: its capture of the buses
+    (the CAN log) and its supervision."""
 
     @classmethod
     def from_dict(cls, data: dict) -> SupervisionReport:
@@ -69,6 +72,7 @@ class SupervisionReport:
             interrupted=data["interrupted"],
             plant_code=data["plant_code"],
             problems=tuple(str(p) for p in data["problems"]),
+            cpu_s=None if data.get("cpu_s") is None else float(data["cpu_s"]),
         )
 
 
@@ -85,6 +89,8 @@ class SupervisionLog:
     interrupted: int | None = None
     plant_code: int | None = None
     problems: list[str] = field(default_factory=list)
+    cpu_s: float | None = None
+    """The launcher's CPU time over the run [s] (set when the processes have stopped)."""
 
     def death(self, process: str, code: int, tick: int, asked: bool = False) -> None:
         self.deaths.append(Death(process, code, tick, asked))
@@ -108,4 +114,5 @@ class SupervisionLog:
             interrupted=None if self.interrupted is None else signal.Signals(self.interrupted).name,
             plant_code=self.plant_code,
             problems=tuple(self.problems),
+            cpu_s=self.cpu_s,
         )

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from dcmg.runtime.launcher import RunFailed, run_microgrid
+from dcmg.runtime.loopback import read_capture
 from dcmg.runtime.run_result import RunResult, tolerance_violations
 from tests.harness import wait_for
 
@@ -148,9 +149,10 @@ def test_sigterm_to_dcmg_up_stops_every_process_and_writes_the_summary(gains_dir
     with err.open("wb") as stderr:
         up = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=stderr)
         # the second PlantSync opens tick 1: tick 0 is whole, so the plant has a tick to report (a
-        # SIGTERM between the first PlantSync and the end of tick 0 is "stopped before its first tick")
+        # SIGTERM between the first PlantSync and the end of tick 0 is "stopped before its first tick");
+        # the hub's capture of the HIL link shows it (can.log is written from it at the end)
         wait_for(
-            lambda: _text(out / "can.log").count("hil 080#") >= 2,
+            lambda: _plant_syncs(out / "capture" / "hil.cap") >= 2,
             "the plant's first whole tick",
             timeout_s=180,
         )
@@ -165,6 +167,14 @@ def test_sigterm_to_dcmg_up_stops_every_process_and_writes_the_summary(gains_dir
     sock_dir = re.search(r"channel (\S+)/can\.sock", err.read_text()).group(1)
     assert not Path(sock_dir).exists()
     assert _processes_mentioning(str(out)) == []
+
+
+def _plant_syncs(capture: Path) -> int:
+    """PlantSync frames (id 0x80) in a hub's capture so far (0 before it exists)."""
+    try:
+        return sum(m.arbitration_id == 0x80 for m in read_capture(capture, "hil"))
+    except FileNotFoundError:
+        return 0
 
 
 def _text(path: Path) -> str:

@@ -22,6 +22,7 @@ from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess, PlantRecord
+from dcmg.runtime.timer_slack import REALTIME_SLACK_NS, set_timer_slack
 
 MODES = ("lockstep", "realtime")
 MODE_HELP = (
@@ -87,6 +88,18 @@ def record_plant(path, recording_id, grid, scenario, period_s, record) -> None:
     rec.close()
 
 
+TIGHT_SPIN_S = 5e-5
+"""The real-time plant's spin before each tick with a 1 µs timer slack [s]."""
+
+
+def realtime_spin_s() -> float:
+    """How long the real-time plant spins before each tick [s]: 50 µs once its timer slack
+    is 1 µs (its sleeps then end on time), else the 200 µs that cover the default 50 µs
+    slack. A spin is CPU the nodes need on a small machine."""
+    slack_ns = set_timer_slack()
+    return TIGHT_SPIN_S if slack_ns is not None and slack_ns <= REALTIME_SLACK_NS else PlantConfig.spin_s
+
+
 def run(args: argparse.Namespace) -> int:
     grid = resolve_grid(args.grid)
     period_s = control_period_s(grid, load_gain_dir(grid, args.gains))
@@ -98,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
         time_scale=args.time_scale,
         missing_policy=args.missing,
         secret=frame_secret(installation_secret(args.secret_file), args.insecure, "plant"),
+        **({"spin_s": realtime_spin_s()} if args.mode == "realtime" else {}),
     )
     hil, net = open_buses(args)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))

@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
             hil_channel=None,
             bitrate=500_000,
             viewer=False,
+            keep_rrd_parts=False,
         )
     )
     return 0

@@ -58,6 +58,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="restart a node that dies up to N times (default 0: the run goes on without it)",
     )
     parser.add_argument(
+        "--keep-rrd-parts",
+        action="store_true",
+        help="keep each process's recording in rrd_parts/ after they are merged into run.rrd "
+        "(default: removed, run.rrd holds them all)",
+    )
+    parser.add_argument(
         "--max-missed-pct",
         type=float,
         default=1.0,
@@ -114,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             bitrate_bps=args.bitrate,
             on_buses=progress.after(announce_buses),
+            keep_rrd_parts=args.keep_rrd_parts,
         )
     with step("metrics"):
         metrics = compute_metrics(result)

@@ -19,6 +19,7 @@ import dataclasses
 import heapq
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -295,6 +296,7 @@ def run_microgrid(
     bitrate_bps: int = 500_000,
     on_buses: Callable[[BusSetup], None] | None = None,
     secret_file: Path | None = None,
+    keep_rrd_parts: bool = False,
 ) -> RunResult:
     """Run one virtual microgrid to completion; returns what every process reported.
 
@@ -304,7 +306,8 @@ def run_microgrid(
     flushed and the result says which signal ended the run. ``bitrate_bps`` is the nominal
     bitrate of the bus-load figures. ``on_buses`` is told the buses once they are up (before
     any node starts). ``secret_file`` is the installation secret; without one the run makes
-    its own, fresh, in the run folder (``secret``, mode 0600).
+    its own, fresh, in the run folder (``secret``, mode 0600). With a recording the
+    processes' parts are merged into ``run.rrd`` and removed, unless ``keep_rrd_parts``.
 
     Raises
     ------
@@ -351,6 +354,8 @@ def run_microgrid(
             f"reports and supervision.json are in {folder.path}"
         ) from exc
     _finish(plan, result, bitrate_bps)
+    if plan.recording_id and not keep_rrd_parts:
+        shutil.rmtree(folder.rrd_parts, ignore_errors=True)  # run.rrd holds every part
     return result
 
 

@@ -32,6 +32,7 @@ def default_up_run(default_gains_dir, tmp_path_factory) -> UpRun:
     """``dcmg up`` of the session's default gains for UP_DURATION_S, once per session."""
     folder = tmp_path_factory.mktemp("up") / "run"
     argv = ["up", "--gains", str(default_gains_dir), "--duration", str(UP_DURATION_S), "--out", str(folder)]
+    argv += ["--keep-rrd-parts"]  # test_run_outputs rebuilds a folder from the processes' parts
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         status = main([*argv, "--bitrate", str(UP_BITRATE_BPS)])

@@ -55,6 +55,8 @@ def test_lockstep_runs_are_identical(two_runs):
     for key in ("V_V", "I_t_A", "command_V", "applied_V", "I_line_A", "integrator_Vs"):
         assert np.array_equal(getattr(a, key), getattr(b, key)), key
     assert a.V_V.shape == (round(DURATION / 1e-3), 4)
+    for r in two_runs:  # the processes' recordings are in run.rrd; their parts are not kept twice
+        assert (r.run_dir / "run.rrd").exists() and not (r.run_dir / "rrd_parts").exists()
 
 
 def test_lockstep_run_equals_the_reference_simulation(two_runs, gains_dir):

@@ -19,7 +19,6 @@ import dataclasses
 import heapq
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -355,8 +354,17 @@ def run_microgrid(
         ) from exc
     _finish(plan, result, bitrate_bps)
     if plan.recording_id and not keep_rrd_parts:
-        shutil.rmtree(folder.rrd_parts, ignore_errors=True)  # run.rrd holds every part
+        _remove_merged_parts(folder)
     return result
+
+
+def _remove_merged_parts(folder: RunFolder) -> None:
+    """The per-process recordings run.rrd now holds; anything else there (a telemetry spool
+    a restarted node kept from its predecessor) stays, and so does the folder then."""
+    for part in folder.rrd_parts.glob("*.rrd"):
+        part.unlink()
+    with contextlib.suppress(OSError):
+        folder.rrd_parts.rmdir()
 
 
 def _launch(

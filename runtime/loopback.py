@@ -164,6 +164,8 @@ class Hub:
         self.selector = selectors.DefaultSelector()
         self.selector.register(self.server, selectors.EVENT_READ)
         self.clients: dict[socket.socket, dict] = {}
+        self._dirty: set[socket.socket] = set()
+        """Clients with output queued: the only ones a flush visits."""
         self.frames = 0
         self.dropped = 0
         self.lossless_queue_bytes = LOSSLESS_QUEUE * RECORD.size
@@ -237,6 +239,8 @@ class Hub:
                 state["out"] += SYNC_ACK * syncs
         if records:
             self._forward(sock, records)
+        if state["out"]:  # acknowledgements of its control records
+            self._dirty.add(sock)
 
     def _read_others(self, sock: socket.socket) -> None:
         """Take in everything the other clients have sent so far (a sync's promise: what was
@@ -255,7 +259,25 @@ class Hub:
         self.frames += n // rec
         if self._capture is not None and n:
             self._capture_frames(records)
-        heads = [(ID.unpack_from(records, k)[0], records[k + 4]) for k in range(0, n, rec)]
+        if n == rec:
+            self._forward_one(sock, records)
+        else:
+            self._forward_many(sock, records)
+
+    def _forward_one(self, sock: socket.socket, record: bytes) -> None:
+        """One frame (a node's command, a consensus frame): one filter test per client."""
+        arb, flags = ID.unpack_from(record)[0], record[4]
+        for other, ostate in self.clients.items():
+            if other is sock and not ostate["echo"]:
+                continue
+            accept = ostate["accept"]
+            if accept is None or accept.accepts(arb, flags):
+                self._queue(other, ostate, record if other is not sock else _mark_echo(record))
+
+    def _forward_many(self, sock: socket.socket, records: bytes) -> None:
+        """Several frames of one write: each client gets those it accepts, in order."""
+        rec = RECORD.size
+        heads = [(ID.unpack_from(records, k)[0], records[k + 4]) for k in range(0, len(records), rec)]
         """(id, flags) of each record, read once for all the clients' filters."""
         for other, ostate in self.clients.items():
             if other is sock and not ostate["echo"]:
@@ -268,14 +290,20 @@ class Hub:
                     continue
                 if len(keep) < len(heads):
                     payload = b"".join(payload[i * rec : (i + 1) * rec] for i in keep)
-            out = ostate["out"]
-            size = len(payload)
-            limit = self.lossless_queue_bytes if ostate["lossless"] else self.queue_bytes
+            self._queue(other, ostate, payload)
+
+    def _queue(self, other: socket.socket, ostate: dict, payload: bytes) -> None:
+        """Queue ``payload`` for one client, within its queue's room (the rest is dropped
+        and counted)."""
+        out = ostate["out"]
+        size = len(payload)
+        limit = self.lossless_queue_bytes if ostate["lossless"] else self.queue_bytes
+        if len(out) + size > limit:
             room = max(0, (limit - len(out)) // RECORD.size * RECORD.size)
-            if room < size:
-                self.dropped += (size - room) // RECORD.size
-                payload = payload[:room]
-            out += payload
+            self.dropped += (size - room) // RECORD.size
+            payload = payload[:room]
+        out += payload
+        self._dirty.add(other)
 
     def _capture_frames(self, records: bytes) -> None:
         stamp = STAMP.pack(time.time())
@@ -316,9 +344,11 @@ class Hub:
         return b"".join(frames), syncs
 
     def _flush(self) -> None:
-        for sock, state in list(self.clients.items()):
-            out = state["out"]
+        for sock in list(self._dirty):
+            state = self.clients.get(sock)
+            out = state["out"] if state is not None else b""
             if not out:
+                self._dirty.discard(sock)
                 continue
             try:
                 sent = sock.send(out)
@@ -327,8 +357,12 @@ class Hub:
                 continue
             except OSError:
                 self._drop_client(sock)
+                continue
+            if not out:
+                self._dirty.discard(sock)
 
     def _drop_client(self, sock: socket.socket) -> None:
+        self._dirty.discard(sock)
         with contextlib.suppress(KeyError, ValueError):
             self.selector.unregister(sock)
         self.clients.pop(sock, None)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -94,7 +95,9 @@ def plant_costs(n: int) -> dict[str, tuple[float, float]]:
     bus = can.Bus(interface="virtual", channel="tick-cost-plant", receive_own_messages=False)
     grid = resolve_grid("builtin:paper_4dg")
     config = PlantConfig(control_period_s=0.001)
-    plant = PlantProcess(grid, load_scenario("builtin:paper_10s"), wire, bus, bus, config)
+    spool = tempfile.TemporaryDirectory()
+    trace = Path(spool.name) / "plant_trace.spool"
+    plant = PlantProcess(grid, load_scenario("builtin:paper_10s"), wire, bus, bus, config, trace)
     cmds = [
         wire.encode(wire.dg_message("Command", i), {"Command": 48.6, "Tick": 0, "Saturated": 0, "Safe": 0})
         for i in grid.dg_ids
@@ -106,6 +109,8 @@ def plant_costs(n: int) -> dict[str, tuple[float, float]]:
         "apply + integrate one period (end_tick)": _us(lambda _i: plant.end_tick(latch.close()), n),
     }
     bus.shutdown()
+    plant.record.trace.close()
+    spool.cleanup()
     return out
 
 

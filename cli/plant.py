@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import io
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -20,8 +20,10 @@ from dcmg.contract.secrets import installation_secret
 from dcmg.contract.wire import Wire
 from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
+from dcmg.runtime.chunk_spool import read_chunks
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess, PlantRecord
+from dcmg.runtime.plant_trace import ARRAYS, SPOOL_NAME, write_npz
 
 MODES = ("lockstep", "realtime")
 MODE_HELP = (
@@ -45,7 +47,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--missing", choices=("hold", "zero"), default="hold", help="policy for a missing command"
     )
-    parser.add_argument("--out", default="out/run", help="folder for plant_trace.npz and plant.json")
+    parser.add_argument(
+        "--out",
+        default="out/run",
+        help="folder for plant_trace.npz and plant.json (and, while it runs, the trace spooled as "
+        f"{SPOOL_NAME})",
+    )
     parser.add_argument("--rrd", help="write this process's rerun recording here")
     add_secret_option(parser)
     parser.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
@@ -56,27 +63,49 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def record_plant(path, recording_id, grid, scenario, period_s, record) -> None:
-    """The plant's traces as rerun columns (see :mod:`dcmg.runtime.recording`)."""
+def record_plant(path, recording_id, grid, scenario, period_s, record: PlantRecord) -> None:
+    """The plant's traces as rerun columns (see :mod:`dcmg.runtime.recording`), converted
+    from its spool a batch at a time (the exit holds one batch, not the run). The recording
+    appears at ``path`` only when whole; a damaged spool raises
+    :class:`~dcmg.runtime.plant_trace.PlantSpoolError` naming it."""
     from dcmg.runtime.recording import ProcessRecorder
 
-    rec = ProcessRecorder(path, recording_id, period_s)
-    a = record.arrays()
-    ticks = np.arange(a["V_V"].shape[0])
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    rec = ProcessRecorder(partial, recording_id, period_s)
+    try:
+        _record_trace(rec, grid, record)
+        _record_limits_and_events(rec, grid, scenario, record)
+    except BaseException:
+        rec.close()
+        partial.unlink(missing_ok=True)
+        raise
+    rec.close()
+    os.replace(partial, path)
+
+
+def _record_trace(rec, grid, record: PlantRecord) -> None:
+    trace = record.trace
     Pn = np.array(grid.rated_current_A())
-    for i, dg in enumerate(grid.dg):
-        name = f"dg{dg.id}"
-        rec.scalars(f"/voltage/{name}", ticks, a["V_V"][:, i])
-        rec.scalars(f"/current/{name}", ticks, a["I_t_A"][:, i])
-        rec.scalars(f"/per_unit/{name}", ticks, a["I_t_A"][:, i] / Pn[i])
-        rec.scalars(f"/command/{name}", ticks, a["command_V"][:, i])
-        rec.scalars(f"/applied/{name}", ticks, a["applied_V"][:, i])
-    ends = np.array([0, ticks[-1]]) if ticks.size else np.array([0])
+    for batch in read_chunks(trace.path, trace.layout, keys=ARRAYS):
+        ticks, a = batch.ticks, batch.values
+        for i, dg in enumerate(grid.dg):
+            name = f"dg{dg.id}"
+            rec.scalars(f"/voltage/{name}", ticks, a["V_V"][:, i])
+            rec.scalars(f"/current/{name}", ticks, a["I_t_A"][:, i])
+            rec.scalars(f"/per_unit/{name}", ticks, a["I_t_A"][:, i] / Pn[i])
+            rec.scalars(f"/command/{name}", ticks, a["command_V"][:, i])
+            rec.scalars(f"/applied/{name}", ticks, a["applied_V"][:, i])
+        for k in range(a["I_line_A"].shape[1]):
+            rec.scalars(f"/line_current/line{k + 1}", ticks, a["I_line_A"][:, k])
+        rec.stream.flush()  # into the file now: rerun's queue would otherwise grow to the run
+
+
+def _record_limits_and_events(rec, grid, scenario, record: PlantRecord) -> None:
+    ends = np.array([0, record.ticks - 1]) if record.ticks else np.array([0])
     rec.scalars("/limits/vsc_min", ends, np.full(ends.size, min(d.vsc_min_V for d in grid.dg)))
     rec.scalars("/limits/vsc_max", ends, np.full(ends.size, max(d.vsc_max_V for d in grid.dg)))
-    for k in range(a["I_line_A"].shape[1] if a["I_line_A"].ndim == 2 else 0):
-        rec.scalars(f"/line_current/line{k + 1}", ticks, a["I_line_A"][:, k])
-    ev = a["events"]
+    ev = np.array(record.events, dtype=int).reshape(-1, 2)
     if ev.size:
         texts = []
         for _tick, idx in ev:
@@ -84,7 +113,6 @@ def record_plant(path, recording_id, grid, scenario, period_s, record) -> None:
             parts = [f"{c}×{getattr(e, c):g}" for c in ("Z", "I", "P") if getattr(e, c) is not None]
             texts.append(f"t = {e.t_s:g} s: " + (" ".join(parts) or "event"))
         rec.texts("/events", ev[:, 0], texts)
-    rec.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -103,8 +131,10 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     plant = None
     interrupted = False
+    Path(args.out).mkdir(parents=True, exist_ok=True)
     try:
-        plant = PlantProcess(grid, scenario, wire, hil, net, config)
+        plant = PlantProcess(grid, scenario, wire, hil, net, config, Path(args.out) / SPOOL_NAME)
+        _say_kept(plant.record.trace)
         plant.wait_for_nodes()
         print(f"plant: {grid.n_dg} nodes reported; running {scenario.name} in {args.mode}", flush=True)
         record = plant.run(args.duration)
@@ -112,21 +142,46 @@ def run(args: argparse.Namespace) -> int:
         if plant is None:
             raise
         interrupted, record = True, whole_ticks(plant.record)
+    except BaseException:
+        if plant is not None and not plant.record.ticks:  # nothing to keep for a later look
+            plant.record.trace.close()
+            plant.record.trace.path.unlink()
+        raise
     finally:
         # the outputs below are written whole: a SIGTERM now would lose the run, and the
         # launcher's grace, then SIGKILL, bounds how long writing them may take
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         for bus in {id(hil): hil, id(net): net}.values():
             bus.shutdown()
-    if interrupted and not record.V_V:
+        if plant is not None:
+            plant.record.trace.close()  # the ticks still in RAM, kept even if the run failed
+    if interrupted and not record.ticks:
+        record.trace.path.unlink()
         print("plant: stopped before its first tick; nothing to report", file=sys.stderr)
         return 128 + signal.SIGTERM
-    out = Path(args.out)
-    buf = io.BytesIO()
-    np.savez(buf, t_s=np.arange(len(record.V_V)) * config.control_period_s, **record.arrays())
-    write_atomic(out / "plant_trace.npz", buf.getvalue())
+    info = write_outputs(args, grid, scenario, config.control_period_s, plant, interrupted)
+    print(
+        f"plant: {info['ticks']} ticks in {record.wall_s:.2f} s, {record.missed} missed and {record.late} late commands, "
+        f"{record.duplicate} duplicate, {record.skipped_ticks} skipped ticks",
+        file=sys.stderr,
+    )
+    return 128 + signal.SIGTERM if interrupted else 0
+
+
+def _say_kept(trace) -> None:
+    if trace.kept is not None:
+        print(f"plant: kept an earlier process's trace spool as {trace.kept}", file=sys.stderr)
+
+
+def write_outputs(args, grid, scenario, period_s: float, plant: PlantProcess, interrupted: bool) -> dict:
+    """plant_trace.npz, plant.json and (with --rrd) the recording, each from the spool a
+    batch at a time; the spool is removed once all are written (kept if one fails)."""
+    record, out = plant.record, Path(args.out)
+    write_npz(
+        out / "plant_trace.npz", record.trace.path, record.trace.layout, record.ticks, period_s, record.events
+    )
     info = {
-        "ticks": len(record.V_V),
+        "ticks": record.ticks,
         "wall_s": record.wall_s,
         "loop_cpu_s": record.loop_cpu_s,
         "missed_commands": record.missed,
@@ -141,20 +196,13 @@ def run(args: argparse.Namespace) -> int:
     }
     write_atomic(out / "plant.json", (json.dumps(info, indent=2) + "\n").encode())
     if args.rrd:  # last: the slowest output, and the only one the run folder can do without
-        record_plant(args.rrd, args.recording_id, grid, scenario, config.control_period_s, record)
-    print(
-        f"plant: {info['ticks']} ticks in {record.wall_s:.2f} s, {record.missed} missed and {record.late} late commands, "
-        f"{record.duplicate} duplicate, {record.skipped_ticks} skipped ticks",
-        file=sys.stderr,
-    )
-    return 128 + signal.SIGTERM if interrupted else 0
+        record_plant(args.rrd, args.recording_id, grid, scenario, period_s, record)
+    record.trace.path.unlink()
+    return info
 
 
 def whole_ticks(record: PlantRecord) -> PlantRecord:
-    """The record cut to the ticks every column holds (a stop may land mid-tick)."""
-    columns = ("V_V", "I_t_A", "I_line_A", "command_V", "saturated", "applied_V")
-    n = min(len(getattr(record, c)) for c in columns)
-    for c in columns:
-        del getattr(record, c)[n:]
-    record.events = [(k, e) for k, e in record.events if k < n]
+    """The record cut to its whole ticks (a stop may land mid-tick: the trace holds only
+    whole ticks, the events of the tick cut short are dropped)."""
+    record.events = [(k, e) for k, e in record.events if k < record.ticks]
     return record

@@ -13,18 +13,17 @@
 
 :class:`CommandLatch` keeps the honest account of every (DG, tick): on time, late (applied
 one tick later), missed (never arrived in time for either), and the duplicate and stale
-commands that were ignored; with the latency of every command that arrived.
+commands that were ignored; with the latency of every command that arrived, per window
+(:attr:`CommandLatch.closed_latency_s`, which the plant spools with its trace).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-
-from dcmg.runtime.columns import Column
 
 if TYPE_CHECKING:
     from dcmg.runtime.plant_process import PlantProcess
@@ -38,7 +37,7 @@ DRAIN_POLL_S = 0.05
 @dataclass(frozen=True)
 class CommandAccount:
     """The plant's account of the nodes' commands over a run (counts of (DG, tick) pairs
-    and of frames) and the latency from a tick's measurements to each command [s, wall]."""
+    and of frames)."""
 
     on_time: int
     late: int
@@ -49,15 +48,6 @@ class CommandAccount:
     """Second and later commands of a node for one tick (ignored)."""
     stale: int
     """Commands for a tick older than the previous one, or for a future one (ignored)."""
-    latency_s: np.ndarray = field(compare=False)
-    """Every arrived command's latency, in arrival order [s] (left out of ``==``)."""
-
-    def latency_percentiles_s(self) -> dict[str, float]:
-        """p50, p99 and max of the command latency [s]; NaN without commands."""
-        a = np.asarray(self.latency_s)
-        if not a.size:
-            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
-        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
 class CommandLatch:
@@ -68,10 +58,8 @@ class CommandLatch:
     (None: hold) and moves on.
     """
 
-    def __init__(self, n: int, ticks: int = 0) -> None:
-        """``n`` DGs; ``ticks``: the run's length, to reserve the latency column for it (8 bytes
-        a command, allocated once: a list of floats took 32 and grew the plant's memory by
-        125 KiB/s at 1 kHz with 4 DGs, measured by the soak)."""
+    def __init__(self, n: int) -> None:
+        """``n`` DGs."""
         self.n = n
         self.tick = -1
         self._sent_s = self._prev_sent_s = 0.0
@@ -80,8 +68,10 @@ class CommandLatch:
         self._prev_missing = [False] * n
         """DG indices whose command of the previous tick had not arrived when it closed."""
         self.counts = {"on_time": 0, "late": 0, "missed": 0, "duplicate": 0, "stale": 0}
-        self.latency_s = Column()
-        self.latency_s.reserve(n * ticks)
+        self._latency_s = np.full((2, n), np.nan)
+        self.closed_latency_s = np.full((2, n), np.nan)
+        """The last closed window's latencies [s, wall]: row 0 each DG's command for that
+        tick, row 1 its late command for the tick before; NaN where none arrived."""
 
     def open(self, tick: int, sent_s: float) -> None:
         """Start tick ``tick``'s window; its measurements went out at ``sent_s`` [s, wall]."""
@@ -103,13 +93,13 @@ class CommandLatch:
             if self._on_time[k] is not None:
                 return self._count("duplicate")
             self._on_time[k] = (command_V, saturated)
-            self.latency_s.append(arrived_s - self._sent_s)
+            self._latency_s[0, k] = arrived_s - self._sent_s
             return self._count("on_time")
         if tick16 == (self.tick - 1) % TICK_MOD:
             if not self._prev_missing[k] or self._late[k] is not None:
                 return self._count("duplicate")
             self._late[k] = (command_V, saturated)
-            self.latency_s.append(arrived_s - self._prev_sent_s)
+            self._latency_s[1, k] = arrived_s - self._prev_sent_s
             self._prev_missing[k] = False
             return self._count("late")
         return self._count("stale")
@@ -120,11 +110,14 @@ class CommandLatch:
 
     def close(self) -> list[tuple[float, bool] | None]:
         """End the open window: each DG's on-time command, else its previous tick's late
-        one, else None (hold). A previous-tick command still missing now is missed."""
+        one, else None (hold). A previous-tick command still missing now is missed. The
+        window's latencies move to :attr:`closed_latency_s`."""
         out = [on if on is not None else late for on, late in zip(self._on_time, self._late, strict=True)]
         self.counts["missed"] += sum(self._prev_missing)
         self._prev_missing = [c is None for c in self._on_time]
         self._on_time, self._late = [None] * self.n, [None] * self.n
+        self.closed_latency_s, self._latency_s = self._latency_s, self.closed_latency_s
+        self._latency_s.fill(np.nan)
         return out
 
     def account(self) -> CommandAccount:
@@ -136,7 +129,6 @@ class CommandLatch:
             missed=c["missed"] + sum(self._prev_missing),
             duplicate=c["duplicate"],
             stale=c["stale"],
-            latency_s=np.asarray(self.latency_s),
         )
 
 
@@ -172,21 +164,21 @@ class Pacer:
 def run_lockstep(plant: PlantProcess, ticks: int) -> CommandLatch:
     """Every tick waits for every command of that tick (up to the lockstep timeout) from
     every node still present (:mod:`dcmg.runtime.presence`: a dead node costs one timeout)."""
-    latch = CommandLatch(len(plant.ids), ticks)
+    latch = CommandLatch(len(plant.ids))
     for k in range(ticks):
         latch.open(k, plant.send_tick(k))
         end = time.monotonic() + plant.config.lockstep_timeout_s
         while not plant.presence.complete(latch.answered()) and time.monotonic() < end:
             plant.drain(DRAIN_POLL_S, latch)
         plant.presence.update(k, latch.answered())
-        plant.end_tick(latch.close())
+        plant.end_tick(latch.close(), latch.closed_latency_s)
     return latch
 
 
 def run_realtime(plant: PlantProcess, ticks: int) -> tuple[CommandLatch, int]:
     """Ticks on the wall clock; returns the latch and the number of slots skipped."""
     cfg = plant.config
-    latch = CommandLatch(len(plant.ids), ticks)
+    latch = CommandLatch(len(plant.ids))
     pacer = Pacer(cfg.control_period_s / cfg.time_scale, cfg.spin_s)
     skipped = 0
     for k in range(ticks):
@@ -194,5 +186,5 @@ def run_realtime(plant: PlantProcess, ticks: int) -> tuple[CommandLatch, int]:
         latch.open(k, plant.send_tick(k))
         pacer.wait_until(pacer.start_s(k + 1), lambda timeout: plant.drain(timeout, latch))
         plant.presence.update(k, latch.answered())
-        plant.end_tick(latch.close())
+        plant.end_tick(latch.close(), latch.closed_latency_s)
     return latch, skipped

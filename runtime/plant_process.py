@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -27,7 +28,7 @@ from dcmg.physics.model import grid_arrays
 from dcmg.physics.operating_point import solve_operating_point
 from dcmg.physics.scenario import Scenario
 from dcmg.runtime import pacing
-from dcmg.runtime.columns import Column
+from dcmg.runtime.plant_trace import PlantTrace, latency_percentiles_s
 from dcmg.runtime.presence import Presence
 
 
@@ -54,15 +55,12 @@ class PlantConfig:
 
 @dataclass
 class PlantRecord:
-    """What the plant saw, per tick."""
+    """What the plant saw: the per-tick trace (spooled to disk as the run goes) and the
+    run's counts."""
 
-    V_V: Column = field(default_factory=Column)
-    I_t_A: Column = field(default_factory=Column)
-    I_line_A: Column = field(default_factory=Column)
-    command_V: Column = field(default_factory=Column)
-    applied_V: Column = field(default_factory=Column)
-    saturated: Column = field(default_factory=lambda: Column(bool))
+    trace: PlantTrace
     events: list = field(default_factory=list)
+    """(tick, scenario event index) of every event applied."""
     missed: int = 0
     late: int = 0
     duplicate: int = 0
@@ -78,22 +76,10 @@ class PlantRecord:
     """Frames not used, by reason: bad_mac, replayed, unpaired (authentication), wire
     (DLC, range, unknown id)."""
 
-    def reserve(self, ticks: int) -> None:
-        """Room for a run of ``ticks`` ticks in every per-tick column (no doubling step in
-        the resident memory during the run: the soak measures its slope)."""
-        for column in (self.V_V, self.I_t_A, self.I_line_A, self.command_V, self.applied_V, self.saturated):
-            column.reserve(ticks)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {
-            "V_V": np.array(self.V_V),
-            "I_t_A": np.array(self.I_t_A),
-            "I_line_A": np.array(self.I_line_A),
-            "command_V": np.array(self.command_V),
-            "applied_V": np.array(self.applied_V),
-            "saturated": np.array(self.saturated, dtype=bool),
-            "events": np.array(self.events, dtype=int).reshape(-1, 2),
-        }
+    @property
+    def ticks(self) -> int:
+        """Whole ticks in the trace."""
+        return len(self.trace)
 
 
 def send_all(bus: BusPort, frames: list) -> None:
@@ -118,8 +104,17 @@ class NodesSilent(DcmgError, TimeoutError):
 
 class PlantProcess:
     def __init__(
-        self, grid: Grid, scenario: Scenario, wire: Wire, hil: BusPort, net: BusPort, config: PlantConfig
+        self,
+        grid: Grid,
+        scenario: Scenario,
+        wire: Wire,
+        hil: BusPort,
+        net: BusPort,
+        config: PlantConfig,
+        trace_path: str | Path,
     ) -> None:
+        """``trace_path``: where the per-tick trace is spooled while the plant runs (an
+        earlier plant's spool found there is set aside, ``record.trace.kept``)."""
         self.grid, self.scenario, self.wire, self.hil, self.net, self.config = (
             grid,
             scenario,
@@ -143,13 +138,14 @@ class PlantProcess:
         self.meas_names = [wire.dg_message("Measurement", i) for i in self.ids]
         self.status_names = {wire.dg_message("Status", i): i for i in self.ids}
         self.hash32 = int(grid_hash(grid)[:8], 16)
-        self.record = PlantRecord()
         self.node_states: dict[int, int] = {}
         self.last_cmd = u_S.copy()
         self.presence = Presence(tuple(self.ids))
         self.secoc = SecOC(wire, config.secret)
         self._buses = [hil] if hil is net else [hil, net]
         self._configure_acceptance()
+        self.record = PlantRecord(PlantTrace(trace_path, len(self.ids), len(grid.line)))
+        self._tick = 0
 
     def _configure_acceptance(self) -> None:
         """The plant reads the nodes' commands (HIL link) and status frames (microgrid bus)."""
@@ -209,7 +205,6 @@ class PlantProcess:
     def run(self, duration_s: float | None = None) -> PlantRecord:
         cfg = self.config
         ticks = round((duration_s or self.scenario.duration_s) / cfg.control_period_s)
-        self.record.reserve(ticks)
         t0, cpu0 = time.monotonic(), time.process_time()
         if cfg.mode == "lockstep":
             latch = pacing.run_lockstep(self, ticks)
@@ -220,7 +215,9 @@ class PlantProcess:
         account = latch.account()
         self.record.missed, self.record.late = account.missed, account.late
         self.record.duplicate, self.record.stale = account.duplicate, account.stale
-        self.record.latency_s = account.latency_percentiles_s()
+        trace = self.record.trace
+        trace.close()
+        self.record.latency_s = latency_percentiles_s(trace.path, trace.layout)
         self.record.refused = self.refused()
         end = {"Tick": ticks, "Mode": self._mode, "Running": 0}
         send_all(self.hil, self.secoc.protect("PlantSync", end, ticks))
@@ -244,20 +241,31 @@ class PlantProcess:
     def _sample(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         V, I, events = self.lockstep.sample()
         self.record.events += [(k, e) for e in events]
-        self.record.V_V.append(V)
-        self.record.I_t_A.append(I)
-        self.record.I_line_A.append(self.lockstep.state.I_line_A.copy())
+        trace = self.record.trace
+        trace.put("V_V", V)
+        trace.put("I_t_A", I)
+        trace.put("I_line_A", self.lockstep.state.I_line_A)
+        self._tick = k
         return V, I
 
-    def end_tick(self, commands: list[tuple[float, bool] | None]) -> None:
-        """Apply each DG's command (None: the missing-command policy) and integrate."""
+    def end_tick(
+        self, commands: list[tuple[float, bool] | None], latency_s: np.ndarray | None = None
+    ) -> None:
+        """Apply each DG's command (None: the missing-command policy) and integrate; the
+        tick is then whole in the trace. ``latency_s``: the closed window's latencies
+        (:attr:`pacing.CommandLatch.closed_latency_s`; None: none recorded)."""
         cmds = self.last_cmd.copy() if self.config.missing_policy == "hold" else np.zeros(len(self.ids))
         sat = np.zeros(len(self.ids), dtype=bool)
         for idx, got in enumerate(commands):
             if got is not None:
                 cmds[idx], sat[idx] = got
         self.last_cmd = cmds
-        self.record.command_V.append(cmds.copy())
-        self.record.saturated.append(sat)
+        trace = self.record.trace
+        trace.put("command_V", cmds)
+        trace.put("saturated", sat)
         self.lockstep.advance(cmds)
-        self.record.applied_V.append(self.lockstep.applied.copy())
+        trace.put("applied_V", self.lockstep.applied)
+        on_time, late = (np.nan, np.nan) if latency_s is None else latency_s
+        trace.put("latency_on_time_s", on_time)
+        trace.put("latency_late_s", late)
+        trace.commit(self._tick)

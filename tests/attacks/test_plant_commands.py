@@ -17,15 +17,22 @@ from tests.harness import wait_for
 
 
 @pytest.fixture
-def plant_and_node():
+def plant_and_node(tmp_path):
     wire = Wire()
     plant_bus = can.Bus(interface="virtual", channel="plant-commands", receive_own_messages=False)
     node_bus = can.Bus(interface="virtual", channel="plant-commands", receive_own_messages=False)
     config = PlantConfig(control_period_s=1e-3, secret=SECRET)
     plant = PlantProcess(
-        builtin_grid(), load_scenario("builtin:paper_10s"), wire, plant_bus, plant_bus, config
+        builtin_grid(),
+        load_scenario("builtin:paper_10s"),
+        wire,
+        plant_bus,
+        plant_bus,
+        config,
+        tmp_path / "t.spool",
     )
     yield plant, node_bus
+    plant.record.trace.close()
     plant_bus.shutdown()
     node_bus.shutdown()
 

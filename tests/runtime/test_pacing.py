@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 
 import can
+import numpy as np
 import pytest
 
 from dcmg.contract.wire import Wire
@@ -22,14 +23,16 @@ def test_latch_applies_a_late_command_at_the_next_tick_and_counts_it():
     latch.open(0, 0.0)
     assert latch.offer(0, 0, 48.1, False, 0.0002) == "on_time"
     assert latch.close() == [(48.1, False), None]  # DG 1's command of tick 0 is missing
+    np.testing.assert_allclose(latch.closed_latency_s, [[0.0002, np.nan], [np.nan, np.nan]])
     latch.open(1, 0.001)
     assert latch.offer(1, 0, 49.0, True, 0.0015) == "late"
     assert latch.offer(0, 1, 48.2, False, 0.0012) == "on_time"
     assert latch.close() == [(48.2, False), (49.0, True)]
+    # each from its own tick's frames: the late one from tick 0's
+    np.testing.assert_allclose(latch.closed_latency_s, [[0.0002, np.nan], [np.nan, 0.0015]])
     a = latch.account()
     # DG 1's command of tick 1 is still owed when the account is drawn: missed
     assert (a.on_time, a.late, a.missed, a.duplicate, a.stale) == (2, 1, 1, 0, 0)
-    assert a.latency_s == pytest.approx((0.0002, 0.0015, 0.0002))  # from its own tick's frames
 
 
 def test_latch_counts_duplicates_stale_and_missed_commands():
@@ -66,15 +69,17 @@ def test_pacer_skips_slots_that_have_passed_instead_of_catching_up():
 
 
 @pytest.fixture
-def plant_and_nodes():
+def plant_and_nodes(tmp_path):
     name = f"pacing{next(_channels)}"
     plant_bus = can.Bus(interface="virtual", channel=name, receive_own_messages=False)
     nodes_bus = can.Bus(interface="virtual", channel=name, receive_own_messages=False)
     grid = resolve_grid("builtin:paper_4dg")
     wire = Wire()
     config = PlantConfig(control_period_s=0.001, mode="realtime")
-    plant = PlantProcess(grid, load_scenario("builtin:paper_10s"), wire, plant_bus, plant_bus, config)
+    trace = tmp_path / "plant_trace.spool"
+    plant = PlantProcess(grid, load_scenario("builtin:paper_10s"), wire, plant_bus, plant_bus, config, trace)
     yield plant, wire, nodes_bus
+    plant.record.trace.close()
     plant_bus.shutdown()
     nodes_bus.shutdown()
 
@@ -93,7 +98,7 @@ def test_plant_applies_a_late_command_at_the_next_tick_and_counts_it(plant_and_n
         nodes.send(_command(wire, dg, 0, 48.0))
     plant.drain(0.0, latch)
     plant.end_tick(latch.close())  # DG1's command of tick 0 is not in: held
-    held = plant.record.command_V[0][0]
+    held = plant.record.trace.last("command_V")[0]
     assert held == plant.last_cmd[0]
 
     latch.open(1, plant.send_tick(1))
@@ -106,7 +111,7 @@ def test_plant_applies_a_late_command_at_the_next_tick_and_counts_it(plant_and_n
             break
         plant.drain(0.05, latch)
     plant.end_tick(latch.close())
-    assert list(plant.record.command_V[1]) == [50.0, 48.5, 48.5, 48.5]
+    assert list(plant.record.trace.last("command_V")) == [50.0, 48.5, 48.5, 48.5]
     a = latch.account()
     # DG1's command of tick 1 is still owed when the account is drawn: missed; the second
     # command of DG2 never reaches the latch: its freshness refuses it as a replay

@@ -51,14 +51,20 @@ def main() -> None:
     t0 = time.monotonic()
     trace = _spool(folder, ticks, grid.n_dg, len(grid.line))
     size_MB = trace.path.stat().st_size / 1e6
-    print(f"spool: {ticks} ticks, {size_MB:.0f} MB, written in {time.monotonic() - t0:.1f} s; peak {_peak_MiB():.0f} MiB")
+    print(
+        f"spool: {ticks} ticks, {size_MB:.0f} MB, written in {time.monotonic() - t0:.1f} s; peak {_peak_MiB():.0f} MiB"
+    )
     steps = {
         "latency p50/p99/max": lambda: latency_percentiles_s(trace.path, trace.layout),
-        "plant_trace.npz": lambda: write_npz(folder / "plant_trace.npz", trace.path, trace.layout, ticks, PERIOD_S, []),
+        "plant_trace.npz": lambda: write_npz(
+            folder / "plant_trace.npz", trace.path, trace.layout, ticks, PERIOD_S, []
+        ),
     }
     if "--no-rrd" not in sys.argv:
         record = SimpleNamespace(trace=trace, ticks=ticks, events=[])
-        steps["plant.rrd"] = lambda: record_plant(folder / "plant.rrd", "bench", grid, scenario, PERIOD_S, record)
+        steps["plant.rrd"] = lambda: record_plant(
+            folder / "plant.rrd", "bench", grid, scenario, PERIOD_S, record
+        )
     for what, step in steps.items():
         t0 = time.monotonic()
         step()

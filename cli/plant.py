@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     try:
         plant = PlantProcess(grid, scenario, wire, hil, net, config, Path(args.out) / SPOOL_NAME)
-        _say_kept(plant.record.trace)
+        _say_kept(plant)
         plant.wait_for_nodes()
         print(f"plant: {grid.n_dg} nodes reported; running {scenario.name} in {args.mode}", flush=True)
         record = plant.run(args.duration)
@@ -146,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
         if plant is not None and not plant.record.ticks:  # nothing to keep for a later look
             plant.record.trace.close()
             plant.record.trace.path.unlink()
+            plant.presence.close()
         raise
     finally:
         # the outputs below are written whole: a SIGTERM now would lose the run, and the
@@ -157,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
             plant.record.trace.close()  # the ticks still in RAM, kept even if the run failed
     if interrupted and not record.ticks:
         record.trace.path.unlink()
+        plant.presence.close()
         print("plant: stopped before its first tick; nothing to report", file=sys.stderr)
         return 128 + signal.SIGTERM
     info = write_outputs(args, grid, scenario, config.control_period_s, plant, interrupted)
@@ -168,9 +170,10 @@ def run(args: argparse.Namespace) -> int:
     return 128 + signal.SIGTERM if interrupted else 0
 
 
-def _say_kept(trace) -> None:
-    if trace.kept is not None:
-        print(f"plant: kept an earlier process's trace spool as {trace.kept}", file=sys.stderr)
+def _say_kept(plant: PlantProcess) -> None:
+    for kept in (plant.record.trace.kept, plant.presence.kept):
+        if kept is not None:
+            print(f"plant: kept an earlier process's spool as {kept}", file=sys.stderr)
 
 
 def write_outputs(args, grid, scenario, period_s: float, plant: PlantProcess, interrupted: bool) -> dict:
@@ -195,6 +198,7 @@ def write_outputs(args, grid, scenario, period_s: float, plant: PlantProcess, in
         "refused_frames": record.refused,
     }
     write_atomic(out / "plant.json", (json.dumps(info, indent=2) + "\n").encode())
+    plant.presence.close()
     if args.rrd:  # last: the slowest output, and the only one the run folder can do without
         record_plant(args.rrd, args.recording_id, grid, scenario, period_s, record)
     record.trace.path.unlink()

@@ -31,6 +31,9 @@ from dcmg.runtime import pacing
 from dcmg.runtime.plant_trace import PlantTrace, latency_percentiles_s
 from dcmg.runtime.presence import Presence
 
+ABSENCES_NAME = "plant_absences.spool"
+"""The presence's spans of absence, spooled beside the trace while the plant runs."""
+
 
 @dataclass(frozen=True)
 class PlantConfig:
@@ -113,8 +116,9 @@ class PlantProcess:
         config: PlantConfig,
         trace_path: str | Path,
     ) -> None:
-        """``trace_path``: where the per-tick trace is spooled while the plant runs (an
-        earlier plant's spool found there is set aside, ``record.trace.kept``)."""
+        """``trace_path``: where the per-tick trace is spooled while the plant runs, and beside
+        it the absences (:data:`ABSENCES_NAME`); an earlier plant's spool found there is set
+        aside (``record.trace.kept``)."""
         self.grid, self.scenario, self.wire, self.hil, self.net, self.config = (
             grid,
             scenario,
@@ -140,7 +144,7 @@ class PlantProcess:
         self.hash32 = int(grid_hash(grid)[:8], 16)
         self.node_states: dict[int, int] = {}
         self.last_cmd = u_S.copy()
-        self.presence = Presence(tuple(self.ids))
+        self.presence = Presence(tuple(self.ids), Path(trace_path).with_name(ABSENCES_NAME))
         self.secoc = SecOC(wire, config.secret)
         self._buses = [hil] if hil is net else [hil, net]
         self._configure_acceptance()

@@ -6,7 +6,7 @@ ticks (≈ 240 KiB with 4 DGs and 4 lines) and appends it to ``plant_trace.spool
 folder (a :mod:`dcmg.runtime.chunk_spool` spool, magic ``b"DCMGPLT1"``, chunks ``b"PLTC"``):
 per tick V, I, line currents, command and applied voltage (float64), the saturation flags,
 and the latency of the command of each DG that arrived in the tick's window, on time and
-late (float64, NaN where none): 236 B a tick, 830 MB an hour at 1 kHz on disk. At exit
+late (float64, NaN where none): 236 B a tick, 850 MB an hour at 1 kHz on disk. At exit
 :func:`write_npz` writes ``plant_trace.npz`` as ``np.savez`` wrote it from the old in-RAM
 columns (same members, order, dtypes and bytes), an array at a time and each from the
 spool in batches; :func:`latency_percentiles_s` gives the exact p50, p99 and max of every
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from dcmg.atomic import open_atomic
-from dcmg.runtime import order_statistics
+from dcmg.runtime import chunk_spool, order_statistics
 from dcmg.runtime.chunk_spool import (
     CHUNK_TICKS,
     ChunkSpool,
@@ -90,11 +90,6 @@ class PlantTrace:
         self._spool.close()
 
 
-def read_trace(path: Path, spool_layout: SpoolLayout, keys=None, batch_ticks: int | None = None):
-    """The spool's batches (:func:`~dcmg.runtime.chunk_spool.read_chunks`)."""
-    return read_chunks(path, spool_layout, batch_ticks, keys)
-
-
 def _member(
     zf: zipfile.ZipFile, name: str, dtype: np.dtype, shape: tuple, batches: Iterator[np.ndarray]
 ) -> int:
@@ -112,17 +107,18 @@ def _member(
 def write_npz(
     path: Path, spool: Path, spool_layout: SpoolLayout, ticks: int, period_s: float, events
 ) -> None:
-    """``plant_trace.npz`` of the first ``ticks`` ticks of the spool: t_s [s], the
+    """``plant_trace.npz`` of the spool's ``ticks`` ticks (checked): t_s [s], the
     :data:`ARRAYS` and the events ((tick, event index) pairs), each member written from the
     spool in batches; the file appears whole (atomically) or not at all."""
     columns = {c.name: c for c in spool_layout.columns}
     with open_atomic(path) as f, zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED) as zf:
-        t_s = (np.arange(k, min(k + 65536, ticks)) * period_s for k in range(0, ticks, 65536))
+        step = chunk_spool.BATCH_TICKS
+        t_s = (np.arange(k, min(k + step, ticks)) * period_s for k in range(0, ticks, step))
         _member(zf, "t_s", np.dtype(float), (ticks,), t_s)
         for name in ARRAYS:
             c = columns[name]
             shape = (ticks, *c.shape) if ticks else (0,)
-            batches = (b.values[name] for b in read_trace(spool, spool_layout, (name,)))
+            batches = (b.values[name] for b in read_chunks(spool, spool_layout, keys=(name,)))
             rows = _member(zf, name, np.dtype(c.dtype), shape, batches)
             if rows != ticks:
                 raise spool_layout.fail(spool, f"expected {ticks} whole ticks, found {rows}")
@@ -131,7 +127,7 @@ def write_npz(
 
 
 def _latencies(spool: Path, spool_layout: SpoolLayout) -> Iterator[np.ndarray]:
-    for batch in read_trace(spool, spool_layout, LATENCIES):
+    for batch in read_chunks(spool, spool_layout, keys=LATENCIES):
         values = np.concatenate([batch.values[name].ravel() for name in LATENCIES])
         yield values[~np.isnan(values)]
 

@@ -20,20 +20,16 @@ from dcmg.runtime.soak import soak, steady_scenario
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="samples /proc")
 
-PLANT_TRACE_B_PER_TICK = 164 + 4 * 8
-"""What the plant must keep per tick for its trace and recording: 20 float64 (V, I, line
-currents, command, applied for 4 DGs and 4 lines), 4 saturation flags and 4 command
-latencies (float64); 191 KiB/s at 1 kHz."""
-SLOPE_KIB_PER_S = {"hub": 16.0, "launcher": 32.0, "node": 16.0, "plant": 256.0}
+SLOPE_KIB_PER_S = {"hub": 16.0, "launcher": 32.0, "node": 16.0, "plant": 16.0}
 """RSS slope allowed per role [KiB/s]. Measured (2026-12, this 2-core machine, 1 kHz real
 time, load 20–29): over 2 minutes hub +0.1 … +1.8, launcher +5.3 … +11.8 (its logger
-warming up: +0.2 over the hour), plant +60 … +63 (+112 at load 3); the plant at most its
-trace's 160 KiB/s. A dict per tick (the old trace, ≈ 2.9 KiB a tick) would be ≈ 2 900 KiB/s.
-Nodes, their telemetry spooled to disk (load 3–9, three runs): −0.0 … +0.1 KiB/s (before
-the spool +118.8 idle); their bound is the hub's, a flat process's noise with margin. At
-load 3–9 the plant measured +325 … +411 (docs/security.md, "Soak": its columns' doubling
-at tick 65 536 lands inside the window when it keeps real time); with its columns reserved
-for the run and the latencies as float64 (196 B a tick, 191 KiB/s): +228.5 at load 4."""
+warming up: +0.2 over the hour). A dict per tick (the old trace, ≈ 2.9 KiB a tick) would be
+≈ 2 900 KiB/s. Nodes, their telemetry spooled to disk (load 3–9, three runs): −0.0 … +0.1
+KiB/s (before the spool +118.8 idle). The plant, its trace in RAM (196 B a tick): +228.5 at
+load 4, +260.6 at load 4–6; with its trace and its absence spans spooled to disk
+(runtime/plant_trace.py, runtime/presence.py): +0.1 at load 3–4 (trace alone, the spans
+still in a list: +89.0). Every role's bound but the launcher's is a flat process's noise
+with margin: it catches 16 B a tick kept at 1 kHz."""
 STEP_S = 30.0
 """Load steps every 30 s: the metrics simulate the plant once per step after the run, so
 fewer steps keep the test's post-processing short; the processes' work per tick is the same."""

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 
-def write_atomic(path: str | Path, data: bytes, mode: int = 0o644) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder, fsync, rename.
+@contextlib.contextmanager
+def open_atomic(path: str | Path, mode: int = 0o644) -> Iterator[BinaryIO]:
+    """A binary file to write ``path`` with, written through a temporary file in the same
+    folder: fsynced and renamed to ``path`` when the block ends, removed if it raises.
 
     ``mode``: the file's permissions, 0644 as an ordinary file under the usual umask (the
     temporary file is made 0600; secrets are not written here but by their own 0600 path)."""
@@ -18,10 +23,16 @@ def write_atomic(path: str | Path, data: bytes, mode: int = 0o644) -> None:
     try:
         os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
+            yield handle
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_atomic(path: str | Path, data: bytes, mode: int = 0o644) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder, fsync, rename."""
+    with open_atomic(path, mode) as handle:
+        handle.write(data)

@@ -50,7 +50,8 @@ def _us(fn, n: int) -> tuple[float, float]:
 def _node(design: Path, secret: bytes | None, channel: str) -> tuple[Node, can.BusABC, can.BusABC]:
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     sink = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    config = NodeConfig(node_id=1, secret=secret)
+    # its neighbours never speak here: a lockstep consensus tick must not wait for them
+    config = NodeConfig(node_id=1, secret=secret, consensus_wait_s=0.0)
     node = Node(config, Wire(), bus, bus, TickClock(), FileParameterStore(design / "node1.json"))
     node.boot()
     return node, bus, sink

@@ -21,7 +21,7 @@ from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
-from dcmg.runtime.telemetry_spool import TelemetrySpool, read_spool
+from dcmg.runtime.telemetry_spool import TelemetrySpool, TelemetrySpoolError, read_spool
 
 
 class BusOpenError(DcmgError, RuntimeError):
@@ -106,35 +106,60 @@ def spool_path(rrd: str | Path) -> Path:
     return Path(rrd).with_suffix(".spool")
 
 
+def kept_spools(spool: Path) -> list[Path]:
+    """The spools earlier processes of this node left in this run (set aside as NAME.K when
+    a restarted node found them), oldest first."""
+    found = []
+    for p in spool.parent.glob(spool.name + ".*"):
+        suffix = p.name[len(spool.name) + 1 :]
+        if suffix.isdigit():
+            found.append((int(suffix), p))
+    return [p for _, p in sorted(found)]
+
+
 def record_node(path: str | Path, recording_id: str, node_id: int, period_s: float, spool: Path) -> None:
     """The node's internals as rerun columns, converted from its spool at exit a batch at a
-    time (the exit holds one batch, not the run). The recording appears at ``path`` only when
-    whole, and the spool is then removed; a damaged spool raises
-    :class:`~dcmg.runtime.telemetry_spool.TelemetrySpoolError` naming it, and is kept."""
-    import numpy as np
-
+    time (the exit holds one batch, not the run), after the spools its dead predecessors in
+    this run left (:func:`kept_spools`: their ticks come first). The recording appears at
+    ``path`` only when whole, and the spools are then removed. A damaged spool of this
+    process raises :class:`~dcmg.runtime.telemetry_spool.TelemetrySpoolError` naming it, and
+    is kept; a predecessor's (a process killed while it wrote) gives the batches read before
+    the damage, is named on stderr, and is kept."""
     from dcmg.runtime.recording import ProcessRecorder
 
     path = Path(path)
     partial = path.with_name(path.name + ".partial")
     rec = ProcessRecorder(partial, recording_id, period_s)
-    base = f"/node/dg{node_id}"
+    done: list[Path] = []
     try:
-        for batch in read_spool(spool, tuple(ENTITIES)):
-            for key, entity in ENTITIES.items():
-                rec.scalars(f"{base}/{entity}", batch.ticks, batch.values[key])
-            for j, ages in sorted(batch.ages.items()):
-                rec.scalars(
-                    f"{base}/neighbour_age/dg{j}", batch.ticks, np.where(np.isinf(ages), np.nan, ages)
-                )
-            rec.stream.flush()  # into the file now: rerun's queue would otherwise grow to the run
+        for kept in kept_spools(spool):
+            try:
+                _record_spool(rec, node_id, kept)
+                done.append(kept)
+            except TelemetrySpoolError as exc:
+                print(f"node {node_id}: an earlier process's spool is damaged: {exc}; kept", file=sys.stderr)
+        _record_spool(rec, node_id, spool)
     except BaseException:
         rec.close()
         partial.unlink(missing_ok=True)
         raise
     rec.close()
     os.replace(partial, path)
-    spool.unlink()
+    for converted in (*done, spool):
+        converted.unlink()
+
+
+def _record_spool(rec, node_id: int, spool: Path) -> None:
+    """Every batch of ``spool`` into the recording ``rec``."""
+    import numpy as np
+
+    base = f"/node/dg{node_id}"
+    for batch in read_spool(spool, tuple(ENTITIES)):
+        for key, entity in ENTITIES.items():
+            rec.scalars(f"{base}/{entity}", batch.ticks, batch.values[key])
+        for j, ages in sorted(batch.ages.items()):
+            rec.scalars(f"{base}/neighbour_age/dg{j}", batch.ticks, np.where(np.isinf(ages), np.nan, ages))
+        rec.stream.flush()  # into the file now: rerun's queue would otherwise grow to the run
 
 
 def write_report(path: str, node: Node, cpu_s: float | None = None) -> None:

@@ -450,6 +450,8 @@ def _prepare_folder(plan: RunPlan) -> None:
     folder.path.mkdir(parents=True, exist_ok=True)
     for stale in (folder.plant_report, folder.plant_trace, folder.supervision):
         stale.unlink(missing_ok=True)
+    for part in folder.rrd_parts.glob("*") if folder.rrd_parts.is_dir() else ():
+        part.unlink()  # an earlier run's recordings and spools: a restarted node's kept spool is this run's
     if plan.secret_file == folder.secret:  # the run's own: fresh every time
         folder.secret.unlink(missing_ok=True)
         new_secret_file(folder.secret)

@@ -209,3 +209,28 @@ def test_a_restarted_node_keeps_the_spool_its_dead_predecessor_left(tmp_path):
         10,
         20,
     ]
+
+
+def test_the_recording_holds_the_ticks_of_a_dead_predecessor_s_spool_first(tmp_path, capsys):
+    """A node killed at tick 300 and restarted: its successor sets the spool aside
+    (node1.spool.1) and, at exit, records the predecessor's ticks before its own; a third,
+    damaged kept spool is named and kept, the rest converted and removed."""
+    rrd = tmp_path / "node1.rrd"
+    path = spool_path(rrd)
+    first = TelemetrySpool(path, KEYS, 64)
+    rows = list(_rows(400))
+    for tick, row in rows[:300]:
+        first(tick, row)
+    first.close()
+    damaged = tmp_path / "node1.spool.2"
+    damaged.write_bytes(b"DCMGTLM1" + b"\xff" * 3)
+    second = TelemetrySpool(path, KEYS, 64)
+    assert second.kept == tmp_path / "node1.spool.1"
+    for tick, row in rows[300:]:
+        second(tick, row)
+    second.close()
+    record_node(rrd, "rid", 1, PERIOD_S, second.path)
+    ticks, values = scalar_series(rrd, "/node/dg1/integrator")
+    assert list(ticks) == [t for t, _ in rows] and list(values) == [r["integrator_Vs"] for _, r in rows]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["node1.rrd", "node1.spool.2"]
+    assert "node1.spool.2" in capsys.readouterr().err

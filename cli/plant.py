@@ -211,6 +211,8 @@ def write_outputs(args, grid, scenario, period_s: float, plant: PlantProcess, in
         **plant.presence.report(),
         "refused_frames": record.refused,
     }
+    if args.mode == "realtime" and record.missed_by_dg:  # no presence in real time: the latch's count
+        info["missed_by_node"] = {str(i): m for i, m in zip(plant.ids, record.missed_by_dg, strict=True)}
     write_atomic(out / "plant.json", (json.dumps(info, indent=2) + "\n").encode())
     plant.presence.close()
     if args.rrd:  # last: the slowest output, and the only one the run folder can do without

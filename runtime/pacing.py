@@ -48,6 +48,8 @@ class CommandAccount:
     """Second and later commands of a node for one tick (ignored)."""
     stale: int
     """Commands for a tick older than the previous one, or for a future one (ignored)."""
+    missed_by_dg: tuple[int, ...] = ()
+    """The missed commands by DG index."""
 
 
 class CommandLatch:
@@ -68,6 +70,7 @@ class CommandLatch:
         self._prev_missing = [False] * n
         """DG indices whose command of the previous tick had not arrived when it closed."""
         self.counts = {"on_time": 0, "late": 0, "missed": 0, "duplicate": 0, "stale": 0}
+        self.missed_by_dg = [0] * n
         self._latency_s = np.full((2, n), np.nan)
         self.closed_latency_s = np.full((2, n), np.nan)
         """The last closed window's latencies [s, wall]: row 0 each DG's command for that
@@ -114,6 +117,8 @@ class CommandLatch:
         window's latencies move to :attr:`closed_latency_s`."""
         out = [on if on is not None else late for on, late in zip(self._on_time, self._late, strict=True)]
         self.counts["missed"] += sum(self._prev_missing)
+        for k, missing in enumerate(self._prev_missing):
+            self.missed_by_dg[k] += missing
         self._prev_missing = [c is None for c in self._on_time]
         self._on_time, self._late = [None] * self.n, [None] * self.n
         self.closed_latency_s, self._latency_s = self._latency_s, self.closed_latency_s
@@ -129,6 +134,7 @@ class CommandLatch:
             missed=c["missed"] + sum(self._prev_missing),
             duplicate=c["duplicate"],
             stale=c["stale"],
+            missed_by_dg=tuple(m + p for m, p in zip(self.missed_by_dg, self._prev_missing, strict=True)),
         )
 
 
@@ -176,7 +182,10 @@ def run_lockstep(plant: PlantProcess, ticks: int) -> CommandLatch:
 
 
 def run_realtime(plant: PlantProcess, ticks: int) -> tuple[CommandLatch, int]:
-    """Ticks on the wall clock; returns the latch and the number of slots skipped."""
+    """Ticks on the wall clock; returns the latch and the number of slots skipped. The plant
+    waits for nobody, so there is no presence to keep (it is the lockstep wait's): the
+    latch counts each DG's late and missed commands (every late command made a one-tick
+    "absence" span, thousands a minute, listed in the summary)."""
     cfg = plant.config
     latch = CommandLatch(len(plant.ids))
     pacer = Pacer(cfg.control_period_s / cfg.time_scale, cfg.spin_s)
@@ -185,6 +194,5 @@ def run_realtime(plant: PlantProcess, ticks: int) -> tuple[CommandLatch, int]:
         skipped += pacer.align(k)
         latch.open(k, plant.send_tick(k))
         pacer.wait_until(pacer.start_s(k + 1), lambda timeout: plant.drain(timeout, latch))
-        plant.presence.update(k, latch.answered())
         plant.end_tick(latch.close(), latch.closed_latency_s)
     return latch, skipped

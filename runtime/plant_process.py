@@ -68,6 +68,8 @@ class PlantRecord:
     late: int = 0
     duplicate: int = 0
     stale: int = 0
+    missed_by_dg: tuple[int, ...] = ()
+    """Missed commands by DG index (the latch's count: late ones are not missed)."""
     skipped_ticks: int = 0
     """Real time: schedule slots lost to plant overruns (simulated time lags by them)."""
     latency_s: dict = field(default_factory=dict)
@@ -219,6 +221,7 @@ class PlantProcess:
         account = latch.account()
         self.record.missed, self.record.late = account.missed, account.late
         self.record.duplicate, self.record.stale = account.duplicate, account.stale
+        self.record.missed_by_dg = account.missed_by_dg
         trace = self.record.trace
         trace.close()
         self.record.latency_s = latency_percentiles_s(trace.path, trace.layout)

@@ -49,6 +49,23 @@ def test_latch_counts_duplicates_stale_and_missed_commands():
     assert latch.close() == [None]  # tick 1's command never came: missed once, not twice
     a = latch.account()
     assert (a.on_time, a.late, a.missed, a.duplicate, a.stale) == (1, 0, 2, 2, 1)
+    assert a.missed_by_dg == (2,)
+
+
+def test_latch_counts_misses_by_dg_and_a_late_command_is_not_one():
+    latch = CommandLatch(2)
+    latch.open(0, 0.0)
+    latch.offer(0, 0, 48.0, False, 0.0)
+    latch.close()  # DG 1 has not answered tick 0 yet
+    latch.open(1, 0.0)
+    assert latch.offer(1, 0, 48.0, False, 0.0) == "late"  # DG 1's tick-0 command, late
+    latch.offer(0, 1, 48.0, False, 0.0)
+    latch.close()  # DG 1's tick-1 command missing
+    latch.open(2, 0.0)
+    latch.offer(0, 2, 48.0, False, 0.0)
+    latch.close()  # … never came: missed; tick 2's still owed at the end
+    a = latch.account()
+    assert (a.late, a.missed, a.missed_by_dg) == (1, 2, (0, 2))
 
 
 def test_pacer_skips_slots_that_have_passed_instead_of_catching_up():

@@ -202,7 +202,7 @@ def _cpu_line(result: RunResult) -> str:
     parts = [f"plant {cpu['plant']:.0f}"] if cpu["plant"] is not None else []
     parts += [f"nodes {sum(nodes) / len(nodes):.0f} (max {max(nodes):.0f})"] if nodes else []
     parts += [f"hub {label} {v:.0f}" for label, v in cpu["hub"].items() if v is not None]
-    parts += [f"launcher (CAN log capture) {cpu['launcher']:.0f}"] if cpu["launcher"] is not None else []
+    parts += [f"launcher {cpu['launcher']:.0f}"] if cpu["launcher"] is not None else []
     return f"CPU per tick [µs]: {', '.join(parts)}" if parts else "CPU per tick: not reported"
 
 

@@ -12,6 +12,7 @@ safe command) → publish (the consensus frame before the command, then the stat
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal
@@ -158,13 +159,15 @@ class NodeLogic:
         """Run with ``gains`` from now on; while running, bumplessly: the integrator is solved
         so the new law continues the last local command."""
         new = LawParams.from_gains(gains)
+        listened = self.listen_ids
         if self.state == NodeState.RUNNING and self.output is not None and self.meas is not None:
             u_local = self.output.unlimited_V - self.output.u_G_V
             self.law_state = bumpless_state(new, self.law_state, self.meas.V_V, self.meas.I_A, u_local)
         else:
             self.law_state, self.law_started = LawState(), False
         self.gains, self.params, self.gain_refusal = gains, new, ""
-        self.inbox.since_s = now_s
+        if self.listen_ids != listened:  # new neighbours: silent since now (a hot swap of the
+            self.inbox.since_s = now_s  # same ones keeps a never-heard neighbour stale)
         self.faults &= ~(GAIN_FAULTS | Fault.FOREIGN_GRID)
         self.update_state(now_s)
         self.publish_status(now_s)
@@ -373,6 +376,8 @@ class NodeLogic:
             "u_unlimited": o.unlimited_V if o else float("nan"),
             "u_S": self.gains.operating_point.u_S_V if self.gains else 0.0,
             "saturated": bool(o.saturated) if o else False,
-            "neighbour_ages_s": ages,
+            # a neighbour never heard has an infinite age (its silence counts from the
+            # activation only for the stale check)
+            "neighbour_ages_s": {j: a if j in self.inbox.latest else math.inf for j, a in ages.items()},
             "rejected": self.counters.meas_rejected + self.counters.consensus_rejected,
         }

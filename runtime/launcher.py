@@ -17,6 +17,7 @@ import contextlib
 import ctypes
 import dataclasses
 import heapq
+import io
 import json
 import os
 import signal
@@ -29,8 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
+from can.io.canutils import CanutilsLogWriter
 
-from dcmg.atomic import write_atomic
+from dcmg.atomic import open_atomic, write_atomic
 from dcmg.contract.bus import accept_only
 from dcmg.contract.gainfile import GainSet
 from dcmg.contract.secrets import installation_secret, new_secret_file
@@ -407,10 +409,10 @@ def _launch(
     finally:
         _stop(sup, log_buses, notifier, logger)
         log.cpu_s = time.process_time() - cpu0
-        if buses.interface == "dcmg-loopback":
-            _capture_to_log(folder, buses)
         for s, h in previous.items():
             signal.signal(s, h)
+    if buses.interface == "dcmg-loopback":  # the hub has stopped: its captures are whole
+        _capture_to_log(folder, buses)
     return log.report()
 
 
@@ -450,8 +452,10 @@ def _prepare_folder(plan: RunPlan) -> None:
     folder.path.mkdir(parents=True, exist_ok=True)
     for stale in (folder.plant_report, folder.plant_trace, folder.supervision):
         stale.unlink(missing_ok=True)
-    for part in folder.rrd_parts.glob("*") if folder.rrd_parts.is_dir() else ():
-        part.unlink()  # an earlier run's recordings and spools: a restarted node's kept spool is this run's
+    stale_spools = [*folder.rrd_parts.glob("*"), *folder.path.glob("plant_*.spool*")]
+    for part in stale_spools:  # an earlier run's: a spool a restarted process keeps is this run's
+        if part.is_file():
+            part.unlink()
     if plan.secret_file == folder.secret:  # the run's own: fresh every time
         folder.secret.unlink(missing_ok=True)
         new_secret_file(folder.secret)
@@ -472,9 +476,13 @@ def _capture_to_log(folder: RunFolder, buses: BusSetup) -> None:
     removed once the log is whole."""
     paths = {buses.label(ch): capture_path(folder.capture_dir, ch) for ch in buses.channels()}
     streams = [read_capture(p, label) for label, p in paths.items() if p.exists()]
-    with can.Logger(str(folder.can_log)) as writer:
+    with open_atomic(folder.can_log) as raw:  # can.log whole or not there; the captures kept until then
+        text = io.TextIOWrapper(raw, encoding="ascii", newline="\n")
+        writer = CanutilsLogWriter(text)
         for msg in heapq.merge(*streams, key=lambda m: m.timestamp):
             writer.on_message_received(msg)
+        text.flush()
+        text.detach()  # the binary file stays open for open_atomic to fsync and rename
     for p in paths.values():
         p.unlink(missing_ok=True)
     with contextlib.suppress(OSError):

@@ -179,16 +179,18 @@ class Hub:
     def serve(self, duration_s: float | None = None) -> None:
         end = None if duration_s is None else time.monotonic() + duration_s
         cpu0 = time.thread_time()
-        while not self._stop.is_set() and (end is None or time.monotonic() < end):
-            for key, events in self.selector.select(timeout=0.05):
-                sock = key.fileobj
-                if sock is self.server:
-                    self._accept()
-                elif events & selectors.EVENT_READ:
-                    self._read(sock)
-            self._flush()
-        self.cpu_s = time.thread_time() - cpu0
-        self.close()
+        try:
+            while not self._stop.is_set() and (end is None or time.monotonic() < end):
+                for key, events in self.selector.select(timeout=0.05):
+                    sock = key.fileobj
+                    if sock is self.server:
+                        self._accept()
+                    elif events & selectors.EVENT_READ:
+                        self._read(sock)
+                self._flush()
+        finally:  # a failure (a full disk under the capture) still writes what was captured
+            self.cpu_s = time.thread_time() - cpu0
+            self.close()
 
     def _accept(self) -> None:
         while True:
@@ -670,11 +672,20 @@ def main(argv: list[str] | None = None) -> int:
         Hub(c, faults=f, capture=capture_path(args.capture_dir, c) if args.capture_dir else None)
         for c, f in zip(args.channels, _hub_faults(args), strict=True)
     ]
-    threads = [threading.Thread(target=h.serve, daemon=True) for h in hubs]
+    done = threading.Event()
+    failed: list[str] = []
+
+    def serve(hub: Hub) -> None:
+        try:
+            hub.serve()
+        except Exception as exc:  # a dead channel ends the hub process, visibly
+            failed.append(f"{hub.channel}: {exc!r}")
+            done.set()
+
+    threads = [threading.Thread(target=serve, args=(h,), daemon=True) for h in hubs]
     for t in threads:
         t.start()
     print("loopback hub ready: " + ", ".join(args.channels), flush=True)
-    done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
     done.wait()
@@ -689,7 +700,9 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(h.frames for h in hubs)
     dropped = sum(h.dropped for h in hubs)
     print(f"loopback hub stopped: {total} frames forwarded, {dropped} dropped", file=sys.stderr, flush=True)
-    return 0
+    for problem in failed:
+        print(f"error: loopback hub failed on {problem}", file=sys.stderr, flush=True)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -222,12 +222,12 @@ class PlantProcess:
         self.record.missed, self.record.late = account.missed, account.late
         self.record.duplicate, self.record.stale = account.duplicate, account.stale
         self.record.missed_by_dg = account.missed_by_dg
+        end = {"Tick": ticks, "Mode": self._mode, "Running": 0}  # first: the nodes stop waiting now
+        send_all(self.hil, self.secoc.protect("PlantSync", end, ticks))
         trace = self.record.trace
         trace.close()
         self.record.latency_s = latency_percentiles_s(trace.path, trace.layout)
         self.record.refused = self.refused()
-        end = {"Tick": ticks, "Mode": self._mode, "Running": 0}
-        send_all(self.hil, self.secoc.protect("PlantSync", end, ticks))
         return self.record
 
     @property

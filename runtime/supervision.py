@@ -58,8 +58,9 @@ class SupervisionReport:
     plant_code: int | None = None
     problems: tuple[str, ...] = ()
     cpu_s: float | None = None
-    """The launcher's CPU time while the run's processes ran [s]: its capture of the buses
-    (the CAN log) and its supervision."""
+    """The launcher's CPU time while the run's processes ran [s]: its supervision and tick
+    watch, and on other interfaces than the loopback its logger client (on the loopback the
+    hub captures the buses; the CAN log is written from that afterwards, not counted here)."""
 
     @classmethod
     def from_dict(cls, data: dict) -> SupervisionReport:

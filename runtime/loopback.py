@@ -568,8 +568,8 @@ class LoopbackBus(can.BusABC):
         """Every frame received so far, waiting up to ``timeout`` [s] (None: forever) for the
         first: one ``select`` and one read for a whole batch, where ``recv`` makes a call per
         frame and one more to find the queue empty (:func:`dcmg.contract.bus.recv_any`)."""
-        if not self._pending:
-            self._fill(timeout)  # a record split across reads completes on a later call
+        deadline = None if timeout is None else time.monotonic() + timeout
+        self._fill_until_whole(timeout, deadline)
         out: list[can.Message] = []
         pending = self._pending
         while pending:
@@ -579,6 +579,18 @@ class LoopbackBus(can.BusABC):
             elif filtered or self._matches_filters(msg):
                 out.append(msg)
         return out
+
+    def _fill_until_whole(self, timeout: float | None, deadline: float | None) -> None:
+        """Read until a whole frame is pending or the wait is over (a record split across
+        two reads does not end a wait early)."""
+        if self._pending:
+            return
+        self._fill(timeout)
+        while not self._pending and self._buf:
+            rest = None if deadline is None else deadline - time.monotonic()
+            if rest is not None and rest <= 0:
+                return
+            self._fill(rest)
 
     def shutdown(self) -> None:
         if not self._closed:
@@ -668,6 +680,9 @@ def main(argv: list[str] | None = None) -> int:
         "--sync-id", type=int, default=0x80, help="frame id whose count is the simulated tick (PlantSync)"
     )
     args = parser.parse_args(argv)
+    labels = [channel_label(c) for c in args.channels]
+    if args.capture_dir and len(set(labels)) < len(labels):
+        parser.error(f"--capture-dir: expected channels with distinct names, found {labels}")
     hubs = [
         Hub(c, faults=f, capture=capture_path(args.capture_dir, c) if args.capture_dir else None)
         for c, f in zip(args.channels, _hub_faults(args), strict=True)

@@ -17,7 +17,6 @@ import contextlib
 import ctypes
 import dataclasses
 import heapq
-import io
 import json
 import os
 import signal
@@ -30,7 +29,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
-from can.io.canutils import CanutilsLogWriter
 
 from dcmg.atomic import open_atomic, write_atomic
 from dcmg.contract.bus import accept_only
@@ -51,7 +49,7 @@ from dcmg.runtime.can_log import (
 from dcmg.runtime.fault_injection import FaultPlan, ProcessAction, fault_plan
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.injector import Injector, TickWatch
-from dcmg.runtime.loopback import LoopbackBus, capture_path, channel_label, read_capture
+from dcmg.runtime.loopback import LoopbackBus, candump_lines, capture_path, channel_label
 from dcmg.runtime.run_result import RunFolder, RunFolderError, RunResult, read_run
 from dcmg.runtime.supervision import ActionDone, SupervisionLog, SupervisionReport
 
@@ -73,6 +71,8 @@ PR_SET_PDEATHSIG = 1
 BOOT_HOLD_S = 60.0
 #: How long the logger may take to read the frames still queued for it at the end [s].
 SYNC_WAIT_S = 60.0
+LOG_WRITE_LINES = 4096
+"""Lines of can.log joined into one write when the captures are turned into it."""
 _LIBC = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
 
 
@@ -475,14 +475,15 @@ def _capture_to_log(folder: RunFolder, buses: BusSetup) -> None:
     (python-can's writer, as a logger client would have written it); the captures are
     removed once the log is whole."""
     paths = {buses.label(ch): capture_path(folder.capture_dir, ch) for ch in buses.channels()}
-    streams = [read_capture(p, label) for label, p in paths.items() if p.exists()]
-    with open_atomic(folder.can_log) as raw:  # can.log whole or not there; the captures kept until then
-        text = io.TextIOWrapper(raw, encoding="ascii", newline="\n")
-        writer = CanutilsLogWriter(text)
-        for msg in heapq.merge(*streams, key=lambda m: m.timestamp):
-            writer.on_message_received(msg)
-        text.flush()
-        text.detach()  # the binary file stays open for open_atomic to fsync and rename
+    streams = [candump_lines(p, label) for label, p in paths.items() if p.exists()]
+    with open_atomic(folder.can_log) as out:  # can.log whole or not there; the captures kept until then
+        lines: list[str] = []
+        for _, line in heapq.merge(*streams, key=lambda stamped: stamped[0]):
+            lines.append(line)
+            if len(lines) == LOG_WRITE_LINES:
+                out.write("".join(lines).encode("ascii"))
+                lines.clear()
+        out.write("".join(lines).encode("ascii"))
     for p in paths.values():
         p.unlink(missing_ok=True)
     with contextlib.suppress(OSError):

@@ -630,6 +630,34 @@ def read_capture(path: str | Path, label: str) -> Iterator[can.Message]:
                 return
 
 
+CANDUMP_ERROR_ID = 0x20000080
+"""The id candump -L writes for an error frame: CAN_ERR_FLAG | CAN_ERR_BUSERROR (python-can's)."""
+
+
+def candump_lines(path: str | Path, label: str) -> Iterator[tuple[float, str]]:
+    """The frames of a hub's capture as (receive time [s], ``candump -L`` line of channel
+    ``label``), the lines python-can's ``CanutilsLogWriter`` writes for them (received frames:
+    `` R``; tests/runtime/test_loopback.py keeps the two equal), formatted from the records
+    without a ``can.Message`` each. A record cut short at the end is left out."""
+    with Path(path).open("rb") as f:
+        while chunk := f.read(CAPTURE_RECORD_SIZE * 4096):
+            whole = len(chunk) // CAPTURE_RECORD_SIZE * CAPTURE_RECORD_SIZE
+            for k in range(0, whole, CAPTURE_RECORD_SIZE):
+                (stamp,) = STAMP.unpack_from(chunk, k)
+                arb, flags, dlc, data = RECORD.unpack_from(chunk, k + STAMP.size)
+                yield stamp, _candump_line(stamp, label, arb, flags, data[: min(dlc, 8)])
+            if whole < len(chunk):
+                return
+
+
+def _candump_line(stamp: float, label: str, arb: int, flags: int, data: bytes) -> str:
+    if flags & FLAG_ERROR:
+        return f"({stamp:f}) {label} {CANDUMP_ERROR_ID:08X}#{data.hex().upper()}\n"
+    ident = f"{arb:08X}" if flags & FLAG_EXTENDED else f"{arb:03X}"
+    body = "R" if flags & FLAG_REMOTE else data.hex().upper()
+    return f"({stamp:f}) {label} {ident}#{body} R\n"
+
+
 def hub_stats(hubs: list[Hub]) -> dict:
     """What each hub forwarded and dropped, per channel (the run folder's ``hub.json``)."""
     return {

@@ -222,3 +222,42 @@ def _pad(bus: can.BusABC) -> bool:
 
 def _count_aa(log) -> int:
     return log.read_text().count("#AA") if log.exists() else 0
+
+
+def test_the_capture_s_candump_lines_are_python_can_s(tmp_path):
+    """can.log is written from the hub's capture without a can.Message per frame; every kind
+    of frame (standard, extended, remote, error; 0 … 8 data bytes) gives the line python-can's
+    candump writer gives for the same frame as read back from the capture."""
+    import io
+    import random
+
+    from can.io.canutils import CanutilsLogWriter
+
+    from dcmg.runtime.loopback import (
+        FLAG_ERROR,
+        FLAG_EXTENDED,
+        FLAG_REMOTE,
+        RECORD,
+        STAMP,
+        candump_lines,
+        read_capture,
+    )
+
+    rng = random.Random(7)
+    path = tmp_path / "hil.cap"
+    records = []
+    for k in range(400):
+        flags = rng.choice([0, 0, 0, FLAG_EXTENDED, FLAG_REMOTE, FLAG_EXTENDED | FLAG_REMOTE, FLAG_ERROR])
+        arb = rng.randrange(1 << 29) if flags & FLAG_EXTENDED else rng.randrange(1 << 11)
+        dlc = rng.randrange(9)
+        data = bytes(rng.randrange(256) for _ in range(dlc)).ljust(8, b"\0")
+        records.append(
+            STAMP.pack(1.7e9 + k * 1e-3 + rng.random() * 1e-4) + RECORD.pack(arb, flags, dlc, data)
+        )
+    path.write_bytes(b"".join(records) + records[0][:9])  # and a record cut short at the end
+    text = io.StringIO()
+    writer = CanutilsLogWriter(text)
+    for msg in read_capture(path, "hil"):
+        writer.on_message_received(msg)
+    lines = [line for _, line in candump_lines(path, "hil")]
+    assert len(lines) == 400 and "".join(lines) == text.getvalue()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 import time
@@ -125,13 +124,10 @@ def record_node(path: str | Path, recording_id: str, node_id: int, period_s: flo
     process raises :class:`~dcmg.runtime.telemetry_spool.TelemetrySpoolError` naming it, and
     is kept; a predecessor's (a process killed while it wrote) gives the batches read before
     the damage, is named on stderr, and is kept."""
-    from dcmg.runtime.recording import ProcessRecorder
+    from dcmg.runtime.recording import whole_recording
 
-    path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    rec = ProcessRecorder(partial, recording_id, period_s)
     done: list[Path] = []
-    try:
+    with whole_recording(path, recording_id, period_s) as rec:
         for kept in kept_spools(spool):
             try:
                 _record_spool(rec, node_id, kept)
@@ -139,12 +135,6 @@ def record_node(path: str | Path, recording_id: str, node_id: int, period_s: flo
             except TelemetrySpoolError as exc:
                 print(f"node {node_id}: an earlier process's spool is damaged: {exc}; kept", file=sys.stderr)
         _record_spool(rec, node_id, spool)
-    except BaseException:
-        rec.close()
-        partial.unlink(missing_ok=True)
-        raise
-    rec.close()
-    os.replace(partial, path)
     for converted in (*done, spool):
         converted.unlink()
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 from pathlib import Path
@@ -69,20 +68,11 @@ def record_plant(path, recording_id, grid, scenario, period_s, record: PlantReco
     from its spool a batch at a time (the exit holds one batch, not the run). The recording
     appears at ``path`` only when whole; a damaged spool raises
     :class:`~dcmg.runtime.plant_trace.PlantSpoolError` naming it."""
-    from dcmg.runtime.recording import ProcessRecorder
+    from dcmg.runtime.recording import whole_recording
 
-    path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    rec = ProcessRecorder(partial, recording_id, period_s)
-    try:
+    with whole_recording(path, recording_id, period_s) as rec:
         _record_trace(rec, grid, record)
         _record_limits_and_events(rec, grid, scenario, record)
-    except BaseException:
-        rec.close()
-        partial.unlink(missing_ok=True)
-        raise
-    rec.close()
-    os.replace(partial, path)
 
 
 def _record_trace(rec, grid, record: PlantRecord) -> None:

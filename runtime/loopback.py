@@ -609,23 +609,29 @@ def read_capture(path: str | Path, label: str) -> Iterator[can.Message]:
     """The frames of a hub's capture file in bus order, as received messages of channel
     ``label`` stamped with the hub's receive time. A record cut short at the end (a hub
     killed while writing) is left out."""
+    for stamp, arb, flags, dlc, data in _capture_records(path):
+        yield can.Message(
+            timestamp=stamp,
+            arbitration_id=arb,
+            is_extended_id=bool(flags & FLAG_EXTENDED),
+            is_remote_frame=bool(flags & FLAG_REMOTE),
+            is_error_frame=bool(flags & FLAG_ERROR),
+            dlc=dlc,
+            data=data,
+            channel=label,
+            check=False,
+        )
+
+
+def _capture_records(path: str | Path) -> Iterator[tuple[float, int, int, int, bytes]]:
+    """(receive time [s], id, flags, dlc, data) of each whole record of a capture file."""
     with Path(path).open("rb") as f:
         while chunk := f.read(CAPTURE_RECORD_SIZE * 4096):
             whole = len(chunk) // CAPTURE_RECORD_SIZE * CAPTURE_RECORD_SIZE
             for k in range(0, whole, CAPTURE_RECORD_SIZE):
                 (stamp,) = STAMP.unpack_from(chunk, k)
                 arb, flags, dlc, data = RECORD.unpack_from(chunk, k + STAMP.size)
-                yield can.Message(
-                    timestamp=stamp,
-                    arbitration_id=arb,
-                    is_extended_id=bool(flags & FLAG_EXTENDED),
-                    is_remote_frame=bool(flags & FLAG_REMOTE),
-                    is_error_frame=bool(flags & FLAG_ERROR),
-                    dlc=dlc,
-                    data=data[: min(dlc, 8)],
-                    channel=label,
-                    check=False,
-                )
+                yield stamp, arb, flags, dlc, data[: min(dlc, 8)]
             if whole < len(chunk):
                 return
 
@@ -639,15 +645,8 @@ def candump_lines(path: str | Path, label: str) -> Iterator[tuple[float, str]]:
     ``label``), the lines python-can's ``CanutilsLogWriter`` writes for them (received frames:
     `` R``; tests/runtime/test_loopback.py keeps the two equal), formatted from the records
     without a ``can.Message`` each. A record cut short at the end is left out."""
-    with Path(path).open("rb") as f:
-        while chunk := f.read(CAPTURE_RECORD_SIZE * 4096):
-            whole = len(chunk) // CAPTURE_RECORD_SIZE * CAPTURE_RECORD_SIZE
-            for k in range(0, whole, CAPTURE_RECORD_SIZE):
-                (stamp,) = STAMP.unpack_from(chunk, k)
-                arb, flags, dlc, data = RECORD.unpack_from(chunk, k + STAMP.size)
-                yield stamp, _candump_line(stamp, label, arb, flags, data[: min(dlc, 8)])
-            if whole < len(chunk):
-                return
+    for stamp, arb, flags, _dlc, data in _capture_records(path):
+        yield stamp, _candump_line(stamp, label, arb, flags, data)
 
 
 def _candump_line(stamp: float, label: str, arb: int, flags: int, data: bytes) -> str:

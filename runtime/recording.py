@@ -17,7 +17,9 @@ Entity paths (grouped so a blueprint can pick them up):
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import contextlib
+import os
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -88,6 +90,24 @@ class ProcessRecorder:
         """Flush and finish the file (its footer written), so it can be read back at once."""
         self.stream.flush()
         self.stream.disconnect()
+
+
+@contextlib.contextmanager
+def whole_recording(path: str | Path, recording_id: str, period_s: float) -> Iterator[ProcessRecorder]:
+    """A process's recording, written as ``path.partial`` and renamed to ``path`` only when
+    the block ends: a failure (a damaged spool) removes the partial file and leaves no
+    recording that looks whole."""
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    rec = ProcessRecorder(partial, recording_id, period_s)
+    try:
+        yield rec
+    except BaseException:
+        rec.close()
+        partial.unlink(missing_ok=True)
+        raise
+    rec.close()
+    os.replace(partial, path)
 
 
 def record_topology(

@@ -6,14 +6,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from dcmg.cli.node import open_bus
 from dcmg.cli.secret import add_secret_option, add_trust_option
-from dcmg.contract.gainfile import decode
 from dcmg.contract.secrets import ENV_SECRET_FILE, installation_secret
-from dcmg.contract.signing import trust_key
 from dcmg.contract.states import NodeState
-from dcmg.errors import DcmgError, GainFileError
-from dcmg.runtime.deploy import deploy_blob, verify_readback
+from dcmg.errors import DcmgError
+from dcmg.runtime.bus_open import open_bus
+
+# The gain-file codec (pydantic) and the UDS tester (udsoncan, isotp) are imported by
+# `dcmg deploy` only: `dcmg nodes` runs as the compose healthcheck every few seconds, and
+# on a small or emulated host every import shows.
 
 #: The longest ``dcmg nodes --listen`` [s].
 MAX_LISTEN_S = 3600.0
@@ -46,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _files(spec: str, only: list[int] | None, trust: bytes | None) -> list[tuple[int, bytes]]:
+    from dcmg.contract.gainfile import decode
+    from dcmg.errors import GainFileError
+
     path = Path(spec)
     paths = sorted(path.glob("node*.json")) if path.is_dir() else [path]
     if not paths:
@@ -67,6 +71,9 @@ def _files(spec: str, only: list[int] | None, trust: bytes | None) -> list[tuple
 
 def run_deploy(args: argparse.Namespace) -> int:
     from tqdm import tqdm
+
+    from dcmg.contract.signing import trust_key
+    from dcmg.runtime.deploy import deploy_blob, verify_readback
 
     files = _files(args.gains, args.node, trust_key(args.trust))
     secret = installation_secret(args.secret_file)

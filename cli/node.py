@@ -20,11 +20,8 @@ from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
+from dcmg.runtime.bus_open import open_bus
 from dcmg.runtime.telemetry_spool import TelemetrySpool, TelemetrySpoolError, read_spool
-
-
-class BusOpenError(DcmgError, RuntimeError):
-    """A CAN bus could not be opened with the given python-can configuration."""
 
 
 def add_bus_options(parser: argparse.ArgumentParser) -> None:
@@ -39,18 +36,6 @@ def add_bus_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--hil-channel", help="channel of the HIL I/O bus (default: the same bus as --channel)"
     )
-
-
-def open_bus(interface: str | None, channel: str | None, bitrate: int | None = None, **extra) -> can.BusABC:
-    kwargs = {
-        k: v
-        for k, v in {"interface": interface, "channel": channel, "bitrate": bitrate, **extra}.items()
-        if v is not None
-    }
-    try:
-        return can.Bus(**kwargs)
-    except (can.CanError, ValueError, OSError, ImportError) as exc:
-        raise BusOpenError(f"cannot open CAN bus {kwargs or '(python-can defaults)'}: {exc}") from exc
 
 
 def open_buses(args: argparse.Namespace) -> tuple[can.BusABC, can.BusABC]:

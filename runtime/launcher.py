@@ -38,6 +38,7 @@ from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, resolve_grid
 from dcmg.physics.scenario import load_scenario
+from dcmg.runtime.bus_open import BusOpenError, open_bus
 from dcmg.runtime.can_log import (
     HIL,
     MICROGRID,
@@ -120,16 +121,11 @@ class BusSetup:
         RunFailed
             Naming the interface, the channel and python-can's reason.
         """
+        extra = {"connect_timeout": 10.0, "lossless": lossless} if self.interface == "dcmg-loopback" else {}
         try:
-            if self.interface == "dcmg-loopback":
-                return can.Bus(
-                    interface=self.interface, channel=channel, connect_timeout=10.0, lossless=lossless
-                )
-            return can.Bus(interface=self.interface, channel=channel)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise RunFailed(
-                f"cannot open CAN bus {channel!r} with python-can interface {self.interface!r}: {exc}"
-            ) from exc
+            return open_bus(self.interface, channel, **extra)
+        except BusOpenError as exc:
+            raise RunFailed(str(exc)) from None
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec

@@ -16,6 +16,7 @@ import can
 from tqdm import tqdm
 
 from dcmg.contract.wire import Wire
+from dcmg.runtime.bus_open import BusOpenError, open_bus
 
 
 def on_terminal() -> bool:
@@ -58,8 +59,8 @@ class RunProgress(can.Listener):
         if not self.enabled:
             return
         try:
-            self._bus = can.Bus(interface=interface, channel=channel)
-        except (can.CanError, OSError, ValueError, ImportError):
+            self._bus = open_bus(interface, channel)
+        except BusOpenError:
             return  # the bar is a courtesy: a run goes on without it
         self._bus.set_filters([{"can_id": self._status_id, "can_mask": 0x7FF, "extended": False}])
         self._bar = tqdm(

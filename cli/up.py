@@ -70,6 +70,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="tolerance: exit 1 when more than this share of commands was missed [%%] (default 1)",
     )
     parser.add_argument("--viewer", action="store_true", help="open the rerun viewer on the run's recording")
+    parser.add_argument(
+        "--no-recording",
+        action="store_true",
+        help="write no rerun recording (run.rrd): no process imports rerun, and the run ends "
+        "sooner on a small or emulated host (metrics, summary and CAN logs are written as usual)",
+    )
+    parser.add_argument(
+        "--no-plot", action="store_true", help="write no run.png (matplotlib is not imported)"
+    )
     parser.set_defaults(func=run)
 
 
@@ -96,7 +105,6 @@ def announce_buses(buses: BusSetup) -> None:
 def run(args: argparse.Namespace) -> int:
     from dcmg.runtime.progress import RunProgress, step
     from dcmg.simulation.metrics import compute_metrics, metrics_table
-    from dcmg.simulation.plots import run_figure
 
     # callers that build their own namespace (dcmg demo) get the options' defaults
     restart_nodes = getattr(args, "restart_nodes", 0)
@@ -105,11 +113,15 @@ def run(args: argparse.Namespace) -> int:
         raise DcmgError(f"--restart-nodes: expected 0 … {MAX_RESTARTS}, found {restart_nodes}")
     if not 0.0 <= max_missed_pct <= 100.0:  # also refuses NaN
         raise DcmgError(f"--max-missed-pct: expected 0 … 100, found {max_missed_pct}")
+    no_recording = getattr(args, "no_recording", False)
+    if no_recording and args.viewer:
+        raise DcmgError("--viewer: expected a recording to show, found --no-recording")
     grid = resolve_grid(args.grid)
+    recording_id = f"{grid.name}-{load_scenario(args.scenario).name}-{uuid.uuid4().hex[:8]}"
     with RunProgress(args.duration or load_scenario(args.scenario).duration_s) as progress:
         result = run_microgrid(
             restart_nodes=restart_nodes,
-            recording_id=f"{grid.name}-{load_scenario(args.scenario).name}-{uuid.uuid4().hex[:8]}",
+            recording_id=None if no_recording else recording_id,
             grid_spec=args.grid,
             gains_dir=Path(args.gains),
             scenario=args.scenario,
@@ -133,8 +145,11 @@ def run(args: argparse.Namespace) -> int:
     summary = summary_data(result, metrics, args.mode) | {"tolerance_violations": list(violations)}
     write_atomic(folder.path / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     write_atomic(folder.path / "metrics.md", metrics_table(metrics, title).encode())
-    with step("plot run.png"):
-        write_atomic(folder.path / "run.png", run_figure(result, f"{grid.name}: {title}"))
+    if not getattr(args, "no_plot", False):
+        from dcmg.simulation.plots import run_figure
+
+        with step("plot run.png"):
+            write_atomic(folder.path / "run.png", run_figure(result, f"{grid.name}: {title}"))
     print(render_summary(result, metrics, args.mode))
     for v in violations:
         print(f"  out of tolerance: {v}")
@@ -263,10 +278,13 @@ def render_summary(result: RunResult, metrics, mode: str) -> str:
             *(f"  {_bus_line(b)}" for b in result.buses),
             f"  CAN log {log} (also can.asc, can.blf; {sum(b.frames_in_log for b in result.buses)} frames; "
             f"decode with: cantools decode {dbc_path()} < {log})",
-            f"  metrics {folder.path / 'metrics.md'}, plot {folder.path / 'run.png'}, "
-            f"summary {folder.path / 'summary.json'}",
+            f"  metrics {folder.path / 'metrics.md'}, "
+            + (f"plot {folder.path / 'run.png'}, " if (folder.path / "run.png").exists() else "no plot, ")
+            + f"summary {folder.path / 'summary.json'}",
             f"  rerun recording {folder.run_rrd} with blueprint {folder.run_rrd.with_suffix('.rbl')} "
-            f"(rerun {folder.run_rrd} {folder.run_rrd.with_suffix('.rbl')})",
+            f"(rerun {folder.run_rrd} {folder.run_rrd.with_suffix('.rbl')})"
+            if folder.run_rrd.exists()
+            else "  no rerun recording",
         ]
     )
 

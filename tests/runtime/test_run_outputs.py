@@ -134,3 +134,23 @@ def test_report_rebuilds_the_run_folder_from_per_bus_logs(run, gains_dir, tmp_pa
     for name in ("run.png", "run.rrd", "run.rbl", "can.asc", "can.blf", "metrics.md"):
         assert (folder / name).stat().st_size > 0, name
     assert "microgrid bus can" in capsys.readouterr().out
+
+
+def test_a_run_without_recording_or_plot_writes_the_rest_and_the_same_trace(run, gains_dir, tmp_path, capsys):
+    """``--no-recording --no-plot`` (small or emulated hosts): no process writes a rerun
+    recording and there is no run.png, the rest of the folder is there, and the lockstep
+    trace is the one the recorded run had, bit for bit, over the ticks both ran."""
+    out = tmp_path / "bare"
+    argv = ["up", "--gains", str(gains_dir), "--duration", "0.1", "--out", str(out)]
+    assert main([*argv, "--no-recording", "--no-plot"]) == 0
+    printed = capsys.readouterr().out
+    assert "no plot" in printed and "no rerun recording" in printed
+    for absent in ("run.png", "run.rrd", "rrd_parts"):
+        assert not (out / absent).exists(), absent
+    for name in ("summary.json", "metrics.md", "can.log", "can.asc", "can.blf", "plant_trace.npz"):
+        assert (out / name).stat().st_size > 0, name
+    bare, full = np.load(out / "plant_trace.npz"), np.load(run / "plant_trace.npz")
+    k = bare["V_V"].shape[0]
+    assert k == 100
+    for key in ("V_V", "I_t_A", "command_V", "applied_V"):
+        assert np.array_equal(bare[key], full[key][:k]), key

@@ -70,6 +70,8 @@ class Health:
     interval_s: float
     retries: int
     start_period_s: float
+    timeout_s: float = 30.0
+    """A check still running after this long is stopped and counts as failed (Compose's)."""
 
 
 @dataclass(frozen=True)
@@ -95,23 +97,36 @@ class _Proc:
     failures: int = 0
     next_check_s: float = 0.0
     check: subprocess.Popen | None = None
+    check_started_s: float = 0.0
     exits: list[int] = field(default_factory=list)
 
 
 class Stack:
     """The services of one compose file with their mounts under ``project_dir``."""
 
-    def __init__(self, compose_file: Path, project_dir: Path, env: Mapping[str, str], profiles=()) -> None:
+    def __init__(
+        self,
+        compose_file: Path,
+        project_dir: Path,
+        env: Mapping[str, str],
+        profiles=(),
+        image_env: Mapping[str, str] | None = None,
+    ) -> None:
+        """``env`` is the caller's environment, which the file is interpolated from;
+        ``image_env`` what the image itself would set (a Dockerfile's ``ENV``), under each
+        service's own environment."""
         from ruamel.yaml import YAML
 
         self.project_dir = project_dir
         self.profiles = set(profiles)
         self.spec = YAML(typ="safe").load(compose_file.read_text(encoding="utf-8"))
         self.env = dict(env)
+        self.image_env = dict(image_env or {})
         self.logs = project_dir / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.services = {name: self._service(name, s) for name, s in self.spec["services"].items()}
         self.procs: dict[str, _Proc] = {}
+        self.completed: set[str] = set()
 
     # --- reading the file ---------------------------------------------------------------
     def _mounts(self, s: dict) -> dict[str, Path]:
@@ -151,6 +166,7 @@ class Stack:
                 _seconds(hc.get("interval"), 30.0),
                 int(hc.get("retries", 3)),
                 _seconds(hc.get("start_period"), 0.0),
+                _seconds(hc.get("timeout"), 30.0),
             )
         restart = str(s.get("restart", "no"))
         restarts = int(restart.split(":")[1]) if restart.startswith("on-failure:") else 0
@@ -175,7 +191,7 @@ class Stack:
         (Compose interpolates from the caller's, it does not pass it on), with PATH and HOME
         so that this interpreter's ``dcmg`` and ``python`` run."""
         path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
-        return {"PATH": path, "HOME": os.environ.get("HOME", "/root"), **service.env}
+        return {"PATH": path, "HOME": os.environ.get("HOME", "/root"), **self.image_env, **service.env}
 
     def _spawn(self, service: Service) -> subprocess.Popen:
         with (self.logs / f"{service.name}.log").open("ab") as log:  # the child keeps its own descriptor
@@ -206,10 +222,12 @@ class Stack:
                 if cond.get("required", True):
                     raise ComposeError(f"service {name}: depends on {dep}, which no active profile starts")
                 continue
+            condition = cond.get("condition", "service_started")
+            if dep in self.completed and condition != "service_healthy":
+                continue
             proc = self.procs.get(dep)
             if proc is None:
                 return False
-            condition = cond.get("condition", "service_started")
             done = proc.popen.poll()
             if condition == "service_completed_successfully":
                 if done is None:
@@ -238,8 +256,13 @@ class Stack:
         health, now = proc.service.health, time.monotonic()
         if health is None or proc.popen.poll() is not None:
             return
+        if proc.check is not None and now - proc.check_started_s > health.timeout_s:
+            # Compose stops a check that runs past its timeout, and counts a failure.
+            os.killpg(proc.check.pid, signal.SIGKILL)
+            proc.check.wait()
         if proc.check is not None and (ok := proc.check.poll()) is not None:
-            proc.check = None
+            # the next check starts an interval after this one ended, as Docker schedules them
+            proc.check, proc.next_check_s = None, now + health.interval_s
             proc.healthy = ok == 0
             proc.failures = (
                 0 if proc.healthy else proc.failures + (now - proc.started_s > health.start_period_s)
@@ -247,23 +270,36 @@ class Stack:
             if proc.failures >= health.retries:
                 raise ComposeError(f"service {proc.service.name}: unhealthy ({health.command!r} failed)")
         if proc.check is None and now >= proc.next_check_s:
-            proc.next_check_s = now + health.interval_s
-            proc.check = subprocess.Popen(
-                ["sh", "-c", health.command],
-                env=self._environ(proc.service),
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
+            proc.check_started_s = now
+            # Each check's output and status, as `docker inspect` keeps a container's
+            # last health results: logs/<service>.health.log.
+            with (self.logs / f"{proc.service.name}.health.log").open("ab") as log:
+                log.write(f"--- check at {now - proc.started_s:.1f} s\n".encode())
+                log.flush()
+                proc.check = subprocess.Popen(
+                    ["sh", "-c", f'{health.command}\ns=$?; echo "status $s"; exit "$s"'],
+                    env=self._environ(proc.service),
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,  # its own group: a timeout stops the whole pipeline
+                )
 
-    def up(self, exit_code_from: str, timeout_s: float) -> int:
+    def up(self, exit_code_from: str, timeout_s: float, completed: tuple[str, ...] = ()) -> int:
         """``docker compose up --exit-code-from``: start every active service as its
         dependencies allow, supervise, and once ``exit_code_from`` has exited stop the rest;
-        returns its exit status."""
+        returns its exit status. ``completed``: one-shot services that already ran to
+        completion with status 0 (by :meth:`run`, e.g. where it is cheaper); they are not
+        started again and satisfy their dependents' conditions."""
+        unknown = set(completed) - set(self.services)
+        if unknown:
+            raise ComposeError(f"up: completed services {sorted(unknown)} are not in the file")
+        self.completed = set(completed)
         deadline = time.monotonic() + timeout_s
         try:
             while True:
                 for name in self.services:
-                    if name not in self.procs and self.active(name) and self._ready(name):
+                    startable = name not in self.procs and name not in self.completed and self.active(name)
+                    if startable and self._ready(name):
                         self.start(name)
                 target = self.procs.get(exit_code_from)
                 if target is not None and (code := target.popen.poll()) is not None:

@@ -14,11 +14,11 @@ import argparse
 import time
 from collections import defaultdict
 
-from dcmg.design.certificate import certify
 from dcmg.design.designer_loop import designer_loop
 from dcmg.design.pipeline import run_design
 from dcmg.errors import DcmgError
 from dcmg.physics.generate import GenerateOptions, random_grid
+from dcmg.simulation.certificate import certify
 from dcmg.simulation.oracle import MODEL_TOLERANCE, oracle_report
 
 FAMILIES = {

@@ -8,10 +8,10 @@ from __future__ import annotations
 import sys
 import time
 
-from dcmg.design.certificate import certify
 from dcmg.design.pipeline import run_design
 from dcmg.errors import DcmgError
 from dcmg.physics.generate import random_grid
+from dcmg.simulation.certificate import certify
 
 
 def main() -> None:

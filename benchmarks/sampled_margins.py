@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 import time
 
-from dcmg.design.certificate import rebuilt_network
+from dcmg.design.designer_loop import rebuilt_network
 from dcmg.design.pipeline import run_design
 from dcmg.design.sampled import sampled_certificate
 from dcmg.physics.generate import random_grid

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import time
 
-from dcmg.design.certificate import certify
 from dcmg.design.export import gain_sets
 from dcmg.design.pipeline import run_design
 from dcmg.physics.grid import builtin_grid
 from dcmg.physics.scenario import load_scenario
+from dcmg.simulation.certificate import certify
 from dcmg.simulation.reference import SimOptions, simulate
 
 

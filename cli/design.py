@@ -70,9 +70,10 @@ def with_graph(grid: Grid, graph: str | None) -> Grid:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dcmg.design.certificate import certify, require
+    from dcmg.design.certificate import require
     from dcmg.design.export import gain_sets, report_data, report_markdown, topology_png
     from dcmg.design.pipeline import run_design
+    from dcmg.simulation.certificate import certify
 
     grid = with_graph(resolve_grid(args.grid), args.graph)
     out = Path(args.out)
@@ -88,15 +89,17 @@ def run(args: argparse.Namespace) -> int:
 
         return run_paper(grid, out, args.solver, progress)
 
-    from dcmg.simulation.oracle import oracle_checks
+    from dcmg.design.self_check import self_check
 
     result = run_design(
         grid, solver=args.solver.upper(), progress=progress, objective=getattr(args, "objective", "printed")
     )
-    certificate = certify(result, samples=args.samples, oracle=oracle_checks)
+    own = self_check(result)  # the designer's builders against its solver (not independent)
+    certificate = certify(result, samples=args.samples)
     require(certificate)  # never write uncertified gains
     gains = gain_sets(result, certificate)
     data = report_data(result, certificate, gains)
+    data["designer_self_check"] = [dataclasses.asdict(c) for c in own]
     data["network_certificate"] = result.network_certificate
     data["warnings"] = list(result.warnings)
     data["sampled_certificate"] = sampled_margins(result) if getattr(args, "sampled_margins", False) else None
@@ -129,7 +132,7 @@ def sampled_margins(result) -> dict | None:
     (:mod:`dcmg.design.sampled`), for the report; None without the layer."""
     if result.secondary is None:
         return None
-    from dcmg.design.certificate import rebuilt_network
+    from dcmg.design.designer_loop import rebuilt_network
     from dcmg.design.sampled import sampled_certificate, stale_link_timeout_s
 
     d = result.grid.design

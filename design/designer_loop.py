@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dcmg.design.extended import ExtendedNetwork, build_extended
 from dcmg.design.linear import build_linear_network
 from dcmg.design.pipeline import DesignResult
 from dcmg.design.secondary import _scaling
@@ -70,4 +71,21 @@ def designer_loop(result: DesignResult) -> DesignerLoop:
         layout=ext.layout,
         U=ext.U,
         cpl_as_conductance=False,
+    )
+
+
+def rebuilt_network(result: DesignResult) -> ExtendedNetwork:
+    """The loop with the sharing layer, built again by the designer's builder from the grid,
+    the local designs and the layer's links and gains (physical units)."""
+    sec, arr = result.secondary, result.arrays
+    assert sec is not None
+    return build_extended(
+        result.plants,
+        result.local,
+        arr.incidence,
+        arr.R_line_ohm,
+        arr.L_line_H,
+        sec.links,
+        sec.gains,
+        sec.performance,
     )

@@ -27,8 +27,12 @@ from dcmg.errors import CertificateError
 from dcmg.physics.grid import DG, Grid
 
 
-def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) -> tuple[GainSet, ...]:
-    """One :class:`GainSet` per DG; refuses an uncertified design."""
+def gain_sets(
+    result: DesignResult, certificate: Certificate, version: int = 1, plausible: bool = True
+) -> tuple[GainSet, ...]:
+    """One :class:`GainSet` per DG; refuses an uncertified design, and (``plausible``) a gain
+    set a node would refuse. ``plausible=False`` is for the certificate, which runs the law
+    on the gain sets as designed and reports their plausibility as a check of its own."""
     if not certificate.passed:
         raise ValueError("gain_sets: refusing to export a design whose certificate failed")
     grid, op = result.grid, result.operating_point
@@ -76,7 +80,7 @@ def gain_sets(result: DesignResult, certificate: Certificate, version: int = 1) 
                 ),
             )
         )
-    for gs in out:
+    for gs in out if plausible else ():
         found = problems(gs)
         if found:  # a node would refuse it: never write it
             raise CertificateError(f"gain set of node {gs.node_id} is implausible: " + "; ".join(found))
@@ -191,6 +195,7 @@ def report_data(result: DesignResult, certificate: Certificate, gains: tuple[Gai
             "hinf_norm": certificate.hinf_norm,
             "largest_stable_period_s": certificate.largest_stable_period_s,
             "worst_sampled_margin": certificate.worst_sampled_margin,
+            "model_difference": certificate.model_difference,
             "checks": [
                 {
                     "name": c.name,

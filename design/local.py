@@ -161,7 +161,8 @@ class LocalDesign:
     """[ρ_V (S), ρ_G (V/pu)]: output-feedback indices; ρ_G = 0 without the consensus port (the
     supply has no y_s term)."""
     tau: float
-    """S-procedure multiplier of the dead-zone sector."""
+    """S-procedure multiplier of the dead-zone sector, per unit of the LMI's time scale ω_b
+    (:func:`time_scale_per_s`): the dissipation inequality in seconds carries ω_b τ."""
     theta: float
     """Regional sector parameter θ (see module docstring)."""
     command_region_V: float

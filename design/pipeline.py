@@ -66,6 +66,14 @@ class DesignResult:
         return self.grid.design.load_envelope if self.load_envelope is None else self.load_envelope
 
     @property
+    def designer_model(self):
+        """The designer's own model of the loop as plain matrices (:mod:`dcmg.design.designer_loop`):
+        what the independent certificate compares with the code that runs."""
+        from dcmg.design.designer_loop import designer_loop  # it reads DesignResult: imported late
+
+        return designer_loop(self)
+
+    @property
     def network_certificate(self) -> str:
         """Which certificate covers the loop without the layer: "compositional" or "whole-network"."""
         return "whole-network" if self.global_design.status == WHOLE_NETWORK else "compositional"

@@ -129,6 +129,10 @@ class SecondaryDesign:
     sampled_decay_controllable_per_s: float
     network: ExtendedNetwork
     """The scaled model the LMI was solved on (P, λ, τ refer to it)."""
+    state_scale: FloatArray | None = None
+    """The coordinates P refers to: x = diag(state_scale) x̂, x the physical states in the
+    order of ``network.layout`` (then η, ξ = U η, and the performance filter). Read by the
+    independent certificate, which builds its own model in these coordinates."""
 
 
 def lmi_blocks(
@@ -680,6 +684,7 @@ def design_secondary(
         sampled_decay_per_s=total,
         sampled_decay_controllable_per_s=controllable,
         network=final_net,
+        state_scale=_scaling(final_net),
     )
 
 

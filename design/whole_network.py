@@ -21,6 +21,7 @@ from dcmg.design.network_lmi import GlobalDesign
 from dcmg.design.secondary import (
     THETA_LADDER,
     SecondaryDesign,
+    _scaling,
     certify_layer,
     largest_theta,
     scaled,
@@ -109,6 +110,7 @@ def certify_whole_network(net: ExtendedNetwork, theta_max: float) -> SecondaryDe
         sampled_decay_per_s=float("nan"),
         sampled_decay_controllable_per_s=float("nan"),
         network=model,
+        state_scale=_scaling(model),
     )
 
 

@@ -137,6 +137,34 @@ class Plant:
         I_line = in_service * (self.grid.incidence.T @ V_V) / self.grid.R_line_ohm
         return PlantState(np.asarray(V_V, dtype=float).copy(), np.asarray(I_t_A, dtype=float).copy(), I_line)
 
+    def vector_field(
+        self,
+        state: PlantState,
+        command_V: FloatArray,
+        loads: Loads,
+        topo: Topology | None = None,
+        disturbance_A: FloatArray | None = None,
+    ) -> FloatArray:
+        """ẋ of the continuous model :meth:`advance` integrates, in :attr:`layout`'s order
+        [V/s, A/s, A/s]: the linear part of the module docstring driven by sat(u) in the
+        converter rows and by the PCC forcing −Ī_L − P_L/V + w in the capacitor rows (the
+        certificate linearises it; :meth:`advance` holds the forcing over each sub-step)."""
+        g, lay = self.grid, self.layout
+        topo = topo or self.full_topology()
+        key = ("A", loads.Y_S.tobytes(), topo)
+        if key not in self._cache:
+            self._cache[key] = self._matrices(loads.Y_S, topo)
+        V = state.V_V
+        forcing = -loads.I_A - loads.P_W / V + (0.0 if disturbance_A is None else disturbance_A)  # [A]
+        u_sat = np.minimum(np.maximum(command_V, g.vsc_min_V), g.vsc_max_V)
+        dx = self._cache[key] @ state.vector(lay)
+        dx[lay.V] += forcing / g.C_t_F
+        dx[lay.I_t] += u_sat / g.L_t_H
+        dx[lay.I_t[~np.array(topo.dg_in_service, dtype=np.bool_)]] = (
+            0.0  # a tripped converter's current is held
+        )
+        return dx
+
     def advance(
         self,
         state: PlantState,

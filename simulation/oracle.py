@@ -127,11 +127,14 @@ class OracleReport:
         return max(self.corners, key=lambda c: c.spectral_radius)
 
 
-def _central(f: Callable[[FloatArray], FloatArray], z0: FloatArray) -> FloatArray:
-    """Jacobian of ``f`` at ``z0`` by central differences (columns per input)."""
+def central_differences(
+    f: Callable[[FloatArray], FloatArray], z0: FloatArray, step: float = FD_STEP
+) -> FloatArray:
+    """Jacobian of ``f`` at ``z0`` by central differences (columns per input), each input's
+    step ``step`` · max(1, |value|)."""
     cols = []
     for j in range(z0.size):
-        h = FD_STEP * max(1.0, abs(float(z0[j])))
+        h = step * max(1.0, abs(float(z0[j])))
         up, down = z0.copy(), z0.copy()
         up[j] += h
         down[j] -= h
@@ -149,7 +152,7 @@ def plant_jacobian(plant: Plant, state: PlantState, u_V: FloatArray, loads: Load
         nxt, _ = plant.advance(PlantState.from_vector(x, lay), u, loads, topo, w)
         return nxt.vector(lay)
 
-    J = _central(step, np.concatenate([x0, u_V, np.zeros(N)]))
+    J = central_differences(step, np.concatenate([x0, u_V, np.zeros(N)]))
     n = lay.size
     return PlantJacobian(J[:, :n], J[:, n : n + N], J[:, n + N :])
 
@@ -173,7 +176,7 @@ def law_jacobian(
     own = float(y_pu[index[params.node_id]])
     snapshots = [float(y_pu[index[j]]) for j in p.listen_ids]
     z0 = np.array([V_V, I_A, state.integrator_Vs, state.xi_V, *snapshots, own])
-    return LawJacobian(_central(tick, z0), tuple(index[j] for j in p.listen_ids))
+    return LawJacobian(central_differences(tick, z0), tuple(index[j] for j in p.listen_ids))
 
 
 @dataclass(frozen=True)
@@ -388,7 +391,7 @@ def envelope_corners(result) -> tuple[Corner, ...]:
 
 def provisional_gains(result) -> tuple[GainSet, ...]:
     """The gain files the design writes (the certificate's figures in them aside: the law
-    reads none of them)."""
+    reads none of them), also when a node would refuse them (the certificate says so)."""
     draft = Certificate(
         checks=(),
         slowest_pole_per_s=float("nan"),
@@ -397,7 +400,7 @@ def provisional_gains(result) -> tuple[GainSet, ...]:
         largest_stable_period_s=float("nan"),
         worst_sampled_margin=float("nan"),
     )
-    return gain_sets(result, draft)
+    return gain_sets(result, draft, plausible=False)
 
 
 def _rel(oracle: FloatArray, designer: FloatArray, scale: FloatArray | None = None) -> float:
@@ -499,8 +502,12 @@ def oracle_report(result, model: DesignerModel, substeps: int = PLANT_SUBSTEPS) 
 
 
 def oracle_checks(result, model: DesignerModel) -> tuple[Check, ...]:
-    """The oracle's findings as certificate checks (``certify(…, oracle=oracle_checks)``)."""
-    rep = oracle_report(result, model)
+    """The oracle's findings as certificate checks."""
+    return report_checks(oracle_report(result, model))
+
+
+def report_checks(rep: OracleReport) -> tuple[Check, ...]:
+    """An :class:`OracleReport` as certificate checks (:mod:`dcmg.simulation.certificate`)."""
     block = max(rep.model_difference, key=rep.model_difference.get)
     diff = rep.max_difference
     checks = [

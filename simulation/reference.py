@@ -284,9 +284,10 @@ def _record_and_advance(run: _Run, record: Traces, k: int, V: FloatArray, I: Flo
 
 def hard_graph_gains(grid: Grid) -> tuple[GainSet, ...]:
     """The default design with its sharing-layer links restricted to physical neighbours."""
-    from dcmg.design.certificate import certify, require
+    from dcmg.design.certificate import require
     from dcmg.design.export import gain_sets
     from dcmg.design.pipeline import run_design
+    from dcmg.simulation.certificate import certify
 
     result = run_design(with_design(grid, graph="hard"))
     certificate = certify(result)

@@ -8,12 +8,12 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from dcmg.design.certificate import certify
 from dcmg.design.export import gain_sets
 from dcmg.design.pipeline import DesignResult, sharing_layer
 from dcmg.errors import InfeasibleDesign
 from dcmg.physics.grid import with_design
 from dcmg.physics.scenario import Scenario
+from dcmg.simulation.certificate import certify
 from dcmg.simulation.metrics import compute_metrics
 from dcmg.simulation.reference import SimOptions, simulate
 

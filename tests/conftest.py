@@ -62,8 +62,8 @@ def generated_8dg():
 @pytest.fixture(scope="session")
 def default_gain_sets(default_design):
     """The default design's certified gain sets (``SHARED_SAMPLES`` samples), once per session."""
-    from dcmg.design.certificate import certify
     from dcmg.design.export import gain_sets
+    from dcmg.simulation.certificate import certify
 
     return gain_sets(default_design, certify(default_design, samples=SHARED_SAMPLES))
 

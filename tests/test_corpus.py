@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 
 from dcmg.cli import main
-from dcmg.design.certificate import certify
 from dcmg.design.pipeline import run_design
 from dcmg.errors import GridConfigError
 from dcmg.physics.generate import LINE_CLASSES, GenerateOptions, random_grid
 from dcmg.physics.grid import load_grid
-from dcmg.simulation.oracle import oracle_checks
+from dcmg.simulation.certificate import certify
 
 WIDE = GenerateOptions(
     family="meshed", lines="wide", rating_spread=10.0, reference_spread=0.03, vsc_floor=0.2, vsc_headroom=0.4
@@ -123,5 +122,5 @@ FAMILY_GRIDS = [
 @pytest.mark.parametrize("options", FAMILY_GRIDS)
 def test_one_grid_of_each_family_designs_and_certifies(options: GenerateOptions) -> None:
     result = run_design(random_grid(4, seed=1, options=options))
-    cert = certify(result, samples=5_000, oracle=oracle_checks)
+    cert = certify(result, samples=5_000)
     assert cert.passed, cert.failures()

@@ -8,13 +8,14 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from dcmg.design.certificate import certify, require
+from dcmg.design.certificate import require
 from dcmg.design.linear import sampled_spectral_radius
 from dcmg.design.lines import line_indices, line_lmi_matrix
 from dcmg.design.local import place_gains, plant_matrices
 from dcmg.design.pipeline import run_design
 from dcmg.errors import CertificateError
 from dcmg.physics.generate import random_grid
+from dcmg.simulation.certificate import certify
 
 SAMPLES = 20_000
 
@@ -101,12 +102,28 @@ def test_line_indices_are_the_front_of_the_lemma(nu):
 
 
 def test_sampled_data_loop_loses_stability_at_long_periods(certified):
-    from dcmg.design.certificate import linear_network
+    from dcmg.design.linear import build_linear_network
+    from dcmg.simulation.certificate import build, local_sampled_radius
 
     result, cert = certified
-    net = linear_network(result)
-    assert sampled_spectral_radius(net, result.grid.design.control_period_s) < 1
-    assert sampled_spectral_radius(net, 3 * cert.largest_stable_period_s) > 1
+    run = build(result)
+    T_s = result.grid.design.control_period_s
+    assert local_sampled_radius(run, T_s) < 1
+    assert local_sampled_radius(run, 3 * cert.largest_stable_period_s) > 1
+    # the designer's own sampled model agrees with the one rebuilt from the running code
+    arr, op = result.arrays, result.operating_point
+    net = build_linear_network(
+        arr.incidence,
+        arr.R_t_ohm,
+        arr.L_t_H,
+        arr.C_t_F,
+        arr.Y_load_S - arr.P_load_W / op.V_ref_V**2,
+        arr.R_line_ohm,
+        arr.L_line_H,
+        np.vstack([d.K for d in result.local]),
+    )
+    for T in (T_s, cert.largest_stable_period_s):
+        assert sampled_spectral_radius(net, T) == pytest.approx(local_sampled_radius(run, T), rel=1e-6)
 
 
 def test_generated_8dg_grid_is_certified():

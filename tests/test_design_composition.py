@@ -8,7 +8,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dcmg.design.certificate import certify, network_checks
 from dcmg.design.local import (
     PORT_SCALE,
     RHO_G,
@@ -22,6 +21,7 @@ from dcmg.design.local import (
 )
 from dcmg.design.network_lmi import GlobalOptions, design_global, global_lmi_matrix, pays_y_s
 from dcmg.errors import InfeasibleDesign
+from dcmg.simulation.certificate import build, certify, network_checks
 
 
 def test_default_local_supplies_have_no_consensus_term(default_design):
@@ -65,8 +65,8 @@ def test_a_consensus_credit_without_the_channel_is_not_composed(credited):
     assert M.shape[0] == 3 * N + 2 * L  # v = [Ṽ, y_s, Ĩ, w_v, w̄]: the y_s rows are there
     ys = np.arange(N, 2 * N)
     np.testing.assert_allclose(np.diag(M)[ys], result.global_design.p * RHO_G)
-    (check,) = network_checks(broken)
-    assert not check.passed and check.value < 0
+    (check,) = network_checks(build(broken))
+    assert not check.passed and check.value > 0
 
 
 def test_the_consensus_channel_needs_the_consensus_port(default_design):

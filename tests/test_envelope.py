@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dcmg.design.certificate import certify
 from dcmg.design.envelope import BANDWIDTH_CANDIDATES, candidate_options, envelope_sector, vertex_radii
 from dcmg.design.export import gain_sets
 from dcmg.design.local import place_gains
 from dcmg.design.pipeline import local_options_for
 from dcmg.design.sectors import CplSector
 from dcmg.physics.scenario import load_scenario
+from dcmg.simulation.certificate import certify
 from dcmg.simulation.metrics import compute_metrics
 from dcmg.simulation.reference import simulate
 

@@ -7,10 +7,10 @@ from pathlib import Path
 import pytest
 
 from dcmg.contract.gainfile import decode, encode
-from dcmg.design.certificate import certify
 from dcmg.design.export import gain_sets
 from dcmg.design.pipeline import run_design
 from dcmg.physics.grid import load_grid
+from dcmg.simulation.certificate import certify
 
 GRIDS = Path(__file__).parent / "data" / "grids"
 

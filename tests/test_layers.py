@@ -67,6 +67,21 @@ def test_the_shipped_tree_keeps_every_contract() -> None:
             "from dcmg.physics.blocks import assemble  # noqa",
             "Oracle: shares nothing",
         ),
+        (
+            "simulation/certificate.py",
+            "from dcmg.design.local import local_lmi_violation  # noqa",
+            "Certificate: shares nothing",
+        ),
+        (
+            "simulation/running_loop.py",
+            "from dcmg.design.extended import build_extended  # noqa",
+            "Certificate: shares nothing",
+        ),
+        (
+            "design/certificate.py",
+            "from dcmg.design import network_lmi  # noqa",
+            "Certificate: shares nothing",
+        ),
     ],
 )
 def test_a_deliberate_violation_breaks_its_contract(

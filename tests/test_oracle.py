@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import dcmg.design.extended as extended
-from dcmg.design.certificate import certify
 from dcmg.design.designer_loop import designer_loop
 from dcmg.design.extended import SecondaryGains
 from dcmg.design.pipeline import DesignResult, run_design
@@ -16,6 +15,7 @@ from dcmg.design.secondary import scaled
 from dcmg.physics.blocks import Network
 from dcmg.physics.generate import random_grid
 from dcmg.physics.grid import resolve_grid, with_design
+from dcmg.simulation.certificate import certify
 from dcmg.simulation.oracle import MODEL_TOLERANCE, oracle_checks, oracle_report
 
 
@@ -37,12 +37,13 @@ def test_the_designer_agrees_with_the_running_code(default_design: DesignResult)
     assert all(np.isfinite(f.movable_decay_per_s) and f.movable_decay_per_s < 0 for f in rep.corners)
 
 
-def test_certify_with_the_oracle_adds_its_checks(default_design: DesignResult) -> None:
-    cert = certify(default_design, samples=2_000, oracle=oracle_checks)
+def test_the_certificate_runs_the_oracle(default_design: DesignResult) -> None:
+    cert = certify(default_design, samples=2_000)
     names = [c.name for c in cert.checks if c.name.startswith("oracle:")]
     assert len(names) == 16, names  # model check + 3 per corner
     assert cert.passed, cert.failures()
     assert not any("equals the model rebuilt" in c.name for c in cert.checks)
+    assert cert.model_difference <= MODEL_TOLERANCE
 
 
 def _designed_on(result: DesignResult, gains: SecondaryGains | None = None) -> DesignResult:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dcmg.design.certificate import rebuilt_network
+from dcmg.design.designer_loop import rebuilt_network
 from dcmg.design.extended import sampled_decay_per_s, sampled_monodromy
 from dcmg.design.pipeline import narrowed, run_design
 from dcmg.design.sampled import _reduction, case_maps, sampled_certificate, stale_link_timeout_s
@@ -91,7 +91,7 @@ def test_generated_grids_keep_the_sampled_certificate_over_the_box(dgs) -> None:
 
 @pytest.mark.parametrize("period_s", [0.5e-3, 1e-3])
 def test_builtin_grid_certifies_at_the_usual_control_periods(period_s) -> None:
-    from dcmg.design.certificate import certify
+    from dcmg.simulation.certificate import certify
 
     result = run_design(with_design(builtin_grid(), control_period_s=period_s))
     cert = certify(result, samples=5_000)
@@ -119,7 +119,7 @@ def test_builtin_grid_certifies_at_fast_and_slow_control_periods(period_s, desig
     sector is the configured θ = 0.75 at 2 ms; at 0.05–0.2 ms it is θ = 0.3, the largest that
     keeps half of ρ_V once the local supply has no consensus credit (at 0.1 ms and θ = 0.75 no
     anti-windup gain keeps ρ_V > 0 at all, docs/theory.md §4.3.2)."""
-    from dcmg.design.certificate import certify
+    from dcmg.simulation.certificate import certify
 
     result = designs_by_period(period_s)
     cert = certify(result, samples=5_000)

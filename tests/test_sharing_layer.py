@@ -8,11 +8,11 @@ import itertools
 import numpy as np
 import pytest
 
-from dcmg.design.certificate import certify
 from dcmg.design.extended import SecondaryGains, build_extended, classify_modes
 from dcmg.design.pipeline import run_design, sharing_layer
 from dcmg.design.secondary import envelope_decays_per_s
 from dcmg.physics.grid import builtin_grid
+from dcmg.simulation.certificate import certify
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +100,7 @@ def test_the_certificate_rejects_a_wrong_sharing_gain(result):
     from dcmg.design.secondary import scaled
 
     bad = dataclasses.replace(sec, network=scaled(tampered))
-    from dcmg.simulation.oracle import oracle_checks
-
-    cert = certify(dataclasses.replace(result, secondary=bad), samples=10_000, oracle=oracle_checks)
+    cert = certify(dataclasses.replace(result, secondary=bad), samples=10_000)
     assert any("designer's model vs the linearised running code" in c.name for c in cert.failures())
 
 

@@ -1,0 +1,58 @@
+"""The certificate holds the designer to the code that runs (issue #16, "an oracle that shares
+nothing with the designer"): its numerical linearisation agrees with the designer's model
+on every generated family, and a designer whose own model is wrong is refused."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+import dcmg.design.pipeline as pipeline
+from dcmg.physics.generate import GenerateOptions, random_grid
+from dcmg.physics.grid import resolve_grid
+from dcmg.simulation.certificate import build, certify
+from dcmg.simulation.oracle import MODEL_TOLERANCE, oracle_report
+
+FAMILIES = [
+    pytest.param(GenerateOptions(), id="meshed"),
+    pytest.param(GenerateOptions(family="radial", lines="cable", rating_spread=5.0), id="radial"),
+    pytest.param(GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.25), id="ring"),
+    pytest.param(GenerateOptions(family="mesh", lines="stiff", rating_spread=10.0), id="mesh"),
+]
+
+
+@pytest.mark.parametrize("options", FAMILIES)
+def test_the_linearised_running_code_is_the_designers_model(options: GenerateOptions) -> None:
+    """One 6-DG grid per family: the designer's model equals the linearisation of the plant
+    step and the law kernel to 1e-6 relative, and the certificate built on that
+    linearisation passes (the stiff mesh through the whole-network fall-back)."""
+    result = pipeline.run_design(random_grid(6, seed=1, options=options))
+    rep = oracle_report(result, result.designer_model)
+    assert rep.max_difference <= MODEL_TOLERANCE, rep.model_difference
+    cert = certify(result, samples=2_000)
+    assert cert.passed, cert.failures()
+    assert cert.model_difference == pytest.approx(rep.max_difference)
+    run = build(result)
+    assert run.step_residual <= 1e-6  # the vector field the checks use is the plant step's
+
+
+def test_a_designer_with_a_wrong_capacitance_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The designer's DG model (and only it) holds DG1's capacitance 1.5× too large; the
+    design goes through on that model, and the certificate refuses it by name: the plant
+    that runs has the grid's capacitance."""
+    real = pipeline.dg_plants
+
+    def wrong(*args, **kwargs):
+        plants = real(*args, **kwargs)
+        return (dataclasses.replace(plants[0], C_t_F=1.5 * plants[0].C_t_F), *plants[1:])
+
+    monkeypatch.setattr(pipeline, "dg_plants", wrong)
+    result = pipeline.run_design(resolve_grid("builtin:paper_4dg"))
+    assert result.plants[0].C_t_F == pytest.approx(1.5 * result.arrays.C_t_F[0])
+    cert = certify(result, samples=5_000)
+    failed = {c.name for c in cert.failures()}
+    assert "oracle: designer's model vs the linearised running code, max relative difference" in failed
+    assert "DG1: local LMI λ_max" in failed
+    assert "DG1: sampled dissipation (true CPL and dead-zone)" in failed
+    assert not any(name.startswith(("DG2", "DG3", "DG4")) for name in failed), failed

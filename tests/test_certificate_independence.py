@@ -17,7 +17,9 @@ from dcmg.simulation.oracle import MODEL_TOLERANCE, oracle_report
 FAMILIES = [
     pytest.param(GenerateOptions(), id="meshed"),
     pytest.param(GenerateOptions(family="radial", lines="cable", rating_spread=5.0), id="radial"),
-    pytest.param(GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.25), id="ring"),
+    pytest.param(
+        GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.25), id="ring"
+    ),
     pytest.param(GenerateOptions(family="mesh", lines="stiff", rating_spread=10.0), id="mesh"),
 ]
 

@@ -20,7 +20,7 @@ from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
-from dcmg.runtime.bus_open import open_bus
+from dcmg.runtime.bus_open import open_all, open_bus
 from dcmg.runtime.telemetry_spool import TelemetrySpool, TelemetrySpoolError, read_spool
 
 
@@ -39,10 +39,17 @@ def add_bus_options(parser: argparse.ArgumentParser) -> None:
 
 
 def open_buses(args: argparse.Namespace) -> tuple[can.BusABC, can.BusABC]:
-    net = open_bus(args.interface, args.channel, args.bitrate)
     if args.hil_channel is None and args.hil_interface is None:
+        net = open_bus(args.interface, args.channel, args.bitrate)
         return net, net
-    return open_bus(args.hil_interface or args.interface, args.hil_channel or args.channel), net
+    net, hil = open_all(
+        lambda how: open_bus(*how),
+        [
+            (args.interface, args.channel, args.bitrate),
+            (args.hil_interface or args.interface, args.hil_channel or args.channel),
+        ],
+    )
+    return hil, net
 
 
 def register(sub: argparse._SubParsersAction) -> None:

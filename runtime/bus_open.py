@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import gc
 import logging
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager, suppress
+from typing import TypeVar
 
 import can
 
@@ -25,6 +26,9 @@ from dcmg.errors import DcmgError
 #: What python-can raises for a bus it cannot open: its own errors, the OS's (no such
 #: device, permission), a bad argument, a missing optional driver.
 OPEN_FAILURES = (can.CanError, OSError, ValueError, ImportError)
+
+
+T = TypeVar("T")
 
 
 class BusOpenError(DcmgError, RuntimeError):
@@ -87,12 +91,32 @@ def open_bus(
         except OPEN_FAILURES as exc:
             reason = str(exc) or type(exc).__name__
         if reason is not None:
-            # Leaving the except clause freed the exception, its traceback and the
-            # half-built bus with them; a cycle would free it only here. Its finaliser's
-            # warning, if any, is held as well.
+            # The half-built bus lives as long as the exception's traceback does: the
+            # except clause dropped its own reference, python-can's log record of the
+            # failure holds another (the OSError among its arguments). Dropping the records
+            # frees the bus here, so its finaliser's warning is held as well (and a cycle
+            # is collected now rather than later, outside).
+            held.records.clear()
             gc.collect()
     if reason is not None:
         raise BusOpenError(f"cannot open CAN bus {describe(interface, channel)}: {reason}")
     for record in held.records:
         logging.getLogger(record.name).handle(record)
     return bus
+
+
+def open_all(open_one: Callable[[T], can.BusABC], items: Iterable[T]) -> list[can.BusABC]:
+    """``open_one(item)`` for each item, in order. When one fails, the buses already open
+    are shut down before the error goes on: a process whose second bus is missing must not
+    leave its first one open (python-can would warn "… was not properly shut down" when it
+    is collected, after the error was printed)."""
+    opened: list[can.BusABC] = []
+    try:
+        for item in items:
+            opened.append(open_one(item))
+    except BaseException:
+        for bus in opened:
+            with suppress(Exception):
+                bus.shutdown()
+        raise
+    return opened

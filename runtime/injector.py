@@ -14,6 +14,7 @@ from collections import deque
 
 import can
 
+from dcmg.runtime.bus_open import open_all
 from dcmg.runtime.fault_injection import Injection
 from dcmg.runtime.supervision import InjectionDone
 
@@ -66,7 +67,8 @@ class Injector:
         if self.pending:
             setup = self.plan.buses
             hil = setup.hil_channel or setup.can_channel
-            self.buses = {True: setup.open(hil), False: setup.open(setup.can_channel)}
+            hil_bus, can_bus = open_all(setup.open, (hil, setup.can_channel))
+            self.buses = {True: hil_bus, False: can_bus}
         return self
 
     def __exit__(self, *exc) -> None:

@@ -38,7 +38,7 @@ from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import Grid, resolve_grid
 from dcmg.physics.scenario import load_scenario
-from dcmg.runtime.bus_open import BusOpenError, open_bus
+from dcmg.runtime.bus_open import BusOpenError, open_all, open_bus
 from dcmg.runtime.can_log import (
     HIL,
     MICROGRID,
@@ -372,7 +372,7 @@ def _launch(
     buses, folder = plan.buses, plan.folder
     log_buses: list[can.BusABC] = []
     if buses.interface != "dcmg-loopback":  # a bus that will not open fails before any file is made
-        log_buses = [buses.open(ch) for ch in buses.channels()]
+        log_buses = open_all(buses.open, buses.channels())
     _prepare_folder(plan)
     sup = Supervisor(folder.path)
     log = SupervisionLog(restart_limit=restart_nodes)
@@ -386,7 +386,7 @@ def _launch(
         if buses.interface == "dcmg-loopback":  # the hub captures the buses: the watch reads its frames only
             _fresh_capture(folder)
             sup.start("hub", plan.hub_argv())
-            log_buses = [buses.open(ch, lossless=True) for ch in buses.channels()]
+            log_buses = open_all(lambda ch: buses.open(ch, lossless=True), buses.channels())
             for bus in log_buses:
                 accept_only(bus, watch.frame_ids())
         if plan.recording_id:

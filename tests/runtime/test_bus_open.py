@@ -7,22 +7,29 @@ the same in-process, registered the way python-can finds its backends."""
 
 from __future__ import annotations
 
+import gc
 import logging
+from typing import ClassVar
 
 import can
 import pytest
 
-from dcmg.runtime.bus_open import BusOpenError, open_bus
+from dcmg.runtime.bus_open import BusOpenError, open_all, open_bus
 
 LOG = logging.getLogger("can.dcmgtest")
 
 
 class _MissingDevice(can.BusABC):
-    """Fails like SocketcanBus on a missing interface: logs, raises, never shuts down."""
+    """Fails like SocketcanBus on a missing interface: logs the error (the exception among
+    the record's arguments, which keeps the half-built bus alive), raises, and never shuts
+    down, so its finaliser warns when it is freed."""
 
     def __init__(self, channel=None, **_kwargs):
-        LOG.error("Could not access test device %s (no such device)", channel)
-        raise OSError(19, "No such device")
+        try:
+            raise OSError(19, "No such device")
+        except OSError as error:
+            LOG.error("Could not access test device %s (%s)", channel, error)
+            raise
 
     def send(self, msg, timeout=None):
         pass
@@ -61,6 +68,10 @@ def test_a_bus_that_cannot_open_gives_one_error_naming_it_and_nothing_else(capfd
     captured = capfd.readouterr()
     assert captured.err == "" and captured.out == ""
     assert [r.getMessage() for r in caplog.records if r.name.startswith("can")] == []
+    del err  # the error and its traceback: nothing of the failed bus may be left to warn later
+    gc.collect()
+    assert capfd.readouterr().err == ""
+    assert [r.getMessage() for r in caplog.records if r.name.startswith("can")] == []
 
 
 def test_what_python_can_logs_while_a_bus_opens_fine_is_passed_on(caplog):
@@ -73,3 +84,28 @@ def test_what_python_can_logs_while_a_bus_opens_fine_is_passed_on(caplog):
         assert logging.getLogger("can").propagate  # restored
     finally:
         bus.shutdown()
+
+
+class _Counted(_Chatty):
+    """Opens and counts its shutdowns."""
+
+    shut: ClassVar[list[str]] = []
+
+    def shutdown(self):
+        _Counted.shut.append(self.channel_info)
+        super().shutdown()
+
+
+def test_when_a_later_bus_cannot_open_the_earlier_ones_are_shut_down(monkeypatch, capfd, caplog):
+    """The launcher opens vcan0, then vcan9 is missing: vcan0 must not be left open (the VM
+    printed python-can's "SocketcanBus was not properly shut down" after the error)."""
+    monkeypatch.setitem(can.interfaces.BACKENDS, "dcmgtest-counted", (__name__, "_Counted"))
+    monkeypatch.setattr(can.util, "VALID_INTERFACES", can.util.VALID_INTERFACES | {"dcmgtest-counted"})
+    monkeypatch.setattr(_Counted, "shut", [])
+    opens = {"vcan0": "dcmgtest-counted", "vcan9": "dcmgtest-missing"}
+    with pytest.raises(BusOpenError, match="'vcan9'"):
+        open_all(lambda ch: open_bus(opens[ch], ch), ["vcan0", "vcan9"])
+    assert len(_Counted.shut) == 1
+    gc.collect()
+    assert "not properly shut down" not in capfd.readouterr().err
+    assert not [r for r in caplog.records if "not properly shut down" in r.getMessage()]

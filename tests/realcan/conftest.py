@@ -7,7 +7,8 @@ Deselected unless asked for, so a plain ``pytest`` stays fast:
     pytest tests/realcan --realcan-native   # on this host's vcan0 and vcan1, no VM
     pytest tests/realcan --realcan-from DIR # analyse an earlier session's folder again
 
-The session designs the gains on the host, warms numba's cache on the host for a generic
+The session designs the gains on the host, makes the secrets and the compose project (its
+one-shot design service run on the host), warms numba's cache on the host for a generic
 x86-64 (so nothing compiles under emulation), then runs tests/realcan/session.sh once — in
 the VM, or natively — and hands its output folder to the tests, which analyse it on the
 host. What it measured is printed at the end of the run (kernel, links, frame counts,
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -25,10 +27,13 @@ from pathlib import Path
 
 import pytest
 
+from tests.realcan.compose_run import project_stack
+
 HERE = Path(__file__).parent
 REPO = HERE.parents[1]
 TOOLS = REPO / "tools" / "realcan"
 SCENARIO = HERE / "short_step.toml"
+COMPOSE = REPO / "docker-compose.yml"
 
 #: The whole VM part (boot, both runs, the error case) within this many seconds; the
 #: issue's budget is 600 s on an idle 2-core machine, the rest is slack for a loaded one.
@@ -139,13 +144,33 @@ def _host_env(out: Path) -> dict:
         "NUMBA_CACHE_DIR": str(out / "numba"),
         "NUMBA_CPU_NAME": "generic",
         "MPLBACKEND": "Agg",
+        # the session's matplotlib folder: its font cache is built here, not under emulation
+        "MPLCONFIGDIR": str(out / "mpl"),
     }
 
 
+def _prepare_compose_project(out: Path, dcmg: list[str]) -> None:
+    """The folder the compose services run in (tests/realcan/compose_run.py): the shipped
+    compose file, an installation secret, and the session's scenario as ./out/short.toml."""
+    project = out / "compose"
+    (project / "out").mkdir(parents=True)
+    shutil.copy(COMPOSE, project / "docker-compose.yml")
+    shutil.copy(SCENARIO, project / "out" / "short.toml")
+    _run([*dcmg, "secret", "new", str(project / "secrets" / "installation")], "dcmg secret new", 60)
+    # The one-shot design service, by its own command, here rather than under emulation.
+    stack = project_stack(project)
+    if stack.run("design", timeout_s=HOST_STEP_TIMEOUT_S) != 0:
+        pytest.fail(f"realcan: the compose design service failed on the host:\n{stack.tail('design')}")
+
+
 def _prepare_on_host(out: Path) -> None:
-    """Gains for the built-in grid, and one loopback run of the scenario on the host, which
-    fills numba's cache (and the project's bytecode caches) for the processes in the VM."""
+    """Gains for the built-in grid, the secrets and the compose project, and one loopback
+    run of the scenario on the host, which fills numba's cache (and the project's bytecode
+    caches) for the processes in the VM."""
     dcmg = [sys.executable, "-m", "dcmg"]
+    for name in ("secret", "wrong-secret"):
+        _run([*dcmg, "secret", "new", str(out / name)], "dcmg secret new", 60)
+    _prepare_compose_project(out, dcmg)
     _run([*dcmg, "design", "--out", str(out / "design")], "dcmg design on the host", HOST_STEP_TIMEOUT_S)
     _run(
         [

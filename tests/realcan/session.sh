@@ -10,6 +10,11 @@
 #   socketcan/, loopback/      the two `dcmg up` run folders (same gains, same scenario)
 #   filters/rcvlist_*          the kernel's receive lists while the socketcan run ticks
 #   missing.{out,err}          `dcmg up` on a socketcan channel that does not exist
+#   deploy/                    two nodes booted without gains, `dcmg deploy` to them (ISO-TP
+#                              and UDS with security access: a wrong secret, then the right
+#                              one) and `dcmg nodes`; flash<N>.json is what each node stored
+#   compose/                   the project folder the host prepared, after the compose
+#                              services' own commands ran in it (tests/realcan/compose_run.py)
 #   steps.tsv                  step, exit status, wall seconds, start and end (epoch s)
 #
 #   session.sh OUT GAINS SCENARIO
@@ -22,6 +27,9 @@ MARK_ID=7FF
 START_DATA=4443414E53545254 # "DCANSTRT"
 END_DATA=4443414E454E4420   # "DCANEND "
 WAIT_S=600                  # a bounded deadline for every wait: Python starts slowly here
+# Both runs without the rerun recording and the plot: neither is compared, and under
+# emulation the nodes' recordings and matplotlib cost about a minute per run.
+UP_OPTS=(--gains "$GAINS" --scenario "$SCENARIO" --no-recording --no-plot)
 
 # numba's kernels were compiled on the host for a generic x86-64 into this folder; the
 # same CPU name here makes them valid, so no process compiles under emulation.
@@ -115,13 +123,45 @@ run_socketcan() {
     local snap=$!
     # DCMG_REALCAN_IMPORTTIME=1: every process of this run logs its imports (python
     # -X importtime) into its own log in the run folder (socketcan.err for `dcmg up`).
-    PYTHONPROFILEIMPORTTIME="${DCMG_REALCAN_IMPORTTIME:-}" timed socketcan dcmg up --gains "$GAINS" --scenario "$SCENARIO" --interface socketcan \
+    PYTHONPROFILEIMPORTTIME="${DCMG_REALCAN_IMPORTTIME:-}" timed socketcan dcmg up "${UP_OPTS[@]}" --interface socketcan \
         --channel vcan1 --hil-channel vcan0 --out "$OUT/socketcan" \
         >"$OUT/socketcan.out" 2>"$OUT/socketcan.err"
     local status=$?
     kill "$snap" 2>/dev/null
     wait "$snap" || say "no snapshot of the kernel's receive lists"
     stop_capture || return 1
+    return "$status"
+}
+
+node_waits_for_gains() {
+    grep -q WAITING_FOR_GAINS "$OUT/deploy/node$1.out"
+}
+
+run_deploy() {
+    # Nodes with an empty flash on the real stack; everything the tester does goes through
+    # the kernel's vcan1, ISO-TP in user space over python-can's socketcan bus.
+    local dir="$OUT/deploy" bus=(--interface socketcan --channel vcan1) pids=() i status=0
+    mkdir -p "$dir"
+    for i in 1 2; do
+        dcmg node --id "$i" --gains "$dir/flash$i.json" --secret-file "$OUT/secret" "${bus[@]}" \
+            --hil-channel vcan0 >"$dir/node$i.out" 2>"$dir/node$i.err" &
+        pids+=($!)
+    done
+    for i in 1 2; do
+        wait_for "node $i to wait for gains" node_waits_for_gains "$i" || status=1
+    done
+    # Expected to fail: a wrong secret is refused by security access (NRC 0x35), nothing stored.
+    timed deploy-wrong-secret dcmg deploy "$GAINS/node2.json" --secret-file "$OUT/wrong-secret" "${bus[@]}" \
+        >"$dir/wrong.out" 2>"$dir/wrong.err"
+    timed deploy dcmg deploy "$GAINS" --node 1 --node 2 --secret-file "$OUT/secret" "${bus[@]}" \
+        >"$dir/deploy.out" 2>"$dir/deploy.err" || status=1
+    timed nodes dcmg nodes --listen 2 --secret-file "$OUT/secret" "${bus[@]}" \
+        >"$dir/nodes.out" 2>"$dir/nodes.err" || status=1
+    kill -TERM "${pids[@]}" 2>/dev/null
+    for i in "${!pids[@]}"; do
+        wait "${pids[$i]}"
+        printf '%s\n' "$?" >"$dir/node$((i + 1)).status"
+    done
     return "$status"
 }
 
@@ -133,11 +173,14 @@ main() {
     local start=$SECONDS failed=0 began
     began=$(date +%s.%N)
     run_socketcan || failed=1
-    timed loopback dcmg up --gains "$GAINS" --scenario "$SCENARIO" --out "$OUT/loopback" \
+    timed loopback dcmg up "${UP_OPTS[@]}" --out "$OUT/loopback" \
         >"$OUT/loopback.out" 2>"$OUT/loopback.err" || failed=1
     # Expected to fail: the tests check it fails the right way (error: and status 2).
-    timed missing-channel dcmg up --gains "$GAINS" --scenario "$SCENARIO" --interface socketcan \
+    timed missing-channel dcmg up "${UP_OPTS[@]}" --interface socketcan \
         --channel vcan9 --hil-channel vcan0 --out "$OUT/missing" >"$OUT/missing.out" 2>"$OUT/missing.err"
+    run_deploy || failed=1
+    timed compose python -m tests.realcan.compose_run "$OUT/compose" >"$OUT/compose.out" 2>"$OUT/compose.err" \
+        || failed=1
     printf '%s\t%s\t%s\t%s\t%s\n' total "$failed" "$((SECONDS - start))" "$began" "$(date +%s.%N)" \
         >>"$OUT/steps.tsv"
     # Anything numba wrote here was compiled under emulation: the host's warm-up missed it.

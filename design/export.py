@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,26 @@ from dcmg.design.certificate import Certificate
 from dcmg.design.pipeline import DesignResult
 from dcmg.errors import CertificateError
 from dcmg.physics.grid import DG, Grid
+
+
+def certified_gamma(certificate: Certificate) -> float:
+    """The L2 gain (w → z) the gain files carry: the network's γ, or — when the design was
+    certified by the whole-network fall-back with a sharing layer on top, whose network γ
+    is infinite (that certificate covers the loop without the layer) — the sharing layer's
+    γ, which bounds the loop that runs.
+
+    Raises
+    ------
+    CertificateError
+        When neither is finite: no L2 gain was certified, and a gain file needs one.
+    """
+    for gamma in (certificate.gamma, certificate.sharing_gamma):
+        if math.isfinite(gamma):
+            return float(gamma)
+    raise CertificateError(
+        "gain files: expected a certified L2 gain (the network's γ or the sharing layer's), found "
+        f"γ = {certificate.gamma} and the layer's γ = {certificate.sharing_gamma}"
+    )
 
 
 def gain_sets(
@@ -74,7 +95,7 @@ def gain_sets(
                 secondary_neighbours=secondary_links(result, i),
                 certificate=CertificateSummary(
                     method=result.method,
-                    gamma=certificate.gamma,
+                    gamma=certified_gamma(certificate),
                     command_region_V=local.command_region_V,
                     voltage_band_V=(grid.voltage.min_V, grid.voltage.max_V),
                 ),

@@ -5,10 +5,12 @@ on every generated family, and a designer whose own model is wrong is refused.""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 
 import dcmg.design.pipeline as pipeline
+from dcmg.design.export import certified_gamma, gain_sets
 from dcmg.physics.generate import GenerateOptions, random_grid
 from dcmg.physics.grid import resolve_grid
 from dcmg.simulation.certificate import build, certify
@@ -37,6 +39,10 @@ def test_the_linearised_running_code_is_the_designers_model(options: GenerateOpt
     assert cert.model_difference == pytest.approx(rep.max_difference)
     run = build(result)
     assert run.step_residual <= 1e-6  # the vector field the checks use is the plant step's
+    # gain files can be written: with the whole-network fall-back and a layer on top the
+    # network's γ is infinite, and the files carry the layer's γ, which bounds that loop
+    gammas = {g.certificate.gamma for g in gain_sets(result, cert)}
+    assert gammas == {certified_gamma(cert)} and math.isfinite(certified_gamma(cert))
 
 
 def test_a_designer_with_a_wrong_capacitance_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:

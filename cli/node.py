@@ -164,11 +164,23 @@ def _serve(node: Node, stopped) -> can.CanError | None:
     return None
 
 
+def _node_on_buses(args: argparse.Namespace, make_node):
+    """Open the buses, then the telemetry spool and ``make_node(hil, net, spool)``; when
+    either fails, the buses are shut down before the error goes on. (hil, net, node, spool)."""
+    hil, net = open_buses(args)
+    try:
+        telemetry = TelemetrySpool(spool_path(args.rrd), tuple(ENTITIES)) if args.rrd else None
+        return hil, net, make_node(hil, net, telemetry), telemetry
+    except BaseException:
+        for bus in {id(hil): hil, id(net): net}.values():
+            bus.shutdown()
+        raise
+
+
 def run(args: argparse.Namespace) -> int:
     wire = Wire()
     if not 1 <= args.id <= wire.max_nodes():
         raise DcmgError(f"node id: expected 1 … {wire.max_nodes()} (the DBC's DG frames), found {args.id}")
-    hil, net = open_buses(args)
     store = FileParameterStore(args.gains)
     # lockstep time is the plant's tick × the gain file's control period
     clock = TickClock() if args.mode == "lockstep" else MonotonicClock(args.time_scale)
@@ -178,12 +190,14 @@ def run(args: argparse.Namespace) -> int:
         secret=frame_secret(installation_secret(args.secret_file), args.insecure, f"node {args.id}"),
         trust=trust_key(args.trust),
     )
-    telemetry = TelemetrySpool(spool_path(args.rrd), tuple(ENTITIES)) if args.rrd else None
+    # The buses last: every configuration error above is reported with no bus left open.
+    hil, net, node, telemetry = _node_on_buses(
+        args, lambda h, n, t: Node(config, wire, h, n, clock, store, t)
+    )
     if telemetry is not None and telemetry.kept is not None:
         print(
             f"node {args.id}: kept an earlier process's telemetry spool as {telemetry.kept}", file=sys.stderr
         )
-    node = Node(config, wire, hil, net, clock, store, telemetry)
     stopping = False
 
     def on_signal(signum, _frame):  # noqa: ARG001 - signal handler signature

@@ -13,6 +13,7 @@ import numpy as np
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP, SCENARIO_HELP
 from dcmg.cli.node import add_bus_options, open_buses
+from dcmg.cli.options import MODE_HELP, MODES
 from dcmg.cli.secret import add_secret_option
 from dcmg.contract.secoc import INSECURE_HELP, frame_secret
 from dcmg.contract.secrets import installation_secret
@@ -24,12 +25,6 @@ from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess, PlantRecord
 from dcmg.runtime.plant_trace import ARRAYS, SPOOL_NAME, write_npz
 from dcmg.runtime.timer_slack import REALTIME_SLACK_NS, set_timer_slack
-
-MODES = ("lockstep", "realtime")
-MODE_HELP = (
-    "lockstep: every tick waits for every node's command (reproducible bit for bit); "
-    "realtime: paced by the wall clock, late commands are counted and the last one held"
-)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -131,11 +126,11 @@ def run(args: argparse.Namespace) -> int:
         secret=frame_secret(installation_secret(args.secret_file), args.insecure, "plant"),
         **({"spin_s": realtime_spin_s()} if args.mode == "realtime" else {}),
     )
+    Path(args.out).mkdir(parents=True, exist_ok=True)
     hil, net = open_buses(args)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     plant = None
     interrupted = False
-    Path(args.out).mkdir(parents=True, exist_ok=True)
     try:
         plant = PlantProcess(grid, scenario, wire, hil, net, config, Path(args.out) / SPOOL_NAME)
         _say_kept(plant)

@@ -344,6 +344,7 @@ def run_microgrid(
             roles=buses.roles(),
             bitrate_bps=bitrate_bps,
             hub=buses.interface == "dcmg-loopback",
+            recorded=bool(plan.recording_id),
         )
     except RunFolderError as exc:
         raise RunFailed(
@@ -370,10 +371,7 @@ def _launch(
 ) -> SupervisionReport:
     """Start the hub, the logger, the nodes and the plant; supervise until the plant ends."""
     buses, folder = plan.buses, plan.folder
-    log_buses: list[can.BusABC] = []
-    if buses.interface != "dcmg-loopback":  # a bus that will not open fails before any file is made
-        log_buses = open_all(buses.open, buses.channels())
-    _prepare_folder(plan)
+    log_buses = _open_and_prepare(plan)
     sup = Supervisor(folder.path)
     log = SupervisionLog(restart_limit=restart_nodes)
     logger = notifier = None
@@ -442,11 +440,30 @@ def _early(supervision: SupervisionReport) -> str:
     return "the run ended early"
 
 
+def _open_and_prepare(plan: RunPlan) -> list[can.BusABC]:
+    """The launcher's own buses on SocketCAN and the like (a bus that will not open fails
+    before any file is made), then the run folder; a folder that cannot be prepared closes
+    the buses first. On the loopback hub the buses open once the hub runs: none here."""
+    if plan.buses.interface == "dcmg-loopback":
+        _prepare_folder(plan)
+        return []
+    log_buses = open_all(plan.buses.open, plan.buses.channels())
+    try:
+        _prepare_folder(plan)
+    except BaseException:
+        for bus in log_buses:
+            bus.shutdown()
+        raise
+    return log_buses
+
+
 def _prepare_folder(plan: RunPlan) -> None:
     """The run folder without a previous run's results, with this run's secret and fault rules."""
     folder = plan.folder
     folder.path.mkdir(parents=True, exist_ok=True)
-    for stale in (folder.plant_report, folder.plant_trace, folder.supervision):
+    outputs = (folder.plant_report, folder.plant_trace, folder.supervision, folder.run_rrd)
+    # run.png and run.rbl too: a run without plot or recording must not show an earlier one's
+    for stale in (*outputs, folder.run_rrd.with_suffix(".rbl"), folder.path / "run.png"):
         stale.unlink(missing_ok=True)
     stale_spools = [*folder.rrd_parts.glob("*"), *folder.path.glob("plant_*.spool*")]
     for part in stale_spools:  # an earlier run's: a spool a restarted process keeps is this run's

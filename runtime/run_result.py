@@ -290,8 +290,12 @@ def read_hub_stats(path: Path) -> tuple[HubChannel, ...]:
         raise RunFolderError(f"{path.name}: expected channels with label, frames, dropped; {exc!r}") from exc
 
 
-def read_traces(folder: RunFolder, gains: tuple[GainSet, ...]) -> tuple[RunTraces, tuple[str, ...]]:
-    """The plant's trace with the integrator column of each node's recording."""
+def read_traces(
+    folder: RunFolder, gains: tuple[GainSet, ...], recorded: bool = True
+) -> tuple[RunTraces, tuple[str, ...]]:
+    """The plant's trace with the integrator column of each node's recording (NaN where a
+    node recorded nothing; a node whose recording is short is named, unless the run was
+    made without recordings: ``recorded`` False)."""
     from dcmg.runtime.recording import scalar_series
 
     try:
@@ -308,7 +312,7 @@ def read_traces(folder: RunFolder, gains: tuple[GainSet, ...]) -> tuple[RunTrace
             ticks, values = scalar_series(path, f"/node/dg{g.node_id}/integrator")
             keep = (ticks >= 0) & (ticks < K)
             integrator[ticks[keep], col] = values[keep]
-        if not np.isfinite(integrator[:, col]).all():
+        if recorded and not np.isfinite(integrator[:, col]).all():
             missing.append(
                 f"node {g.node_id}'s integrator trace: {int(np.isfinite(integrator[:, col]).sum())} of {K} ticks recorded"
             )
@@ -338,14 +342,16 @@ def read_run(
     roles: Mapping[str, str],
     bitrate_bps: int,
     hub: bool,
+    recorded: bool = True,
 ) -> RunResult:
     """Everything the run's processes reported, from ``folder``.
 
     ``roles`` maps each bus label of the CAN log to its role; ``hub`` says whether a loopback
-    hub ran (and so should have written its statistics).
+    hub ran (and so should have written its statistics); ``recorded`` whether the processes
+    wrote rerun recordings (``dcmg up --no-recording``: no integrator traces to miss).
     """
     plant = read_plant_report(folder)
-    traces, missing = read_traces(folder, gains)
+    traces, missing = read_traces(folder, gains, recorded)
     nodes, lost = [], list(missing)
     for g in gains:
         try:

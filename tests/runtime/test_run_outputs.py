@@ -142,10 +142,14 @@ def test_a_run_without_recording_or_plot_writes_the_rest_and_the_same_trace(run,
     trace is the one the recorded run had, bit for bit, over the ticks both ran."""
     out = tmp_path / "bare"
     argv = ["up", "--gains", str(gains_dir), "--duration", "0.1", "--out", str(out)]
+    out.mkdir()
+    for name in ("run.png", "run.rrd", "run.rbl"):  # an earlier run's, in the same folder: not this one's
+        shutil.copy(run / name, out / name)
     assert main([*argv, "--no-recording", "--no-plot"]) == 0
     printed = capsys.readouterr().out
-    assert "no plot" in printed and "no rerun recording" in printed
-    for absent in ("run.png", "run.rrd", "rrd_parts"):
+    assert "no plot" in printed and "no rerun recording" in printed and "not reported" not in printed
+    assert json.loads((out / "summary.json").read_text())["not_reported"] == []
+    for absent in ("run.png", "run.rrd", "run.rbl", "rrd_parts"):
         assert not (out / absent).exists(), absent
     for name in ("summary.json", "metrics.md", "can.log", "can.asc", "can.blf", "plant_trace.npz"):
         assert (out / name).stat().st_size > 0, name

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP, SCENARIO_HELP
+from dcmg.cli.options import GAINS_HELP
 from dcmg.physics.grid import resolve_grid
 from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.gain_files import load_gain_dir
@@ -19,7 +20,6 @@ from dcmg.simulation.metrics import compute_metrics, metrics_table
 from dcmg.simulation.plots import run_figure
 from dcmg.simulation.reference import CONTROLLERS, SHARING, SimOptions, hard_graph_gains, simulate
 
-GAINS_HELP = "folder with the node<N>.json gain files written by dcmg design"
 CONTROLLER_HELP = (
     "proposed: the designed gains; no-aw: the same without anti-windup; hard-graph: redesigned "
     "with links between physical neighbours only; droop: the droop + secondary baseline"

@@ -15,9 +15,8 @@ import uuid
 from pathlib import Path
 
 from dcmg.atomic import write_atomic
-from dcmg.cli.grid import GRID_HELP
-from dcmg.cli.plant import MODE_HELP, MODES
-from dcmg.cli.simulate import GAINS_HELP, SCENARIO_HELP
+from dcmg.cli.grid import GRID_HELP, SCENARIO_HELP
+from dcmg.cli.options import GAINS_HELP, MODE_HELP, MODES
 from dcmg.dbc import dbc_path
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import resolve_grid

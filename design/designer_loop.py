@@ -40,17 +40,23 @@ class DesignerLoop:
     """True when ``A`` holds each CPL as its tangent conductance at V_r."""
 
 
+_DG_FIELDS = ("R_t_ohm", "L_t_H", "C_t_F", "Y_load_S")
+
+
 def designer_loop(result: DesignResult) -> DesignerLoop:
     """The designer's model of ``result``'s loop, built by the designer's own builders."""
     arr, sec = result.arrays, result.secondary
     if sec is None:
-        op = result.operating_point
+        # the DGs as the local designs saw them (result.plants), not the grid's own
+        # numbers: a designer whose DG model is wrong must show here
+        op, plants = result.operating_point, result.plants
+        R_t, L_t, C_t, Y = (np.array([getattr(p, f) for p in plants]) for f in _DG_FIELDS)
         net = build_linear_network(
             arr.incidence,
-            arr.R_t_ohm,
-            arr.L_t_H,
-            arr.C_t_F,
-            arr.Y_load_S - arr.P_load_W / op.V_ref_V**2,
+            R_t,
+            L_t,
+            C_t,
+            Y - arr.P_load_W / op.V_ref_V**2,
             arr.R_line_ohm,
             arr.L_line_H,
             np.vstack([d.K for d in result.local]),

@@ -1,7 +1,9 @@
 """The independent certificate: every check on the loop rebuilt from the code that runs.
 
 It shares nothing with the designer's model builders (contract "Certificate" in
-``.importlinter``, like the oracle's). Its model is the numerical linearisation of the
+``.importlinter``, like the oracle's); the one check that needs the designer's model, its
+comparison with the linearisation of what runs, takes it from the design result
+(``DesignResult.designer_model``, built by the designer). Its model is the numerical linearisation of the
 plant's vector field and of the nodes' law kernel (:mod:`dcmg.simulation.running_loop`),
 with the grid's own parameters and the gain files the design writes. From the design it
 reads only results: the storage matrices, multipliers and indices, the operating point, the
@@ -499,17 +501,23 @@ def sharing_dissipation_margin(
     arr = run.plant.grid
     V_e, lo_h, hi_h = run.V_ref_V, op.headroom_low_V, op.headroom_high_V
     region = np.minimum(lo_h, hi_h) / (1.0 - sec.theta)
-    worst, batch = np.inf, 10_000
+    worst, batch, checked = np.inf, 10_000, 0
     n, k = m.A.shape[0], m.B_w.shape[1]
-    for _ in range(max(1, samples // batch)):
-        x = rng.standard_normal((batch, n)) * rng.uniform(0.0, 3.0, (batch, 1))
-        w = rng.standard_normal((batch, k)) * rng.uniform(0.0, 3.0, (batch, 1))
+    # Smaller draws when none lands inside the region (many DGs: every voltage must be in
+    # its band at once); a check with no sample inside has checked nothing and fails.
+    rounds = [scale for scale in (3.0, 1.0, 0.3, 0.1, 0.03) for _ in range(max(1, samples // batch))]
+    for r, scale in enumerate(rounds):
+        if checked and r % max(1, samples // batch) == 0:
+            break
+        x = rng.standard_normal((batch, n)) * rng.uniform(0.0, scale, (batch, 1))
+        w = rng.standard_normal((batch, k)) * rng.uniform(0.0, scale, (batch, 1))
         dV, u = x @ m.C_V.T, x @ m.K.T
         inside = np.all(
             (V_e + dV >= grid.voltage.min_V) & (V_e + dV <= grid.voltage.max_V) & (np.abs(u) <= region),
             axis=1,
         )
         x, w, dV, u = x[inside], w[inside], dV[inside], u[inside]
+        checked += x.shape[0]
         if x.shape[0] == 0:
             continue
         p = rng.uniform(env.power_min, env.power_max, dV.shape) * arr.P_load_W
@@ -521,7 +529,7 @@ def sharing_dissipation_margin(
         total = Vdot + np.sum((x @ m.C_z.T) ** 2, axis=1) - sec.gamma**2 * np.sum(w**2, axis=1)
         size = np.sum(x**2, axis=1) + np.sum(w**2, axis=1) + np.sum(q**2, axis=1) + np.sum(phi**2, axis=1)
         worst = min(worst, float(np.min(-total / np.maximum(size, 1e-300))))
-    return worst
+    return worst if checked else float("-inf")
 
 
 # ----------------------------------------------------------------------------- linear figures

@@ -10,9 +10,9 @@ import math
 import pytest
 
 import dcmg.design.pipeline as pipeline
-from dcmg.design.export import certified_gamma, gain_sets
+from dcmg.design.export import gain_sets
 from dcmg.physics.generate import GenerateOptions, random_grid
-from dcmg.physics.grid import resolve_grid
+from dcmg.physics.grid import resolve_grid, with_design
 from dcmg.simulation.certificate import build, certify
 from dcmg.simulation.oracle import MODEL_TOLERANCE, oracle_report
 
@@ -42,10 +42,16 @@ def test_the_linearised_running_code_is_the_designers_model(options: GenerateOpt
     # gain files can be written: with the whole-network fall-back and a layer on top the
     # network's γ is infinite, and the files carry the layer's γ, which bounds that loop
     gammas = {g.certificate.gamma for g in gain_sets(result, cert)}
-    assert gammas == {certified_gamma(cert)} and math.isfinite(certified_gamma(cert))
+    if options.lines == "stiff":
+        assert result.network_certificate == "whole-network"
+        assert result.secondary is not None and cert.gamma == math.inf
+        assert gammas == {cert.sharing_gamma} and math.isfinite(cert.sharing_gamma)
+    else:
+        assert gammas == {cert.gamma} and math.isfinite(cert.gamma)
 
 
-def test_a_designer_with_a_wrong_capacitance_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("layer", [True, False], ids=["with-layer", "no-layer"])
+def test_a_designer_with_a_wrong_capacitance_is_refused(monkeypatch: pytest.MonkeyPatch, layer: bool) -> None:
     """The designer's DG model (and only it) holds DG1's capacitance 1.5× too large; the
     design goes through on that model, and the certificate refuses it by name: the plant
     that runs has the grid's capacitance."""
@@ -56,7 +62,8 @@ def test_a_designer_with_a_wrong_capacitance_is_refused(monkeypatch: pytest.Monk
         return (dataclasses.replace(plants[0], C_t_F=1.5 * plants[0].C_t_F), *plants[1:])
 
     monkeypatch.setattr(pipeline, "dg_plants", wrong)
-    result = pipeline.run_design(resolve_grid("builtin:paper_4dg"))
+    result = pipeline.run_design(with_design(resolve_grid("builtin:paper_4dg"), sharing_layer=layer))
+    assert (result.secondary is not None) == layer
     assert result.plants[0].C_t_F == pytest.approx(1.5 * result.arrays.C_t_F[0])
     cert = certify(result, samples=5_000)
     failed = {c.name for c in cert.failures()}

@@ -81,7 +81,7 @@ send_markers() {
 start_capture() {
     # Line-buffered, so a marker is in the file as soon as candump has read it; a large
     # receive buffer and -d, so a capture that could not keep up says so (DROPCOUNT lines).
-    stdbuf -oL candump -L -d -r 8388608 any >"$OUT/candump.log" 2>"$OUT/candump.err" &
+    stdbuf -oL candump -L -d -r 8388608 any >"$OUT/candump.log" 2>"$OUT/candump.err" 3>&- &
     CANDUMP_PID=$!
     # A marker that came back proves the capture is listening on both buses.
     wait_for "candump to listen on vcan0 and vcan1" bash -c \
@@ -133,8 +133,10 @@ run_socketcan() {
     return "$status"
 }
 
-node_waits_for_gains() {
-    grep -q WAITING_FOR_GAINS "$OUT/deploy/node$1.out"
+booted_or_dead() {
+    # booted_or_dead N PID: node N's boot line is out, or the node is gone (then the wait
+    # ends at once instead of polling out its deadline).
+    grep -q WAITING_FOR_GAINS "$OUT/deploy/node$1.out" || ! kill -0 "$2" 2>/dev/null
 }
 
 run_deploy() {
@@ -144,11 +146,13 @@ run_deploy() {
     mkdir -p "$dir"
     for i in 1 2; do
         dcmg node --id "$i" --gains "$dir/flash$i.json" --secret-file "$OUT/secret" "${bus[@]}" \
-            --hil-channel vcan0 >"$dir/node$i.out" 2>"$dir/node$i.err" &
+            --hil-channel vcan0 >"$dir/node$i.out" 2>"$dir/node$i.err" 3>&- &
         pids+=($!)
     done
     for i in 1 2; do
-        wait_for "node $i to wait for gains" node_waits_for_gains "$i" || status=1
+        wait_for "node $i to wait for gains" booted_or_dead "$i" "${pids[$((i - 1))]}"
+        grep -q WAITING_FOR_GAINS "$dir/node$i.out" \
+            || { say "node $i did not boot: $(tail -n 3 "$dir/node$i.err")"; status=1; }
     done
     # Expected to fail: a wrong secret is refused by security access (NRC 0x35), nothing stored.
     timed deploy-wrong-secret dcmg deploy "$GAINS/node2.json" --secret-file "$OUT/wrong-secret" "${bus[@]}" \
@@ -165,8 +169,17 @@ run_deploy() {
     return "$status"
 }
 
+stop_leftovers() {
+    # Whatever this session started in the background and is still running (a capture or
+    # nodes left by a failed step): ended, so no process outlives the session.
+    local left
+    left=$(jobs -pr)
+    [ -z "$left" ] || kill -TERM $left 2>/dev/null
+}
+
 main() {
     exec 3>&1
+    trap stop_leftovers EXIT
     mkdir -p "$OUT" "$MPLCONFIGDIR" || exit 1
     : >"$OUT/steps.tsv"
     touch "$OUT/session-start"

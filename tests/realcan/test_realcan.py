@@ -257,5 +257,8 @@ def test_a_missing_socketcan_channel_is_an_error(realcan, steps):
     status = steps["missing-channel"].status
     err = (realcan.out / "missing.err").read_text()
     assert status == 2, f"exit status {status}, stderr:\n{err}"
-    assert err.startswith("error:") and "vcan9" in err
-    assert "Traceback" not in err
+    # one line, the project's: nothing of python-can's before it (its log of the failure,
+    # or "SocketcanBus was not properly shut down" from a bus left open) — seen in the VM
+    assert err.splitlines() == [
+        "error: cannot open CAN bus 'vcan9' with python-can interface 'socketcan': [Errno 19] No such device"
+    ], err

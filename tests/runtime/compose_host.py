@@ -222,21 +222,25 @@ class Stack:
                 if cond.get("required", True):
                     raise ComposeError(f"service {name}: depends on {dep}, which no active profile starts")
                 continue
-            condition = cond.get("condition", "service_started")
-            if dep in self.completed and condition != "service_healthy":
-                continue
-            proc = self.procs.get(dep)
-            if proc is None:
-                return False
-            done = proc.popen.poll()
-            if condition == "service_completed_successfully":
-                if done is None:
-                    return False
-                if done != 0:
-                    raise ComposeError(f"service {name}: {dep} exited with status {done}:\n{self.tail(dep)}")
-            elif condition == "service_healthy" and not proc.healthy:
+            if not self._condition_met(name, dep, cond.get("condition", "service_started")):
                 return False
         return True
+
+    def _condition_met(self, name: str, dep: str, condition: str) -> bool:
+        """Whether ``dep`` meets ``condition`` for ``name``; raises when it never will."""
+        if dep in self.completed:
+            if condition == "service_healthy":  # a one-shot service that ended is never healthy
+                raise ComposeError(f"service {name}: waits for {dep} to be healthy, which has completed")
+            return True
+        proc = self.procs.get(dep)
+        if proc is None:
+            return False
+        done = proc.popen.poll()
+        if condition == "service_completed_successfully":
+            if done not in (None, 0):
+                raise ComposeError(f"service {name}: {dep} exited with status {done}:\n{self.tail(dep)}")
+            return done == 0
+        return condition != "service_healthy" or proc.healthy
 
     def _supervise(self, proc: _Proc) -> None:
         """Restarts on failure, runs due healthchecks; raises when a service is beyond help."""
@@ -260,6 +264,8 @@ class Stack:
             # Compose stops a check that runs past its timeout, and counts a failure.
             os.killpg(proc.check.pid, signal.SIGKILL)
             proc.check.wait()
+            with (self.logs / f"{proc.service.name}.health.log").open("ab") as log:
+                log.write(f"status timeout (still running after {health.timeout_s:g} s)\n".encode())
         if proc.check is not None and (ok := proc.check.poll()) is not None:
             # the next check starts an interval after this one ended, as Docker schedules them
             proc.check, proc.next_check_s = None, now + health.interval_s
@@ -293,6 +299,8 @@ class Stack:
         unknown = set(completed) - set(self.services)
         if unknown:
             raise ComposeError(f"up: completed services {sorted(unknown)} are not in the file")
+        if exit_code_from in completed:
+            raise ComposeError(f"up: {exit_code_from} is the service to wait for, not one already completed")
         self.completed = set(completed)
         deadline = time.monotonic() + timeout_s
         try:
@@ -337,9 +345,10 @@ class Stack:
     def _stop(self, names: set[str]) -> None:
         procs = [self.procs[n] for n in names]
         for proc in procs:
-            for p in (proc.popen, proc.check):
-                if p is not None and p.poll() is None:
-                    p.send_signal(proc.service.stop_signal if p is proc.popen else signal.SIGTERM)
+            if proc.popen.poll() is None:
+                proc.popen.send_signal(proc.service.stop_signal)
+            if proc.check is not None and proc.check.poll() is None:
+                os.killpg(proc.check.pid, signal.SIGTERM)  # the whole check pipeline, its own group
         end = time.monotonic() + STOP_GRACE_S
         for proc in procs:
             for p in (proc.popen, proc.check):
@@ -348,7 +357,10 @@ class Stack:
                 try:
                     p.wait(timeout=max(0.0, end - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    p.kill()
+                    if p is proc.check:
+                        os.killpg(p.pid, signal.SIGKILL)
+                    else:
+                        p.kill()
                     p.wait()
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
 from typing import TypeVar
@@ -36,29 +37,39 @@ class BusOpenError(DcmgError, RuntimeError):
     python-can's reason."""
 
 
+_OPENING = threading.Lock()
+"""One bus opens at a time: the hold below changes the ``can`` logger for the process."""
+
+
 class _Held(logging.Handler):
-    """Keeps the records it is given, for :func:`_python_can_logs_held`."""
+    """Keeps the records the opening thread logs, for :func:`_python_can_logs_held`; those
+    of other threads (a Notifier of a bus already open) go on at once."""
 
     def __init__(self) -> None:
         super().__init__(logging.NOTSET)
         self.records: list[logging.LogRecord] = []
+        self.thread = threading.get_ident()
 
     def emit(self, record: logging.LogRecord) -> None:
-        self.records.append(record)
+        if record.thread == self.thread:
+            self.records.append(record)
+        elif (parent := logging.getLogger("can").parent) is not None:
+            parent.handle(record)  # where it would have propagated to
 
 
 @contextmanager
 def _python_can_logs_held() -> Iterator[_Held]:
     """While inside, records of the ``can`` loggers go to the yielded handler only."""
     root = logging.getLogger("can")
-    held, propagate = _Held(), root.propagate
-    root.addHandler(held)
-    root.propagate = False
-    try:
-        yield held
-    finally:
-        root.removeHandler(held)
-        root.propagate = propagate
+    with _OPENING:
+        held, propagate = _Held(), root.propagate
+        root.addHandler(held)
+        root.propagate = False
+        try:
+            yield held
+        finally:
+            root.removeHandler(held)
+            root.propagate = propagate
 
 
 def describe(interface: str | None, channel: str | None) -> str:

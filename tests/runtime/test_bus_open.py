@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import threading
 from typing import ClassVar
 
 import can
@@ -109,3 +110,24 @@ def test_when_a_later_bus_cannot_open_the_earlier_ones_are_shut_down(monkeypatch
     gc.collect()
     assert "not properly shut down" not in capfd.readouterr().err
     assert not [r for r in caplog.records if "not properly shut down" in r.getMessage()]
+
+
+def test_another_thread_s_python_can_records_are_not_held(monkeypatch, caplog):
+    """A Notifier thread of a bus already open keeps logging while another bus opens (and
+    fails): its record goes on, the opener's own is dropped with the failure."""
+    caplog.set_level(logging.DEBUG)
+    monkeypatch.setitem(can.interfaces.BACKENDS, "dcmgtest-other", (__name__, "_OtherThreadLogs"))
+    monkeypatch.setattr(can.util, "VALID_INTERFACES", can.util.VALID_INTERFACES | {"dcmgtest-other"})
+    with pytest.raises(BusOpenError):
+        open_bus("dcmgtest-other", "vcan9")
+    assert [r.getMessage() for r in caplog.records if r.name == "can.dcmgtest"] == ["from another thread"]
+
+
+class _OtherThreadLogs(_MissingDevice):
+    """While it opens, another thread logs; then it fails like a missing device."""
+
+    def __init__(self, channel=None, **kwargs):
+        other = threading.Thread(target=LOG.warning, args=("from another thread",))
+        other.start()
+        other.join()
+        super().__init__(channel, **kwargs)

@@ -50,6 +50,11 @@ BANDWIDTH_CANDIDATES: tuple[tuple[float, float, float], ...] = (
 )
 
 
+class NoStableBandwidth(InfeasibleDesign):
+    """No voltage-loop bandwidth keeps the sampled loop stable over the load envelope: the
+    designer may narrow the envelope (the pipeline's first back-off) before giving up."""
+
+
 def envelope_sector(
     nominal: CplSector, Y_load_S: float, impedance_min: float, power_min: float, power_max: float
 ) -> CplSector:
@@ -127,7 +132,7 @@ def choose_bandwidth(
             f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: sampled spectral "
             f"radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads), expected < 1"
         )
-    raise InfeasibleDesign(
+    raise NoStableBandwidth(
         f"local gains: no bandwidth keeps the sampled loop at T_s = {T_s:g} s stable over the load "
         "envelope (narrow design.load_envelope or shorten the control period):\n  " + "\n  ".join(tried)
     )

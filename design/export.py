@@ -248,7 +248,7 @@ def _sharing_data(result: DesignResult) -> dict[str, Any] | None:
         "graph_mode": g.design.graph,
         "sampled_decay_per_s": sec.sampled_decay_controllable_per_s,
         "theta": sec.theta,
-        "load_envelope": g.design.load_envelope.model_dump(),
+        "load_envelope": result.certified_envelope.model_dump(),
         "voltage_loop": {
             "natural_frequency_per_s": result.local_options.natural_frequency_per_s,
             "damping": result.local_options.damping,

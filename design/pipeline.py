@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from dcmg.contract.plausibility import COMMAND_RANGE_V, commandable_V
-from dcmg.design.envelope import choose_bandwidth, envelope_sector
+from dcmg.design.envelope import NoStableBandwidth, choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import RHO_KEEP_LADDER, DGPlant, LocalDesign, LocalOptions, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
@@ -212,11 +212,10 @@ def run_design(
     seconds["operating point"] = clock() - t
     report("operating point", 1, 1)
 
-    plants = dg_plants(grid, arrays, op)
     t = clock()
     base = lopts
-    local, lopts, period_notes = locals_for_range(
-        arrays, plants, base, grid.design.control_period_s, local_options is None, report
+    local_env, plants, (local, lopts, period_notes) = locals_for_envelope(
+        grid, arrays, op, base, local_options is None, report
     )
     seconds["local LMIs"] = clock() - t
 
@@ -225,8 +224,8 @@ def run_design(
     seconds["line indices"] = clock() - t
     report("line indices", 1, 1)
 
-    stages = network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, clock, report)
-    if stages.backed_off and local_options is None and not period_notes:
+    stages = network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, clock, report, local_env)
+    if stages.backed_off and local_options is None and not period_notes and local_env is None:
         local, lopts, stages, period_notes = _milder_backoff_at_T_s(
             grid, arrays, op, plants, lines, base, gopts, clock, report, (local, lopts, stages), seconds
         )
@@ -235,7 +234,7 @@ def run_design(
     glob, secondary, envelope, plants, net = (
         stages.glob,
         stages.secondary,
-        stages.envelope,
+        stages.envelope or local_env,
         stages.plants,
         stages.net,
     )
@@ -318,9 +317,12 @@ class Stages:
         return 0 if self.backoff_step is None else 1 + BACKOFF_ORDER.index(self.backoff_step)
 
 
-def network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, clock, report) -> Stages:
+def network_and_layer(
+    grid, arrays, op, plants, local, lines, lopts, gopts, clock, report, envelope: LoadEnvelope | None = None
+) -> Stages:
     """The compositional network LMI, the sharing layer (backed off as needed) and, when the
-    compositional LMI fails, the whole-network certificate, for these local designs."""
+    compositional LMI fails, the whole-network certificate, for these local designs;
+    ``envelope``: the load envelope the plants carry (None: the grid's own)."""
     seconds: dict[str, float] = {}
     allowed, cost = link_costs(grid)
     net = NetworkData(
@@ -330,11 +332,12 @@ def network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, cloc
     glob, failed = compositional(net, gopts)
     seconds["global LMI"] = clock() - t
     report("global LMI", 1, 1)
+    base_envelope = envelope
     secondary, envelope, notes, layer_notes, step = None, None, [], [], None
     if grid.design.sharing_layer and grid.n_dg > 1:
         t = clock()
         secondary, envelope, plants, layer_notes, step = backed_off_layer(
-            grid, arrays, op, plants, tuple(local), lopts
+            grid, arrays, op, plants, tuple(local), lopts, base_envelope
         )
         seconds["sharing layer"] = clock() - t
         report("sharing layer", 1, 1)
@@ -406,11 +409,13 @@ def narrowed(env: LoadEnvelope, share: float) -> LoadEnvelope:
     )
 
 
-def backed_off_layer(grid, arrays, op, plants, local, lopts: LocalOptions):
+def backed_off_layer(
+    grid, arrays, op, plants, local, lopts: LocalOptions, envelope: LoadEnvelope | None = None
+):
     """(secondary or None, certified envelope or None, plants, warnings, step or None): the
     sharing layer as asked, else the first step of :data:`BACKOFF_ORDER` that certifies, each
-    one named.
-    The local gains stay those placed for the grid's own envelope."""
+    one named. ``envelope``: the one the plants carry (None: the grid's own), which the
+    smaller-envelope step narrows. The local gains stay those placed for it."""
     theta = lopts.saturation_theta
     try:
         return sharing_layer(grid, arrays, plants, local, theta), None, plants, [], None
@@ -428,7 +433,7 @@ def backed_off_layer(grid, arrays, op, plants, local, lopts: LocalOptions):
         )
     except InfeasibleDesign as exc:
         reasons.append(f"design-point periods: {exc}")
-    env = narrowed(grid.design.load_envelope, ENVELOPE_SHRINK)
+    env = narrowed(envelope or grid.design.load_envelope, ENVELOPE_SHRINK)
     small = dg_plants(grid, arrays, op, env)
     try:
         sec = sharing_layer(grid, arrays, small, local, theta, robust=False)
@@ -466,6 +471,45 @@ LOCAL_THETA_LADDER = (0.5, 0.3)
 """Regional dead-zone sectors tried, in order, after the configured one when a DG's local
 LMI has no anti-windup gain for it: a smaller θ certifies a smaller command region
 (headroom / (1 − θ)), measured necessary at a 0.1 ms control period (ω_n = 2.5 krad/s)."""
+
+
+LOCAL_ENVELOPE_SHARES = (0.5, 0.25, 0.125)
+"""The envelope's distance from the nominal loads, tried in order when no voltage-loop
+bandwidth keeps the sampled loop stable over the grid's own envelope (the first back-off)."""
+
+
+def locals_for_envelope(grid, arrays, op, lopts: LocalOptions, choose: bool, report):
+    """(certified envelope or None, plants, (local designs, options, warnings)): the local
+    stage over the grid's load envelope; when no voltage-loop bandwidth keeps the sampled
+    loop stable over it (:class:`~dcmg.design.envelope.NoStableBandwidth`), over the first
+    of :data:`LOCAL_ENVELOPE_SHARES` of it that allows one, with a warning naming both.
+
+    Raises
+    ------
+    InfeasibleDesign
+        When even the smallest envelope has no stable bandwidth, with every reason.
+    """
+    T_s, reasons = grid.design.control_period_s, []
+    for share in (1.0, *LOCAL_ENVELOPE_SHARES):
+        env = None if share == 1.0 else narrowed(grid.design.load_envelope, share)
+        plants = dg_plants(grid, arrays, op, env)
+        try:
+            local, options, notes = locals_for_range(arrays, plants, lopts, T_s, choose, report)
+        except NoStableBandwidth as exc:
+            reasons.append(f"{env or grid.design.load_envelope}: {str(exc).splitlines()[0]}")
+            continue
+        if env is not None:
+            notes = [
+                f"load envelope: no voltage-loop bandwidth keeps the sampled loop at T_s = {T_s:g} s stable "
+                f"over the grid's envelope ({reasons[0]}); certified over the smaller envelope {env} "
+                "instead: loads outside it are not covered",
+                *notes,
+            ]
+        return env, plants, (local, options, notes)
+    raise InfeasibleDesign(
+        "local gains: no voltage-loop bandwidth keeps the sampled loop stable even over the smallest "
+        "envelope tried:\n  " + "\n  ".join(reasons)
+    )
 
 
 def locals_for_range(arrays, plants, lopts: LocalOptions, T_s: float, choose: bool, report):

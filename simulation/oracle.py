@@ -381,7 +381,7 @@ def loop_figures(
 
 
 def envelope_corners(result) -> tuple[Corner, ...]:
-    env = result.grid.design.load_envelope
+    env = result.certified_envelope  # the grid's own, or the smaller one the design backed off to
     corners = [Corner(1.0, 1.0)]
     corners += [
         Corner(z, p) for z, p in itertools.product((env.impedance_min, 1.0), (env.power_min, env.power_max))

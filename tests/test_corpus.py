@@ -124,3 +124,23 @@ def test_one_grid_of_each_family_designs_and_certifies(options: GenerateOptions)
     result = run_design(random_grid(4, seed=1, options=options))
     cert = certify(result, samples=5_000)
     assert cert.passed, cert.failures()
+
+
+def test_a_grid_without_a_stable_bandwidth_over_its_envelope_backs_off_to_a_smaller_one() -> None:
+    """Found by benchmarks/corpus.py: on a 16-DG low-voltage ring no voltage-loop bandwidth
+    keeps the sampled loop stable at the heavy end of the default envelope (Z loads off, CPLs
+    ×2), and the design used to stop there. It now narrows the envelope (docs/theory.md, "Before
+    the layer"), says so, and the narrower design certifies over what it claims."""
+    from dcmg.design.pipeline import LOCAL_ENVELOPE_SHARES, narrowed
+
+    grid = random_grid(
+        16, seed=1, options=GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.6)
+    )
+    result = run_design(grid)
+    env = result.certified_envelope
+    assert env != grid.design.load_envelope
+    assert env in [narrowed(grid.design.load_envelope, s) for s in LOCAL_ENVELOPE_SHARES]
+    [note] = [w for w in result.warnings if w.startswith("load envelope:")]
+    assert "no voltage-loop bandwidth" in note and str(env) in note
+    cert = certify(result, samples=5_000)
+    assert cert.passed, cert.failures()

@@ -11,8 +11,8 @@
 # `up` returns with the plant's exit status once the scenario has run; then
 #   docker compose run --rm report          # metrics.md, run.png, summary.json, run.rrd, can.asc/.blf
 #   docker compose --profile viewer up viewer   # rerun's web viewer on http://localhost:9090
-# all in ./out/compose. Nodes are healthy once they send Ready (or Running) heartbeats, and
-# the plant starts only then.
+# all in ./out/compose. Nodes are healthy once their status frames say Ready (or Running),
+# and the plant starts only then (and waits for every node's heartbeat on the bus itself).
 name: dcmg-hil
 
 x-env: &env
@@ -55,15 +55,13 @@ x-node: &node
     - >-
       exec dcmg node --id $${NODE_ID} --gains /gains/node$${NODE_ID}.json
       --secret-file /run/secrets/installation --report /out/compose/node$${NODE_ID}.report.json
-      --rrd /out/compose/rrd_parts/node$${NODE_ID}.rrd --recording-id $${DCMG_RECORDING}
+      --health-file /out/compose/node$${NODE_ID}.health --rrd /out/compose/rrd_parts/node$${NODE_ID}.rrd --recording-id $${DCMG_RECORDING}
       --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --hil-channel $${DCMG_HIL}
   healthcheck:
-    # healthy = this node's heartbeat says Ready or Running
-    test:
-      - CMD-SHELL
-      - >-
-        dcmg nodes --interface $${DCMG_INTERFACE} --channel $${DCMG_CAN} --listen 1
-        | grep -Eq "^ *$${NODE_ID} +(READY|RUNNING) "
+    # healthy = this node's last status frame said Ready or Running (the node keeps that in
+    # its --health-file; a shell test, since a Python listener per check and node costs a
+    # process start every 5 s each — `dcmg nodes` shows the same from the bus)
+    test: ["CMD-SHELL", "grep -Eqx 'READY|RUNNING' /out/compose/node$${NODE_ID}.health"]
     interval: 5s
     timeout: 60s
     retries: 3

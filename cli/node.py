@@ -70,6 +70,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help="write the node's final state, faults, counters and gain version here at exit (JSON)",
     )
+    parser.add_argument(
+        "--health-file",
+        metavar="PATH",
+        help="keep here the state the node's last status frame said (READY, RUNNING, …: one word, "
+        "replaced atomically when it changes; removed at start), for a container healthcheck that "
+        "costs no process start beyond the shell's",
+    )
     add_secret_option(parser)
     add_trust_option(parser)
     parser.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
@@ -151,14 +158,40 @@ def write_report(path: str, node: Node, cpu_s: float | None = None) -> None:
     write_atomic(path, (json.dumps(report, indent=2) + "\n").encode("utf-8"))
 
 
-def _serve(node: Node, stopped) -> can.CanError | None:
+class HealthFile:
+    """The state the node's latest status frame said, in a file (one word and a newline), for
+    a healthcheck such as ``grep -qx READY PATH``: rewritten atomically when a status frame
+    carried another state, so a reader never sees half a word. Removed when the node starts,
+    so a restarted node is not taken for healthy on its predecessor's word."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.unlink(missing_ok=True)
+        self._sent, self._said = 0, None
+
+    def update(self, node: Node) -> None:
+        """Call after each turn of the node: cheap when no status frame went out."""
+        sent = node.counters.status_sent
+        if sent == self._sent:
+            return
+        self._sent, state = sent, node.state
+        if state != self._said:
+            write_atomic(self.path, f"{state.name}\n".encode("ascii"))
+            self._said = state
+
+
+def _serve(node: Node, stopped, health: HealthFile | None = None) -> can.CanError | None:
     """Serve until ``stopped()``, then stop the node; returns the error when the bus went away
     instead (a hub stopped first, an adapter unplugged): nothing can be sent then, so the
     node is not stopped on the bus, only its report and recording are written."""
     try:
         while not stopped():
             node.serve()
+            if health is not None:
+                health.update(node)
         node.stop()
+        if health is not None:
+            health.update(node)
     except can.CanError as exc:
         return exc
     return None
@@ -207,10 +240,11 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     cpu0 = None
     try:
+        health = HealthFile(args.health_file) if args.health_file else None
         node.boot()
         print(f"node {args.id}: {node.state.name} {node.gain_refusal} {node.boot_note}".rstrip(), flush=True)
         cpu0 = time.process_time()
-        lost_bus = _serve(node, lambda: stopping)
+        lost_bus = _serve(node, lambda: stopping, health)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -15,8 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from cantools.database.errors import DecodeError
 
 from dcmg.contract.busload import bus_load, frame_bits
+from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Wire
 from dcmg.runtime.log_columns import AscOut, BlfOut, FrameColumns, NotCanonical, chunks
 from dcmg.runtime.log_formats import ChannelNumbers, _AscWriter, read_log, write_log
@@ -63,16 +65,82 @@ class _Frame:
     label: str
     name: str
     dlc: int
+    waiting: bool
+    """A node's heartbeat of the wait (see :class:`WaitingHeartbeats`)."""
+
+
+class WaitingHeartbeats:
+    """Which frames of a log are the heartbeats nodes send while they wait for the plant.
+
+    Before its first PlantSync a lockstep node sends its status (State Ready, or Boot or
+    WaitingForGains, with its authenticator) every 0.1 s of wall time; from then on its
+    status frames are paced by ticks, and the first of them says Running (or Fault, or
+    Stopped). A heartbeat the node sent just before it read the first PlantSync can reach
+    the bus after it, so a window that begins at the first PlantSync would count it, or
+    not, by a race. A node's status frames in a state of the wait before its first status
+    in a state of the run, and the authenticator after each, are therefore the wait's
+    whatever their place in the log (a node that never runs waits throughout). Fed in log
+    order, a chunk at a time (:meth:`mask`) or frame by frame (:meth:`waiting`).
+    """
+
+    WAIT = frozenset({NodeState.BOOT, NodeState.WAITING_FOR_GAINS, NodeState.READY})
+    """States a node reports while it waits for the plant."""
+
+    def __init__(self, wire: Wire) -> None:
+        self._db = wire.db
+        self._status: dict[int, int] = {}
+        """Frame id of DGn_Status → n."""
+        self._auth: dict[int, int] = {}
+        """Frame id of DGn_StatusAuth → n."""
+        for msg in wire.db.messages:
+            head, _, kind = msg.name.partition("_")
+            if head.startswith("DG") and head[2:].isdigit() and kind in ("Status", "StatusAuth"):
+                (self._status if kind == "Status" else self._auth)[msg.frame_id] = int(head[2:])
+        self._ids = np.array(sorted({*self._status, *self._auth}), dtype=np.int64)
+        self._started: set[int] = set()
+        """Nodes whose status said Running, Fault or Stopped (their wait is over)."""
+        self._auth_due: set[int] = set()
+        """Nodes whose last status was a heartbeat of the wait: their next authenticator is too."""
+
+    def waiting(self, arbitration_id: int, data: bytes) -> bool:
+        node = self._status.get(arbitration_id)
+        if node is not None:
+            waiting = node not in self._started and self._state(arbitration_id, data) in self.WAIT
+            if not waiting:
+                self._started.add(node)
+            (self._auth_due.add if waiting else self._auth_due.discard)(node)
+            return waiting
+        node = self._auth.get(arbitration_id)
+        if node is not None and node in self._auth_due:
+            self._auth_due.discard(node)
+            return True
+        return False
+
+    def mask(self, c: FrameColumns) -> np.ndarray:
+        """:meth:`waiting` for every frame of ``c``, as a boolean array."""
+        out = np.zeros(len(c), dtype=bool)
+        for k in np.flatnonzero(np.isin(c.arbitration_id, self._ids)).tolist():
+            out[k] = self.waiting(int(c.arbitration_id[k]), bytes(c.data[k, : int(c.dlc[k])]))
+        return out
+
+    def _state(self, arbitration_id: int, data: bytes) -> int | None:
+        """The State signal, or None for a payload that does not decode (a hostile log's)."""
+        try:
+            return int(self._db.decode_message(arbitration_id, data, decode_choices=False)["State"])
+        except (DecodeError, ValueError, KeyError):
+            return None
 
 
 def _frames(path: Path) -> Iterator[_Frame]:
     wire = Wire()
+    heartbeats = WaitingHeartbeats(wire)
     for msg in read_log(path):
         try:
             name = wire.db.get_message_by_frame_id(msg.arbitration_id).name
         except KeyError:
             name = f"0x{msg.arbitration_id:X}"
-        yield _Frame(msg.timestamp, msg.channel or "?", name, msg.dlc)
+        waiting = heartbeats.waiting(msg.arbitration_id, bytes(msg.data))
+        yield _Frame(msg.timestamp, msg.channel or "?", name, msg.dlc, waiting)
 
 
 class _Names:
@@ -118,7 +186,7 @@ def _count_messages(path: Path) -> _Counted:
     totals: Counter = Counter(f.label for f in frames)
     dlc: dict[str, int] = {}
     for f in frames:
-        if start <= f.timestamp <= end:
+        if start <= f.timestamp <= end and not f.waiting:
             counts.setdefault(f.label, Counter())[f.name] += 1
             dlc[f.name] = f.dlc
     return _Counted(counts, totals, dlc)
@@ -127,16 +195,17 @@ def _count_messages(path: Path) -> _Counted:
 def _count_columns(path: Path) -> _Counted:
     """The same from the log's columns (:mod:`dcmg.runtime.log_columns`): 13 bytes a frame
     are kept until the run's first and last PlantSync are known."""
-    names, labels = _Names(), _Labels()
+    names, labels, heartbeats = _Names(), _Labels(), WaitingHeartbeats(Wire())
     parts = []
     for c in chunks(path):
-        parts.append((c.timestamp, labels.of(c), names.of(c.arbitration_id), c.dlc))
+        parts.append((c.timestamp, labels.of(c), names.of(c.arbitration_id), c.dlc, heartbeats.mask(c)))
     if not parts:
         return _Counted({}, Counter(), {})
-    stamp, label, name, dlc = (np.concatenate(col) for col in zip(*parts, strict=True))
+    stamp, label, name, dlc, waiting = (np.concatenate(col) for col in zip(*parts, strict=True))
     del parts
     sync = stamp[name == names.names.index("PlantSync")] if "PlantSync" in names.names else stamp[:0]
     inside = (sync[0] <= stamp) & (stamp <= sync[-1]) if len(sync) else np.ones(len(stamp), dtype=bool)
+    inside &= ~waiting
     totals = Counter(
         dict(zip(labels.labels, np.bincount(label, minlength=len(labels.labels)).tolist(), strict=True))
     )
@@ -172,7 +241,9 @@ def bus_statistics(
 
     Only the frames from the first to the last PlantSync count: the heartbeats nodes send
     while they wait for the plant (and after it has stopped) belong to no simulated time,
-    and counted against it they inflated the load several times over on a short run.
+    and counted against it they inflated the load several times over on a short run. A
+    heartbeat of the wait that reached the bus just after the first PlantSync does not
+    count either (:class:`WaitingHeartbeats`).
     """
     try:
         counted = _count_columns(path)
@@ -210,7 +281,8 @@ def _frames_by_tick(frames: list[_Frame]) -> Iterator[tuple[int, _Frame]]:
     tick = -1
     for f in frames[syncs[0] : syncs[-1]]:
         tick += f.name == "PlantSync"
-        yield tick, f
+        if not f.waiting:
+            yield tick, f
 
 
 def _windows_of_messages(path: Path, period_s: float, window_s: float) -> _Windows:
@@ -238,6 +310,7 @@ class _WindowCounter:
     def __init__(self, period_s: float, window_s: float) -> None:
         self.ticks_per_window = _ticks_per_window(period_s, window_s)
         self.names, self.labels = _Names(), _Labels()
+        self.heartbeats = WaitingHeartbeats(Wire())
         self.per: _Windows = {}
         self.syncs = 0
         self.tail: _Windows = {}
@@ -251,7 +324,7 @@ class _WindowCounter:
         last = int(tick[-1])
         self.tail = {} if last > self.syncs - 1 else self.tail
         self.syncs = last + 1
-        inside = tick >= 0
+        inside = (tick >= 0) & ~self.heartbeats.mask(c)
         self._count(self.per, tick[inside], label[inside], name[inside], c.dlc[inside])
         latest = tick == last
         self._count(

@@ -13,6 +13,8 @@ import cantools
 import numpy as np
 import pytest
 
+from dcmg.contract.wire import Wire
+from dcmg.runtime.can_log import WaitingHeartbeats
 from tests.realcan.capture import END, START, launcher_log_counts, read_candump, read_rcvlist, read_steps
 
 pytestmark = pytest.mark.realcan
@@ -146,19 +148,29 @@ def test_candump_saw_what_the_launcher_logged(realcan, capture):
 
 
 def _in_run(frames, sync_id: int) -> list:
-    """The frames from the plant's first PlantSync to its last (its halt), in order."""
+    """The (bus, frame id) of the frames from the plant's first PlantSync to its last (its
+    halt), in order, without the nodes' heartbeats of the wait (the product's rule,
+    :class:`~dcmg.runtime.can_log.WaitingHeartbeats`: one that landed just after the first
+    PlantSync is still the wait's). ``frames``: (bus, frame id, data) in log order."""
+    heartbeats = WaitingHeartbeats(Wire())
+    waiting = [heartbeats.waiting(fid, data) for _, fid, data in frames]
     idx = [k for k, f in enumerate(frames) if f[1] == sync_id]
-    return frames[idx[0] : idx[-1] + 1] if idx else []
+    if not idx:
+        return []
+    run = list(zip(frames, waiting, strict=True))[idx[0] : idx[-1] + 1]
+    return [f[:2] for f, w in run if not w]
 
 
 def test_tick_paced_traffic_equals_the_loopback_run(realcan, capture, db):
     # From the plant's first PlantSync to its halt every frame is paced by ticks (the
     # nodes' heartbeat timer stops at the first PlantSync), so the two runs send the same
-    # frames; before it, the heartbeats of nodes waiting for the plant are wall-clock paced.
+    # frames; before it, the heartbeats of nodes waiting for the plant are wall-clock paced,
+    # and one sent just before a node read the first PlantSync may land after it: it is
+    # the wait's, by its content (State Ready before the node's first Running).
     sync_id = _frame_id(db, "PlantSync")
-    real = [(f.channel, f.frame_id) for f in sorted(capture.frames, key=lambda f: f.timestamp_s)]
+    real = [(f.channel, f.frame_id, f.data) for f in sorted(capture.frames, key=lambda f: f.timestamp_s)]
     logged = sorted(can.LogReader(str(realcan.out / "loopback" / "can.log")), key=lambda m: m.timestamp)
-    loop = [(m.channel, m.arbitration_id) for m in logged]
+    loop = [(m.channel, m.arbitration_id, bytes(m.data)) for m in logged]
     by_name_real = Counter(db.get_message_by_frame_id(i).name for _, i in _in_run(real, sync_id))
     by_name_loop = Counter(db.get_message_by_frame_id(i).name for _, i in _in_run(loop, sync_id))
     assert by_name_real == by_name_loop

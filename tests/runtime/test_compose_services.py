@@ -66,6 +66,9 @@ def test_the_shipped_compose_stack_runs_the_scenario_and_the_report(tmp_path):
     assert plant["ticks"] == 1_000 and plant["missed_commands"] == 0  # 1 s at 1 ms, lockstep
     for n in range(1, 5):
         assert json.loads((run / f"node{n}.report.json").read_text())["node_id"] == n
+        # the healthcheck's file: Ready got the plant started; the last status said Stopped
+        assert (run / f"node{n}.health").read_text() == "STOPPED\n"
+        assert "status 0" in (project / "logs" / f"dg{n}.health.log").read_text()
     for bus in ("can", "hil"):
         assert (run / f"bus-{bus}.log").stat().st_size > 0
     assert stack.run("report", timeout_s=UP_TIMEOUT_S) == 0, stack.tail("report")

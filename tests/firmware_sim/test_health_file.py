@@ -1,0 +1,30 @@
+"""The node's health file (``dcmg node --health-file``): what the compose healthcheck reads."""
+
+from __future__ import annotations
+
+from dcmg.cli.node import HealthFile
+
+
+def test_the_file_follows_the_state_of_the_nodes_status_frames(make_node, gains_bytes, tmp_path):
+    path = tmp_path / "node1.health"
+    path.write_text("RUNNING\n")  # a predecessor's word: a restarted node is not healthy on it
+    health = HealthFile(path)
+    assert not path.exists()
+    node = make_node(gains_bytes)  # boots: its first status frame says Ready
+    health.update(node)
+    assert path.read_text() == "READY\n"
+    path.unlink()
+    node.heartbeat()
+    health.update(node)
+    assert not path.exists()  # the same state again: the file is not rewritten
+    node.stop()
+    health.update(node)
+    assert path.read_text() == "STOPPED\n"
+
+
+def test_a_node_without_gains_is_never_ready(make_node, tmp_path):
+    path = tmp_path / "node1.health"
+    health, node = HealthFile(path), make_node(None)
+    node.heartbeat()
+    health.update(node)
+    assert path.read_text() == "WAITING_FOR_GAINS\n"

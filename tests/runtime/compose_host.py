@@ -94,6 +94,9 @@ class _Proc:
     started_s: float
     restarts_left: int
     healthy: bool = False
+    unhealthy: bool = False
+    """Its check failed ``retries`` times in a row past the start period (Compose's
+    "unhealthy": a mark on the container, not a stop)."""
     failures: int = 0
     next_check_s: float = 0.0
     check: subprocess.Popen | None = None
@@ -240,7 +243,14 @@ class Stack:
             if done not in (None, 0):
                 raise ComposeError(f"service {name}: {dep} exited with status {done}:\n{self.tail(dep)}")
             return done == 0
+        if condition == "service_healthy" and proc.unhealthy:  # `up` gives up, as Compose does
+            raise ComposeError(f"service {name}: dependency {dep} is unhealthy:\n{self.health_tail(dep)}")
         return condition != "service_healthy" or proc.healthy
+
+    def health_tail(self, name: str, lines: int = 6) -> str:
+        path = self.logs / f"{name}.health.log"
+        text = path.read_text(errors="replace") if path.exists() else ""
+        return "\n".join(text.splitlines()[-lines:])
 
     def _supervise(self, proc: _Proc) -> None:
         """Restarts on failure, runs due healthchecks; raises when a service is beyond help."""
@@ -253,7 +263,8 @@ class Stack:
                     f"{self.tail(name)}"
                 )
             proc.restarts_left -= 1
-            proc.popen, proc.healthy, proc.started_s = self._spawn(proc.service), False, time.monotonic()
+            proc.popen, proc.started_s = self._spawn(proc.service), time.monotonic()
+            proc.healthy, proc.unhealthy, proc.failures = False, False, 0
         self._check_health(proc)
 
     def _check_health(self, proc: _Proc) -> None:
@@ -273,8 +284,9 @@ class Stack:
             proc.failures = (
                 0 if proc.healthy else proc.failures + (now - proc.started_s > health.start_period_s)
             )
-            if proc.failures >= health.retries:
-                raise ComposeError(f"service {proc.service.name}: unhealthy ({health.command!r} failed)")
+            # Compose marks the container and goes on: only a dependent still waiting for
+            # it to be healthy fails (_condition_met), a running one is left alone.
+            proc.unhealthy = proc.failures >= health.retries
         if proc.check is None and now >= proc.next_check_s:
             proc.check_started_s = now
             # Each check's output and status, as `docker inspect` keeps a container's

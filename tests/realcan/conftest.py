@@ -39,6 +39,19 @@ COMPOSE = REPO / "docker-compose.yml"
 #: issue's budget is 600 s on an idle 2-core machine, the rest is slack for a loaded one.
 VM_TIMEOUT_S = int(os.environ.get("DCMG_REALCAN_TIMEOUT", "2400"))
 HOST_STEP_TIMEOUT_S = 900
+PACKAGES = (
+    "cli",
+    "contract",
+    "dbc",
+    "dcmg",
+    "design",
+    "firmware_sim",
+    "physics",
+    "runtime",
+    "simulation",
+    "tests",
+)
+"""The project's top-level packages (pyproject maps them into dcmg.*) and the tests' helpers."""
 
 REPORT = pytest.StashKey["list[str]"]()
 
@@ -165,13 +178,20 @@ def _prepare_compose_project(out: Path, dcmg: list[str]) -> None:
 
 def _prepare_on_host(out: Path) -> None:
     """Gains for the built-in grid, the secrets and the compose project, and one loopback
-    run of the scenario on the host, which fills numba's cache (and the project's bytecode
-    caches) for the processes in the VM."""
+    run of the scenario on the host, which fills numba's cache for the processes in the VM;
+    every module of the project byte-compiled, so none is compiled under emulation."""
     dcmg = [sys.executable, "-m", "dcmg"]
     for name in ("secret", "wrong-secret"):
         _run([*dcmg, "secret", "new", str(out / name)], "dcmg secret new", 60)
     _prepare_compose_project(out, dcmg)
-    _run([*dcmg, "design", "--out", str(out / "design")], "dcmg design on the host", HOST_STEP_TIMEOUT_S)
+    # The compose design service's gains (`dcmg design`, the built-in grid) are the session's
+    # too: a second design of the same grid on the host would only cost its time.
+    shutil.copytree(out / "compose" / "volumes" / "gains", out / "design")
+    _run(
+        [sys.executable, "-m", "compileall", "-q", *(str(REPO / d) for d in PACKAGES)],
+        "byte-compiling the project",
+        HOST_STEP_TIMEOUT_S,
+    )
     _run(
         [
             *dcmg,
@@ -182,6 +202,9 @@ def _prepare_on_host(out: Path) -> None:
             str(SCENARIO),
             "--out",
             str(out / "host"),
+            # as the runs in the VM: only the plant trace is compared
+            "--no-recording",
+            "--no-plot",
         ],
         "the warm-up run on the host (loopback hub)",
         HOST_STEP_TIMEOUT_S,

@@ -47,6 +47,9 @@ boot() {
     # -cpu Nehalem: numpy 2.x wheels need SSE4.2/POPCNT, which qemu64 lacks; max is slower.
     # --force-9p: Debian 12's virtiofsd is too old for vng, which would try it first and fall back.
     # --verbose: the kernel's messages go to console.log, the only trace of a failed boot.
+    # mitigations=off: a throwaway test guest; on the emulated Nehalem the guest kernel would
+    # isolate its page tables (KPTI) and every syscall then flushes the emulator's TLB. A node
+    # process started in 10.2 s instead of 12.5 s, `python -c pass` in 1.1 s instead of 1.5 s.
     local guest_cmd
     guest_cmd="$(printf '%q ' "$HERE/guest.sh" "$OUT" "${COMMAND[@]}")"
     cached_shares
@@ -57,7 +60,7 @@ boot() {
     # stop_vm can end exactly that group if this script is stopped first.
     PATH="$CACHE/vng-venv/bin:$PATH" timeout --kill-after=20 "$TIMEOUT" \
         "$VNG" --run "$KERNEL" --disable-kvm --force-9p --cpus "$CPUS" --memory "$MEMORY" \
-        --qemu-opts="-cpu Nehalem ${SHARE_OPTS[*]}" --rwdir "$OUT" --cwd "$PWD" --verbose --exec "$guest_cmd" \
+        --append "mitigations=off" --qemu-opts="-cpu Nehalem ${SHARE_OPTS[*]}" --rwdir "$OUT" --cwd "$PWD" --verbose --exec "$guest_cmd" \
         >"$OUT/console.log" 2>&1 </dev/null &
     VM_PID=$!
     wait "$VM_PID" || rc=$?

@@ -53,6 +53,7 @@ x-node: &node
     - sh
     - -c
     - >-
+      rm -f /out/compose/node$${NODE_ID}.health;
       exec dcmg node --id $${NODE_ID} --gains /gains/node$${NODE_ID}.json
       --secret-file /run/secrets/installation --report /out/compose/node$${NODE_ID}.report.json
       --health-file /out/compose/node$${NODE_ID}.health --rrd /out/compose/rrd_parts/node$${NODE_ID}.rrd --recording-id $${DCMG_RECORDING}

@@ -161,13 +161,18 @@ def write_report(path: str, node: Node, cpu_s: float | None = None) -> None:
 class HealthFile:
     """The state the node's latest status frame said, in a file (one word and a newline), for
     a healthcheck such as ``grep -qx READY PATH``: rewritten atomically when a status frame
-    carried another state, so a reader never sees half a word. Removed when the node starts,
-    so a restarted node is not taken for healthy on its predecessor's word."""
+    carried another state (or the file is gone), so a reader never sees half a word.
+    Removed first thing when the node starts (:meth:`clear`), so a restarted node is not
+    taken for healthy on its predecessor's word while it boots."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.path.unlink(missing_ok=True)
         self._sent, self._said = 0, None
+
+    @staticmethod
+    def clear(path: str | Path | None) -> None:
+        if path:
+            Path(path).unlink(missing_ok=True)
 
     def update(self, node: Node) -> None:
         """Call after each turn of the node: cheap when no status frame went out."""
@@ -175,7 +180,7 @@ class HealthFile:
         if sent == self._sent:
             return
         self._sent, state = sent, node.state
-        if state != self._said:
+        if state != self._said or not self.path.exists():
             write_atomic(self.path, f"{state.name}\n".encode("ascii"))
             self._said = state
 
@@ -211,6 +216,7 @@ def _node_on_buses(args: argparse.Namespace, make_node):
 
 
 def run(args: argparse.Namespace) -> int:
+    HealthFile.clear(args.health_file)
     wire = Wire()
     if not 1 <= args.id <= wire.max_nodes():
         raise DcmgError(f"node id: expected 1 … {wire.max_nodes()} (the DBC's DG frames), found {args.id}")

@@ -74,13 +74,17 @@ class WaitingHeartbeats:
 
     Before its first PlantSync a lockstep node sends its status (State Ready, or Boot or
     WaitingForGains, with its authenticator) every 0.1 s of wall time; from then on its
-    status frames are paced by ticks, and the first of them says Running (or Fault, or
-    Stopped). A heartbeat the node sent just before it read the first PlantSync can reach
-    the bus after it, so a window that begins at the first PlantSync would count it, or
-    not, by a race. A node's status frames in a state of the wait before its first status
-    in a state of the run, and the authenticator after each, are therefore the wait's
-    whatever their place in the log (a node that never runs waits throughout). Fed in log
-    order, a chunk at a time (:meth:`mask`) or frame by frame (:meth:`waiting`).
+    status frames are paced by ticks. A heartbeat the node sent just before it read the
+    first PlantSync can reach the bus after it, so a window that begins at the first
+    PlantSync would count it, or not, by a race. Such a heartbeat was sent before the node
+    ran tick 0, so before its tick-0 command, which the plant waits for before it sends its
+    second PlantSync. Status frames in a state of the wait that come before the second
+    PlantSync, and the authenticator after each (same node, same bus), are therefore the
+    wait's whatever their place in the log. A node's first status of the run says Running
+    (or Fault, or Stopped) and counts; from the second PlantSync on every status frame
+    counts (a node still waiting for gains sends its own every 200 ticks, a node restarted
+    mid-run its heartbeats until it has read a PlantSync). Fed in log order, a chunk at a
+    time (:meth:`mask`) or frame by frame (:meth:`waiting`).
     """
 
     WAIT = frozenset({NodeState.BOOT, NodeState.WAITING_FOR_GAINS, NodeState.READY})
@@ -96,23 +100,26 @@ class WaitingHeartbeats:
             head, _, kind = msg.name.partition("_")
             if head.startswith("DG") and head[2:].isdigit() and kind in ("Status", "StatusAuth"):
                 (self._status if kind == "Status" else self._auth)[msg.frame_id] = int(head[2:])
-        self._ids = np.array(sorted({*self._status, *self._auth}), dtype=np.int64)
-        self._started: set[int] = set()
-        """Nodes whose status said Running, Fault or Stopped (their wait is over)."""
-        self._auth_due: set[int] = set()
-        """Nodes whose last status was a heartbeat of the wait: their next authenticator is too."""
+        self._sync = wire.frame_id("PlantSync")
+        self._ids = np.array(sorted({*self._status, *self._auth, self._sync}), dtype=np.int64)
+        self._syncs = 0
+        """PlantSync frames so far (from the second on, the wait is over for every node)."""
+        self._auth_due: set[tuple[str, int]] = set()
+        """(bus, node) whose last status was a heartbeat of the wait: its next authenticator is too."""
 
-    def waiting(self, arbitration_id: int, data: bytes) -> bool:
+    def waiting(self, label: str, arbitration_id: int, data: bytes) -> bool:
+        """Whether this frame (on the bus ``label``) is a heartbeat of the wait."""
+        if arbitration_id == self._sync:
+            self._syncs += 1
+            return False
         node = self._status.get(arbitration_id)
         if node is not None:
-            waiting = node not in self._started and self._state(arbitration_id, data) in self.WAIT
-            if not waiting:
-                self._started.add(node)
-            (self._auth_due.add if waiting else self._auth_due.discard)(node)
+            waiting = self._syncs < 2 and self._state(arbitration_id, data) in self.WAIT
+            (self._auth_due.add if waiting else self._auth_due.discard)((label, node))
             return waiting
         node = self._auth.get(arbitration_id)
-        if node is not None and node in self._auth_due:
-            self._auth_due.discard(node)
+        if node is not None and (label, node) in self._auth_due:
+            self._auth_due.discard((label, node))
             return True
         return False
 
@@ -120,7 +127,8 @@ class WaitingHeartbeats:
         """:meth:`waiting` for every frame of ``c``, as a boolean array."""
         out = np.zeros(len(c), dtype=bool)
         for k in np.flatnonzero(np.isin(c.arbitration_id, self._ids)).tolist():
-            out[k] = self.waiting(int(c.arbitration_id[k]), bytes(c.data[k, : int(c.dlc[k])]))
+            label = c.labels[int(c.label[k])]
+            out[k] = self.waiting(label, int(c.arbitration_id[k]), bytes(c.data[k, : int(c.dlc[k])]))
         return out
 
     def _state(self, arbitration_id: int, data: bytes) -> int | None:
@@ -139,8 +147,9 @@ def _frames(path: Path) -> Iterator[_Frame]:
             name = wire.db.get_message_by_frame_id(msg.arbitration_id).name
         except KeyError:
             name = f"0x{msg.arbitration_id:X}"
-        waiting = heartbeats.waiting(msg.arbitration_id, bytes(msg.data))
-        yield _Frame(msg.timestamp, msg.channel or "?", name, msg.dlc, waiting)
+        label = msg.channel or "?"
+        waiting = heartbeats.waiting(label, msg.arbitration_id, bytes(msg.data))
+        yield _Frame(msg.timestamp, label, name, msg.dlc, waiting)
 
 
 class _Names:

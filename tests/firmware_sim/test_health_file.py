@@ -8,15 +8,16 @@ from dcmg.cli.node import HealthFile
 def test_the_file_follows_the_state_of_the_nodes_status_frames(make_node, gains_bytes, tmp_path):
     path = tmp_path / "node1.health"
     path.write_text("RUNNING\n")  # a predecessor's word: a restarted node is not healthy on it
-    health = HealthFile(path)
+    HealthFile.clear(path)
     assert not path.exists()
+    health = HealthFile(path)
     node = make_node(gains_bytes)  # boots: its first status frame says Ready
     health.update(node)
     assert path.read_text() == "READY\n"
-    path.unlink()
+    path.unlink()  # e.g. a new `up` cleared the run folder under the running node
     node.heartbeat()
     health.update(node)
-    assert not path.exists()  # the same state again: the file is not rewritten
+    assert path.read_text() == "READY\n"
     node.stop()
     health.update(node)
     assert path.read_text() == "STOPPED\n"

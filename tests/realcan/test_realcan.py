@@ -153,7 +153,7 @@ def _in_run(frames, sync_id: int) -> list:
     :class:`~dcmg.runtime.can_log.WaitingHeartbeats`: one that landed just after the first
     PlantSync is still the wait's). ``frames``: (bus, frame id, data) in log order."""
     heartbeats = WaitingHeartbeats(Wire())
-    waiting = [heartbeats.waiting(fid, data) for _, fid, data in frames]
+    waiting = [heartbeats.waiting(bus, fid, data) for bus, fid, data in frames]
     idx = [k for k, f in enumerate(frames) if f[1] == sync_id]
     if not idx:
         return []

@@ -263,9 +263,21 @@ class Stack:
                     f"{self.tail(name)}"
                 )
             proc.restarts_left -= 1
+            self._stop_check(proc)  # a check of the old process says nothing of the new one
             proc.popen, proc.started_s = self._spawn(proc.service), time.monotonic()
             proc.healthy, proc.unhealthy, proc.failures = False, False, 0
+            proc.next_check_s = proc.started_s + (
+                proc.service.health.interval_s if proc.service.health else 0.0
+            )
         self._check_health(proc)
+
+    @staticmethod
+    def _stop_check(proc: _Proc) -> None:
+        if proc.check is not None:
+            if proc.check.poll() is None:
+                os.killpg(proc.check.pid, signal.SIGKILL)
+            proc.check.wait()
+            proc.check = None
 
     def _check_health(self, proc: _Proc) -> None:
         health, now = proc.service.health, time.monotonic()

@@ -86,58 +86,68 @@ def _status(wire: Wire, state: NodeState) -> dict:
 
 def _race_log(path, late_heartbeats: int) -> None:
     """A lockstep start where DG1's last ``late_heartbeats`` Ready heartbeats (each with its
-    authenticator) reach the bus after the plant's first PlantSync, as a slow node's can;
-    then its Running status, a Fault in window 1, and Ready again after the plant's halt."""
+    authenticator) reach the bus after the plant's first PlantSync, inside tick 0, as a slow
+    node's can; then its Running status, a Fault in window 1, and Ready again after the
+    plant's halt. DG2 waits for gains throughout: its tick-paced status every 200 ticks."""
     wire = Wire()
     auth = {"Freshness": 7, "Mac": 0}
 
-    def beat(log, t: float, state: NodeState) -> None:
-        log.on_message_received(_frame(wire, "DG1_Status", _status(wire, state), "vcan1", t))
-        log.on_message_received(_frame(wire, "DG1_StatusAuth", auth, "vcan1", t + 1e-5))
+    def beat(log, t: float, state: NodeState, node: int = 1) -> None:
+        log.on_message_received(_frame(wire, f"DG{node}_Status", _status(wire, state), "vcan1", t))
+        log.on_message_received(_frame(wire, f"DG{node}_StatusAuth", auth, "vcan1", t + 1e-5))
 
     with can.Logger(str(path)) as log:
         beat(log, 1.0, NodeState.WAITING_FOR_GAINS)
         for k in range(5):
             beat(log, 2.0 + 0.1 * k, NodeState.READY)
+            beat(log, 2.0 + 0.1 * k + 1e-3, NodeState.WAITING_FOR_GAINS, node=2)
         for k in range(TICKS):
             t = 10.0 + k * PERIOD_S
             log.on_message_received(
                 _frame(wire, "PlantSync", {"Tick": k, "Mode": 0, "Running": 1}, "vcan0", t)
             )
-            if k < late_heartbeats:
-                beat(log, t + 2e-4, NodeState.READY)
-            if k == late_heartbeats:
+            if k == 0:
+                for j in range(late_heartbeats):
+                    beat(log, t + 1e-4 + 1e-5 * j, NodeState.READY)
                 beat(log, t + 3e-4, NodeState.RUNNING)
+            if k in (0, 100):  # DG2: its heartbeat raced into tick 0, then the tick-paced one
+                beat(log, t + 3.5e-4, NodeState.WAITING_FOR_GAINS, node=2)
             log.on_message_received(
                 _frame(wire, "DG1_Consensus", {"PerUnitCurrent": 0.5, "Seq": k % 256}, "vcan1", t + 4e-4)
             )
         beat(log, 10.0 + 150 * PERIOD_S + 5e-4, NodeState.FAULT)
+        beat(log, 10.0 + 160 * PERIOD_S + 5e-4, NodeState.READY)  # in the run, after its start: counted
         log.on_message_received(
             _frame(wire, "PlantSync", {"Tick": TICKS, "Mode": 0, "Running": 0}, "vcan0", 20.0)
         )
         beat(log, 20.1, NodeState.READY)
 
 
-@pytest.mark.parametrize("late", [0, 1, 3])
+@pytest.mark.parametrize("late", [0, 1, 2])
 def test_heartbeats_of_the_wait_that_land_after_the_first_sync_are_not_counted(tmp_path, late) -> None:
     # Whether a waiting node's last heartbeats land before or after the plant's first
     # PlantSync is a race; the run's figures must not depend on it: every path counts the
-    # same frames, the Running and Fault statuses and their authenticators but no Ready.
+    # same frames: DG1's Running, Fault and Ready statuses of the run and DG2's tick-paced
+    # one, each with its authenticator, but no heartbeat of the wait.
     path = tmp_path / "can.log"
     _race_log(path, late)
-    want = Counter({"DG1_Consensus": TICKS, "DG1_Status": 2, "DG1_StatusAuth": 2})
+    want = Counter({"DG1_Consensus": TICKS, "DG1_Status": 3, "DG1_StatusAuth": 3})
+    want += Counter({"DG2_Status": 1, "DG2_StatusAuth": 1})
     assert can_log._count_messages(path).counts["vcan1"] == want
     assert can_log._count_columns(path).counts["vcan1"] == want
     buses = {b.label: b for b in bus_statistics(path, ROLES, TICKS * PERIOD_S, 500_000)}
-    assert buses["vcan1"].frames == TICKS + 4
-    assert buses["vcan1"].frames_in_log == TICKS + 2 * (1 + 5 + late + 2 + 1)
-    counter = can_log._WindowCounter(PERIOD_S, 0.1)
-    for c in chunks(path, chunk_bytes=512):  # the node's state carried across chunks
-        counter.add(c)
-    by_window = counter.result()
-    assert by_window == can_log._windows_of_messages(path, PERIOD_S, 0.1)
-    assert sum(n for (kind, _), n in by_window["vcan1"][0].items() if kind.startswith("Status")) == 2
-    assert sum(n for (kind, _), n in by_window["vcan1"][1].items() if kind.startswith("Status")) == 2
+    assert buses["vcan1"].frames == TICKS + 8
+    assert buses["vcan1"].frames_in_log == TICKS + 2 * (1 + 10 + late + 1 + 2 + 2 + 1)
+    reference = can_log._windows_of_messages(path, PERIOD_S, 0.1)
+    status = [
+        sum(n for (kind, _), n in reference["vcan1"][w].items() if kind.startswith("Status")) for w in (0, 1)
+    ]
+    assert status == [2, 6]  # DG1's Running; DG2's at tick 100, DG1's Fault and Ready
+    for chunk_bytes in (97, 211, 512, 4096):  # every place a chunk can split a status from its auth
+        counter = can_log._WindowCounter(PERIOD_S, 0.1)
+        for c in chunks(path, chunk_bytes=chunk_bytes):
+            counter.add(c)
+        assert counter.result() == reference, chunk_bytes
 
 
 def test_a_status_frame_that_does_not_decode_is_counted_as_the_runs(tmp_path) -> None:

@@ -10,7 +10,7 @@ from tests.runtime.compose_host import ComposeError, Stack
 FILE = """
 services:
   a:
-    entrypoint: ["sh", "-c", "touch /out/started && exec sleep 60"]
+    entrypoint: ["sh", "-c", "exec sleep 60"]
     volumes: ["./out:/out"]
     healthcheck:
       test: ["CMD-SHELL", "{check}"]
@@ -44,7 +44,7 @@ def test_a_service_that_turns_unhealthy_once_its_dependents_run_is_only_marked(t
     # once a's log holds three failed checks (the runner had taken in two, a's retries, before
     # it started the third): up returns b's status instead of failing on a.
     log = tmp_path / "logs" / "a.health.log"
-    check = "test -f /out/started && test ! -f /out/b-ran"
+    check = "test ! -f /out/b-ran"  # passes from a's very first check, however slow a starts
     b = f"touch /out/b-ran && until [ $(grep -c 'status 1' {log}) -ge 3 ]; do sleep 0.05; done"
     stack = _stack(tmp_path, check, b)
     assert stack.up(exit_code_from="b", timeout_s=120) == 0

@@ -208,6 +208,16 @@ def mesh_fraction(net: ExtendedNetwork, eigenvector: FloatArray) -> float:
     return float(np.linalg.norm(circ) ** 2 / max(np.linalg.norm(v) ** 2, 1e-300))
 
 
+def mesh_fractions(net: ExtendedNetwork, eigenvectors: FloatArray) -> FloatArray:
+    """:func:`mesh_fraction` of every column of ``eigenvectors`` at once."""
+    V = np.asarray(eigenvectors)
+    if net.cycle_basis.size == 0:
+        return np.zeros(V.shape[1])
+    circ = net.cycle_basis @ (net.cycle_basis.T @ V[net.layout.I_l])
+    total = np.maximum(np.sum(np.abs(V) ** 2, axis=0), 1e-300)
+    return np.sum(np.abs(circ) ** 2, axis=0) / total
+
+
 @dataclass(frozen=True)
 class Modes:
     slowest_per_s: float
@@ -219,8 +229,11 @@ class Modes:
 
 def classify_modes(net: ExtendedNetwork, A: FloatArray, threshold: float = 0.9) -> Modes:
     """Eigenvalues of a continuous-time loop, with the mesh modes (see :func:`mesh_fraction`) apart."""
-    w, V = np.linalg.eig(A)
-    mesh = np.array([mesh_fraction(net, V[:, k]) > threshold for k in range(w.size)])
+    if net.cycle_basis.size == 0:  # a tree of lines has no mesh modes: the eigenvalues suffice
+        w, mesh = np.linalg.eigvals(A), np.zeros(A.shape[0], dtype=bool)
+    else:
+        w, V = np.linalg.eig(A)
+        mesh = mesh_fractions(net, V) > threshold
     rest = w[~mesh]
     return Modes(
         slowest_per_s=float(np.max(w.real)),
@@ -275,53 +288,62 @@ def sampled_monodromy(
     def blk(T: FloatArray, r: int, c: int, X: FloatArray) -> None:
         T[off[r] : off[r + 1], off[c] : off[c + 1]] = X
 
-    def tick(consensus: bool) -> FloatArray:
-        # S: at a consensus tick the published snapshot becomes usable
-        S = np.eye(nz)
-        if consensus and delivered:
-            blk(S, 5, 5, 0 * Z)
-            blk(S, 5, 4, Z)
-        # T: one tick with ũ = K_p x_p + k_I v − k_V δ, δ = ξ − k_P Lap y_usable
-        T = np.zeros((nz, nz))
-        blk(T, 0, 0, Ad)
-        blk(T, 0, 2, Bd)
-        blk(T, 1, 0, T_s * pick_V)
-        blk(T, 1, 1, Z)
-        blk(T, 1, 3, -T_s * Z)
-        blk(T, 1, 5, T_s * gains.k_P_V_per_pu * Lap)
-        blk(T, 2, 0, Kp)
-        blk(T, 2, 1, k_I_loc)
-        blk(T, 2, 3, -np.diag(k_V))
-        blk(T, 2, 5, gains.k_P_V_per_pu * np.diag(k_V) @ Lap)
-        blk(T, 3, 3, Z)
-        blk(T, 3, 5, -T_s * gains.k_I_V_per_pu_s * Lap)
-        if consensus:  # a new snapshot of this tick's per-unit currents is published
-            blk(T, 4, 0, np.diag(Pn_inv) @ pick_I)
-        else:
-            blk(T, 4, 4, Z)
-        blk(T, 5, 5, Z)
-        return T @ S
-
-    Mono = np.eye(nz)
-    for k in range(n_c):
-        Mono = tick(k == 0) @ Mono
-    return Mono
+    # one tick with ũ = K_p x_p + k_I v − k_V δ, δ = ξ − k_P Lap y_usable; between consensus
+    # ticks every tick is the same map, so the period is T_first followed by T_hold^(n_c − 1)
+    T_hold = np.zeros((nz, nz))
+    blk(T_hold, 0, 0, Ad)
+    blk(T_hold, 0, 2, Bd)
+    blk(T_hold, 1, 0, T_s * pick_V)
+    blk(T_hold, 1, 1, Z)
+    blk(T_hold, 1, 3, -T_s * Z)
+    blk(T_hold, 1, 5, T_s * gains.k_P_V_per_pu * Lap)
+    blk(T_hold, 2, 0, Kp)
+    blk(T_hold, 2, 1, k_I_loc)
+    blk(T_hold, 2, 3, -np.diag(k_V))
+    blk(T_hold, 2, 5, gains.k_P_V_per_pu * np.diag(k_V) @ Lap)
+    blk(T_hold, 3, 3, Z)
+    blk(T_hold, 3, 5, -T_s * gains.k_I_V_per_pu_s * Lap)
+    blk(T_hold, 4, 4, Z)
+    blk(T_hold, 5, 5, Z)
+    # the consensus tick: a new snapshot of this tick's per-unit currents is published ...
+    T_first = T_hold.copy()
+    blk(T_first, 4, 0, np.diag(Pn_inv) @ pick_I)
+    blk(T_first, 4, 4, 0 * Z)
+    if delivered:  # ... after the published one became usable: T ← T S with S the swap
+        pub, use = slice(off[4], off[5]), slice(off[5], off[6])
+        T_first[:, pub] += T_first[:, use]
+        T_first[:, use] = 0.0
+    if n_c == 1:
+        return T_first
+    return np.linalg.matrix_power(T_hold, n_c - 1) @ T_first
 
 
 def sampled_decay_per_s(
-    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+    net: ExtendedNetwork,
+    a: FloatArray,
+    gains: SecondaryGains,
+    T_s: float,
+    n_c: int,
+    mesh_modes_per_s: tuple[float, ...] | None = None,
 ) -> tuple[float, float]:
     """(decay of all modes, decay excluding mesh modes) of the sampled loop [1/s], as
     log(spectral radius)/T_c; the conserved Σξ (eigenvalue 1) and the lifting's structural
-    zeros are excluded."""
+    zeros are excluded. ``mesh_modes_per_s``: the continuous-time loop's mesh modes
+    (:func:`classify_modes` of ``net.A_linear(a)``), when the caller has them already: they do
+    not depend on the periods."""
     Mono = sampled_monodromy(net, a, gains, T_s, n_c)
+    # the snapshot usable at the start of a period is replaced before it is read: its columns
+    # are exactly zero, so its eigenvalues are exact zeros and the rest are those of the others
+    live = np.flatnonzero(np.any(Mono != 0.0, axis=0))
     # remove Σξ: it is conserved exactly (its row is the identity on the sum)
-    w = np.linalg.eigvals(Mono)
+    w = np.linalg.eigvals(Mono[np.ix_(live, live)])
     T_c = n_c * T_s
     one = np.argmin(np.abs(w - 1.0))
     w = np.delete(w, one)
     w = w[np.abs(w) > 1e-12]
-    mesh = np.exp(np.array(classify_modes(net, net.A_linear(np.asarray(a))).mesh_modes_per_s) * T_c)
+    if mesh_modes_per_s is None:
+        mesh_modes_per_s = classify_modes(net, net.A_linear(np.asarray(a))).mesh_modes_per_s
+    mesh = np.exp(np.array(mesh_modes_per_s) * T_c)
     keep = np.ones(w.size, dtype=bool)
     for m in mesh:
         k = int(np.argmin(np.abs(w - m) + (~keep) * 1e9))

@@ -277,9 +277,7 @@ def largest_theta(
     sector), so the ladder is bisected on the coarse grid; the fine grid is tried only for the
     smallest θ when the coarse one finds nothing there."""
     last = len(ladder) - 1
-    found = feasible_multipliers(net, a, ladder[last], fine=False) or feasible_multipliers(
-        net, a, ladder[last], fine=True
-    )
+    found = feasible_multipliers(net, a, ladder[last], fine=True)  # the coarse grid first, then the fine
     if found is None:
         return None
     lo, hi, best = -1, last, found  # ladder[hi] is feasible, ladder[lo] is not (or lo = −1)
@@ -411,16 +409,24 @@ def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
 
 
 def envelope_decays_per_s(
-    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+    net: ExtendedNetwork,
+    a: FloatArray,
+    gains: SecondaryGains,
+    T_s: float,
+    n_c: int,
+    periods: tuple[tuple[float, int], ...] = (),
 ) -> tuple[float, float]:
-    """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads,
-    and the slowest over those and both ends of the load envelope's sector
-    (:mod:`dcmg.design.envelope`)."""
-    nominal, *ends = (
-        sampled_decay_per_s(replace(net, cpl_nominal_S=s), a, gains, T_s, n_c)[1]
-        for s in (net.cpl_nominal_S, net.cpl_low_S, net.cpl_high_S)
-    )
-    return nominal, max(nominal, *ends)
+    """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads
+    and (T_s, n_c), and the slowest over those and both ends of the load envelope's sector
+    (:mod:`dcmg.design.envelope`), at (T_s, n_c) and at every (control period [s],
+    consensus ticks) of ``periods``. The mesh modes of each load corner are found once for
+    all periods (they are those of the continuous-time loop)."""
+    decays = []
+    for s in (net.cpl_nominal_S, net.cpl_low_S, net.cpl_high_S):
+        at = replace(net, cpl_nominal_S=s)
+        mesh = classify_modes(at, at.A_linear(np.asarray(a))).mesh_modes_per_s
+        decays.append([sampled_decay_per_s(at, a, gains, t, k, mesh)[1] for t, k in ((T_s, n_c), *periods)])
+    return decays[0][0], max(d for corner in decays for d in corner)
 
 
 def select_topology(
@@ -644,11 +650,7 @@ def design_secondary(
 
     def fit(links, weights):
         def evaluate(g: SecondaryGains) -> tuple[float, float]:
-            net = build(g, links)
-            nominal, worst = envelope_decays_per_s(net, weights, g, T, n_c)
-            for t_s, ticks in periods:
-                worst = max(worst, envelope_decays_per_s(net, weights, g, t_s, ticks)[1])
-            return nominal, worst
+            return envelope_decays_per_s(build(g, links), weights, g, T, n_c, periods)
 
         return fit_gains(evaluate, k_ref, w_ref, options.search)
 

@@ -452,6 +452,118 @@ def local_lmi_violation(dg: DGPlant, design: LocalDesign, options: LocalOptions)
     )
 
 
+def _vertex_data(dg: DGPlant, K: FloatArray, gamma_S: float, options: LocalOptions, ports: int) -> dict:
+    """The numbers of :func:`_lmi` at one CPL vertex, in the form the compiled problems of
+    :class:`LocalProblems` take them: every product of data with a variable of ``_lmi`` is
+    one array here (the dead-zone scale s_φ folded in), so the problem stays affine in its
+    parameters (cvxpy's DPP) and is canonicalised once for every DG."""
+    w = time_scale_per_s(options)
+    T = _time_scaling(options)
+    Ti = np.linalg.inv(T)
+    D = np.diag(PORT_SCALE[:ports])
+    K_s = K[None, :] @ Ti
+    Cy_s = output_matrix(dg)[:ports] @ Ti
+    A, b_iota, B = plant_matrices(dg, gamma_S)
+    _, rho_fixed = _port_indices(options)
+    nu, _ = _port_indices(options)
+    eG = D @ np.array([[0.0], [1.0]])[:ports]
+    s_phi = dead_zone_scale(K, options)
+    theta = options.saturation_theta
+    return {
+        "A": T @ (A + B @ K[None, :]) @ Ti / w,
+        "rho_V": Cy_s[:1].T @ Cy_s[:1] / w,  # times ρ_V
+        "rho_fixed": Cy_s[1:].T @ np.diag(rho_fixed[1:]) @ Cy_s[1:] / w,
+        "Bu": T @ np.hstack([b_iota, B][:ports]) / w @ D,
+        "xu": 0.5 * Cy_s.T @ D / w,
+        "uu": D @ np.diag(nu) @ D / w,
+        "phi": s_phi * (T @ B / w),  # s_φ B_aw0; the anti-windup term is s_φ K_aw P e_v
+        "tau_x": theta * K_s.T / s_phi,  # times τ̂
+        "tau_u": theta * eG / s_phi,
+    }
+
+
+class _CompiledLmi:
+    """One form of the local LMI (unsaturated: state and port rows, maximise ρ_V; saturated:
+    with the dead-zone row, maximise the slack t) as a cvxpy problem whose data are
+    Parameters: canonicalised on its first solve, then only re-filled (:class:`LocalProblems`)."""
+
+    def __init__(self, ports: int, saturated: bool) -> None:
+        n = 3 + ports + (1 if saturated else 0)
+        self.P = cp.Variable((3, 3), symmetric=True, name="P")
+        self.rho_V = cp.Variable(name="rho_V")
+        self.tau = cp.Variable(name="tau")
+        self.slack = cp.Variable(name="slack") if saturated else None
+        self.rho_min = cp.Parameter(name="rho_V_min") if saturated else None
+        self.K_aw = cp.Parameter(nonneg=True, name="s_phi_K_aw")  # s_φ K_aw
+        self.margins = cp.Parameter(n, nonneg=True, name="margins")
+        shapes = {
+            "A": (3, 3),
+            "rho_V": (3, 3),
+            "rho_fixed": (3, 3),
+            "Bu": (3, ports),
+            "xu": (3, ports),
+            "uu": (ports, ports),
+            "phi": (3, 1),
+            "tau_x": (3, 1),
+            "tau_u": (ports, 1),
+        }
+        self.data = [
+            {k: cp.Parameter(shape, name=f"{k}{v}") for k, shape in shapes.items()} for v in range(2)
+        ]
+        lo, hi = P_BOUNDS
+        P, tau = self.P, self.tau
+        cons = [
+            P >> lo * np.eye(3),
+            P << hi * np.eye(3),
+            tau >= 0,
+            tau <= 1e4,
+            self.rho_V >= -1e3,
+            self.rho_V <= 1e3,
+        ]
+        if saturated:
+            cons += [self.rho_V >= self.rho_min, self.slack <= SLACK_CAP]
+        e_v = LAYOUT.picker(LAYOUT.v).T
+        for d in self.data:
+            xx = P @ d["A"] + d["A"].T @ P + self.rho_V * d["rho_V"] + d["rho_fixed"]
+            xu = P @ d["Bu"] - d["xu"]
+            if saturated:
+                xphi = P @ d["phi"] - self.K_aw * (P @ e_v) - tau * d["tau_x"]
+                uphi = -tau * d["tau_u"]
+                phiphi = cp.reshape(-2 * tau, (1, 1), order="C")
+                lmi = cp.bmat([[xx, xu, xphi], [xu.T, d["uu"], uphi], [xphi.T, uphi.T, phiphi]])
+                strict = -self.slack * cp.diag(self.margins)
+            else:
+                lmi = cp.bmat([[xx, xu], [xu.T, d["uu"]]])
+                strict = -cp.diag(self.margins)
+            cons.append((lmi + lmi.T) / 2 << strict)
+        objective = cp.Maximize(self.slack if saturated else self.rho_V)
+        self.problem = cp.Problem(objective, cons)
+
+    def fill(self, dg: DGPlant, K: FloatArray, options: LocalOptions, margins: FloatArray) -> None:
+        """The data of one DG with gains K (margins: :func:`_margins`, divided by ε for the
+        saturated form)."""
+        ports = port_count(options)
+        for d, gamma in zip(self.data, (dg.cpl.low_S, dg.cpl.high_S), strict=True):
+            for k, v in _vertex_data(dg, K, gamma, options, ports).items():
+                d[k].value = v
+        self.margins.value = margins[: self.margins.shape[0]]
+
+
+class LocalProblems:
+    """The local LMIs of :func:`design_local`, compiled once for every DG that shares them
+    (canonicalisation costs many times a solve: at 16 DGs of a generated grid 5.1 of the
+    local stage's 5.6 s of cvxpy, the solver itself 0.14 s). One per form and port count."""
+
+    def __init__(self) -> None:
+        self._forms: dict[tuple[int, bool], _CompiledLmi] = {}
+
+    def form(self, ports: int, saturated: bool) -> _CompiledLmi:
+        key = (ports, saturated)
+        if key not in self._forms:
+            self._forms[key] = _CompiledLmi(ports, saturated)
+        return self._forms[key]
+
+
 def _solve(cons, objective, solver: str = "CLARABEL") -> tuple[str, float]:
     """Solve a new problem; see :func:`_solve_problem`."""
     return _solve_problem(cp.Problem(objective, cons), solver)
@@ -476,7 +588,10 @@ def _solve_problem(problem: cp.Problem, solver: str = "CLARABEL") -> tuple[str, 
 
 
 def design_local(
-    dg: DGPlant, options: LocalOptions = LocalOptions(), shares: tuple[float, ...] = RHO_KEEP_LADDER
+    dg: DGPlant,
+    options: LocalOptions = LocalOptions(),
+    shares: tuple[float, ...] = RHO_KEEP_LADDER,
+    problems: LocalProblems | None = None,
 ) -> LocalDesign:
     """Place the gains, choose the anti-windup gain and certify the DG's dissipativity.
 
@@ -485,19 +600,26 @@ def design_local(
     saturation (then the further ``shares`` of it, by default :data:`RHO_KEEP_LADDER`), has
     a certified slack t ≥ ε (``options.margin``).
 
+    ``problems``: the compiled LMIs to fill and solve (:class:`LocalProblems`; pass one for
+    every DG of a grid, else they are compiled for this DG alone).
+
     Raises
     ------
     InfeasibleDesign
         When no anti-windup gain gives a certified positive ρ_V.
     """
+    problems = problems or LocalProblems()
     K = place_gains(dg, options)
     A, _, B = plant_matrices(dg, dg.load_sector.high_S)
     poles = np.linalg.eigvals(A + B @ K[None, :])
     elapsed = 0.0
 
     # Best ρ_V of the unsaturated loop: the reference for the anti-windup trade-off.
-    cons, _, rho_V, _ = _certify(dg, K, 0.0, options, None, saturation=False)
-    status, dt = _solve(cons, cp.Maximize(rho_V), options.solver)
+    nu, rho_fixed = _port_indices(options)
+    unsaturated = problems.form(port_count(options), saturated=False)
+    unsaturated.fill(dg, K, options, _margins(dg, K, options, nu, rho_fixed))
+    status, dt = _solve_problem(unsaturated.problem, options.solver)
+    rho_V = unsaturated.rho_V
     elapsed += dt
     if status not in ACCEPTED or rho_V.value is None or rho_V.value <= 0:
         raise InfeasibleDesign(
@@ -506,7 +628,7 @@ def design_local(
         )
     best_rho = float(rho_V.value)
     status = "not solved"
-    lmis = _AntiWindupLmis(dg, K, options)
+    lmis = _AntiWindupLmis(dg, K, options, problems)
     for share in shares:
         rho_target = share * options.rho_keep * best_rho
         design, status, dt = _anti_windup_search(lmis, rho_target, poles)
@@ -544,26 +666,31 @@ def _anti_windup_search(
 
 class _AntiWindupLmis:
     """The saturated local LMI of one DG with K_aw and the ρ_V floor as cvxpy Parameters,
-    compiled once per DG (canonicalisation costs many times a solve, and the anti-windup
-    search may solve it up to 16 times per share of :data:`RHO_KEEP_LADDER`, 48 per DG, docs/theory.md §6.0). The objective is the
+    compiled once for all DGs (:class:`LocalProblems`; canonicalisation costs many times a
+    solve, and the anti-windup search may solve it up to 16 times per share of
+    :data:`RHO_KEEP_LADDER`, 48 per DG, docs/theory.md §6.0). The objective is the
     largest slack t with LMI ≼ −t·diag(m)/ε at both CPL vertices: a well-posed problem whose
     optimum is unique and strictly inside the certified set (docs/theory.md §4.3)."""
 
-    def __init__(self, dg: DGPlant, K: FloatArray, options: LocalOptions) -> None:
+    def __init__(
+        self, dg: DGPlant, K: FloatArray, options: LocalOptions, problems: LocalProblems | None = None
+    ) -> None:
         self.dg, self.K, self.options = dg, K, options
-        self.K_aw = cp.Parameter(nonneg=True, name="K_aw")
-        self.rho_min = cp.Parameter(name="rho_V_min")
-        self.slack = cp.Variable(name="slack")
-        cons, self.P, self.rho_V, self.tau = _certify(
-            dg, K, self.K_aw, options, self.rho_min, slack=self.slack
-        )
-        self.problem = cp.Problem(cp.Maximize(self.slack), cons)
+        self.compiled = (problems or LocalProblems()).form(port_count(options), saturated=True)
+        self.P, self.rho_V, self.tau = self.compiled.P, self.compiled.rho_V, self.compiled.tau
+        self.slack = self.compiled.slack
+        self.problem = self.compiled.problem
+        nu, rho_fixed = _port_indices(options)
+        self._margins = _margins(dg, K, options, nu, rho_fixed) / options.margin
+        self._s_phi = dead_zone_scale(K, options)
         self.best_slack = -np.inf
         """Largest slack found so far over the K_aw tried (for the error message)."""
 
     def solve(self, K_aw: float, rho_target: float) -> tuple[str, float, float]:
         """(status, slack t* or −inf, solver time [s]) at this K_aw and ρ_V floor [S]."""
-        self.K_aw.value, self.rho_min.value = K_aw, rho_target
+        self.compiled.fill(self.dg, self.K, self.options, self._margins)  # the problem is shared
+        self.compiled.K_aw.value = self._s_phi * K_aw
+        self.compiled.rho_min.value = rho_target
         status, dt = _solve_problem(self.problem, self.options.solver)
         if status not in ACCEPTED or self.slack.value is None or self.P.value is None:
             return status, -np.inf, dt

@@ -17,7 +17,7 @@ import numpy as np
 from dcmg.contract.plausibility import COMMAND_RANGE_V, commandable_V
 from dcmg.design.envelope import NoStableBandwidth, choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
-from dcmg.design.local import RHO_KEEP_LADDER, DGPlant, LocalDesign, LocalOptions, design_local
+from dcmg.design.local import RHO_KEEP_LADDER, DGPlant, LocalDesign, LocalOptions, LocalProblems, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
 from dcmg.design.sampled import T_S_FACTORS
 from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
@@ -555,13 +555,14 @@ def design_locals(
     """
     ladder = (options.saturation_theta, *(t for t in LOCAL_THETA_LADDER if t < options.saturation_theta))
     first, rest = RHO_KEEP_LADDER[:1], RHO_KEEP_LADDER[1:]
+    problems = LocalProblems()  # compiled once for every DG and θ
     held: dict[float, list[LocalDesign]] = {}
     for theta in ladder:  # the full share of ρ_V on every DG
         opts = replace(options, saturation_theta=theta)
         held[theta] = []
         try:
             for plant in plants:
-                held[theta].append(design_local(plant, opts, first))
+                held[theta].append(design_local(plant, opts, first, problems))
                 progress(len(held[theta]))
         except InfeasibleDesign:
             continue
@@ -572,7 +573,7 @@ def design_locals(
         local = list(held[theta])
         try:
             for k, plant in enumerate(plants[len(local) :]):
-                local.append(design_local(plant, opts, rest if k == 0 else RHO_KEEP_LADDER))
+                local.append(design_local(plant, opts, rest if k == 0 else RHO_KEEP_LADDER, problems))
                 progress(len(local))
         except InfeasibleDesign as exc:
             failure = exc

@@ -89,10 +89,10 @@ class ExtendedNetwork:
         return self.A0.shape[0]
 
     def A(self, a: FloatArray) -> FloatArray:
-        return self.A0 + sum((w * Al for w, Al in zip(a, self.A_link, strict=True)), np.zeros_like(self.A0))
+        return self.A0 + _weighted_sum(a, self.A_link, self.A0.shape)
 
     def Ku(self, a: FloatArray) -> FloatArray:
-        return self.Ku0 + sum((w * K for w, K in zip(a, self.Ku_link, strict=True)), np.zeros_like(self.Ku0))
+        return self.Ku0 + _weighted_sum(a, self.Ku_link, self.Ku0.shape)
 
     def A_linear(self, a: FloatArray, cpl_slope_S: FloatArray | None = None) -> FloatArray:
         """Unsaturated loop (performance filter excluded) with the CPL at a fixed slope
@@ -100,6 +100,16 @@ class ExtendedNetwork:
         s = self.cpl_nominal_S if cpl_slope_S is None else cpl_slope_S
         full = self.A(a) + self.B_q @ np.diag(s) @ self.C_V
         return full[: self.n_phys, : self.n_phys]
+
+
+def _weighted_sum(a: FloatArray, terms: tuple[FloatArray, ...], shape: tuple[int, ...]) -> FloatArray:
+    """Σ_l a_l M_l over the links of nonzero weight (a zero weight adds exact zeros: the
+    topology search's trials hold few links of many candidates)."""
+    total = np.zeros(shape)
+    for w, M in zip(a, terms, strict=True):
+        if w != 0.0:
+            total += w * M
+    return total
 
 
 def link_laplacian(N: int, i: int, j: int) -> FloatArray:

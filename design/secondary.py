@@ -372,13 +372,11 @@ def _gramians(net: ExtendedNetwork, a: FloatArray, observability: bool):
     the filtered sharing error (Aᵀ Y + Y A + Cᵀ C = 0), both from one real Schur form of the
     loop at the nominal CPL slope (its diagonal gives the real parts of the eigenvalues);
     None when the loop is not stable."""
-    A = net.A(a) + net.B_q @ np.diag(net.cpl_nominal_S) @ net.C_V
-    T, U = schur(A)
-    if np.max(np.diag(T)) >= 0.0:
+    schur_form = _schur_gramian(net, a)
+    if schur_form is None:
         return None
-    B = U.T @ net.B_w[:, : net.N]
-    X, scale, _ = trsyl(T, T, -B @ B.T, tranb="T")
-    X = U @ (X / scale) @ U.T
+    T, U, X = schur_form
+    X = U @ X @ U.T
     if not observability:
         return X, None
     C = net.C_z[net.N :] @ U
@@ -386,14 +384,28 @@ def _gramians(net: ExtendedNetwork, a: FloatArray, observability: bool):
     return X, U @ (Y / scale) @ U.T
 
 
+def _schur_gramian(net: ExtendedNetwork, a: FloatArray):
+    """(T, U, X̃): the real Schur form A = U T Uᵀ of the loop at the nominal CPL slope and the
+    disturbance Gramian in its coordinates (X = U X̃ Uᵀ), or None when the loop is not stable."""
+    A = net.A(a) + net.B_q @ np.diag(net.cpl_nominal_S) @ net.C_V
+    T, U = schur(A)
+    if np.max(np.diag(T)) >= 0.0:
+        return None
+    B = U.T @ net.B_w[:, : net.N]
+    X, scale, _ = trsyl(T, T, -B @ B.T, tranb="T")
+    return T, U, X / scale
+
+
 def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
     """H2 norm from the PCC current disturbances w_v [A] to the filtered sharing error
-    (CPL at its equilibrium slope; inf when the loop is not stable)."""
-    grams = _gramians(net, a, observability=False)
-    if grams is None:
+    (CPL at its equilibrium slope; inf when the loop is not stable): tr(C X Cᵀ) taken as
+    tr((CU) X̃ (CU)ᵀ) in the Schur coordinates, N × n products instead of n × n ones."""
+    schur_form = _schur_gramian(net, a)
+    if schur_form is None:
         return float("inf")
-    C = net.C_z[net.N :]
-    return float(np.sqrt(max(np.trace(C @ grams[0] @ C.T), 0.0)))
+    _, U, X = schur_form
+    CU = net.C_z[net.N :] @ U
+    return float(np.sqrt(max(float(np.sum((CU @ X) * CU)), 0.0)))
 
 
 def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:

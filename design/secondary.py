@@ -277,9 +277,7 @@ def largest_theta(
     sector), so the ladder is bisected on the coarse grid; the fine grid is tried only for the
     smallest θ when the coarse one finds nothing there."""
     last = len(ladder) - 1
-    found = feasible_multipliers(net, a, ladder[last], fine=False) or feasible_multipliers(
-        net, a, ladder[last], fine=True
-    )
+    found = feasible_multipliers(net, a, ladder[last], fine=True)  # the coarse grid first, then the fine
     if found is None:
         return None
     lo, hi, best = -1, last, found  # ladder[hi] is feasible, ladder[lo] is not (or lo = −1)
@@ -374,13 +372,11 @@ def _gramians(net: ExtendedNetwork, a: FloatArray, observability: bool):
     the filtered sharing error (Aᵀ Y + Y A + Cᵀ C = 0), both from one real Schur form of the
     loop at the nominal CPL slope (its diagonal gives the real parts of the eigenvalues);
     None when the loop is not stable."""
-    A = net.A(a) + net.B_q @ np.diag(net.cpl_nominal_S) @ net.C_V
-    T, U = schur(A)
-    if np.max(np.diag(T)) >= 0.0:
+    schur_form = _schur_gramian(net, a)
+    if schur_form is None:
         return None
-    B = U.T @ net.B_w[:, : net.N]
-    X, scale, _ = trsyl(T, T, -B @ B.T, tranb="T")
-    X = U @ (X / scale) @ U.T
+    T, U, X = schur_form
+    X = U @ X @ U.T
     if not observability:
         return X, None
     C = net.C_z[net.N :] @ U
@@ -388,14 +384,28 @@ def _gramians(net: ExtendedNetwork, a: FloatArray, observability: bool):
     return X, U @ (Y / scale) @ U.T
 
 
+def _schur_gramian(net: ExtendedNetwork, a: FloatArray):
+    """(T, U, X̃): the real Schur form A = U T Uᵀ of the loop at the nominal CPL slope and the
+    disturbance Gramian in its coordinates (X = U X̃ Uᵀ), or None when the loop is not stable."""
+    A = net.A(a) + net.B_q @ np.diag(net.cpl_nominal_S) @ net.C_V
+    T, U = schur(A)
+    if np.max(np.diag(T)) >= 0.0:
+        return None
+    B = U.T @ net.B_w[:, : net.N]
+    X, scale, _ = trsyl(T, T, -B @ B.T, tranb="T")
+    return T, U, X / scale
+
+
 def sharing_h2(net: ExtendedNetwork, a: FloatArray) -> float:
     """H2 norm from the PCC current disturbances w_v [A] to the filtered sharing error
-    (CPL at its equilibrium slope; inf when the loop is not stable)."""
-    grams = _gramians(net, a, observability=False)
-    if grams is None:
+    (CPL at its equilibrium slope; inf when the loop is not stable): tr(C X Cᵀ) taken as
+    tr((CU) X̃ (CU)ᵀ) in the Schur coordinates, N × n products instead of n × n ones."""
+    schur_form = _schur_gramian(net, a)
+    if schur_form is None:
         return float("inf")
-    C = net.C_z[net.N :]
-    return float(np.sqrt(max(np.trace(C @ grams[0] @ C.T), 0.0)))
+    _, U, X = schur_form
+    CU = net.C_z[net.N :] @ U
+    return float(np.sqrt(max(float(np.sum((CU @ X) * CU)), 0.0)))
 
 
 def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
@@ -411,16 +421,24 @@ def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
 
 
 def envelope_decays_per_s(
-    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+    net: ExtendedNetwork,
+    a: FloatArray,
+    gains: SecondaryGains,
+    T_s: float,
+    n_c: int,
+    periods: tuple[tuple[float, int], ...] = (),
 ) -> tuple[float, float]:
-    """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads,
-    and the slowest over those and both ends of the load envelope's sector
-    (:mod:`dcmg.design.envelope`)."""
-    nominal, *ends = (
-        sampled_decay_per_s(replace(net, cpl_nominal_S=s), a, gains, T_s, n_c)[1]
-        for s in (net.cpl_nominal_S, net.cpl_low_S, net.cpl_high_S)
-    )
-    return nominal, max(nominal, *ends)
+    """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads
+    and (T_s, n_c), and the slowest over those and both ends of the load envelope's sector
+    (:mod:`dcmg.design.envelope`), at (T_s, n_c) and at every (control period [s],
+    consensus ticks) of ``periods``. The mesh modes of each load corner are found once for
+    all periods (they are those of the continuous-time loop)."""
+    decays = []
+    for s in (net.cpl_nominal_S, net.cpl_low_S, net.cpl_high_S):
+        at = replace(net, cpl_nominal_S=s)
+        mesh = classify_modes(at, at.A_linear(np.asarray(a))).mesh_modes_per_s
+        decays.append([sampled_decay_per_s(at, a, gains, t, k, mesh)[1] for t, k in ((T_s, n_c), *periods)])
+    return decays[0][0], max(d for corner in decays for d in corner)
 
 
 def select_topology(
@@ -644,11 +662,7 @@ def design_secondary(
 
     def fit(links, weights):
         def evaluate(g: SecondaryGains) -> tuple[float, float]:
-            net = build(g, links)
-            nominal, worst = envelope_decays_per_s(net, weights, g, T, n_c)
-            for t_s, ticks in periods:
-                worst = max(worst, envelope_decays_per_s(net, weights, g, t_s, ticks)[1])
-            return nominal, worst
+            return envelope_decays_per_s(build(g, links), weights, g, T, n_c, periods)
 
         return fit_gains(evaluate, k_ref, w_ref, options.search)
 

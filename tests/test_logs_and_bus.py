@@ -248,7 +248,11 @@ def test_compose_nodes_are_healthy_when_ready_and_the_plant_waits_for_them(compo
     for n in range(1, 5):
         node = services[f"dg{n}"]
         assert node["environment"]["NODE_ID"] == str(n)
-        assert "(READY|RUNNING)" in node["healthcheck"]["test"][1]
+        # healthy: the state the node's last status frame said, which it keeps in this file
+        health = "/out/compose/node$${NODE_ID}.health"
+        assert node["healthcheck"]["test"][1] == f"grep -Eqx 'READY|RUNNING' {health}"
+        assert f"--health-file {health}" in node["entrypoint"][-1]
+        assert node["entrypoint"][-1].startswith(f"rm -f {health};")  # a predecessor's word is gone
         assert node["restart"].startswith("on-failure")
         assert services["plant"]["depends_on"][f"dg{n}"] == {"condition": "service_healthy"}
         assert node["depends_on"]["hub"] == {"condition": "service_healthy", "required": False}

@@ -274,31 +274,64 @@ def _lmi(
     ``tau`` is τ̂ = s_φ² τ; ``nu`` and ``rho`` have one entry per port. With ``ports`` = 1
     there is no u_G (ũ = K x) and no y_s in the supply: s = s_V(ι, Ṽ).
     """
-    w = time_scale_per_s(options)
-    T = _time_scaling(options)
-    Ti = np.linalg.inv(T)
-    D = np.diag(PORT_SCALE[:ports])
-    K_s = K[None, :] @ Ti
-    Cy_s = output_matrix(dg)[:ports] @ Ti
-    A, b_iota, B = plant_matrices(dg, gamma_S)
-    A_s = T @ (A + B @ K[None, :]) @ Ti / w
-    Bu_s = T @ np.hstack([b_iota, B][:ports]) / w @ D
-    Baw0_s = T @ B / w  # the dead-zone through the converter; ṽ̇ gets −K_aw φ: below
+    d = _scaled_data(dg, K, gamma_S, options, ports)
+    w, D, theta, s_phi = d.w_per_s, d.D, d.theta, d.s_phi
     e_v = LAYOUT.picker(LAYOUT.v).T
-    eG = D @ np.array([[0.0], [1.0]])[:ports]
-    theta = options.saturation_theta
     diag = cp.diag if lib is cp else np.diag
-    xx = P @ A_s + A_s.T @ P + Cy_s.T @ diag(rho) @ Cy_s / w
-    xu = P @ Bu_s - 0.5 * Cy_s.T @ D / w
+    xx = P @ d.A + d.A.T @ P + d.Cy.T @ diag(rho) @ d.Cy / w
+    xu = P @ d.Bu - 0.5 * d.Cy.T @ D / w
     uu = D @ diag(nu) @ D / w
-    s_phi = dead_zone_scale(K, options)
-    xphi = s_phi * (P @ Baw0_s - K_aw * (P @ e_v)) - tau * theta * K_s.T / s_phi  # K_aw: maybe a Parameter
-    uphi = -tau * theta * eG / s_phi
+    xphi = s_phi * (P @ d.Baw0 - K_aw * (P @ e_v)) - tau * theta * d.K.T / s_phi  # K_aw: maybe a Parameter
+    uphi = -tau * theta * d.eG / s_phi
     phiphi = -2 * tau * np.ones((1, 1))
     if lib is cp:
         phiphi = cp.reshape(-2 * tau, (1, 1), order="C")
         return cp.bmat([[xx, xu, xphi], [xu.T, uu, uphi], [xphi.T, uphi.T, phiphi]])
     return np.block([[xx, xu, xphi], [xu.T, uu, uphi], [xphi.T, uphi.T, phiphi]])
+
+
+@dataclass(frozen=True)
+class _ScaledData:
+    """The data of the local LMI in scaled state and scaled time, at one CPL conductance:
+    closed-loop state matrix ``A`` = T(A + B K)T⁻¹/w, port inputs ``Bu`` (scaled by
+    ``PORT_SCALE``), the dead-zone's input ``Baw0`` = T B/w (through the converter),
+    the outputs ``Cy`` and the gain row ``K`` in scaled state, the port scaling ``D``,
+    ``eG`` (the u_G port's pick), the dead-zone scale ``s_phi`` [V] and sector ``theta``,
+    and the time scale ``w_per_s`` [1/s]."""
+
+    A: FloatArray
+    Bu: FloatArray
+    Baw0: FloatArray
+    Cy: FloatArray
+    K: FloatArray
+    D: FloatArray
+    eG: FloatArray
+    s_phi: float
+    theta: float
+    w_per_s: float
+
+
+def _scaled_data(
+    dg: DGPlant, K: FloatArray, gamma_S: float, options: LocalOptions, ports: int
+) -> _ScaledData:
+    """The scaled LMI data of one DG with gains ``K`` at CPL conductance ``gamma_S`` [S]."""
+    w = time_scale_per_s(options)
+    T = _time_scaling(options)
+    Ti = np.linalg.inv(T)
+    D = np.diag(PORT_SCALE[:ports])
+    A, b_iota, B = plant_matrices(dg, gamma_S)
+    return _ScaledData(
+        A=T @ (A + B @ K[None, :]) @ Ti / w,
+        Bu=T @ np.hstack([b_iota, B][:ports]) / w @ D,
+        Baw0=T @ B / w,
+        Cy=output_matrix(dg)[:ports] @ Ti,
+        K=K[None, :] @ Ti,
+        D=D,
+        eG=D @ np.array([[0.0], [1.0]])[:ports],
+        s_phi=dead_zone_scale(K, options),
+        theta=options.saturation_theta,
+        w_per_s=w,
+    )
 
 
 def dead_zone_scale(K: FloatArray, options: LocalOptions) -> float:
@@ -457,28 +490,19 @@ def _vertex_data(dg: DGPlant, K: FloatArray, gamma_S: float, options: LocalOptio
     :class:`LocalProblems` take them: every product of data with a variable of ``_lmi`` is
     one array here (the dead-zone scale s_φ folded in), so the problem stays affine in its
     parameters (cvxpy's DPP) and is canonicalised once for every DG."""
-    w = time_scale_per_s(options)
-    T = _time_scaling(options)
-    Ti = np.linalg.inv(T)
-    D = np.diag(PORT_SCALE[:ports])
-    K_s = K[None, :] @ Ti
-    Cy_s = output_matrix(dg)[:ports] @ Ti
-    A, b_iota, B = plant_matrices(dg, gamma_S)
-    _, rho_fixed = _port_indices(options)
-    nu, _ = _port_indices(options)
-    eG = D @ np.array([[0.0], [1.0]])[:ports]
-    s_phi = dead_zone_scale(K, options)
-    theta = options.saturation_theta
+    d = _scaled_data(dg, K, gamma_S, options, ports)
+    w, D, theta, s_phi = d.w_per_s, d.D, d.theta, d.s_phi
+    nu, rho_fixed = _port_indices(options)
     return {
-        "A": T @ (A + B @ K[None, :]) @ Ti / w,
-        "rho_V": Cy_s[:1].T @ Cy_s[:1] / w,  # times ρ_V
-        "rho_fixed": Cy_s[1:].T @ np.diag(rho_fixed[1:]) @ Cy_s[1:] / w,
-        "Bu": T @ np.hstack([b_iota, B][:ports]) / w @ D,
-        "xu": 0.5 * Cy_s.T @ D / w,
+        "A": d.A,
+        "rho_V": d.Cy[:1].T @ d.Cy[:1] / w,  # times ρ_V
+        "rho_fixed": d.Cy[1:].T @ np.diag(rho_fixed[1:]) @ d.Cy[1:] / w,
+        "Bu": d.Bu,
+        "xu": 0.5 * d.Cy.T @ D / w,
         "uu": D @ np.diag(nu) @ D / w,
-        "phi": s_phi * (T @ B / w),  # s_φ B_aw0; the anti-windup term is s_φ K_aw P e_v
-        "tau_x": theta * K_s.T / s_phi,  # times τ̂
-        "tau_u": theta * eG / s_phi,
+        "phi": s_phi * d.Baw0,  # s_φ B_aw0; the anti-windup term is s_φ K_aw P e_v
+        "tau_x": theta * d.K.T / s_phi,  # times τ̂
+        "tau_u": theta * d.eG / s_phi,
     }
 
 

@@ -70,6 +70,9 @@ class Plant:
     grid: GridArrays
     period_s: float
     substeps: int = 4
+    compiled: bool = True
+    """Sub-steps by the compiled kernel (numba, loaded at the first step); False: the same
+    kernel as Python, for a few steps where loading the compiler would cost more."""
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -179,7 +182,8 @@ class Plant:
         u_sat = np.minimum(np.maximum(command_V, g.vsc_min_V), g.vsc_max_V)
         Phi, G_u, G_V, off = self._step_matrices(loads, topo)
         constant = -loads.I_A if disturbance_A is None else disturbance_A - loads.I_A  # [A]
-        x = integrate(
+        step = integrate if self.compiled else integrate.python
+        x = step(
             Phi, G_u, G_V, u_sat, constant, loads.P_W, state.vector(lay), off, self.substeps, lay.V, lay.I_t
         )
         return PlantState.from_vector(x, lay), u_sat

@@ -22,6 +22,11 @@ from dcmg.physics.model import FloatArray, grid_arrays
 from dcmg.physics.plant import Loads, Plant
 from dcmg.physics.scenario import Scenario
 
+PYTHON_UP_TO_DGS = 12
+"""Up to this many DGs the few held periods run as Python (≈ 12 ms per load step at 4 DGs,
+0.1 s at 16, 0.5 s at 64 on this project's 2-core machine), so a caller such as the
+launcher's metrics need not load numba (≈ 0.6 s of CPU, far more under emulation)."""
+
 
 @dataclass(frozen=True)
 class HeldCommandExcursion:
@@ -55,7 +60,7 @@ def held_command_excursion(
     if ticks < 1:
         raise ValueError(f"held_command_excursion: expected ticks ≥ 1, found {ticks}")
     arrays = grid_arrays(grid)
-    plant = Plant(arrays, grid.design.control_period_s, substeps)
+    plant = Plant(arrays, grid.design.control_period_s, substeps, compiled=arrays.n_dg > PYTHON_UP_TO_DGS)
     nominal, topology = plant.nominal_loads(), plant.full_topology()
 
     def scaled(z: ArrayLike, i: ArrayLike, p: ArrayLike) -> Loads:

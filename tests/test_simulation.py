@@ -211,3 +211,18 @@ def test_region_report_names_the_exits_the_plant_forces(gains):
     region = compute_metrics(result).region
     assert not region.stayed_inside
     assert region.forced_by_plant_s == (1.0, 4.0, 7.0)  # the I and both Z steps, not the CPL step
+
+
+def test_the_held_command_bound_is_the_same_as_python_and_compiled():
+    """Above PYTHON_UP_TO_DGS the bound runs compiled, below as Python: the same numbers."""
+    from dcmg.physics.model import grid_arrays
+    from dcmg.physics.plant import Plant
+
+    grid = builtin_grid()
+    arrays = grid_arrays(grid)
+    plants = [Plant(arrays, 1e-3, 8, compiled=c) for c in (True, False)]
+    nominal, topology = plants[0].nominal_loads(), plants[0].full_topology()
+    start = plants[0].dc_steady_state(np.full(grid.n_dg, 48.0), nominal, topology)
+    command = start.V_V + arrays.R_t_ohm * start.I_t_A + 0.5
+    ends = [p.advance(start, command, nominal, topology)[0] for p in plants]
+    assert np.array_equal(ends[0].V_V, ends[1].V_V) and np.array_equal(ends[0].I_line_A, ends[1].I_line_A)

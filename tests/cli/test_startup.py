@@ -185,3 +185,20 @@ def test_deploy_offers_no_hil_options():
             for o in a.option_strings
         }
         assert "--channel" in options and not {o for o in options if o.startswith("--hil")}, name
+
+
+def test_the_launchers_metrics_of_a_small_grid_load_no_numba():
+    """After a run the launcher computes the forced band exits (a few held periods of the
+    plant): as Python up to PYTHON_UP_TO_DGS DGs, so `dcmg up` loads no compiler for them."""
+    body = (
+        "from dcmg.physics.grid import builtin_grid\n"
+        "from dcmg.physics.scenario import load_scenario\n"
+        "from dcmg.physics.reach import forced_band_exits\n"
+        "from dcmg.physics.model import grid_arrays\n"
+        "from dcmg.physics.operating_point import solve_operating_point\n"
+        "grid = builtin_grid()\n"
+        "op = solve_operating_point(grid_arrays(grid), grid.voltage.min_V, grid.voltage.max_V)\n"
+        "exits = forced_band_exits(grid, load_scenario('builtin:paper_10s'), op.V_ref_V)\n"
+        "assert exits == (1.0, 4.0, 7.0), exits"
+    )
+    assert _heavy_after(body, ("numba", "llvmlite")) == []

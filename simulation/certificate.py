@@ -352,6 +352,7 @@ def line_checks(run: Running) -> list[Check]:
         scale = max(np.max(np.abs([2 * P * a, ind.rho_ohm, P * b, ind.nu_S])), 0.5)
         lam = float(np.linalg.eigvalsh(M).max()) / scale
         out.append(check(f"line {l + 1} ({ln.name}): line LMI λ_max", lam, LOSSLESS_TOLERANCE, "<="))
+        out.append(check(f"line {l + 1} ({ln.name}): storage P", float(P), 0.0, ">"))
     return out
 
 
@@ -389,7 +390,12 @@ def network_checks(run: Running) -> list[Check]:
     """The compositional network inequality, or the whole-network storage the designer fell back to."""
     whole = run.result.global_design.whole_network
     if whole is None:
-        return [check("network LMI λ_max", scaled_max_eig(network_form(run)), 0.0, "<")]
+        # Σ p_i S_i + Σ p̄_l S̄_l is a storage (positive definite) only with every weight positive.
+        g = run.result.global_design
+        return [
+            check("network LMI λ_max", scaled_max_eig(network_form(run)), 0.0, "<"),
+            check("network weights min(p, p̄)", float(np.min(np.concatenate([g.p, g.p_bar]))), 0.0, ">"),
+        ]
     model = storage_model(run, whole, layer=run.result.secondary is not None)
     return [
         check("whole-network LMI λ_max (compositional LMI infeasible)", storage_lmi(model, whole), 0.0, "<"),

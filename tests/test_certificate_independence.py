@@ -71,3 +71,22 @@ def test_a_designer_with_a_wrong_capacitance_is_refused(monkeypatch: pytest.Monk
     assert "DG1: local LMI λ_max" in failed
     assert "DG1: sampled dissipation (true CPL and dead-zone)" in failed
     assert not any(name.startswith(("DG2", "DG3", "DG4")) for name in failed), failed
+
+
+def test_a_storage_with_a_negative_weight_or_line_storage_is_refused(default_design) -> None:
+    """The compositional storage Σ p S + Σ p̄ S̄ is a storage only with every weight and
+    every line storage positive: a design whose weight p₁ or line 1's storage is flipped is
+    refused by name, and the untouched design passes those checks."""
+    names = ("network weights min(p, p̄)", f"line 1 ({default_design.grid.line[0].name}): storage P")
+    assert not {c.name for c in certify(default_design, samples=500).failures()} & set(names)
+    g = default_design.global_design
+    p = g.p.copy()
+    p[0] = -p[0]
+    flipped_weight = dataclasses.replace(default_design, global_design=dataclasses.replace(g, p=p))
+    assert names[0] in {c.name for c in certify(flipped_weight, samples=500).failures()}
+    lines = (
+        dataclasses.replace(default_design.lines[0], storage=-default_design.lines[0].storage),
+        *default_design.lines[1:],
+    )
+    flipped_line = dataclasses.replace(default_design, lines=lines)
+    assert names[1] in {c.name for c in certify(flipped_line, samples=500).failures()}

@@ -1,4 +1,5 @@
-"""The oracle's report on one grid: model difference per block and the sampled loop per corner.
+"""The oracle's report on one grid: model difference per block, the running plant's step against its
+vector field (without and with the CPLs) and the sampled loop per corner.
 
 Run: python benchmarks/oracle.py [GRID]   (default builtin:paper_4dg)
 """
@@ -11,6 +12,7 @@ import time
 from dcmg.design.designer_loop import designer_loop
 from dcmg.design.pipeline import run_design
 from dcmg.physics.grid import resolve_grid
+from dcmg.simulation.certificate import build, cpl_residual
 from dcmg.simulation.oracle import oracle_report
 
 
@@ -25,6 +27,9 @@ def main() -> None:
     )
     for block, diff in rep.model_difference.items():
         print(f"  {block:<34} {diff:.2e}")
+    run = build(result)
+    print(f"  {'plant step vs vector field':<34} {run.step_residual:.2e} (CPL removed)")
+    print(f"  {'... with CPLs (exponential Euler)':<34} {cpl_residual(run):.2e}")
     print(
         f"  {'corner (Z ×, CPL ×)':<22} {'radius':>8} {'decay':>8} {'movable':>8} {'|δ| [V]':>8} {'Lyap.':>9}"
     )

@@ -162,6 +162,33 @@ def _step_residual(plant: Plant, point, loads: Loads, pm: PlantModel) -> float:
     return max(_rel(pj.Phi - E[:n, :n], E[:n, :n]), _rel(pj.Gamma_u - E[:n, n : n + N], E[:n, n : n + N]))
 
 
+CPL_TOLERANCE = 1e-4
+"""Largest relative difference of :func:`cpl_residual`: the vector field's central differences
+linearise P/V to (VECTOR_FIELD_STEP)² ≈ 1e-6 relative (1.0e-6 on the built-in grid and a
+stiff 6-DG mesh); a CPL term of the wrong sign is 2 apart."""
+
+
+def cpl_residual(run: Running) -> float:
+    """The plant step's transition with the CPLs against the exponential Euler step built
+    from the vector field, CPL term included (relative): over each of the step's sub-steps
+    of length h the CPL current is held at its start, so the step's Jacobian is
+    (e^{A₀h} + Γ_h (A − A₀))^substeps, with A₀ the vector field's Jacobian without CPLs,
+    A with them, and Γ_h = ∫₀ʰ e^{A₀s} ds. Checks that the CPL conductance the
+    certificate linearises is the one the running plant integrates (sign and size)."""
+    plant, point = run.plant, run.point
+    with_cpl = plant.nominal_loads()
+    no_cpl = Loads(with_cpl.Y_S, with_cpl.I_A, np.zeros_like(with_cpl.P_W))
+    A = plant_model(plant, point.state, point.command_V, with_cpl).A
+    A0 = plant_model(plant, point.state, point.command_V, no_cpl).A
+    n, h = A.shape[0], plant.period_s / plant.substeps
+    blk = np.zeros((2 * n, 2 * n))
+    blk[:n, :n], blk[:n, n:] = A0, np.eye(n)
+    E = expm(blk * h)
+    expected = np.linalg.matrix_power(E[:n, :n] + E[:n, n:] @ (A - A0), plant.substeps)
+    step = plant_jacobian(plant, point.state, point.command_V, with_cpl).Phi
+    return _rel(step - expected, expected - np.linalg.matrix_power(E[:n, :n], plant.substeps))
+
+
 def interconnection_residual(run: Running) -> float:
     """How far the running plant is from DGs and lines meeting only through the line ports:
     ι = −𝓑 I_l into each PCC, 𝓑ᵀ V across each line, no DG–DG coupling."""
@@ -727,6 +754,12 @@ def structure_checks(run: Running) -> list[Check]:
             "running plant: exact discretisation of its vector field vs its step, relative difference",
             run.step_residual,
             STRUCTURE_TOLERANCE,
+            "<=",
+        ),
+        check(
+            "running plant: its step with CPLs vs the exponential Euler step of its vector field, relative",
+            cpl_residual(run),
+            CPL_TOLERANCE,
             "<=",
         ),
         check(

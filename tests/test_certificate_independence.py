@@ -90,3 +90,27 @@ def test_a_storage_with_a_negative_weight_or_line_storage_is_refused(default_des
     )
     flipped_line = dataclasses.replace(default_design, lines=lines)
     assert names[1] in {c.name for c in certify(flipped_line, samples=500).failures()}
+
+
+def test_a_vector_field_with_the_cpl_sign_flipped_is_refused(
+    monkeypatch: pytest.MonkeyPatch, default_design
+) -> None:
+    """The certificate linearises the plant's vector field, CPL included; the CPL term is
+    held against the plant step itself (its exponential Euler sub-steps rebuilt from the
+    vector field), so a vector field whose CPL current has the wrong sign is refused by
+    name while the step is untouched."""
+    from dcmg.physics.plant import Loads, Plant
+    from dcmg.simulation import certificate
+
+    name = "running plant: its step with CPLs vs the exponential Euler step of its vector field, relative"
+    run = certificate.build(default_design)
+    assert certificate.cpl_residual(run) <= certificate.CPL_TOLERANCE
+    real = Plant.vector_field
+
+    def flipped(self, state, command_V, loads, topo=None, disturbance_A=None):
+        wrong = Loads(loads.Y_S, loads.I_A, -loads.P_W)
+        return real(self, state, command_V, wrong, topo, disturbance_A)
+
+    monkeypatch.setattr(Plant, "vector_field", flipped)
+    assert certificate.cpl_residual(run) > 1.0
+    assert name in {c.name for c in certify(default_design, samples=500).failures()}

@@ -427,18 +427,29 @@ def envelope_decays_per_s(
     T_s: float,
     n_c: int,
     periods: tuple[tuple[float, int], ...] = (),
+    bound_per_s: float = float("inf"),
 ) -> tuple[float, float]:
     """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads
     and (T_s, n_c), and the slowest over those and both ends of the load envelope's sector
     (:mod:`dcmg.design.envelope`), at (T_s, n_c) and at every (control period [s],
     consensus ticks) of ``periods``. The mesh modes of each load corner are found once for
-    all periods (they are those of the continuous-time loop)."""
-    decays = []
-    for s in (net.cpl_nominal_S, net.cpl_low_S, net.cpl_high_S):
+    all periods (they are those of the continuous-time loop).
+
+    ``bound_per_s``: stop at the first decay above it, the heavy end of the envelope first
+    (where the worst usually is): the worst returned is then that decay, a lower bound of
+    the true worst that already exceeds the bound, and the nominal decay is nan."""
+    worst, nominal = -float("inf"), float("nan")
+    for corner, s in enumerate((net.cpl_high_S, net.cpl_low_S, net.cpl_nominal_S)):
         at = replace(net, cpl_nominal_S=s)
         mesh = classify_modes(at, at.A_linear(np.asarray(a))).mesh_modes_per_s
-        decays.append([sampled_decay_per_s(at, a, gains, t, k, mesh)[1] for t, k in ((T_s, n_c), *periods)])
-    return decays[0][0], max(d for corner in decays for d in corner)
+        for j, (t, k) in enumerate(((T_s, n_c), *periods)):
+            decay = sampled_decay_per_s(at, a, gains, t, k, mesh)[1]
+            worst = max(worst, decay)
+            if worst > bound_per_s:
+                return float("nan"), worst
+            if corner == 2 and j == 0:
+                nominal = decay
+    return nominal, worst
 
 
 def select_topology(
@@ -587,14 +598,19 @@ def fit_gains(
     """The gains whose sampled loop decays fastest at the worst end of the load envelope
     (and, through ``evaluate``, over the periods of :func:`robust_periods`).
 
-    ``evaluate(gains) -> (nominal, worst)`` decay [1/s]. Unstable gains rank after every
-    stable one, by how unstable they are. Returns (gains, nominal, worst).
+    ``evaluate(gains, bound) -> (nominal, worst)`` decay [1/s]; it may stop as soon as the
+    worst exceeds ``bound`` (the best worst found so far), returning a lower bound: such a
+    candidate cannot win, and the winner is always evaluated whole. Unstable gains rank
+    after every stable one, by how unstable they are. Returns (gains, nominal, worst).
     """
     seen: dict[tuple[float, float], tuple[float, float]] = {}
+    best = [float("inf")]  # the smallest worst decay of a whole evaluation so far
 
     def key(s: float, r: float) -> tuple[bool, float]:
         if (s, r) not in seen:
-            seen[(s, r)] = evaluate(SecondaryGains(k_ref * s, k_ref * s * w_ref * r))
+            seen[(s, r)] = evaluate(SecondaryGains(k_ref * s, k_ref * s * w_ref * r), best[0])
+            if seen[(s, r)][1] <= best[0]:
+                best[0] = seen[(s, r)][1]
         worst = seen[(s, r)][1]
         return (worst >= 0.0, worst)
 
@@ -661,8 +677,8 @@ def design_secondary(
     periods = robust_periods(T, options.consensus_period_s) if options.robust else ()
 
     def fit(links, weights):
-        def evaluate(g: SecondaryGains) -> tuple[float, float]:
-            return envelope_decays_per_s(build(g, links), weights, g, T, n_c, periods)
+        def evaluate(g: SecondaryGains, bound_per_s: float) -> tuple[float, float]:
+            return envelope_decays_per_s(build(g, links), weights, g, T, n_c, periods, bound_per_s)
 
         return fit_gains(evaluate, k_ref, w_ref, options.search)
 

@@ -65,8 +65,9 @@ def test_a_consensus_credit_without_the_channel_is_not_composed(credited):
     assert M.shape[0] == 3 * N + 2 * L  # v = [Ṽ, y_s, Ĩ, w_v, w̄]: the y_s rows are there
     ys = np.arange(N, 2 * N)
     np.testing.assert_allclose(np.diag(M)[ys], result.global_design.p * RHO_G)
-    (check,) = network_checks(build(broken))
-    assert not check.passed and check.value > 0
+    lmi, weights = network_checks(build(broken))
+    assert lmi.name == "network LMI λ_max" and not lmi.passed and lmi.value > 0
+    assert weights.passed  # the multipliers are the default design's, all positive
 
 
 def test_the_consensus_channel_needs_the_consensus_port(default_design):

@@ -1,5 +1,8 @@
 """Benchmark: design time per stage and certificate time for 4 … 64 DGs.
 
+``retried`` sums the stages the designer ran again or did not take (a second set of
+voltage loops placed for T_s only, the sharing layer of the design it discarded).
+
 Run: python benchmarks/design.py [max_dgs]
 """
 
@@ -18,7 +21,7 @@ def main() -> None:
     top = int(sys.argv[1]) if len(sys.argv) > 1 else 64
     sizes = [n for n in (4, 8, 16, 32, 64) if n <= top]
     print(
-        f"{'DGs':>4} {'lines':>5} {'op.point':>9} {'local':>8} {'global':>8} {'sharing':>8} {'total':>8} "
+        f"{'DGs':>4} {'lines':>5} {'op.point':>9} {'local':>8} {'global':>8} {'sharing':>8} {'retried':>8} {'total':>8} "
         f"{'certificate':>12} {'slowest pole':>13} {'movable':>8} {'links':>5} {'gamma':>8}"
     )
     for n in sizes:
@@ -34,9 +37,11 @@ def main() -> None:
         cert = certify(result, samples=100_000)
         tc = time.perf_counter() - t1
         s = result.stage_seconds
+        listed = ("operating point", "local LMIs", "global LMI", "sharing layer")
+        retried = sum(v for k, v in s.items() if k not in listed)  # stages tried again or not taken
         print(
             f"{n:>4} {grid.n_line:>5} {s['operating point']:>8.3f}s {s['local LMIs']:>7.2f}s {s['global LMI']:>7.2f}s "
-            f"{s.get('sharing layer', 0.0):>7.2f}s {total:>7.2f}s {tc:>11.2f}s {cert.slowest_pole_per_s:>12.4f} "
+            f"{s.get('sharing layer', 0.0):>7.2f}s {retried:>7.2f}s {total:>7.2f}s {tc:>11.2f}s {cert.slowest_pole_per_s:>12.4f} "
             f"{cert.slowest_controllable_pole_per_s:>8.3f} {len(result.secondary.links) if result.secondary else 0:>5} "
             f"{cert.gamma:>8.3g}" + ("" if cert.passed else "  CERTIFICATE FAILED")
         )

@@ -444,7 +444,7 @@ def envelope_decays_per_s(
         mesh = classify_modes(at, at.A_linear(np.asarray(a))).mesh_modes_per_s
         for j, (t, k) in enumerate(((T_s, n_c), *periods)):
             decay = sampled_decay_per_s(at, a, gains, t, k, mesh)[1]
-            worst = max(worst, decay)
+            worst = max(worst, float("inf") if np.isnan(decay) else decay)
             if worst > bound_per_s:
                 return float("nan"), worst
             if corner == 2 and j == 0:
@@ -474,7 +474,11 @@ def select_topology(
         return options.cost_gamma * h2**2 + options.cost_weight * float(costs @ weights)
 
     def stable(weights: FloatArray) -> bool:
-        return envelope_decays_per_s(net, weights, gains, options.control_period_s, n_c)[1] < 0.0
+        # bound 0: the first non-decaying corner or period settles it
+        return (
+            envelope_decays_per_s(net, weights, gains, options.control_period_s, n_c, bound_per_s=0.0)[1]
+            < 0.0
+        )
 
     best = score(a)
     deferred: list[FloatArray] = []  # topologies accepted before checking the sampled loop

@@ -14,14 +14,16 @@ solver against its builders is :mod:`dcmg.design.self_check`, not part of this.
 A design is certified only when every check passes:
 
 - the running code is one loop: the exact discretisation of the plant's vector field is the
-  plant step's Jacobian; DGs and lines meet only through the grid's line ports;
+  plant step's Jacobian, and with the CPLs it is the step's exponential Euler sub-steps
+  (the CPL current held over each); DGs and lines meet only through the grid's line ports;
 - per DG: the dissipation inequality Ṡ ≤ s(ι, Ṽ) − 2τ φ(φ + θũ) as a matrix at both CPL
   vertices (negative definite), the storage positive definite, the inequality on ≥ 10⁵
   samples with the true CPL current and the true dead-zone and on as many with arbitrary
   sector members, and the indices consistent with the DC gain;
-- per line: Ṡ ≤ s̄(ū, Ĩ) as a matrix (negative semidefinite);
-- the network: Σ p s + Σ p̄ s̄ + zᵀz − γ²|w|² negative definite over the interconnection
-  (or the whole-network storage inequality the designer fell back to);
+- per line: Ṡ ≤ s̄(ū, Ĩ) as a matrix (negative semidefinite), the storage positive;
+- the network: Σ p s + Σ p̄ s̄ + zᵀz − γ²|w|² negative definite over the interconnection,
+  every weight p, p̄ positive (or the whole-network storage inequality the designer fell
+  back to);
 - the local loops (no layer): Hurwitz with the CPL at its tangent, H∞ w → z ≤ γ, the
   sampled loop (plant step, one tick of delay) stable at T_s;
 - with the sharing layer: its storage inequality with the CPL and dead-zone multipliers in
@@ -168,6 +170,10 @@ linearise P/V to (VECTOR_FIELD_STEP)² ≈ 1e-6 relative (1.0e-6 on the built-in
 stiff 6-DG mesh); a CPL term of the wrong sign is 2 apart."""
 
 
+CPL_SHARE_FLOOR = 1e-3
+"""Smallest CPL share of the step (× its largest entry) :func:`cpl_residual` divides by."""
+
+
 def cpl_residual(run: Running) -> float:
     """The plant step's transition with the CPLs against the exponential Euler step built
     from the vector field, CPL term included (relative): over each of the step's sub-steps
@@ -186,7 +192,10 @@ def cpl_residual(run: Running) -> float:
     E = expm(blk * h)
     expected = np.linalg.matrix_power(E[:n, :n] + E[:n, n:] @ (A - A0), plant.substeps)
     step = plant_jacobian(plant, point.state, point.command_V, with_cpl).Phi
-    return _rel(step - expected, expected - np.linalg.matrix_power(E[:n, :n], plant.substeps))
+    share = np.max(np.abs(expected - np.linalg.matrix_power(E[:n, :n], plant.substeps)), initial=0.0)
+    # relative to the CPLs' share of the step, or to 10⁻³ of the step where that is smaller
+    # (no or tiny CPLs: the differences' rounding is then all there is to see)
+    return float(np.max(np.abs(step - expected)) / max(share, CPL_SHARE_FLOOR * np.max(np.abs(expected))))
 
 
 def interconnection_residual(run: Running) -> float:

@@ -114,3 +114,15 @@ def test_a_vector_field_with_the_cpl_sign_flipped_is_refused(
     monkeypatch.setattr(Plant, "vector_field", flipped)
     assert certificate.cpl_residual(run) > 1.0
     assert name in {c.name for c in certify(default_design, samples=500).failures()}
+
+
+def test_the_cpl_check_holds_on_a_grid_without_cpls() -> None:
+    """Zero constant-power loads are a valid grid: the CPL check then sees only the
+    differences' rounding, and the design certifies (the check once divided by zero)."""
+    from dcmg.simulation import certificate
+
+    grid = resolve_grid("builtin:paper_4dg")
+    dgs = [d.model_copy(update={"load": d.load.model_copy(update={"P_W": 0.0})}) for d in grid.dg]
+    no_cpl = grid.model_copy(update={"dg": type(grid.dg)(dgs)})
+    result = pipeline.run_design(with_design(no_cpl, sharing_layer=False))
+    assert certificate.cpl_residual(certificate.build(result)) <= certificate.CPL_TOLERANCE

@@ -214,7 +214,7 @@ def test_region_report_names_the_exits_the_plant_forces(gains):
 
 
 def test_the_held_command_bound_is_the_same_as_python_and_compiled():
-    """Above PYTHON_UP_TO_DGS the bound runs compiled, below as Python: the same numbers."""
+    """Above PYTHON_UP_TO_DGS DGs the bound runs compiled, up to it as Python: the same numbers."""
     from dcmg.physics.model import grid_arrays
     from dcmg.physics.plant import Plant
 

@@ -37,15 +37,36 @@ setup_links() {
 }
 
 mount_cached_shares() {
-    # The read-only shares vm-run.sh added (OUT/shares: "tag path"), mounted with a page
-    # cache over the same paths; Python then starts several times faster under emulation.
+    # The read-only copies vm-run.sh added (OUT/shares: "kind source path"), mounted over
+    # the same paths: an ext4 image on the virtio disk whose serial is the source, or a 9p
+    # share of that tag with a page cache (cache=loose). Python starts several times faster.
     [ -f "$OUT/shares" ] || return 0
-    local tag dir
-    while read -r tag dir; do
-        mount -t 9p -o ro,trans=virtio,version=9p2000.L,cache=loose,msize=524288 "$tag" "$dir" \
-            || fail "mount the cached share $tag on $dir"
-        say "mounted $dir read-only with cache=loose"
+    local kind source dir
+    while read -r kind source dir; do
+        case "$kind" in
+            ext4) mount_image "$source" "$dir" ;;
+            9p) mount -t 9p -o ro,trans=virtio,version=9p2000.L,cache=loose,msize=524288 "$source" "$dir" \
+                || fail "mount the cached share $source on $dir" ;;
+            *) fail "read $OUT/shares: unknown kind '$kind' (expected ext4 or 9p)" ;;
+        esac
+        say "mounted $dir read-only ($kind)"
     done <"$OUT/shares"
+}
+
+mount_image() {
+    # mount_image SERIAL DIR: the virtio disk with that serial, found in sysfs (no udev here).
+    modprobe -a virtio_blk ext4 || fail "modprobe virtio_blk ext4"
+    local serial="$1" dir="$2" dev="" _
+    for _ in $(seq 100); do
+        for block in /sys/block/vd*; do
+            [ "$(cat "$block/serial" 2>/dev/null)" = "$serial" ] && dev="/dev/${block##*/}"
+        done
+        [ -n "$dev" ] && [ -b "$dev" ] && break
+        dev=""
+        sleep 0.1
+    done
+    [ -n "$dev" ] || fail "find the virtio disk with serial $serial"
+    mount -t ext4 -o ro "$dev" "$dir" || fail "mount $dev ($serial) on $dir"
 }
 
 describe() {

@@ -72,21 +72,48 @@ boot() {
 cached_shares() {
     # vng's root share is 9p without a page cache: every file read is a round trip through
     # the emulator, and Python start-up reads thousands. The repository (with its venv) and
-    # the venv's base Python get a second, read-only 9p share each, which guest.sh mounts
-    # over the same path with cache=loose (listed in OUT/shares). A folder holding OUT is
-    # left alone, since the mount would hide OUT's own share.
+    # the venv's base Python are given to the guest read-only a second time, mounted by
+    # guest.sh over the same paths (listed in OUT/shares as "kind source path"):
+    # - as ext4 images on virtio disks when mke2fs is here (built now, in IMAGES, a snapshot
+    #   of the folders at boot): no 9p round trip per open or stat at all; under load a
+    #   node's imports took 13 s of the guest's CPU instead of 24 s;
+    # - else as 9p shares with cache=loose (a page cache, but still a round trip per open).
+    # A folder holding OUT is left alone, since the mount would hide OUT's own share.
     SHARE_OPTS=()
     : >"$OUT/shares"
     local dirs=("$REPO") base n=0
     base="$("$REPO/.venv/bin/python" -c 'import sys; print(sys.base_prefix)' 2>/dev/null || true)"
     case "$base" in "" | /usr | /usr/*) ;; *) dirs+=("$base") ;; esac
+    local use_images=0
+    if [ "${DCMG_REALCAN_SHARES:-image}" = image ] && command -v mke2fs >/dev/null 2>&1; then
+        use_images=1
+        IMAGES="$(mktemp -d "${TMPDIR:-/tmp}/dcmg-realcan-images.XXXXXX")"
+    fi
     for dir in "${dirs[@]}"; do
         case "$OUT/" in "$dir"/*) say "not caching $dir: it holds $OUT"; continue ;; esac
         n=$((n + 1))
-        SHARE_OPTS+=("-fsdev local,id=dcmgfs$n,path=$dir,security_model=none,readonly=on,multidevs=remap"
-            "-device virtio-9p-pci,fsdev=dcmgfs$n,mount_tag=dcmgfs$n")
-        printf 'dcmgfs%s %s\n' "$n" "$dir" >>"$OUT/shares"
+        if [ "$use_images" = 1 ] && folder_image "$dir" "$IMAGES/share$n.img"; then
+            SHARE_OPTS+=("-drive file=$IMAGES/share$n.img,if=none,id=dcmgblk$n,format=raw,readonly=on"
+                "-device virtio-blk-pci,drive=dcmgblk$n,serial=dcmgblk$n")
+            printf 'ext4 dcmgblk%s %s\n' "$n" "$dir" >>"$OUT/shares"
+        else
+            SHARE_OPTS+=("-fsdev local,id=dcmgfs$n,path=$dir,security_model=none,readonly=on,multidevs=remap"
+                "-device virtio-9p-pci,fsdev=dcmgfs$n,mount_tag=dcmgfs$n")
+            printf '9p dcmgfs%s %s\n' "$n" "$dir" >>"$OUT/shares"
+        fi
     done
+}
+
+folder_image() {
+    # folder_image DIR IMAGE: an ext4 image (sparse, no journal) holding a copy of DIR,
+    # sized from DIR's bytes and files with room to spare; false when mke2fs fails.
+    local dir="$1" image="$2" started=$SECONDS kib files
+    kib=$(du -sk "$dir" | cut -f1)
+    files=$(find "$dir" -xdev | wc -l)
+    truncate -s "$(((kib * 5 / 4 + 262144) * 1024))" "$image" \
+        && mke2fs -q -t ext4 -O ^has_journal -N "$((files * 5 / 4 + 16384))" -d "$dir" "$image" \
+        || { say "no image of $dir (mke2fs failed); sharing it by 9p"; rm -f "$image"; return 1; }
+    say "image of $dir: $((kib / 1024)) MiB, $files files, built in $((SECONDS - started)) s"
 }
 
 report() {
@@ -99,11 +126,13 @@ stop_vm() {
     if [ -n "${VM_PID:-}" ] && kill -0 "$VM_PID" 2>/dev/null; then
         say "stopping the VM (process group $VM_PID)"
         kill -TERM -- "-$VM_PID" 2>/dev/null || true
+        wait "$VM_PID" 2>/dev/null || true
     fi
+    [ -z "${IMAGES:-}" ] || rm -rf "$IMAGES"
 }
 
 main() {
-    VM_PID=""
+    VM_PID="" IMAGES=""
     trap stop_vm EXIT
     trap 'exit 143' TERM INT HUP
     parse_args "$@"

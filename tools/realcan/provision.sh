@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Provision what tools/realcan/vm-run.sh needs to boot a Debian kernel under qemu (software
-# emulation) with virtme-ng: Debian's qemu, can-utils, busybox-static, kmod and iproute2; the
+# emulation) with virtme-ng: Debian's qemu, can-utils, busybox-static, kmod, iproute2 and e2fsprogs
+# (mke2fs, for the disk images vm-run.sh gives the guest); the
 # Debian kernel package unpacked (not installed) into a cache folder, with its uncompressed
 # vmlinux and a modules.dep; virtme-ng, pinned, in a tool venv of its own.
 #
@@ -14,7 +15,7 @@ set -euo pipefail
 VNG_VERSION="1.42"
 CACHE="${DCMG_REALCAN_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/dcmg-realcan}"
 # vng reads the kernel's version with file(1); xz unpacks the kernel's payload here.
-APT_PACKAGES=(qemu-system-x86 can-utils busybox-static kmod iproute2 file xz-utils)
+APT_PACKAGES=(qemu-system-x86 can-utils busybox-static kmod iproute2 file xz-utils e2fsprogs)
 
 step() { printf 'realcan provision: %s\n' "$*" >&2; }
 fail() { printf 'realcan provision: FAILED at step "%s"\n' "$1" >&2; exit 1; }

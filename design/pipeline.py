@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from dcmg.blas import single_blas_thread
 from dcmg.contract.plausibility import COMMAND_RANGE_V, commandable_V
 from dcmg.design.envelope import NoStableBandwidth, choose_bandwidth, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
@@ -181,6 +182,7 @@ def dg_plants(
     )
 
 
+@single_blas_thread()
 def run_design(
     grid: Grid,
     *,

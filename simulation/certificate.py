@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import expm, null_space
 
+from dcmg.blas import single_blas_thread
 from dcmg.contract.plausibility import problems
 from dcmg.design.certificate import Certificate, Check, check
 from dcmg.physics.model import grid_arrays
@@ -780,6 +781,7 @@ def structure_checks(run: Running) -> list[Check]:
     ]
 
 
+@single_blas_thread()
 def certify(result, samples: int = 100_000, seed: int = 0) -> Certificate:
     """Run every check of the module docstring on a design result."""
     rng = np.random.default_rng(seed)

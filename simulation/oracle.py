@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from scipy.linalg import eigh, expm, null_space, solve_discrete_lyapunov
 from scipy.optimize import root
 
+from dcmg.blas import single_blas_thread
 from dcmg.contract.gainfile import GainSet
 from dcmg.design.certificate import Certificate, Check
 from dcmg.design.export import gain_sets
@@ -476,6 +477,7 @@ def law_difference(law: NetworkLaw, model: DesignerModel, T_s: float) -> dict[st
     return diffs
 
 
+@single_blas_thread()
 def oracle_report(result, model: DesignerModel, substeps: int = PLANT_SUBSTEPS) -> OracleReport:
     """Model comparison and the sampled-loop checks at every envelope corner (module docstring)."""
     gains = provisional_gains(result)

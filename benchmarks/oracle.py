@@ -12,7 +12,7 @@ import time
 from dcmg.design.designer_loop import designer_loop
 from dcmg.design.pipeline import run_design
 from dcmg.physics.grid import resolve_grid
-from dcmg.simulation.certificate import build, cpl_residual
+from dcmg.simulation.certificate import build
 from dcmg.simulation.oracle import oracle_report
 
 
@@ -29,7 +29,7 @@ def main() -> None:
         print(f"  {block:<34} {diff:.2e}")
     run = build(result)
     print(f"  {'plant step vs vector field':<34} {run.step_residual:.2e} (CPL removed)")
-    print(f"  {'... with CPLs (exponential Euler)':<34} {cpl_residual(run):.2e}")
+    print(f"  {'... with CPLs (exponential Euler)':<34} {run.cpl_residual:.2e}")
     print(
         f"  {'corner (Z ×, CPL ×)':<22} {'radius':>8} {'decay':>8} {'movable':>8} {'|δ| [V]':>8} {'Lyap.':>9}"
     )

@@ -104,6 +104,8 @@ class Running:
     """u_G = M y (N × N) [V/pu]."""
     point: object
     step_residual: float
+    cpl_residual: float
+    """:func:`_cpl_residual`: the step with the CPLs against the vector field's CPL term."""
 
 
 def build(result) -> Running:
@@ -148,6 +150,7 @@ def build(result) -> Running:
         M if N else np.zeros((0, 0)),
         point,
         _step_residual(plant, point, no_cpl, pm),
+        _cpl_residual(plant, point, pm_t, pm),
     )
 
 
@@ -166,33 +169,29 @@ def _step_residual(plant: Plant, point, loads: Loads, pm: PlantModel) -> float:
 
 
 CPL_TOLERANCE = 1e-4
-"""Largest relative difference of :func:`cpl_residual`: the vector field's central differences
+"""Largest relative difference of :func:`_cpl_residual`: the vector field's central differences
 linearise P/V to (VECTOR_FIELD_STEP)² ≈ 1e-6 relative (1.0e-6 on the built-in grid and a
 stiff 6-DG mesh); a CPL term of the wrong sign is 2 apart."""
 
 
 CPL_SHARE_FLOOR = 1e-3
-"""Smallest CPL share of the step (× its largest entry) :func:`cpl_residual` divides by."""
+"""Smallest CPL share of the step (× its largest entry) :func:`_cpl_residual` divides by."""
 
 
-def cpl_residual(run: Running) -> float:
+def _cpl_residual(plant: Plant, point, pm_t: PlantModel, pm: PlantModel) -> float:
     """The plant step's transition with the CPLs against the exponential Euler step built
     from the vector field, CPL term included (relative): over each of the step's sub-steps
     of length h the CPL current is held at its start, so the step's Jacobian is
-    (e^{A₀h} + Γ_h (A − A₀))^substeps, with A₀ the vector field's Jacobian without CPLs,
-    A with them, and Γ_h = ∫₀ʰ e^{A₀s} ds. Checks that the CPL conductance the
-    certificate linearises is the one the running plant integrates (sign and size)."""
-    plant, point = run.plant, run.point
-    with_cpl = plant.nominal_loads()
-    no_cpl = Loads(with_cpl.Y_S, with_cpl.I_A, np.zeros_like(with_cpl.P_W))
-    A = plant_model(plant, point.state, point.command_V, with_cpl).A
-    A0 = plant_model(plant, point.state, point.command_V, no_cpl).A
+    (e^{A₀h} + Γ_h (A − A₀))^substeps, with A₀ = ``pm.A`` the vector field's Jacobian without
+    CPLs, A = ``pm_t.A`` with them, and Γ_h = ∫₀ʰ e^{A₀s} ds. Checks that the CPL conductance
+    the certificate linearises is the one the running plant integrates (sign and size)."""
+    A, A0 = pm_t.A, pm.A
     n, h = A.shape[0], plant.period_s / plant.substeps
     blk = np.zeros((2 * n, 2 * n))
     blk[:n, :n], blk[:n, n:] = A0, np.eye(n)
     E = expm(blk * h)
     expected = np.linalg.matrix_power(E[:n, :n] + E[:n, n:] @ (A - A0), plant.substeps)
-    step = plant_jacobian(plant, point.state, point.command_V, with_cpl).Phi
+    step = plant_jacobian(plant, point.state, point.command_V, plant.nominal_loads()).Phi
     share = np.max(np.abs(expected - np.linalg.matrix_power(E[:n, :n], plant.substeps)), initial=0.0)
     # relative to the CPLs' share of the step, or to 10⁻³ of the step where that is smaller
     # (no or tiny CPLs: the differences' rounding is then all there is to see)
@@ -768,7 +767,7 @@ def structure_checks(run: Running) -> list[Check]:
         ),
         check(
             "running plant: its step with CPLs vs the exponential Euler step of its vector field, relative",
-            cpl_residual(run),
+            run.cpl_residual,
             CPL_TOLERANCE,
             "<=",
         ),

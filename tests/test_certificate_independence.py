@@ -103,8 +103,7 @@ def test_a_vector_field_with_the_cpl_sign_flipped_is_refused(
     from dcmg.simulation import certificate
 
     name = "running plant: its step with CPLs vs the exponential Euler step of its vector field, relative"
-    run = certificate.build(default_design)
-    assert certificate.cpl_residual(run) <= certificate.CPL_TOLERANCE
+    assert certificate.build(default_design).cpl_residual <= certificate.CPL_TOLERANCE
     real = Plant.vector_field
 
     def flipped(self, state, command_V, loads, topo=None, disturbance_A=None):
@@ -112,7 +111,7 @@ def test_a_vector_field_with_the_cpl_sign_flipped_is_refused(
         return real(self, state, command_V, wrong, topo, disturbance_A)
 
     monkeypatch.setattr(Plant, "vector_field", flipped)
-    assert certificate.cpl_residual(run) > 1.0
+    assert certificate.build(default_design).cpl_residual > 1.0
     assert name in {c.name for c in certify(default_design, samples=500).failures()}
 
 
@@ -125,4 +124,4 @@ def test_the_cpl_check_holds_on_a_grid_without_cpls() -> None:
     dgs = [d.model_copy(update={"load": d.load.model_copy(update={"P_W": 0.0})}) for d in grid.dg]
     no_cpl = grid.model_copy(update={"dg": type(grid.dg)(dgs)})
     result = pipeline.run_design(with_design(no_cpl, sharing_layer=False))
-    assert certificate.cpl_residual(certificate.build(result)) <= certificate.CPL_TOLERANCE
+    assert certificate.build(result).cpl_residual <= certificate.CPL_TOLERANCE

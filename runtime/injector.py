@@ -1,8 +1,9 @@
 """The launcher's view of simulated time, and the frames it injects on schedule.
 
-:class:`TickWatch` listens on the launcher's capture of the buses: the plant's tick is
-the number of ``PlantSync`` frames seen − 1, and the last frames of every ID a replay
-names are kept. :class:`Injector` is a separate bus client (so the capture logs what it
+:class:`TickWatch` reads the plant's tick from the counter the plant shares
+(:mod:`dcmg.runtime.tick_counter`: no frame a tick for the launcher to read), counts the
+nodes' status frames on the launcher's capture of the buses, and keeps the last frames of
+every ID a replay names. :class:`Injector` is a separate bus client (so the capture logs what it
 sends): at an injection's tick it babbles (``frames`` frames of the first ID, zero data,
 as fast as the bus takes them) or replays the captured frames.
 """
@@ -17,15 +18,17 @@ import can
 from dcmg.runtime.bus_open import open_all
 from dcmg.runtime.fault_injection import Injection
 from dcmg.runtime.supervision import InjectionDone
+from dcmg.runtime.tick_counter import TickReader
 
 
 class TickWatch(can.Listener):
-    """Counts PlantSync frames and each node's status frames; keeps the recent frames
-    replays will need."""
+    """The plant's tick; counts each node's status frames; keeps the recent frames replays
+    will need."""
 
-    def __init__(self, sync_id: int, injections: tuple[Injection, ...], status_ids: dict[int, int]) -> None:
-        self.sync_id = sync_id
-        self.tick = -1
+    def __init__(
+        self, counter: TickReader, injections: tuple[Injection, ...], status_ids: dict[int, int]
+    ) -> None:
+        self.counter = counter
         self.status_ids = status_ids
         """Frame id → node id of the nodes' status frames."""
         self.statuses: dict[int, int] = dict.fromkeys(status_ids.values(), 0)
@@ -35,15 +38,18 @@ class TickWatch(can.Listener):
                 for i in inj.ids:
                     self.kept[i] = deque(maxlen=max(inj.frames, len(self.kept.get(i, ()))))
 
+    @property
+    def tick(self) -> int:
+        """The tick the plant has sent last (-1 before its first)."""
+        return self.counter.tick
+
     def frame_ids(self) -> list[int]:
-        """The frames the watch reads: PlantSync, the status frames, those replays keep."""
-        return sorted({self.sync_id, *self.status_ids, *self.kept})
+        """The frames the watch reads: the status frames and those replays keep."""
+        return sorted({*self.status_ids, *self.kept})
 
     def on_message_received(self, msg: can.Message) -> None:
         arb = msg.arbitration_id
-        if arb == self.sync_id:
-            self.tick += 1
-        elif arb in self.status_ids:
+        if arb in self.status_ids:
             self.statuses[self.status_ids[arb]] += 1
         kept = self.kept.get(arb)
         if kept is not None:

@@ -53,6 +53,7 @@ from dcmg.runtime.injector import Injector, TickWatch
 from dcmg.runtime.loopback import LoopbackBus, candump_lines, capture_path, channel_label
 from dcmg.runtime.run_result import RunFolder, RunFolderError, RunResult, read_run
 from dcmg.runtime.supervision import ActionDone, SupervisionLog, SupervisionReport
+from dcmg.runtime.tick_counter import TickReader
 
 
 class RunFailed(DcmgError, RuntimeError):
@@ -380,7 +381,7 @@ def _launch(
     try:
         wire = Wire()
         status_ids = {wire.frame_id(wire.dg_message("Status", i)): i for i in plan.grid.dg_ids}
-        watch = TickWatch(wire.frame_id("PlantSync"), plan.faults.injections, status_ids)
+        watch = TickWatch(TickReader(folder.tick_counter), plan.faults.injections, status_ids)
         if buses.interface == "dcmg-loopback":  # the hub captures the buses: the watch reads its frames only
             _fresh_capture(folder)
             sup.start("hub", plan.hub_argv())
@@ -461,7 +462,13 @@ def _prepare_folder(plan: RunPlan) -> None:
     """The run folder without a previous run's results, with this run's secret and fault rules."""
     folder = plan.folder
     folder.path.mkdir(parents=True, exist_ok=True)
-    outputs = (folder.plant_report, folder.plant_trace, folder.supervision, folder.run_rrd)
+    outputs = (
+        folder.plant_report,
+        folder.plant_trace,
+        folder.supervision,
+        folder.run_rrd,
+        folder.tick_counter,
+    )
     # run.png and run.rbl too: a run without plot or recording must not show an earlier one's
     for stale in (*outputs, folder.run_rrd.with_suffix(".rbl"), folder.path / "run.png"):
         stale.unlink(missing_ok=True)

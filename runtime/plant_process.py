@@ -30,6 +30,7 @@ from dcmg.physics.scenario import Scenario
 from dcmg.runtime import pacing
 from dcmg.runtime.plant_trace import PlantTrace, latency_percentiles_s
 from dcmg.runtime.presence import Presence
+from dcmg.runtime.tick_counter import TICK_FILE, TickCounter
 
 ABSENCES_NAME = "plant_absences.spool"
 """The presence's spans of absence, spooled beside the trace while the plant runs."""
@@ -119,8 +120,9 @@ class PlantProcess:
         trace_path: str | Path,
     ) -> None:
         """``trace_path``: where the per-tick trace is spooled while the plant runs, and beside
-        it the absences (:data:`ABSENCES_NAME`); an earlier plant's spool found there is set
-        aside (``record.trace.kept``)."""
+        it the absences (:data:`ABSENCES_NAME`) and the tick counter its supervisor reads
+        (:data:`dcmg.runtime.tick_counter.TICK_FILE`); an earlier plant's spool found there
+        is set aside (``record.trace.kept``)."""
         self.grid, self.scenario, self.wire, self.hil, self.net, self.config = (
             grid,
             scenario,
@@ -147,6 +149,7 @@ class PlantProcess:
         self.node_states: dict[int, int] = {}
         self.last_cmd = u_S.copy()
         self.presence = Presence(tuple(self.ids), Path(trace_path).with_name(ABSENCES_NAME))
+        self.counter = TickCounter(Path(trace_path).with_name(TICK_FILE))
         self.secoc = SecOC(wire, config.secret)
         self._buses = [hil] if hil is net else [hil, net]
         self._configure_acceptance()
@@ -239,6 +242,7 @@ class PlantProcess:
         V, I = self._sample(k)
         if k % max(1, round(self.config.status_period_s / self.config.control_period_s)) == 0:
             self._announce()
+        self.counter.set(k)
         frames = self.secoc.protect("PlantSync", {"Tick": k, "Mode": self._mode, "Running": 1}, k)
         for name, v, i in zip(self.meas_names, V, I, strict=True):
             frames += self.secoc.protect(name, {"Voltage": float(v), "Current": float(i), "Tick": k}, k)

@@ -22,6 +22,7 @@ from dcmg.physics.grid import Grid
 from dcmg.physics.scenario import Scenario
 from dcmg.runtime.can_log import BusStatistics, bus_statistics
 from dcmg.runtime.supervision import SupervisionReport
+from dcmg.runtime.tick_counter import TICK_FILE
 
 
 class RunFolderError(DcmgError, ValueError):
@@ -60,6 +61,11 @@ class RunFolder:
     def fault_rules(self) -> Path:
         """The bus fault rules the loopback hub applies (when the scenario has any)."""
         return self.path / "faults.json"
+
+    @property
+    def tick_counter(self) -> Path:
+        """The plant's current tick (:mod:`dcmg.runtime.tick_counter`), read by the launcher."""
+        return self.path / TICK_FILE
 
     @property
     def hub_stats(self) -> Path:

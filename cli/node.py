@@ -12,6 +12,7 @@ from pathlib import Path
 import can
 
 from dcmg.atomic import write_atomic
+from dcmg.cli.options import RT_PRIORITY_HELP
 from dcmg.cli.secret import add_secret_option, add_trust_option
 from dcmg.contract.secoc import INSECURE_HELP, frame_secret
 from dcmg.contract.secrets import installation_secret
@@ -21,6 +22,7 @@ from dcmg.errors import DcmgError
 from dcmg.firmware_sim.hal import FileParameterStore, MonotonicClock, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
 from dcmg.runtime.bus_open import open_all, open_bus
+from dcmg.runtime.priority import realtime_priority
 from dcmg.runtime.telemetry_spool import TelemetrySpool, TelemetrySpoolError, read_spool
 
 
@@ -80,6 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_secret_option(parser)
     add_trust_option(parser)
     parser.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
+    parser.add_argument("--rt-priority", type=int, metavar="N", help=RT_PRIORITY_HELP)
     parser.add_argument(
         "--recording-id", default="dcmg-run", help="rerun recording id shared by the run's processes"
     )
@@ -250,7 +253,8 @@ def run(args: argparse.Namespace) -> int:
         node.boot()
         print(f"node {args.id}: {node.state.name} {node.gain_refusal} {node.boot_note}".rstrip(), flush=True)
         cpu0 = time.process_time()
-        lost_bus = _serve(node, lambda: stopping, health)
+        with realtime_priority(getattr(args, "rt_priority", None)):
+            lost_bus = _serve(node, lambda: stopping, health)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -10,3 +10,8 @@ MODE_HELP = (
     "realtime: paced by the wall clock, late commands are counted and the last one held"
 )
 GAINS_HELP = "folder with the node<N>.json gain files written by dcmg design"
+
+RT_PRIORITY_HELP = (
+    "run the tick loop at this SCHED_FIFO priority, 1 … 99 (Linux; needs root, CAP_SYS_NICE or "
+    "ulimit -r; default: the ordinary scheduler; docs/runtime.md)"
+)

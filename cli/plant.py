@@ -13,7 +13,7 @@ import numpy as np
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP, SCENARIO_HELP
 from dcmg.cli.node import add_bus_options, open_buses
-from dcmg.cli.options import MODE_HELP, MODES
+from dcmg.cli.options import MODE_HELP, MODES, RT_PRIORITY_HELP
 from dcmg.cli.secret import add_secret_option
 from dcmg.contract.secoc import INSECURE_HELP, frame_secret
 from dcmg.contract.secrets import installation_secret
@@ -24,6 +24,7 @@ from dcmg.runtime.chunk_spool import read_chunks
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess, PlantRecord
 from dcmg.runtime.plant_trace import ARRAYS, SPOOL_NAME, write_npz
+from dcmg.runtime.priority import realtime_priority
 from dcmg.runtime.timer_slack import REALTIME_SLACK_NS, set_timer_slack
 
 
@@ -49,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"{SPOOL_NAME})",
     )
     parser.add_argument("--rrd", help="write this process's rerun recording here")
+    parser.add_argument("--rt-priority", type=int, metavar="N", help=RT_PRIORITY_HELP)
     add_secret_option(parser)
     parser.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
     parser.add_argument(
@@ -136,7 +138,9 @@ def run(args: argparse.Namespace) -> int:
         _say_kept(plant)
         plant.wait_for_nodes()
         print(f"plant: {grid.n_dg} nodes reported; running {scenario.name} in {args.mode}", flush=True)
-        record = plant.run(args.duration)
+        with realtime_priority(getattr(args, "rt_priority", None)) as policy:
+            plant.record.scheduling = policy
+            record = plant.run(args.duration)
     except KeyboardInterrupt:  # SIGTERM/SIGINT mid-run: report the ticks that were whole
         if plant is None:
             raise
@@ -191,6 +195,7 @@ def write_outputs(args, grid, scenario, period_s: float, plant: PlantProcess, in
         "duplicate_commands": record.duplicate,
         "stale_commands": record.stale,
         "skipped_ticks": record.skipped_ticks,
+        "scheduling": record.scheduling,
         "command_latency_s": record.latency_s,
         "interrupted": interrupted,
         **plant.presence.report(),

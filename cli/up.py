@@ -16,7 +16,7 @@ from pathlib import Path
 
 from dcmg.atomic import write_atomic
 from dcmg.cli.grid import GRID_HELP, SCENARIO_HELP
-from dcmg.cli.options import GAINS_HELP, MODE_HELP, MODES
+from dcmg.cli.options import GAINS_HELP, MODE_HELP, MODES, RT_PRIORITY_HELP
 from dcmg.dbc import dbc_path
 from dcmg.errors import DcmgError
 from dcmg.physics.grid import resolve_grid
@@ -67,6 +67,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=1.0,
         help="tolerance: exit 1 when more than this share of commands was missed [%%] (default 1)",
+    )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help=RT_PRIORITY_HELP.replace("the tick loop", "the tick loops"),
     )
     parser.add_argument("--viewer", action="store_true", help="open the rerun viewer on the run's recording")
     parser.add_argument(
@@ -132,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
             bitrate_bps=args.bitrate,
             on_buses=progress.after(announce_buses),
             keep_rrd_parts=args.keep_rrd_parts,
+            rt_priority=getattr(args, "rt_priority", None),
         )
     with step("metrics"):
         metrics = compute_metrics(result)

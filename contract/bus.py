@@ -33,6 +33,42 @@ def accept_only(bus: BusPort, frame_ids: list[int]) -> None:
         set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in frame_ids])
 
 
+class Receiver:
+    """:func:`recv_any` for a fixed set of buses, with what each call would look up found
+    once: the file descriptors to wait on, and each bus's way to read what a ``select``
+    found ready (``read_ready``: one non-blocking read, no second wait; the loopback
+    transport has it) or to drain it. A node and the plant receive this way every tick."""
+
+    def __init__(self, buses: list[BusPort]) -> None:
+        self.buses = list(buses)
+        fds = [_fileno(bus) for bus in self.buses]
+        self._select = len(self.buses) > 1 and all(fd >= 0 for fd in fds)
+        self._readers = [
+            (fd, getattr(bus, "read_ready", None) or (lambda bus=bus: _drained(bus)))
+            for bus, fd in zip(self.buses, fds, strict=True)
+        ]
+        self._fds = fds
+
+    def __call__(self, timeout: float) -> list[can.Message]:
+        """Frames waiting on any of the buses: waits up to ``timeout`` [s] for the first."""
+        if not self._select:
+            return recv_any(self.buses, timeout)
+        ready = select.select(self._fds, [], [], timeout)[0]
+        if not ready:
+            return []
+        out: list[can.Message] = []
+        for fd, read in self._readers:
+            if fd in ready:
+                out += read()
+        return out
+
+
+def _drained(bus: BusPort) -> list[can.Message]:
+    out: list[can.Message] = []
+    _drain_into(bus, out)
+    return out
+
+
 def recv_any(buses: list[BusPort], timeout: float) -> list[can.Message]:
     """Frames waiting on any of ``buses``: waits up to ``timeout`` for the first one, then
     drains without waiting. Uses ``select`` on the buses' file descriptors when they have

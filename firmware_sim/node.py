@@ -17,7 +17,7 @@ from typing import Literal
 
 import can
 
-from dcmg.contract.bus import BusPort, accept_only, recv_any
+from dcmg.contract.bus import BusPort, Receiver, accept_only
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import GainSet
 from dcmg.contract.secoc import AuthCounters, SecOC
@@ -118,6 +118,7 @@ class Node:
         me = config.node_id
         self.config, self.wire, self.hil, self.net = config, wire, hil_bus, net_bus
         self.clock, self.store = clock, store
+        self._receive = Receiver([hil_bus] if hil_bus is net_bus else [hil_bus, net_bus])
         self.bank = GainBank(store)
         self.probation = Probation(config.confirm_after_s)
         self.boot_note = ""
@@ -390,9 +391,8 @@ class Node:
     def poll(self, timeout: float) -> int:
         """Receive and handle every frame available within ``timeout`` seconds; returns the
         number handled. Reads both buses (once if they are the same object)."""
-        buses = [self.hil] if self.hil is self.net else [self.hil, self.net]
         handled = 0
-        for raw in recv_any(buses, self.driver.poll_timeout(timeout)):
+        for raw in self._receive(self.driver.poll_timeout(timeout)):
             self.on_raw(raw)
             handled += 1
         self.driver.after_poll()

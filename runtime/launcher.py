@@ -51,6 +51,7 @@ from dcmg.runtime.fault_injection import FaultPlan, ProcessAction, fault_plan
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.injector import Injector, TickWatch
 from dcmg.runtime.loopback import LoopbackBus, candump_lines, capture_path, channel_label
+from dcmg.runtime.priority import PriorityRefused, check_priority
 from dcmg.runtime.run_result import RunFolder, RunFolderError, RunResult, read_run
 from dcmg.runtime.supervision import ActionDone, SupervisionLog, SupervisionReport
 from dcmg.runtime.tick_counter import TickReader
@@ -235,6 +236,12 @@ class RunPlan:
     """The installation secret every process of the run shares (a fresh one per run unless
     the caller names one)."""
     faults: FaultPlan
+    rt_priority: int | None = None
+    """SCHED_FIFO priority of the plant's, the nodes' and the hub's loops
+    (:mod:`dcmg.runtime.priority`); None: the OS's ordinary scheduling."""
+
+    def _priority_args(self) -> list[str]:
+        return [] if self.rt_priority is None else ["--rt-priority", str(self.rt_priority)]
 
     def node_argv(self, node_id: int) -> list[str]:
         rec = (
@@ -247,7 +254,7 @@ class RunPlan:
         return [
             *(sys.executable, "-m", "dcmg", "node", "--id", str(node_id)),
             *("--gains", str(self.gains_dir / f"node{node_id}.json")),
-            *("--mode", self.mode, "--time-scale", str(self.time_scale)),
+            *("--mode", self.mode, "--time-scale", str(self.time_scale), *self._priority_args()),
             *("--report", str(self.folder.node_report(node_id))),
             *("--secret-file", str(self.secret_file)),
             *signed,
@@ -259,7 +266,7 @@ class RunPlan:
         argv = [sys.executable, "-m", "dcmg", "plant", *([self.grid_spec] if self.grid_spec else [])]
         argv += ["--gains", str(self.gains_dir), "--scenario", self.scenario]
         argv += ["--mode", self.mode, "--time-scale", str(self.time_scale), "--out", str(self.folder.path)]
-        argv += ["--secret-file", str(self.secret_file), *self.buses.args()]
+        argv += ["--secret-file", str(self.secret_file), *self.buses.args(), *self._priority_args()]
         if self.duration_s is not None:
             argv += ["--duration", str(self.duration_s)]
         if self.recording_id:
@@ -271,6 +278,7 @@ class RunPlan:
             *(sys.executable, "-m", "dcmg.runtime.loopback", *self.buses.channels()),
             *("--stats", str(self.folder.hub_stats)),
             *("--capture-dir", str(self.folder.capture_dir)),
+            *self._priority_args(),
             *(
                 ("--faults", str(self.folder.fault_rules), "--sync-id", str(Wire().frame_id("PlantSync")))
                 if self.faults.bus_rules
@@ -295,6 +303,7 @@ def run_microgrid(
     on_buses: Callable[[BusSetup], None] | None = None,
     secret_file: Path | None = None,
     keep_rrd_parts: bool = False,
+    rt_priority: int | None = None,
 ) -> RunResult:
     """Run one virtual microgrid to completion; returns what every process reported.
 
@@ -306,12 +315,20 @@ def run_microgrid(
     any node starts). ``secret_file`` is the installation secret; without one the run makes
     its own, fresh, in the run folder (``secret``, mode 0600). With a recording the
     processes' parts are merged into ``run.rrd`` and removed, unless ``keep_rrd_parts``.
+    ``rt_priority``: run the tick loops at that SCHED_FIFO priority (:mod:`dcmg.runtime.priority`).
 
     Raises
     ------
     RunFailed
         The plant died (what could be written is in the run folder), or a bus would not open.
     """
+    if rt_priority is not None:  # refused before anything starts
+        if mode != "realtime":
+            raise PriorityRefused(
+                f"--rt-priority: expected --mode realtime, found {mode!r} (a lockstep run never waits for "
+                "the clock: at FIFO it would only take both cores from everything else)"
+            )
+        check_priority(rt_priority)
     grid = resolve_grid(grid_spec)
     gains = load_gain_dir(grid, gains_dir)
     period_s = control_period_s(grid, gains)  # refuse a mismatch before anything starts
@@ -325,6 +342,7 @@ def run_microgrid(
     plan = RunPlan(
         *(grid_spec, grid, gains_dir, gains, period_s, scenario, folder, buses),
         *(mode, time_scale, duration_s, recording_id, secret_file or folder.secret, faults),
+        rt_priority=rt_priority,
     )
     try:
         supervision = _launch(plan, restart_nodes, on_buses)

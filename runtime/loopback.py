@@ -45,6 +45,8 @@ from pathlib import Path
 
 import can
 
+from dcmg.runtime.priority import realtime_priority
+
 RECORD = struct.Struct("<IBB8s")
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
 FLAG_CONTROL, FLAG_ECHO = 0x40, 0x80
@@ -64,6 +66,9 @@ CAPTURE_RECORD_SIZE = STAMP.size + RECORD.size
 """A capture file's record: the hub's receive time [s, Unix time], then the transport record."""
 CAPTURE_FLUSH_BYTES = 1 << 16
 """The hub writes its capture when this much is buffered (and when it stops)."""
+
+
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", None)
 
 
 def _address(channel: str):
@@ -497,21 +502,44 @@ class LoopbackBus(can.BusABC):
             return
         except (OSError, ValueError) as exc:
             raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+        self._take(chunk)
+
+    def _fill_now(self) -> None:
+        """Read what the hub sent without waiting (one non-blocking ``recv``; a zero-timeout
+        ``select`` first where the OS has no MSG_DONTWAIT)."""
+        if _DONTWAIT is None:
+            self._fill(0.0)
+            return
+        if self._closed:
+            raise can.CanOperationError("loopback bus is shut down")
+        try:
+            chunk = self._sock.recv(1 << 16, _DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return
+        except (OSError, ValueError) as exc:
+            raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+        self._take(chunk)
+
+    def _take(self, chunk: bytes) -> None:
+        """Queue the whole records of what was read (a record cut between reads waits)."""
         if not chunk:
             raise can.CanOperationError(f"loopback hub at {self._channel} closed the connection")
         buf = self._buf + chunk if self._buf else chunk
         n = len(buf) // RECORD.size * RECORD.size
         stamp = time.time()
-        for arb, flags, dlc, data in RECORD.iter_unpack(buf[:n]):
+        label, append, message = self._label, self._pending.append, can.Message
+        filtered = self._filters_acked == self._filters_sent
+        for arb, flags, dlc, data in RECORD.iter_unpack(buf[:n] if n < len(buf) else buf):
             if flags & FLAG_CONTROL:
                 if dlc == CTRL_SYNC:  # a mark in the queue: synced once the frames before it are read
-                    self._pending.append((None, False))
+                    append((None, False))
                 else:
                     self._filters_acked += 1
+                    filtered = self._filters_acked == self._filters_sent
                 continue
-            self._pending.append(
+            append(
                 (
-                    can.Message(
+                    message(
                         arbitration_id=arb,
                         is_extended_id=bool(flags & FLAG_EXTENDED),
                         is_remote_frame=bool(flags & FLAG_REMOTE),
@@ -519,11 +547,11 @@ class LoopbackBus(can.BusABC):
                         dlc=dlc,
                         data=data[:dlc],
                         timestamp=stamp,
-                        channel=self._label,
+                        channel=label,
                         is_rx=not flags & FLAG_ECHO,
                         check=False,
                     ),
-                    self._filters_acked == self._filters_sent,
+                    filtered,
                 )
             )
         self._buf = buf[n:]
@@ -570,6 +598,16 @@ class LoopbackBus(can.BusABC):
         frame and one more to find the queue empty (:func:`dcmg.contract.bus.recv_any`)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         self._fill_until_whole(timeout, deadline)
+        return self._take_pending()
+
+    def read_ready(self) -> list[can.Message]:
+        """Every frame received so far, after a ``select`` found the socket readable: one
+        non-blocking read, no second ``select`` (:class:`dcmg.contract.bus.Receiver`)."""
+        self._fill_now()
+        return self._take_pending()
+
+    def _take_pending(self) -> list[can.Message]:
+        """The pending frames that pass the filters, in order (sync marks passed)."""
         out: list[can.Message] = []
         pending = self._pending
         while pending:
@@ -706,6 +744,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--sync-id", type=int, default=0x80, help="frame id whose count is the simulated tick (PlantSync)"
     )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="serve each bus at this SCHED_FIFO priority, 1 … 99 (Linux; needs root, CAP_SYS_NICE or ulimit -r)",
+    )
     args = parser.parse_args(argv)
     labels = [channel_label(c) for c in args.channels]
     if args.capture_dir and len(set(labels)) < len(labels):
@@ -719,7 +763,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def serve(hub: Hub) -> None:
         try:
-            hub.serve()
+            with realtime_priority(args.rt_priority):  # this thread's policy
+                hub.serve()
         except Exception as exc:  # a dead channel ends the hub process, visibly
             failed.append(f"{hub.channel}: {exc!r}")
             done.set()

@@ -18,7 +18,7 @@ from typing import Literal
 
 import numpy as np
 
-from dcmg.contract.bus import BusPort, accept_only, recv_any
+from dcmg.contract.bus import BusPort, Receiver, accept_only
 from dcmg.contract.secoc import SecOC
 from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
@@ -78,6 +78,8 @@ class PlantRecord:
     wall_s: float = 0.0
     loop_cpu_s: float = 0.0
     """CPU time of this process during the tick loop [s] (``time.process_time``)."""
+    scheduling: str = ""
+    """The OS's scheduling policy of the tick loop (``"SCHED_FIFO 10"`` with ``--rt-priority``)."""
     refused: dict = field(default_factory=dict)
     """Frames not used, by reason: bad_mac, replayed, unpaired (authentication), wire
     (DLC, range, unknown id)."""
@@ -151,7 +153,7 @@ class PlantProcess:
         self.presence = Presence(tuple(self.ids), Path(trace_path).with_name(ABSENCES_NAME))
         self.counter = TickCounter(Path(trace_path).with_name(TICK_FILE))
         self.secoc = SecOC(wire, config.secret)
-        self._buses = [hil] if hil is net else [hil, net]
+        self._receive = Receiver([hil] if hil is net else [hil, net])
         self._configure_acceptance()
         self.record = PlantRecord(PlantTrace(trace_path, len(self.ids), len(grid.line)))
         self._tick = 0
@@ -177,7 +179,7 @@ class PlantProcess:
         one per node and tick: a second one is a replay) go to ``latch`` (None: before the
         run), status frames, once authenticated, update the nodes' states."""
         tick = max(latch.tick, 0) if latch is not None else 0
-        for raw in recv_any(self._buses, timeout):
+        for raw in self._receive(timeout):
             decoded = self.wire.decode(raw)
             frame = self.secoc.verify(raw, decoded, tick) if decoded is not None else None
             if frame is None:

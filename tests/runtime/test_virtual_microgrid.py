@@ -230,3 +230,33 @@ def test_realtime_mode_paces_by_the_wall_clock(gains_dir, tmp_path, capsys):
     # cannot end before 1 s (a lower bound by construction; no upper bound on a loaded host).
     assert summary["run_wall_s"] >= 0.2 / 0.2
     assert "realtime" in capsys.readouterr().out
+
+
+def test_realtime_loops_run_at_the_fifo_priority_asked_for_or_the_run_is_refused_first(
+    gains_dir, tmp_path, capsys
+):
+    """``--rt-priority``: where the OS allows SCHED_FIFO the plant's loop reports it ran so
+    (plant.json) and the run is whole; where it does not, nothing starts and the error says
+    what the OS needs. Lockstep refuses it by name either way."""
+    from dcmg.runtime.priority import PriorityRefused, check_priority
+
+    argv = ["up", "--gains", str(gains_dir), "--duration", "0.1", "--no-recording", "--no-plot"]
+    assert main([*argv, "--rt-priority", "10", "--out", str(tmp_path / "lock")]) == 2
+    assert "--rt-priority: expected --mode realtime, found 'lockstep'" in capsys.readouterr().err
+    assert not (tmp_path / "lock").exists()
+    try:
+        check_priority(10)
+    except PriorityRefused:
+        allowed = False
+    else:
+        allowed = True
+    run = tmp_path / "rt"
+    code = main([*argv, "--mode", "realtime", "--time-scale", "0.5", "--max-missed-pct", "100",
+                 "--rt-priority", "10", "--out", str(run)])  # fmt: skip
+    if not allowed:
+        assert code == 2 and "the OS refused SCHED_FIFO" in capsys.readouterr().err
+        assert not run.exists()
+        return
+    assert code == 0
+    plant = json.loads((run / "plant.json").read_text())
+    assert plant["scheduling"] == "SCHED_FIFO 10" and plant["ticks"] == 100

@@ -261,3 +261,39 @@ def test_the_capture_s_candump_lines_are_python_can_s(tmp_path):
         writer.on_message_received(msg)
     lines = [line for _, line in candump_lines(path, "hil")]
     assert len(lines) == 400 and "".join(lines) == text.getvalue()
+
+
+def test_a_receiver_on_two_buses_reads_what_each_holds_in_order_and_through_its_filters(tmp_path):
+    """contract.bus.Receiver (one select, then LoopbackBus.read_ready on each ready bus): the
+    frames of both buses, each bus's in its order, filtered as the hub filters them; an
+    empty wait returns nothing; a hub gone is python-can's error."""
+    from dcmg.contract.bus import Receiver, accept_only
+
+    hubs = [Hub(str(tmp_path / f"{name}.sock")) for name in ("hil", "can")]
+    threads = [threading.Thread(target=h.serve, daemon=True) for h in hubs]
+    for t in threads:
+        t.start()
+    senders = [_bus(h) for h in hubs]
+    mine = [_bus(h) for h in hubs]
+    try:
+        accept_only(mine[0], [0x10, 0x11])
+        receive = Receiver(mine)
+        assert receive(0.0) == []
+        senders[0].send_many([_msg(0x10, b"\x01"), _msg(0x12), _msg(0x11, b"\x02")])
+        senders[1].send(_msg(0x20, b"\x03"))
+        got: list[can.Message] = []
+        wait_for(lambda: got.extend(receive(RECV_S)) or len(got) >= 3, "the three accepted frames", RECV_S)
+        by_id = [(m.arbitration_id, bytes(m.data), m.channel) for m in got]
+        assert sorted(by_id) == [(0x10, b"\x01", "hil"), (0x11, b"\x02", "hil"), (0x20, b"\x03", "can")]
+        hil = [m.arbitration_id for m in got if m.channel == "hil"]
+        assert hil == [0x10, 0x11]
+        hubs[0].stop()
+        threads[0].join(timeout=RECV_S)
+        with pytest.raises(can.CanOperationError):
+            for _ in range(3):  # the hub's close is seen as readable, then as the error
+                receive(RECV_S)
+    finally:
+        for b in senders + mine:
+            b.shutdown()
+        hubs[1].stop()
+        threads[1].join(timeout=RECV_S)

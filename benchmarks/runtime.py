@@ -6,10 +6,12 @@ share of that floor, then real-time runs at each time scale with missed / late /
 duplicate command shares, skipped ticks and the command latency p50 / p99 / max, and each
 run's CPU per tick by process (the plant's tick loop, the nodes, the hub threads). The
 per-tick CPU breakdown (:mod:`tick_cost`) and the load average before and after are
-printed too: on a shared machine every figure is pessimistic.
+printed too: on a shared machine every figure is pessimistic. With ``--rt-priority N``
+every real-time run is made twice, under the ordinary scheduler and with the tick loops at
+SCHED_FIFO N (``dcmg up --rt-priority``), one row each (column ``sched``).
 
 Run: python benchmarks/runtime.py [--dgs 4,8,16] [--scales 1.0,0.5,0.2] [--seconds 2]
-     [--realtime-seconds 10] [--floor-ticks 3000]
+     [--realtime-seconds 10] [--floor-ticks 3000] [--rt-priority N]
 """
 
 from __future__ import annotations
@@ -44,19 +46,23 @@ def design(folder: Path, n: int) -> tuple[str, Path]:
     return grid, out
 
 
-def up(grid: str, gains: Path, out: Path, seconds: str, mode: str, scale: float) -> dict:
+def up(
+    grid: str, gains: Path, out: Path, seconds: str, mode: str, scale: float, priority: int | None = None
+) -> dict:
     argv = ["up", grid, "--gains", str(gains), "--duration", seconds, "--out", str(out)]
-    argv += ["--mode", mode, "--time-scale", str(scale)]
+    argv += ["--mode", mode, "--time-scale", str(scale), "--max-missed-pct", "100", "--no-plot"]
+    argv += [] if priority is None else ["--rt-priority", str(priority)]
     dcmg(argv)
     return json.loads((out / "summary.json").read_text())
 
 
-def realtime_row(n: int, scale: float, s: dict) -> str:
+def realtime_row(n: int, scale: float, priority: int | None, s: dict) -> str:
     owed = max(1, s["ticks"] * n)
     lat = s.get("command_latency_s") or {}
     ms = [1e3 * lat.get(k, float("nan")) for k in ("p50", "p99", "max")]
+    sched = "other" if priority is None else f"fifo{priority}"
     return (
-        f"{n:>4} {scale:>6g} {100 * s['missed_commands'] / owed:>8.2f}% {100 * s['late_commands'] / owed:>7.2f}% "
+        f"{n:>4} {scale:>6g} {sched:>6} {100 * s['missed_commands'] / owed:>8.2f}% {100 * s['late_commands'] / owed:>7.2f}% "
         f"{s.get('duplicate_commands', 0):>5} {s.get('skipped_ticks', 0):>8} {ms[0]:>8.3f} {ms[1]:>8.3f} {ms[2]:>8.3f} "
         f"{1e3 * s['worst_steady_voltage_error_V']:>9.1f} {100 * s['final_sharing_spread_pu']:>7.2f}%  "
         f"{cpu_row(s.get('cpu_per_tick_us') or {})}"
@@ -79,7 +85,9 @@ def main() -> None:
     p.add_argument("--seconds", default="2", help="simulated seconds per lockstep run")
     p.add_argument("--realtime-seconds", default="10", help="simulated seconds per real-time run")
     p.add_argument("--floor-ticks", type=int, default=3000)
+    p.add_argument("--rt-priority", type=int, help="also run each real-time case at this SCHED_FIFO priority")
     args = p.parse_args()
+    priorities = [None] if args.rt_priority is None else [None, args.rt_priority]
     sizes = [int(x) for x in args.dgs.split(",")]
     scales = [float(x) for x in args.scales.split(",")]
     print(f"runtime benchmark over dcmg-loopback, T_s = 1 ms; {load()}")
@@ -94,13 +102,10 @@ def main() -> None:
             s = up(grid, gains, folder / f"lockstep{n}", args.seconds, "lockstep", 1.0)
             lockstep.append((n, s["node_steps_per_s"], floor, s.get("cpu_per_tick_us") or {}))
             for scale in scales:
-                realtime.append(
-                    (
-                        n,
-                        scale,
-                        up(grid, gains, folder / f"rt{n}_{scale}", args.realtime_seconds, "realtime", scale),
-                    )
-                )
+                for prio in priorities:
+                    out = folder / f"rt{n}_{scale}_{prio}"
+                    s = up(grid, gains, out, args.realtime_seconds, "realtime", scale, prio)
+                    realtime.append((n, scale, prio, s))
     print(f"\nlockstep, {args.seconds} s simulated, next to the transport floor of the same invocation")
     print(
         f"{'DGs':>4} {'node-steps/s':>13} {'floor':>8} {'share':>7}   CPU per tick [µs]: plant, node mean, hubs"
@@ -109,11 +114,11 @@ def main() -> None:
         print(f"{n:>4} {steps:>13.0f} {floor:>8.0f} {100 * steps / floor:>6.1f}%   {cpu_row(cpu)}")
     print(f"\nreal time, {args.realtime_seconds} s simulated (missed/late: share of the commands owed)")
     print(
-        f"{'DGs':>4} {'scale':>6} {'missed':>9} {'late':>8} {'dup':>5} {'skipped':>8} "
+        f"{'DGs':>4} {'scale':>6} {'sched':>6} {'missed':>9} {'late':>8} {'dup':>5} {'skipped':>8} "
         f"{'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'worst mV':>9} {'spread':>8}  CPU/tick µs: plant, node, hubs"
     )
-    for n, scale, s in realtime:
-        print(realtime_row(n, scale, s))
+    for n, scale, prio, s in realtime:
+        print(realtime_row(n, scale, prio, s))
     print(f"\n{load()}")
 
 

@@ -182,6 +182,7 @@ def summary_data(result: RunResult, metrics, mode: str) -> dict:
         "skipped_ticks": plant.skipped_ticks,
         "command_latency_s": dict(plant.command_latency_s or {}),
         "cpu_per_tick_us": cpu_per_tick_us(result),
+        "scheduling": plant.scheduling,
         "node_deadline_misses": sum(n.counters.get("deadline_misses", 0) for n in result.nodes),
         "nodes": [dataclasses.asdict(n) for n in result.nodes],
         "rejected_frames": sum(n.rejected_frames for n in result.nodes),
@@ -224,7 +225,8 @@ def _cpu_line(result: RunResult) -> str:
     parts += [f"nodes {sum(nodes) / len(nodes):.0f} (max {max(nodes):.0f})"] if nodes else []
     parts += [f"hub {label} {v:.0f}" for label, v in cpu["hub"].items() if v is not None]
     parts += [f"launcher {cpu['launcher']:.0f}"] if cpu["launcher"] is not None else []
-    return f"CPU per tick [µs]: {', '.join(parts)}" if parts else "CPU per tick: not reported"
+    line = f"CPU per tick [µs]: {', '.join(parts)}" if parts else "CPU per tick: not reported"
+    return line + (f"; tick loops at {result.plant.scheduling}" if "FIFO" in result.plant.scheduling else "")
 
 
 def fault_counts(result: RunResult) -> list[dict]:

@@ -169,6 +169,9 @@ class Hub:
         self.selector = selectors.DefaultSelector()
         self.selector.register(self.server, selectors.EVENT_READ)
         self.clients: dict[socket.socket, dict] = {}
+        self._routes: dict[tuple[int, int], tuple[tuple[socket.socket, dict], ...]] = {}
+        """(id, extended flag) → the clients whose filters accept it, with their state;
+        built on first use, forgotten whenever a client comes, goes or changes its filters."""
         self._dirty: set[socket.socket] = set()
         """Clients with output queued: the only ones a flush visits."""
         self.frames = 0
@@ -215,6 +218,7 @@ class Hub:
                 "accept": None,
                 "pending_filters": None,
             }
+            self._routes.clear()
             self.selector.register(conn, selectors.EVENT_READ)
 
     def _read(self, sock: socket.socket) -> None:
@@ -271,33 +275,38 @@ class Hub:
         else:
             self._forward_many(sock, records)
 
+    def _route(self, arb: int, flags: int) -> tuple[tuple[socket.socket, dict], ...]:
+        """The clients (with their state) whose filters accept frame ``arb`` (its flags)."""
+        key = (arb, flags & FLAG_EXTENDED)
+        route = self._routes.get(key)
+        if route is None:
+            route = self._routes[key] = tuple(
+                (other, ostate)
+                for other, ostate in self.clients.items()
+                if ostate["accept"] is None or ostate["accept"].accepts(arb, flags)
+            )
+        return route
+
     def _forward_one(self, sock: socket.socket, record: bytes) -> None:
-        """One frame (a node's command, a consensus frame): one filter test per client."""
-        arb, flags = ID.unpack_from(record)[0], record[4]
-        for other, ostate in self.clients.items():
-            if other is sock and not ostate["echo"]:
-                continue
-            accept = ostate["accept"]
-            if accept is None or accept.accepts(arb, flags):
-                self._queue(other, ostate, record if other is not sock else _mark_echo(record))
+        """One frame (a node's command, a consensus frame) to the clients that accept it."""
+        for other, ostate in self._route(ID.unpack_from(record)[0], record[4]):
+            if other is not sock:
+                self._queue(other, ostate, record)
+            elif ostate["echo"]:
+                self._queue(other, ostate, _mark_echo(record))
 
     def _forward_many(self, sock: socket.socket, records: bytes) -> None:
         """Several frames of one write: each client gets those it accepts, in order."""
         rec = RECORD.size
-        heads = [(ID.unpack_from(records, k)[0], records[k + 4]) for k in range(0, len(records), rec)]
-        """(id, flags) of each record, read once for all the clients' filters."""
-        for other, ostate in self.clients.items():
-            if other is sock and not ostate["echo"]:
-                continue
-            payload = records if other is not sock else _mark_echo(records)
-            accept = ostate["accept"]
-            if accept is not None:
-                keep = accept.keep(heads)
-                if not keep:
-                    continue
-                if len(keep) < len(heads):
-                    payload = b"".join(payload[i * rec : (i + 1) * rec] for i in keep)
-            self._queue(other, ostate, payload)
+        parts: dict[socket.socket, tuple[dict, list[bytes]]] = {}
+        for k in range(0, len(records), rec):
+            record = records[k : k + rec]
+            for other, ostate in self._route(ID.unpack_from(record)[0], record[4]):
+                if other is not sock or ostate["echo"]:
+                    parts.setdefault(other, (ostate, []))[1].append(record)
+        for other, (ostate, kept) in parts.items():
+            payload = b"".join(kept)
+            self._queue(other, ostate, payload if other is not sock else _mark_echo(payload))
 
     def _queue(self, other: socket.socket, ostate: dict, payload: bytes) -> None:
         """Queue ``payload`` for one client, within its queue's room (the rest is dropped
@@ -324,8 +333,7 @@ class Hub:
             self._capture.write(self._capture_buf)
             self._capture_buf.clear()
 
-    @staticmethod
-    def _take_control(state: dict, records: bytes) -> tuple[bytes, int]:
+    def _take_control(self, state: dict, records: bytes) -> tuple[bytes, int]:
         """Apply the client's control records (its acceptance filters); return the frames
         and how many syncs it asked for."""
         frames = []
@@ -340,12 +348,14 @@ class Hub:
                 count = data[0] | data[1] << 8
                 state["pending_filters"] = ([], count)
                 if count == 0:
+                    self._routes.clear()
                     state["accept"], state["pending_filters"] = None, None
                     state["out"] += ACK
             elif kind == CTRL_FILTER and state["pending_filters"] is not None:
                 got, count = state["pending_filters"]
                 got.append((arb, ID.unpack_from(data)[0], data[4]))
                 if len(got) == count:
+                    self._routes.clear()
                     state["accept"], state["pending_filters"] = _Acceptance(got), None
                     state["out"] += ACK
         return b"".join(frames), syncs
@@ -373,6 +383,7 @@ class Hub:
         with contextlib.suppress(KeyError, ValueError):
             self.selector.unregister(sock)
         self.clients.pop(sock, None)
+        self._routes.clear()
         sock.close()
 
     def close(self) -> None:

@@ -112,6 +112,8 @@ class PlantReport:
     """(node id, from tick, to tick or None): spans in which the plant did not wait for it."""
     loop_cpu_s: float | None = None
     """The plant process's CPU time during the tick loop [s] (None: not reported)."""
+    scheduling: str = ""
+    """The OS's scheduling policy of the plant's tick loop (``"SCHED_FIFO 10"``; "": not reported)."""
 
     @property
     def deadline_misses(self) -> int:
@@ -239,6 +241,7 @@ def read_plant_report(folder: RunFolder) -> PlantReport:
                 (int(i), int(a), None if b is None else int(b)) for i, a, b in data.get("absences", [])
             ),
             loop_cpu_s=None if data.get("loop_cpu_s") is None else float(data["loop_cpu_s"]),
+            scheduling=str(data.get("scheduling", "")),
         )
     except FileNotFoundError as exc:
         raise RunFolderError(f"run folder {folder.path}: the plant wrote no plant.json") from exc

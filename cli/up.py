@@ -226,7 +226,7 @@ def _cpu_line(result: RunResult) -> str:
     parts += [f"hub {label} {v:.0f}" for label, v in cpu["hub"].items() if v is not None]
     parts += [f"launcher {cpu['launcher']:.0f}"] if cpu["launcher"] is not None else []
     line = f"CPU per tick [µs]: {', '.join(parts)}" if parts else "CPU per tick: not reported"
-    return line + (f"; tick loops at {result.plant.scheduling}" if "FIFO" in result.plant.scheduling else "")
+    return line + (f"; plant loop at {result.plant.scheduling}" if "FIFO" in result.plant.scheduling else "")
 
 
 def fault_counts(result: RunResult) -> list[dict]:

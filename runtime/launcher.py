@@ -51,7 +51,7 @@ from dcmg.runtime.fault_injection import FaultPlan, ProcessAction, fault_plan
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.injector import Injector, TickWatch
 from dcmg.runtime.loopback import LoopbackBus, candump_lines, capture_path, channel_label
-from dcmg.runtime.priority import PriorityRefused, check_priority
+from dcmg.runtime.priority import ROLE_PRIORITY_OFFSET, PriorityRefused, check_priority
 from dcmg.runtime.run_result import RunFolder, RunFolderError, RunResult, read_run
 from dcmg.runtime.supervision import ActionDone, SupervisionLog, SupervisionReport
 from dcmg.runtime.tick_counter import TickReader
@@ -237,11 +237,13 @@ class RunPlan:
     the caller names one)."""
     faults: FaultPlan
     rt_priority: int | None = None
-    """SCHED_FIFO priority of the plant's, the nodes' and the hub's loops
+    """SCHED_FIFO priority of the nodes' loops, the hub's one above, the plant's two above
     (:mod:`dcmg.runtime.priority`); None: the OS's ordinary scheduling."""
 
-    def _priority_args(self) -> list[str]:
-        return [] if self.rt_priority is None else ["--rt-priority", str(self.rt_priority)]
+    def _priority_args(self, role: str) -> list[str]:
+        if self.rt_priority is None:
+            return []
+        return ["--rt-priority", str(self.rt_priority + ROLE_PRIORITY_OFFSET[role])]
 
     def node_argv(self, node_id: int) -> list[str]:
         rec = (
@@ -254,7 +256,7 @@ class RunPlan:
         return [
             *(sys.executable, "-m", "dcmg", "node", "--id", str(node_id)),
             *("--gains", str(self.gains_dir / f"node{node_id}.json")),
-            *("--mode", self.mode, "--time-scale", str(self.time_scale), *self._priority_args()),
+            *("--mode", self.mode, "--time-scale", str(self.time_scale), *self._priority_args("node")),
             *("--report", str(self.folder.node_report(node_id))),
             *("--secret-file", str(self.secret_file)),
             *signed,
@@ -266,7 +268,7 @@ class RunPlan:
         argv = [sys.executable, "-m", "dcmg", "plant", *([self.grid_spec] if self.grid_spec else [])]
         argv += ["--gains", str(self.gains_dir), "--scenario", self.scenario]
         argv += ["--mode", self.mode, "--time-scale", str(self.time_scale), "--out", str(self.folder.path)]
-        argv += ["--secret-file", str(self.secret_file), *self.buses.args(), *self._priority_args()]
+        argv += ["--secret-file", str(self.secret_file), *self.buses.args(), *self._priority_args("plant")]
         if self.duration_s is not None:
             argv += ["--duration", str(self.duration_s)]
         if self.recording_id:
@@ -278,7 +280,7 @@ class RunPlan:
             *(sys.executable, "-m", "dcmg.runtime.loopback", *self.buses.channels()),
             *("--stats", str(self.folder.hub_stats)),
             *("--capture-dir", str(self.folder.capture_dir)),
-            *self._priority_args(),
+            *self._priority_args("hub"),
             *(
                 ("--faults", str(self.folder.fault_rules), "--sync-id", str(Wire().frame_id("PlantSync")))
                 if self.faults.bus_rules
@@ -328,7 +330,7 @@ def run_microgrid(
                 f"--rt-priority: expected --mode realtime, found {mode!r} (a lockstep run never waits for "
                 "the clock: at FIFO it would only take both cores from everything else)"
             )
-        check_priority(rt_priority)
+        check_priority(rt_priority, rt_priority + max(ROLE_PRIORITY_OFFSET.values()))
     grid = resolve_grid(grid_spec)
     gains = load_gain_dir(grid, gains_dir)
     period_s = control_period_s(grid, gains)  # refuse a mismatch before anything starts

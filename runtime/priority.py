@@ -4,9 +4,11 @@ Under Linux's ordinary scheduler a node woken by its measurement waits behind wh
 else is runnable (another node, the hub, an unrelated build) and can be preempted in the
 middle of its tick. Under ``SCHED_FIFO`` it runs as soon as a core is free of FIFO work and
 until it blocks again: a firmware task on an interrupt. ``dcmg up --rt-priority N`` gives
-the plant's, the nodes' and the hub's loops priority N (1 … 99); the start-up before a
-loop and the outputs after it (recordings, reports: seconds of CPU) run at the ordinary
-policy, so a run never holds both cores at FIFO for long.
+the nodes' loops priority N, the hub's N + 1 and the plant's N + 2 (N = 1 … 97): the plant
+preempts a node at its tick's deadline, so the schedule is kept, and the hub preempts a
+node to pass a frame on; the start-up before a loop and the outputs after it
+(recordings, reports: seconds of CPU) run at the ordinary policy, so a run never holds
+both cores at FIFO for long.
 
 It needs the right to (root, CAP_SYS_NICE, or an ``RLIMIT_RTPRIO`` ≥ N, e.g. from
 ``/etc/security/limits.conf``); without it the run is refused before it starts, naming
@@ -25,19 +27,25 @@ from dcmg.errors import DcmgError
 
 PRIORITY_RANGE = (1, 99)
 """SCHED_FIFO's priorities on Linux."""
+ROLE_PRIORITY_OFFSET = {"node": 0, "hub": 1, "plant": 2}
+"""A run's priorities above the one asked for, by process (``dcmg up --rt-priority N``)."""
 
 
 class PriorityRefused(DcmgError, PermissionError):
     """The OS does not let this process run at the real-time priority asked for."""
 
 
-def check_priority(priority: int) -> None:
-    """Raise :class:`PriorityRefused` unless the calling process may use SCHED_FIFO at
-    ``priority`` (tried on the calling thread, then undone)."""
+def check_priority(priority: int, highest: int | None = None) -> None:
+    """Raise :class:`PriorityRefused` unless the calling process may use SCHED_FIFO from
+    ``priority`` up to ``highest`` (default: ``priority``; tried on the calling thread, then
+    undone)."""
     lo, hi = PRIORITY_RANGE
-    if not lo <= priority <= hi:
-        raise PriorityRefused(f"--rt-priority: expected {lo} … {hi} (SCHED_FIFO), found {priority}")
-    with realtime_priority(priority):
+    top = priority if highest is None else highest
+    if not lo <= priority <= top <= hi:
+        raise PriorityRefused(
+            f"--rt-priority: expected {lo} … {hi - (top - priority)} (SCHED_FIFO), found {priority}"
+        )
+    with realtime_priority(top):
         pass
 
 

@@ -53,3 +53,9 @@ def test_inside_the_loop_runs_at_fifo_and_after_it_as_before_or_the_refusal_says
     else:
         assert seen["inside"] == (os.SCHED_FIFO, 7)
     assert os.sched_getscheduler(0) != os.SCHED_FIFO  # the test process itself never changed
+
+
+def test_a_run_s_priorities_must_all_fit_below_99():
+    """dcmg up --rt-priority N puts the plant at N + 2: N = 98 cannot be given."""
+    with pytest.raises(PriorityRefused, match=r"expected 1 … 97 \(SCHED_FIFO\), found 98"):
+        check_priority(98, 100)

@@ -259,6 +259,7 @@ def test_realtime_loops_run_at_the_fifo_priority_asked_for_or_the_run_is_refused
         return
     assert code == 0
     plant = json.loads((run / "plant.json").read_text())
-    assert plant["scheduling"] == "SCHED_FIFO 10" and plant["ticks"] == 100
-    assert json.loads((run / "summary.json").read_text())["scheduling"] == "SCHED_FIFO 10"
-    assert "tick loops at SCHED_FIFO 10" in capsys.readouterr().out
+    # the nodes at N, the hub at N + 1, the plant at N + 2: it keeps its schedule over them
+    assert plant["scheduling"] == "SCHED_FIFO 12" and plant["ticks"] == 100
+    assert json.loads((run / "summary.json").read_text())["scheduling"] == "SCHED_FIFO 12"
+    assert "plant loop at SCHED_FIFO 12" in capsys.readouterr().out

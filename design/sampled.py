@@ -3,9 +3,14 @@
 The map over one consensus period (:func:`dcmg.design.extended.sampled_monodromy`: exact ZOH
 of the plant at T_s, one tick of computation delay, forward-Euler integrators, the consensus
 snapshot held for one period) is taken at the load-envelope corners (every CPL at the low,
-the nominal and the high end of its sector). A consensus period whose frames are lost keeps
-the old snapshot; a run with at most m consecutive lost periods is a sequence of blocks
-M_ok M_lostʲ, j = 0 … m. At the design point (T_s, T_c) the certificate is one P ≻ 0 with
+the nominal and the high end of its sector). A consensus period whose frames are lost is
+the period as a node runs it then: a node ticks only on the neighbours whose frame of the
+round came (``NodeLogic``'s snapshot is ``ConsensusInbox.round(seq)``, the law skips a
+link without a value), so with every frame lost the layer is off for that period: ξ holds
+and δ = ξ, and the node still publishes its own value for the next round. That map is the
+period's with the layer's gains at zero and no snapshot delivered (:func:`lost_period`).
+A run with at most m consecutive lost periods is a sequence of blocks M_ok M_lostʲ,
+j = 0 … m. At the design point (T_s, T_c) the certificate is one P ≻ 0 with
 
     Mᵀ P M − P ≺ 0   for every corner and every block,
 
@@ -91,6 +96,20 @@ def _reduction(N: int, n_lifted: int) -> FloatArray:
     return np.hstack([E[:, keep[: xi.start]], E[:, xi] @ U, E[:, keep[xi.start :]]])
 
 
+NO_LAYER = SecondaryGains(0.0, 0.0)
+"""The layer's gains while it has no input (:func:`lost_period`)."""
+
+
+def lost_period(net: ExtendedNetwork, a: FloatArray, T_s: float, n_c: int) -> FloatArray:
+    """The map of one consensus period whose frames are all lost, as the nodes run it: no
+    link has a value of the round, so the layer contributes nothing (ξ held, δ = ξ, no
+    proportional term); the own snapshot is still taken and published for the next round.
+    (An earlier model kept using the previous snapshot instead, which no node does: it
+    integrated a stale sharing error through the loss and was measured unstable at the
+    design point with 3 lost frames on the built-in grid.)"""
+    return sampled_monodromy(net, a, NO_LAYER, T_s, n_c, delivered=False)
+
+
 def case_maps(
     net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int, lost: int
 ) -> list[FloatArray]:
@@ -101,7 +120,7 @@ def case_maps(
         ok = sampled_monodromy(at, a, gains, T_s, n_c)
         E = _reduction(net.N, ok.shape[0])
         ok_r = E.T @ ok @ E
-        gone = E.T @ sampled_monodromy(at, a, gains, T_s, n_c, delivered=False) @ E
+        gone = E.T @ lost_period(at, a, T_s, n_c) @ E
         block = ok_r
         for _ in range(lost + 1):
             maps.append(block)
@@ -245,6 +264,8 @@ def sampled_certificate(
 
 
 def stale_link_timeout_s(lost_frames: int, T_c: float) -> float:
-    """The node's stale-link timeout [s]: a link is held through the certified number of
-    lost frames and dropped when one more is missing, (m + 1) T_c (at least one period)."""
+    """The node's stale-link timeout [s]: (m + 1) T_c (at least one period). A link without
+    a value of the round is left out of that period's tick at once (:func:`lost_period`);
+    the timeout is when its silence becomes a fault (NeighbourStale), beyond the certified
+    number of consecutive lost frames."""
     return (max(lost_frames, 0) + 1) * T_c

@@ -8,7 +8,7 @@ import pytest
 from dcmg.design.designer_loop import rebuilt_network
 from dcmg.design.extended import sampled_decay_per_s, sampled_monodromy
 from dcmg.design.pipeline import narrowed, run_design
-from dcmg.design.sampled import _reduction, case_maps, sampled_certificate, stale_link_timeout_s
+from dcmg.design.sampled import _reduction, case_maps, lost_period, sampled_certificate, stale_link_timeout_s
 from dcmg.design.secondary import scaled
 from dcmg.physics.grid import LoadEnvelope, builtin_grid, with_design
 
@@ -37,13 +37,39 @@ def test_the_conserved_sum_of_the_layer_states_is_projected_out(default_result) 
     assert np.min(np.abs(np.linalg.eigvals(E.T @ M @ E) - 1.0)) > 1e-6
 
 
-def test_a_lost_frame_keeps_the_old_snapshot(default_result) -> None:
+def test_a_lost_period_is_the_layer_off_for_that_period_as_the_node_runs_it(default_result) -> None:
+    """The node ticks only on the neighbours whose frame of the round came; with none, the
+    law leaves ξ where it is and tracks V_r + ξ (the layer's proportional term gone). The
+    certificate's lost-period map does the same: ξ held, nothing read from the usable
+    snapshot, the own value still published."""
+    from dcmg.firmware_sim.control_law import LawParams, law_kernel, local_loop, pack
+
     sec = default_result.secondary
     net = rebuilt_network(default_result)
-    ok = sampled_monodromy(net, sec.weights, sec.gains, 1e-3, 10)
-    lost = sampled_monodromy(net, sec.weights, sec.gains, 1e-3, 10, delivered=False)
-    assert not np.allclose(ok, lost)
+    N = net.N
+    M = lost_period(net, sec.weights, 1e-3, 10)
+    n = M.shape[0]
+    xi = slice(n - 3 * N, n - 2 * N)
+    pub, use = slice(n - 2 * N, n - N), slice(n - N, n)
+    assert np.allclose(M[xi, :], np.eye(n)[xi, :])  # ξ⁺ = ξ
+    assert np.allclose(M[: use.start, use], 0.0)  # the stale snapshot is kept, read by nothing
+    assert not np.allclose(M[pub, : n - 5 * N], 0.0)  # a new one is published
+    assert not np.allclose(M, sampled_monodromy(net, sec.weights, sec.gains, 1e-3, 10))
     assert len(case_maps(net, sec.weights, sec.gains, 1e-3, 10, 3)) == 3 * 4  # corners × blocks
+
+    # a node listening to DGs 2 and 3 with the layer's gains on both links (k_P, k_I)
+    params = LawParams(48.0, 10.0, 48.5, 20.0, -0.5, -1.0, -40.0, 1.0, 0.0, 96.0, 1e-3, 2.4,
+                       ((2, 1.0),), ((2, 0.5, 3.0), (3, 0.25, 2.0)), 1)  # fmt: skip
+    p = pack(params)
+    k = len(p.listen_ids)
+    assert k == 2
+    v, xi0, V, I = 0.02, 0.3, 47.5, 11.0
+    out = law_kernel.python(p.scalar_tuple, p.link_rows, [0.4] * k, [False] * k, 0.5, True, v, xi0, V, I)
+    u_sat, u, _u_L, u_G, _phi, _y, used, v_next, xi_next = out
+    lim = p.scalar_tuple[11]
+    alone = local_loop.python(p.scalar_tuple, v, V, I, min(max(xi0, -lim), lim), 0.0)
+    assert (used, u_G, xi_next) == (0, 0.0, xi0)
+    assert (u_sat, u, v_next) == (alone[0], alone[1], alone[4])
 
 
 def test_stale_link_timeout_follows_the_lost_frame_margin() -> None:
@@ -73,8 +99,8 @@ def assert_targets(result) -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="issue #16 target not met yet: measured (benchmarks/sampled_margins.py) the box fails at T_c = 5 ms "
-    "with 3 lost frames at T_s = 1 and 1.25 ms, and no common P over corners × loss patterns at the design point",
+    reason="issue #16 target not met yet: measured (benchmarks/sampled_margins.py) the box fails at T_s = 1.25 ms "
+    "with T_c = 5 ms, without any loss (+5.4 1/s at the high-CPL corner): the gain fit checks the two apart",
 )
 def test_default_grid_keeps_the_sampled_certificate_over_the_box(default_result) -> None:
     assert_targets(default_result)

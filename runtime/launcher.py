@@ -316,21 +316,17 @@ def run_microgrid(
     bitrate of the bus-load figures. ``on_buses`` is told the buses once they are up (before
     any node starts). ``secret_file`` is the installation secret; without one the run makes
     its own, fresh, in the run folder (``secret``, mode 0600). With a recording the
-    processes' parts are merged into ``run.rrd`` and removed, unless ``keep_rrd_parts``.
-    ``rt_priority``: run the tick loops at that SCHED_FIFO priority (:mod:`dcmg.runtime.priority`).
+    processes' parts are merged into ``run.rrd`` and removed, unless ``keep_rrd_parts``;
+    ``rt_priority``: the tick loops at SCHED_FIFO (:mod:`dcmg.runtime.priority`).
 
     Raises
     ------
     RunFailed
         The plant died (what could be written is in the run folder), or a bus would not open.
+    PriorityRefused
+        ``rt_priority`` in lockstep, or beyond what the OS allows.
     """
-    if rt_priority is not None:  # refused before anything starts
-        if mode != "realtime":
-            raise PriorityRefused(
-                f"--rt-priority: expected --mode realtime, found {mode!r} (a lockstep run never waits for "
-                "the clock: at FIFO it would only take both cores from everything else)"
-            )
-        check_priority(rt_priority, rt_priority + max(ROLE_PRIORITY_OFFSET.values()))
+    _check_priority(rt_priority, mode)  # refused before anything starts
     grid = resolve_grid(grid_spec)
     gains = load_gain_dir(grid, gains_dir)
     period_s = control_period_s(grid, gains)  # refuse a mismatch before anything starts
@@ -349,11 +345,7 @@ def run_microgrid(
     try:
         supervision = _launch(plan, restart_nodes, on_buses)
     finally:
-        if sock_dir is not None:
-            with contextlib.suppress(OSError):
-                for p in sock_dir.iterdir():
-                    p.unlink()
-                sock_dir.rmdir()
+        _remove_sockets(sock_dir)
     write_atomic(folder.supervision, (json.dumps(dataclasses.asdict(supervision), indent=2) + "\n").encode())
     try:
         result = read_run(
@@ -378,6 +370,15 @@ def run_microgrid(
     return result
 
 
+def _remove_sockets(sock_dir: Path | None) -> None:
+    """The loopback's socket folder of the run, once every process has left it."""
+    if sock_dir is not None:
+        with contextlib.suppress(OSError):
+            for p in sock_dir.iterdir():
+                p.unlink()
+            sock_dir.rmdir()
+
+
 def _remove_merged_parts(folder: RunFolder) -> None:
     """The per-process recordings run.rrd now holds; anything else there (a telemetry spool
     a restarted node kept from its predecessor) stays, and so does the folder then."""
@@ -385,6 +386,18 @@ def _remove_merged_parts(folder: RunFolder) -> None:
         part.unlink()
     with contextlib.suppress(OSError):
         folder.rrd_parts.rmdir()
+
+
+def _check_priority(rt_priority: int | None, mode: str) -> None:
+    """Raise :class:`PriorityRefused` unless the run may use ``rt_priority`` (None: no check)."""
+    if rt_priority is None:
+        return
+    if mode != "realtime":
+        raise PriorityRefused(
+            f"--rt-priority: expected --mode realtime, found {mode!r} (a lockstep run never waits for "
+            "the clock: at FIFO it would only take both cores from everything else)"
+        )
+    check_priority(rt_priority, rt_priority + max(ROLE_PRIORITY_OFFSET.values()))
 
 
 def _launch(

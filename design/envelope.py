@@ -72,6 +72,21 @@ def envelope_sector(
     )
 
 
+def envelope_corners(
+    nominal: CplSector, Y_load_S: float, impedance_min: float, power_min: float, power_max: float
+) -> tuple[float, float]:
+    """Negative conductance [S] relative to ``Y_load_S`` at the envelope's two inner corners,
+    the CPLs at their slope at nominal voltage (the geometric mean of ``nominal``): the
+    impedance loads down to ``impedance_min`` with the CPLs at ``power_min`` (the lightest
+    net load, no damping left at z_min = p_min = 0), and the impedance loads on with the
+    CPLs at ``power_max``. Both lie inside :func:`envelope_sector`, but the sampled loop
+    with the sharing layer is not convex in the load: stable at the sector's ends, it was
+    measured unstable at the first of them (generated 64-DG grid, ρ = 1.0115), which the
+    oracle checks (:func:`dcmg.simulation.oracle.envelope_corners`)."""
+    slope = float(np.sqrt(nominal.low_S * nominal.high_S))
+    return (1.0 - impedance_min) * Y_load_S + power_min * slope, power_max * slope
+
+
 def candidate_options(base: LocalOptions, candidate: tuple[float, float, float]) -> LocalOptions:
     scale, damping, integral_share = candidate
     wn = scale * base.natural_frequency_per_s

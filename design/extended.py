@@ -20,7 +20,7 @@ A(a) = A_0 + Σ_l a_l A_l, and the same for the unsaturated command ũ = K_u(a) 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import null_space
@@ -83,6 +83,9 @@ class ExtendedNetwork:
     """The CPL's slope at the nominal loads (geometric mean of its nominal sector) [S]."""
     layout: Layout
     """Where the DG and line states sit among the first ``layout.size`` states."""
+    cpl_corners_S: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+    """k × N: q's slope at the load envelope's inner corners (inside the sector, row per
+    corner, :attr:`~dcmg.design.local.DGPlant.envelope_corners_S`) [S]; 0 rows: none."""
 
     @property
     def n(self) -> int:
@@ -203,7 +206,16 @@ def build_extended(
         cycle_basis=cycles,
         cpl_nominal_S=np.array([np.sqrt(d.cpl.low_S * d.cpl.high_S) for d in plants]),
         layout=layout,
+        cpl_corners_S=_corners(plants),
     )
+
+
+def _corners(plants: tuple[DGPlant, ...]) -> FloatArray:
+    """k × N slopes of the envelope's inner corners; 0 × N unless every DG has the same k."""
+    counts = {len(d.envelope_corners_S) for d in plants}
+    if len(counts) != 1:
+        return np.zeros((0, len(plants)))
+    return np.array([d.envelope_corners_S for d in plants], dtype=float).reshape(len(plants), -1).T
 
 
 def mesh_fraction(net: ExtendedNetwork, eigenvector: FloatArray) -> float:

@@ -103,6 +103,9 @@ class DGPlant:
     envelope: CplSector | None = None
     """Negative-conductance sector of the whole load envelope relative to ``Y_load_S``
     (:mod:`dcmg.design.envelope`); None: the nominal loads only."""
+    envelope_corners_S: tuple[float, ...] = ()
+    """The same at the envelope's inner corners (:func:`~dcmg.design.envelope.envelope_corners`),
+    inside the sector: where the sharing layer's gain fit also checks the sampled loop."""
 
     @property
     def load_sector(self) -> CplSector:

@@ -16,7 +16,7 @@ import numpy as np
 
 from dcmg.blas import single_blas_thread
 from dcmg.contract.plausibility import COMMAND_RANGE_V, commandable_V
-from dcmg.design.envelope import NoStableBandwidth, choose_bandwidth, envelope_sector
+from dcmg.design.envelope import NoStableBandwidth, choose_bandwidth, envelope_corners, envelope_sector
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import RHO_KEEP_LADDER, DGPlant, LocalDesign, LocalOptions, LocalProblems, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
@@ -173,10 +173,12 @@ def dg_plants(
         )
         for k, d in enumerate(grid.dg)
     )
+    bounds = (env.impedance_min, env.power_min, env.power_max)
     return tuple(
         replace(
             p,
-            envelope=envelope_sector(p.cpl, p.Y_load_S, env.impedance_min, env.power_min, env.power_max),
+            envelope=envelope_sector(p.cpl, p.Y_load_S, *bounds),
+            envelope_corners_S=envelope_corners(p.cpl, p.Y_load_S, *bounds),
         )
         for p in plants
     )
@@ -226,10 +228,14 @@ def run_design(
     seconds["line indices"] = clock() - t
     report("line indices", 1, 1)
 
-    stages = network_and_layer(grid, arrays, op, plants, local, lines, lopts, gopts, clock, report, local_env)
-    if stages.backed_off and local_options is None and not period_notes and local_env is None:
-        local, lopts, stages, period_notes = _milder_backoff_at_T_s(
-            grid, arrays, op, plants, lines, base, gopts, clock, report, (local, lopts, stages), seconds
+    alternative = local_options is None and not period_notes and local_env is None
+    if alternative and grid.design.sharing_layer and grid.n_dg > 1:
+        local, lopts, stages, period_notes = _range_or_T_s(
+            grid, arrays, op, plants, lines, base, gopts, clock, report, (local, lopts), seconds
+        )
+    else:
+        stages = network_and_layer(
+            grid, arrays, op, plants, local, lines, lopts, gopts, clock, report, local_env
         )
     seconds |= stages.seconds
     notes = [*range_notes, *period_notes, *stages.notes]
@@ -260,37 +266,134 @@ def run_design(
     )
 
 
-def _milder_backoff_at_T_s(grid, arrays, op, plants, lines, base, gopts, clock, report, robust, seconds):
-    """(local, options, stages, period notes): the bandwidth stable over the T_s range made
-    the layer back off; the one placed for T_s alone is taken when its back-off is milder
-    (measured on the generated 8-DG grid: 'smaller envelope', whose Z×0 window then ended
-    1.33 V off, against 'design-point periods' over the whole envelope) — the envelope is
-    worth more than the T_s range."""
-    local, lopts, stages = robust
-    t = clock()
-    try:
-        plain_opts = choose_bandwidth(arrays, plants, base, grid.design.control_period_s)
-        plain, plain_opts = design_locals(plants, plain_opts, lambda _done: None)
+def _range_or_T_s(grid, arrays, op, plants, lines, base, gopts, clock, report, robust, seconds):
+    """(local, options, stages, period notes): the layer's back-off ladder
+    (:data:`BACKOFF_ORDER`) on the voltage loops placed stable over the T_s range and, once
+    those fail as asked, on the loops placed for T_s alone, step by step: the first design
+    that certifies wins, so the weaker step is never designed (measured on the generated
+    8-DG grid: with the range loops 'smaller envelope', whose Z×0 window then ended 1.33 V
+    off, with the T_s-only loops 'design-point periods' over the whole envelope: the
+    envelope is worth more than the T_s range). At one step, the loops with the weaker
+    network certificate or dead-zone sector (:attr:`LoopChoice.weakness`) come second, the range
+    loops first on a tie. The same choice as designing both ladders whole and keeping the
+    milder back-off, without the design the comparison would throw away."""
+    ranged = loop_choice("range bandwidth", grid, arrays, robust, lines, gopts, clock, report)
+    found = ladder(grid, arrays, op, plants, [ranged], BACKOFF_ORDER[:1], gopts, clock, report)
+    choices = [ranged]
+    if found is None:
+        t = clock()
+        plain = _T_s_only(grid, arrays, plants, base, robust[1])
         seconds["local LMIs at T_s only"] = clock() - t
-        alt = network_and_layer(grid, arrays, op, plants, plain, lines, plain_opts, gopts, clock, report)
-    except InfeasibleDesign:  # the range design stands as it is
-        return local, lopts, stages, []
-    if _weakness(alt, plain_opts) >= _weakness(stages, lopts):
-        seconds |= {f"{k} (T_s only, not taken)": v for k, v in alt.seconds.items()}
-        return local, lopts, stages, []
-    seconds |= {f"{k} (range bandwidth, not taken)": v for k, v in stages.seconds.items()}
+        if plain is not None:
+            choices.append(loop_choice("T_s only", grid, arrays, plain, lines, gopts, clock, report))
+        found = ladder(grid, arrays, op, plants, choices, BACKOFF_ORDER[:-1], gopts, clock, report)
+    if found is None:
+        found = without_layer(grid, arrays, plants, choices, gopts, clock)
+    chosen, stages = found
+    for other in choices:
+        if other is not chosen:
+            seconds |= {f"{k} ({other.name}, not taken)": v for k, v in other.seconds.items()}
+    if chosen is ranged:
+        return chosen.local, chosen.options, stages, []
     note = (
         "voltage loops: placed for T_s only, so the sampled certificate's T_s range is narrower: "
-        f"with the bandwidth stable over T_s × {T_S_FACTORS} the sharing layer backed off "
-        f"({stages.layer_notes[0].split(';')[0]})"
+        f"with the bandwidth stable over T_s × {T_S_FACTORS} the sharing layer did not certify up to "
+        f"'{stages.backoff_step or 'as asked'}' ({'; '.join(r.split(';')[0] for r in ranged.reasons)})"
     )
-    return plain, plain_opts, alt, [note]
+    return chosen.local, chosen.options, stages, [note]
 
 
-def _weakness(stages: Stages, lopts: LocalOptions) -> tuple[int, bool, float]:
-    """What a design gave up, compared in order: the layer's back-off step, the whole-network
-    certificate instead of the compositional one, a smaller dead-zone sector θ."""
-    return stages.backoff_rank, stages.glob.whole_network is not None, -lopts.saturation_theta
+def _T_s_only(grid, arrays, plants, base: LocalOptions, ranged: LocalOptions):
+    """(local designs, options) placed for T_s alone, or None: when no local design
+    certifies there, or the bandwidth is the range one (the same loops)."""
+    try:
+        opts = choose_bandwidth(arrays, plants, base, grid.design.control_period_s)
+        if _bandwidth(opts) == _bandwidth(ranged):
+            return None
+        return design_locals(plants, opts, lambda _done: None)
+    except InfeasibleDesign:  # the range design stands as it is
+        return None
+
+
+def _bandwidth(options: LocalOptions) -> tuple[float, float, float]:
+    return options.natural_frequency_per_s, options.damping, options.integral_pole_per_s
+
+
+@dataclass(frozen=True)
+class LoopChoice:
+    """One set of voltage loops the sharing layer's back-off ladder is tried on, with its
+    network LMI (compositional; None when it failed, for the reason ``failed``)."""
+
+    name: str
+    local: tuple[LocalDesign, ...]
+    options: LocalOptions
+    net: NetworkData
+    glob: GlobalDesign | None
+    failed: str
+    seconds: dict[str, float]
+    """Stage times [s] spent on these loops (filled as the ladder goes)."""
+    reasons: list[str]
+    """Why each step tried so far failed, in order."""
+
+    @property
+    def weakness(self) -> tuple[bool, float]:
+        """What these loops give up before the layer: the whole-network certificate
+        instead of the compositional one, a smaller dead-zone sector θ."""
+        return self.glob is None, -self.options.saturation_theta
+
+
+def loop_choice(name, grid, arrays, designed, lines, gopts, clock, report) -> LoopChoice:
+    """The :class:`LoopChoice` of ``designed`` = (local designs, options), its network LMI solved."""
+    local, lopts = designed
+    allowed, cost = link_costs(grid)
+    net = NetworkData(
+        incidence=arrays.incidence, dg=tuple(local), lines=lines, allowed=allowed, link_cost=cost
+    )
+    t = clock()
+    glob, failed = compositional(net, gopts)
+    report("global LMI", 1, 1)
+    return LoopChoice(name, tuple(local), lopts, net, glob, failed, {"global LMI": clock() - t}, [])
+
+
+def ladder(grid, arrays, op, plants, choices: list[LoopChoice], steps, gopts, clock, report):
+    """(choice, stages) of the first step of ``steps`` that certifies the layer, tried on
+    each choice in turn (ordered by :attr:`LoopChoice.weakness` after the first step; a
+    step a choice has tried already is skipped), or None."""
+    for k, step in enumerate(steps):
+        order = choices if k == 0 else sorted(choices, key=lambda c: c.weakness)
+        for c in order:
+            if len(c.reasons) > k:
+                continue
+            t = clock()
+            try:
+                sec, env, used, what = layer_at(step, grid, arrays, op, plants, c.local, c.options)
+            except InfeasibleDesign as exc:
+                c.reasons.append(f"{step}: {exc}")
+                continue
+            finally:
+                c.seconds["sharing layer"] = c.seconds.get("sharing layer", 0.0) + clock() - t
+                report("sharing layer", 1, 1)
+            notes = [] if step == BACKOFF_ORDER[0] else [_backoff_note(step, c.reasons, what)]
+            try:
+                return c, finish(grid, arrays, c, sec, env, used, notes, step, gopts, clock)
+            except InfeasibleDesign as exc:  # no whole-network certificate for these loops
+                c.reasons.append(f"{step}: {exc}")
+    return None
+
+
+def without_layer(grid, arrays, plants, choices: list[LoopChoice], gopts, clock):
+    """(choice, stages) without the sharing layer: the first choice by weakness whose
+    network certifies (the range loops' reason raised when none does)."""
+    note = "currents are not shared by the layer"
+    failure: InfeasibleDesign | None = None
+    for c in sorted(choices, key=lambda c: c.weakness):
+        try:
+            notes = [_backoff_note("no layer", c.reasons, note)]
+            return c, finish(grid, arrays, c, None, None, plants, notes, "no layer", gopts, clock)
+        except InfeasibleDesign as exc:
+            failure = failure if c is not choices[0] else exc
+    assert failure is not None
+    raise failure
 
 
 @dataclass(frozen=True)
@@ -313,11 +416,6 @@ class Stages:
     def backed_off(self) -> bool:
         return self.backoff_step is not None
 
-    @property
-    def backoff_rank(self) -> int:
-        """0: the layer as asked; else 1 + the step's index in :data:`BACKOFF_ORDER`."""
-        return 0 if self.backoff_step is None else 1 + BACKOFF_ORDER.index(self.backoff_step)
-
 
 def network_and_layer(
     grid, arrays, op, plants, local, lines, lopts, gopts, clock, report, envelope: LoadEnvelope | None = None
@@ -325,31 +423,47 @@ def network_and_layer(
     """The compositional network LMI, the sharing layer (backed off as needed) and, when the
     compositional LMI fails, the whole-network certificate, for these local designs;
     ``envelope``: the load envelope the plants carry (None: the grid's own)."""
-    seconds: dict[str, float] = {}
-    allowed, cost = link_costs(grid)
-    net = NetworkData(
-        incidence=arrays.incidence, dg=tuple(local), lines=lines, allowed=allowed, link_cost=cost
-    )
-    t = clock()
-    glob, failed = compositional(net, gopts)
-    seconds["global LMI"] = clock() - t
-    report("global LMI", 1, 1)
-    base_envelope = envelope
-    secondary, envelope, notes, layer_notes, step = None, None, [], [], None
+    choice = loop_choice("designed", grid, arrays, (local, lopts), lines, gopts, clock, report)
+    secondary, certified, layer_notes, step = None, None, [], None
     if grid.design.sharing_layer and grid.n_dg > 1:
         t = clock()
-        secondary, envelope, plants, layer_notes, step = backed_off_layer(
-            grid, arrays, op, plants, tuple(local), lopts, base_envelope
+        secondary, certified, plants, layer_notes, step = backed_off_layer(
+            grid, arrays, op, plants, choice.local, lopts, envelope
         )
-        seconds["sharing layer"] = clock() - t
+        choice.seconds["sharing layer"] = clock() - t
         report("sharing layer", 1, 1)
+    return finish(grid, arrays, choice, secondary, certified, plants, layer_notes, step, gopts, clock)
+
+
+def finish(grid, arrays, choice: LoopChoice, secondary, envelope, plants, layer_notes, step, gopts, clock):
+    """The :class:`Stages` of ``choice`` with this layer outcome (``step``: a step of
+    :data:`BACKOFF_ORDER` or None as asked), the whole-network certificate solved when the
+    compositional LMI failed.
+
+    Raises
+    ------
+    InfeasibleDesign
+        When neither network certificate holds.
+    """
+    step = None if step == BACKOFF_ORDER[0] else step
+    glob, notes, seconds = choice.glob, [], dict(choice.seconds)
     if glob is None:
         t = clock()
-        glob, note = whole_network(grid, arrays, plants, tuple(local), secondary, gopts, lopts, failed)
+        glob, note = whole_network(
+            grid, arrays, plants, choice.local, secondary, gopts, choice.options, choice.failed
+        )
         notes.append(note)
         seconds["whole-network certificate"] = clock() - t
     return Stages(
-        net, glob, secondary, envelope, plants, (*notes, *layer_notes), tuple(layer_notes), step, seconds
+        choice.net,
+        glob,
+        secondary,
+        envelope,
+        plants,
+        (*notes, *layer_notes),
+        tuple(layer_notes),
+        step,
+        seconds,
     )
 
 
@@ -418,42 +532,16 @@ def backed_off_layer(
     sharing layer as asked, else the first step of :data:`BACKOFF_ORDER` that certifies, each
     one named. ``envelope``: the one the plants carry (None: the grid's own), which the
     smaller-envelope step narrows. The local gains stay those placed for it."""
-    theta = lopts.saturation_theta
-    try:
-        return sharing_layer(grid, arrays, plants, local, theta), None, plants, [], None
-    except InfeasibleDesign as exc:
-        reasons = [f"as asked: {exc}"]
-    try:
-        sec = sharing_layer(grid, arrays, plants, local, theta, robust=False)
-        what = "gains fitted at the designed T_s and T_c only, not over the sampled certificate's range"
-        return (
-            sec,
-            None,
-            plants,
-            [_backoff_note("design-point periods", reasons, what)],
-            "design-point periods",
-        )
-    except InfeasibleDesign as exc:
-        reasons.append(f"design-point periods: {exc}")
-    env = narrowed(envelope or grid.design.load_envelope, ENVELOPE_SHRINK)
-    small = dg_plants(grid, arrays, op, env)
-    try:
-        sec = sharing_layer(grid, arrays, small, local, theta, robust=False)
-        note = _backoff_note("smaller envelope", reasons, f"certified envelope {env}")
-        return sec, env, small, [note], "smaller envelope"
-    except InfeasibleDesign as exc:
-        reasons.append(f"smaller envelope ({env}): {exc}")
-    try:
-        sec = sharing_layer(grid, arrays, plants, local, theta, scales=SLOWER_SCALES, robust=False)
-        return (
-            sec,
-            None,
-            plants,
-            [_backoff_note("slower layer", reasons, f"k_P = {sec.gains.k_P_V_per_pu:.3g} V/pu")],
-            "slower layer",
-        )
-    except InfeasibleDesign as exc:
-        reasons.append(f"slower layer: {exc}")
+    reasons: list[str] = []
+    for step in BACKOFF_ORDER[:-1]:
+        try:
+            sec, env, used, what = layer_at(step, grid, arrays, op, plants, local, lopts, envelope)
+        except InfeasibleDesign as exc:
+            reasons.append(f"{step}: {exc}")
+            continue
+        if step == BACKOFF_ORDER[0]:
+            return sec, None, plants, [], None
+        return sec, env, used, [_backoff_note(step, reasons, what)], step
     return (
         None,
         None,
@@ -461,6 +549,33 @@ def backed_off_layer(
         [_backoff_note("no layer", reasons, "currents are not shared by the layer")],
         "no layer",
     )
+
+
+def layer_at(step: str, grid, arrays, op, plants, local, lopts: LocalOptions, envelope=None):
+    """(secondary, certified envelope or None, plants, what it gave up) at one step of
+    :data:`BACKOFF_ORDER` but the last.
+
+    Raises
+    ------
+    InfeasibleDesign
+        When the layer does not certify at that step.
+    """
+    theta = lopts.saturation_theta
+    if step == "as asked":
+        return sharing_layer(grid, arrays, plants, local, theta), None, plants, ""
+    if step == "design-point periods":
+        what = "gains fitted at the designed T_s and T_c only, not over the sampled certificate's range"
+        return sharing_layer(grid, arrays, plants, local, theta, robust=False), None, plants, what
+    if step == "smaller envelope":
+        env = narrowed(envelope or grid.design.load_envelope, ENVELOPE_SHRINK)
+        small = dg_plants(grid, arrays, op, env)
+        try:
+            sec = sharing_layer(grid, arrays, small, local, theta, robust=False)
+        except InfeasibleDesign as exc:
+            raise InfeasibleDesign(f"({env}) {exc}") from exc
+        return sec, env, small, f"certified envelope {env}"
+    sec = sharing_layer(grid, arrays, plants, local, theta, scales=SLOWER_SCALES, robust=False)
+    return sec, None, plants, f"k_P = {sec.gains.k_P_V_per_pu:.3g} V/pu"
 
 
 def _backoff_note(step: str, reasons: list[str], what: str) -> str:

@@ -430,16 +430,19 @@ def envelope_decays_per_s(
     bound_per_s: float = float("inf"),
 ) -> tuple[float, float]:
     """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads
-    and (T_s, n_c), and the slowest over those and both ends of the load envelope's sector
-    (:mod:`dcmg.design.envelope`), at (T_s, n_c) and at every (control period [s],
+    and (T_s, n_c), and the slowest over those, both ends of the load envelope's sector
+    (:mod:`dcmg.design.envelope`) and its inner corners (:attr:`ExtendedNetwork.cpl_corners_S`,
+    the other corners the oracle checks), at (T_s, n_c) and at every (control period [s],
     consensus ticks) of ``periods``. The mesh modes of each load corner are found once for
     all periods (they are those of the continuous-time loop).
 
     ``bound_per_s``: stop at the first decay above it, the heavy end of the envelope first
-    (where the worst usually is): the worst returned is then that decay, a lower bound of
-    the true worst that already exceeds the bound, and the nominal decay is nan."""
+    and then the lightest corner (where the worst usually is): the worst returned is then
+    that decay, a lower bound of the true worst that already exceeds the bound, and the
+    nominal decay is nan."""
     worst, nominal = -float("inf"), float("nan")
-    for corner, s in enumerate((net.cpl_high_S, net.cpl_low_S, net.cpl_nominal_S)):
+    corners = load_corners(net)
+    for corner, s in enumerate(corners):
         at = replace(net, cpl_nominal_S=s)
         mesh = classify_modes(at, at.A_linear(np.asarray(a))).mesh_modes_per_s
         for j, (t, k) in enumerate(((T_s, n_c), *periods)):
@@ -447,9 +450,20 @@ def envelope_decays_per_s(
             worst = max(worst, float("inf") if np.isnan(decay) else decay)
             if worst > bound_per_s:
                 return float("nan"), worst
-            if corner == 2 and j == 0:
+            if corner == len(corners) - 1 and j == 0:
                 nominal = decay
     return nominal, worst
+
+
+def load_corners(net: ExtendedNetwork) -> list[FloatArray]:
+    """q's slope [S] per DG at each load corner the sampled loop is checked at: the sector's
+    heavy end, the envelope's inner corners, the light end, the nominal loads last."""
+    ends = [net.cpl_high_S, net.cpl_low_S, net.cpl_nominal_S]
+    inner = []
+    for row in net.cpl_corners_S:  # a narrow envelope's corners may be its ends or the nominal loads
+        if not any(np.allclose(row, other, rtol=1e-12, atol=0.0) for other in (*ends, *inner)):
+            inner.append(row)
+    return [ends[0], *inner, *ends[1:]]
 
 
 def select_topology(
@@ -698,7 +712,12 @@ def design_secondary(
     keep = a > 0
     links = tuple(c for c, k in zip(candidates, keep, strict=True) if k)
     weights = a[keep]
-    gains, _, _ = fit(links, weights)
+    gains, _, worst = fit(links, weights)
+    if worst >= 0.0:
+        raise InfeasibleDesign(
+            f"secondary layer: no gains keep the sampled loop stable over the load envelope on the selected "
+            f"topology of {len(links)} links (best worst-case decay {worst:+.4g} 1/s, expected < 0)"
+        )
     final_net = scaled(build(gains, links))
     (P, lam, tau, g), theta = _certify_topology(final_net, weights, links, options.theta)
     phys = build(gains, links)

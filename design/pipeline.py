@@ -16,12 +16,18 @@ import numpy as np
 
 from dcmg.blas import single_blas_thread
 from dcmg.contract.plausibility import COMMAND_RANGE_V, commandable_V
-from dcmg.design.envelope import NoStableBandwidth, choose_bandwidth, envelope_corners, envelope_sector
+from dcmg.design.envelope import (
+    NoStableBandwidth,
+    choose_bandwidth,
+    envelope_corners,
+    envelope_sector,
+    vertex_radii,
+)
 from dcmg.design.lines import LineIndices, line_indices
 from dcmg.design.local import RHO_KEEP_LADDER, DGPlant, LocalDesign, LocalOptions, LocalProblems, design_local
 from dcmg.design.network_lmi import GlobalDesign, GlobalOptions, NetworkData, design_global
 from dcmg.design.sampled import T_S_FACTORS
-from dcmg.design.secondary import SecondaryDesign, SecondaryOptions, design_secondary
+from dcmg.design.secondary import ROBUST_T_S_FACTOR, SecondaryDesign, SecondaryOptions, design_secondary
 from dcmg.design.sectors import cpl_sector
 from dcmg.design.whole_network import STATUS as WHOLE_NETWORK
 from dcmg.design.whole_network import certify_whole_network, no_layer_network, whole_network_design
@@ -268,7 +274,7 @@ def run_design(
 
 def _range_or_T_s(grid, arrays, op, plants, lines, base, gopts, clock, report, robust, seconds):
     """(local, options, stages, period notes): the layer's back-off ladder
-    (:data:`BACKOFF_ORDER`) on the voltage loops placed stable over the T_s range and, once
+    (:data:`LAYER_STEPS`) on the voltage loops placed stable over the T_s range and, once
     those fail as asked, on the loops placed for T_s alone, step by step: the first design
     that certifies wins, so the weaker step is never designed (measured on the generated
     8-DG grid: with the range loops 'smaller envelope', whose Z×0 window then ended 1.33 V
@@ -278,7 +284,7 @@ def _range_or_T_s(grid, arrays, op, plants, lines, base, gopts, clock, report, r
     loops first on a tie. The same choice as designing both ladders whole and keeping the
     milder back-off, without the design the comparison would throw away."""
     ranged = loop_choice("range bandwidth", grid, arrays, robust, lines, gopts, clock, report)
-    found = ladder(grid, arrays, op, plants, [ranged], BACKOFF_ORDER[:1], gopts, clock, report)
+    found = ladder(grid, arrays, op, plants, [ranged], LAYER_STEPS[:1], gopts, clock, report)
     choices = [ranged]
     if found is None:
         t = clock()
@@ -286,7 +292,7 @@ def _range_or_T_s(grid, arrays, op, plants, lines, base, gopts, clock, report, r
         seconds["local LMIs at T_s only"] = clock() - t
         if plain is not None:
             choices.append(loop_choice("T_s only", grid, arrays, plain, lines, gopts, clock, report))
-        found = ladder(grid, arrays, op, plants, choices, BACKOFF_ORDER[:-1], gopts, clock, report)
+        found = ladder(grid, arrays, op, plants, choices, LAYER_STEPS, gopts, clock, report)
     if found is None:
         found = without_layer(grid, arrays, plants, choices, gopts, clock)
     chosen, stages = found
@@ -373,7 +379,7 @@ def ladder(grid, arrays, op, plants, choices: list[LoopChoice], steps, gopts, cl
             finally:
                 c.seconds["sharing layer"] = c.seconds.get("sharing layer", 0.0) + clock() - t
                 report("sharing layer", 1, 1)
-            notes = [] if step == BACKOFF_ORDER[0] else [_backoff_note(step, c.reasons, what)]
+            notes = [] if step == AS_ASKED else [_backoff_note(step, c.reasons, what)]
             try:
                 return c, finish(grid, arrays, c, sec, env, used, notes, step, gopts, clock)
             except InfeasibleDesign as exc:  # no whole-network certificate for these loops
@@ -437,7 +443,7 @@ def network_and_layer(
 
 def finish(grid, arrays, choice: LoopChoice, secondary, envelope, plants, layer_notes, step, gopts, clock):
     """The :class:`Stages` of ``choice`` with this layer outcome (``step``: a step of
-    :data:`BACKOFF_ORDER` or None as asked), the whole-network certificate solved when the
+    :data:`LAYER_STEPS` or :data:`BACKOFF_ORDER`, None: as asked), the whole-network certificate solved when the
     compositional LMI failed.
 
     Raises
@@ -445,7 +451,7 @@ def finish(grid, arrays, choice: LoopChoice, secondary, envelope, plants, layer_
     InfeasibleDesign
         When neither network certificate holds.
     """
-    step = None if step == BACKOFF_ORDER[0] else step
+    step = None if step == AS_ASKED else step
     glob, notes, seconds = choice.glob, [], dict(choice.seconds)
     if glob is None:
         t = clock()
@@ -510,6 +516,9 @@ def whole_network(
 
 BACKOFF_ORDER = ("design-point periods", "smaller envelope", "slower layer", "no layer")
 """What the designer gives up, in this order, when the sharing layer cannot be certified."""
+AS_ASKED = "as asked"
+LAYER_STEPS = (AS_ASKED, *BACKOFF_ORDER[:-1])
+"""The sharing-layer designs tried, in order (:func:`layer_at`); then no layer."""
 ENVELOPE_SHRINK = 0.5
 """Each envelope back-off halves the envelope's distance from the nominal loads."""
 SLOWER_SCALES = tuple(2.0**k for k in range(-10, -3))
@@ -533,13 +542,13 @@ def backed_off_layer(
     one named. ``envelope``: the one the plants carry (None: the grid's own), which the
     smaller-envelope step narrows. The local gains stay those placed for it."""
     reasons: list[str] = []
-    for step in BACKOFF_ORDER[:-1]:
+    for step in LAYER_STEPS:
         try:
             sec, env, used, what = layer_at(step, grid, arrays, op, plants, local, lopts, envelope)
         except InfeasibleDesign as exc:
             reasons.append(f"{step}: {exc}")
             continue
-        if step == BACKOFF_ORDER[0]:
+        if step == AS_ASKED:
             return sec, None, plants, [], None
         return sec, env, used, [_backoff_note(step, reasons, what)], step
     return (
@@ -553,7 +562,7 @@ def backed_off_layer(
 
 def layer_at(step: str, grid, arrays, op, plants, local, lopts: LocalOptions, envelope=None):
     """(secondary, certified envelope or None, plants, what it gave up) at one step of
-    :data:`BACKOFF_ORDER` but the last.
+    :data:`LAYER_STEPS`.
 
     Raises
     ------
@@ -561,7 +570,8 @@ def layer_at(step: str, grid, arrays, op, plants, local, lopts: LocalOptions, en
         When the layer does not certify at that step.
     """
     theta = lopts.saturation_theta
-    if step == "as asked":
+    if step == AS_ASKED:
+        _require_stable_voltage_loops(grid, arrays, plants, local)
         return sharing_layer(grid, arrays, plants, local, theta), None, plants, ""
     if step == "design-point periods":
         what = "gains fitted at the designed T_s and T_c only, not over the sampled certificate's range"
@@ -574,8 +584,26 @@ def layer_at(step: str, grid, arrays, op, plants, local, lopts: LocalOptions, en
         except InfeasibleDesign as exc:
             raise InfeasibleDesign(f"({env}) {exc}") from exc
         return sec, env, small, f"certified envelope {env}"
+    if step != "slower layer":
+        raise ValueError(f"layer_at: expected a step of {LAYER_STEPS}, found {step!r}")
     sec = sharing_layer(grid, arrays, plants, local, theta, scales=SLOWER_SCALES, robust=False)
     return sec, None, plants, f"k_P = {sec.gains.k_P_V_per_pu:.3g} V/pu"
+
+
+def _require_stable_voltage_loops(grid, arrays, plants, local) -> None:
+    """Raise InfeasibleDesign when the voltage loops alone (no layer) are unstable at an
+    end of the load envelope at T_s × :data:`~dcmg.design.secondary.ROBUST_T_S_FACTOR`,
+    where the layer as asked must be stable: the consensus snapshot, held a whole
+    consensus period, does not stabilise a mode of the control period, and the gain fit
+    would search every gain to find so (64-DG grid, voltage loops placed for T_s only)."""
+    T_s = grid.design.control_period_s * ROBUST_T_S_FACTOR
+    radii = vertex_radii(arrays, plants, np.vstack([d.K for d in local]), T_s)
+    if np.any(radii >= 1.0):
+        raise InfeasibleDesign(
+            f"secondary layer: the voltage loops alone are unstable at T_s = {T_s:g} s (sampled spectral "
+            f"radius {radii[0]:.5f} light, {radii[1]:.5f} heavy loads, expected < 1), where the gains "
+            "as asked must hold the loop stable"
+        )
 
 
 def _backoff_note(step: str, reasons: list[str], what: str) -> str:

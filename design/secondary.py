@@ -256,16 +256,24 @@ GAMMA_SQ_MAX = 1e6
 
 
 def feasible_multipliers(
-    net: ExtendedNetwork, a: FloatArray, theta: float, fine: bool, gamma_sq_max: float = GAMMA_SQ_MAX
+    net: ExtendedNetwork,
+    a: FloatArray,
+    theta: float,
+    fine: bool,
+    gamma_sq_max: float = GAMMA_SQ_MAX,
+    hint: tuple[float, float] | None = None,
 ) -> tuple[float, float] | None:
-    """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: the first
-    feasible point of a 100×-step grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then
-    (when ``fine``) of the 10×-step points between."""
+    """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: ``hint``
+    when it is feasible (one Riccati equation), else the first feasible point of a 100×-step
+    grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then (when ``fine``) of the 10×-step
+    points between."""
 
     def feasible(pair: tuple[float, float]) -> bool:
         lam, tau = np.full(net.N, 10.0 ** pair[0]), np.full(net.N, 10.0 ** pair[1])
         return riccati_storage(net, a, lam, tau, gamma_sq_max, theta) is not None
 
+    if hint is not None and feasible(hint):
+        return hint
     return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,))
 
 
@@ -274,8 +282,10 @@ def largest_theta(
 ) -> tuple[float, tuple[float, float]] | None:
     """(θ, feasible multipliers) for the largest θ of the descending ``ladder`` that has a
     storage, or None. Feasibility is monotone in θ (a smaller θ is a narrower dead-zone
-    sector), so the ladder is bisected on the coarse grid; the fine grid is tried only for the
-    smallest θ when the coarse one finds nothing there."""
+    sector), so the ladder is bisected on the coarse grid, each θ trying first the pair
+    feasible at the last smaller θ (it often holds at the larger one too: one Riccati equation
+    instead of a scan of up to 30); the fine grid is tried only for the smallest θ when the
+    coarse one finds nothing there."""
     last = len(ladder) - 1
     found = feasible_multipliers(net, a, ladder[last], fine=True)  # the coarse grid first, then the fine
     if found is None:
@@ -283,7 +293,7 @@ def largest_theta(
     lo, hi, best = -1, last, found  # ladder[hi] is feasible, ladder[lo] is not (or lo = −1)
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        pair = feasible_multipliers(net, a, ladder[mid], fine=False)
+        pair = feasible_multipliers(net, a, ladder[mid], fine=False, hint=best)
         lo, hi, best = (lo, mid, pair) if pair is not None else (mid, hi, best)
     return ladder[hi], best
 

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dcmg.design.envelope import BANDWIDTH_CANDIDATES, candidate_options, envelope_sector, vertex_radii
+from dcmg.design.envelope import (
+    BANDWIDTH_CANDIDATES,
+    candidate_options,
+    envelope_corners,
+    envelope_sector,
+    vertex_radii,
+)
 from dcmg.design.export import gain_sets
 from dcmg.design.local import place_gains
 from dcmg.design.pipeline import local_options_for
@@ -26,6 +32,18 @@ def test_envelope_sector_adds_the_lost_impedance_load_and_scales_the_cpl():
     assert (same.low_S, same.high_S) == (nominal.low_S, nominal.high_S)
     with pytest.raises(ValueError, match="power_min ≤ 1 ≤ power_max"):
         envelope_sector(nominal, 0.2, impedance_min=0.0, power_min=0.0, power_max=0.9)
+
+
+def test_envelope_corners_lie_inside_the_sector_and_are_its_other_corners():
+    nominal = CplSector(low_S=0.010, high_S=0.012, band_V=(43.2, 52.8))
+    slope = np.sqrt(0.010 * 0.012)
+    light, loaded = envelope_corners(nominal, Y_load_S=0.2, impedance_min=0.25, power_min=0.5, power_max=2.0)
+    assert light == pytest.approx(0.75 * 0.2 + 0.5 * slope)  # impedance down, CPLs at their least
+    assert loaded == pytest.approx(2.0 * slope)  # impedance on, CPLs at their most
+    s = envelope_sector(nominal, Y_load_S=0.2, impedance_min=0.25, power_min=0.5, power_max=2.0)
+    assert s.low_S < light < s.high_S and s.low_S < loaded < s.high_S
+    # no impedance load and no CPL: the net load conductance is zero, which the ends do not show
+    assert envelope_corners(nominal, 0.2, 0.0, 0.0, 2.0)[0] == pytest.approx(0.2)
 
 
 @pytest.fixture(scope="module")

@@ -8,9 +8,9 @@ import itertools
 import numpy as np
 import pytest
 
-from dcmg.design.extended import SecondaryGains, build_extended, classify_modes
+from dcmg.design.extended import SecondaryGains, build_extended, classify_modes, sampled_decay_per_s
 from dcmg.design.pipeline import run_design, sharing_layer
-from dcmg.design.secondary import envelope_decays_per_s
+from dcmg.design.secondary import envelope_decays_per_s, load_corners
 from dcmg.physics.grid import builtin_grid
 from dcmg.simulation.certificate import certify
 
@@ -245,3 +245,30 @@ def test_hamiltonian_riccati_matches_scipy():
     np.testing.assert_allclose(P, ref, rtol=1e-8, atol=1e-10)
     residual = A.T @ P + P @ A + Q - (P @ B + S) @ np.diag(1 / r) @ (P @ B + S).T
     assert np.abs(residual).max() < 1e-8
+
+
+@pytest.mark.xdist_group("generated_8dg")
+def test_the_gain_fit_checks_every_envelope_corner_the_oracle_checks(generated_8dg):
+    """The designer's load corners (:func:`load_corners`: the sector's ends, the envelope's
+    inner corners, the nominal loads) give the oracle's sampled decay at each of the
+    oracle's corners: at impedance ×0 and CPL ×0 the 64-DG design was unstable
+    (ρ = 1.0115) while the fit, which saw only the sector's ends, found it stable."""
+    from dcmg.simulation.oracle import oracle_report
+
+    _, r = generated_8dg
+    sec, a = r.secondary, r.arrays
+    T_s = r.grid.design.control_period_s
+    n_c = round(r.grid.design.consensus_period_s / T_s)
+    net = build_extended(
+        r.plants, r.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, sec.gains, sec.performance
+    )
+    corners = load_corners(net)
+    assert len(corners) == 5  # the sector's two ends, two inner corners, the nominal loads
+    designer = [
+        sampled_decay_per_s(dataclasses.replace(net, cpl_nominal_S=s), sec.weights, sec.gains, T_s, n_c)[0]
+        for s in corners
+    ]
+    oracle = oracle_report(r, r.designer_model).corners
+    assert len(oracle) == 5
+    for f in oracle:
+        assert min(abs(d - f.decay_per_s) for d in designer) < 1e-5 * abs(f.decay_per_s), f.corner

@@ -20,7 +20,7 @@ A(a) = A_0 + Σ_l a_l A_l, and the same for the unsaturated command ũ = K_u(a) 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.linalg import null_space
@@ -216,6 +216,27 @@ def _corners(plants: tuple[DGPlant, ...]) -> FloatArray:
     if len(counts) != 1:
         return np.zeros((0, len(plants)))
     return np.array([d.envelope_corners_S for d in plants], dtype=float).reshape(len(plants), -1).T
+
+
+def with_gains(net: ExtendedNetwork, old: SecondaryGains, new: SecondaryGains) -> ExtendedNetwork:
+    """``net`` (built by :func:`build_extended` with the layer's gains ``old``) with ``new``
+    instead: each link's terms are k_P times its rows of the loop and of the command, and
+    k_I times its rows of η, so they are rescaled rather than assembled again (at 64 DGs a
+    build assembles 2 × 150 dense 460 × 460 matrices)."""
+    if new == old:
+        return net
+    if old.k_P_V_per_pu == 0.0 or old.k_I_V_per_pu_s == 0.0:
+        raise ValueError(f"with_gains: expected nonzero gains to rescale, found {old}")
+    nx = net.layout.size
+    rows = np.zeros(net.n)
+    rows[:nx] = new.k_P_V_per_pu / old.k_P_V_per_pu
+    rows[nx : net.n_phys] = new.k_I_V_per_pu_s / old.k_I_V_per_pu_s
+    p = new.k_P_V_per_pu / old.k_P_V_per_pu
+    return replace(
+        net,
+        A_link=tuple(rows[:, None] * A for A in net.A_link),
+        Ku_link=tuple(p * K for K in net.Ku_link),
+    )
 
 
 def mesh_fraction(net: ExtendedNetwork, eigenvector: FloatArray) -> float:

@@ -48,6 +48,7 @@ from dcmg.design.extended import (
     build_extended,
     classify_modes,
     sampled_decay_per_s,
+    with_gains,
 )
 from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.errors import InfeasibleDesign
@@ -444,7 +445,8 @@ def envelope_decays_per_s(
     (:mod:`dcmg.design.envelope`) and its inner corners (:attr:`ExtendedNetwork.cpl_corners_S`,
     the other corners the oracle checks), at (T_s, n_c) and at every (control period [s],
     consensus ticks) of ``periods``. The mesh modes of each load corner are found once for
-    all periods (they are those of the continuous-time loop).
+    all periods (they are those of the continuous-time loop); where the continuous-time loop
+    itself is not stable, its slowest pole counts too (the network LMI cannot hold there).
 
     ``bound_per_s``: stop at the first decay above it, the heavy end of the envelope first
     and then the lightest corner (where the worst usually is): the worst returned is then
@@ -454,7 +456,10 @@ def envelope_decays_per_s(
     corners = load_corners(net)
     for corner, s in enumerate(corners):
         at = replace(net, cpl_nominal_S=s)
-        mesh = classify_modes(at, at.A_linear(np.asarray(a))).mesh_modes_per_s
+        modes = classify_modes(at, at.A_linear(np.asarray(a)))
+        if modes.slowest_per_s >= 0.0:  # no storage certifies it (:func:`_require_hurwitz_corners`)
+            worst = max(worst, modes.slowest_per_s)
+        mesh = modes.mesh_modes_per_s
         for j, (t, k) in enumerate(((T_s, n_c), *periods)):
             decay = sampled_decay_per_s(at, a, gains, t, k, mesh)[1]
             worst = max(worst, float("inf") if np.isnan(decay) else decay)
@@ -695,8 +700,13 @@ def design_secondary(
         build_extended, plants, local, incidence, R_line_ohm, L_line_H, performance=options.performance
     )
 
+    built: dict[tuple, tuple[SecondaryGains, ExtendedNetwork]] = {}
+
     def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
-        return network(links, gains)
+        # the searches' networks: the first one of these links rescaled (exact up to rounding)
+        if links not in built:
+            built[links] = (gains, network(links, gains))
+        return with_gains(*built[links][::-1], gains)
 
     # gains for every candidate link, topology for those gains, gains again for the topology
     T = options.control_period_s
@@ -728,9 +738,9 @@ def design_secondary(
             f"secondary layer: no gains keep the sampled loop stable over the load envelope on the selected "
             f"topology of {len(links)} links (best worst-case decay {worst:+.4g} 1/s, expected < 0)"
         )
-    final_net = scaled(build(gains, links))
+    phys = network(links, gains)  # the design's own model, built whole
+    final_net = scaled(phys)
     (P, lam, tau, g), theta = _certify_topology(final_net, weights, links, options.theta)
-    phys = build(gains, links)
     total, controllable = sampled_decay_per_s(phys, weights, gains, options.control_period_s, n_c)
     return SecondaryDesign(
         gains=gains,
@@ -773,6 +783,7 @@ def _certify_topology(
         When no θ of the ladder yields a certificate.
     """
     thetas = (theta_max, *(t for t in THETA_LADDER if t < theta_max))
+    _require_hurwitz_corners(final_net, weights, links)
     found = largest_theta(final_net, weights, thetas)
     sol = None if found is None else certify_layer(final_net, weights, found[0], start=found[1])
     if sol is None:
@@ -782,6 +793,22 @@ def _certify_topology(
             f"τ ∈ 1e{LOG10_TAU[0]:g} … 1e{LOG10_TAU[1]:g}, γ² ≤ {GAMMA_SQ_MAX:g}, dead-zone sector θ ∈ {thetas})"
         )
     return sol, found[0]
+
+
+def _require_hurwitz_corners(net: ExtendedNetwork, a: FloatArray, links) -> None:
+    """Raise InfeasibleDesign when the continuous-time loop is not Hurwitz at a load corner:
+    the storage would make V̇ < 0 there (q = s Ṽ lies in the sector, φ = 0, w = 0), so no
+    multipliers exist, and the scan for them costs up to 99 Riccati equations per θ (80 s at
+    64 DGs). Measured on the generated 16-DG grid with the range-bandwidth loops: max Re λ
+    +1.53 and +0.77 1/s at the heavy end, though the sampled loop was fitted stable there."""
+    for s in load_corners(net):
+        slowest = float(np.max(np.linalg.eigvals(net.A_linear(a, s)).real))
+        if slowest >= 0.0:
+            raise InfeasibleDesign(
+                f"secondary layer: no storage certifies the selected topology of {len(links)} links: the "
+                f"continuous-time loop has max Re λ = {slowest:+.4g} 1/s at a corner of the load envelope "
+                "(expected < 0)"
+            )
 
 
 def certificate_matrix(design: SecondaryDesign) -> FloatArray:

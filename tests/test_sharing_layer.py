@@ -11,6 +11,7 @@ import pytest
 from dcmg.design.extended import SecondaryGains, build_extended, classify_modes, sampled_decay_per_s
 from dcmg.design.pipeline import run_design, sharing_layer
 from dcmg.design.secondary import envelope_decays_per_s, load_corners
+from dcmg.errors import InfeasibleDesign
 from dcmg.physics.grid import builtin_grid
 from dcmg.simulation.certificate import certify
 
@@ -272,3 +273,35 @@ def test_the_gain_fit_checks_every_envelope_corner_the_oracle_checks(generated_8
     assert len(oracle) == 5
     for f in oracle:
         assert min(abs(d - f.decay_per_s) for d in designer) < 1e-5 * abs(f.decay_per_s), f.corner
+
+
+def test_a_layer_unstable_in_continuous_time_at_an_envelope_end_is_refused_before_the_multiplier_scan(result):
+    """Gains ×10 on the built-in grid put a continuous-time pole at +7.8 1/s at the heavy
+    end of the envelope: a storage would make the loop decay there, so no multipliers exist
+    and the designer says so without scanning for them; the gain fit ranks such gains as
+    unstable."""
+    from dcmg.design.secondary import _certify_topology, scaled
+
+    sec, a = result.secondary, result.arrays
+    fast = SecondaryGains(10 * sec.gains.k_P_V_per_pu, 10 * sec.gains.k_I_V_per_pu_s)
+    net = build_extended(result.plants, result.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, fast)
+    with pytest.raises(InfeasibleDesign, match="continuous-time loop has max Re λ = \\+7"):
+        _certify_topology(scaled(net), sec.weights, sec.links, sec.theta)
+    T_s = result.grid.design.control_period_s
+    n_c = round(result.grid.design.consensus_period_s / T_s)
+    assert envelope_decays_per_s(net, sec.weights, fast, T_s, n_c)[1] >= 7.0
+
+
+def test_rescaled_gains_give_the_network_built_with_them(result):
+    """The gain searches rescale one network's link terms (:func:`with_gains`) instead of
+    assembling it again for every candidate: the same matrices as a build with those gains."""
+    from dcmg.design.extended import with_gains
+
+    sec, a = result.secondary, result.arrays
+    args = (result.plants, result.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links)
+    other = SecondaryGains(3.0 * sec.gains.k_P_V_per_pu, 0.5 * sec.gains.k_I_V_per_pu_s)
+    rescaled = with_gains(build_extended(*args, sec.gains), sec.gains, other)
+    built = build_extended(*args, other)
+    for got, want in zip(rescaled.A_link + rescaled.Ku_link, built.A_link + built.Ku_link, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.max(np.abs(want)))
+    assert not np.allclose(built.A(sec.weights), build_extended(*args, sec.gains).A(sec.weights))

@@ -267,7 +267,8 @@ def feasible_multipliers(
     """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: ``hint``
     when it is feasible (one Riccati equation), else the first feasible point of a 100×-step
     grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then (when ``fine``) of the 10×-step
-    points between."""
+    points between; None at once when :func:`slowest_corner_pole` shows that no storage
+    exists at θ (generated 64-DG grid: +9.0 1/s at θ = 0.75, a scan of 30 saved)."""
 
     def feasible(pair: tuple[float, float]) -> bool:
         lam, tau = np.full(net.N, 10.0 ** pair[0]), np.full(net.N, 10.0 ** pair[1])
@@ -275,6 +276,8 @@ def feasible_multipliers(
 
     if hint is not None and feasible(hint):
         return hint
+    if slowest_corner_pole(net, a, theta) >= 0.0:  # no storage at all: the scan would find none
+        return None
     return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,))
 
 
@@ -796,19 +799,29 @@ def _certify_topology(
 
 
 def _require_hurwitz_corners(net: ExtendedNetwork, a: FloatArray, links) -> None:
-    """Raise InfeasibleDesign when the continuous-time loop is not Hurwitz at a load corner:
-    the storage would make V̇ < 0 there (q = s Ṽ lies in the sector, φ = 0, w = 0), so no
-    multipliers exist, and the scan for them costs up to 99 Riccati equations per θ (80 s at
-    64 DGs). Measured on the generated 16-DG grid with the range-bandwidth loops: max Re λ
-    +1.53 and +0.77 1/s at the heavy end, though the sampled loop was fitted stable there."""
-    for s in load_corners(net):
-        slowest = float(np.max(np.linalg.eigvals(net.A_linear(a, s)).real))
-        if slowest >= 0.0:
-            raise InfeasibleDesign(
-                f"secondary layer: no storage certifies the selected topology of {len(links)} links: the "
-                f"continuous-time loop has max Re λ = {slowest:+.4g} 1/s at a corner of the load envelope "
-                "(expected < 0)"
-            )
+    """Raise InfeasibleDesign when the continuous-time loop is not Hurwitz at a load corner
+    (:func:`slowest_corner_pole` with θ = 0): no storage exists, and the scan for
+    multipliers costs up to 99 Riccati equations per θ (80 s at 64 DGs). Measured on the
+    generated 16-DG grid with the range-bandwidth loops: max Re λ +1.53 and +0.77 1/s at the
+    heavy end, though the sampled loop was fitted stable there."""
+    slowest = slowest_corner_pole(net, a, 0.0)
+    if slowest >= 0.0:
+        raise InfeasibleDesign(
+            f"secondary layer: no storage certifies the selected topology of {len(links)} links: the "
+            f"continuous-time loop has max Re λ = {slowest:+.4g} 1/s at a corner of the load envelope "
+            "(expected < 0)"
+        )
+
+
+def slowest_corner_pole(net: ExtendedNetwork, a: FloatArray, theta: float) -> float:
+    """Largest real part [1/s] over the load corners (:func:`load_corners`) of the loop with
+    q = s Ṽ and the dead-zone at its sector's edge φ = −θ ũ (the command cut by 1 − θ).
+    Both lie in the sectors the storage is certified over (σ ≥ 0, ζ = 0), where it would
+    make the loop decay: a storage at θ needs this < 0."""
+    A = net.A(a) - theta * net.B_phi @ net.Ku(a)
+    return max(
+        float(np.max(np.linalg.eigvals(A + net.B_q @ np.diag(s) @ net.C_V).real)) for s in load_corners(net)
+    )
 
 
 def certificate_matrix(design: SecondaryDesign) -> FloatArray:

@@ -703,13 +703,7 @@ def design_secondary(
         build_extended, plants, local, incidence, R_line_ohm, L_line_H, performance=options.performance
     )
 
-    built: dict[tuple, tuple[SecondaryGains, ExtendedNetwork]] = {}
-
-    def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
-        # the searches' networks: the first one of these links rescaled (exact up to rounding)
-        if links not in built:
-            built[links] = (gains, network(links, gains))
-        return with_gains(*built[links][::-1], gains)
+    build = _rescaling_builder(network, candidates)
 
     # gains for every candidate link, topology for those gains, gains again for the topology
     T = options.control_period_s
@@ -736,11 +730,7 @@ def design_secondary(
     links = tuple(c for c, k in zip(candidates, keep, strict=True) if k)
     weights = a[keep]
     gains, _, worst = fit(links, weights)
-    if worst >= 0.0:
-        raise InfeasibleDesign(
-            f"secondary layer: no gains keep the sampled loop stable over the load envelope on the selected "
-            f"topology of {len(links)} links (best worst-case decay {worst:+.4g} 1/s, expected < 0)"
-        )
+    _require_decay(worst, f"the selected topology of {len(links)} links")
     phys = network(links, gains)  # the design's own model, built whole
     final_net = scaled(phys)
     (P, lam, tau, g), theta = _certify_topology(final_net, weights, links, options.theta)
@@ -762,6 +752,29 @@ def design_secondary(
         network=final_net,
         state_scale=_scaling(final_net),
     )
+
+
+def _rescaling_builder(network, candidates: tuple[tuple[int, int], ...]):
+    """build(gains, links=candidates) of the searches: the first network built on these
+    links, rescaled to the gains (:func:`~dcmg.design.extended.with_gains`)."""
+    built: dict[tuple, tuple[SecondaryGains, ExtendedNetwork]] = {}
+
+    def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
+        if links not in built:
+            built[links] = (gains, network(links, gains))
+        first, net = built[links]
+        return with_gains(net, first, gains)
+
+    return build
+
+
+def _require_decay(worst_per_s: float, where: str) -> None:
+    """Raise InfeasibleDesign unless the fitted gains' worst sampled decay is negative."""
+    if worst_per_s >= 0.0:
+        raise InfeasibleDesign(
+            f"secondary layer: no gains keep the sampled loop stable over the load envelope on {where} "
+            f"(best worst-case decay {worst_per_s:+.4g} 1/s, expected < 0)"
+        )
 
 
 def _require_connected(N: int, candidates: tuple[tuple[int, int], ...]) -> None:

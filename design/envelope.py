@@ -97,10 +97,15 @@ def candidate_options(base: LocalOptions, candidate: tuple[float, float, float])
 
 def vertex_radii(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArray, T_s: float) -> FloatArray:
     """Spectral radius of the sampled loop (no sharing layer) at the two ends of every DG's
-    envelope sector (all DGs at their low end, then all at their high end)."""
+    envelope sector (all DGs at their low end, then all at their high end), then at the
+    envelope's inner corners (:attr:`~dcmg.design.local.DGPlant.envelope_corners_S`, when
+    every DG has them), which the oracle checks too."""
+    ends = [[p.load_sector.low_S for p in plants], [p.load_sector.high_S for p in plants]]
+    if all(p.envelope_corners_S for p in plants):
+        ends += [list(c) for c in zip(*(p.envelope_corners_S for p in plants), strict=True)]
     out = []
-    for end in ("low_S", "high_S"):
-        conductance = np.array([p.Y_load_S - getattr(p.load_sector, end) for p in plants])
+    for end in ends:
+        conductance = np.array([p.Y_load_S for p in plants]) - np.array(end)
         net = build_linear_network(
             arrays.incidence,
             arrays.R_t_ohm,
@@ -145,7 +150,9 @@ def choose_bandwidth(
             return options
         tried.append(
             f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: sampled spectral "
-            f"radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads), expected < 1"
+            f"radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads)"
+            + (f", {np.max(radii[2:]):.5f} (inner corners)" if radii.size > 2 else "")
+            + ", expected < 1"
         )
     raise NoStableBandwidth(
         f"local gains: no bandwidth keeps the sampled loop at T_s = {T_s:g} s stable over the load "

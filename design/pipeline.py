@@ -601,7 +601,8 @@ def _require_stable_voltage_loops(grid, arrays, plants, local) -> None:
     if np.any(radii >= 1.0):
         raise InfeasibleDesign(
             f"secondary layer: the voltage loops alone are unstable at T_s = {T_s:g} s (sampled spectral "
-            f"radius {radii[0]:.5f} light, {radii[1]:.5f} heavy loads, expected < 1), where the gains "
+            f"radius {radii[0]:.5f} light, {radii[1]:.5f} heavy loads, {np.max(radii):.5f} at worst, expected "
+            "< 1), where the gains "
             "as asked must hold the loop stable"
         )
 

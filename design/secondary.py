@@ -345,9 +345,7 @@ def certify_layer(
                 if feasible(*pair, hi - step):
                     best, hi, moved = (
                         pair,
-                        _coarse_bisect(
-                            lambda lo, h, n, p=pair: smallest(p, lo, h, n), bottom, hi - step, step
-                        ),
+                        _gallop(lambda g, p=pair: feasible(*p, g), bottom, hi - step, step),
                         True,
                     )
     g = float(np.exp(smallest(best, hi - step, hi, 12)))
@@ -379,6 +377,22 @@ def _coarse_bisect(smallest, bottom: float, feasible: float, step: float) -> flo
     feasible log γ² where the storage exists."""
     steps = max(0, int(np.ceil(np.log2(max((feasible - bottom) / step, 1.0)))))
     return smallest(feasible - step * 2**steps, feasible, steps)
+
+
+def _gallop(feasible_at, bottom: float, feasible: float, step: float) -> float:
+    """What :func:`_coarse_bisect` returns (the same grid, anchored at the feasible log γ²),
+    found from the top: the points feasible − m·step at m = 1, 2, 4, … until one fails, then
+    bisected between the last two. A pattern-search move lowers γ² by a few grid steps:
+    about 2 log₂ m Riccati equations instead of the 8 of a bisection down to ``bottom``."""
+    limit = 2 ** max(0, int(np.ceil(np.log2(max((feasible - bottom) / step, 1.0)))))
+    good, m = 0, 1  # feasible − limit·step is never tested by the bisection: infeasible
+    while m < limit and feasible_at(feasible - m * step):
+        good, m = m, 2 * m
+    bad = min(m, limit)
+    while bad - good > 1:
+        mid = (good + bad) // 2
+        good, bad = (mid, bad) if feasible_at(feasible - mid * step) else (good, mid)
+    return feasible - good * step
 
 
 def _gramians(net: ExtendedNetwork, a: FloatArray, observability: bool):

@@ -64,7 +64,9 @@ def test_generated_grid_rejects_the_underdamped_loop_over_the_envelope(eight):
     bad = np.vstack([place_gains(p, first) for p in result.plants])  # placed for the worst corner
     assert vertex_radii(result.arrays, result.plants, bad, T_s)[1] > 1.0
     good = np.vstack([d.K for d in result.local])
-    assert np.all(vertex_radii(result.arrays, result.plants, good, T_s) < 1.0)
+    radii = vertex_radii(result.arrays, result.plants, good, T_s)
+    assert radii.size == 4  # the sector's two ends and the envelope's two inner corners
+    assert np.all(radii < 1.0)
 
 
 @pytest.mark.xdist_group("generated_8dg")

@@ -305,3 +305,32 @@ def test_rescaled_gains_give_the_network_built_with_them(result):
     for got, want in zip(rescaled.A_link + rescaled.Ku_link, built.A_link + built.Ku_link, strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.max(np.abs(want)))
     assert not np.allclose(built.A(sec.weights), build_extended(*args, sec.gains).A(sec.weights))
+
+
+@pytest.mark.parametrize("threshold", [-13.7, -2.05, 0.0, 5.31, 9.0, 11.8, 11.95, 12.0])
+def test_galloping_finds_the_coarse_grid_point_the_bisection_finds(threshold):
+    """The pattern search's γ² step (:func:`_gallop`) returns what the bisection from the
+    bottom returns, on any monotone feasibility, with fewer tests when the threshold is
+    close below the feasible point."""
+    from dcmg.design.secondary import _coarse_bisect, _gallop
+
+    bottom, feasible, step = np.log(1e-6), 12.0, (np.log(1e6) - np.log(1e-6)) / 2**8
+    tests = {"gallop": 0, "bisect": 0}
+
+    def at(name):
+        def check(log_g):
+            tests[name] += 1
+            return log_g >= threshold
+
+        return check
+
+    def smallest(lo, hi, n):
+        for _ in range(n):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if not at("bisect")(mid) else (lo, mid)
+        return hi
+
+    want = _coarse_bisect(smallest, bottom, feasible, step)
+    assert _gallop(at("gallop"), bottom, feasible, step) == pytest.approx(want, abs=1e-9)
+    if feasible - threshold < 4 * step:
+        assert tests["gallop"] < tests["bisect"]

@@ -340,6 +340,8 @@ class LoopChoice:
     """Stage times [s] spent on these loops (filled as the ladder goes)."""
     reasons: list[str]
     """Why each step tried so far failed, in order."""
+    memo: dict
+    """The gain fits' sampled decays on these loops (:func:`~dcmg.design.secondary.envelope_decays_per_s`)."""
 
     @property
     def weakness(self) -> tuple[bool, float]:
@@ -358,7 +360,7 @@ def loop_choice(name, grid, arrays, designed, lines, gopts, clock, report) -> Lo
     t = clock()
     glob, failed = compositional(net, gopts)
     report("global LMI", 1, 1)
-    return LoopChoice(name, tuple(local), lopts, net, glob, failed, {"global LMI": clock() - t}, [])
+    return LoopChoice(name, tuple(local), lopts, net, glob, failed, {"global LMI": clock() - t}, [], {})
 
 
 def ladder(grid, arrays, op, plants, choices: list[LoopChoice], steps, gopts, clock, report):
@@ -372,7 +374,9 @@ def ladder(grid, arrays, op, plants, choices: list[LoopChoice], steps, gopts, cl
                 continue
             t = clock()
             try:
-                sec, env, used, what = layer_at(step, grid, arrays, op, plants, c.local, c.options)
+                sec, env, used, what = layer_at(
+                    step, grid, arrays, op, plants, c.local, c.options, memo=c.memo
+                )
             except InfeasibleDesign as exc:
                 c.reasons.append(f"{step}: {exc}")
                 continue
@@ -542,9 +546,10 @@ def backed_off_layer(
     one named. ``envelope``: the one the plants carry (None: the grid's own), which the
     smaller-envelope step narrows. The local gains stay those placed for it."""
     reasons: list[str] = []
+    memo: dict = {}  # the gain fits' decays on these loops, shared by the steps
     for step in LAYER_STEPS:
         try:
-            sec, env, used, what = layer_at(step, grid, arrays, op, plants, local, lopts, envelope)
+            sec, env, used, what = layer_at(step, grid, arrays, op, plants, local, lopts, envelope, memo)
         except InfeasibleDesign as exc:
             reasons.append(f"{step}: {exc}")
             continue
@@ -560,7 +565,7 @@ def backed_off_layer(
     )
 
 
-def layer_at(step: str, grid, arrays, op, plants, local, lopts: LocalOptions, envelope=None):
+def layer_at(step: str, grid, arrays, op, plants, local, lopts: LocalOptions, envelope=None, memo=None):
     """(secondary, certified envelope or None, plants, what it gave up) at one step of
     :data:`LAYER_STEPS`.
 
@@ -572,21 +577,21 @@ def layer_at(step: str, grid, arrays, op, plants, local, lopts: LocalOptions, en
     theta = lopts.saturation_theta
     if step == AS_ASKED:
         _require_stable_voltage_loops(grid, arrays, plants, local)
-        return sharing_layer(grid, arrays, plants, local, theta), None, plants, ""
+        return sharing_layer(grid, arrays, plants, local, theta, memo=memo), None, plants, ""
     if step == "design-point periods":
         what = "gains fitted at the designed T_s and T_c only, not over the sampled certificate's range"
-        return sharing_layer(grid, arrays, plants, local, theta, robust=False), None, plants, what
+        return sharing_layer(grid, arrays, plants, local, theta, robust=False, memo=memo), None, plants, what
     if step == "smaller envelope":
         env = narrowed(envelope or grid.design.load_envelope, ENVELOPE_SHRINK)
         small = dg_plants(grid, arrays, op, env)
         try:
-            sec = sharing_layer(grid, arrays, small, local, theta, robust=False)
+            sec = sharing_layer(grid, arrays, small, local, theta, robust=False, memo=memo)
         except InfeasibleDesign as exc:
             raise InfeasibleDesign(f"({env}) {exc}") from exc
         return sec, env, small, f"certified envelope {env}"
     if step != "slower layer":
         raise ValueError(f"layer_at: expected a step of {LAYER_STEPS}, found {step!r}")
-    sec = sharing_layer(grid, arrays, plants, local, theta, scales=SLOWER_SCALES, robust=False)
+    sec = sharing_layer(grid, arrays, plants, local, theta, scales=SLOWER_SCALES, robust=False, memo=memo)
     return sec, None, plants, f"k_P = {sec.gains.k_P_V_per_pu:.3g} V/pu"
 
 
@@ -738,6 +743,7 @@ def sharing_layer(
     cost_weight: float | None = None,
     scales: tuple[float, ...] | None = None,
     robust: bool = True,
+    memo: dict | None = None,
 ) -> SecondaryDesign:
     """Gains, links and certificate of the secondary layer over the links the graph mode allows.
 
@@ -772,4 +778,5 @@ def sharing_layer(
         candidates,
         cost,
         options,
+        memo,
     )

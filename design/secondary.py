@@ -456,6 +456,7 @@ def envelope_decays_per_s(
     n_c: int,
     periods: tuple[tuple[float, int], ...] = (),
     bound_per_s: float = float("inf"),
+    memo: dict | None = None,
 ) -> tuple[float, float]:
     """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads
     and (T_s, n_c), and the slowest over those, both ends of the load envelope's sector
@@ -468,17 +469,24 @@ def envelope_decays_per_s(
     ``bound_per_s``: stop at the first decay above it, the heavy end of the envelope first
     and then the lightest corner (where the worst usually is): the worst returned is then
     that decay, a lower bound of the true worst that already exceeds the bound, and the
-    nominal decay is nan."""
+    nominal decay is nan. ``memo``: the modes and decays already found for networks of the
+    same voltage loops (keyed by links, weights, gains, corner and periods), filled here."""
     worst, nominal = -float("inf"), float("nan")
     corners = load_corners(net)
+    memo = {} if memo is None else memo
+    key = (net.links, np.asarray(a, dtype=float).tobytes(), gains)
     for corner, s in enumerate(corners):
         at = replace(net, cpl_nominal_S=s)
-        modes = classify_modes(at, at.A_linear(np.asarray(a)))
+        here = (*key, s.tobytes())
+        if here not in memo:
+            memo[here] = classify_modes(at, at.A_linear(np.asarray(a)))
+        modes = memo[here]
         if modes.slowest_per_s >= 0.0:  # no storage certifies it (:func:`_require_hurwitz_corners`)
             worst = max(worst, modes.slowest_per_s)
-        mesh = modes.mesh_modes_per_s
         for j, (t, k) in enumerate(((T_s, n_c), *periods)):
-            decay = sampled_decay_per_s(at, a, gains, t, k, mesh)[1]
+            if (*here, t, k) not in memo:
+                memo[(*here, t, k)] = sampled_decay_per_s(at, a, gains, t, k, modes.mesh_modes_per_s)[1]
+            decay = memo[(*here, t, k)]
             worst = max(worst, float("inf") if np.isnan(decay) else decay)
             if worst > bound_per_s:
                 return float("nan"), worst
@@ -700,8 +708,12 @@ def design_secondary(
     candidates: tuple[tuple[int, int], ...],
     link_cost: FloatArray,
     options: SecondaryOptions,
+    memo: dict | None = None,
 ) -> SecondaryDesign:
-    """Gains, topology and certificate of the secondary layer.
+    """Gains, topology and certificate of the secondary layer. ``memo``: the gain fits'
+    sampled decays already found on these voltage loops (:func:`envelope_decays_per_s`),
+    shared by the designs of one back-off ladder (a failed robust fit's design-point decays
+    serve the design-point fit that follows).
 
     Raises
     ------
@@ -727,7 +739,7 @@ def design_secondary(
 
     def fit(links, weights):
         def evaluate(g: SecondaryGains, bound_per_s: float) -> tuple[float, float]:
-            return envelope_decays_per_s(build(g, links), weights, g, T, n_c, periods, bound_per_s)
+            return envelope_decays_per_s(build(g, links), weights, g, T, n_c, periods, bound_per_s, memo)
 
         return fit_gains(evaluate, k_ref, w_ref, options.search)
 

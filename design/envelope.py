@@ -95,16 +95,25 @@ def candidate_options(base: LocalOptions, candidate: tuple[float, float, float])
     )
 
 
-def vertex_radii(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArray, T_s: float) -> FloatArray:
+def vertex_radii(
+    arrays: GridArrays,
+    plants: Sequence[DGPlant],
+    gains: FloatArray,
+    T_s: float,
+    ends: bool = True,
+    inner: bool = True,
+) -> FloatArray:
     """Spectral radius of the sampled loop (no sharing layer) at the two ends of every DG's
-    envelope sector (all DGs at their low end, then all at their high end), then at the
-    envelope's inner corners (:attr:`~dcmg.design.local.DGPlant.envelope_corners_S`, when
-    every DG has them), which the oracle checks too."""
-    ends = [[p.load_sector.low_S for p in plants], [p.load_sector.high_S for p in plants]]
-    if all(p.envelope_corners_S for p in plants):
-        ends += [list(c) for c in zip(*(p.envelope_corners_S for p in plants), strict=True)]
+    envelope sector (all DGs at their low end, then all at their high end; with ``ends``),
+    then at the envelope's inner corners (:attr:`~dcmg.design.local.DGPlant.envelope_corners_S`,
+    when every DG has them; with ``inner``), which the oracle checks too."""
+    slopes = []
+    if ends:
+        slopes += [[p.load_sector.low_S for p in plants], [p.load_sector.high_S for p in plants]]
+    if inner and all(p.envelope_corners_S for p in plants):
+        slopes += [list(c) for c in zip(*(p.envelope_corners_S for p in plants), strict=True)]
     out = []
-    for end in ends:
+    for end in slopes:
         conductance = np.array([p.Y_load_S for p in plants]) - np.array(end)
         net = build_linear_network(
             arrays.incidence,
@@ -118,6 +127,19 @@ def vertex_radii(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArra
         )
         out.append(sampled_spectral_radius(net, T_s))
     return np.array(out)
+
+
+def _worst_radii(arrays, plants, gains: FloatArray, T_s: float, period_factors) -> FloatArray:
+    """:func:`vertex_radii`, the largest over the periods T_s × ``period_factors``; the inner
+    corners only once both ends are stable at every period (they seldom decide, and a
+    candidate that fails at an end needs no more)."""
+    radii = np.max(
+        [vertex_radii(arrays, plants, gains, T_s * f, inner=False) for f in period_factors], axis=0
+    )
+    if np.any(radii >= 1.0):
+        return radii
+    inner = [vertex_radii(arrays, plants, gains, T_s * f, ends=False) for f in period_factors]
+    return np.concatenate([radii, np.max(inner, axis=0)]) if inner[0].size else radii
 
 
 def choose_bandwidth(
@@ -145,7 +167,7 @@ def choose_bandwidth(
         except InfeasibleDesign as exc:
             tried.append(f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: {exc}")
             continue
-        radii = np.max([vertex_radii(arrays, plants, gains, T_s * f) for f in period_factors], axis=0)
+        radii = _worst_radii(arrays, plants, gains, T_s, period_factors)
         if np.all(radii < 1.0):
             return options
         tried.append(

@@ -72,6 +72,21 @@ def envelope_sector(
     )
 
 
+def envelope_corners(
+    nominal: CplSector, Y_load_S: float, impedance_min: float, power_min: float, power_max: float
+) -> tuple[float, float]:
+    """Negative conductance [S] relative to ``Y_load_S`` at the envelope's two inner corners,
+    the CPLs at their slope at nominal voltage (the geometric mean of ``nominal``): the
+    impedance loads down to ``impedance_min`` with the CPLs at ``power_min`` (the lightest
+    net load, no damping left at z_min = p_min = 0), and the impedance loads on with the
+    CPLs at ``power_max``. Both lie inside :func:`envelope_sector`, but the sampled loop
+    with the sharing layer is not convex in the load: stable at the sector's ends, it was
+    measured unstable at the first of them (generated 64-DG grid, ρ = 1.0115), which the
+    oracle checks (:func:`dcmg.simulation.oracle.envelope_corners`)."""
+    slope = float(np.sqrt(nominal.low_S * nominal.high_S))
+    return (1.0 - impedance_min) * Y_load_S + power_min * slope, power_max * slope
+
+
 def candidate_options(base: LocalOptions, candidate: tuple[float, float, float]) -> LocalOptions:
     scale, damping, integral_share = candidate
     wn = scale * base.natural_frequency_per_s
@@ -80,12 +95,26 @@ def candidate_options(base: LocalOptions, candidate: tuple[float, float, float])
     )
 
 
-def vertex_radii(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArray, T_s: float) -> FloatArray:
+def vertex_radii(
+    arrays: GridArrays,
+    plants: Sequence[DGPlant],
+    gains: FloatArray,
+    T_s: float,
+    ends: bool = True,
+    inner: bool = True,
+) -> FloatArray:
     """Spectral radius of the sampled loop (no sharing layer) at the two ends of every DG's
-    envelope sector (all DGs at their low end, then all at their high end)."""
+    envelope sector (all DGs at their low end, then all at their high end; with ``ends``),
+    then at the envelope's inner corners (:attr:`~dcmg.design.local.DGPlant.envelope_corners_S`,
+    when every DG has them; with ``inner``), which the oracle checks too."""
+    slopes = []
+    if ends:
+        slopes += [[p.load_sector.low_S for p in plants], [p.load_sector.high_S for p in plants]]
+    if inner and all(p.envelope_corners_S for p in plants):
+        slopes += [list(c) for c in zip(*(p.envelope_corners_S for p in plants), strict=True)]
     out = []
-    for end in ("low_S", "high_S"):
-        conductance = np.array([p.Y_load_S - getattr(p.load_sector, end) for p in plants])
+    for end in slopes:
+        conductance = np.array([p.Y_load_S for p in plants]) - np.array(end)
         net = build_linear_network(
             arrays.incidence,
             arrays.R_t_ohm,
@@ -98,6 +127,19 @@ def vertex_radii(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArra
         )
         out.append(sampled_spectral_radius(net, T_s))
     return np.array(out)
+
+
+def _worst_radii(arrays, plants, gains: FloatArray, T_s: float, period_factors) -> FloatArray:
+    """:func:`vertex_radii`, the largest over the periods T_s × ``period_factors``; the inner
+    corners only once both ends are stable at every period (they seldom decide, and a
+    candidate that fails at an end needs no more)."""
+    radii = np.max(
+        [vertex_radii(arrays, plants, gains, T_s * f, inner=False) for f in period_factors], axis=0
+    )
+    if np.any(radii >= 1.0):
+        return radii
+    inner = [vertex_radii(arrays, plants, gains, T_s * f, ends=False) for f in period_factors]
+    return np.concatenate([radii, np.max(inner, axis=0)]) if inner[0].size else radii
 
 
 def choose_bandwidth(
@@ -125,12 +167,14 @@ def choose_bandwidth(
         except InfeasibleDesign as exc:
             tried.append(f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: {exc}")
             continue
-        radii = np.max([vertex_radii(arrays, plants, gains, T_s * f) for f in period_factors], axis=0)
+        radii = _worst_radii(arrays, plants, gains, T_s, period_factors)
         if np.all(radii < 1.0):
             return options
         tried.append(
             f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: sampled spectral "
-            f"radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads), expected < 1"
+            f"radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads)"
+            + (f", {np.max(radii[2:]):.5f} (inner corners)" if radii.size > 2 else "")
+            + ", expected < 1"
         )
     raise NoStableBandwidth(
         f"local gains: no bandwidth keeps the sampled loop at T_s = {T_s:g} s stable over the load "

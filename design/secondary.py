@@ -48,6 +48,7 @@ from dcmg.design.extended import (
     build_extended,
     classify_modes,
     sampled_decay_per_s,
+    with_gains,
 )
 from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.errors import InfeasibleDesign
@@ -256,16 +257,27 @@ GAMMA_SQ_MAX = 1e6
 
 
 def feasible_multipliers(
-    net: ExtendedNetwork, a: FloatArray, theta: float, fine: bool, gamma_sq_max: float = GAMMA_SQ_MAX
+    net: ExtendedNetwork,
+    a: FloatArray,
+    theta: float,
+    fine: bool,
+    gamma_sq_max: float = GAMMA_SQ_MAX,
+    hint: tuple[float, float] | None = None,
 ) -> tuple[float, float] | None:
-    """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: the first
-    feasible point of a 100×-step grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then
-    (when ``fine``) of the 10×-step points between."""
+    """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: ``hint``
+    when it is feasible (one Riccati equation), else the first feasible point of a 100×-step
+    grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then (when ``fine``) of the 10×-step
+    points between; None at once when :func:`slowest_corner_pole` shows that no storage
+    exists at θ (generated 64-DG grid: +9.0 1/s at θ = 0.75, a scan of 30 saved)."""
 
     def feasible(pair: tuple[float, float]) -> bool:
         lam, tau = np.full(net.N, 10.0 ** pair[0]), np.full(net.N, 10.0 ** pair[1])
         return riccati_storage(net, a, lam, tau, gamma_sq_max, theta) is not None
 
+    if hint is not None and feasible(hint):
+        return hint
+    if slowest_corner_pole(net, a, theta) >= 0.0:  # no storage at all: the scan would find none
+        return None
     return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,))
 
 
@@ -274,8 +286,10 @@ def largest_theta(
 ) -> tuple[float, tuple[float, float]] | None:
     """(θ, feasible multipliers) for the largest θ of the descending ``ladder`` that has a
     storage, or None. Feasibility is monotone in θ (a smaller θ is a narrower dead-zone
-    sector), so the ladder is bisected on the coarse grid; the fine grid is tried only for the
-    smallest θ when the coarse one finds nothing there."""
+    sector), so the ladder is bisected on the coarse grid, each θ trying first the pair
+    feasible at the last smaller θ (it often holds at the larger one too: one Riccati equation
+    instead of a scan of up to 30); the fine grid is tried only for the smallest θ when the
+    coarse one finds nothing there."""
     last = len(ladder) - 1
     found = feasible_multipliers(net, a, ladder[last], fine=True)  # the coarse grid first, then the fine
     if found is None:
@@ -283,7 +297,7 @@ def largest_theta(
     lo, hi, best = -1, last, found  # ladder[hi] is feasible, ladder[lo] is not (or lo = −1)
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        pair = feasible_multipliers(net, a, ladder[mid], fine=False)
+        pair = feasible_multipliers(net, a, ladder[mid], fine=False, hint=best)
         lo, hi, best = (lo, mid, pair) if pair is not None else (mid, hi, best)
     return ladder[hi], best
 
@@ -331,9 +345,7 @@ def certify_layer(
                 if feasible(*pair, hi - step):
                     best, hi, moved = (
                         pair,
-                        _coarse_bisect(
-                            lambda lo, h, n, p=pair: smallest(p, lo, h, n), bottom, hi - step, step
-                        ),
+                        _gallop(lambda g, p=pair: feasible(*p, g), bottom, hi - step, step),
                         True,
                     )
     g = float(np.exp(smallest(best, hi - step, hi, 12)))
@@ -365,6 +377,22 @@ def _coarse_bisect(smallest, bottom: float, feasible: float, step: float) -> flo
     feasible log γ² where the storage exists."""
     steps = max(0, int(np.ceil(np.log2(max((feasible - bottom) / step, 1.0)))))
     return smallest(feasible - step * 2**steps, feasible, steps)
+
+
+def _gallop(feasible_at, bottom: float, feasible: float, step: float) -> float:
+    """What :func:`_coarse_bisect` returns (the same grid, anchored at the feasible log γ²),
+    found from the top: the points feasible − m·step at m = 1, 2, 4, … until one fails, then
+    bisected between the last two. A pattern-search move lowers γ² by a few grid steps:
+    about 2 log₂ m Riccati equations instead of the 8 of a bisection down to ``bottom``."""
+    limit = 2 ** max(0, int(np.ceil(np.log2(max((feasible - bottom) / step, 1.0)))))
+    good, m = 0, 1  # feasible − limit·step is never tested by the bisection: infeasible
+    while m < limit and feasible_at(feasible - m * step):
+        good, m = m, 2 * m
+    bad = min(m, limit)
+    while bad - good > 1:
+        mid = (good + bad) // 2
+        good, bad = (mid, bad) if feasible_at(feasible - mid * step) else (good, mid)
+    return feasible - good * step
 
 
 def _gramians(net: ExtendedNetwork, a: FloatArray, observability: bool):
@@ -428,28 +456,54 @@ def envelope_decays_per_s(
     n_c: int,
     periods: tuple[tuple[float, int], ...] = (),
     bound_per_s: float = float("inf"),
+    memo: dict | None = None,
 ) -> tuple[float, float]:
     """(nominal, worst) sampled-data decay of the movable modes [1/s]: at the nominal loads
-    and (T_s, n_c), and the slowest over those and both ends of the load envelope's sector
-    (:mod:`dcmg.design.envelope`), at (T_s, n_c) and at every (control period [s],
+    and (T_s, n_c), and the slowest over those, both ends of the load envelope's sector
+    (:mod:`dcmg.design.envelope`) and its inner corners (:attr:`ExtendedNetwork.cpl_corners_S`,
+    the other corners the oracle checks), at (T_s, n_c) and at every (control period [s],
     consensus ticks) of ``periods``. The mesh modes of each load corner are found once for
-    all periods (they are those of the continuous-time loop).
+    all periods (they are those of the continuous-time loop); where the continuous-time loop
+    itself is not stable, its slowest pole counts too (the network LMI cannot hold there).
 
     ``bound_per_s``: stop at the first decay above it, the heavy end of the envelope first
-    (where the worst usually is): the worst returned is then that decay, a lower bound of
-    the true worst that already exceeds the bound, and the nominal decay is nan."""
+    and then the lightest corner (where the worst usually is): the worst returned is then
+    that decay, a lower bound of the true worst that already exceeds the bound, and the
+    nominal decay is nan. ``memo``: the modes and decays already found for networks of the
+    same voltage loops (keyed by links, weights, gains, corner and periods), filled here."""
     worst, nominal = -float("inf"), float("nan")
-    for corner, s in enumerate((net.cpl_high_S, net.cpl_low_S, net.cpl_nominal_S)):
+    corners = load_corners(net)
+    memo = {} if memo is None else memo
+    key = (net.links, np.asarray(a, dtype=float).tobytes(), gains)
+    for corner, s in enumerate(corners):
         at = replace(net, cpl_nominal_S=s)
-        mesh = classify_modes(at, at.A_linear(np.asarray(a))).mesh_modes_per_s
+        here = (*key, s.tobytes())
+        if here not in memo:
+            memo[here] = classify_modes(at, at.A_linear(np.asarray(a)))
+        modes = memo[here]
+        if modes.slowest_per_s >= 0.0:  # no storage certifies it (:func:`_require_hurwitz_corners`)
+            worst = max(worst, modes.slowest_per_s)
         for j, (t, k) in enumerate(((T_s, n_c), *periods)):
-            decay = sampled_decay_per_s(at, a, gains, t, k, mesh)[1]
+            if (*here, t, k) not in memo:
+                memo[(*here, t, k)] = sampled_decay_per_s(at, a, gains, t, k, modes.mesh_modes_per_s)[1]
+            decay = memo[(*here, t, k)]
             worst = max(worst, float("inf") if np.isnan(decay) else decay)
             if worst > bound_per_s:
                 return float("nan"), worst
-            if corner == 2 and j == 0:
+            if corner == len(corners) - 1 and j == 0:
                 nominal = decay
     return nominal, worst
+
+
+def load_corners(net: ExtendedNetwork) -> list[FloatArray]:
+    """q's slope [S] per DG at each load corner the sampled loop is checked at: the sector's
+    heavy end, the envelope's inner corners, the light end, the nominal loads last."""
+    ends = [net.cpl_high_S, net.cpl_low_S, net.cpl_nominal_S]
+    inner = []
+    for row in net.cpl_corners_S:  # a narrow envelope's corners may be its ends or the nominal loads
+        if not any(np.allclose(row, other, rtol=1e-12, atol=0.0) for other in (*ends, *inner)):
+            inner.append(row)
+    return [ends[0], *inner, *ends[1:]]
 
 
 def select_topology(
@@ -654,8 +708,12 @@ def design_secondary(
     candidates: tuple[tuple[int, int], ...],
     link_cost: FloatArray,
     options: SecondaryOptions,
+    memo: dict | None = None,
 ) -> SecondaryDesign:
-    """Gains, topology and certificate of the secondary layer.
+    """Gains, topology and certificate of the secondary layer. ``memo``: the gain fits'
+    sampled decays already found on these voltage loops (:func:`envelope_decays_per_s`),
+    shared by the designs of one back-off ladder (a failed robust fit's design-point decays
+    serve the design-point fit that follows).
 
     Raises
     ------
@@ -671,8 +729,7 @@ def design_secondary(
         build_extended, plants, local, incidence, R_line_ohm, L_line_H, performance=options.performance
     )
 
-    def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
-        return network(links, gains)
+    build = _rescaling_builder(network, candidates)
 
     # gains for every candidate link, topology for those gains, gains again for the topology
     T = options.control_period_s
@@ -682,7 +739,7 @@ def design_secondary(
 
     def fit(links, weights):
         def evaluate(g: SecondaryGains, bound_per_s: float) -> tuple[float, float]:
-            return envelope_decays_per_s(build(g, links), weights, g, T, n_c, periods, bound_per_s)
+            return envelope_decays_per_s(build(g, links), weights, g, T, n_c, periods, bound_per_s, memo)
 
         return fit_gains(evaluate, k_ref, w_ref, options.search)
 
@@ -698,10 +755,11 @@ def design_secondary(
     keep = a > 0
     links = tuple(c for c, k in zip(candidates, keep, strict=True) if k)
     weights = a[keep]
-    gains, _, _ = fit(links, weights)
-    final_net = scaled(build(gains, links))
+    gains, _, worst = fit(links, weights)
+    _require_decay(worst, f"the selected topology of {len(links)} links")
+    phys = network(links, gains)  # the design's own model, built whole
+    final_net = scaled(phys)
     (P, lam, tau, g), theta = _certify_topology(final_net, weights, links, options.theta)
-    phys = build(gains, links)
     total, controllable = sampled_decay_per_s(phys, weights, gains, options.control_period_s, n_c)
     return SecondaryDesign(
         gains=gains,
@@ -720,6 +778,29 @@ def design_secondary(
         network=final_net,
         state_scale=_scaling(final_net),
     )
+
+
+def _rescaling_builder(network, candidates: tuple[tuple[int, int], ...]):
+    """build(gains, links=candidates) of the searches: the first network built on these
+    links, rescaled to the gains (:func:`~dcmg.design.extended.with_gains`)."""
+    built: dict[tuple, tuple[SecondaryGains, ExtendedNetwork]] = {}
+
+    def build(gains: SecondaryGains, links=candidates) -> ExtendedNetwork:
+        if links not in built:
+            built[links] = (gains, network(links, gains))
+        first, net = built[links]
+        return with_gains(net, first, gains)
+
+    return build
+
+
+def _require_decay(worst_per_s: float, where: str) -> None:
+    """Raise InfeasibleDesign unless the fitted gains' worst sampled decay is negative."""
+    if worst_per_s >= 0.0:
+        raise InfeasibleDesign(
+            f"secondary layer: no gains keep the sampled loop stable over the load envelope on {where} "
+            f"(best worst-case decay {worst_per_s:+.4g} 1/s, expected < 0)"
+        )
 
 
 def _require_connected(N: int, candidates: tuple[tuple[int, int], ...]) -> None:
@@ -744,6 +825,7 @@ def _certify_topology(
         When no θ of the ladder yields a certificate.
     """
     thetas = (theta_max, *(t for t in THETA_LADDER if t < theta_max))
+    _require_hurwitz_corners(final_net, weights, links)
     found = largest_theta(final_net, weights, thetas)
     sol = None if found is None else certify_layer(final_net, weights, found[0], start=found[1])
     if sol is None:
@@ -753,6 +835,32 @@ def _certify_topology(
             f"τ ∈ 1e{LOG10_TAU[0]:g} … 1e{LOG10_TAU[1]:g}, γ² ≤ {GAMMA_SQ_MAX:g}, dead-zone sector θ ∈ {thetas})"
         )
     return sol, found[0]
+
+
+def _require_hurwitz_corners(net: ExtendedNetwork, a: FloatArray, links) -> None:
+    """Raise InfeasibleDesign when the continuous-time loop is not Hurwitz at a load corner
+    (:func:`slowest_corner_pole` with θ = 0): no storage exists, and the scan for
+    multipliers costs up to 99 Riccati equations per θ (80 s at 64 DGs). Measured on the
+    generated 16-DG grid with the range-bandwidth loops: max Re λ +1.53 and +0.77 1/s at the
+    heavy end, though the sampled loop was fitted stable there."""
+    slowest = slowest_corner_pole(net, a, 0.0)
+    if slowest >= 0.0:
+        raise InfeasibleDesign(
+            f"secondary layer: no storage certifies the selected topology of {len(links)} links: the "
+            f"continuous-time loop has max Re λ = {slowest:+.4g} 1/s at a corner of the load envelope "
+            "(expected < 0)"
+        )
+
+
+def slowest_corner_pole(net: ExtendedNetwork, a: FloatArray, theta: float) -> float:
+    """Largest real part [1/s] over the load corners (:func:`load_corners`) of the loop with
+    q = s Ṽ and the dead-zone at its sector's edge φ = −θ ũ (the command cut by 1 − θ).
+    Both lie in the sectors the storage is certified over (σ ≥ 0, ζ = 0), where it would
+    make the loop decay: a storage at θ needs this < 0."""
+    A = net.A(a) - theta * net.B_phi @ net.Ku(a)
+    return max(
+        float(np.max(np.linalg.eigvals(A + net.B_q @ np.diag(s) @ net.C_V).real)) for s in load_corners(net)
+    )
 
 
 def certificate_matrix(design: SecondaryDesign) -> FloatArray:

@@ -8,9 +8,10 @@ import itertools
 import numpy as np
 import pytest
 
-from dcmg.design.extended import SecondaryGains, build_extended, classify_modes
+from dcmg.design.extended import SecondaryGains, build_extended, classify_modes, sampled_decay_per_s
 from dcmg.design.pipeline import run_design, sharing_layer
-from dcmg.design.secondary import envelope_decays_per_s
+from dcmg.design.secondary import envelope_decays_per_s, load_corners
+from dcmg.errors import InfeasibleDesign
 from dcmg.physics.grid import builtin_grid
 from dcmg.simulation.certificate import certify
 
@@ -245,3 +246,91 @@ def test_hamiltonian_riccati_matches_scipy():
     np.testing.assert_allclose(P, ref, rtol=1e-8, atol=1e-10)
     residual = A.T @ P + P @ A + Q - (P @ B + S) @ np.diag(1 / r) @ (P @ B + S).T
     assert np.abs(residual).max() < 1e-8
+
+
+@pytest.mark.xdist_group("generated_8dg")
+def test_the_gain_fit_checks_every_envelope_corner_the_oracle_checks(generated_8dg):
+    """The designer's load corners (:func:`load_corners`: the sector's ends, the envelope's
+    inner corners, the nominal loads) give the oracle's sampled decay at each of the
+    oracle's corners: at impedance ×0 and CPL ×0 the 64-DG design was unstable
+    (ρ = 1.0115) while the fit, which saw only the sector's ends, found it stable."""
+    from dcmg.simulation.oracle import oracle_report
+
+    _, r = generated_8dg
+    sec, a = r.secondary, r.arrays
+    T_s = r.grid.design.control_period_s
+    n_c = round(r.grid.design.consensus_period_s / T_s)
+    net = build_extended(
+        r.plants, r.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, sec.gains, sec.performance
+    )
+    corners = load_corners(net)
+    assert len(corners) == 5  # the sector's two ends, two inner corners, the nominal loads
+    designer = [
+        sampled_decay_per_s(dataclasses.replace(net, cpl_nominal_S=s), sec.weights, sec.gains, T_s, n_c)[0]
+        for s in corners
+    ]
+    oracle = oracle_report(r, r.designer_model).corners
+    assert len(oracle) == 5
+    for f in oracle:
+        assert min(abs(d - f.decay_per_s) for d in designer) < 1e-5 * abs(f.decay_per_s), f.corner
+
+
+def test_a_layer_unstable_in_continuous_time_at_an_envelope_end_is_refused_before_the_multiplier_scan(result):
+    """Gains ×10 on the built-in grid put a continuous-time pole at +7.8 1/s at the heavy
+    end of the envelope: a storage would make the loop decay there, so no multipliers exist
+    and the designer says so without scanning for them; the gain fit ranks such gains as
+    unstable."""
+    from dcmg.design.secondary import _certify_topology, scaled
+
+    sec, a = result.secondary, result.arrays
+    fast = SecondaryGains(10 * sec.gains.k_P_V_per_pu, 10 * sec.gains.k_I_V_per_pu_s)
+    net = build_extended(result.plants, result.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, fast)
+    with pytest.raises(InfeasibleDesign, match="continuous-time loop has max Re λ = \\+7"):
+        _certify_topology(scaled(net), sec.weights, sec.links, sec.theta)
+    T_s = result.grid.design.control_period_s
+    n_c = round(result.grid.design.consensus_period_s / T_s)
+    assert envelope_decays_per_s(net, sec.weights, fast, T_s, n_c)[1] >= 7.0
+
+
+def test_rescaled_gains_give_the_network_built_with_them(result):
+    """The gain searches rescale one network's link terms (:func:`with_gains`) instead of
+    assembling it again for every candidate: the same matrices as a build with those gains."""
+    from dcmg.design.extended import with_gains
+
+    sec, a = result.secondary, result.arrays
+    args = (result.plants, result.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links)
+    other = SecondaryGains(3.0 * sec.gains.k_P_V_per_pu, 0.5 * sec.gains.k_I_V_per_pu_s)
+    rescaled = with_gains(build_extended(*args, sec.gains), sec.gains, other)
+    built = build_extended(*args, other)
+    for got, want in zip(rescaled.A_link + rescaled.Ku_link, built.A_link + built.Ku_link, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.max(np.abs(want)))
+    assert not np.allclose(built.A(sec.weights), build_extended(*args, sec.gains).A(sec.weights))
+
+
+@pytest.mark.parametrize("threshold", [-13.7, -2.05, 0.0, 5.31, 9.0, 11.8, 11.95, 12.0])
+def test_galloping_finds_the_coarse_grid_point_the_bisection_finds(threshold):
+    """The pattern search's γ² step (:func:`_gallop`) returns what the bisection from the
+    bottom returns, on any monotone feasibility, with fewer tests when the threshold is
+    close below the feasible point."""
+    from dcmg.design.secondary import _coarse_bisect, _gallop
+
+    bottom, feasible, step = np.log(1e-6), 12.0, (np.log(1e6) - np.log(1e-6)) / 2**8
+    tests = {"gallop": 0, "bisect": 0}
+
+    def at(name):
+        def check(log_g):
+            tests[name] += 1
+            return log_g >= threshold
+
+        return check
+
+    def smallest(lo, hi, n):
+        for _ in range(n):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if not at("bisect")(mid) else (lo, mid)
+        return hi
+
+    want = _coarse_bisect(smallest, bottom, feasible, step)
+    assert _gallop(at("gallop"), bottom, feasible, step) == pytest.approx(want, abs=1e-9)
+    if feasible - threshold < 4 * step:
+        assert tests["gallop"] < tests["bisect"]

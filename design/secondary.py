@@ -692,10 +692,14 @@ ROBUST_T_S_FACTOR = 1.25
 
 def robust_periods(T_s: float, T_c: float) -> tuple[tuple[float, int], ...]:
     """(T_s, consensus ticks) pairs besides the design point that the gain fit holds stable:
-    the ends of :data:`ROBUST_T_C_S` at T_s, and the design T_c at T_s × :data:`ROBUST_T_S_FACTOR`."""
+    the ends of :data:`ROBUST_T_C_S` at T_s, and the design T_c and the shortest of
+    :data:`ROBUST_T_C_S` at T_s × :data:`ROBUST_T_S_FACTOR` (the two together: on the built-in
+    grid gains stable at each apart were unstable at 1.25 T_s with T_c = 5 ms, +5.4 1/s at
+    the high-CPL corner, the one case of the sampled certificate's box that failed)."""
     pairs = [(T_s, max(1, round(t_c / T_s))) for t_c in ROBUST_T_C_S]
     slow = T_s * ROBUST_T_S_FACTOR
-    pairs.append((slow, max(1, round(T_c / slow))))
+    for t_c in dict.fromkeys((T_c, ROBUST_T_C_S[0])):
+        pairs.append((slow, max(1, round(t_c / slow))))
     return tuple(pairs)
 
 

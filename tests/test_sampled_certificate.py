@@ -96,12 +96,6 @@ def assert_targets(result) -> None:
     )
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue #16 target not met yet: measured (benchmarks/sampled_margins.py) the box fails at T_s = 1.25 ms "
-    "with T_c = 5 ms, without any loss (+5.4 1/s at the high-CPL corner): the gain fit checks the two apart",
-)
 def test_default_grid_keeps_the_sampled_certificate_over_the_box(default_result) -> None:
     assert_targets(default_result)
 

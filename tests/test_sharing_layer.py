@@ -29,10 +29,10 @@ def test_default_design_certifies_the_sharing_layer(result):
     # check that compared the designer with itself is now the oracle's, tests/test_oracle.py)
     assert result.secondary is not None and len(result.secondary.links) >= 3
     # the gains are fitted for the worst end of the load envelope: there, every mode the nodes
-    # can move decays faster than −10 1/s in the sampled loop (−6.4 1/s with the fixed
-    # (10, 100) of the earlier candidate list); at nominal load, faster than −9 1/s in
-    # continuous time (−9.40 since the gains are also held stable over T_c 5–20 ms and
-    # 1.25 × T_s) and −10 1/s sampled
+    # can move decays faster than −8 1/s in the sampled loop (−6.4 1/s with the fixed
+    # (10, 100) of the earlier candidate list; −10.7 before the gains were also held stable
+    # at 1.25 × T_s with T_c = 5 ms, the sampled certificate's box corner: −8.65 since); in
+    # continuous time faster than −8 1/s (−8.26)
     sec, a = result.secondary, result.arrays
     T_s = result.grid.design.control_period_s
     n_c = round(result.grid.design.consensus_period_s / T_s)
@@ -40,9 +40,9 @@ def test_default_design_certifies_the_sharing_layer(result):
         result.plants, result.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, sec.gains
     )
     _, worst = envelope_decays_per_s(phys, sec.weights, sec.gains, T_s, n_c)
-    assert worst <= -10.0
-    assert cert.slowest_controllable_pole_per_s <= -9.0
-    assert cert.sharing_sampled_decay_per_s <= -10.0
+    assert worst <= -8.0
+    assert cert.slowest_controllable_pole_per_s <= -8.0
+    assert cert.sharing_sampled_decay_per_s <= -8.0
 
 
 def test_the_mesh_mode_is_set_by_the_lines_whatever_the_controller(result):
@@ -276,8 +276,9 @@ def test_the_gain_fit_checks_every_envelope_corner_the_oracle_checks(generated_8
 
 
 def test_a_layer_unstable_in_continuous_time_at_an_envelope_end_is_refused_before_the_multiplier_scan(result):
-    """Gains ×10 on the built-in grid put a continuous-time pole at +7.8 1/s at the heavy
-    end of the envelope: a storage would make the loop decay there, so no multipliers exist
+    """Gains ×10 on the built-in grid put a continuous-time pole in the right half-plane at
+    the heavy end of the envelope (+5.6 1/s measured): a storage would make the loop decay
+    there, so no multipliers exist
     and the designer says so without scanning for them; the gain fit ranks such gains as
     unstable."""
     from dcmg.design.secondary import _certify_topology, scaled
@@ -285,11 +286,11 @@ def test_a_layer_unstable_in_continuous_time_at_an_envelope_end_is_refused_befor
     sec, a = result.secondary, result.arrays
     fast = SecondaryGains(10 * sec.gains.k_P_V_per_pu, 10 * sec.gains.k_I_V_per_pu_s)
     net = build_extended(result.plants, result.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, fast)
-    with pytest.raises(InfeasibleDesign, match="continuous-time loop has max Re λ = \\+7"):
+    with pytest.raises(InfeasibleDesign, match=r"continuous-time loop has max Re λ = \+[1-9]"):
         _certify_topology(scaled(net), sec.weights, sec.links, sec.theta)
     T_s = result.grid.design.control_period_s
     n_c = round(result.grid.design.consensus_period_s / T_s)
-    assert envelope_decays_per_s(net, sec.weights, fast, T_s, n_c)[1] >= 7.0
+    assert envelope_decays_per_s(net, sec.weights, fast, T_s, n_c)[1] > 1.0
 
 
 def test_rescaled_gains_give_the_network_built_with_them(result):

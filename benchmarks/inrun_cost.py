@@ -11,6 +11,7 @@ Run: python benchmarks/inrun_cost.py DESIGN_FOLDER [simulated seconds, default 5
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -36,8 +37,8 @@ def main() -> None:
         run = subprocess.run(argv, env=env, capture_output=True, text=True)
         if run.returncode != 0:
             sys.exit(f"dcmg up failed ({run.returncode}):\n{run.stderr}")
-        ticks = round(float(seconds) / 1e-3)
-        report(out, ticks)
+        summary = json.loads((Path(tmp) / "run" / "summary.json").read_text(encoding="utf-8"))
+        report(out, int(summary["ticks"]))
     one, five, _ = os.getloadavg()
     print(f"load average {one:.2f} {five:.2f} on {os.cpu_count()} CPUs")
 

@@ -48,19 +48,25 @@ class Receiver:
             for bus, fd in zip(self.buses, fds, strict=True)
         ]
         self._fds = fds
+        self._held = [getattr(bus, "holds_frames", _never) for bus in self.buses]
+        """Per bus: whether it already holds frames read from its socket (a select would not
+        see them: the loopback bus reads ahead while it waits for a filter acknowledgement)."""
 
     def __call__(self, timeout: float) -> list[can.Message]:
         """Frames waiting on any of the buses: waits up to ``timeout`` [s] for the first."""
         if not self._select:
             return recv_any(self.buses, timeout)
-        ready = select.select(self._fds, [], [], timeout)[0]
-        if not ready:
-            return []
+        held = [h() for h in self._held]
+        ready = select.select(self._fds, [], [], 0.0 if any(held) else timeout)[0]
         out: list[can.Message] = []
-        for fd, read in self._readers:
-            if fd in ready:
+        for (fd, read), holds in zip(self._readers, held, strict=True):
+            if holds or fd in ready:
                 out += read()
         return out
+
+
+def _never() -> bool:
+    return False
 
 
 def _drained(bus: BusPort) -> list[can.Message]:

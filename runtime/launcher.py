@@ -397,7 +397,11 @@ def _check_priority(rt_priority: int | None, mode: str) -> None:
             f"--rt-priority: expected --mode realtime, found {mode!r} (a lockstep run never waits for "
             "the clock: at FIFO it would only take both cores from everything else)"
         )
-    check_priority(rt_priority, rt_priority + max(ROLE_PRIORITY_OFFSET.values()))
+    top = rt_priority + max(ROLE_PRIORITY_OFFSET.values())
+    try:
+        check_priority(rt_priority, top)
+    except PriorityRefused as exc:
+        raise PriorityRefused(f"--rt-priority {rt_priority} (the plant at {top}): {exc}") from None
 
 
 def _launch(

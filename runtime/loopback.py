@@ -611,6 +611,10 @@ class LoopbackBus(can.BusABC):
         self._fill_until_whole(timeout, deadline)
         return self._take_pending()
 
+    def holds_frames(self) -> bool:
+        """Frames (or sync marks) are already read from the socket and wait here."""
+        return bool(self._pending)
+
     def read_ready(self) -> list[can.Message]:
         """Every frame received so far, after a ``select`` found the socket readable: one
         non-blocking read, no second ``select`` (:class:`dcmg.contract.bus.Receiver`)."""

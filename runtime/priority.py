@@ -70,10 +70,13 @@ def realtime_priority(priority: int | None) -> Iterator[str]:
         return
     if not hasattr(os, "sched_setscheduler"):
         raise PriorityRefused("--rt-priority: this OS has no SCHED_FIFO (Linux only)")
+    lo, hi = PRIORITY_RANGE
+    if not lo <= priority <= hi:
+        raise PriorityRefused(f"--rt-priority: expected {lo} … {hi} (SCHED_FIFO), found {priority}")
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except PermissionError as exc:
+    except OSError as exc:
         raise PriorityRefused(
             f"--rt-priority {priority}: the OS refused SCHED_FIFO ({exc.strerror}); it needs root, "
             f"CAP_SYS_NICE or an RLIMIT_RTPRIO of at least {priority} (ulimit -r)"

@@ -297,3 +297,21 @@ def test_a_receiver_on_two_buses_reads_what_each_holds_in_order_and_through_its_
             b.shutdown()
         hubs[1].stop()
         threads[1].join(timeout=RECV_S)
+
+
+def test_a_receiver_hands_over_frames_the_bus_read_ahead_without_waiting_for_the_socket(hub):
+    """While a loopback bus waits for a filter acknowledgement it reads what comes with it;
+    those frames are no longer on the socket, so a select alone would not see them."""
+    from dcmg.contract.bus import Receiver, accept_only
+
+    a, b, c = _bus(hub), _bus(hub), _bus(hub)
+    try:
+        accept_only(c, [0x99])  # the second bus of the receiver: nothing comes on it
+        a.send(_msg(0x31, b"\x07"))
+        wait_for(lambda: b._fill(RECV_S) or b.holds_frames(), "the frame read ahead", RECV_S)
+        got = Receiver([b, c])(RECV_S)  # nothing more comes: a select would wait RECV_S
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x31, b"\x07")]
+        assert not b.holds_frames()
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()

@@ -59,3 +59,12 @@ def test_a_run_s_priorities_must_all_fit_below_99():
     """dcmg up --rt-priority N puts the plant at N + 2: N = 98 cannot be given."""
     with pytest.raises(PriorityRefused, match=r"expected 1 … 97 \(SCHED_FIFO\), found 98"):
         check_priority(98, 100)
+
+
+@linux
+@pytest.mark.parametrize("priority", [0, 100])
+def test_a_node_or_plant_given_a_priority_out_of_range_is_refused_by_name_not_by_the_os(priority):
+    """dcmg node / dcmg plant go straight to realtime_priority (no launcher check first)."""
+    refused = pytest.raises(PriorityRefused, match=rf"expected 1 … 99 \(SCHED_FIFO\), found {priority}")
+    with refused, realtime_priority(priority):
+        pass

@@ -101,21 +101,17 @@ def test_a_grid_beyond_the_wire_s_voltage_range_is_refused_by_name() -> None:
         run_design(grid)
 
 
-SLOW = pytest.mark.slow
-KNOWN = pytest.mark.xfail(
-    reason="designer limit found by the corpus (issue #16): global LMI infeasible on this grid", strict=False
-)
 FAMILY_GRIDS = [
     # headroom 0.25 (±20 %): every VSC limit within the wire's 65 V command range, so the grid is
     # designed with its own limits (beyond the range the designer clips them, with a warning)
     pytest.param(
         GenerateOptions(family="ring", lines="lv", rating_spread=10.0, vsc_headroom=0.25), id="ring"
     ),
-    pytest.param(GenerateOptions(family="radial", lines="cable", rating_spread=5.0), id="radial", marks=SLOW),
-    pytest.param(
-        GenerateOptions(family="mesh", lines="stiff", rating_spread=10.0), id="mesh", marks=[SLOW, KNOWN]
-    ),
-    pytest.param(WIDE, id="meshed-wide", marks=[SLOW, KNOWN]),
+    pytest.param(GenerateOptions(family="radial", lines="cable", rating_spread=5.0), id="radial"),
+    # mesh and meshed-wide were marked as a designer limit (global LMI infeasible) until the
+    # whole-network certificate and the envelope corners (issue #16): they certify now
+    pytest.param(GenerateOptions(family="mesh", lines="stiff", rating_spread=10.0), id="mesh"),
+    pytest.param(WIDE, id="meshed-wide"),
 ]
 
 

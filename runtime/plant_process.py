@@ -229,6 +229,7 @@ class PlantProcess:
         self.record.missed_by_dg = account.missed_by_dg
         end = {"Tick": ticks, "Mode": self._mode, "Running": 0}  # first: the nodes stop waiting now
         send_all(self.hil, self.secoc.protect("PlantSync", end, ticks))
+        self.counter.close()
         trace = self.record.trace
         trace.close()
         self.record.latency_s = latency_percentiles_s(trace.path, trace.layout)

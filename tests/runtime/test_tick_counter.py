@@ -39,3 +39,27 @@ def test_a_new_plant_replaces_the_file_and_an_old_reader_keeps_the_old_one(tmp_p
     assert TickReader(path).tick == 7
     first.close()
     second.close()
+
+
+def test_where_the_file_system_refuses_a_shared_mapping_the_counter_is_written_and_read(
+    tmp_path, monkeypatch
+):
+    """9p (the realcan VM's shares) and some network file systems refuse mmap with EINVAL:
+    the plant then writes each tick with pwrite and the launcher reads it with pread."""
+    import errno
+
+    from dcmg.runtime import tick_counter
+
+    def refuse(*_args, **_kwargs):
+        raise OSError(errno.EINVAL, "Invalid argument")
+
+    monkeypatch.setattr(tick_counter.mmap, "mmap", refuse)
+    path = tmp_path / "plant.tick"
+    counter, reader = TickCounter(path), TickReader(path)
+    assert reader.tick == -1
+    for k in (0, 5, 123_456):
+        counter.set(k)
+        assert reader.tick == k
+    counter.close()
+    assert reader.tick == 123_456  # the last tick stays readable after the plant ends
+    reader.close()

@@ -252,6 +252,14 @@ LOG10_TAU = (-4.0, 6.0)
 """Decades searched for the uniform CPL (λ) and dead-zone (τ) multipliers. They scale with
 the filters (τ with the inverse square of L_t through B_φ = 1/L_t): the built-in grid
 certifies near τ = 1e-1, a grid of 2 mH filters needs τ ≈ 1e4."""
+FULL_SCAN_STATES = 200
+"""Up to this many states a larger θ of :func:`largest_theta` whose hint fails is scanned
+over the coarse grid of the box (30 Riccati equations, < 2 s); beyond, the hint's eight
+neighbours at 10× steps replace the scan (the multipliers move little with θ). Measured on
+the generated 64-DG grid (402 states): the scan at θ = 0.5 cost 13 s and found nothing,
+and around the hint θ = 0.4 was certified at once; on the built-in grid (4 DGs) the
+neighbours would certify θ = 0.4 where the coarse grid finds 0.3 (γ 0.670 against 0.442),
+kept as it is so the reference design stands."""
 GAMMA_SQ_MAX = 1e6
 """Largest γ² the search accepts: a weak L2 bound still certifies stability of the region."""
 
@@ -265,7 +273,9 @@ def feasible_multipliers(
     hint: tuple[float, float] | None = None,
 ) -> tuple[float, float] | None:
     """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: ``hint``
-    when it is feasible (one Riccati equation), else the first feasible point of a 100×-step
+    when it is feasible (one Riccati equation); else, on a loop of more than
+    :data:`FULL_SCAN_STATES` states, the first of its eight neighbours at 10× steps that is;
+    else the first feasible point of a 100×-step
     grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then (when ``fine``) of the 10×-step
     points between; None at once when :func:`slowest_corner_pole` shows that no storage
     exists at θ (generated 64-DG grid: +9.0 1/s at θ = 0.75, a scan of 30 saved)."""
@@ -278,7 +288,14 @@ def feasible_multipliers(
         return hint
     if slowest_corner_pole(net, a, theta) >= 0.0:  # no storage at all: the scan would find none
         return None
+    if hint is not None and net.n > FULL_SCAN_STATES:  # a larger θ than one certified at ``hint``
+        return next((p for p in _neighbours(hint, 1.0) if _in_box(p) and feasible(p)), None)
     return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,))
+
+
+def _in_box(pair: tuple[float, float]) -> bool:
+    """Whether (log10 λ, log10 τ) lies in :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`."""
+    return LOG10_LAMBDA[0] <= pair[0] <= LOG10_LAMBDA[1] and LOG10_TAU[0] <= pair[1] <= LOG10_TAU[1]
 
 
 def largest_theta(
@@ -286,10 +303,11 @@ def largest_theta(
 ) -> tuple[float, tuple[float, float]] | None:
     """(θ, feasible multipliers) for the largest θ of the descending ``ladder`` that has a
     storage, or None. Feasibility is monotone in θ (a smaller θ is a narrower dead-zone
-    sector), so the ladder is bisected on the coarse grid, each θ trying first the pair
-    feasible at the last smaller θ (it often holds at the larger one too: one Riccati equation
-    instead of a scan of up to 30); the fine grid is tried only for the smallest θ when the
-    coarse one finds nothing there."""
+    sector), so the ladder is bisected, each larger θ trying first the pair feasible at the
+    last smaller θ (it often holds at the larger one too: one Riccati equation), then a scan
+    (:func:`feasible_multipliers`: of the coarse grid, or on a large loop of the pair's
+    neighbours); the smallest θ alone is scanned over the whole box, the coarse grid and then
+    the fine, so a grid with no storage at any θ of the ladder is refused only after it."""
     last = len(ladder) - 1
     found = feasible_multipliers(net, a, ladder[last], fine=True)  # the coarse grid first, then the fine
     if found is None:
@@ -674,6 +692,9 @@ def fit_gains(
 
     r = search.zero_ratios[len(search.zero_ratios) // 2]
     s = min(search.scales, key=lambda x: key(x, r))
+    if _layer_cannot_move(seen[(min(search.scales), r)][1], seen[(s, r)][1]):
+        nominal, worst = seen[(s, r)]
+        return SecondaryGains(k_ref * s, k_ref * s * w_ref * r), nominal, worst
     r = min(search.zero_ratios, key=lambda x: key(s, x))
     for k in range(1, search.refine_steps + 1):
         f = 2.0 ** (1.0 / 2**k)
@@ -682,6 +703,22 @@ def fit_gains(
         r = min((max(r / f, lo), r, min(r * f, hi)), key=lambda x: key(s, x))
     nominal, worst = seen[(s, r)]
     return SecondaryGains(k_ref * s, k_ref * s * w_ref * r), nominal, worst
+
+
+INSENSITIVE_SHARE = 0.1
+"""The coarse scan of k_P shows the layer cannot stabilise the loop when its best worst
+decay is still ≥ 0 and within this share of the decay at the smallest gains (what the voltage
+loops give alone): a mode no gain of the layer moves."""
+
+
+def _layer_cannot_move(weakest_per_s: float, best_per_s: float) -> bool:
+    """Whether the worst sampled decay at the smallest k_P of the scan (``weakest_per_s``)
+    and the best over the scan (``best_per_s``) show an unstable mode the layer does not move
+    (:data:`INSENSITIVE_SHARE`): the zero-ratio scan and the refinement cannot reach a stable
+    one, and are skipped. Measured on the generated 64-DG grid with the range-bandwidth
+    voltage loops: +3.470 1/s at k_P = 0.45 V/pu, +3.437 at the best of the scan (×32), +3.430
+    after 12 more evaluations (35 s in all)."""
+    return best_per_s >= 0.0 and weakest_per_s - best_per_s <= INSENSITIVE_SHARE * best_per_s
 
 
 ROBUST_T_C_S = (5e-3, 20e-3)

@@ -266,6 +266,7 @@ def family_grid(n_dg: int, seed: int, opt: GenerateOptions, name: str | None = N
         }
         for a, b in edges
     ]
+    source = f"random_grid({n_dg}, seed={seed}, {opt})"
     data = {
         "name": name or f"{opt.family}_{opt.lines}_{n_dg}dg_s{seed}",
         "description": f"synthetic {opt.family} {n_dg}-DG grid, {opt.lines} lines (seed {seed})",
@@ -278,4 +279,50 @@ def family_grid(n_dg: int, seed: int, opt: GenerateOptions, name: str | None = N
         "dg": [_dg(k, pos, float(refs[k]), float(ratings[k]), opt, rng) for k in range(n_dg)],
         "line": lines,
     }
-    return parse_grid(data, f"random_grid({n_dg}, seed={seed}, {opt})")
+    return _with_operating_point(data, source)
+
+
+LINE_HALVINGS = 6
+"""How many times :func:`family_grid` halves a drawn grid's line impedances, at most, to
+give it an operating point."""
+
+
+def _with_operating_point(data: dict, source: str) -> Grid:
+    """The grid of ``data``, its line impedances halved until its load flow with proportional
+    sharing stays inside its band and VSC limits (at most :data:`LINE_HALVINGS` times; the
+    description says so). A family of wide lines and narrow per-DG bands otherwise draws
+    specifications no controller can meet: `benchmarks/corpus.py` meshed/wide, 16 DGs, seed
+    2 — DG2's upper bound and DG9's lower bound 1.05 V apart at the smallest admissible
+    sharing ratio. The draw itself is untouched, so a grid that admits one is the same grid."""
+    grid = parse_grid(data, source)
+    for halvings in range(1, LINE_HALVINGS + 1):
+        if admits_operating_point(grid):
+            break
+        scale = 0.5**halvings
+        lines = [ln | {"R_ohm": ln["R_ohm"] * scale, "L_H": ln["L_H"] * scale} for ln in data["line"]]
+        note = f"; lines ×{scale:g} of the draw, so an operating point exists"
+        grid = parse_grid(data | {"line": lines, "description": data["description"] + note}, source)
+    return grid
+
+
+def admits_operating_point(grid: Grid) -> bool:
+    """Whether Th. "Equilibrium" has a solution for ``grid``: a load flow with proportional
+    sharing inside the voltage band, each VSC command inside its limits as the wire carries
+    them (:func:`~dcmg.contract.plausibility.commandable_V`)."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from dcmg.contract.plausibility import commandable_V
+    from dcmg.errors import InfeasibleOperatingPoint
+    from dcmg.physics.model import grid_arrays
+    from dcmg.physics.operating_point import solve_operating_point
+
+    arrays = grid_arrays(grid)
+    lo, hi = zip(*map(commandable_V, arrays.vsc_min_V, arrays.vsc_max_V), strict=True)
+    arrays = replace(arrays, vsc_min_V=np.array(lo), vsc_max_V=np.array(hi))
+    try:
+        solve_operating_point(arrays, grid.voltage.min_V, grid.voltage.max_V)
+    except InfeasibleOperatingPoint:
+        return False
+    return True

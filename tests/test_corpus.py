@@ -8,7 +8,7 @@ import pytest
 from dcmg.cli import main
 from dcmg.design.pipeline import run_design
 from dcmg.errors import GridConfigError
-from dcmg.physics.generate import LINE_CLASSES, GenerateOptions, random_grid
+from dcmg.physics.generate import LINE_CLASSES, GenerateOptions, admits_operating_point, random_grid
 from dcmg.physics.grid import load_grid
 from dcmg.simulation.certificate import certify
 
@@ -140,3 +140,29 @@ def test_a_grid_without_a_stable_bandwidth_over_its_envelope_backs_off_to_a_smal
     assert "no voltage-loop bandwidth" in note and str(env) in note
     cert = certify(result, samples=5_000)
     assert cert.passed, cert.failures()
+
+
+def test_a_draw_without_operating_point_gets_shorter_lines() -> None:
+    # meshed/wide, 16 DGs, seed 2: as drawn, DG2's upper bound and DG9's lower bound are
+    # 1.05 V apart at the smallest admissible sharing ratio (no controller can meet it)
+    options = GenerateOptions(
+        family="meshed",
+        lines="wide",
+        rating_spread=10.0,
+        reference_spread=0.03,
+        vsc_floor=0.2,
+        vsc_headroom=0.4,
+    )
+    grid = random_grid(16, seed=2, options=options)
+    assert admits_operating_point(grid)
+    assert "lines ×0.5 of the draw" in grid.description
+    drawn = random_grid(16, seed=1, options=options)  # a draw that admits one is left as it was
+    assert admits_operating_point(drawn) and "of the draw" not in drawn.description
+
+
+@pytest.mark.parametrize("family", ["radial", "ring", "mesh", "meshed"])
+def test_every_generated_grid_admits_an_operating_point(family: str) -> None:
+    for n in (4, 16, 64):
+        for seed in (1, 2):
+            options = GenerateOptions(family=family, lines="wide", rating_spread=10.0, reference_spread=0.03)
+            assert admits_operating_point(random_grid(n, seed=seed, options=options)), (family, n, seed)

@@ -10,7 +10,7 @@ import pytest
 
 from dcmg.design.extended import SecondaryGains, build_extended, classify_modes, sampled_decay_per_s
 from dcmg.design.pipeline import run_design, sharing_layer
-from dcmg.design.secondary import envelope_decays_per_s, load_corners
+from dcmg.design.secondary import GainSearch, envelope_decays_per_s, fit_gains, load_corners
 from dcmg.errors import InfeasibleDesign
 from dcmg.physics.grid import builtin_grid
 from dcmg.simulation.certificate import certify
@@ -335,3 +335,24 @@ def test_galloping_finds_the_coarse_grid_point_the_bisection_finds(threshold):
     assert _gallop(at("gallop"), bottom, feasible, step) == pytest.approx(want, abs=1e-9)
     if feasible - threshold < 4 * step:
         assert tests["gallop"] < tests["bisect"]
+
+
+def test_the_gain_fit_stops_at_a_mode_the_layer_does_not_move() -> None:
+    search = GainSearch()
+    calls: list[SecondaryGains] = []
+
+    def unmoved(g: SecondaryGains, bound: float) -> tuple[float, float]:
+        calls.append(g)  # +3.47 1/s at the smallest gains, +3.44 at the best: the voltage loops' mode
+        return -0.01, 3.47 - 0.001 * np.log2(g.k_P_V_per_pu)
+
+    _, _, worst = fit_gains(unmoved, 1.0, 1.0, search)
+    assert worst > 0.0 and len(calls) == len(search.scales)  # no ratio scan, no refinement
+
+    calls.clear()
+
+    def movable(g: SecondaryGains, bound: float) -> tuple[float, float]:
+        calls.append(g)  # the layer halves the unstable decay over the scan: worth refining
+        return -0.01, 3.0 - 0.2 * np.log2(g.k_P_V_per_pu / min(search.scales))
+
+    fit_gains(movable, 1.0, 1.0, search)
+    assert len(calls) > len(search.scales) + len(search.zero_ratios) - 1

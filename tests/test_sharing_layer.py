@@ -341,7 +341,7 @@ def test_the_gain_fit_stops_at_a_mode_the_layer_does_not_move() -> None:
     search = GainSearch()
     calls: list[SecondaryGains] = []
 
-    def unmoved(g: SecondaryGains, bound: float) -> tuple[float, float]:
+    def unmoved(g: SecondaryGains, _bound: float) -> tuple[float, float]:
         calls.append(g)  # +3.47 1/s at the smallest gains, +3.44 at the best: the voltage loops' mode
         return -0.01, 3.47 - 0.001 * np.log2(g.k_P_V_per_pu)
 
@@ -350,7 +350,7 @@ def test_the_gain_fit_stops_at_a_mode_the_layer_does_not_move() -> None:
 
     calls.clear()
 
-    def movable(g: SecondaryGains, bound: float) -> tuple[float, float]:
+    def movable(g: SecondaryGains, _bound: float) -> tuple[float, float]:
         calls.append(g)  # the layer halves the unstable decay over the scan: worth refining
         return -0.01, 3.0 - 0.2 * np.log2(g.k_P_V_per_pu / min(search.scales))
 

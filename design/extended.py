@@ -15,7 +15,8 @@ CPL's extra current (sector q_i = s Ṽ_i, s ∈ [s_lo, s_hi] S, see :mod:`dcmg.
 and φ_i, the VSC dead-zone. Disturbances w = [w_v (N, A), w̄ (L, V)]; performance outputs
 z = [q_V Ṽ, f] with f the sharing error q_s (y − mean y) through a first-order low-pass
 (the topology decides how fast sharing settles, not the fast current transients). Every matrix is affine in the link weights:
-A(a) = A_0 + Σ_l a_l A_l, and the same for the unsaturated command ũ = K_u(a) x.
+A(a) = A_0 + Σ_l a_l A_l, and the same for the unsaturated command ũ = K_u(a) x; each A_l is
+G L_l C_y with L_l the link's Laplacian, so the sum is G L(a) C_y (no n × n matrix per link).
 """
 
 from __future__ import annotations
@@ -61,9 +62,12 @@ class ExtendedNetwork:
     links: tuple[tuple[int, int], ...]
     """Candidate links (i < j, matrix indices); a_l multiplies link l."""
     A0: FloatArray
-    A_link: tuple[FloatArray, ...]
+    link_rows: FloatArray
+    """n × N: G with A_l = G L_l C_y for link l of Laplacian L_l (the layer's gains folded in:
+    G = −k_P B_δ on the DG rows, −k_I Uᵀ on the η rows)."""
     Ku0: FloatArray
-    Ku_link: tuple[FloatArray, ...]
+    link_command: FloatArray
+    """N × N: K with the link's command term K L_l C_y (K = k_P diag(k_V))."""
     B_q: FloatArray
     B_phi: FloatArray
     B_w: FloatArray
@@ -92,10 +96,24 @@ class ExtendedNetwork:
         return self.A0.shape[0]
 
     def A(self, a: FloatArray) -> FloatArray:
-        return self.A0 + _weighted_sum(a, self.A_link, self.A0.shape)
+        return self.A0 + self.link_rows @ self.laplacian_y(a)
 
     def Ku(self, a: FloatArray) -> FloatArray:
-        return self.Ku0 + _weighted_sum(a, self.Ku_link, self.Ku0.shape)
+        return self.Ku0 + self.link_command @ self.laplacian_y(a)
+
+    def laplacian_y(self, a: FloatArray) -> FloatArray:
+        """N × n: L(a) C_y, the weighted Laplacian of the links on the per-unit currents."""
+        return weighted_laplacian(self.N, self.links, a) @ self.C_y
+
+    @property
+    def A_link(self) -> tuple[FloatArray, ...]:
+        """A_l of every link (n × n each; the searches use the factored :attr:`link_rows`)."""
+        return tuple(self.link_rows @ link_laplacian(self.N, i, j) @ self.C_y for i, j in self.links)
+
+    @property
+    def Ku_link(self) -> tuple[FloatArray, ...]:
+        """The command's term of every link (N × n each)."""
+        return tuple(self.link_command @ link_laplacian(self.N, i, j) @ self.C_y for i, j in self.links)
 
     def A_linear(self, a: FloatArray, cpl_slope_S: FloatArray | None = None) -> FloatArray:
         """Unsaturated loop (performance filter excluded) with the CPL at a fixed slope
@@ -105,14 +123,17 @@ class ExtendedNetwork:
         return full[: self.n_phys, : self.n_phys]
 
 
-def _weighted_sum(a: FloatArray, terms: tuple[FloatArray, ...], shape: tuple[int, ...]) -> FloatArray:
-    """Σ_l a_l M_l over the links of nonzero weight (a zero weight adds exact zeros: the
-    topology search's trials hold few links of many candidates)."""
-    total = np.zeros(shape)
-    for w, M in zip(a, terms, strict=True):
-        if w != 0.0:
-            total += w * M
-    return total
+def weighted_laplacian(N: int, links: tuple[tuple[int, int], ...], a: FloatArray) -> FloatArray:
+    """Σ_l a_l L_l: the N × N Laplacian of the links with weights ``a``."""
+    lap = np.zeros((N, N))
+    if links:
+        i, j = np.array(links, dtype=int).T
+        w = np.asarray(a, dtype=float)
+        np.add.at(lap, (i, i), w)
+        np.add.at(lap, (j, j), w)
+        np.add.at(lap, (i, j), -w)
+        np.add.at(lap, (j, i), -w)
+    return lap
 
 
 def link_laplacian(N: int, i: int, j: int) -> FloatArray:
@@ -166,14 +187,11 @@ def build_extended(
     k_V = np.array([c.K[0] for c in local])
     A0[:, nx:n_phys] = Bdelta @ U
     Ku0[:, nx:n_phys] = ctrl.D_delta @ U
-    A_link, Ku_link = [], []
-    for i, j in links:
-        Lij = link_laplacian(N, i, j)
-        Al = np.zeros((n, n))
-        Al += -gains.k_P_V_per_pu * Bdelta @ Lij @ C_y
-        Al[nx:n_phys] += -gains.k_I_V_per_pu_s * U.T @ Lij @ C_y
-        A_link.append(Al)  # the filter rows read y only, which the layer does not change
-        Ku_link.append(gains.k_P_V_per_pu * np.diag(k_V) @ Lij @ C_y)
+    # link l adds G L_l C_y to A and K L_l C_y to the command; the filter rows read y only,
+    # which the layer does not change
+    link_rows = -gains.k_P_V_per_pu * Bdelta
+    link_rows[nx:n_phys] += -gains.k_I_V_per_pu_s * U.T
+    link_command = gains.k_P_V_per_pu * np.diag(k_V)
     centre = np.eye(N) - np.ones((N, N)) / N
     # performance filter f' = ω_f (q_s (y − ȳ) − f): the sharing error that matters is the
     # slow one (the fast part is the local loops' business, not the topology's)
@@ -191,9 +209,9 @@ def build_extended(
         n_phys=n_phys,
         links=links,
         A0=A0,
-        A_link=tuple(A_link),
+        link_rows=link_rows,
         Ku0=Ku0,
-        Ku_link=tuple(Ku_link),
+        link_command=link_command,
         B_q=Bq,
         B_phi=Bphi,
         B_w=Bw,
@@ -220,9 +238,8 @@ def _corners(plants: tuple[DGPlant, ...]) -> FloatArray:
 
 def with_gains(net: ExtendedNetwork, old: SecondaryGains, new: SecondaryGains) -> ExtendedNetwork:
     """``net`` (built by :func:`build_extended` with the layer's gains ``old``) with ``new``
-    instead: each link's terms are k_P times its rows of the loop and of the command, and
-    k_I times its rows of η, so they are rescaled rather than assembled again (at 64 DGs a
-    build assembles 2 × 150 dense 460 × 460 matrices)."""
+    instead: the link terms are k_P times their rows of the loop and of the command, and
+    k_I times their rows of η, so they are rescaled rather than assembled again."""
     if new == old:
         return net
     if old.k_P_V_per_pu == 0.0 or old.k_I_V_per_pu_s == 0.0:
@@ -232,11 +249,7 @@ def with_gains(net: ExtendedNetwork, old: SecondaryGains, new: SecondaryGains) -
     rows[:nx] = new.k_P_V_per_pu / old.k_P_V_per_pu
     rows[nx : net.n_phys] = new.k_I_V_per_pu_s / old.k_I_V_per_pu_s
     p = new.k_P_V_per_pu / old.k_P_V_per_pu
-    return replace(
-        net,
-        A_link=tuple(rows[:, None] * A for A in net.A_link),
-        Ku_link=tuple(p * K for K in net.Ku_link),
-    )
+    return replace(net, link_rows=rows[:, None] * net.link_rows, link_command=p * net.link_command)
 
 
 def mesh_fraction(net: ExtendedNetwork, eigenvector: FloatArray) -> float:

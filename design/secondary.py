@@ -179,9 +179,8 @@ def scaled(net: ExtendedNetwork) -> ExtendedNetwork:
     return replace(
         net,
         A0=Ti @ net.A0 @ T,
-        A_link=tuple(Ti @ A @ T for A in net.A_link),
+        link_rows=Ti @ net.link_rows,
         Ku0=net.Ku0 @ T,
-        Ku_link=tuple(K @ T for K in net.Ku_link),
         B_q=Ti @ net.B_q,
         B_phi=Ti @ net.B_phi,
         B_w=Ti @ net.B_w,
@@ -462,8 +461,10 @@ def sharing_h2_gradient(net: ExtendedNetwork, a: FloatArray) -> FloatArray:
     if grams is None:
         return np.full(len(net.links), np.inf)
     X, Y = grams
-    M = (X @ Y).T
-    return np.array([2.0 * float(np.sum(Al * M)) for Al in net.A_link])
+    # 2 tr(Y A_l X) with A_l = G L_l C_y: 2 tr(L_l W), W = C_y X Y G, for L_l = e eᵀ
+    W = net.C_y @ X @ Y @ net.link_rows
+    i, j = np.array(net.links, dtype=int).T
+    return 2.0 * (W[i, i] + W[j, j] - W[i, j] - W[j, i])
 
 
 def envelope_decays_per_s(

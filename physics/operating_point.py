@@ -225,7 +225,10 @@ def solve_operating_point(
         )
 
     s_opt = _minimise_on(objective, lo, hi)
-    return _finish(grid, s_opt, objective(s_opt), (lo, hi), (lo_why, hi_why))
+    # at an end of the interval a bound binds: keep the voltages it was checked on (a cold
+    # Newton start converges elsewhere within its tolerance and may break it by picovolts)
+    at_end = curve(s_opt) if s_opt in (lo, hi) else None
+    return _finish(grid, s_opt, objective(s_opt), (lo, hi), (lo_why, hi_why), at_end)
 
 
 class _BandMargins:
@@ -308,9 +311,21 @@ def _raise_lower_end(band: _BandMargins, lo: float, lo_why: str, hi: float) -> t
             f"(short by {-low_at_hi[j]:.4g} V)"
         )
     if np.min(band.lower(lo)) < 0:
-        lo = brentq(lambda s: float(np.min(band.lower(s))), lo, hi, xtol=1e-14)
+        margin = lambda s: float(np.min(band.lower(s)))  # noqa: E731 - the root and its nudge
+        lo = _inside(margin, brentq(margin, lo, hi, xtol=1e-14), hi)
         lo_why = band.lower_name(int(np.argmin(np.abs(band.lower(lo)))))
     return lo, lo_why
+
+
+def _inside(margin, s: float, toward: float) -> float:
+    """``s`` (a root of ``margin``) moved toward ``toward`` until ``margin(s) ≥ 0``: the
+    root's rounding may leave a bound broken by picovolts (measured: V_r 2.9e-12 V below
+    V_min on a generated 16-DG grid), and the interval's end must meet every bound."""
+    step = max(abs(toward - s) * 1e-15, 1e-300)
+    while margin(s) < 0.0 and s != toward:
+        s = min(s + step, toward) if toward > s else max(s - step, toward)
+        step *= 2.0
+    return s
 
 
 def _lower_upper_end(band: _BandMargins, lo: float, lo_why: str, hi: float, hi_why: str) -> tuple[float, str]:
@@ -323,7 +338,8 @@ def _lower_upper_end(band: _BandMargins, lo: float, lo_why: str, hi: float, hi_w
             f"(at the smallest admissible I_s = {lo:.5f} it is exceeded by {-up_at_lo[j]:.4g} V)"
         )
     if np.min(band.upper(hi)) < 0:
-        hi = brentq(lambda s: float(np.min(band.upper(s))), lo, hi, xtol=1e-14)
+        margin = lambda s: float(np.min(band.upper(s)))  # noqa: E731 - the root and its nudge
+        hi = _inside(margin, brentq(margin, lo, hi, xtol=1e-14), lo)
         hi_why = band.upper_name(int(np.argmin(np.abs(band.upper(hi)))))
     return hi, hi_why
 

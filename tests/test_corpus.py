@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from dcmg.cli import main
-from dcmg.design.pipeline import run_design
+from dcmg.design.pipeline import operating_point, run_design, within_command_range
 from dcmg.errors import GridConfigError
 from dcmg.physics.generate import LINE_CLASSES, GenerateOptions, admits_operating_point, random_grid
 from dcmg.physics.grid import load_grid
+from dcmg.physics.model import grid_arrays
 from dcmg.simulation.certificate import certify
 
 WIDE = GenerateOptions(
@@ -156,6 +157,12 @@ def test_a_draw_without_operating_point_gets_shorter_lines() -> None:
     grid = random_grid(16, seed=2, options=options)
     assert admits_operating_point(grid)
     assert "lines ×0.5 of the draw" in grid.description
+    # its operating point sits on DG9's lower bound: inside it exactly, not picovolts below
+    # (the root's rounding did that once, and the CPL sector refused the design)
+    arrays, _ = within_command_range(grid, grid_arrays(grid))
+    op = operating_point(grid, arrays, tuple(d.name for d in grid.dg), "printed")
+    assert op.sharing_ratio == op.sharing_interval[0]
+    assert grid.voltage.min_V <= op.V_ref_V.min() and op.V_ref_V.max() <= grid.voltage.max_V
     drawn = random_grid(16, seed=1, options=options)  # a draw that admits one is left as it was
     assert admits_operating_point(drawn) and "of the draw" not in drawn.description
 

@@ -2,7 +2,8 @@
 
 Run: python benchmarks/corpus.py [--max-dgs N | --sizes 4 8 …] [--seeds K] [--samples S]
 
-Per grid: pass/fail, design time, certificate time (with the oracle), γ, the oracle's
+Per grid: pass/fail, design time, certificate time (with the oracle), γ (* the sharing
+layer's whole-loop γ where the compositional network LMI has none), the oracle's
 sampled slowest movable mode at the worst envelope corner, and the largest relative
 difference between the designer's model and the linearised running code; then the pass
 rate per family and size. Failures print the first line of their error.
@@ -13,6 +14,8 @@ from __future__ import annotations
 import argparse
 import time
 from collections import defaultdict
+
+import numpy as np
 
 from dcmg.design.designer_loop import designer_loop
 from dcmg.design.pipeline import run_design
@@ -62,9 +65,10 @@ def run_one(family: str, n: int, seed: int, samples: int) -> tuple[bool, str]:
         if ok
         else "  " + "; ".join(c.name for c in cert.failures())[:160] + ("" if oracle_ok else " oracle")
     )
+    gamma = f"{cert.gamma:>9.4g}" if np.isfinite(cert.gamma) else f"{cert.sharing_gamma:>8.4g}*"
     row = (
         f"{family:<13} {n:>3} {seed:>4} {'pass' if ok else 'FAIL':<4} {design_s:>9.2f}s {cert_s:>8.2f}s "
-        f"{cert.gamma:>9.4g} {worst.movable_decay_per_s:>10.3f} {rep.max_difference:>9.2e}{why}"
+        f"{gamma} {worst.movable_decay_per_s:>10.3f} {rep.max_difference:>9.2e}{why}"
     )
     return ok, row
 
@@ -92,6 +96,10 @@ def main() -> None:
         print(f"  {family:<13} {n:>3} DGs: {sum(oks)}/{len(oks)}")
     total = [ok for oks in tally.values() for ok in oks]
     print(f"  all: {sum(total)}/{len(total)}")
+    print(
+        "\nγ: the network LMI's L2 bound w → z; * the sharing layer's whole-loop γ (the "
+        "compositional network LMI has no solution, so no γ of the local loops alone)"
+    )
 
 
 if __name__ == "__main__":

@@ -30,7 +30,8 @@ def commandable_V(vsc_min_V: float, vsc_max_V: float) -> tuple[float, float]:
 
 
 MAX_K_V = 100.0
-"""|k_V| bound [V/V]."""
+"""|k_V| bound [V/V] at a control period of :data:`GAIN_PERIOD_S` or longer (×(T_ref/T_s)²
+below it, :func:`gain_bounds`)."""
 K_V_PASSIVE_LIMIT = 1.0
 """k_V must stay below this [V/V]: the converter with its voltage feedback stays passive
 (the designer's pole placement needs 1 − k_V > 0, ``design.local.place_gains``). The
@@ -40,9 +41,24 @@ net load conductance and c = R_t − k_C, has positive coefficients for k_V < 1 
 gain damps the loop — the designer writes such gains for grids with stiff filters (the
 Tucci-style grid: k_V ≈ +0.7 … +0.96). The bound is that limit, not the sign."""
 MAX_K_C_OHM = 1000.0
-"""|k_C| bound [V/A]."""
+"""|k_C| bound [V/A] at :data:`GAIN_PERIOD_S` (×T_ref/T_s below it)."""
 MAX_K_I_PER_S = 1.0e5
-"""|k_I| bound [V/(V·s)]."""
+"""|k_I| bound [V/(V·s)] at :data:`GAIN_PERIOD_S` (×(T_ref/T_s)³ below it)."""
+GAIN_PERIOD_S = 1.0e-3
+"""T_ref: the control period the gain bounds are stated at [s]. The designer places the
+voltage loop's bandwidth in proportion to 1/T_s (ω_n T_s = 0.25), and the placed gains
+go as k_C ∝ ω L, k_V ∝ ω² L C, k_I ∝ ω³ L C: measured on the built-in grid at T_s = 0.2,
+0.1, 0.05 ms, k_C −21.8, −43.2, −86.1 V/A, k_V −53.8, −214, −853 V/V, k_I −1.03e4,
+−8.26e4, −6.61e5 V/(V·s) (`dcmg design` with control_period_s changed). So a faster
+loop's bounds grow with the same powers of T_ref/T_s, and a gain off by orders of
+magnitude for its period is still refused."""
+
+
+def gain_bounds(control_period_s: float) -> tuple[float, float, float]:
+    """(|k_V| [V/V], |k_C| [V/A], |k_I| [V/(V·s)]) bounds for a loop run every
+    ``control_period_s`` seconds (:data:`GAIN_PERIOD_S`)."""
+    f = max(1.0, GAIN_PERIOD_S / control_period_s) if control_period_s > 0 else 1.0
+    return MAX_K_V * f**2, MAX_K_C_OHM * f, MAX_K_I_PER_S * f**3
 MAX_K_AW = 1.0e4
 """Anti-windup gain bound [1]."""
 MAX_LINK_GAIN = 1.0e4
@@ -63,20 +79,21 @@ def _within(name: str, value: float, low: float, high: float) -> list[str]:
     return [f"{name}: expected {low:g} … {high:g}, found {value:g}"]
 
 
-def _below_passive_limit(k_V: float) -> list[str]:
-    if -MAX_K_V <= k_V < K_V_PASSIVE_LIMIT:
+def _below_passive_limit(k_V: float, max_k_V: float) -> list[str]:
+    if -max_k_V <= k_V < K_V_PASSIVE_LIMIT:
         return []
     return [
-        f"controller.k_V: expected -{MAX_K_V:g} ≤ k_V < {K_V_PASSIVE_LIMIT:g} (1 − k_V > 0), found {k_V:g}"
+        f"controller.k_V: expected -{max_k_V:g} ≤ k_V < {K_V_PASSIVE_LIMIT:g} (1 − k_V > 0), found {k_V:g}"
     ]
 
 
 def _controller(g: GainSet) -> list[str]:
     c = g.controller
+    max_k_V, max_k_C, max_k_I = gain_bounds(g.timing.control_period_s)
     return [
-        *_below_passive_limit(c.k_V),
-        *_within("controller.k_C_ohm", c.k_C_ohm, -MAX_K_C_OHM, 0.0),
-        *_within("controller.k_I_per_s", c.k_I_per_s, -MAX_K_I_PER_S, -1e-12),
+        *_below_passive_limit(c.k_V, max_k_V),
+        *_within("controller.k_C_ohm", c.k_C_ohm, -max_k_C, 0.0),
+        *_within("controller.k_I_per_s", c.k_I_per_s, -max_k_I, -1e-12),
         *_within("controller.K_aw", c.K_aw, 0.0, MAX_K_AW),
     ]
 

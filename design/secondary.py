@@ -692,11 +692,12 @@ def fit_gains(
         return (worst >= 0.0, worst)
 
     r = search.zero_ratios[len(search.zero_ratios) // 2]
+    weakest = key(min(search.scales), r)[1]
     s = min(search.scales, key=lambda x: key(x, r))
-    if _layer_cannot_move(seen[(min(search.scales), r)][1], seen[(s, r)][1]):
+    r = min(search.zero_ratios, key=lambda x: key(s, x))
+    if _layer_cannot_move(weakest, seen[(s, r)][1]):
         nominal, worst = seen[(s, r)]
         return SecondaryGains(k_ref * s, k_ref * s * w_ref * r), nominal, worst
-    r = min(search.zero_ratios, key=lambda x: key(s, x))
     for k in range(1, search.refine_steps + 1):
         f = 2.0 ** (1.0 / 2**k)
         s = min((s / f, s, s * f), key=lambda x: key(x, r))
@@ -707,18 +708,20 @@ def fit_gains(
 
 
 INSENSITIVE_SHARE = 0.1
-"""The coarse scan of k_P shows the layer cannot stabilise the loop when its best worst
-decay is still ≥ 0 and within this share of the decay at the smallest gains (what the voltage
-loops give alone): a mode no gain of the layer moves."""
+"""The coarse scans of k_P and of the zero ratio show the layer cannot stabilise the loop
+when their best worst decay is still ≥ 0 and within this share of the decay at the smallest
+gains (what the voltage loops give nearly alone): a mode no gain of the layer moves."""
 
 
 def _layer_cannot_move(weakest_per_s: float, best_per_s: float) -> bool:
     """Whether the worst sampled decay at the smallest k_P of the scan (``weakest_per_s``)
-    and the best over the scan (``best_per_s``) show an unstable mode the layer does not move
-    (:data:`INSENSITIVE_SHARE`): the zero-ratio scan and the refinement cannot reach a stable
-    one, and are skipped. Measured on the generated 64-DG grid with the range-bandwidth
-    voltage loops: +3.470 1/s at k_P = 0.45 V/pu, +3.437 at the best of the scan (×32), +3.430
-    after 12 more evaluations (35 s in all)."""
+    and the best over the k_P and zero-ratio scans (``best_per_s``) show an unstable mode the
+    layer does not move (:data:`INSENSITIVE_SHARE`): the refinement cannot reach a stable one,
+    and is skipped. Measured on the generated 64-DG grid with the range-bandwidth voltage
+    loops: +3.470 1/s at k_P = 0.45 V/pu, +3.431 at the best of both scans, +3.430 after the
+    refinement's 9 more evaluations. The zero ratio must be scanned first: on the built-in grid
+    at T_s = 0.05–0.2 ms the k_P scan alone moves the worst decay little, and the ratio then
+    makes it stable."""
     return best_per_s >= 0.0 and weakest_per_s - best_per_s <= INSENSITIVE_SHARE * best_per_s
 
 

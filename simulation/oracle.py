@@ -129,13 +129,17 @@ class OracleReport:
 
 
 def central_differences(
-    f: Callable[[FloatArray], FloatArray], z0: FloatArray, step: float = FD_STEP
+    f: Callable[[FloatArray], FloatArray],
+    z0: FloatArray,
+    step: float = FD_STEP,
+    largest: FloatArray | None = None,
 ) -> FloatArray:
     """Jacobian of ``f`` at ``z0`` by central differences (columns per input), each input's
-    step ``step`` · max(1, |value|)."""
+    step ``step`` · max(1, |value|), at most ``largest[j]`` where given."""
     cols = []
     for j in range(z0.size):
         h = step * max(1.0, abs(float(z0[j])))
+        h = h if largest is None else min(h, float(largest[j]))
         up, down = z0.copy(), z0.copy()
         up[j] += h
         down[j] -= h
@@ -177,7 +181,26 @@ def law_jacobian(
     own = float(y_pu[index[params.node_id]])
     snapshots = [float(y_pu[index[j]]) for j in p.listen_ids]
     z0 = np.array([V_V, I_A, state.integrator_Vs, state.xi_V, *snapshots, own])
-    return LawJacobian(central_differences(tick, z0), tuple(index[j] for j in p.listen_ids))
+    largest = LAW_PROBE_V / np.maximum(command_sensitivity(params, M), 1e-300)
+    return LawJacobian(central_differences(tick, z0, largest=largest), tuple(index[j] for j in p.listen_ids))
+
+
+LAW_PROBE_V = 0.1
+"""Largest change of the command [V] one difference step of the law's inputs may cause:
+the law is linear only until the VSC limit, and a fast loop's gains are large (built-in
+grid at T_s = 0.05 ms: k_I = −6.6e5 V/(V·s), so the default step of its integrator, 1e-4
+V·s, moved the command 66 V, into the limit and the anti-windup: a relative difference of
+136 against the designer's model, where the unsaturated law agrees to 1e-9)."""
+
+
+def command_sensitivity(params: LawParams, listened: int) -> FloatArray:
+    """A bound of |∂u/∂z| [V per unit] for each input z = (V, I_t, v, ξ, snapshots…, own
+    value) of :func:`law_jacobian`, from the gain set's own gains."""
+    k_P = sum(abs(kp) for _, kp, _ in params.secondary_gains)
+    k_c = sum(abs(k) for _, k in params.neighbour_gains)
+    per_unit = abs(params.k_V) * k_P + k_c
+    head = [abs(params.k_V), abs(params.k_C_ohm), abs(params.k_I_per_s), abs(params.k_V)]
+    return np.array([*head, *([per_unit] * listened), per_unit])
 
 
 @dataclass(frozen=True)

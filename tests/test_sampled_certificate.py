@@ -131,14 +131,16 @@ def designs_by_period():
     return design
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("period_s", [0.05e-3, 0.1e-3, 0.2e-3, 2e-3])
 def test_builtin_grid_certifies_at_fast_and_slow_control_periods(period_s, designs_by_period) -> None:
     """Issue #16: 0.05 … 2 ms. The local LMIs certify at every period (they failed at 2 ms on
     solver noise, docs/theory.md §4.3.1), and the independent certificate passes. The dead-zone
     sector is the configured θ = 0.75 at 2 ms; at 0.05–0.2 ms it is θ = 0.3, the largest that
     keeps half of ρ_V once the local supply has no consensus credit (at 0.1 ms and θ = 0.75 no
-    anti-windup gain keeps ρ_V > 0 at all, docs/theory.md §4.3.2)."""
+    anti-windup gain keeps ρ_V > 0 at all, docs/theory.md §4.3.2). In the default suite: in
+    the slow set it failed unseen at 0.05–0.2 ms for two sessions (the gain files' fixed
+    gain bounds refused the fast loops' gains, and the oracle's difference step drove their
+    integrators into the VSC limit)."""
     from dcmg.simulation.certificate import certify
 
     result = designs_by_period(period_s)

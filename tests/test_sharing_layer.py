@@ -346,7 +346,7 @@ def test_the_gain_fit_stops_at_a_mode_the_layer_does_not_move() -> None:
         return -0.01, 3.47 - 0.001 * np.log2(g.k_P_V_per_pu)
 
     _, _, worst = fit_gains(unmoved, 1.0, 1.0, search)
-    assert worst > 0.0 and len(calls) == len(search.scales)  # no ratio scan, no refinement
+    assert worst > 0.0 and len(calls) == len(search.scales) + len(search.zero_ratios) - 1  # no refinement
 
     calls.clear()
 

@@ -130,6 +130,22 @@ def test_k_V_is_bounded_by_the_passivity_limit_not_by_its_sign(k_V):
     assert info.value.reason == "plausibility"
 
 
+def test_gain_bounds_grow_with_the_loop_bandwidth_a_shorter_period_allows():
+    # the designer's gains at T_s = 0.05 ms on the built-in grid (k_V ∝ T_s⁻², k_I ∝ T_s⁻³)
+    raw = json.loads(encode(make_gains()))
+    raw["timing"]["control_period_s"] = 5e-5
+    raw["controller"] |= {"k_V": -852.67, "k_C_ohm": -86.065, "k_I_per_s": -661042.5}
+    assert decode(rechecksummed(raw)).controller.k_I_per_s == -661042.5
+    raw["controller"]["k_I_per_s"] = -661042.5 * 1e4  # off by four orders of magnitude
+    with pytest.raises(GainFileError, match=r"controller\.k_I_per_s: expected -8e\+08 … ") as info:
+        decode(rechecksummed(raw))
+    assert info.value.reason == "plausibility"
+    raw["timing"]["control_period_s"] = 1e-3  # the same gains at 1 ms are refused
+    raw["controller"]["k_I_per_s"] = -661042.5
+    with pytest.raises(GainFileError, match=r"controller\.k_V: expected -100 ≤ k_V < 1"):
+        decode(rechecksummed(raw))
+
+
 def test_a_self_link_is_implausible():
     assert problems(make_gains(node_id=2, neighbours=((2, 0.5),))) == [
         "in_neighbours: expected other nodes only, found node 2 itself"

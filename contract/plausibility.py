@@ -59,6 +59,8 @@ def gain_bounds(control_period_s: float) -> tuple[float, float, float]:
     ``control_period_s`` seconds (:data:`GAIN_PERIOD_S`)."""
     f = max(1.0, GAIN_PERIOD_S / control_period_s) if control_period_s > 0 else 1.0
     return MAX_K_V * f**2, MAX_K_C_OHM * f, MAX_K_I_PER_S * f**3
+
+
 MAX_K_AW = 1.0e4
 """Anti-windup gain bound [1]."""
 MAX_LINK_GAIN = 1.0e4

@@ -220,7 +220,7 @@ def _solve_once(net: NetworkData, options: GlobalOptions, weights: FloatArray, s
     cons.append((W + W.T) / 2 >> options.margin * np.eye(W.shape[0]))
     objective = options.cost_gamma * gamma_sq + cp.sum(cp.multiply(weights * net.link_cost, cp.abs(off)))
     problem = cp.Problem(cp.Minimize(objective), cons)
-    status = _solve_robustly(problem, options.solver)
+    status = _solve_robustly(problem, options.solver, dense=N <= DENSE_FALLBACK_MAX_DGS)
     if status == "solver_error":
         return status, None, 0.0
     elapsed = float(problem.solver_stats.solve_time or 0.0)
@@ -244,9 +244,20 @@ _CLARABEL_FALLBACKS = (
 )
 
 
-def _solve_robustly(problem: cp.Problem, solver: str) -> str:
-    """Solve; on a solver failure or a Rust panic inside Clarabel, retry with safer settings."""
+DENSE_FALLBACK_MAX_DGS = 16
+"""The last of :data:`_CLARABEL_FALLBACKS` (no chordal decomposition: one dense LMI) is tried
+only up to this many DGs. Measured on the generated radial/cable 32-DG grid (seed 2): the
+three sparse settings each stopped with a NumericalError within 0.2 s, and the dense solve
+took 230 s to report the LMI infeasible (the design then certified by the whole-network
+storage, as it does when the solver gives up: a solver error is not a proof either way)."""
+
+
+def _solve_robustly(problem: cp.Problem, solver: str, dense: bool = True) -> str:
+    """Solve; on a solver failure or a Rust panic inside Clarabel, retry with safer settings
+    (the dense one only where ``dense``: :data:`DENSE_FALLBACK_MAX_DGS`)."""
     attempts = _CLARABEL_FALLBACKS if solver == "CLARABEL" else ({},)
+    if not dense:
+        attempts = tuple(a for a in attempts if a.get("chordal_decomposition_enable", True))
     for settings in attempts:
         try:
             with warnings.catch_warnings():  # "may be inaccurate": every result is re-checked
@@ -309,7 +320,12 @@ def _design_global(net: NetworkData, options: GlobalOptions) -> GlobalDesign:
         off = np.abs(result[2] - np.diag(np.diag(result[2])))
         weights = 1.0 / (off / (off.max() + 1e-12) + 1e-3)
     if result is None:
-        raise InfeasibleDesign(f"global LMI: solver status {status!r} with every allowed link available")
+        why = (
+            "the solver stopped on a numerical error with every setting tried (no proof either way)"
+            if status == "solver_error"
+            else f"solver status {status!r}"
+        )
+        raise InfeasibleDesign(f"global LMI: {why} with every allowed link available")
     # Prune weak links, re-optimise γ on the remaining support (no ℓ1 cost).
     polished = None
     if options.consensus:

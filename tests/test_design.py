@@ -209,3 +209,26 @@ def test_the_dead_zone_scaling_is_a_congruence(default_design):
         assert s > 1.0
         S = np.diag([*np.ones(M.shape[0] - 1), s])  # the dead-zone row is the last
         np.testing.assert_allclose(S @ M1 @ S, M, rtol=1e-12, atol=1e-15)
+
+
+def test_the_dense_solver_fallback_is_kept_for_small_networks() -> None:
+    # measured: the dense fallback took 230 s on a 32-DG network LMI whose sparse settings
+    # each stopped on a numerical error in 0.2 s; beyond DENSE_FALLBACK_MAX_DGS it is skipped
+    import cvxpy as cp
+
+    from dcmg.design import network_lmi
+
+    x = cp.Variable()
+    problem = cp.Problem(cp.Minimize(x), [x >= 1])
+    tried: list[dict] = []
+
+    def failing(**settings):
+        tried.append({k: v for k, v in settings.items() if k != "solver"})
+        raise cp.SolverError("numerical error")
+
+    problem.solve = failing
+    assert network_lmi._solve_robustly(problem, "CLARABEL", dense=False) == "solver_error"
+    assert all(t.get("chordal_decomposition_enable", True) for t in tried) and len(tried) == 3
+    tried.clear()
+    assert network_lmi._solve_robustly(problem, "CLARABEL", dense=True) == "solver_error"
+    assert tried[-1] == {"chordal_decomposition_enable": False}

@@ -201,11 +201,38 @@ def riccati_storage(
     solution (:func:`stabilising_riccati`), which then satisfies it. The solution is accepted only if it is positive
     definite and the assembled LMI is negative definite (checked here, and again by the
     certificate)."""
+    found = _riccati_candidate(net, a, lam, tau, g, theta, RICCATI_MARGIN)
+    if found is None:
+        return None
+    P, M, top = found
+    if top < -MARGINAL_SCALED:
+        return P
+    if top >= 0.0:
+        return None
+    # marginal at the entries' scale: the margin again, at the scale of the form's diagonal
+    found = _riccati_candidate(net, a, lam, tau, g, theta, MARGINAL_SCALED * 10 * _diagonal_scale(M, net.n))
+    return None if found is None or found[2] >= -MARGINAL_SCALED else found[0]
+
+
+MARGINAL_SCALED = 1e-9
+"""A storage is taken only if its LMI's largest eigenvalue, after the congruence to unit
+diagonal (:func:`unit_diagonal_max_eig`), is below −this; else the Riccati equation is solved
+again with the margin 10× this times the form's largest state diagonal entry. The fixed
+margin :data:`RICCATI_MARGIN` is small beside the entries of a fast loop's form: on the
+built-in grid at T_s = 0.05 ms and T_c = 50 ms the storage's LMI was −9.5e-13 at unit
+diagonal, and the independent certificate, rebuilding it from the running code (to 3e-11),
+found it +1.37; the built-in grid at 1 ms has −6.1e-6, the generated 8- and 16-DG grids
+−4.4e-7 and −2.5e-7 (unchanged by the check)."""
+
+
+def _riccati_candidate(net, a, lam, tau, g: float, theta: float, margin: float):
+    """(P, assembled LMI, its :func:`unit_diagonal_max_eig`) of the Riccati storage with
+    ``margin`` · I added to Q, or None when there is none or P is not positive definite."""
     A, Ku = net.A(a), net.Ku(a)
     lo, hi = net.cpl_low_S, net.cpl_high_S
     m = net.B_w.shape[1]
     Q = net.C_z.T @ net.C_z - net.C_V.T @ np.diag(lam * lo * hi) @ net.C_V
-    Q = Q + RICCATI_MARGIN * np.eye(net.n)
+    Q = Q + margin * np.eye(net.n)
     B = np.hstack([net.B_q, net.B_phi, net.B_w])
     S = np.hstack(
         [net.C_V.T @ np.diag(lam * (lo + hi) / 2), -theta * Ku.T @ np.diag(tau), np.zeros((net.n, m))]
@@ -217,9 +244,21 @@ def riccati_storage(
     if np.linalg.eigvalsh(P).min() <= 0.0:
         return None
     M = lmi_blocks(net, a, P, lam, tau, g, theta)
-    if np.linalg.eigvalsh((M + M.T) / 2).max() >= 0.0:
-        return None
-    return P
+    return P, M, unit_diagonal_max_eig(M)
+
+
+def unit_diagonal_max_eig(M: FloatArray) -> float:
+    """λ_max of the symmetric part of ``M`` after the diagonal congruence to unit diagonal:
+    its sign is that of λ_max(M) (Sylvester), its size relative to the entries."""
+    S = (M + M.T) / 2
+    d = np.sqrt(np.abs(np.diag(S)))
+    d[d == 0.0] = 1.0
+    return float(np.linalg.eigvalsh(S / d[:, None] / d[None, :]).max())
+
+
+def _diagonal_scale(M: FloatArray, n: int) -> float:
+    """The largest |diagonal entry| of the LMI's state block."""
+    return float(np.max(np.abs(np.diag(M)[:n])))
 
 
 def stabilising_riccati(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArray, S: FloatArray):

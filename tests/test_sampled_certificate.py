@@ -152,6 +152,25 @@ def test_builtin_grid_certifies_at_fast_and_slow_control_periods(period_s, desig
         assert not result.warnings, result.warnings
 
 
+@pytest.mark.parametrize(
+    ("period_s", "consensus_s"), [(0.05e-3, 5e-3), (0.05e-3, 50e-3), (1e-3, 5e-3), (1e-3, 50e-3)]
+)
+def test_builtin_grid_certifies_at_the_ends_of_the_consensus_periods(period_s, consensus_s) -> None:
+    """Issue #16's consensus periods 5 … 50 ms at the fastest and the default control period.
+    At 0.05 ms with 50 ms (1 000 ticks a round) the layer's storage sat at −9.5e-13 of its
+    LMI at unit diagonal and the certificate, rebuilding the LMI from the running code, found
+    it +1.37: the designer now takes a storage only with a margin at the entries' scale
+    (design/secondary.py MARGINAL_SCALED)."""
+    from dcmg.simulation.certificate import certify
+
+    result = run_design(
+        with_design(builtin_grid(), control_period_s=period_s, consensus_period_s=consensus_s)
+    )
+    cert = certify(result, samples=5_000)
+    assert cert.passed, cert.failures()
+    assert result.secondary is not None
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,

@@ -21,6 +21,7 @@ G L_l C_y with L_l the link's Laplacian, so the sum is G L(a) C_y (no n × n mat
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -325,7 +326,7 @@ def sampled_monodromy(
     A_open = A_lin - Bu @ K_full  # the plant without its local feedback
     Ap, Bp = A_open[np.ix_(plant, plant)], Bu[plant]
     npl = plant.size
-    Ad, Bd = zoh(Ap, Bp, T_s)
+    Ad, Bd = _plant_zoh(Ap, Bp, T_s)
     pick_V = lay.picker(lay.V)[:, plant]
     pick_I = lay.picker(lay.I_t)[:, plant]
     dg = np.arange(N)
@@ -372,6 +373,29 @@ def sampled_monodromy(
     if n_c == 1:
         return T_first
     return np.linalg.matrix_power(T_hold, n_c - 1) @ T_first
+
+
+_ZOH_MEMO: dict[tuple[bytes, float], tuple[FloatArray, FloatArray]] = {}
+ZOH_MEMO_SIZE = 16
+"""Plant discretisations kept (a gain fit asks for the same few: one per load corner and
+control period, while the layer's gains and links change; 654 of them, 8 s, at 64 DGs)."""
+
+
+def _plant_zoh(A: FloatArray, B: FloatArray, T_s: float) -> tuple[FloatArray, FloatArray]:
+    """:func:`~dcmg.design.linear.zoh` of the plant without its controllers, remembered by
+    value (a BLAKE2 digest of the arrays with their shapes, and T_s; the oldest forgotten
+    beyond :data:`ZOH_MEMO_SIZE`). The arrays returned are read-only: every caller shares them."""
+    digest = hashlib.blake2b(np.ascontiguousarray(A).tobytes(), digest_size=32)
+    digest.update(np.ascontiguousarray(B).tobytes())
+    digest.update(repr((A.shape, B.shape)).encode())
+    key = (digest.digest(), float(T_s))
+    if key not in _ZOH_MEMO:
+        if len(_ZOH_MEMO) >= ZOH_MEMO_SIZE:
+            del _ZOH_MEMO[next(iter(_ZOH_MEMO))]
+        Ad, Bd = zoh(A, B, T_s)
+        Ad.flags.writeable = Bd.flags.writeable = False
+        _ZOH_MEMO[key] = (Ad, Bd)
+    return _ZOH_MEMO[key]
 
 
 def sampled_decay_per_s(

@@ -298,6 +298,9 @@ the generated 64-DG grid (402 states): the scan at θ = 0.5 cost 13 s and found 
 and around the hint θ = 0.4 was certified at once; on the built-in grid (4 DGs) the
 neighbours would certify θ = 0.4 where the coarse grid finds 0.3 (γ 0.670 against 0.442),
 kept as it is so the reference design stands."""
+LARGE_FINAL_STEPS = 6
+"""Final bisections of log γ² on a large loop (:func:`certify_layer`): the last coarse step
+(ln 10¹² / 256) split 64 times: γ to about 0.1 %."""
 GAMMA_SQ_MAX = 1e6
 """Largest γ² the search accepts: a weak L2 bound still certifies stability of the region."""
 
@@ -372,7 +375,9 @@ def certify_layer(
     pair at 10×, √10× and ∜10× steps, each pair bisecting γ² only when it beats the incumbent
     by one coarse step (one Riccati equation to find out). A full SDP over P, λ, τ gives a
     slightly smaller γ on small grids but its cost grows with the sixth power of the state
-    dimension.
+    dimension. On a loop of more than :data:`FULL_SCAN_STATES` states the pattern stops at
+    √10× and γ² is bisected :data:`LARGE_FINAL_STEPS` times at the end instead of 12 (each
+    Riccati equation costs ≈ 0.5 s at 64 DGs).
     """
     N = net.N
 
@@ -392,8 +397,9 @@ def certify_layer(
     start = start or feasible_multipliers(net, a, theta, fine=True, gamma_sq_max=gamma_sq_max)
     if start is None:
         return None
+    large = net.n > FULL_SCAN_STATES
     best, hi = start, _coarse_bisect(lambda lo, h, n: smallest(start, lo, h, n), bottom, top, step)
-    for delta in (1.0, 0.5, 0.25):
+    for delta in (1.0, 0.5) if large else (1.0, 0.5, 0.25):
         moved = True
         while moved:
             moved = False
@@ -404,7 +410,7 @@ def certify_layer(
                         _gallop(lambda g, p=pair: feasible(*p, g), bottom, hi - step, step),
                         True,
                     )
-    g = float(np.exp(smallest(best, hi - step, hi, 12)))
+    g = float(np.exp(smallest(best, hi - step, hi, LARGE_FINAL_STEPS if large else 12)))
     lam, tau = np.full(N, 10.0 ** best[0]), np.full(N, 10.0 ** best[1])
     return riccati_storage(net, a, lam, tau, g, theta), lam, tau, g
 

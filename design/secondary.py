@@ -293,11 +293,14 @@ certifies near τ = 1e-1, a grid of 2 mH filters needs τ ≈ 1e4."""
 FULL_SCAN_STATES = 200
 """Up to this many states a larger θ of :func:`largest_theta` whose hint fails is scanned
 over the coarse grid of the box (30 Riccati equations, < 2 s); beyond, the hint's eight
-neighbours at 10× steps replace the scan (the multipliers move little with θ). Measured on
-the generated 64-DG grid (402 states): the scan at θ = 0.5 cost 13 s and found nothing,
-and around the hint θ = 0.4 was certified at once; on the built-in grid (4 DGs) the
-neighbours would certify θ = 0.4 where the coarse grid finds 0.3 (γ 0.670 against 0.442),
-kept as it is so the reference design stands."""
+neighbours at 10× steps replace the scan (the multipliers move little with θ), and the
+smallest θ is scanned over the coarse grid only (30 pairs, not the 99 with the fine one).
+Measured on the generated 64-DG grid (402 states): the scan at θ = 0.5 cost 13 s and found
+nothing, and around the hint θ = 0.4 was certified at once; on the generated ring/lv 64-DG
+grid (seed 1) two back-off steps each ended in a full scan of 99 pairs that found none,
+340 of the design's 567 s (load average 5), before the smaller envelope certified. On the
+built-in grid (4 DGs) the neighbours would certify θ = 0.4 where the coarse grid finds 0.3
+(γ 0.670 against 0.442), kept as it is so the reference design stands."""
 LARGE_FINAL_STEPS = 6
 """Final bisections of log γ² on a large loop (:func:`certify_layer`): the last coarse step
 (ln 10¹² / 256) split 64 times: γ to about 0.1 %."""
@@ -348,9 +351,11 @@ def largest_theta(
     last smaller θ (it often holds at the larger one too: one Riccati equation), then a scan
     (:func:`feasible_multipliers`: of the coarse grid, or on a large loop of the pair's
     neighbours); the smallest θ alone is scanned over the whole box, the coarse grid and then
-    the fine, so a grid with no storage at any θ of the ladder is refused only after it."""
+    (up to :data:`FULL_SCAN_STATES` states) the fine, so a grid with no storage at any θ of
+    the ladder is refused only after it."""
     last = len(ladder) - 1
-    found = feasible_multipliers(net, a, ladder[last], fine=True)  # the coarse grid first, then the fine
+    # the coarse grid first, then (on a loop of up to FULL_SCAN_STATES states) the fine
+    found = feasible_multipliers(net, a, ladder[last], fine=net.n <= FULL_SCAN_STATES)
     if found is None:
         return None
     lo, hi, best = -1, last, found  # ladder[hi] is feasible, ladder[lo] is not (or lo = −1)

@@ -1,5 +1,11 @@
 """The bus seam every process uses: a python-can bus as a port, acceptance filters, and a
-receive that waits on several buses at once."""
+receive that waits on several buses at once.
+
+A receiver may take frames as python-can messages or as *records*: (arbitration id, flags,
+DLC, data), the loopback transport's own form, which that transport hands over without
+building a ``can.Message`` per frame (:meth:`Receiver.records`). Any other bus's messages
+become the same records (:func:`record_of`), so a node has one receive path for all buses.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,13 @@ import select
 from typing import Protocol
 
 import can
+
+Record = tuple[int, int, int, bytes]
+"""A received frame: (arbitration id, flags (``FLAG_*``), DLC, data). The data are the frame's
+own bytes as a ``can.Message`` would hold them: a frame whose length differs from its DLC is
+malformed, and a receiver checks both."""
+FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
+"""A record's flag bits: extended id, remote frame, error frame (the loopback transport's)."""
 
 
 class BusPort(Protocol):
@@ -23,6 +36,27 @@ class BatchPort(Protocol):
     def recv_batch(self, timeout: float | None) -> list[can.Message]:
         """Every frame available, waiting up to ``timeout`` [s] for the first."""
         ...
+
+
+def record_of(msg: can.Message) -> Record:
+    """The record of a python-can message (its data as bytes)."""
+    flags = (FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
+    return (msg.arbitration_id, flags | (FLAG_ERROR if msg.is_error_frame else 0), msg.dlc, bytes(msg.data))
+
+
+def message_of(record: Record, timestamp: float = 0.0) -> can.Message:
+    """The python-can message of a record (for code that takes messages, e.g. ISO-TP)."""
+    fid, flags, dlc, data = record
+    return can.Message(
+        arbitration_id=fid,
+        is_extended_id=bool(flags & FLAG_EXTENDED),
+        is_remote_frame=bool(flags & FLAG_REMOTE),
+        is_error_frame=bool(flags & FLAG_ERROR),
+        dlc=dlc,
+        data=data,
+        timestamp=timestamp,
+        check=False,
+    )
 
 
 def accept_only(bus: BusPort, frame_ids: list[int]) -> None:
@@ -47,6 +81,10 @@ class Receiver:
             (fd, getattr(bus, "read_ready", None) or (lambda bus=bus: _drained(bus)))
             for bus, fd in zip(self.buses, fds, strict=True)
         ]
+        self._record_readers = [
+            (fd, getattr(bus, "read_ready_records", None) or (lambda read=read: _records(read())))
+            for bus, (fd, read) in zip(self.buses, self._readers, strict=True)
+        ]
         self._fds = fds
         self._held = [getattr(bus, "holds_frames", _never) for bus in self.buses]
         """Per bus: whether it already holds frames read from its socket (a select would not
@@ -56,13 +94,31 @@ class Receiver:
         """Frames waiting on any of the buses: waits up to ``timeout`` [s] for the first."""
         if not self._select:
             return recv_any(self.buses, timeout)
+        return self._read(self._readers, timeout)
+
+    def records(self, timeout: float) -> list[Record]:
+        """The same frames as records (:data:`Record`), each bus's in its order: a bus that
+        hands over records (``read_ready_records``, ``recv_batch_records``: the loopback
+        transport) builds no ``can.Message``; any other's messages are converted."""
+        if self._select:
+            return self._read(self._record_readers, timeout)
+        batch = getattr(self.buses[0], "recv_batch_records", None)
+        if len(self.buses) == 1 and batch is not None:
+            return batch(timeout)
+        return _records(recv_any(self.buses, timeout))
+
+    def _read(self, readers: list, timeout: float) -> list:
         held = [h() for h in self._held]
         ready = select.select(self._fds, [], [], 0.0 if any(held) else timeout)[0]
-        out: list[can.Message] = []
-        for (fd, read), holds in zip(self._readers, held, strict=True):
+        out: list = []
+        for (fd, read), holds in zip(readers, held, strict=True):
             if holds or fd in ready:
                 out += read()
         return out
+
+
+def _records(msgs: list[can.Message]) -> list[Record]:
+    return [record_of(m) for m in msgs]
 
 
 def _never() -> bool:

@@ -45,10 +45,10 @@ from pathlib import Path
 
 import can
 
+from dcmg.contract.bus import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Record
 from dcmg.runtime.priority import realtime_priority
 
 RECORD = struct.Struct("<IBB8s")
-FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
 FLAG_CONTROL, FLAG_ECHO = 0x40, 0x80
 CTRL_FILTERS, CTRL_FILTER, CTRL_SYNC = 1, 2, 3
 ID = struct.Struct("<I")
@@ -444,7 +444,9 @@ class LoopbackBus(can.BusABC):
         sock.sendall(next(k for k, v in HELLO.items() if v == (bool(receive_own_messages), bool(lossless))))
         self._sock = sock
         self._buf = b""
-        self._pending: deque[tuple[can.Message, bool]] = deque()
+        self._pending: deque[tuple[Record | None, float, bool]] = deque()
+        """What was read and not yet handed over, in order: (record, receive time [s, Unix
+        time], whether the hub had this client's filters), or (None, …) for a sync mark."""
         self._filters_sent = self._filters_acked = 0
         self._syncs_sent = self._syncs_acked = 0
         self._closed = False
@@ -490,6 +492,21 @@ class LoopbackBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
 
+    def send_record(self, frame_id: int, data: bytes) -> None:
+        """Send a standard data frame given by its id and payload (≤ 8 bytes), as :meth:`send`
+        sends ``can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)``,
+        without building the message."""
+        if self._closed:
+            raise can.CanOperationError("loopback bus is shut down")
+        if len(data) > 8:
+            raise can.CanOperationError(
+                f"loopback bus: classic CAN carries ≤ 8 data bytes, found {len(data)}"
+            )
+        try:
+            self._sock.sendall(RECORD.pack(frame_id, 0, len(data), data))
+        except OSError as exc:
+            raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+
     def send_many(self, msgs: list[can.Message]) -> None:
         """Send several frames in one write (they keep their order on the bus)."""
         if self._closed:
@@ -532,50 +549,56 @@ class LoopbackBus(can.BusABC):
         self._take(chunk)
 
     def _take(self, chunk: bytes) -> None:
-        """Queue the whole records of what was read (a record cut between reads waits)."""
+        """Queue the whole records of what was read (a record cut between reads waits), each
+        with its data cut to its DLC as a ``can.Message`` holds it; the message is built only
+        for a reader that asks for messages (:meth:`_message`)."""
         if not chunk:
             raise can.CanOperationError(f"loopback hub at {self._channel} closed the connection")
         buf = self._buf + chunk if self._buf else chunk
         n = len(buf) // RECORD.size * RECORD.size
         stamp = time.time()
-        label, append, message = self._label, self._pending.append, can.Message
+        append = self._pending.append
         filtered = self._filters_acked == self._filters_sent
         for arb, flags, dlc, data in RECORD.iter_unpack(buf[:n] if n < len(buf) else buf):
             if flags & FLAG_CONTROL:
                 if dlc == CTRL_SYNC:  # a mark in the queue: synced once the frames before it are read
-                    append((None, False))
+                    append((None, stamp, False))
                 else:
                     self._filters_acked += 1
                     filtered = self._filters_acked == self._filters_sent
                 continue
-            append(
-                (
-                    message(
-                        arbitration_id=arb,
-                        is_extended_id=bool(flags & FLAG_EXTENDED),
-                        is_remote_frame=bool(flags & FLAG_REMOTE),
-                        is_error_frame=bool(flags & FLAG_ERROR),
-                        dlc=dlc,
-                        data=data[:dlc],
-                        timestamp=stamp,
-                        channel=label,
-                        is_rx=not flags & FLAG_ECHO,
-                        check=False,
-                    ),
-                    filtered,
-                )
-            )
+            append(((arb, flags, dlc, data[:dlc]), stamp, filtered))
         self._buf = buf[n:]
+
+    def _message(self, record: Record, stamp: float) -> can.Message:
+        arb, flags, dlc, data = record
+        return can.Message(
+            arbitration_id=arb,
+            is_extended_id=bool(flags & FLAG_EXTENDED),
+            is_remote_frame=bool(flags & FLAG_REMOTE),
+            is_error_frame=bool(flags & FLAG_ERROR),
+            dlc=dlc,
+            data=data,
+            timestamp=stamp,
+            channel=self._label,
+            is_rx=not flags & FLAG_ECHO,
+            check=False,
+        )
+
+    def _passes(self, record: Record, stamp: float, filtered: bool) -> bool:
+        """Whether a frame is handed over: the hub filtered it, or (read before the hub took
+        the filters) python-can's filters accept it."""
+        return filtered or self._matches_filters(self._message(record, stamp))
 
     def _skip_stale(self) -> None:
         """Pass sync marks, and drop frames from before the hub took the filters that the
         filters refuse: a client that set its filters late must not read a backlog of
         refused frames one per call (python-can's ``recv(0)`` returns None on each)."""
         while self._pending:
-            msg, filtered = self._pending[0]
-            if msg is None:
+            record, stamp, filtered = self._pending[0]
+            if record is None:
                 self._syncs_acked += 1
-            elif filtered or self._matches_filters(msg):
+            elif self._passes(record, stamp, filtered):
                 return
             self._pending.popleft()
 
@@ -588,7 +611,8 @@ class LoopbackBus(can.BusABC):
         if self._pending:
             # Frames that arrived after the hub took this client's filters were filtered
             # there (own echoes too, as SocketCAN does); older ones python-can filters.
-            return self._pending.popleft()
+            record, stamp, filtered = self._pending.popleft()
+            return self._message(record, stamp), filtered
         return None, False
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
@@ -597,10 +621,10 @@ class LoopbackBus(can.BusABC):
         per frame; a capture tap reads every frame of the bus this way)."""
         pending = self._pending
         if pending:
-            msg, filtered = pending[0]
-            if filtered and msg is not None:
+            record, stamp, filtered = pending[0]
+            if filtered and record is not None:
                 pending.popleft()
-                return msg
+                return self._message(record, stamp)
         return super().recv(timeout)
 
     def recv_batch(self, timeout: float | None) -> list[can.Message]:
@@ -609,7 +633,13 @@ class LoopbackBus(can.BusABC):
         frame and one more to find the queue empty (:func:`dcmg.contract.bus.recv_any`)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         self._fill_until_whole(timeout, deadline)
-        return self._take_pending()
+        return [self._message(r, stamp) for r, stamp in self._take_pending()]
+
+    def recv_batch_records(self, timeout: float | None) -> list[Record]:
+        """:meth:`recv_batch`'s frames as records (:data:`dcmg.contract.bus.Record`)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        self._fill_until_whole(timeout, deadline)
+        return [r for r, _ in self._take_pending()]
 
     def holds_frames(self) -> bool:
         """Frames (or sync marks) are already read from the socket and wait here."""
@@ -619,18 +649,24 @@ class LoopbackBus(can.BusABC):
         """Every frame received so far, after a ``select`` found the socket readable: one
         non-blocking read, no second ``select`` (:class:`dcmg.contract.bus.Receiver`)."""
         self._fill_now()
-        return self._take_pending()
+        return [self._message(r, stamp) for r, stamp in self._take_pending()]
 
-    def _take_pending(self) -> list[can.Message]:
-        """The pending frames that pass the filters, in order (sync marks passed)."""
-        out: list[can.Message] = []
+    def read_ready_records(self) -> list[Record]:
+        """:meth:`read_ready`'s frames as records, no ``can.Message`` built (a node's tick)."""
+        self._fill_now()
+        return [r for r, _ in self._take_pending()]
+
+    def _take_pending(self) -> list[tuple[Record, float]]:
+        """The pending frames that pass the filters, in order, with their receive times
+        (sync marks passed)."""
+        out: list[tuple[Record, float]] = []
         pending = self._pending
         while pending:
-            msg, filtered = pending.popleft()
-            if msg is None:
+            record, stamp, filtered = pending.popleft()
+            if record is None:
                 self._syncs_acked += 1
-            elif filtered or self._matches_filters(msg):
-                out.append(msg)
+            elif filtered or self._matches_filters(self._message(record, stamp)):
+                out.append((record, stamp))
         return out
 
     def _fill_until_whole(self, timeout: float | None, deadline: float | None) -> None:

@@ -38,6 +38,8 @@ from dcmg.errors import SecretError
 AUTH_SUFFIX = "Auth"
 _HEADER = struct.Struct(">IQ")
 """What the MAC covers before the payload: the arbitration id and the full freshness value."""
+Checker = Callable[[bytes, int | None, int | None], int | None]
+"""``check(data, reference, window)``: a frame's full freshness value, or None (refused)."""
 PENDING_KEPT = 4
 """Frames of a secured-PDU collection kept per id while their authenticator is awaited."""
 
@@ -153,6 +155,10 @@ class SecOC:
         self._last_rx: dict[int, int] = {}
         self._last_tx: dict[int, int] = {}
         self._pending: dict[int, deque[tuple[bytes, Frame]]] = {}
+        self._seals: dict[str, Callable[[dict, int | None], list[tuple[int, bytes]]]] = {}
+        """Message name → its :meth:`sealer`, made at its first frame."""
+        self._checks: dict[int, tuple[Layout, Checker]] = {}
+        """Frame id → its layout and :meth:`checker`, made at its first frame."""
 
     @property
     def authenticated(self) -> bool:
@@ -161,47 +167,86 @@ class SecOC:
     # --- MAC -----------------------------------------------------------------------------------
     def mac(self, lay: Layout, freshness: int, payload: bytes) -> int:
         """The truncated MAC of ``payload`` (MAC field zeroed) as ``lay``'s sender computes it."""
-        keyed = self._cmacs.get(lay.sender)
-        if keyed is None:
-            assert self.secret is not None
-            keyed = self._cmacs[lay.sender] = CMAC(
-                algorithms.AES(derive_key(self.secret, "secoc", lay.sender))
-            )
-        cmac = keyed.copy()
+        cmac = self._keyed(lay.sender).copy()
         cmac.update(_HEADER.pack(lay.frame_id, freshness) + payload)
         return int.from_bytes(cmac.finalize(), "big") >> (128 - lay.mac_bits)
 
-    def _signed(self, lay: Layout, data: bytes, freshness: int) -> bytes:
-        """``data`` with its MAC field set (0 when unauthenticated)."""
-        bits = int.from_bytes(data, "little") & ~(((1 << lay.mac_bits) - 1) << lay.mac_start)
-        clean = bits.to_bytes(lay.length, "little")
-        if self.secret is None:
-            return clean
-        return (bits | self.mac(lay, freshness, clean) << lay.mac_start).to_bytes(lay.length, "little")
-
-    def _verifies(self, lay: Layout, data: bytes, freshness: int) -> bool:
-        return self.secret is None or self._signed(lay, data, freshness) == bytes(data)
+    def _keyed(self, sender: int) -> CMAC:
+        """A CMAC keyed with ``sender``'s key, to be copied for each MAC."""
+        keyed = self._cmacs.get(sender)
+        if keyed is None:
+            assert self.secret is not None
+            keyed = self._cmacs[sender] = CMAC(algorithms.AES(derive_key(self.secret, "secoc", sender)))
+        return keyed
 
     # --- send ----------------------------------------------------------------------------------
     def protect(self, name: str, signals: dict, freshness: int | None = None) -> list[can.Message]:
         """The frames that carry ``name``: the frame itself with its MAC, then, for a
         secured-PDU collection, its authenticator. ``freshness`` is the full value whose low
         bits the frame carries (the tick, the round); collections use the wall clock."""
-        msg = self.wire.encode(name, signals)
-        lay = self.layouts.get(msg.arbitration_id)
-        if lay is not None:
-            if freshness is None:
-                raise ValueError(f"{name}: expected a freshness value, found none")
-            msg.data = bytearray(self._signed(lay, bytes(msg.data), freshness))
-        auth_id = self.auth_of.get(msg.arbitration_id)
-        if auth_id is None or self.secret is None:
-            return [msg]
+        return [
+            can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+            for fid, data in self.payloads(name, signals, freshness)
+        ]
+
+    def payloads(self, name: str, signals: dict, freshness: int | None = None) -> list[tuple[int, bytes]]:
+        """:meth:`protect`'s frames as (frame id, payload), without building the messages (a
+        node's tick sends them so on the loopback transport)."""
+        seal = self._seals.get(name)
+        if seal is None:
+            seal = self._seals[name] = self.sealer(name)
+        return seal(signals, freshness)
+
+    def sealer(self, name: str) -> Callable[[dict, int | None], list[tuple[int, bytes]]]:
+        """:meth:`payloads` for message ``name``, its encoder, layout and key found once:
+        ``seal(signals, freshness)``."""
+        encode = self.wire.payloader(name)
+        fid = self.wire.frame_id(name)
+        lay = self.layouts.get(fid)
+        sign = self.signer(lay) if lay is not None else None
+        auth_id = self.auth_of.get(fid) if self.secret is not None else None
+
+        def seal(signals: dict, freshness: int | None) -> list[tuple[int, bytes]]:
+            fid, data = encode(signals)
+            if sign is not None:
+                if freshness is None:
+                    raise ValueError(f"{name}: expected a freshness value, found none")
+                data = sign(data, freshness)
+            if auth_id is None:
+                return [(fid, data)]
+            return [(fid, data), self._authenticator(auth_id, fid, data)]
+
+        return seal
+
+    def _authenticator(self, auth_id: int, fid: int, data: bytes) -> tuple[int, bytes]:
+        """The authenticator frame of a secured-PDU collection's frame (``fid``, ``data``),
+        its freshness the wall clock in ms (strictly increasing)."""
         auth = self.layouts[auth_id]
         fv = max(self._last_tx.get(auth_id, -1) + 1, self.clock_ms())
         self._last_tx[auth_id] = fv
-        cover = replace(auth, frame_id=msg.arbitration_id, length=len(msg.data))
-        tag = self.mac(cover, fv, bytes(msg.data))
-        return [msg, self.wire.encode(auth.name, {"Freshness": fv, "Mac": tag})]
+        cover = replace(auth, frame_id=fid, length=len(data))
+        tag = self.mac(cover, fv, data)
+        return self.wire.payload(auth.name, {"Freshness": fv, "Mac": tag})
+
+    def signer(self, lay: Layout) -> Callable[[bytes, int], bytes]:
+        """``sign(data, freshness)``: ``data`` with the MAC field of ``lay`` set (0 when
+        unauthenticated), the masks and the key found once."""
+        fid, length, mac_start = lay.frame_id, lay.length, lay.mac_start
+        clear, shift = ~(((1 << lay.mac_bits) - 1) << mac_start), 128 - lay.mac_bits
+        keyed = self._keyed(lay.sender) if self.secret is not None else None
+        pack = _HEADER.pack
+
+        def sign(data: bytes, freshness: int) -> bytes:
+            bits = int.from_bytes(data, "little") & clear
+            clean = bits.to_bytes(length, "little")
+            if keyed is None:
+                return clean
+            cmac = keyed.copy()
+            cmac.update(pack(fid, freshness) + clean)
+            tag = int.from_bytes(cmac.finalize(), "big") >> shift
+            return (bits | tag << mac_start).to_bytes(length, "little")
+
+        return sign
 
     # --- receive -------------------------------------------------------------------------------
     def verify(
@@ -211,26 +256,79 @@ class SecOC:
         None (counted). ``reference``: the receiver's estimate of the sender's freshness
         value (default: the last accepted); authenticators use the wall clock. ``window``:
         how far ahead of ``reference`` a full-width freshness value may be (a tick jump)."""
-        fid = raw.arbitration_id
+        return self.verify_data(raw.arbitration_id, bytes(raw.data), frame, reference, window)
+
+    def verify_data(
+        self, fid: int, data: bytes, frame: Frame, reference: int | None = None, window: int | None = None
+    ) -> Frame | None:
+        """:meth:`verify` of a frame given by its id and payload."""
         if fid in self.auth_of:
-            return self._hold(fid, raw, frame)
+            return self._hold(fid, data, frame)
         lay = self.layouts.get(fid)
         if lay is None:
             return frame
         if lay.covers is not None:
-            return self._release(lay, raw) if self.secret is not None else None
-        low = (int.from_bytes(raw.data, "little") >> lay.fv_start) & ((1 << lay.fv_bits) - 1)
-        ref = reference if reference is not None else self._last_rx.get(fid, low)
-        fv = low if lay.fv_bits >= 32 else rebuild_freshness(low, lay.fv_bits, ref)
-        if not self._verifies(lay, bytes(raw.data), fv):
-            self.rejects.refuse("bad_mac", lay.name)
-            return None
-        if window is not None and reference is not None and fv > reference + window:
-            self.rejects.refuse("implausible", lay.name)
-            return None
-        if not self._fresh(fid, fv, lay.name):
+            return self._release(lay, data) if self.secret is not None else None
+        fv = self.freshness(lay, data, reference, window)
+        if fv is None:
             return None
         return Frame(frame.name, frame.signals, frame.timestamp, fv)  # dataclasses.replace, without its cost
+
+    def carries_own_mac(self, fid: int) -> Layout | None:
+        """The layout of a frame id that carries its own MAC and freshness (what
+        :meth:`freshness` checks), None for any other id."""
+        lay = self.layouts.get(fid)
+        return lay if lay is not None and lay.covers is None and fid not in self.auth_of else None
+
+    def freshness(
+        self, lay: Layout, data: bytes, reference: int | None = None, window: int | None = None
+    ) -> int | None:
+        """The full freshness value of a frame that carries its own MAC (``lay``:
+        :meth:`carries_own_mac`) if its MAC holds, it is within ``window`` of ``reference``
+        and newer than the last one accepted, else None (counted): :meth:`verify`'s checks
+        without a ``Frame``."""
+        kept = self._checks.get(lay.frame_id)
+        if kept is None or kept[0] is not lay:
+            kept = self._checks[lay.frame_id] = (lay, self.checker(lay))
+        return kept[1](data, reference, window)
+
+    def checker(self, lay: Layout) -> Checker:
+        """:meth:`freshness` for the frames of one layout, with what every frame would look
+        up found once (the masks, the MAC's key, the header's id): ``check(data, reference,
+        window)``. The MAC is compared in its field, not by signing the payload again."""
+        fid, name, length, fv_start, fv_bits = lay.frame_id, lay.name, lay.length, lay.fv_start, lay.fv_bits
+        fv_mask, size, half = (1 << fv_bits) - 1, 1 << fv_bits, 1 << (fv_bits - 1)
+        mac_start, mac_mask, mac_shift = lay.mac_start, (1 << lay.mac_bits) - 1, 128 - lay.mac_bits
+        clear = ~(mac_mask << mac_start)
+        keyed = self._keyed(lay.sender) if self.secret is not None else None
+        last_rx, refuse, pack = self._last_rx, self.rejects.refuse, _HEADER.pack
+
+        def check(data: bytes, reference: int | None, window: int | None) -> int | None:
+            payload = int.from_bytes(data, "little")
+            fv = (payload >> fv_start) & fv_mask
+            if fv_bits < 32:  # rebuild_freshness, inline
+                ref = reference if reference is not None else last_rx.get(fid, fv)
+                fv = ref + ((fv - ref + half) % size) - half
+                if fv < 0:
+                    fv += size
+            if keyed is not None:
+                cmac = keyed.copy()
+                cmac.update(pack(fid, fv) + (payload & clear).to_bytes(length, "little"))
+                tag = int.from_bytes(cmac.finalize(), "big") >> mac_shift
+                if len(data) != length or (payload >> mac_start) & mac_mask != tag:
+                    refuse("bad_mac", name)
+                    return None
+            if window is not None and reference is not None and fv > reference + window:
+                refuse("implausible", name)
+                return None
+            last = last_rx.get(fid)
+            if last is not None and fv <= last:
+                refuse("replayed", name)
+                return None
+            last_rx[fid] = fv
+            return fv
+
+        return check
 
     def _fresh(self, fid: int, fv: int, name: str) -> bool:
         """Accept ``fv`` for ``fid`` if newer than the last accepted one (and remember it)."""
@@ -241,29 +339,29 @@ class SecOC:
         self._last_rx[fid] = fv
         return True
 
-    def _hold(self, fid: int, raw: can.Message, frame: Frame) -> Frame | None:
+    def _hold(self, fid: int, data: bytes, frame: Frame) -> Frame | None:
         """A frame of a secured-PDU collection: kept until its authenticator arrives."""
         if self.secret is None:
             return frame
         waiting = self._pending.setdefault(fid, deque(maxlen=PENDING_KEPT))
         if len(waiting) == PENDING_KEPT:
             self.rejects.refuse("unpaired", frame.name)  # the oldest waited in vain
-        waiting.append((bytes(raw.data), frame))
+        waiting.append((bytes(data), frame))
         return None
 
-    def _release(self, lay: Layout, raw: can.Message) -> Frame | None:
+    def _release(self, lay: Layout, data: bytes) -> Frame | None:
         """An authenticator: the waiting frame it authenticates, if any does."""
         assert lay.covers is not None
-        signals = self.wire.message(lay.name).decode(bytes(raw.data), decode_choices=False)
+        signals = self.wire.message(lay.name).decode(bytes(data), decode_choices=False)
         fv = rebuild_freshness(int(signals["Freshness"]), lay.fv_bits, self.clock_ms())
         waiting = self._pending.get(lay.covers)
         if not waiting:
             self.rejects.refuse("unpaired", lay.name)
             return None
         for k in range(len(waiting) - 1, -1, -1):
-            data, frame = waiting[k]
-            cover = replace(lay, frame_id=lay.covers, length=len(data))
-            if self.mac(cover, fv, data) == int(signals[MAC_SIGNAL]):
+            held, frame = waiting[k]
+            cover = replace(lay, frame_id=lay.covers, length=len(held))
+            if self.mac(cover, fv, held) == int(signals[MAC_SIGNAL]):
                 self.rejects.refuse("unpaired", frame.name, len(waiting) - 1)  # what nobody vouched for
                 waiting.clear()
                 return replace(frame, freshness=fv) if self._fresh(lay.frame_id, fv, lay.name) else None

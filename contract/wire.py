@@ -21,6 +21,7 @@ import os
 import pickle
 import sys
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -31,6 +32,7 @@ import cantools
 from cantools.database.can import Database, Message
 
 from dcmg.atomic import write_atomic
+from dcmg.contract.bus import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Record, record_of
 from dcmg.contract.codec import CodecError, compile_messages
 from dcmg.dbc import dbc_path
 from dcmg.errors import DcmgError
@@ -94,6 +96,8 @@ class Wire:
         self._codec_by_name = {c.name: c for c in self.codecs.values()}
         self._rx = {m.frame_id: (m, m.name, m.length) for m in self.db.messages}
         """Frame id → (message, name, length): cantools' properties read once, not per frame."""
+        self._payloaders: dict[str, Callable[[dict[str, Any]], tuple[int, bytes]]] = {}
+        """Message name → its :meth:`payloader`, made at its first frame."""
         self._completions: dict[str, tuple[bool, tuple[tuple[str, int], ...]]] = {}
         """Message name → (has a MAC, (freshness signal, its modulus)…), at first encode."""
 
@@ -128,14 +132,38 @@ class Wire:
         WireError
             Unknown message or signal, missing signal, or a value outside the signal's range.
         """
+        frame_id, data = self.payload(name, signals)
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp)
+
+    def payload(self, name: str, signals: dict[str, Any]) -> tuple[int, bytes]:
+        """(frame id, payload) of :meth:`encode`'s frame, without building the message.
+
+        Raises
+        ------
+        WireError
+            As :meth:`encode`.
+        """
+        encode = self._payloaders.get(name)
+        if encode is None:
+            encode = self._payloaders[name] = self.payloader(name)
+        return encode(signals)
+
+    def payloader(self, name: str) -> Callable[[dict[str, Any]], tuple[int, bytes]]:
+        """:meth:`payload` for message ``name``, its lookups made once (a sender's per-tick
+        path): ``encode(signals) -> (frame id, payload)``, raising :class:`WireError`."""
         codec = self._codec_by_name.get(name)
         msg = codec or self.message(name)
-        try:
-            full = self._complete(name, signals)
-            data = codec.encode(full) if codec else msg.encode(full, scaling=True, strict=True)
-        except (CodecError, cantools.database.EncodeError, KeyError, ValueError) as exc:
-            raise WireError(f"cannot encode {name}: {exc}") from exc
-        return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, timestamp=timestamp)
+        frame_id, complete = msg.frame_id, self._complete
+
+        def encode(signals: dict[str, Any]) -> tuple[int, bytes]:
+            try:
+                full = complete(name, signals)
+                data = codec.encode(full) if codec else msg.encode(full, scaling=True, strict=True)
+            except (CodecError, cantools.database.EncodeError, KeyError, ValueError) as exc:
+                raise WireError(f"cannot encode {name}: {exc}") from exc
+            return frame_id, data
+
+        return encode
 
     def _complete(self, name: str, signals: dict[str, Any]) -> dict[str, Any]:
         """``signals`` with the MAC defaulted to 0 and freshness values cut to their low bits."""
@@ -159,23 +187,23 @@ class Wire:
         A frame is used only if its length is exactly the DBC's: a longer one is not "the
         same frame with padding" but a frame this contract does not define.
         """
-        known = self._rx.get(raw.arbitration_id)
-        if known is None or raw.is_extended_id:
-            self.rejects.unknown_id += 1
+        return self.decode_record(record_of(raw), raw.timestamp)
+
+    def decode_record(self, record: Record, timestamp: float = 0.0) -> Frame | None:
+        """:meth:`decode` of a received record (:data:`dcmg.contract.bus.Record`)."""
+        fid, _flags, _dlc, data = record
+        msg = self._admitted(record)
+        if msg is None:
             return None
-        msg, name, length = known
-        if len(raw.data) != length or raw.dlc != length or raw.is_remote_frame or raw.is_error_frame:
-            self.rejects.wrong_length[name] += 1
-            return None
-        codec = self.codecs.get(raw.arbitration_id)
+        codec = self.codecs.get(fid)
         if codec is not None:
-            fast = codec.decode_dict(bytes(raw.data))
+            fast = codec.decode_dict(data)
             if fast is None:
-                self.rejects.out_of_range[name] += 1
+                self.rejects.out_of_range[msg.name] += 1
                 return None
-            return Frame(name, fast, raw.timestamp)
+            return Frame(msg.name, fast, timestamp)
         try:
-            values = msg.decode(bytes(raw.data), decode_choices=False, scaling=True, allow_truncated=False)
+            values = msg.decode(bytes(data), decode_choices=False, scaling=True, allow_truncated=False)
         except (cantools.database.DecodeError, ValueError):
             self.rejects.malformed[msg.name] += 1
             return None
@@ -186,7 +214,52 @@ class Wire:
             ):
                 self.rejects.out_of_range[msg.name] += 1
                 return None
-        return Frame(name=msg.name, signals={k: float(v) for k, v in values.items()}, timestamp=raw.timestamp)
+        return Frame(name=msg.name, signals={k: float(v) for k, v in values.items()}, timestamp=timestamp)
+
+    def values(self, record: Record) -> tuple[float, ...] | None:
+        """The physical values of a record of a compiled message (:attr:`codecs`), in its
+        codec's ``names`` order, with :meth:`decode`'s checks and counts: a frame without a
+        ``Frame`` or a dict. None for a refused frame (counted)."""
+        msg = self._admitted(record)
+        if msg is None:
+            return None
+        decoded = self.codecs[record[0]].decode(record[3])
+        if decoded is None:
+            self.rejects.out_of_range[msg.name] += 1
+        return decoded
+
+    def decoder(self, frame_id: int) -> Callable[[Record], tuple[float, ...] | None]:
+        """:meth:`values` for the records of one compiled message, its lookups made once: a
+        receiver's per-tick path. A record of another id, kind or length goes through
+        :meth:`values` (refused and counted there)."""
+        _msg, name, length = self._rx[frame_id]
+        decode = self.codecs[frame_id].decode
+        odd = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
+
+        def values(record: Record) -> tuple[float, ...] | None:
+            fid, flags, dlc, data = record
+            if fid != frame_id or flags & odd or dlc != length or len(data) != length:
+                return self.values(record)
+            decoded = decode(data)
+            if decoded is None:
+                self.rejects.out_of_range[name] += 1
+            return decoded
+
+        return values
+
+    def _admitted(self, record: Record) -> Message | None:
+        """The DBC message of a record whose id, kind and length the contract defines, else
+        None (counted as an unknown id or a wrong length)."""
+        fid, flags, dlc, data = record
+        known = self._rx.get(fid)
+        if known is None or flags & FLAG_EXTENDED:
+            self.rejects.unknown_id += 1
+            return None
+        msg, name, length = known
+        if len(data) != length or dlc != length or flags & (FLAG_REMOTE | FLAG_ERROR):
+            self.rejects.wrong_length[name] += 1
+            return None
+        return msg
 
 
 def _is_count(value: Any) -> bool:

@@ -31,6 +31,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -104,8 +105,9 @@ class LawParams:
         )
 
 
-@dataclass(frozen=True)
-class LawState:
+class LawState(NamedTuple):
+    """The law's state between ticks (a tuple: a node makes one every tick)."""
+
     integrator_Vs: float = 0.0
     """v: integral of the voltage error, corrected by the anti-windup term [V·s]."""
     xi_V: float = 0.0
@@ -113,8 +115,9 @@ class LawState:
     reference shift δ [V]."""
 
 
-@dataclass(frozen=True)
-class LawOutput:
+class LawOutput(NamedTuple):
+    """What one tick of the law puts out (a tuple: a node makes one every tick)."""
+
     command_V: float
     """Limited VSC command u_sat [V]."""
     unlimited_V: float
@@ -313,17 +316,8 @@ def step(
         float(V_V),
         float(I_t_A),
     )
-    out = LawOutput(
-        command_V=u_sat,
-        unlimited_V=u,
-        u_L_V=u_L,
-        u_G_V=u_G,
-        dead_zone_V=phi,
-        per_unit_current=y,
-        saturated=phi != 0.0,
-        neighbours_used=int(used),
-    )
-    return out, LawState(integrator_Vs=v_next, xi_V=xi_next)
+    # positional: the fields in order (command, unlimited, u_L, u_G, φ, y, saturated, used)
+    return LawOutput(u_sat, u, u_L, u_G, phi, y, phi != 0.0, int(used)), LawState(v_next, xi_next)
 
 
 def local_step(

@@ -7,20 +7,21 @@ Ticks and rounds here are full values: the wire carries only their low bits, and
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 
-@dataclass(frozen=True)
-class Received:
-    """One consensus value and when this node received it [s, node time]."""
+class Received(NamedTuple):
+    """One consensus value and when this node received it [s, node time] (a tuple: cheap to
+    make, as one is for every consensus frame)."""
 
     value: float
     received_s: float
 
 
-@dataclass(frozen=True)
-class Measurement:
+class Measurement(NamedTuple):
     """The latest sample of the node's PCC: voltage [V], converter current [A], the plant's
-    tick it belongs to, and when it was received [s, node time]."""
+    tick it belongs to, and when it was received [s, node time] (a tuple: one is made every
+    tick)."""
 
     V_V: float
     I_A: float

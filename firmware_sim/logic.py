@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from dcmg.contract.faults import FAULT_INFO, HEALING, Fault, FaultMemory
 from dcmg.contract.gainfile import GainSet, short_checksum
@@ -37,6 +37,14 @@ from dcmg.firmware_sim.state_machine import GAIN_FAULTS, Action, next_state, tra
 Bus = Literal["hil", "net"]
 _AGEING = Fault(sum(f for f, rule in HEALING.items() if rule.age_s != float("inf")))
 """The flags that clear by ageing."""
+_NOT_STALE, _NOT_TIMEOUT = ~Fault.NEIGHBOUR_STALE, ~Fault.MEAS_TIMEOUT
+_NOT_OUTSIDE = ~Fault.OUTSIDE_CERTIFIED_REGION
+"""The complements a tick clears flags with, built once (``~`` on a flag runs enum's code).
+A tick tests a flag on the integer value (``faults._value_``) and combines flags only to
+change one: each ``&`` or ``|`` of a Fault is a Python call (an int's too: Fault's reflected
+operators come first), hence these as ints."""
+_AGEING_BITS, _STALE_BIT = int(_AGEING), int(Fault.NEIGHBOUR_STALE)
+_TIMEOUT_BIT, _OUTSIDE_BIT = int(Fault.MEAS_TIMEOUT), int(Fault.OUTSIDE_CERTIFIED_REGION)
 Telemetry = Callable[[int, dict], None]
 EPS_S = 1e-12
 """Slack of every time comparison [s], so a timeout of exactly n periods is not missed by
@@ -67,13 +75,43 @@ class NodeCounters:
     """Frames of this node's inputs with a wrong DLC, out-of-range values or unknown ids."""
 
 
-@dataclass(frozen=True)
-class Outgoing:
+class Outgoing(NamedTuple):
+    """One frame for the driver to send (a tuple: one is made every tick)."""
+
     bus: Bus
     name: str
     signals: dict
     freshness: int | None = None
     """The full freshness value (tick, round) whose low bits the frame carries."""
+
+
+@dataclass(frozen=True)
+class TickConstants:
+    """What every tick reads from a gain set, read from it once (each is a chain of lookups,
+    some through properties, in the gain set's models)."""
+
+    consensus_ticks: int
+    stale_limit_s: float
+    """A neighbour heard longer ago than this is stale: the stale-link timeout + EPS_S [s]."""
+    measurement_limit_s: float
+    """A measurement older than this is missing: the measurement timeout + EPS_S [s]."""
+    band_V: tuple[float, float]
+    """The certified voltage band [V]."""
+    command_region_V: float
+    """The certified region of the command around u_S [V]."""
+    u_S_V: float
+
+    @classmethod
+    def of(cls, gains: GainSet) -> TickConstants:
+        lo, hi = gains.certificate.voltage_band_V
+        return cls(
+            consensus_ticks=gains.timing.consensus_ticks,
+            stale_limit_s=gains.timeouts.stale_link_s + EPS_S,
+            measurement_limit_s=gains.timeouts.measurement_s + EPS_S,
+            band_V=(lo, hi),
+            command_region_V=gains.certificate.command_region_V,
+            u_S_V=gains.operating_point.u_S_V,
+        )
 
 
 @dataclass(frozen=True)
@@ -127,6 +165,13 @@ class NodeLogic:
     _steady_inputs: tuple | None = field(default=None, repr=False, compare=False)
     """The state machine's last inputs if they left the state as it was (the next tick with
     the same inputs needs no step)."""
+    _constants: tuple[GainSet, TickConstants] | None = field(default=None, repr=False, compare=False)
+    """The gain set the tick constants were read from, and they."""
+    _names: tuple[str, str, str] = field(default=("", "", ""), init=False, repr=False, compare=False)
+    """This node's Command, Consensus and Status message names."""
+
+    def __post_init__(self) -> None:
+        self._names = tuple(Wire.dg_message(k, self.node_id) for k in ("Command", "Consensus", "Status"))
 
     # --- gains ---------------------------------------------------------------------------
     @property
@@ -210,7 +255,8 @@ class NodeLogic:
 
     def current_round(self) -> int | None:
         """The consensus round of the plant's tick (the reference for neighbours' rounds)."""
-        return self.plant_tick.reference // self.gains.timing.consensus_ticks if self.gains else None
+        c = self.tick_constants()
+        return self.plant_tick.reference // c.consensus_ticks if c is not None else None
 
     def on_plant_sync(self, running: bool) -> None:
         self.plant_running = running
@@ -228,22 +274,22 @@ class NodeLogic:
     def consensus_round(self, k: int) -> int | None:
         """Seq of the round consensus tick ``k`` uses (the previous round), or None if ``k``
         is not a consensus tick (or there are no gains)."""
-        if not self.gains:
+        c = self.tick_constants()
+        if c is None:
             return None
-        n_c = self.gains.timing.consensus_ticks
+        n_c = c.consensus_ticks
         return (k // n_c - 1) % SEQ_MODULO if k % n_c == 0 else None
 
     def missing_inputs(self, k: int, now_s: float) -> list[int]:
         """Live neighbours (heard within the stale timeout) whose previous-round value for
         tick ``k`` is not in yet."""
         seq = self.consensus_round(k)
-        if seq is None or self.gains is None or k == 0:
+        c = self.tick_constants()
+        if seq is None or c is None or k == 0:
             return []
-        limit = self.gains.timeouts.stale_link_s
+        limit = c.stale_limit_s
         return [
-            j
-            for j in self.listen_ids
-            if self.inbox.age_s(j, now_s) <= limit + EPS_S and not self.inbox.has(j, seq)
+            j for j in self.listen_ids if self.inbox.age_s(j, now_s) <= limit and not self.inbox.has(j, seq)
         ]
 
     # --- the tick ------------------------------------------------------------------------
@@ -254,17 +300,19 @@ class NodeLogic:
         self.counters.ticks += 1
         if snapshot is not None:
             self.usable = dict(snapshot)
-        fresh, ages = self._expire(now_s)
-        self.faults &= ~self.fault_memory.aged(self.faults & _AGEING, now_s)
-        self._watchdog(now_s)
+        c = self.tick_constants()
+        fresh = self._expire(now_s, c)
+        if self.faults._value_ & _AGEING_BITS:  # (nothing ages out of no flag)
+            self.faults &= ~self.fault_memory.aged(self.faults & _AGEING, now_s)
+        self._watchdog(now_s, c)
         self.update_state(now_s)
         meas = self.meas
         if meas is None:
             self._status_if_due(now_s)
             return
         running = self.state == NodeState.RUNNING and self.params is not None
-        command, saturated = self._control(meas, fresh) if running else self._safe(meas)
-        if running and k % self.gains.timing.consensus_ticks == 0:  # type: ignore[union-attr]
+        command, saturated = self._control(meas, fresh, c) if running else self._safe(meas)  # type: ignore[arg-type]
+        if running and k % c.consensus_ticks == 0:  # type: ignore[union-attr]
             self._publish_consensus(now_s)
         signals = {
             "Command": command,
@@ -272,54 +320,63 @@ class NodeLogic:
             "Saturated": int(saturated),
             "Safe": int(not running),
         }
-        self.outbox.append(Outgoing("hil", Wire.dg_message("Command", self.node_id), signals, meas.tick))
+        self.outbox.append(Outgoing("hil", self._names[0], signals, meas.tick))
         self.counters.commands_sent += 1
         self._status_if_due(now_s)
         if self.telemetry is not None:
-            self.telemetry(self.plant_tick.value, self._telemetry_row(ages))
+            self.telemetry(self.plant_tick.value, self._telemetry_row(now_s))
 
-    def _expire(self, now_s: float) -> tuple[dict[int, float], dict[int, float]]:
-        """The fresh consensus values (this node's own snapshot included) and every
-        neighbour's age; flags NeighbourStale when one has not been heard for too long."""
+    def tick_constants(self) -> TickConstants | None:
+        """:class:`TickConstants` of the current gain set (None without one)."""
+        gains, kept = self.gains, self._constants
+        if gains is None:
+            return None
+        if kept is None or kept[0] is not gains:
+            kept = self._constants = (gains, TickConstants.of(gains))
+        return kept[1]
+
+    def _expire(self, now_s: float, c: TickConstants | None) -> dict[int, float]:
+        """The fresh consensus values (this node's own snapshot included); flags
+        NeighbourStale when a neighbour has not been heard for too long."""
         fresh: dict[int, float] = {}
-        ages: dict[int, float] = {}
         stale = False
-        if self.params and self.gains:
-            limit = self.gains.timeouts.stale_link_s
-            own = self.usable.get(self.node_id)
+        if self.params and c is not None:
+            usable, age_s = self.usable, self.inbox.age_s
+            own = usable.get(self.node_id)
             if own is not None:
                 fresh[self.node_id] = own.value
             for j in self.listen_ids:
-                ages[j] = self.inbox.age_s(j, now_s)
-                if ages[j] > limit + EPS_S:
+                if age_s(j, now_s) > c.stale_limit_s:
                     stale = True
-                elif j in self.usable:
-                    fresh[j] = self.usable[j].value
-        self.faults = (
-            (self.faults | Fault.NEIGHBOUR_STALE) if stale else (self.faults & ~Fault.NEIGHBOUR_STALE)
-        )
-        return fresh, ages
+                elif j in usable:
+                    fresh[j] = usable[j].value
+        if stale:
+            self.faults |= Fault.NEIGHBOUR_STALE
+        elif self.faults._value_ & _STALE_BIT:
+            self.faults &= _NOT_STALE
+        return fresh
 
-    def _watchdog(self, now_s: float) -> None:
+    def _watchdog(self, now_s: float, c: TickConstants | None) -> None:
         """Measurement age (the grid's announcement is checked when it arrives)."""
         meas = self.meas
-        timeout = (
-            self.gains.timeouts.measurement_s
-            if self.gains
-            else BOOT_MEASUREMENT_TIMEOUT_PERIODS * self.dbc.period_s
-        )
-        if meas is None or now_s - meas.received_s > timeout + EPS_S:
+        limit = c.measurement_limit_s if c is not None else self._boot_measurement_limit_s()
+        if meas is None or now_s - meas.received_s > limit:
             self.faults |= Fault.MEAS_TIMEOUT
-        else:
-            self.faults &= ~Fault.MEAS_TIMEOUT
+        elif self.faults._value_ & _TIMEOUT_BIT:
+            self.faults &= _NOT_TIMEOUT
 
-    def _control(self, meas: Measurement, fresh: dict[int, float]) -> tuple[float, bool]:
-        assert self.params is not None
+    def _boot_measurement_limit_s(self) -> float:
+        return BOOT_MEASUREMENT_TIMEOUT_PERIODS * self.dbc.period_s + EPS_S
+
+    def _control(self, meas: Measurement, fresh: dict[int, float], c: TickConstants) -> tuple[float, bool]:
+        params = self.params
+        assert params is not None
         if not self.law_started:
-            self.law_state, self.law_started = start_state(self.params, meas.V_V, meas.I_A), True
-        self.output, self.law_state = step(self.params, self.law_state, meas.V_V, meas.I_A, fresh)
-        self._check_region(meas.V_V, self.output)
-        return self.output.command_V, self.output.saturated
+            self.law_state, self.law_started = start_state(params, meas.V_V, meas.I_A), True
+        out, self.law_state = step(params, self.law_state, meas.V_V, meas.I_A, fresh)
+        self.output = out
+        self._check_region(meas.V_V, out, c)
+        return out.command_V, out.saturated
 
     def _safe(self, meas: Measurement) -> tuple[float, bool]:
         self.output = None
@@ -327,14 +384,13 @@ class NodeLogic:
             return safe_command(meas.V_V, self.gains.limits.vsc_min_V, self.gains.limits.vsc_max_V), False
         return safe_command(meas.V_V, self.dbc.command_min_V, self.dbc.command_max_V), False
 
-    def _check_region(self, V_V: float, out: LawOutput) -> None:
-        g = self.gains
-        assert g is not None
-        lo, hi = g.certificate.voltage_band_V
-        u_tilde = out.unlimited_V - g.operating_point.u_S_V
-        outside = not (lo <= V_V <= hi) or abs(u_tilde) > g.certificate.command_region_V
-        flag = Fault.OUTSIDE_CERTIFIED_REGION
-        self.faults = (self.faults | flag) if outside else (self.faults & ~flag)
+    def _check_region(self, V_V: float, out: LawOutput, c: TickConstants) -> None:
+        lo, hi = c.band_V
+        outside = not (lo <= V_V <= hi) or abs(out.unlimited_V - c.u_S_V) > c.command_region_V
+        if outside:
+            self.faults |= Fault.OUTSIDE_CERTIFIED_REGION
+        elif self.faults._value_ & _OUTSIDE_BIT:
+            self.faults &= _NOT_OUTSIDE
 
     # --- outputs -------------------------------------------------------------------------
     def _publish_consensus(self, now_s: float) -> None:
@@ -344,11 +400,10 @@ class NodeLogic:
         round for both ends of a sharing link to compare the same snapshots."""
         assert self.output is not None and self.gains is not None
         sent = self.dbc.pu_on_wire(self.output.per_unit_current)
-        round_ = max(self.last_round + 1, self.plant_tick.value // self.gains.timing.consensus_ticks)
+        round_ = max(self.last_round + 1, self.plant_tick.value // self.tick_constants().consensus_ticks)  # type: ignore[union-attr]
         self.last_round = round_
         self.inbox.remember(self.node_id, round_ % SEQ_MODULO, Received(sent, now_s))
-        name = Wire.dg_message("Consensus", self.node_id)
-        self.outbox.append(Outgoing("net", name, {"PerUnitCurrent": sent, "Seq": round_}, round_))
+        self.outbox.append(Outgoing("net", self._names[1], {"PerUnitCurrent": sent, "Seq": round_}, round_))
         self.counters.consensus_sent += 1
 
     def _status_if_due(self, now_s: float) -> None:
@@ -361,12 +416,13 @@ class NodeLogic:
             signals[f"Fault{suffix}"] = int(bool(self.faults & flag))
         signals["GainVersion"] = self.gains.version if self.gains else 0
         signals["GainChecksum"] = short_checksum(self.gains) if self.gains else 0
-        self.outbox.append(Outgoing("net", Wire.dg_message("Status", self.node_id), signals))
+        self.outbox.append(Outgoing("net", self._names[2], signals))
         self.counters.status_sent += 1
         self.last_status_s = now_s
 
-    def _telemetry_row(self, ages: dict[int, float]) -> dict:
+    def _telemetry_row(self, now_s: float) -> dict:
         o = self.output
+        ages = {j: self.inbox.age_s(j, now_s) for j in self.listen_ids} if self.params and self.gains else {}
         return {
             "state": int(self.state),
             "faults": int(self.faults),

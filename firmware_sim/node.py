@@ -17,7 +17,7 @@ from typing import Literal
 
 import can
 
-from dcmg.contract.bus import BusPort, Receiver, accept_only
+from dcmg.contract.bus import BusPort, Receiver, Record, accept_only, message_of, record_of
 from dcmg.contract.faults import Fault
 from dcmg.contract.gainfile import GainSet
 from dcmg.contract.secoc import AuthCounters, SecOC
@@ -89,6 +89,15 @@ def wire_limits(wire: Wire, node_id: int) -> WireLimits:
     )
 
 
+def _sender(bus: BusPort) -> Callable[[int, bytes], None]:
+    """How to send a standard data frame given by its id and payload on ``bus``: the
+    loopback transport's ``send_record`` (no ``can.Message`` built), else python-can's send."""
+    send_record = getattr(bus, "send_record", None)
+    if send_record is not None:
+        return send_record
+    return lambda fid, data: bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+
 def _tally(rejects: AuthCounters) -> tuple[int, int, int, int]:
     """(bad MAC, replayed, implausible, unpaired) frames refused so far."""
     return (
@@ -133,6 +142,9 @@ class Node:
             wire.frame_id(wire.dg_message("Consensus", j)): j for j in range(1, wire.max_nodes() + 1)
         }
         """Frame id → the node that sends it, built once from the DBC."""
+        self._send = {"hil": _sender(hil_bus), "net": _sender(net_bus)}
+        self._fast = self._fast_paths()
+        """Frame id → its handler, for the frames of every tick (the measurement, PlantSync)."""
         self.diag: DiagServer | None = None
         if config.secret is not None:
             self.diag = DiagServer(
@@ -316,13 +328,21 @@ class Node:
 
     # --- inputs ----------------------------------------------------------------------------
     def on_raw(self, raw: can.Message) -> None:
-        """Handle one received frame (any bus)."""
-        fid = raw.arbitration_id
+        """Handle one received python-can frame (any bus)."""
+        self.on_record(record_of(raw))
+
+    def on_record(self, record: Record) -> None:
+        """Handle one received frame (any bus), as a record (:data:`~dcmg.contract.bus.Record`)."""
+        fid = record[0]
         if self.diag is not None and fid == self._diag_id:
-            self.diag.feed(raw)
+            self.diag.feed(message_of(record))
             return
-        decoded = self.wire.decode(raw)
-        frame = self._authentic(raw, decoded) if decoded is not None else None
+        fast = self._fast.get(fid)
+        if fast is not None:
+            fast(record)
+            return
+        decoded = self.wire.decode_record(record)
+        frame = self._authentic(record, decoded) if decoded is not None else None
         if frame is None:
             if decoded is None:
                 self.logic.counters.wire_refused += 1
@@ -333,10 +353,10 @@ class Node:
             return
         self._on_frame(fid, frame)
 
-    def _authentic(self, raw: can.Message, frame: Frame) -> Frame | None:
+    def _authentic(self, record: Record, frame: Frame) -> Frame | None:
         """``frame`` if its MAC and freshness hold (with its full tick or round), else None
         (counted). A status frame waits for its authenticator: None, but not refused."""
-        fid = raw.arbitration_id
+        fid = record[0]
         ticks = self.logic.plant_tick
         window = None
         if fid == self._meas_id:
@@ -349,11 +369,60 @@ class Node:
             reference = None
         rejects = self.secoc.rejects
         before = rejects.refused
-        checked = self.secoc.verify(raw, frame, reference, window)
+        checked = self.secoc.verify_data(fid, record[3], frame, reference, window)
         if rejects.refused == before:
             return _WAITING if checked is None else checked
         self._count_refusals()
         return checked
+
+    def _fast_paths(self) -> dict[int, Callable[[Record], None]]:
+        """The handlers of the measurement and PlantSync frames, which decode into a tuple and
+        authenticate without a ``Frame`` (:meth:`Wire.decoder`, :meth:`SecOC.checker`: the
+        same checks and counts as :meth:`on_record`'s general path), for the DBC's layouts
+        that have them: compiled codecs and their own MAC."""
+        w, out = self.wire, {}
+        meas, sync = self.secoc.carries_own_mac(self._meas_id), self.secoc.carries_own_mac(self._sync_id)
+        if meas is not None and self._meas_id in w.codecs:
+            names = w.codecs[self._meas_id].names
+            self._meas_at = (w.decoder(self._meas_id), self.secoc.checker(meas))
+            self._meas_at += (names.index("Voltage"), names.index("Current"))
+            out[self._meas_id] = self._measurement_record
+        if sync is not None and self._sync_id in w.codecs:
+            names = w.codecs[self._sync_id].names
+            self._sync_at = (w.decoder(self._sync_id), self.secoc.checker(sync))
+            self._sync_at += (names.index("Tick"), names.index("Running"))
+            out[self._sync_id] = self._sync_record
+        return out
+
+    def _measurement_record(self, record: Record) -> None:
+        """This node's measurement: checked, authenticated against the plant's tick, ticked on."""
+        decode, check, at_V, at_I = self._meas_at
+        values = decode(record)
+        fv = None if values is None else check(record[3], self.logic.plant_tick.reference, None)
+        if fv is None:
+            if values is None:
+                self.logic.counters.wire_refused += 1
+            else:
+                self._count_refusals()
+            self.logic.on_rejected(Fault.MEAS_REJECTED, self.clock.now())
+            return
+        self._on_measurement(values[at_V], values[at_I], fv)  # type: ignore[index]
+
+    def _sync_record(self, record: Record) -> None:
+        """PlantSync: checked, authenticated within the tick window (the first one sets the time)."""
+        decode, check, at_tick, at_running = self._sync_at
+        values = decode(record)
+        if values is None:
+            self.logic.counters.wire_refused += 1
+            return
+        ticks = self.logic.plant_tick
+        reference = ticks.reference
+        known = reference > 0
+        if check(record[3], reference if known else None, TICK_WINDOW if known else None) is None:
+            self._count_refusals()
+            return
+        ticks.sync(int(values[at_tick]))
+        self.logic.on_plant_sync(bool(values[at_running]))
 
     def _count_refusals(self) -> None:
         """Carry what authentication refused since the last call into the node's counters."""
@@ -370,7 +439,8 @@ class Node:
         if frame is _WAITING:
             return
         if fid == self._meas_id:
-            self._on_measurement(frame)
+            assert frame.freshness is not None
+            self._on_measurement(frame.signals["Voltage"], frame.signals["Current"], frame.freshness)
         elif sender is not None:
             assert frame.freshness is not None
             self.logic.on_consensus(sender, frame.signals["PerUnitCurrent"], frame.freshness, now)
@@ -380,20 +450,19 @@ class Node:
             self.logic.plant_tick.sync(int(frame.signals["Tick"]))
             self.logic.on_plant_sync(bool(frame.signals["Running"]))
 
-    def _on_measurement(self, frame: Frame) -> None:
-        assert frame.freshness is not None
-        tick = frame.freshness
+    def _on_measurement(self, V_V: float, I_A: float, tick: int) -> None:
+        """An authentic measurement of the plant's tick ``tick`` (full value): voltage [V],
+        current [A]."""
         self.clock.follow_tick(self.logic.plant_tick.update(tick), self.logic.period_s)
-        s = frame.signals
-        self.logic.on_measurement(s["Voltage"], s["Current"], tick, self.clock.now())
+        self.logic.on_measurement(V_V, I_A, tick, self.clock.now())
         self.driver.on_measurement()
 
     def poll(self, timeout: float) -> int:
         """Receive and handle every frame available within ``timeout`` seconds; returns the
         number handled. Reads both buses (once if they are the same object)."""
         handled = 0
-        for raw in self._receive(self.driver.poll_timeout(timeout)):
-            self.on_raw(raw)
+        for record in self._receive.records(self.driver.poll_timeout(timeout)):
+            self.on_record(record)
             handled += 1
         self.driver.after_poll()
         if self.diag is not None:
@@ -438,7 +507,7 @@ class Node:
     def _flush(self) -> None:
         """Send what the logic put out, in its order."""
         for out in self.logic.outbox:
-            bus = self.hil if out.bus == "hil" else self.net
-            for msg in self.secoc.protect(out.name, out.signals, out.freshness):
-                bus.send(msg)
+            send = self._send[out.bus]
+            for fid, data in self.secoc.payloads(out.name, out.signals, out.freshness):
+                send(fid, data)
         self.logic.outbox.clear()

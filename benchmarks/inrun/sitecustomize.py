@@ -16,7 +16,9 @@ def _install() -> None:
     totals: dict[str, list] = {}  # label → [calls, CPU s], in the order installed
 
     def timed(owner, name: str, label: str) -> None:
-        inner = getattr(owner, name)
+        inner = getattr(owner, name, None)
+        if inner is None:  # another version of the code (a before/after comparison)
+            return
 
         def wrapper(*args, **kwargs):
             t = time.process_time()
@@ -33,13 +35,15 @@ def _install() -> None:
     from dcmg.contract import bus
     from dcmg.runtime import loopback
 
-    timed(bus.Receiver, "__call__", "receive (select, read, parse)")
-    timed(loopback.LoopbackBus, "_take", "  of it: parse into can.Message")
+    timed(bus.Receiver, "__call__", "receive (select, read, parse)")  # the plant: can.Messages
+    timed(bus.Receiver, "records", "receive (select, read, parse)")  # a node: records
+    timed(loopback.LoopbackBus, "_take", "  of it: parse the transport records")
     if _ROLE == "node":
         from dcmg.firmware_sim import logic, node
 
         timed(node.Node, "poll", "poll (all of a wake-up)")
-        timed(node.Node, "on_raw", "handle every frame")
+        handle = "on_record" if hasattr(node.Node, "on_record") else "on_raw"  # (the code before records)
+        timed(node.Node, handle, "handle every frame")
         timed(node.Node, "_on_measurement", "  of it: the measurement's tick")
         timed(logic.NodeLogic, "tick", "    of it: the logic's tick")
         timed(node.Node, "_flush", "    of it: protect and send")

@@ -315,3 +315,52 @@ def test_a_receiver_hands_over_frames_the_bus_read_ahead_without_waiting_for_the
     finally:
         for bus in (a, b, c):
             bus.shutdown()
+
+
+def test_records_are_the_frames_the_messages_carry_and_send_record_sends_as_send(hub):
+    """read_ready_records / recv_batch_records hand over what read_ready / recv_batch do, as
+    records and without the messages, filtered alike (also frames read before the filters
+    were taken); send_record puts the same frame on the bus as send."""
+    from dcmg.contract.bus import FLAG_EXTENDED, FLAG_REMOTE, Receiver, accept_only, record_of
+
+    a, as_messages, as_records = _bus(hub), _bus(hub), _bus(hub)
+    try:
+        frames = [
+            _msg(0x10, b"\x01\x02"),
+            can.Message(arbitration_id=0x10, is_extended_id=True, data=b"\x03"),
+            can.Message(arbitration_id=0x11, is_remote_frame=True, dlc=4, is_extended_id=False),
+            _msg(0x12, b"\x04" * 8),
+        ]
+        a.send_many(frames)  # before the filters: python-can's filters choose
+        accept_only(as_messages, [0x10, 0x11])
+        accept_only(as_records, [0x10, 0x11])
+        a.send_record(0x11, b"\x05\x06\x07")
+        a.send(_msg(0x11, b"\x05\x06\x07"))
+        a.send_record(0x12, b"")  # refused by both filters
+        want = 4  # 0x10 standard, 0x11 remote, 0x11 twice (the filters take standard ids only)
+        got_m: list = []
+        got_r: list = []
+        wait_for(
+            lambda: got_m.extend(as_messages.recv_batch(RECV_S)) or len(got_m) >= want, "messages", RECV_S
+        )
+        wait_for(
+            lambda: got_r.extend(as_records.recv_batch_records(RECV_S)) or len(got_r) >= want,
+            "records",
+            RECV_S,
+        )
+        assert [record_of(m) for m in got_m] == [
+            r if not r[1] & FLAG_REMOTE else (*r[:3], b"") for r in got_r
+        ]
+        assert got_r[-2] == got_r[-1] == (0x11, 0, 3, b"\x05\x06\x07")
+        assert len(got_r) == want and [r[0] for r in got_r] == [0x10, 0x11, 0x11, 0x11]
+        assert not any(r[1] & FLAG_EXTENDED for r in got_r) and got_r[1][1] == FLAG_REMOTE
+        a.send_record(0x10, b"\x08")
+        receive = Receiver([as_records])
+        more: list = []
+        wait_for(lambda: more.extend(receive.records(RECV_S)) or more, "the last record", RECV_S)
+        assert more == [(0x10, 0, 1, b"\x08")]
+        with pytest.raises(can.CanOperationError):
+            a.send_record(0x10, bytes(9))
+    finally:
+        for bus in (a, as_messages, as_records):
+            bus.shutdown()

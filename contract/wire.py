@@ -262,9 +262,13 @@ class Wire:
         return msg
 
 
+_NUMBERS = (int, float)
+"""``isinstance``'s tuple (``int | float`` in a call builds a union each time)."""
+
+
 def _is_count(value: Any) -> bool:
     """True for a non-negative whole number (a freshness value), as int or float."""
-    return isinstance(value, int | float) and value >= 0 and float(value).is_integer()
+    return isinstance(value, _NUMBERS) and value >= 0 and float(value).is_integer()
 
 
 def dbc_cache_dir() -> Path:

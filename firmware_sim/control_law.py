@@ -301,13 +301,14 @@ def step(
     p = params.packed
     ids = p.listen_ids
     own = neighbour_pu.get(params.node_id)
+    get = neighbour_pu.get
     # The law as Python: one node's tick is a few dozen float operations, cheaper than the
     # compiled kernel's argument unboxing, and a node process never loads numba. Bit for bit
     # the compiled kernel's (no fast-math; a test checks).
     u_sat, u, u_L, u_G, phi, y, used, v_next, xi_next = law_kernel.python(
         p.scalar_tuple,
         p.link_rows,
-        [neighbour_pu.get(j, 0.0) for j in ids],
+        [get(j, 0.0) for j in ids],
         [j in neighbour_pu for j in ids],
         0.0 if own is None else float(own),
         own is not None,

@@ -90,10 +90,9 @@ class LockstepDriver:
         if self.pending_since is None:
             return
         logic = self.node.logic
-        waited = self.wall_clock() - self.pending_since
         if (
             logic.missing_inputs(logic.plant_tick.value, self.node.clock.now())
-            and waited < self.consensus_wait_s
+            and self.wall_clock() - self.pending_since < self.consensus_wait_s
         ):
             return
         self.pending_since = None

@@ -40,7 +40,7 @@ _AGEING = Fault(sum(f for f, rule in HEALING.items() if rule.age_s != float("inf
 _NOT_STALE, _NOT_TIMEOUT = ~Fault.NEIGHBOUR_STALE, ~Fault.MEAS_TIMEOUT
 _NOT_OUTSIDE = ~Fault.OUTSIDE_CERTIFIED_REGION
 """The complements a tick clears flags with, built once (``~`` on a flag runs enum's code).
-A tick tests a flag on the integer value (``faults._value_``) and combines flags only to
+A tick tests a flag on the integer value (``int(faults)``) and combines flags only to
 change one: each ``&`` or ``|`` of a Fault is a Python call (an int's too: Fault's reflected
 operators come first), hence these as ints."""
 _AGEING_BITS, _STALE_BIT = int(_AGEING), int(Fault.NEIGHBOUR_STALE)
@@ -302,7 +302,7 @@ class NodeLogic:
             self.usable = dict(snapshot)
         c = self.tick_constants()
         fresh = self._expire(now_s, c)
-        if self.faults._value_ & _AGEING_BITS:  # (nothing ages out of no flag)
+        if int(self.faults) & _AGEING_BITS:  # (nothing ages out of no flag)
             self.faults &= ~self.fault_memory.aged(self.faults & _AGEING, now_s)
         self._watchdog(now_s, c)
         self.update_state(now_s)
@@ -341,18 +341,19 @@ class NodeLogic:
         fresh: dict[int, float] = {}
         stale = False
         if self.params and c is not None:
-            usable, age_s = self.usable, self.inbox.age_s
+            usable, latest, since_s = self.usable, self.inbox.latest, self.inbox.since_s
             own = usable.get(self.node_id)
             if own is not None:
                 fresh[self.node_id] = own.value
             for j in self.listen_ids:
-                if age_s(j, now_s) > c.stale_limit_s:
+                heard = latest.get(j)  # the age as ConsensusInbox.age_s, without its call
+                if now_s - (heard.received_s if heard else since_s) > c.stale_limit_s:
                     stale = True
                 elif j in usable:
                     fresh[j] = usable[j].value
         if stale:
             self.faults |= Fault.NEIGHBOUR_STALE
-        elif self.faults._value_ & _STALE_BIT:
+        elif int(self.faults) & _STALE_BIT:
             self.faults &= _NOT_STALE
         return fresh
 
@@ -362,7 +363,7 @@ class NodeLogic:
         limit = c.measurement_limit_s if c is not None else self._boot_measurement_limit_s()
         if meas is None or now_s - meas.received_s > limit:
             self.faults |= Fault.MEAS_TIMEOUT
-        elif self.faults._value_ & _TIMEOUT_BIT:
+        elif int(self.faults) & _TIMEOUT_BIT:
             self.faults &= _NOT_TIMEOUT
 
     def _boot_measurement_limit_s(self) -> float:
@@ -389,7 +390,7 @@ class NodeLogic:
         outside = not (lo <= V_V <= hi) or abs(out.unlimited_V - c.u_S_V) > c.command_region_V
         if outside:
             self.faults |= Fault.OUTSIDE_CERTIFIED_REGION
-        elif self.faults._value_ & _OUTSIDE_BIT:
+        elif int(self.faults) & _OUTSIDE_BIT:
             self.faults &= _NOT_OUTSIDE
 
     # --- outputs -------------------------------------------------------------------------

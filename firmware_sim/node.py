@@ -146,6 +146,9 @@ class Node:
         self._fast = self._fast_paths()
         """Frame id → its handler, for the frames of every tick (the measurement, PlantSync)."""
         self.diag: DiagServer | None = None
+        self._diag_busy = False
+        """A diagnostic request was fed and the server has not been idle since (only feeding
+        a frame starts a transfer: an idle server needs no look every poll)."""
         if config.secret is not None:
             self.diag = DiagServer(
                 node_id=me,
@@ -336,6 +339,7 @@ class Node:
         fid = record[0]
         if self.diag is not None and fid == self._diag_id:
             self.diag.feed(message_of(record))
+            self._diag_busy = True
             return
         fast = self._fast.get(fid)
         if fast is not None:
@@ -466,8 +470,10 @@ class Node:
             handled += 1
         self.driver.after_poll()
         if self.diag is not None:
-            if not self.diag.idle:
-                self.diag.process()
+            if self._diag_busy:
+                if not self.diag.idle:
+                    self.diag.process()
+                self._diag_busy = not self.diag.idle
             self.diag.check_timers()
         return handled
 

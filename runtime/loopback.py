@@ -633,13 +633,13 @@ class LoopbackBus(can.BusABC):
         frame and one more to find the queue empty (:func:`dcmg.contract.bus.recv_any`)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         self._fill_until_whole(timeout, deadline)
-        return [self._message(r, stamp) for r, stamp in self._take_pending()]
+        return self._take_pending(as_messages=True)
 
     def recv_batch_records(self, timeout: float | None) -> list[Record]:
         """:meth:`recv_batch`'s frames as records (:data:`dcmg.contract.bus.Record`)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         self._fill_until_whole(timeout, deadline)
-        return [r for r, _ in self._take_pending()]
+        return self._take_pending(as_messages=False)
 
     def holds_frames(self) -> bool:
         """Frames (or sync marks) are already read from the socket and wait here."""
@@ -649,24 +649,24 @@ class LoopbackBus(can.BusABC):
         """Every frame received so far, after a ``select`` found the socket readable: one
         non-blocking read, no second ``select`` (:class:`dcmg.contract.bus.Receiver`)."""
         self._fill_now()
-        return [self._message(r, stamp) for r, stamp in self._take_pending()]
+        return self._take_pending(as_messages=True)
 
     def read_ready_records(self) -> list[Record]:
         """:meth:`read_ready`'s frames as records, no ``can.Message`` built (a node's tick)."""
         self._fill_now()
-        return [r for r, _ in self._take_pending()]
+        return self._take_pending(as_messages=False)
 
-    def _take_pending(self) -> list[tuple[Record, float]]:
-        """The pending frames that pass the filters, in order, with their receive times
+    def _take_pending(self, as_messages: bool) -> list:
+        """The pending frames that pass the filters, in order, as messages or as records
         (sync marks passed)."""
-        out: list[tuple[Record, float]] = []
+        out: list = []
         pending = self._pending
         while pending:
             record, stamp, filtered = pending.popleft()
             if record is None:
                 self._syncs_acked += 1
             elif filtered or self._matches_filters(self._message(record, stamp)):
-                out.append((record, stamp))
+                out.append(self._message(record, stamp) if as_messages else record)
         return out
 
     def _fill_until_whole(self, timeout: float | None, deadline: float | None) -> None:

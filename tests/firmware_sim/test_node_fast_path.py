@@ -135,3 +135,16 @@ def test_a_spoiled_measurement_is_refused_and_counted_on_the_fast_path():
     node.on_record((fid, flags, dlc, data))
     node.on_record((fid, flags, dlc, data))  # the same frame again: a replay
     assert (counters.ticks, counters.replay_refused, counters.meas_rejected) == (1, 1, 4)
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_on_genuine_frames_both_paths_run_the_law_and_send_the_same_commands(mode):
+    (fast, fast_bus), (general, general_bus) = _node(True, mode), _node(False, mode)
+    steps = [("neighbour" if k % 10 == 9 else "genuine", k, b"", 0) for k in range(60)]
+    for record in _frames(steps):
+        for node in (fast, general):
+            node.on_record(record)
+            node.driver.after_poll()
+    assert fast.state.name == general.state.name == "RUNNING" and fast.output is not None
+    assert fast.counters.commands_sent > 50 and fast.counters.consensus_sent > 0
+    assert _state(fast, fast_bus, whole=True) == _state(general, general_bus, whole=True)

@@ -32,7 +32,7 @@ import cantools
 from cantools.database.can import Database, Message
 
 from dcmg.atomic import write_atomic
-from dcmg.contract.bus import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Record, record_of
+from dcmg.contract.bus import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Record
 from dcmg.contract.codec import CodecError, compile_messages
 from dcmg.dbc import dbc_path
 from dcmg.errors import DcmgError
@@ -187,14 +187,24 @@ class Wire:
         A frame is used only if its length is exactly the DBC's: a longer one is not "the
         same frame with padding" but a frame this contract does not define.
         """
-        return self.decode_record(record_of(raw), raw.timestamp)
+        known = self._rx.get(raw.arbitration_id)
+        if known is None or raw.is_extended_id:
+            self.rejects.unknown_id += 1
+            return None
+        msg, name, length = known
+        if len(raw.data) != length or raw.dlc != length or raw.is_remote_frame or raw.is_error_frame:
+            self.rejects.wrong_length[name] += 1
+            return None
+        return self._frame(msg, raw.arbitration_id, bytes(raw.data), raw.timestamp)
 
     def decode_record(self, record: Record, timestamp: float = 0.0) -> Frame | None:
-        """:meth:`decode` of a received record (:data:`dcmg.contract.bus.Record`)."""
-        fid, _flags, _dlc, data = record
+        """:meth:`decode` of a received record (:data:`dcmg.contract.bus.Record`): the same
+        checks on its flags, DLC and length (:meth:`_admitted`), the same counts."""
         msg = self._admitted(record)
-        if msg is None:
-            return None
+        return None if msg is None else self._frame(msg, record[0], record[3], timestamp)
+
+    def _frame(self, msg: Message, fid: int, data: bytes, timestamp: float) -> Frame | None:
+        """The range-checked frame of an admitted payload, None (counted) if out of range."""
         codec = self.codecs.get(fid)
         if codec is not None:
             fast = codec.decode_dict(data)

@@ -56,8 +56,12 @@ magnitude for its period is still refused."""
 
 def gain_bounds(control_period_s: float) -> tuple[float, float, float]:
     """(|k_V| [V/V], |k_C| [V/A], |k_I| [V/(V·s)]) bounds for a loop run every
-    ``control_period_s`` seconds (:data:`GAIN_PERIOD_S`)."""
-    f = max(1.0, GAIN_PERIOD_S / control_period_s) if control_period_s > 0 else 1.0
+    ``control_period_s`` seconds (:data:`GAIN_PERIOD_S`); a period outside
+    :data:`PERIOD_RANGE_S` (refused on its own) counts as the nearest end of it, so a
+    hostile 1e-263 s yields finite bounds, not an overflow."""
+    lo, hi = PERIOD_RANGE_S
+    period = min(max(control_period_s, lo), hi) if control_period_s == control_period_s else hi
+    f = max(1.0, GAIN_PERIOD_S / period)
     return MAX_K_V * f**2, MAX_K_C_OHM * f, MAX_K_I_PER_S * f**3
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 
 import pytest
@@ -235,3 +236,12 @@ def test_deploy_refuses_hostile_files_with_an_error_and_status_2(tmp_path, capsy
     assert main(["deploy", str(bad), "--interface", "virtual"]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: deploy: {bad}: gain file") and "Traceback" not in err
+
+
+def test_gain_bounds_of_a_hostile_period_are_finite():
+    # hypothesis found it: a 1e-263 s period overflowed (1 ms / T_s)³ inside the check
+    from dcmg.contract.plausibility import PERIOD_RANGE_S, gain_bounds
+
+    assert gain_bounds(1e-263) == gain_bounds(PERIOD_RANGE_S[0])
+    assert gain_bounds(1e300) == gain_bounds(PERIOD_RANGE_S[1]) == gain_bounds(1e-3)
+    assert all(map(math.isfinite, gain_bounds(float("nan"))))

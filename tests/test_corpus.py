@@ -146,15 +146,7 @@ def test_a_grid_without_a_stable_bandwidth_over_its_envelope_backs_off_to_a_smal
 def test_a_draw_without_operating_point_gets_shorter_lines() -> None:
     # meshed/wide, 16 DGs, seed 2: as drawn, DG2's upper bound and DG9's lower bound are
     # 1.05 V apart at the smallest admissible sharing ratio (no controller can meet it)
-    options = GenerateOptions(
-        family="meshed",
-        lines="wide",
-        rating_spread=10.0,
-        reference_spread=0.03,
-        vsc_floor=0.2,
-        vsc_headroom=0.4,
-    )
-    grid = random_grid(16, seed=2, options=options)
+    grid = random_grid(16, seed=2, options=WIDE)
     assert admits_operating_point(grid)
     assert "lines ×0.5 of the draw" in grid.description
     # its operating point sits on DG9's lower bound: inside it exactly, not picovolts below
@@ -163,7 +155,7 @@ def test_a_draw_without_operating_point_gets_shorter_lines() -> None:
     op = operating_point(grid, arrays, tuple(d.name for d in grid.dg), "printed")
     assert op.sharing_ratio == op.sharing_interval[0]
     assert grid.voltage.min_V <= op.V_ref_V.min() and op.V_ref_V.max() <= grid.voltage.max_V
-    drawn = random_grid(16, seed=1, options=options)  # a draw that admits one is left as it was
+    drawn = random_grid(16, seed=1, options=WIDE)  # a draw that admits one is left as it was
     assert admits_operating_point(drawn) and "of the draw" not in drawn.description
 
 

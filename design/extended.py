@@ -127,9 +127,11 @@ class ExtendedNetwork:
 def weighted_laplacian(N: int, links: tuple[tuple[int, int], ...], a: FloatArray) -> FloatArray:
     """Σ_l a_l L_l: the N × N Laplacian of the links with weights ``a``."""
     lap = np.zeros((N, N))
+    w = np.asarray(a, dtype=float).reshape(-1)
+    if w.size != len(links):
+        raise ValueError(f"weighted_laplacian: expected one weight per link ({len(links)}), found {w.size}")
     if links:
         i, j = np.array(links, dtype=int).T
-        w = np.asarray(a, dtype=float)
         np.add.at(lap, (i, i), w)
         np.add.at(lap, (j, j), w)
         np.add.at(lap, (i, j), -w)

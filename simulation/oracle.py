@@ -199,7 +199,9 @@ def command_sensitivity(params: LawParams, listened: int) -> FloatArray:
     k_P = sum(abs(kp) for _, kp, _ in params.secondary_gains)
     k_c = sum(abs(k) for _, k in params.neighbour_gains)
     per_unit = abs(params.k_V) * k_P + k_c
-    head = [abs(params.k_V), abs(params.k_C_ohm), abs(params.k_I_per_s), abs(params.k_V)]
+    # the current enters through k_C and, per unit, through the consensus on the command
+    per_amp = abs(params.k_C_ohm) + k_c / params.rated_current_A
+    head = [abs(params.k_V), per_amp, abs(params.k_I_per_s), abs(params.k_V)]
     return np.array([*head, *([per_unit] * listened), per_unit])
 
 

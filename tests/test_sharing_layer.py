@@ -356,3 +356,13 @@ def test_the_gain_fit_stops_at_a_mode_the_layer_does_not_move() -> None:
 
     fit_gains(movable, 1.0, 1.0, search)
     assert len(calls) > len(search.scales) + len(search.zero_ratios) - 1
+
+
+def test_the_link_laplacian_needs_one_weight_per_link() -> None:
+    from dcmg.design.extended import link_laplacian, weighted_laplacian
+
+    links = ((0, 1), (1, 2))
+    lap = weighted_laplacian(3, links, np.array([0.5, 2.0]))
+    assert np.allclose(lap, 0.5 * link_laplacian(3, 0, 1) + 2.0 * link_laplacian(3, 1, 2))
+    with pytest.raises(ValueError, match="one weight per link"):
+        weighted_laplacian(3, links, np.array([1.0]))  # broadcast silently before

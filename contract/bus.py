@@ -44,8 +44,11 @@ def record_of(msg: can.Message) -> Record:
     return (msg.arbitration_id, flags | (FLAG_ERROR if msg.is_error_frame else 0), msg.dlc, bytes(msg.data))
 
 
-def message_of(record: Record, timestamp: float = 0.0) -> can.Message:
-    """The python-can message of a record (for code that takes messages, e.g. ISO-TP)."""
+def message_of(
+    record: Record, timestamp: float = 0.0, channel: str | None = None, is_rx: bool = True
+) -> can.Message:
+    """The python-can message of a record (for code that takes messages, e.g. ISO-TP),
+    received on ``channel`` at ``timestamp`` [s] (``is_rx`` False: an echo of one's own)."""
     fid, flags, dlc, data = record
     return can.Message(
         arbitration_id=fid,
@@ -55,6 +58,8 @@ def message_of(record: Record, timestamp: float = 0.0) -> can.Message:
         dlc=dlc,
         data=data,
         timestamp=timestamp,
+        channel=channel,
+        is_rx=is_rx,
         check=False,
     )
 

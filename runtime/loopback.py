@@ -45,7 +45,7 @@ from pathlib import Path
 
 import can
 
-from dcmg.contract.bus import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Record
+from dcmg.contract.bus import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Record, message_of
 from dcmg.runtime.priority import realtime_priority
 
 RECORD = struct.Struct("<IBB8s")
@@ -571,19 +571,7 @@ class LoopbackBus(can.BusABC):
         self._buf = buf[n:]
 
     def _message(self, record: Record, stamp: float) -> can.Message:
-        arb, flags, dlc, data = record
-        return can.Message(
-            arbitration_id=arb,
-            is_extended_id=bool(flags & FLAG_EXTENDED),
-            is_remote_frame=bool(flags & FLAG_REMOTE),
-            is_error_frame=bool(flags & FLAG_ERROR),
-            dlc=dlc,
-            data=data,
-            timestamp=stamp,
-            channel=self._label,
-            is_rx=not flags & FLAG_ECHO,
-            check=False,
-        )
+        return message_of(record, stamp, self._label, is_rx=not record[1] & FLAG_ECHO)
 
     def _passes(self, record: Record, stamp: float, filtered: bool) -> bool:
         """Whether a frame is handed over: the hub filtered it, or (read before the hub took
@@ -698,18 +686,8 @@ def read_capture(path: str | Path, label: str) -> Iterator[can.Message]:
     """The frames of a hub's capture file in bus order, as received messages of channel
     ``label`` stamped with the hub's receive time. A record cut short at the end (a hub
     killed while writing) is left out."""
-    for stamp, arb, flags, dlc, data in _capture_records(path):
-        yield can.Message(
-            timestamp=stamp,
-            arbitration_id=arb,
-            is_extended_id=bool(flags & FLAG_EXTENDED),
-            is_remote_frame=bool(flags & FLAG_REMOTE),
-            is_error_frame=bool(flags & FLAG_ERROR),
-            dlc=dlc,
-            data=data,
-            channel=label,
-            check=False,
-        )
+    for stamp, *record in _capture_records(path):
+        yield message_of(tuple(record), stamp, label)
 
 
 def _capture_records(path: str | Path) -> Iterator[tuple[float, int, int, int, bytes]]:

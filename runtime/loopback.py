@@ -507,6 +507,21 @@ class LoopbackBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
 
+    def send_records(self, frames: list[tuple[int, bytes]]) -> None:
+        """Send standard data frames given as (id, payload ≤ 8 bytes) pairs in one write, in
+        order: :meth:`send_many` of the messages :meth:`send_record` describes, without
+        building them (the plant's frames of a tick)."""
+        if self._closed:
+            raise can.CanOperationError("loopback bus is shut down")
+        if any(len(data) > 8 for _, data in frames):
+            longest = max(len(data) for _, data in frames)
+            raise can.CanOperationError(f"loopback bus: classic CAN carries ≤ 8 data bytes, found {longest}")
+        pack = RECORD.pack
+        try:
+            self._sock.sendall(b"".join([pack(fid, 0, len(data), data) for fid, data in frames]))
+        except OSError as exc:
+            raise can.CanOperationError(f"loopback hub at {self._channel} is gone: {exc}") from exc
+
     def send_many(self, msgs: list[can.Message]) -> None:
         """Send several frames in one write (they keep their order on the bus)."""
         if self._closed:

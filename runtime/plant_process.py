@@ -12,13 +12,15 @@ PlantStatus (simulated time, grid hash) goes out every 100 ms.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
+import can
 import numpy as np
 
-from dcmg.contract.bus import BusPort, Receiver, accept_only
+from dcmg.contract.bus import BusPort, Receiver, Record, accept_only
 from dcmg.contract.secoc import SecOC
 from dcmg.contract.wire import Wire
 from dcmg.errors import DcmgError
@@ -100,6 +102,38 @@ def send_all(bus: BusPort, frames: list) -> None:
             bus.send(frame)
 
 
+Frames = list[tuple[int, bytes]]
+"""Standard data frames as (frame id, payload) pairs, in the order they go out."""
+
+
+def frame_sender(bus: BusPort) -> Callable[[Frames], None]:
+    """How to send :data:`Frames` on ``bus`` in order: the loopback transport's
+    ``send_records`` (one write, no ``can.Message`` built), else each as the python-can
+    message :meth:`SecOC.protect` would have made (:func:`send_all`)."""
+    send_records = getattr(bus, "send_records", None)
+    if send_records is not None:
+        return send_records
+
+    def send(frames: Frames) -> None:
+        send_all(
+            bus, [can.Message(arbitration_id=fid, data=data, is_extended_id=False) for fid, data in frames]
+        )
+
+    return send
+
+
+class CommandPath(NamedTuple):
+    """What the plant needs to take one DG's command record without a ``Frame``: the DG's
+    index, the compiled decoder (:meth:`Wire.decoder`) and freshness check
+    (:meth:`SecOC.checker`) of its frame, and where Command and Saturated sit in the values."""
+
+    index: int
+    decode: Callable[[Record], tuple[float, ...] | None]
+    check: Callable[[bytes, int | None, int | None], int | None]
+    at_command: int
+    at_saturated: int
+
+
 def initial_commands(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     """(V_r, u_S) of the grid's operating point: the plant's initial state and command."""
     op = solve_operating_point(grid_arrays(grid), grid.voltage.min_V, grid.voltage.max_V)
@@ -154,6 +188,10 @@ class PlantProcess:
         self.counter = TickCounter(Path(trace_path).with_name(TICK_FILE))
         self.secoc = SecOC(wire, config.secret)
         self._receive = Receiver([hil] if hil is net else [hil, net])
+        self._send_hil, self._send_net = frame_sender(hil), frame_sender(net)
+        self._seal_sync = self.secoc.sealer("PlantSync")
+        self._seal_meas = [self.secoc.sealer(name) for name in self.meas_names]
+        self._command_paths = self._fast_commands()
         self._configure_acceptance()
         self.record = PlantRecord(PlantTrace(trace_path, len(self.ids), len(grid.line)))
         self._tick = 0
@@ -169,31 +207,73 @@ class PlantProcess:
             accept_only(self.hil, cmd)
             accept_only(self.net, status)
 
+    def _fast_commands(self) -> dict[int, CommandPath]:
+        """Frame id → the fast path of each DG's command whose layout has one (a compiled
+        codec and its own MAC: the same checks and counts as :meth:`_on_frame`'s general
+        path, ``tests/runtime/test_plant_records.py``); any other id takes the general path."""
+        out = {}
+        for name, k in self.cmd_names.items():
+            fid = self.wire.frame_id(name)
+            lay = self.secoc.carries_own_mac(fid)
+            if lay is None or fid not in self.wire.codecs:
+                continue
+            names = self.wire.codecs[fid].names
+            at = (names.index("Command"), names.index("Saturated"))
+            out[fid] = CommandPath(k, self.wire.decoder(fid), self.secoc.checker(lay), *at)
+        return out
+
     # --- frames ---------------------------------------------------------------------------
     def _announce(self) -> None:
         signals = {"SimTime": self.lockstep.time_s, "GridHash": self.hash32}
-        send_all(self.net, self.secoc.protect("PlantStatus", signals))
+        self._send_net(self.secoc.payloads("PlantStatus", signals))
 
     def drain(self, timeout: float, latch: pacing.CommandLatch | None) -> None:
         """Handle the frames that arrive within ``timeout`` [s]: commands (authenticated,
         one per node and tick: a second one is a replay) go to ``latch`` (None: before the
         run), status frames, once authenticated, update the nodes' states."""
         tick = max(latch.tick, 0) if latch is not None else 0
-        for raw in self._receive(timeout):
-            decoded = self.wire.decode(raw)
-            frame = self.secoc.verify(raw, decoded, tick) if decoded is not None else None
-            if frame is None:
-                continue
-            k = self.cmd_names.get(frame.name)
-            if k is not None:
-                if latch is not None:
-                    s = frame.signals
-                    fresh16 = int(frame.freshness) % pacing.TICK_MOD
-                    kind = latch.offer(k, fresh16, s["Command"], bool(s["Saturated"]), time.perf_counter())
-                    if kind in ("late", "stale"):  # an absent node answering again
-                        self.presence.heard(k)
-            elif frame.name in self.status_names:
-                self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
+        paths = self._command_paths
+        for record in self._receive.records(timeout):
+            path = paths.get(record[0])
+            if path is not None:
+                self._on_command(path, record, tick, latch)
+            else:
+                self._on_frame(record, tick, latch)
+
+    def _on_command(
+        self, path: CommandPath, record: Record, tick: int, latch: pacing.CommandLatch | None
+    ) -> None:
+        """A DG's command record: decoded and authenticated against ``tick`` (refusals counted
+        by the decoder and the check), then offered to ``latch``."""
+        values = path.decode(record)
+        if values is None:
+            return
+        fv = path.check(record[3], tick, None)
+        if fv is None or latch is None:
+            return
+        self._offer(latch, path.index, fv, values[path.at_command], values[path.at_saturated])
+
+    def _offer(self, latch: pacing.CommandLatch, k: int, fv: int, command_V: float, saturated: float) -> None:
+        """DG ``k``'s authentic command of freshness ``fv`` (its full tick) to ``latch``."""
+        kind = latch.offer(k, fv % pacing.TICK_MOD, command_V, bool(saturated), time.perf_counter())
+        if kind in ("late", "stale"):  # an absent node answering again
+            self.presence.heard(k)
+
+    def _on_frame(self, record: Record, tick: int, latch: pacing.CommandLatch | None) -> None:
+        """Any other frame (status frames, their authenticators, a command without a fast
+        path): decoded into a ``Frame`` and verified against ``tick``."""
+        decoded = self.wire.decode_record(record)
+        frame = self.secoc.verify_data(record[0], record[3], decoded, tick) if decoded is not None else None
+        if frame is None:
+            return
+        k = self.cmd_names.get(frame.name)
+        if k is not None:
+            if latch is not None:
+                assert frame.freshness is not None  # a command carries its own MAC and tick
+                s = frame.signals
+                self._offer(latch, k, frame.freshness, s["Command"], s["Saturated"])
+        elif frame.name in self.status_names:
+            self.node_states[self.status_names[frame.name]] = int(frame.signals["State"])
 
     def refused(self) -> dict[str, dict[str, int] | int]:
         """Frames refused so far: reason → message name → count."""
@@ -228,7 +308,7 @@ class PlantProcess:
         self.record.duplicate, self.record.stale = account.duplicate, account.stale
         self.record.missed_by_dg = account.missed_by_dg
         end = {"Tick": ticks, "Mode": self._mode, "Running": 0}  # first: the nodes stop waiting now
-        send_all(self.hil, self.secoc.protect("PlantSync", end, ticks))
+        self._send_hil(self._seal_sync(end, ticks))
         self.counter.close()
         trace = self.record.trace
         trace.close()
@@ -246,10 +326,10 @@ class PlantProcess:
         if k % max(1, round(self.config.status_period_s / self.config.control_period_s)) == 0:
             self._announce()
         self.counter.set(k)
-        frames = self.secoc.protect("PlantSync", {"Tick": k, "Mode": self._mode, "Running": 1}, k)
-        for name, v, i in zip(self.meas_names, V, I, strict=True):
-            frames += self.secoc.protect(name, {"Voltage": float(v), "Current": float(i), "Tick": k}, k)
-        send_all(self.hil, frames)
+        frames = self._seal_sync({"Tick": k, "Mode": self._mode, "Running": 1}, k)
+        for seal, v, i in zip(self._seal_meas, V.tolist(), I.tolist(), strict=True):
+            frames += seal({"Voltage": v, "Current": i, "Tick": k}, k)
+        self._send_hil(frames)
         return time.perf_counter()
 
     def _sample(self, k: int) -> tuple[np.ndarray, np.ndarray]:

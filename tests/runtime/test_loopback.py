@@ -364,3 +364,40 @@ def test_records_are_the_frames_the_messages_carry_and_send_record_sends_as_send
     finally:
         for bus in (a, as_messages, as_records):
             bus.shutdown()
+
+
+def test_send_records_puts_a_batch_on_the_bus_in_order_and_whole_for_every_client(hub):
+    """One write of (id, payload) pairs (the plant's tick): a filtered node-like client, a
+    plain python-can reader and a records reader each get every frame they accept, in order,
+    as send_many of the same messages would have put them on the bus; a payload over 8 bytes
+    sends nothing."""
+    from dcmg.contract.bus import Receiver, accept_only, record_of
+
+    sender, node, plain, records = _bus(hub), _bus(hub), _bus(hub), _bus(hub)
+    batch = [(0x80, b"\x01\x02\x03"), (0x101, bytes(range(8))), (0x102, b""), (0x101, b"\xff")]
+    try:
+        accept_only(node, [0x80, 0x101])
+        wait_for(lambda: len(hub.clients) == 4, "four clients")
+        sender.send_records(batch)
+        sender.send_many([_msg(fid, data) for fid, data in batch])
+        with pytest.raises(can.CanOperationError):
+            sender.send_records([(0x80, b"\x01"), (0x81, bytes(9))])
+        sender.send_records([(0x7FF, b"\x00")])  # the end mark
+        want = [(fid, 0, len(data), data) for fid, data in batch] * 2 + [(0x7FF, 0, 1, b"\x00")]
+        got_plain: list = []
+        while len(got_plain) < len(want):
+            msg = plain.recv(RECV_S)
+            assert msg is not None and msg.is_rx, got_plain
+            got_plain.append(record_of(msg))
+        assert got_plain == want
+        receive, got_records = Receiver([records]), []
+        wait_for(
+            lambda: got_records.extend(receive.records(RECV_S)) or len(got_records) >= len(want), "records"
+        )
+        assert got_records == want
+        got_node: list = []
+        wait_for(lambda: got_node.extend(node.recv_batch_records(RECV_S)) or len(got_node) >= 6, "node's")
+        assert got_node == [r for r in want if r[0] in (0x80, 0x101)]
+    finally:
+        for bus in (sender, node, plain, records):
+            bus.shutdown()

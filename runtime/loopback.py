@@ -69,6 +69,8 @@ CAPTURE_FLUSH_BYTES = 1 << 16
 
 
 _DONTWAIT = getattr(socket, "MSG_DONTWAIT", None)
+_NOT_CONTROL = bytes(b for b in range(256) if not b & FLAG_CONTROL)
+"""Every flags byte without the control bit: what ``bytes.translate`` deletes to find one."""
 
 
 def _address(channel: str):
@@ -241,7 +243,7 @@ class Hub:
             buf = buf[1:]
         n = len(buf) // RECORD.size * RECORD.size
         records, state["inbuf"] = buf[:n], buf[n:]
-        if records and any(records[k + 4] & FLAG_CONTROL for k in range(0, n, RECORD.size)):
+        if records and records[4 :: RECORD.size].translate(None, _NOT_CONTROL):  # a control record
             records, syncs = self._take_control(state, records)
             if syncs:
                 self._forward(sock, records)
@@ -322,10 +324,16 @@ class Hub:
         self._dirty.add(other)
 
     def _capture_frames(self, records: bytes) -> None:
-        stamp = STAMP.pack(time.time())
-        rec = RECORD.size
-        self._capture_buf += b"".join(stamp + records[k : k + rec] for k in range(0, len(records), rec))
-        if len(self._capture_buf) >= CAPTURE_FLUSH_BYTES:
+        """Each frame of one write into the capture, stamped with one receive time."""
+        stamp, buf, rec = STAMP.pack(time.time()), self._capture_buf, RECORD.size
+        if len(records) == rec:  # a node's command, a consensus frame: the common case
+            buf += stamp
+            buf += records
+        else:
+            for k in range(0, len(records), rec):
+                buf += stamp
+                buf += records[k : k + rec]
+        if len(buf) >= CAPTURE_FLUSH_BYTES:
             self._write_capture()
 
     def _write_capture(self) -> None:

@@ -401,3 +401,34 @@ def test_send_records_puts_a_batch_on_the_bus_in_order_and_whole_for_every_clien
     finally:
         for bus in (sender, node, plain, records):
             bus.shutdown()
+
+
+def test_the_capture_holds_every_frame_of_batches_and_single_writes_in_bus_order(tmp_path):
+    """The hub's capture (the run's CAN log) has every frame it forwarded, in the order it
+    forwarded them, the frames of one write stamped with one receive time — whether a write
+    held one frame or several, and whatever the clients' filters let through."""
+    from dcmg.contract.bus import accept_only
+    from dcmg.runtime.loopback import read_capture
+
+    hub = Hub(str(tmp_path / "hil.sock"), capture=tmp_path / "hil.cap")
+    serving = threading.Thread(target=hub.serve, daemon=True)
+    serving.start()
+    sender, reader = _bus(hub), _bus(hub)
+    batch = [(0x80, b"\x01"), (0x101, b"\x02\x03"), (0x102, bytes(8))]
+    try:
+        accept_only(reader, [0x7FF])  # only the end mark: the capture does not depend on filters
+        for k in range(50):
+            sender.send_records(batch) if k % 2 else sender.send_record(0x181 + k % 4, bytes([k]))
+        sender.send_record(0x7FF, b"")
+        assert reader.recv(RECV_S).arbitration_id == 0x7FF
+    finally:
+        sender.shutdown()
+        reader.shutdown()
+        hub.stop()
+        serving.join(timeout=RECV_S)
+    got = list(read_capture(tmp_path / "hil.cap", "hil"))
+    want = [r for k in range(50) for r in (batch if k % 2 else [(0x181 + k % 4, bytes([k]))])]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [*want, (0x7FF, b"")]
+    stamps = [m.timestamp for m in got]
+    batches = range(1, 100, 4)  # where each write of three frames starts
+    assert stamps == sorted(stamps) and all(stamps[k] == stamps[k + 1] == stamps[k + 2] for k in batches)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import can
 
+from dcmg.contract.bus import record_of
 from dcmg.contract.secoc import SecOC
 from dcmg.contract.states import NodeState
 from dcmg.contract.wire import Wire
@@ -91,6 +92,18 @@ def node_costs(design: Path, n: int) -> dict[str, tuple[float, float]]:
     }
 
 
+class _Handed:
+    """The plant's receiver in this benchmark: the same command records on every call (after
+    the first, each is refused as a replay by the freshness check, after its decode: what a
+    command costs short of the latch)."""
+
+    def __init__(self, records: list) -> None:
+        self._records = records
+
+    def records(self, timeout: float) -> list:  # noqa: ARG002 - Receiver.records
+        return list(self._records)
+
+
 def plant_costs(n: int) -> dict[str, tuple[float, float]]:
     wire = Wire()
     bus = can.Bus(interface="virtual", channel="tick-cost-plant", receive_own_messages=False)
@@ -100,13 +113,18 @@ def plant_costs(n: int) -> dict[str, tuple[float, float]]:
     trace = Path(spool.name) / "plant_trace.spool"
     plant = PlantProcess(grid, load_scenario("builtin:paper_10s"), wire, bus, bus, config, trace)
     cmds = [
-        wire.encode(wire.dg_message("Command", i), {"Command": 48.6, "Tick": 0, "Saturated": 0, "Safe": 0})
+        record_of(
+            wire.encode(
+                wire.dg_message("Command", i), {"Command": 48.6, "Tick": 0, "Saturated": 0, "Safe": 0}
+            )
+        )
         for i in grid.dg_ids
     ]
     latch = CommandLatch(len(grid.dg_ids))
+    plant._receive = _Handed(cmds)
     out = {
         "sample + encode + send 5 frames (send_tick)": _us(plant.send_tick, n),
-        "decode 4 commands (Wire.decode)": _us(lambda _i: [wire.decode(c) for c in cmds], n),
+        "take 4 commands (drain: decode, freshness check)": _us(lambda _i: plant.drain(0.0, latch), n),
         "apply + integrate one period (end_tick)": _us(lambda _i: plant.end_tick(latch.close()), n),
     }
     bus.shutdown()

@@ -30,10 +30,11 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from dcmg.design.linear import build_linear_network, sampled_spectral_radius
+from dcmg.design.linear import LinearNetwork, build_linear_network, sampled_spectral_radius
 from dcmg.design.local import DGPlant, LocalOptions, place_gains
 from dcmg.design.sectors import CplSector
 from dcmg.errors import InfeasibleDesign
@@ -95,6 +96,34 @@ def candidate_options(base: LocalOptions, candidate: tuple[float, float, float])
     )
 
 
+def _vertex_networks(
+    arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArray, ends: bool, inner: bool
+) -> list[LinearNetwork]:
+    """The linear loop (no sharing layer) at the two ends of every DG's envelope sector (all
+    DGs at their low end, then all at their high end; with ``ends``), then at the envelope's
+    inner corners (:attr:`~dcmg.design.local.DGPlant.envelope_corners_S`, when every DG has
+    them; with ``inner``), which the oracle checks too."""
+    slopes = []
+    if ends:
+        slopes += [[p.load_sector.low_S for p in plants], [p.load_sector.high_S for p in plants]]
+    if inner and all(p.envelope_corners_S for p in plants):
+        slopes += [list(c) for c in zip(*(p.envelope_corners_S for p in plants), strict=True)]
+    Y_load_S = np.array([p.Y_load_S for p in plants])
+    return [
+        build_linear_network(
+            arrays.incidence,
+            arrays.R_t_ohm,
+            arrays.L_t_H,
+            arrays.C_t_F,
+            Y_load_S - np.array(end),
+            arrays.R_line_ohm,
+            arrays.L_line_H,
+            gains,
+        )
+        for end in slopes
+    ]
+
+
 def vertex_radii(
     arrays: GridArrays,
     plants: Sequence[DGPlant],
@@ -103,30 +132,21 @@ def vertex_radii(
     ends: bool = True,
     inner: bool = True,
 ) -> FloatArray:
-    """Spectral radius of the sampled loop (no sharing layer) at the two ends of every DG's
-    envelope sector (all DGs at their low end, then all at their high end; with ``ends``),
-    then at the envelope's inner corners (:attr:`~dcmg.design.local.DGPlant.envelope_corners_S`,
-    when every DG has them; with ``inner``), which the oracle checks too."""
-    slopes = []
-    if ends:
-        slopes += [[p.load_sector.low_S for p in plants], [p.load_sector.high_S for p in plants]]
-    if inner and all(p.envelope_corners_S for p in plants):
-        slopes += [list(c) for c in zip(*(p.envelope_corners_S for p in plants), strict=True)]
-    out = []
-    for end in slopes:
-        conductance = np.array([p.Y_load_S for p in plants]) - np.array(end)
-        net = build_linear_network(
-            arrays.incidence,
-            arrays.R_t_ohm,
-            arrays.L_t_H,
-            arrays.C_t_F,
-            conductance,
-            arrays.R_line_ohm,
-            arrays.L_line_H,
-            gains,
-        )
-        out.append(sampled_spectral_radius(net, T_s))
-    return np.array(out)
+    """Spectral radius of the sampled loop (no sharing layer) at the vertices of
+    :func:`_vertex_networks`: the sector's two ends, then the envelope's inner corners."""
+    return np.array(
+        [sampled_spectral_radius(net, T_s) for net in _vertex_networks(arrays, plants, gains, ends, inner)]
+    )
+
+
+def continuous_abscissa_per_s(arrays: GridArrays, plants: Sequence[DGPlant], gains: FloatArray) -> float:
+    """Largest real part [1/s] of the continuous-time loop (no sharing layer) over the
+    vertices of :func:`_vertex_networks`: the loop the network LMI and the layer's
+    dissipation LMI certify, which must be Hurwitz wherever they are imposed."""
+    return max(
+        float(np.linalg.eigvals(net.A).real.max())
+        for net in _vertex_networks(arrays, plants, gains, True, True)
+    )
 
 
 def _worst_radii(arrays, plants, gains: FloatArray, T_s: float, period_factors) -> FloatArray:
@@ -142,6 +162,92 @@ def _worst_radii(arrays, plants, gains: FloatArray, T_s: float, period_factors) 
     return np.concatenate([radii, np.max(inner, axis=0)]) if inner[0].size else radii
 
 
+@dataclass(frozen=True)
+class BandwidthTrial:
+    """One voltage-loop bandwidth tried by :func:`choose_bandwidth`."""
+
+    options: LocalOptions
+    sampled_stable: bool
+    """The sampled loop is stable at every vertex and control period asked."""
+    continuous_stable: bool
+    """The continuous-time loop is Hurwitz at every vertex."""
+    why: str
+    """What failed, for the error message ("" when both hold)."""
+
+    @property
+    def passed(self) -> bool:
+        return self.sampled_stable and self.continuous_stable
+
+
+def bandwidth_trial(
+    arrays: GridArrays,
+    plants: Sequence[DGPlant],
+    base: LocalOptions,
+    candidate: tuple[float, float, float],
+    T_s: float,
+    period_factors: tuple[float, ...],
+) -> BandwidthTrial:
+    """Place the gains of ``candidate`` (at the envelope's worst corner) and check both loops."""
+    options = candidate_options(base, candidate)
+    name = f"ω_n = {options.natural_frequency_per_s:.4g} rad/s, ζ = {options.damping:g}"
+    try:
+        gains = np.vstack([place_gains(p, options) for p in plants])
+    except InfeasibleDesign as exc:
+        return BandwidthTrial(options, False, False, f"{name}: {exc}")
+    radii = _worst_radii(arrays, plants, gains, T_s, period_factors)
+    sampled = bool(np.all(radii < 1.0))
+    abscissa = continuous_abscissa_per_s(arrays, plants, gains)
+    why = []
+    if not sampled:
+        why.append(
+            f"sampled spectral radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads)"
+            + (f", {np.max(radii[2:]):.5f} (inner corners)" if radii.size > 2 else "")
+            + ", expected < 1"
+        )
+    if abscissa >= 0.0:
+        why.append(
+            f"continuous-time loop unstable at an envelope vertex (pole {abscissa:+.4g} 1/s, expected < 0)"
+        )
+    return BandwidthTrial(options, sampled, abscissa < 0.0, f"{name}: " + "; ".join(why) if why else "")
+
+
+BISECT_SHAPES: tuple[tuple[float, float], ...] = ((1.0, 0.2), (1.2, 0.1), (1.2, 0.2), (1.0, 0.1))
+"""(ζ, ω_i share of ω_n) whose ω_n is bisected between two neighbours of
+:data:`BANDWIDTH_CANDIDATES` when none of the list holds both loops (:func:`choose_bandwidth`)."""
+BISECT_STEPS = 5
+"""Halvings of the ω_n bracket per shape: the bracket 0.6 … 0.8 to 0.006 of the default ω_n."""
+
+
+def _bracket(trials: list[BandwidthTrial], base: LocalOptions) -> tuple[float, float] | None:
+    """(slow, fast) ω_n shares of the default between which to bisect: the fastest tried
+    candidate that is sampled-stable but not continuous-stable and the slowest faster one
+    that is continuous-stable but not sampled-stable; None when the list shows no such pair."""
+    share = lambda t: t.options.natural_frequency_per_s / base.natural_frequency_per_s  # noqa: E731
+    slow = [share(t) for t in trials if t.sampled_stable and not t.continuous_stable]
+    if not slow:
+        return None
+    fast = [share(t) for t in trials if t.continuous_stable and not t.sampled_stable and share(t) > max(slow)]
+    return (max(slow), min(fast)) if fast else None
+
+
+def _bisect_shape(arrays, plants, base, shape, bracket, T_s, period_factors, trials) -> LocalOptions | None:
+    """The first bisection point of ω_n in ``bracket`` at ``shape`` that holds both loops."""
+    slow, fast = bracket
+    for _ in range(BISECT_STEPS):
+        mid = 0.5 * (slow + fast)
+        trial = bandwidth_trial(arrays, plants, base, (mid, *shape), T_s, period_factors)
+        trials.append(trial)
+        if trial.passed:
+            return trial.options
+        if trial.sampled_stable:  # too slow for the continuous loop
+            slow = mid
+        elif trial.continuous_stable:  # too fast for the sampling
+            fast = mid
+        else:
+            return None
+    return None
+
+
 def choose_bandwidth(
     arrays: GridArrays,
     plants: Sequence[DGPlant],
@@ -149,34 +255,42 @@ def choose_bandwidth(
     T_s: float,
     period_factors: tuple[float, ...] = (1.0,),
 ) -> LocalOptions:
-    """The options of the first candidate of :data:`BANDWIDTH_CANDIDATES` whose gains
-    (placed for the envelope's worst corner) keep the sampled loop stable at both ends of
-    the envelope, at every control period T_s × ``period_factors`` (the sampled
-    certificate's range, :mod:`dcmg.design.sampled`).
+    """The voltage-loop bandwidth whose gains (placed for the envelope's worst corner) keep
+    the sampled loop stable at every vertex of the envelope and every control period
+    T_s × ``period_factors`` (the sampled certificate's range, :mod:`dcmg.design.sampled`),
+    and the continuous-time loop Hurwitz at the same vertices (the network LMI and the
+    sharing layer's dissipation LMI are continuous-time: where that loop is unstable they
+    have no solution, whatever the layer's gains).
+
+    The first candidate of :data:`BANDWIDTH_CANDIDATES` that holds both; else, when the list
+    brackets a window (a slower candidate held only the sampled loop, a faster one only the
+    continuous one), ω_n bisected in it for each shape of :data:`BISECT_SHAPES`; else the
+    first candidate that holds the sampled loop (the continuous certificates then fail at the
+    heavy end and the pipeline backs off). Measured on the generated 8-DG grid (seed 1), the
+    list's ω_n = 150 rad/s held the sampled loop over T_s × 0.5 … 1.25 but its
+    continuous-time loop had a pole at +2.88 1/s (a 94 Hz line resonance at the heavy end)
+    and 200 rad/s was unstable sampled at 1.25 T_s; 175 rad/s holds both.
 
     Raises
     ------
-    InfeasibleDesign
-        When no candidate does, naming the spectral radii found.
+    NoStableBandwidth
+        When no candidate holds even the sampled loop, naming what each one found.
     """
-    tried = []
+    trials: list[BandwidthTrial] = []
     for candidate in BANDWIDTH_CANDIDATES:
-        options = candidate_options(base, candidate)
-        try:
-            gains = np.vstack([place_gains(p, options) for p in plants])  # at the worst corner
-        except InfeasibleDesign as exc:
-            tried.append(f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: {exc}")
-            continue
-        radii = _worst_radii(arrays, plants, gains, T_s, period_factors)
-        if np.all(radii < 1.0):
-            return options
-        tried.append(
-            f"ω_n = {options.natural_frequency_per_s:g} rad/s, ζ = {options.damping:g}: sampled spectral "
-            f"radius {radii[0]:.5f} (light loads), {radii[1]:.5f} (heavy loads)"
-            + (f", {np.max(radii[2:]):.5f} (inner corners)" if radii.size > 2 else "")
-            + ", expected < 1"
-        )
+        trials.append(bandwidth_trial(arrays, plants, base, candidate, T_s, period_factors))
+        if trials[-1].passed:
+            return trials[-1].options
+    bracket = _bracket(trials, base)
+    for shape in BISECT_SHAPES if bracket is not None else ():
+        found = _bisect_shape(arrays, plants, base, shape, bracket, T_s, period_factors, trials)
+        if found is not None:
+            return found
+    sampled = next((t for t in trials if t.sampled_stable), None)
+    if sampled is not None:
+        return sampled.options
     raise NoStableBandwidth(
         f"local gains: no bandwidth keeps the sampled loop at T_s = {T_s:g} s stable over the load "
-        "envelope (narrow design.load_envelope or shorten the control period):\n  " + "\n  ".join(tried)
+        "envelope (narrow design.load_envelope or shorten the control period):\n  "
+        + "\n  ".join(t.why for t in trials)
     )

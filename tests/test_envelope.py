@@ -20,6 +20,7 @@ from dcmg.physics.scenario import load_scenario
 from dcmg.simulation.certificate import certify
 from dcmg.simulation.metrics import compute_metrics
 from dcmg.simulation.reference import simulate
+from tests.settling import assert_sharing_settles
 
 
 def test_envelope_sector_adds_the_lost_impedance_load_and_scales_the_cpl():
@@ -76,6 +77,32 @@ def test_generated_grid_is_certified_over_the_envelope_and_shares_with_the_cpls_
     assert any("heavy end of the load envelope" in c.name for c in cert.checks)
     assert 0.0 < result.secondary.theta <= result.local_options.saturation_theta
     metrics = compute_metrics(simulate(grid, gain_sets(result, cert), load_scenario("builtin:cpl_double")))
+    assert_sharing_settles(metrics, result.secondary.sampled_decay_per_s)
     for w in metrics.windows:
-        assert w.sharing_spread < 0.01, w.label
         assert max(abs(d.steady_error_V) for d in w.dgs) < 0.15, w.label
+
+
+@pytest.mark.xdist_group("generated_8dg")
+def test_generated_grid_voltage_loops_hold_the_sampled_and_the_continuous_loop(eight):
+    """The chosen voltage loops keep the sampled loop stable over T_s × 0.5 … 1.25 and the
+    continuous-time loop Hurwitz at every envelope vertex. On this grid the list's first
+    sampled-stable candidate (ω_n = 0.6 × the default) has a line resonance unstable at the
+    heavy end in continuous time, where the layer's dissipation LMI is imposed, and the
+    next faster one (0.8 ×) is unstable sampled at 1.25 T_s: ω_n is bisected between them."""
+    from dcmg.design.envelope import bandwidth_trial, continuous_abscissa_per_s
+    from dcmg.design.sampled import T_S_FACTORS
+
+    grid, result, _ = eight
+    T_s = grid.design.control_period_s
+    gains = np.vstack([d.K for d in result.local])
+    assert continuous_abscissa_per_s(result.arrays, result.plants, gains) < 0.0
+    for f in T_S_FACTORS:
+        assert np.all(vertex_radii(result.arrays, result.plants, gains, T_s * f) < 1.0), f
+    base = local_options_for(grid)
+    slow = bandwidth_trial(result.arrays, result.plants, base, (0.6, 1.0, 0.2), T_s, T_S_FACTORS)
+    fast = bandwidth_trial(result.arrays, result.plants, base, (0.8, 1.0, 0.2), T_s, T_S_FACTORS)
+    assert slow.sampled_stable and not slow.continuous_stable, slow.why
+    assert fast.continuous_stable and not fast.sampled_stable, fast.why
+    wn = result.local_options.natural_frequency_per_s
+    assert slow.options.natural_frequency_per_s < wn < fast.options.natural_frequency_per_s
+    assert not result.warnings, result.warnings

@@ -315,6 +315,7 @@ def feasible_multipliers(
     fine: bool,
     gamma_sq_max: float = GAMMA_SQ_MAX,
     hint: tuple[float, float] | None = None,
+    shape: MultiplierShape | None = None,
 ) -> tuple[float, float] | None:
     """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: ``hint``
     when it is feasible (one Riccati equation); else, on a loop of more than
@@ -322,11 +323,12 @@ def feasible_multipliers(
     else the first feasible point of a 100×-step
     grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then (when ``fine``) of the 10×-step
     points between; None at once when :func:`slowest_corner_pole` shows that no storage
-    exists at θ (generated 64-DG grid: +9.0 1/s at θ = 0.75, a scan of 30 saved)."""
+    exists at θ (generated 64-DG grid: +9.0 1/s at θ = 0.75, a scan of 30 saved). ``shape``:
+    the multipliers' per-DG shape (None: uniform)."""
+    shape = shape or uniform_shape(net.N)
 
     def feasible(pair: tuple[float, float]) -> bool:
-        lam, tau = np.full(net.N, 10.0 ** pair[0]), np.full(net.N, 10.0 ** pair[1])
-        return riccati_storage(net, a, lam, tau, gamma_sq_max, theta) is not None
+        return riccati_storage(net, a, *shape.multipliers(pair), gamma_sq_max, theta) is not None
 
     if hint is not None and feasible(hint):
         return hint
@@ -343,7 +345,7 @@ def _in_box(pair: tuple[float, float]) -> bool:
 
 
 def largest_theta(
-    net: ExtendedNetwork, a: FloatArray, ladder: tuple[float, ...]
+    net: ExtendedNetwork, a: FloatArray, ladder: tuple[float, ...], shape: MultiplierShape | None = None
 ) -> tuple[float, tuple[float, float]] | None:
     """(θ, feasible multipliers) for the largest θ of the descending ``ladder`` that has a
     storage, or None. Feasibility is monotone in θ (a smaller θ is a narrower dead-zone
@@ -355,13 +357,13 @@ def largest_theta(
     the ladder is refused only after it."""
     last = len(ladder) - 1
     # the coarse grid first, then (on a loop of up to FULL_SCAN_STATES states) the fine
-    found = feasible_multipliers(net, a, ladder[last], fine=net.n <= FULL_SCAN_STATES)
+    found = feasible_multipliers(net, a, ladder[last], fine=net.n <= FULL_SCAN_STATES, shape=shape)
     if found is None:
         return None
     lo, hi, best = -1, last, found  # ladder[hi] is feasible, ladder[lo] is not (or lo = −1)
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        pair = feasible_multipliers(net, a, ladder[mid], fine=False, hint=best)
+        pair = feasible_multipliers(net, a, ladder[mid], fine=False, hint=best, shape=shape)
         lo, hi, best = (lo, mid, pair) if pair is not None else (mid, hi, best)
     return ladder[hi], best
 
@@ -372,6 +374,7 @@ def certify_layer(
     theta: float,
     start: tuple[float, float] | None = None,
     gamma_sq_max: float = GAMMA_SQ_MAX,
+    shape: MultiplierShape | None = None,
 ):
     """(P, λ, τ, γ²) with the smallest γ² found, or None.
 
@@ -382,12 +385,13 @@ def certify_layer(
     slightly smaller γ on small grids but its cost grows with the sixth power of the state
     dimension. On a loop of more than :data:`FULL_SCAN_STATES` states the pattern stops at
     √10× and γ² is bisected :data:`LARGE_FINAL_STEPS` times at the end instead of 12 (each
-    Riccati equation costs ≈ 0.5 s at 64 DGs).
+    Riccati equation costs ≈ 0.5 s at 64 DGs). ``shape``: the multipliers' per-DG shape
+    (None: uniform), the same as the ``start`` was found with.
     """
-    N = net.N
+    shape = shape or uniform_shape(net.N)
 
     def feasible(log_lam: float, log_tau: float, log_g: float) -> bool:
-        lam, tau = np.full(N, 10.0**log_lam), np.full(N, 10.0**log_tau)
+        lam, tau = shape.multipliers((log_lam, log_tau))
         return riccati_storage(net, a, lam, tau, float(np.exp(log_g)), theta) is not None
 
     bottom, top = np.log(1e-6), np.log(gamma_sq_max)
@@ -399,7 +403,7 @@ def certify_layer(
             lo, hi = (mid, hi) if not feasible(*pair, mid) else (lo, mid)
         return hi
 
-    start = start or feasible_multipliers(net, a, theta, fine=True, gamma_sq_max=gamma_sq_max)
+    start = start or feasible_multipliers(net, a, theta, fine=True, gamma_sq_max=gamma_sq_max, shape=shape)
     if start is None:
         return None
     large = net.n > FULL_SCAN_STATES
@@ -416,8 +420,56 @@ def certify_layer(
                         True,
                     )
     g = float(np.exp(smallest(best, hi - step, hi, LARGE_FINAL_STEPS if large else 12)))
-    lam, tau = np.full(N, 10.0 ** best[0]), np.full(N, 10.0 ** best[1])
+    lam, tau = shape.multipliers(best)
     return riccati_storage(net, a, lam, tau, g, theta), lam, tau, g
+
+
+def certify_storage(net: ExtendedNetwork, a: FloatArray, thetas: tuple[float, ...]):
+    """((P, λ, τ, γ²), θ) of the largest θ of ``thetas`` that has a storage, with the first
+    shape of :func:`multiplier_shapes` that gives one, or None."""
+    for shape in multiplier_shapes(net):
+        found = largest_theta(net, a, thetas, shape)
+        sol = None if found is None else certify_layer(net, a, found[0], start=found[1], shape=shape)
+        if sol is not None and sol[0] is not None:
+            return sol, found[0]
+    return None
+
+
+@dataclass(frozen=True)
+class MultiplierShape:
+    """Per-DG shape of the S-procedure multipliers: λ_i = 10^x · ``lam[i]``, τ_i = 10^y ·
+    ``tau[i]``, with (x, y) searched on the log grid of :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`."""
+
+    name: str
+    lam: FloatArray
+    tau: FloatArray
+
+    def multipliers(self, pair: tuple[float, float]) -> tuple[FloatArray, FloatArray]:
+        return 10.0 ** pair[0] * self.lam, 10.0 ** pair[1] * self.tau
+
+
+def uniform_shape(N: int) -> MultiplierShape:
+    return MultiplierShape("uniform", np.ones(N), np.ones(N))
+
+
+def input_shape(net: ExtendedNetwork) -> MultiplierShape:
+    """τ_i ∝ ‖B_φ,i‖² (median 1), λ uniform. The dead-zone output φ_i enters the dynamics
+    through B_φ,i (1/L_t of DG i), and its S-procedure term 2 τ_i φ_i² must outweigh the cross
+    terms φ_iᵀ B_φ,iᵀ P x of that size: with the filters spread ×11 one τ for all DGs is too
+    small for some and too large for others. Measured on the corpus's mesh/stiff 64-DG grid
+    (seed 1, ‖B_φ,i‖ 43 … 474): no uniform pair had a storage at any θ of the ladder, not
+    even at γ² = 1e12; with this shape θ = 0.5 has one at γ² = 1e6."""
+    size = np.linalg.norm(net.B_phi, axis=0)
+    return MultiplierShape("dead-zone multipliers ∝ |B_φ,i|²", np.ones(net.N), (size / np.median(size)) ** 2)
+
+
+def multiplier_shapes(net: ExtendedNetwork) -> tuple[MultiplierShape, ...]:
+    """The shapes tried, in order: uniform (every design certified so far keeps its
+    multipliers), then :func:`input_shape` when it differs from uniform."""
+    shaped = input_shape(net)
+    if np.allclose(shaped.tau, 1.0, rtol=1e-9):
+        return (uniform_shape(net.N),)
+    return uniform_shape(net.N), shaped
 
 
 def _first_feasible(feasible, lam_range, tau_range, spacings: tuple[float, ...]):
@@ -921,15 +973,16 @@ def _certify_topology(
     """
     thetas = (theta_max, *(t for t in THETA_LADDER if t < theta_max))
     _require_hurwitz_corners(final_net, weights, links)
-    found = largest_theta(final_net, weights, thetas)
-    sol = None if found is None else certify_layer(final_net, weights, found[0], start=found[1])
-    if sol is None:
+    found = certify_storage(final_net, weights, thetas)
+    if found is None:
         raise InfeasibleDesign(
             f"secondary layer: no storage and multipliers certify the selected topology {links} "
-            f"over the load envelope (uniform λ ∈ 1e{LOG10_LAMBDA[0]:g} … 1e{LOG10_LAMBDA[1]:g}, "
-            f"τ ∈ 1e{LOG10_TAU[0]:g} … 1e{LOG10_TAU[1]:g}, γ² ≤ {GAMMA_SQ_MAX:g}, dead-zone sector θ ∈ {thetas})"
+            f"over the load envelope (λ ∈ 1e{LOG10_LAMBDA[0]:g} … 1e{LOG10_LAMBDA[1]:g}, "
+            f"τ ∈ 1e{LOG10_TAU[0]:g} … 1e{LOG10_TAU[1]:g} times the shapes "
+            f"{[sh.name for sh in multiplier_shapes(final_net)]}, γ² ≤ {GAMMA_SQ_MAX:g}, "
+            f"dead-zone sector θ ∈ {thetas})"
         )
-    return sol, found[0]
+    return found
 
 
 def _require_hurwitz_corners(net: ExtendedNetwork, a: FloatArray, links) -> None:

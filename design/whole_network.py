@@ -22,8 +22,8 @@ from dcmg.design.secondary import (
     THETA_LADDER,
     SecondaryDesign,
     _scaling,
-    certify_layer,
-    largest_theta,
+    certify_storage,
+    multiplier_shapes,
     scaled,
 )
 from dcmg.errors import InfeasibleDesign
@@ -87,14 +87,14 @@ def certify_whole_network(net: ExtendedNetwork, theta_max: float) -> SecondaryDe
     model = scaled(net)
     a = np.zeros(0)
     thetas = (theta_max, *(t for t in THETA_LADDER if t < theta_max))
-    found = largest_theta(model, a, thetas)
-    sol = None if found is None else certify_layer(model, a, found[0], start=found[1])
-    if sol is None or sol[0] is None:
+    found = certify_storage(model, a, thetas)
+    if found is None:
         raise InfeasibleDesign(
             "whole-network certificate: no storage and multipliers certify the loop without the sharing "
-            f"layer over the load envelope (dead-zone sector θ ∈ {thetas})"
+            f"layer over the load envelope (dead-zone sector θ ∈ {thetas}, multiplier shapes "
+            f"{[sh.name for sh in multiplier_shapes(model)]})"
         )
-    P, lam, tau, g = sol
+    (P, lam, tau, g), theta = found
     return SecondaryDesign(
         gains=SecondaryGains(0.0, 0.0),
         links=(),
@@ -104,7 +104,7 @@ def certify_whole_network(net: ExtendedNetwork, theta_max: float) -> SecondaryDe
         P=P,
         lam=lam,
         tau=tau,
-        theta=found[0],
+        theta=theta,
         performance=Performance(),
         modes=classify_modes(net, net.A_linear(a)),
         sampled_decay_per_s=float("nan"),

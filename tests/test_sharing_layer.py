@@ -369,3 +369,26 @@ def test_the_link_laplacian_needs_one_weight_per_link() -> None:
     assert np.allclose(lap, 0.5 * link_laplacian(3, 0, 1) + 2.0 * link_laplacian(3, 1, 2))
     with pytest.raises(ValueError, match="one weight per link"):
         weighted_laplacian(3, links, np.array([1.0]))  # broadcast silently before
+
+
+def test_multiplier_shapes_follow_the_filters_and_keep_uniform_first(result):
+    """The dead-zone multipliers' per-DG shape is ‖B_φ,i‖² (median 1), tried only after the
+    uniform one; on a grid whose filters are alike there is no second shape."""
+    from dcmg.design.secondary import certify_storage, input_shape, multiplier_shapes
+
+    net = result.secondary.network
+    size = np.linalg.norm(net.B_phi, axis=0)
+    shapes = multiplier_shapes(net)
+    assert shapes[0].name == "uniform"
+    np.testing.assert_allclose(input_shape(net).tau, (size / np.median(size)) ** 2)
+    assert len(shapes) == (1 if np.allclose(size, size[0]) else 2)
+    spread = dataclasses.replace(net, B_phi=net.B_phi * np.array([1.0, 3.0, 10.0, 0.5]))
+    two = multiplier_shapes(spread)
+    assert two[0].name == "uniform" and len(two) == 2
+    assert np.argmax(two[1].tau) == 2 and np.argmin(two[1].tau) == 3
+    lam, tau = two[1].multipliers((1.0, -1.0))
+    np.testing.assert_allclose(lam, 10.0)
+    np.testing.assert_allclose(tau, 0.1 * two[1].tau)
+    # the design's own storage is found again with its own θ by the search the designer uses
+    sol, theta = certify_storage(net, result.secondary.weights, (result.secondary.theta,))
+    assert theta == result.secondary.theta and sol[0] is not None

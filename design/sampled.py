@@ -158,15 +158,29 @@ def _own_storage(M: FloatArray) -> FloatArray | None:
         return None
 
 
+COMMON_LMI_MAX_STATES = 48
+"""Largest lifted state (after the projection) whose common-storage LMI is solved. cvxpy
+expands each Mᵀ P M into n² rows of n(n+1)/2 coefficients and the interior-point solver
+forms dense blocks of the same order: the built-in grid (31 states) takes ≈ 10 s; the
+generated 8-DG grid (66 states) did not finish in 15 min and the 16-DG grid (129) held
+10 GB before it was stopped. Beyond, the design point has no common storage unless a
+map's own Lyapunov equation gives one (the case then fails with method "none (LMI not
+tried: n states)")."""
+
+
 def common_storage(maps: list[FloatArray], solver: str = "CLARABEL") -> tuple[FloatArray | None, str]:
-    """(P, how) with every map contractive in xᵀPx, or (None, "none"): the Lyapunov
-    equation of each map tried as a common P first, then the LMI."""
+    """(P, how) with every map contractive in xᵀPx, or (None, why not): the Lyapunov
+    equation of each map tried as a common P first, then (up to
+    :data:`COMMON_LMI_MAX_STATES` states) the LMI."""
     D, Di = _balance(maps)
     hat = [Di @ M @ D for M in maps]
     for M in hat:
         P = _own_storage(M)
         if P is not None and contraction(P, hat) < 1.0:
             return Di @ P @ Di, "lyapunov equation"
+    n = hat[0].shape[0]
+    if n > COMMON_LMI_MAX_STATES:
+        return None, f"none (LMI not tried: {n} states > {COMMON_LMI_MAX_STATES})"
     P = _lmi_storage(hat, solver)
     if P is not None and contraction(P, hat) < 1.0:
         return Di @ P @ Di, "lmi"

@@ -72,6 +72,22 @@ def test_a_lost_period_is_the_layer_off_for_that_period_as_the_node_runs_it(defa
     assert (u_sat, u, v_next) == (alone[0], alone[1], alone[4])
 
 
+def test_the_common_storage_lmi_is_not_tried_beyond_its_size() -> None:
+    """Two maps each stable but with no common storage among their own Lyapunov ones: the LMI
+    is not tried on a loop beyond COMMON_LMI_MAX_STATES (it held 10 GB at 129 states), and
+    the reason says so."""
+    from dcmg.design.sampled import COMMON_LMI_MAX_STATES, common_storage
+
+    n = COMMON_LMI_MAX_STATES + 1
+    A = np.zeros((n, n))
+    A[0, 1] = 4.0  # nilpotent, with transient growth in the identity's coordinates
+    B = A.T.copy()
+    P, how = common_storage([0.5 * np.eye(n) + A, 0.5 * np.eye(n) + B])
+    assert P is None and how == f"none (LMI not tried: {n} states > {COMMON_LMI_MAX_STATES})"
+    small = common_storage([0.5 * np.eye(3), 0.3 * np.eye(3)])
+    assert small[0] is not None and small[1] == "lyapunov equation"
+
+
 def test_stale_link_timeout_follows_the_lost_frame_margin() -> None:
     assert stale_link_timeout_s(3, 10e-3) == pytest.approx(40e-3)
     assert stale_link_timeout_s(-1, 10e-3) == pytest.approx(10e-3)
@@ -101,12 +117,37 @@ def test_default_grid_keeps_the_sampled_certificate_over_the_box(default_result)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="issue #16 target not measured to hold yet on generated grids")
+@pytest.mark.xfail(
+    strict=True,
+    reason="#16: every per-map case of the box holds on both grids since the voltage loops hold the "
+    "continuous-time loop too (T_s × 0.5–1.25, T_c 5–20 ms, 3 lost frames; measured), but the design "
+    "point's one storage over the load corners × lost-frame blocks is not found: each map's own Lyapunov "
+    "storage gives 2.3–7.9 on the others and the common LMI is beyond COMMON_LMI_MAX_STATES (66, 129 states)",
+)
 @pytest.mark.parametrize("dgs", [8, 16])
 def test_generated_grids_keep_the_sampled_certificate_over_the_box(dgs) -> None:
     from dcmg.physics.generate import random_grid
 
     assert_targets(run_design(random_grid(dgs, seed=1)))
+
+
+@pytest.mark.xdist_group("generated_8dg")
+def test_generated_8_dg_grid_keeps_every_case_of_the_box_but_the_common_storage(generated_8dg) -> None:
+    """What holds of the box on the generated 8-DG grid: every (T_s × 0.5–1.25, T_c 5–20 ms)
+    case with 3 lost frames in its own storage, the margins around the design point; the
+    design point's common storage is what the xfail above still misses. Failed at T_c =
+    20 ms and 1.25 T_s before the voltage loops had to hold the continuous-time loop."""
+    _, result = generated_8dg
+    sec, d = result.secondary, result.grid.design
+    cert = sampled_certificate(
+        rebuilt_network(result), sec.weights, sec.gains, d.control_period_s, d.consensus_period_s
+    )
+    box = cert.cases[1:]
+    assert len(box) == 12 and all(c.passed for c in box), [c for c in box if not c.passed]
+    assert {c.lost_frames for c in box} == {3}
+    assert cert.lost_frames >= 3
+    assert cert.T_c_range_s[0] <= 5e-3 and cert.T_c_range_s[1] >= 20e-3
+    assert cert.T_s_range_s[0] <= 0.5 * d.control_period_s <= 1.25 * d.control_period_s <= cert.T_s_range_s[1]
 
 
 @pytest.mark.parametrize("period_s", [0.5e-3, 1e-3])

@@ -219,14 +219,23 @@ BISECT_STEPS = 5
 
 
 def _bracket(trials: list[BandwidthTrial], base: LocalOptions) -> tuple[float, float] | None:
-    """(slow, fast) ω_n shares of the default between which to bisect: the fastest tried
-    candidate that is sampled-stable but not continuous-stable and the slowest faster one
-    that is continuous-stable but not sampled-stable; None when the list shows no such pair."""
+    """(slow, fast) ω_n shares of the default between which to bisect, read off the list's
+    trials of the first shape of :data:`BISECT_SHAPES` (the list's own ω_n ladder): the
+    fastest that holds only the sampled loop and the slowest faster one that holds only the
+    continuous one; None when the ladder shows no such pair. The other shapes start from
+    the same bracket (each midpoint is classified again at its own shape)."""
+    damping, integral_share = BISECT_SHAPES[0]
     share = lambda t: t.options.natural_frequency_per_s / base.natural_frequency_per_s  # noqa: E731
-    slow = [share(t) for t in trials if t.sampled_stable and not t.continuous_stable]
+    ladder = [
+        t
+        for t in trials
+        if np.isclose(t.options.damping, damping)
+        and np.isclose(t.options.integral_pole_per_s, integral_share * t.options.natural_frequency_per_s)
+    ]
+    slow = [share(t) for t in ladder if t.sampled_stable and not t.continuous_stable]
     if not slow:
         return None
-    fast = [share(t) for t in trials if t.continuous_stable and not t.sampled_stable and share(t) > max(slow)]
+    fast = [share(t) for t in ladder if t.continuous_stable and not t.sampled_stable and share(t) > max(slow)]
     return (max(slow), min(fast)) if fast else None
 
 

@@ -287,7 +287,8 @@ def stabilising_riccati(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArr
 
 LOG10_LAMBDA = (-2.0, 6.0)
 LOG10_TAU = (-4.0, 6.0)
-"""Decades searched for the uniform CPL (λ) and dead-zone (τ) multipliers. They scale with
+"""Decades searched for the CPL (λ) and dead-zone (τ) multipliers' common factor (times a
+per-DG :class:`MultiplierShape`, uniform first). They scale with
 the filters (τ with the inverse square of L_t through B_φ = 1/L_t): the built-in grid
 certifies near τ = 1e-1, a grid of 2 mH filters needs τ ≈ 1e4."""
 FULL_SCAN_STATES = 200
@@ -378,7 +379,8 @@ def certify_layer(
 ):
     """(P, λ, τ, γ²) with the smallest γ² found, or None.
 
-    Multipliers are uniform over the DGs and searched on a log scale from a feasible
+    Multipliers are λ_i = 10^x · shape.lam[i], τ_i = 10^y · shape.tau[i] (:class:`MultiplierShape`;
+    uniform by default) with (x, y) searched on a log scale from a feasible
     ``start`` (by default :func:`feasible_multipliers`): a pattern search around the best
     pair at 10×, √10× and ∜10× steps, each pair bisecting γ² only when it beats the incumbent
     by one coarse step (one Riccati equation to find out). A full SDP over P, λ, τ gives a
@@ -425,8 +427,9 @@ def certify_layer(
 
 
 def certify_storage(net: ExtendedNetwork, a: FloatArray, thetas: tuple[float, ...]):
-    """((P, λ, τ, γ²), θ) of the largest θ of ``thetas`` that has a storage, with the first
-    shape of :func:`multiplier_shapes` that gives one, or None."""
+    """((P, λ, τ, γ²), θ) with the first shape of :func:`multiplier_shapes` that has a
+    storage at some θ of ``thetas``, at that shape's largest θ (a later shape is not tried
+    for a larger θ), or None."""
     for shape in multiplier_shapes(net):
         found = largest_theta(net, a, thetas, shape)
         sol = None if found is None else certify_layer(net, a, found[0], start=found[1], shape=shape)
@@ -463,11 +466,17 @@ def input_shape(net: ExtendedNetwork) -> MultiplierShape:
     return MultiplierShape("dead-zone multipliers ∝ |B_φ,i|²", np.ones(net.N), (size / np.median(size)) ** 2)
 
 
+SHAPE_SPREAD = 4.0
+"""The shaped multipliers are tried only when their τ spread (max / min) is at least this:
+filters within ×2 of each other are what one τ covers (the built-in grid: ×1.4 in τ), and
+each shape costs a whole scan on a loop that fails."""
+
+
 def multiplier_shapes(net: ExtendedNetwork) -> tuple[MultiplierShape, ...]:
     """The shapes tried, in order: uniform (every design certified so far keeps its
-    multipliers), then :func:`input_shape` when it differs from uniform."""
+    multipliers), then :func:`input_shape` when its spread reaches :data:`SHAPE_SPREAD`."""
     shaped = input_shape(net)
-    if np.allclose(shaped.tau, 1.0, rtol=1e-9):
+    if shaped.tau.max() < SHAPE_SPREAD * shaped.tau.min():
         return (uniform_shape(net.N),)
     return uniform_shape(net.N), shaped
 

@@ -373,15 +373,17 @@ def test_the_link_laplacian_needs_one_weight_per_link() -> None:
 
 def test_multiplier_shapes_follow_the_filters_and_keep_uniform_first(result):
     """The dead-zone multipliers' per-DG shape is ‖B_φ,i‖² (median 1), tried only after the
-    uniform one; on a grid whose filters are alike there is no second shape."""
-    from dcmg.design.secondary import certify_storage, input_shape, multiplier_shapes
+    uniform one and only when its spread reaches SHAPE_SPREAD; on a grid whose filters are
+    alike there is no second shape."""
+    from dcmg.design.secondary import SHAPE_SPREAD, certify_storage, input_shape, multiplier_shapes
 
     net = result.secondary.network
     size = np.linalg.norm(net.B_phi, axis=0)
     shapes = multiplier_shapes(net)
     assert shapes[0].name == "uniform"
     np.testing.assert_allclose(input_shape(net).tau, (size / np.median(size)) ** 2)
-    assert len(shapes) == (1 if np.allclose(size, size[0]) else 2)
+    tau = input_shape(net).tau
+    assert tau.max() < SHAPE_SPREAD * tau.min() and len(shapes) == 1  # the built-in filters are alike
     spread = dataclasses.replace(net, B_phi=net.B_phi * np.array([1.0, 3.0, 10.0, 0.5]))
     two = multiplier_shapes(spread)
     assert two[0].name == "uniform" and len(two) == 2
@@ -392,3 +394,29 @@ def test_multiplier_shapes_follow_the_filters_and_keep_uniform_first(result):
     # the design's own storage is found again with its own θ by the search the designer uses
     sol, theta = certify_storage(net, result.secondary.weights, (result.secondary.theta,))
     assert theta == result.secondary.theta and sol[0] is not None
+
+
+def test_shaped_multipliers_certify_a_storage_whose_lmi_needs_every_dgs_own_tau(result):
+    """The shaped search, forced on the built-in grid, returns a storage whose dissipation LMI
+    holds with the per-DG τ it returns, and not with one DG's τ taken 10⁶ times smaller."""
+    from dcmg.design.secondary import (
+        THETA_LADDER,
+        certify_layer,
+        input_shape,
+        largest_theta,
+        lmi_blocks,
+        unit_diagonal_max_eig,
+    )
+
+    net, a = result.secondary.network, result.secondary.weights
+    shape = input_shape(net)
+    assert not np.allclose(shape.tau, shape.tau[0])  # the filters differ a little
+    found = largest_theta(net, a, THETA_LADDER, shape)
+    assert found is not None
+    P, lam, tau, g = certify_layer(net, a, found[0], start=found[1], shape=shape)
+    assert P is not None
+    np.testing.assert_allclose(tau / tau[0], shape.tau / shape.tau[0])
+    assert unit_diagonal_max_eig(lmi_blocks(net, a, P, lam, tau, g, found[0])) < 0.0
+    starved = tau.copy()
+    starved[int(np.argmax(shape.tau))] *= 1e-6
+    assert unit_diagonal_max_eig(lmi_blocks(net, a, P, lam, starved, g, found[0])) > 0.0

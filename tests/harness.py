@@ -9,6 +9,7 @@ from typing import TypeVar
 
 import can
 
+from dcmg.contract.bus import record_of
 from dcmg.contract.wire import Frame, Wire
 
 T = TypeVar("T")
@@ -62,3 +63,16 @@ class Tester:
             if frame.name == name:
                 return frame.signals
         raise AssertionError(f"no {name} frame received; got {[f.name for f in self.seen]}")
+
+
+class Sink:
+    """A bus that keeps what is sent, as records, and receives nothing."""
+
+    def __init__(self) -> None:
+        self.sent: list = []
+
+    def send(self, msg, timeout=None) -> None:  # noqa: ARG002 - BusPort.send
+        self.sent.append(record_of(msg))
+
+    def recv(self, timeout=None) -> None:  # noqa: ARG002 - BusPort.recv
+        return None

@@ -16,22 +16,10 @@ from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.hal import MemoryParameterStore, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
 from tests.firmware_sim.conftest import SECRET, ManualClock, make_gains
+from tests.harness import Sink
 
 WIRE = Wire()
 KINDS = ("genuine", "genuine", "genuine", "replay", "random", "flip", "length", "flags", "jump", "neighbour")
-
-
-class Sink:
-    """A bus that keeps what is sent, as records, and receives nothing."""
-
-    def __init__(self) -> None:
-        self.sent: list = []
-
-    def send(self, msg, timeout=None) -> None:  # noqa: ARG002 - BusPort.send
-        self.sent.append(record_of(msg))
-
-    def recv(self, timeout=None) -> None:  # noqa: ARG002 - BusPort.recv
-        return None
 
 
 def _node(fast: bool, mode: str) -> tuple[Node, Sink]:

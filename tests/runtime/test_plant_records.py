@@ -23,6 +23,7 @@ from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.pacing import CommandLatch
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess, frame_sender
 from tests.firmware_sim.conftest import SECRET
+from tests.harness import Sink
 
 WIRE = Wire()
 KINDS = ("genuine", "genuine", "late", "future", "replay", "forged", "flip", "length", "flags", "random")
@@ -38,19 +39,6 @@ class Records:
     def records(self, timeout: float) -> list:  # noqa: ARG002 - Receiver.records
         out, self.queued = self.queued, []
         return out
-
-
-class Sink:
-    """A bus that keeps what is sent, as records, and receives nothing."""
-
-    def __init__(self) -> None:
-        self.sent: list = []
-
-    def send(self, msg, timeout=None) -> None:  # noqa: ARG002 - BusPort.send
-        self.sent.append(record_of(msg))
-
-    def recv(self, timeout=None) -> None:  # noqa: ARG002 - BusPort.recv
-        return None
 
 
 @contextmanager

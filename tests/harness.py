@@ -76,3 +76,14 @@ class Sink:
 
     def recv(self, timeout=None) -> None:  # noqa: ARG002 - BusPort.recv
         return None
+
+
+def frame_cases(kinds: tuple[str, ...]):
+    """Hypothesis strategy of 1–40 (kind, tick, payload, flags) cases for the fast-path tests
+    that feed a receiver genuine, replayed and damaged frames (kind from ``kinds``)."""
+    from hypothesis import strategies as st
+
+    case = st.tuples(
+        st.sampled_from(kinds), st.integers(0, 2**16), st.binary(max_size=9), st.integers(0, 255)
+    )
+    return st.lists(case, min_size=1, max_size=40)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import pytest
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from dcmg.contract.bus import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, record_of
 from dcmg.contract.gainfile import encode
@@ -16,7 +15,7 @@ from dcmg.contract.wire import Wire
 from dcmg.firmware_sim.hal import MemoryParameterStore, TickClock
 from dcmg.firmware_sim.node import Node, NodeConfig
 from tests.firmware_sim.conftest import SECRET, ManualClock, make_gains
-from tests.harness import Sink
+from tests.harness import Sink, frame_cases
 
 WIRE = Wire()
 KINDS = ("genuine", "genuine", "genuine", "replay", "random", "flip", "length", "flags", "jump", "neighbour")
@@ -84,13 +83,7 @@ def _frames(steps) -> list:
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 @settings(max_examples=30, deadline=None)
-@given(
-    st.lists(
-        st.tuples(st.sampled_from(KINDS), st.integers(0, 2**16), st.binary(max_size=9), st.integers(0, 255)),
-        min_size=1,
-        max_size=40,
-    )
-)
+@given(frame_cases(KINDS))
 def test_the_fast_path_equals_the_general_path_on_every_frame(mode, steps):
     (fast, fast_bus), (general, general_bus) = _node(True, mode), _node(False, mode)
     assert fast._fast and not general._fast

@@ -13,7 +13,6 @@ from pathlib import Path
 import can
 import pytest
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from dcmg.contract.bus import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, record_of
 from dcmg.contract.secoc import SecOC
@@ -23,7 +22,7 @@ from dcmg.physics.scenario import load_scenario
 from dcmg.runtime.pacing import CommandLatch
 from dcmg.runtime.plant_process import PlantConfig, PlantProcess, frame_sender
 from tests.firmware_sim.conftest import SECRET
-from tests.harness import Sink
+from tests.harness import Sink, frame_cases
 
 WIRE = Wire()
 KINDS = ("genuine", "genuine", "late", "future", "replay", "forged", "flip", "length", "flags", "random")
@@ -117,13 +116,7 @@ def _state(plant: PlantProcess, latch: CommandLatch, applied: list) -> dict:
 
 
 @settings(max_examples=30, deadline=None)
-@given(
-    st.lists(
-        st.tuples(st.sampled_from(KINDS), st.integers(0, 2**16), st.binary(max_size=9), st.integers(0, 255)),
-        min_size=1,
-        max_size=40,
-    )
-)
+@given(frame_cases(KINDS))
 def test_the_command_fast_path_equals_the_general_path(steps):
     with _plants() as plants:
         _compare_paths(plants, steps)

@@ -4,11 +4,12 @@ The map over one consensus period (:func:`dcmg.design.extended.sampled_monodromy
 of the plant at T_s, one tick of computation delay, forward-Euler integrators, the consensus
 snapshot held for one period) is taken at the load-envelope corners (every CPL at the low,
 the nominal and the high end of its sector). A consensus period whose frames are lost is
-the period as a node runs it then: a node ticks only on the neighbours whose frame of the
-round came (``NodeLogic``'s snapshot is ``ConsensusInbox.round(seq)``, the law skips a
-link without a value), so with every frame lost the layer is off for that period: ξ holds
-and δ = ξ, and the node still publishes its own value for the next round. That map is the
-period's with the layer's gains at zero and no snapshot delivered (:func:`lost_period`).
+the period as a node runs it then: a link without a value of the round keeps its last
+difference in the proportional term and adds nothing to ξ (``control_law``'s held
+differences), so with every frame lost ξ holds and δ = ξ − k_P L y_old is held on the old
+snapshot, and the node still publishes its own value for the next round. That map is the
+period's with the layer's integral gain at zero and no snapshot delivered
+(:func:`lost_period`).
 A run with at most m consecutive lost periods is a sequence of blocks M_ok M_lostʲ,
 j = 0 … m. At the design point (T_s, T_c) the certificate is one P ≻ 0 with
 
@@ -16,22 +17,22 @@ j = 0 … m. At the design point (T_s, T_c) the certificate is one P ≻ 0 with
 
 so it holds while the loads switch between corners and the frames are lost in any pattern
 of at most m in a row. P is taken from the discrete Lyapunov equation of one map when that
-already satisfies every inequality, else from the LMI (cvxpy). Over the box of other
-(T_s, T_c) each map gets its own P (a frozen corner and a periodic loss pattern): the
-common-P LMI costs O(n⁶) and a node runs at one fixed pair, whose lifted states do not
-describe the same instants as another pair's. The conserved Σξ (symmetric links) is
+already satisfies every inequality, else from the LMI, solved by the structured barrier
+method of :mod:`dcmg.design.storage_search` (built-in grid, 31 states: 3 s; a generated
+8-DG grid, 66 states: 41 s). Over the box of other (T_s, T_c) each map gets its own P (a
+frozen corner and a periodic loss pattern): a node runs at one fixed pair, whose lifted
+states do not describe the same instants as another pair's. The conserved Σξ (symmetric links) is
 projected out first. Every P is accepted only by the eigenvalue check here.
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 
-import cvxpy as cp
 import numpy as np
 from scipy.linalg import matrix_balance, null_space, solve_discrete_lyapunov
 
+from dcmg.design import storage_search
 from dcmg.design.extended import ExtendedNetwork, SecondaryGains, sampled_monodromy
 from dcmg.physics.model import FloatArray
 
@@ -61,7 +62,8 @@ class SampledCase:
     decay_per_s: float
     """log(largest spectral radius of the maps) / T_c: the slowest sampled mode [1/s]."""
     method: str
-    """"lyapunov equation" or "lmi" (how the common P was found), "per map", or "none"."""
+    """"lyapunov equation" or "barrier search" (how the common P was found), "per map", or
+    "none (why)"."""
 
 
 @dataclass(frozen=True)
@@ -96,18 +98,18 @@ def _reduction(N: int, n_lifted: int) -> FloatArray:
     return np.hstack([E[:, keep[: xi.start]], E[:, xi] @ U, E[:, keep[xi.start :]]])
 
 
-NO_LAYER = SecondaryGains(0.0, 0.0)
-"""The layer's gains while it has no input (:func:`lost_period`)."""
-
-
-def lost_period(net: ExtendedNetwork, a: FloatArray, T_s: float, n_c: int) -> FloatArray:
+def lost_period(
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+) -> FloatArray:
     """The map of one consensus period whose frames are all lost, as the nodes run it: no
-    link has a value of the round, so the layer contributes nothing (ξ held, δ = ξ, no
-    proportional term); the own snapshot is still taken and published for the next round.
-    (An earlier model kept using the previous snapshot instead, which no node does: it
-    integrated a stale sharing error through the loss and was measured unstable at the
-    design point with 3 lost frames on the built-in grid.)"""
-    return sampled_monodromy(net, a, NO_LAYER, T_s, n_c, delivered=False)
+    link has a value of the round, so each keeps its last difference in the proportional
+    term (δ = ξ − k_P L y_old, held) and ξ does not integrate; the own snapshot is still
+    taken and published for the next round. Two laws before this one: integrating the old
+    snapshot's error through the loss was measured unstable at the design point with 3 lost
+    frames on the built-in grid; dropping the proportional term (the layer off) left no
+    common quadratic storage over the lost-frame blocks of a generated 8-DG grid (the
+    storage search's margin → 0 from below, :mod:`dcmg.design.storage_search`)."""
+    return sampled_monodromy(net, a, SecondaryGains(gains.k_P_V_per_pu, 0.0), T_s, n_c, delivered=False)
 
 
 def case_maps(
@@ -120,7 +122,7 @@ def case_maps(
         ok = sampled_monodromy(at, a, gains, T_s, n_c)
         E = _reduction(net.N, ok.shape[0])
         ok_r = E.T @ ok @ E
-        gone = E.T @ lost_period(at, a, T_s, n_c) @ E
+        gone = E.T @ lost_period(at, a, gains, T_s, n_c) @ E
         block = ok_r
         for _ in range(lost + 1):
             maps.append(block)
@@ -158,20 +160,10 @@ def _own_storage(M: FloatArray) -> FloatArray | None:
         return None
 
 
-COMMON_LMI_MAX_STATES = 48
-"""Largest lifted state (after the projection) whose common-storage LMI is solved. cvxpy
-expands each Mᵀ P M into n² rows of n(n+1)/2 coefficients and the interior-point solver
-forms dense blocks of the same order: the built-in grid (31 states) takes ≈ 10 s; the
-generated 8-DG grid (66 states) did not finish in 15 min and the 16-DG grid (129) held
-10 GB before it was stopped. Beyond, the design point has no common storage unless a
-map's own Lyapunov equation gives one (the case then fails with method "none (LMI not
-tried: n states)")."""
-
-
-def common_storage(maps: list[FloatArray], solver: str = "CLARABEL") -> tuple[FloatArray | None, str]:
+def common_storage(maps: list[FloatArray]) -> tuple[FloatArray | None, str]:
     """(P, how) with every map contractive in xᵀPx, or (None, why not): the Lyapunov
     equation of each map tried as a common P first, then (up to
-    :data:`COMMON_LMI_MAX_STATES` states) the LMI."""
+    :data:`dcmg.design.storage_search.MAX_STATES` states) the barrier search."""
     D, Di = _balance(maps)
     hat = [Di @ M @ D for M in maps]
     for M in hat:
@@ -179,12 +171,12 @@ def common_storage(maps: list[FloatArray], solver: str = "CLARABEL") -> tuple[Fl
         if P is not None and contraction(P, hat) < 1.0:
             return Di @ P @ Di, "lyapunov equation"
     n = hat[0].shape[0]
-    if n > COMMON_LMI_MAX_STATES:
-        return None, f"none (LMI not tried: {n} states > {COMMON_LMI_MAX_STATES})"
-    P = _lmi_storage(hat, solver)
-    if P is not None and contraction(P, hat) < 1.0:
-        return Di @ P @ Di, "lmi"
-    return None, "none"
+    if n > storage_search.MAX_STATES:
+        return None, f"none (search not tried: {n} states > {storage_search.MAX_STATES})"
+    found = storage_search.search(hat)
+    if found.P is not None and contraction(found.P, hat) < 1.0:
+        return Di @ found.P @ Di, "barrier search"
+    return None, f"none (largest margin ≤ {found.margin_bound:.3g})"
 
 
 def per_map_contraction(maps: list[FloatArray]) -> float:
@@ -197,21 +189,6 @@ def per_map_contraction(maps: list[FloatArray]) -> float:
         P = _own_storage(hat)
         worst = max(worst, float("inf") if P is None else contraction(P, [hat]))
     return worst
-
-
-def _lmi_storage(maps: list[FloatArray], solver: str) -> FloatArray | None:
-    n = maps[0].shape[0]
-    P = cp.Variable((n, n), symmetric=True)
-    eye = np.eye(n)
-    cons = [P >> eye] + [M.T @ P @ M - P << -1e-6 * eye for M in maps]
-    problem = cp.Problem(cp.Minimize(cp.trace(P) / n), cons)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            problem.solve(solver=solver)
-    except cp.SolverError:
-        return None
-    return None if P.value is None else (P.value + P.value.T) / 2
 
 
 def certify_case(

@@ -14,6 +14,16 @@ node firmware both call :func:`step`, so there is one implementation of the math
     v  ← v + T_s (e − K_aw φ)                             [V·s]  (forward Euler)
     ξ  ← clip(ξ − T_s Σ_j k_I,ij (y_i − y_j), ±4 δ_max)     [V]    (secondary integral)
 
+A link whose value of the round did not come (a lost or late frame) keeps its last
+difference y_i − y_j in the proportional sum and adds nothing to the integral: the layer's
+output is held through a loss, as a PWM holds its last duty, and ξ does not integrate a stale
+error. The held difference is dropped when the neighbour goes stale (the node's stale-link
+timeout, set from the certified number of lost frames). Dropping the proportional term
+instead (the law before) stepped each reference by k_P e at every loss; with that law no
+common quadratic storage exists over the lost-frame blocks on a generated 8-DG grid (the
+margin of the storage LMI converges to 0 from below), with the held term one does
+(docs/theory.md §6.5).
+
 The secondary layer shifts the voltage reference by a PI of the sharing error, computed
 from the snapshots of one consensus period ago (this node's own included, so both ends of
 a link see the same difference); with symmetric gains Σ_i δ_i stays zero, so the average
@@ -28,7 +38,7 @@ The maths is :func:`law_kernel`, compiled by numba (:mod:`dcmg.jit`) and called 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from typing import NamedTuple
@@ -113,6 +123,10 @@ class LawState(NamedTuple):
     xi_V: float = 0.0
     """ξ: the secondary layer's integral of the sharing error, the integral part of the
     reference shift δ [V]."""
+    held_pu: tuple[float, ...] = ()
+    """Per listened node (:attr:`LawParams.listen_ids` order): the last difference y_i − y_j
+    [pu] of a fresh round, held in the proportional term while that link's value of the
+    round is missing; NaN (or absent) when there is none."""
 
 
 class LawOutput(NamedTuple):
@@ -200,12 +214,14 @@ def local_loop(s, v, V, I, delta, u_G):
 
 
 @jit
-def law_kernel(s, links, y_nb, have_nb, y_own, have_own, v, xi, V, I):
+def law_kernel(s, links, y_nb, have_nb, held, y_own, have_own, v, xi, V, I, held_out):
     """One control tick (the equations of the module docstring).
 
     ``s``: :data:`SCALARS`; ``links``: :attr:`PackedLaw.links`; ``y_nb``/``have_nb``: the
-    listened nodes' per-unit currents and whether each is fresh; ``y_own``/``have_own``:
-    this node's snapshot of the same consensus tick; ``v``, ``xi``: the state.
+    listened nodes' per-unit currents and whether each is fresh; ``held``: each link's held
+    difference [pu] (NaN: none, e.g. its neighbour is stale); ``y_own``/``have_own``: this
+    node's snapshot of the same consensus tick; ``v``, ``xi``: the state. ``held_out``
+    receives the held differences after the tick (the caller's next ``held``).
     Returns (u_sat, u, u_L, u_G, φ, y, neighbours used, v⁺, ξ⁺).
     """
     rated, Ts, lim = s[3], s[10], s[11]
@@ -216,14 +232,20 @@ def law_kernel(s, links, y_nb, have_nb, y_own, have_own, v, xi, V, I):
     u_G = 0.0
     used = 0
     for m in range(len(links)):  # len and [m][c]: the same code runs on tuples, as Python
+        row = links[m]
         if have_nb[m]:
-            row = links[m]
             d = y_sent - y_nb[m]
             e_P += row[1] * d
             e_I += row[2] * d
+            held_out[m] = d
             if row[3] != 0.0:
                 u_G += row[0] * (y - y_nb[m])
                 used += 1
+        else:
+            d = held[m]
+            held_out[m] = d
+            if d == d:  # not NaN: the link's last fresh difference, proportional term only
+                e_P += row[1] * d
     delta = min(max(xi - e_P, -lim), lim)
     u_sat, u, u_L, phi, v_next = local_loop(s, v, V, I, delta, u_G)
     # ξ is bounded far outside the output limit: clipping it at one end of a link breaks
@@ -234,13 +256,14 @@ def law_kernel(s, links, y_nb, have_nb, y_own, have_own, v, xi, V, I):
 
 
 @jit
-def law_all(S, LINKS, SOURCE, snapshot, fresh, v, xi, V, I, row, out):
+def law_all(S, LINKS, SOURCE, snapshot, fresh, v, xi, HELD, V, I, row, out):
     """One tick of every DG's law, as :func:`step` computes each (the reference simulation).
 
     ``S`` (N × scalars), ``LINKS`` (N × M × 4, zero-padded) and ``SOURCE`` (N × M: the DG
     index each link listens to, −1 for padding) are the DGs' :class:`PackedLaw`;
     ``snapshot``/``fresh``: the consensus values in use (by DG index) and which exist;
-    ``v``, ``xi`` are updated in place; ``out`` (7 × K × N: u_sat, u, u_L, u_G, y, v⁺,
+    ``v``, ``xi`` and ``HELD`` (N × M: each link's held difference, NaN at the start) are
+    updated in place; ``out`` (7 × K × N: u_sat, u, u_L, u_G, y, v⁺,
     saturated) receives row ``row``.
     """
     N, M = SOURCE.shape
@@ -252,7 +275,7 @@ def law_all(S, LINKS, SOURCE, snapshot, fresh, v, xi, V, I, row, out):
             have[m] = j >= 0 and fresh[j]
             y_nb[m] = snapshot[j] if have[m] else 0.0
         u_sat, u, u_L, u_G, phi, y, _used, v_next, xi_next = law_kernel(
-            S[i], LINKS[i], y_nb, have, snapshot[i], fresh[i], v[i], xi[i], V[i], I[i]
+            S[i], LINKS[i], y_nb, have, HELD[i], snapshot[i], fresh[i], v[i], xi[i], V[i], I[i], HELD[i]
         )
         v[i], xi[i] = v_next, xi_next
         out[0, row, i], out[1, row, i], out[2, row, i], out[3, row, i] = u_sat, u, u_L, u_G
@@ -283,25 +306,36 @@ def warm_up() -> None:
         np.zeros((1, 4)),
         np.zeros(1),
         np.zeros(1, np.bool_),
+        np.full(1, np.nan),
         0.0,
         False,
         0.0,
         0.0,
         1.0,
         0.0,
+        np.zeros(1),
     )
 
 
 def step(
-    params: LawParams, state: LawState, V_V: float, I_t_A: float, neighbour_pu: Mapping[int, float]
+    params: LawParams,
+    state: LawState,
+    V_V: float,
+    I_t_A: float,
+    neighbour_pu: Mapping[int, float],
+    stale: Collection[int] = (),
 ) -> tuple[LawOutput, LawState]:
-    """One control tick. ``neighbour_pu`` holds only *fresh* neighbour values (and this
-    node's own snapshot under its id); a missing neighbour contributes nothing (the caller
-    has already expired stale inputs)."""
+    """One control tick. ``neighbour_pu`` holds the neighbour values of the round (and this
+    node's own snapshot under its id); a missing neighbour keeps its held difference in the
+    proportional term unless it is in ``stale`` (the caller's stale-link timeout), when it
+    contributes nothing."""
     p = params.packed
     ids = p.listen_ids
     own = neighbour_pu.get(params.node_id)
     get = neighbour_pu.get
+    kept = state.held_pu or _NO_HELD[len(ids)]
+    held = [_NAN if j in stale else d for j, d in zip(ids, kept, strict=False)] if stale else kept
+    held_out = [_NAN] * len(ids)
     # The law as Python: one node's tick is a few dozen float operations, cheaper than the
     # compiled kernel's argument unboxing, and a node process never loads numba. Bit for bit
     # the compiled kernel's (no fast-math; a test checks).
@@ -310,15 +344,32 @@ def step(
         p.link_rows,
         [get(j, 0.0) for j in ids],
         [j in neighbour_pu for j in ids],
+        held,
         0.0 if own is None else float(own),
         own is not None,
         state.integrator_Vs,
         state.xi_V,
         float(V_V),
         float(I_t_A),
+        held_out,
     )
     # positional: the fields in order (command, unlimited, u_L, u_G, φ, y, saturated, used)
-    return LawOutput(u_sat, u, u_L, u_G, phi, y, phi != 0.0, int(used)), LawState(v_next, xi_next)
+    out = LawOutput(u_sat, u, u_L, u_G, phi, y, phi != 0.0, int(used))
+    return out, LawState(v_next, xi_next, tuple(held_out))
+
+
+_NAN = float("nan")
+
+
+class _NoHeld(dict[int, tuple[float, ...]]):
+    """n → a tuple of n NaN (no link holds a difference yet)."""
+
+    def __missing__(self, n: int) -> tuple[float, ...]:
+        self[n] = value = (_NAN,) * n
+        return value
+
+
+_NO_HELD = _NoHeld()
 
 
 def local_step(
@@ -344,7 +395,7 @@ def local_step(
         saturated=phi != 0.0,
         neighbours_used=0,
     )
-    return out, LawState(integrator_Vs=v_next, xi_V=state.xi_V)
+    return out, LawState(integrator_Vs=v_next, xi_V=state.xi_V, held_pu=state.held_pu)
 
 
 def bumpless_state(

@@ -301,7 +301,7 @@ class NodeLogic:
         if snapshot is not None:
             self.usable = dict(snapshot)
         c = self.tick_constants()
-        fresh = self._expire(now_s, c)
+        fresh, stale = self._expire(now_s, c)
         if int(self.faults) & _AGEING_BITS:  # (nothing ages out of no flag)
             self.faults &= ~self.fault_memory.aged(self.faults & _AGEING, now_s)
         self._watchdog(now_s, c)
@@ -311,7 +311,7 @@ class NodeLogic:
             self._status_if_due(now_s)
             return
         running = self.state == NodeState.RUNNING and self.params is not None
-        command, saturated = self._control(meas, fresh, c) if running else self._safe(meas)  # type: ignore[arg-type]
+        command, saturated = self._control(meas, fresh, stale, c) if running else self._safe(meas)  # type: ignore[arg-type]
         if running and k % c.consensus_ticks == 0:  # type: ignore[union-attr]
             self._publish_consensus(now_s)
         signals = {
@@ -335,11 +335,12 @@ class NodeLogic:
             kept = self._constants = (gains, TickConstants.of(gains))
         return kept[1]
 
-    def _expire(self, now_s: float, c: TickConstants | None) -> dict[int, float]:
-        """The fresh consensus values (this node's own snapshot included); flags
-        NeighbourStale when a neighbour has not been heard for too long."""
+    def _expire(self, now_s: float, c: TickConstants | None) -> tuple[dict[int, float], list[int]]:
+        """(the consensus values of the round, this node's own snapshot included; the
+        neighbours not heard for too long, whose held differences the law drops); flags
+        NeighbourStale for the latter."""
         fresh: dict[int, float] = {}
-        stale = False
+        gone: list[int] = []
         if self.params and c is not None:
             usable, latest, since_s = self.usable, self.inbox.latest, self.inbox.since_s
             own = usable.get(self.node_id)
@@ -348,14 +349,14 @@ class NodeLogic:
             for j in self.listen_ids:
                 heard = latest.get(j)  # the age as ConsensusInbox.age_s, without its call
                 if now_s - (heard.received_s if heard else since_s) > c.stale_limit_s:
-                    stale = True
+                    gone.append(j)
                 elif j in usable:
                     fresh[j] = usable[j].value
-        if stale:
+        if gone:
             self.faults |= Fault.NEIGHBOUR_STALE
         elif int(self.faults) & _STALE_BIT:
             self.faults &= _NOT_STALE
-        return fresh
+        return fresh, gone
 
     def _watchdog(self, now_s: float, c: TickConstants | None) -> None:
         """Measurement age (the grid's announcement is checked when it arrives)."""
@@ -369,12 +370,14 @@ class NodeLogic:
     def _boot_measurement_limit_s(self) -> float:
         return BOOT_MEASUREMENT_TIMEOUT_PERIODS * self.dbc.period_s + EPS_S
 
-    def _control(self, meas: Measurement, fresh: dict[int, float], c: TickConstants) -> tuple[float, bool]:
+    def _control(
+        self, meas: Measurement, fresh: dict[int, float], stale: list[int], c: TickConstants
+    ) -> tuple[float, bool]:
         params = self.params
         assert params is not None
         if not self.law_started:
             self.law_state, self.law_started = start_state(params, meas.V_V, meas.I_A), True
-        out, self.law_state = step(params, self.law_state, meas.V_V, meas.I_A, fresh)
+        out, self.law_state = step(params, self.law_state, meas.V_V, meas.I_A, fresh, stale)
         self.output = out
         self._check_region(meas.V_V, out, c)
         return out.command_V, out.saturated

@@ -175,7 +175,10 @@ def law_jacobian(
     have = np.ones(M, dtype=np.bool_)
 
     def tick(z: FloatArray) -> FloatArray:
-        out = law_kernel(p.scalars, p.links, z[4:-1], have, z[-1], True, z[2], z[3], z[0], z[1])
+        none = np.full(M, np.nan)
+        out = law_kernel(
+            p.scalars, p.links, z[4:-1], have, none, z[-1], True, z[2], z[3], z[0], z[1], none.copy()
+        )
         return np.array([out[0], out[7], out[8], out[5]])
 
     own = float(y_pu[index[params.node_id]])

@@ -196,6 +196,7 @@ def _run_proposed(run: _Run, params: list[LawParams], record: Traces) -> None:
     S, LINKS, SOURCE = pack_all(params, ids)
     law_out = np.zeros((7, K, N))
     v, xi = np.zeros(N), np.zeros(N)
+    held = np.full(LINKS.shape[:2], np.nan)
     published, have_published = np.zeros(N), np.zeros(N, dtype=np.bool_)
     snapshot, fresh = published.copy(), have_published.copy()
     for k in range(K):
@@ -205,11 +206,13 @@ def _run_proposed(run: _Run, params: list[LawParams], record: Traces) -> None:
         if run.options.sharing == "redispatch" and (applied_events or k == 0):
             params = _redispatch(run.grid, plant, params)
             S, LINKS, SOURCE = pack_all(params, ids)
+            if held.shape != LINKS.shape[:2]:
+                held = np.full(LINKS.shape[:2], np.nan)
         if k == 0:  # each node takes over its converter at the operating point
             v[:] = [start_state(p, V[i], I[i]).integrator_Vs for i, p in enumerate(params)]
         if k % n_c == 0:
             snapshot[:], fresh[:] = published, have_published
-        law_all(S, LINKS, SOURCE, snapshot, fresh, v, xi, V, I, k, law_out)
+        law_all(S, LINKS, SOURCE, snapshot, fresh, v, xi, held, V, I, k, law_out)
         cmds = law_out[0, k]
         if k % n_c == 0:  # as the consensus frame carries it
             published[:] = q.per_unit_array(law_out[4, k]) if q is not None else law_out[4, k]

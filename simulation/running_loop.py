@@ -106,8 +106,20 @@ def anti_windup_rate(params: LawParams, point: tuple[float, float, float, float]
     def tick(z: FloatArray) -> FloatArray:
         s = p.scalars.copy()
         s[_VSC_MAX] = z[0]
+        none = np.full(len(p.listen_ids), np.nan)
         out = law_kernel(
-            s, p.links, y, have, I_A / params.rated_current_A, False, state.integrator_Vs, xi_V, V_V, I_A
+            s,
+            p.links,
+            y,
+            have,
+            none,
+            I_A / params.rated_current_A,
+            False,
+            state.integrator_Vs,
+            xi_V,
+            V_V,
+            I_A,
+            none.copy(),
         )
         return np.array([out[4], out[7]])  # φ, v⁺
 

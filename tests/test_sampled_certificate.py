@@ -37,22 +37,23 @@ def test_the_conserved_sum_of_the_layer_states_is_projected_out(default_result) 
     assert np.min(np.abs(np.linalg.eigvals(E.T @ M @ E) - 1.0)) > 1e-6
 
 
-def test_a_lost_period_is_the_layer_off_for_that_period_as_the_node_runs_it(default_result) -> None:
-    """The node ticks only on the neighbours whose frame of the round came; with none, the
-    law leaves ξ where it is and tracks V_r + ξ (the layer's proportional term gone). The
-    certificate's lost-period map does the same: ξ held, nothing read from the usable
-    snapshot, the own value still published."""
-    from dcmg.firmware_sim.control_law import LawParams, law_kernel, local_loop, pack
+def test_a_lost_period_holds_the_proportional_term_as_the_node_runs_it(default_result) -> None:
+    """A link without a value of the round keeps its last difference in the proportional term
+    and adds nothing to ξ; a stale neighbour's held difference is dropped. The certificate's
+    lost-period map does the same: ξ held, the old usable snapshot read by the loop (the held
+    differences), a new own value published."""
+    from dcmg.firmware_sim.control_law import LawParams, LawState, law_kernel, local_loop, pack, step
 
     sec = default_result.secondary
     net = rebuilt_network(default_result)
     N = net.N
-    M = lost_period(net, sec.weights, 1e-3, 10)
+    M = lost_period(net, sec.weights, sec.gains, 1e-3, 10)
     n = M.shape[0]
     xi = slice(n - 3 * N, n - 2 * N)
     pub, use = slice(n - 2 * N, n - N), slice(n - N, n)
     assert np.allclose(M[xi, :], np.eye(n)[xi, :])  # ξ⁺ = ξ
-    assert np.allclose(M[: use.start, use], 0.0)  # the stale snapshot is kept, read by nothing
+    assert np.allclose(M[use, :], np.eye(n)[use, :])  # the old snapshot stays the usable one
+    assert not np.allclose(M[: xi.start, use], 0.0)  # and the loop reads it (held differences)
     assert not np.allclose(M[pub, : n - 5 * N], 0.0)  # a new one is published
     assert not np.allclose(M, sampled_monodromy(net, sec.weights, sec.gains, 1e-3, 10))
     assert len(case_maps(net, sec.weights, sec.gains, 1e-3, 10, 3)) == 3 * 4  # corners × blocks
@@ -61,31 +62,76 @@ def test_a_lost_period_is_the_layer_off_for_that_period_as_the_node_runs_it(defa
     params = LawParams(48.0, 10.0, 48.5, 20.0, -0.5, -1.0, -40.0, 1.0, 0.0, 96.0, 1e-3, 2.4,
                        ((2, 1.0),), ((2, 0.5, 3.0), (3, 0.25, 2.0)), 1)  # fmt: skip
     p = pack(params)
-    k = len(p.listen_ids)
-    assert k == 2
+    assert p.listen_ids == (2, 3)
     v, xi0, V, I = 0.02, 0.3, 47.5, 11.0
-    out = law_kernel.python(p.scalar_tuple, p.link_rows, [0.4] * k, [False] * k, 0.5, True, v, xi0, V, I)
-    u_sat, u, _u_L, u_G, _phi, _y, used, v_next, xi_next = out
     lim = p.scalar_tuple[11]
-    alone = local_loop.python(p.scalar_tuple, v, V, I, min(max(xi0, -lim), lim), 0.0)
-    assert (used, u_G, xi_next) == (0, 0.0, xi0)
+    held = [0.1, -0.2]
+    after = [0.0, 0.0]
+    out = law_kernel.python(
+        p.scalar_tuple, p.link_rows, [0.4] * 2, [False] * 2, held, 0.5, True, v, xi0, V, I, after
+    )
+    u_sat, u, _u_L, u_G, _phi, _y, used, v_next, xi_next = out
+    alone = local_loop.python(
+        p.scalar_tuple, v, V, I, min(max(xi0 - (0.5 * 0.1 + 0.25 * -0.2), -lim), lim), 0.0
+    )
+    assert (used, u_G, xi_next, after) == (0, 0.0, xi0, held)
     assert (u_sat, u, v_next) == (alone[0], alone[1], alone[4])
 
+    # through step: a fresh round sets the held differences, a lost one keeps them, stale drops
+    fresh = {1: 0.5, 2: 0.4, 3: 0.6}
+    _first, state = step(params, LawState(v, xi0), V, I, fresh)
+    assert state.held_pu == (0.5 - 0.4, 0.5 - 0.6)
+    lost, kept = step(params, state, V, I, {})
+    assert kept.held_pu == state.held_pu and kept.xi_V == state.xi_V
+    shift = min(max(state.xi_V - (0.5 * 0.1 + 0.25 * -0.1), -lim), lim)
+    assert lost.command_V == local_loop.python(p.scalar_tuple, state.integrator_Vs, V, I, shift, 0.0)[0]
+    dropped, gone = step(params, state, V, I, {}, stale=[2, 3])
+    assert all(d != d for d in gone.held_pu)  # NaN: nothing held
+    alone = local_loop.python(p.scalar_tuple, state.integrator_Vs, V, I, min(max(state.xi_V, -lim), lim), 0.0)
+    assert dropped.command_V == alone[0]
 
-def test_the_common_storage_lmi_is_not_tried_beyond_its_size() -> None:
-    """Two maps each stable but with no common storage among their own Lyapunov ones: the LMI
-    is not tried on a loop beyond COMMON_LMI_MAX_STATES (it held 10 GB at 129 states), and
-    the reason says so."""
-    from dcmg.design.sampled import COMMON_LMI_MAX_STATES, common_storage
 
-    n = COMMON_LMI_MAX_STATES + 1
-    A = np.zeros((n, n))
-    A[0, 1] = 4.0  # nilpotent, with transient growth in the identity's coordinates
-    B = A.T.copy()
-    P, how = common_storage([0.5 * np.eye(n) + A, 0.5 * np.eye(n) + B])
-    assert P is None and how == f"none (LMI not tried: {n} states > {COMMON_LMI_MAX_STATES})"
+def test_the_storage_search_is_not_tried_beyond_its_size_and_proves_when_none_exists() -> None:
+    """Two maps each stable whose product is not (no common storage can exist): the search
+    says so with a negative margin bound; beyond MAX_STATES it is not tried, and the reason
+    says so."""
+    from dcmg.design import storage_search
+    from dcmg.design.sampled import common_storage
+
+    def pair(n: int) -> list[np.ndarray]:
+        A = np.zeros((n, n))
+        A[0, 1] = 4.0  # nilpotent, with transient growth in the identity's coordinates
+        return [0.5 * np.eye(n) + A, 0.5 * np.eye(n) + A.T]  # the product's radius is 16.5
+
+    n = storage_search.MAX_STATES + 1
+    P, how = common_storage(pair(n))
+    assert P is None and how == f"none (search not tried: {n} states > {n - 1})"
+    found = storage_search.search(pair(4))
+    assert found.P is None and found.margin_bound < 0
+    P, how = common_storage(pair(4))
+    assert P is None and how.startswith("none (largest margin ≤ -")
     small = common_storage([0.5 * np.eye(3), 0.3 * np.eye(3)])
     assert small[0] is not None and small[1] == "lyapunov equation"
+
+
+def test_the_storage_search_finds_what_no_own_storage_gives() -> None:
+    """Three rotations-with-shear, each stable, whose own Lyapunov storages fail on the others
+    but which share one (found by the search and accepted only by the eigenvalue check)."""
+    from dcmg.design.sampled import _own_storage, common_storage, contraction
+
+    rng = np.random.default_rng(3)
+    maps = []
+    for k in range(3):
+        c, s_ = np.cos(0.4 + k), np.sin(0.4 + k)
+        R = np.array([[c, -s_], [s_, c]])
+        S = np.array([[1.0, 1.5 * (k - 1)], [0.0, 1.0]])
+        block = 0.55 * S @ R @ np.linalg.inv(S)
+        Q = np.linalg.qr(rng.standard_normal((6, 6)))[0]
+        maps.append(Q.T @ np.kron(np.eye(3), block) @ Q)
+    own = [_own_storage(M) for M in maps]
+    assert all(P is not None and contraction(P, maps) >= 1.0 for P in own)
+    P, how = common_storage(maps)
+    assert how == "barrier search" and contraction(P, maps) < 1.0
 
 
 def test_stale_link_timeout_follows_the_lost_frame_margin() -> None:
@@ -98,7 +144,7 @@ def test_envelope_back_off_halves_the_distance_from_nominal() -> None:
     assert (env.impedance_min, env.power_min, env.power_max) == (0.5, 0.5, 1.5)
 
 
-def assert_targets(result) -> None:
+def assert_targets(result):
     """T_c 5–20 ms, T_s 0.5–1.25 × the designed one, 3 consecutive lost consensus frames."""
     sec, d = result.secondary, result.grid.design
     cert = sampled_certificate(
@@ -110,44 +156,37 @@ def assert_targets(result) -> None:
     assert (
         cert.T_s_range_s[0] <= 0.5 * d.control_period_s and cert.T_s_range_s[1] >= 1.25 * d.control_period_s
     )
+    return cert
 
 
 def test_default_grid_keeps_the_sampled_certificate_over_the_box(default_result) -> None:
-    assert_targets(default_result)
+    cert = assert_targets(default_result)
+    assert cert.cases[0].method in ("lyapunov equation", "barrier search")
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="#16: every per-map case of the box holds on both grids since the voltage loops hold the "
-    "continuous-time loop too (T_s × 0.5–1.25, T_c 5–20 ms, 3 lost frames; measured), but the design "
-    "point's one storage over the load corners × lost-frame blocks is not found: each map's own Lyapunov "
-    "storage gives 2.3–7.9 on the others and the common LMI is beyond COMMON_LMI_MAX_STATES (66, 129 states)",
+    reason="#16: every per-map case of the box holds (T_s × 0.5–1.25, T_c 5–20 ms, 3 lost frames; measured), "
+    "but the design point's common storage search is bounded at storage_search.MAX_STATES (its Newton "
+    "system holds n⁴ numbers) and the 16-DG loop has 129 states",
 )
-@pytest.mark.parametrize("dgs", [8, 16])
-def test_generated_grids_keep_the_sampled_certificate_over_the_box(dgs) -> None:
+def test_generated_16_dg_grid_keeps_the_sampled_certificate_over_the_box() -> None:
     from dcmg.physics.generate import random_grid
 
-    assert_targets(run_design(random_grid(dgs, seed=1)))
+    assert_targets(run_design(random_grid(16, seed=1)))
 
 
 @pytest.mark.xdist_group("generated_8dg")
-def test_generated_8_dg_grid_keeps_every_case_of_the_box_but_the_common_storage(generated_8dg) -> None:
-    """What holds of the box on the generated 8-DG grid: every (T_s × 0.5–1.25, T_c 5–20 ms)
-    case with 3 lost frames in its own storage, the margins around the design point; the
-    design point's common storage is what the xfail above still misses. Failed at T_c =
-    20 ms and 1.25 T_s before the voltage loops had to hold the continuous-time loop."""
+def test_generated_8_dg_grid_keeps_the_sampled_certificate_over_the_box(generated_8dg) -> None:
+    """The whole box on the generated 8-DG grid, the design point's one storage over the load
+    corners × lost-frame blocks included (the barrier search, 66 states). Failed at T_c =
+    20 ms and 1.25 T_s before the voltage loops had to hold the continuous-time loop, and at
+    the design point while a lost frame dropped the layer's proportional term."""
     _, result = generated_8dg
-    sec, d = result.secondary, result.grid.design
-    cert = sampled_certificate(
-        rebuilt_network(result), sec.weights, sec.gains, d.control_period_s, d.consensus_period_s
-    )
-    box = cert.cases[1:]
-    assert len(box) == 12 and all(c.passed for c in box), [c for c in box if not c.passed]
-    assert {c.lost_frames for c in box} == {3}
-    assert cert.lost_frames >= 3
-    assert cert.T_c_range_s[0] <= 5e-3 and cert.T_c_range_s[1] >= 20e-3
-    assert cert.T_s_range_s[0] <= 0.5 * d.control_period_s <= 1.25 * d.control_period_s <= cert.T_s_range_s[1]
+    cert = assert_targets(result)
+    assert cert.cases[0].method == "barrier search"
+    assert {c.lost_frames for c in cert.cases} == {3}
 
 
 @pytest.mark.parametrize("period_s", [0.5e-3, 1e-3])

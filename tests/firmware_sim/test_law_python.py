@@ -24,34 +24,42 @@ def law_inputs(draw):
     links = [(draw(finite), draw(finite), draw(finite), float(draw(st.booleans()))) for _ in range(m)]
     y_nb = [draw(finite) for _ in range(m)]
     have = [draw(st.booleans()) for _ in range(m)]
+    held = [draw(st.one_of(finite, st.just(float("nan")))) for _ in range(m)]
     rest = (draw(finite), draw(st.booleans()), draw(finite), draw(finite), draw(finite), draw(finite))
-    return scalars, links, y_nb, have, rest
+    return scalars, links, y_nb, have, held, rest
 
 
 @settings(max_examples=300, deadline=None)
 @given(law_inputs())
 def test_the_python_law_is_the_compiled_law_bit_for_bit(inputs):
-    scalars, links, y_nb, have, (y_own, have_own, v, xi, V, I) = inputs
+    scalars, links, y_nb, have, held, (y_own, have_own, v, xi, V, I) = inputs
+    held_compiled = np.zeros(len(links))
     compiled = law_kernel.compiled(
         np.array(scalars),
         np.array(links, dtype=float).reshape(len(links), 4),
         np.array(y_nb, dtype=float),
         np.array(have, dtype=np.bool_),
+        np.array(held, dtype=float),
         y_own,
         have_own,
         v,
         xi,
         V,
         I,
+        held_compiled,
     )
-    python = law_kernel.python(tuple(scalars), tuple(links), y_nb, have, y_own, have_own, v, xi, V, I)
+    held_python = [0.0] * len(links)
+    python = law_kernel.python(
+        tuple(scalars), tuple(links), y_nb, have, held, y_own, have_own, v, xi, V, I, held_python
+    )
     assert [float(x).hex() for x in python] == [float(x).hex() for x in compiled]
+    assert [float(x).hex() for x in held_python] == [float(x).hex() for x in held_compiled]
 
 
 @settings(max_examples=100, deadline=None)
 @given(law_inputs())
 def test_the_python_local_loop_is_the_compiled_one_bit_for_bit(inputs):
-    scalars, _links, _y, _have, (delta, _h, v, u_G, V, I) = inputs
+    scalars, _links, _y, _have, _held, (delta, _h, v, u_G, V, I) = inputs
     compiled = local_loop.compiled(np.array(scalars), v, V, I, delta, u_G)
     python = local_loop.python(tuple(scalars), v, V, I, delta, u_G)
     assert [x.hex() for x in python] == [float(x).hex() for x in compiled]

@@ -50,6 +50,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"{SPOOL_NAME})",
     )
     parser.add_argument("--rrd", help="write this process's rerun recording here")
+    parser.add_argument(
+        "--hold-before",
+        type=int,
+        nargs="*",
+        default=[],
+        metavar="TICK",
+        help="lockstep: stop (SIGSTOP) before sending these ticks, for the launcher to execute a "
+        "process fault at exactly that tick and continue the plant",
+    )
     parser.add_argument("--rt-priority", type=int, metavar="N", help=RT_PRIORITY_HELP)
     add_secret_option(parser)
     parser.add_argument("--insecure", action="store_true", help=INSECURE_HELP)
@@ -125,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         mode=args.mode,
         time_scale=args.time_scale,
         missing_policy=args.missing,
+        hold_before_ticks=tuple(sorted(set(args.hold_before))),
         secret=frame_secret(installation_secret(args.secret_file), args.insecure, "plant"),
         **({"spin_s": realtime_spin_s()} if args.mode == "realtime" else {}),
     )

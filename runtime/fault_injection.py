@@ -5,8 +5,10 @@ loopback hub — the only place that sees every frame before its receivers — a
 :class:`BusRule` records the hub reads from a JSON file (``--faults``). Frames that a
 sender puts on the bus (a babbling sender, a replay of captured frames) and the process
 faults (kill, stop for a while, restart a node) are executed by the launcher at the
-simulated time of the event. Simulated time is the count of ``PlantSync`` frames seen,
-the plant's tick. Every rule counts what it did; the counts go to the run's summary.
+simulated time of the event: the plant's tick (``dcmg.runtime.tick_counter``). In
+lockstep the plant stops itself before each process fault's tick (``--hold-before``) and
+the launcher continues it once the fault is done, so the fault lands on exactly its tick
+whatever the machine's load; in real time it lands within the launcher's 50 ms poll. Every rule counts what it did; the counts go to the run's summary.
 """
 
 from __future__ import annotations

@@ -271,6 +271,8 @@ class RunPlan:
         argv += ["--secret-file", str(self.secret_file), *self.buses.args(), *self._priority_args("plant")]
         if self.duration_s is not None:
             argv += ["--duration", str(self.duration_s)]
+        if self.mode == "lockstep" and self.faults.actions:
+            argv += ["--hold-before", *sorted({str(a.tick) for a in self.faults.actions})]
         if self.recording_id:
             argv += ["--recording-id", self.recording_id, "--rrd", str(self.folder.rrd_parts / "plant.rrd")]
         return argv
@@ -584,8 +586,16 @@ def _supervise(
     while plant.poll() is None:
         time.sleep(0.05)  # polling the children's exit status, not synchronising with them
         tick = watch.tick
-        while actions and actions[0].tick <= tick:
-            _act(sup, plan, watch, actions.pop(0), log)
+        if plan.mode == "lockstep":
+            if "plant" not in sup.stopped and _stopped(plant.pid):  # held itself before tick + 1
+                tick = watch.tick  # read again: it is not moving now
+                while actions and actions[0].tick <= tick + 1:
+                    _act(sup, plan, watch, actions.pop(0), log, at=tick + 1)
+                if "plant" not in sup.stopped:
+                    sup.signal("plant", signal.SIGCONT)
+        else:
+            while actions and actions[0].tick <= tick:
+                _act(sup, plan, watch, actions.pop(0), log)
         injector.due(tick, log)
         sup.resume_due()
         for name, code in sup.dead(except_={"plant", *log.gone}):
@@ -623,11 +633,26 @@ def _release_after_boot(sup: Supervisor, watch: TickWatch) -> None:
         sup.stopped_for_boot = False
 
 
+def _stopped(pid: int) -> bool:
+    """Process ``pid`` is stopped (SIGSTOP): state T in /proc/PID/stat."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2 :].startswith("T")
+
+
 def _act(
-    sup: Supervisor, plan: RunPlan, watch: TickWatch, action: ProcessAction, log: SupervisionLog
+    sup: Supervisor,
+    plan: RunPlan,
+    watch: TickWatch,
+    action: ProcessAction,
+    log: SupervisionLog,
+    at: int | None = None,
 ) -> None:
-    """Execute one process fault now."""
-    name, tick = action.process, watch.tick
+    """Execute one process fault now (``at``: the tick the held lockstep plant is at; else
+    the tick it has sent last)."""
+    name, tick = action.process, watch.tick if at is None else at
     if action.kind == "stop":
         sup.pause(name, action.stop_wall_s)
     elif action.kind == "kill":

@@ -19,6 +19,8 @@ commands that were ignored; with the latency of every command that arrived, per 
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -167,11 +169,22 @@ class Pacer:
             poll(0.0 if rest <= self.spin_s else min(rest - self.spin_s, DRAIN_POLL_S))
 
 
+def hold_for_supervisor() -> None:
+    """Stop this process until it is continued (SIGCONT): the launcher sees the plant
+    stopped with the tick before the held one sent, executes that tick's process faults and
+    continues it. A signal, not a wait on a pipe: the plant needs no file or socket for it, and
+    a stopped plant costs nothing while a node is killed or restarted."""
+    os.kill(os.getpid(), signal.SIGSTOP)
+
+
 def run_lockstep(plant: PlantProcess, ticks: int) -> CommandLatch:
     """Every tick waits for every command of that tick (up to the lockstep timeout) from
     every node still present (:mod:`dcmg.runtime.presence`: a dead node costs one timeout)."""
     latch = CommandLatch(len(plant.ids))
+    holds = set(plant.config.hold_before_ticks)
     for k in range(ticks):
+        if k in holds:
+            hold_for_supervisor()
         latch.open(k, plant.send_tick(k))
         end = time.monotonic() + plant.config.lockstep_timeout_s
         while not plant.presence.complete(latch.answered()) and time.monotonic() < end:

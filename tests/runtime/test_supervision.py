@@ -64,7 +64,8 @@ def test_a_killed_node_is_restarted_and_rejoins(gains_dir, tmp_path):
     assert [r.process for r in sup.restarts] == ["node2"] and sup.gone == ()
     assert run.plant.ticks == 1000
     [(node, start, end)] = run.plant.absences
-    assert node == 2 and start >= 300 and end is not None  # it came back before the end
+    # the lockstep plant held itself before tick 300 for the kill: it is exactly that tick's
+    assert node == 2 and start == 300 and end is not None  # it came back before the end
     # every tick of the absence went without node 2's on-time command: the plant's account
     # splits them into missed ones and the one applied a tick late when it came back
     assert run.plant.missed_by_node[2] == end - start
@@ -81,7 +82,9 @@ def test_a_dead_node_beyond_the_restart_policy_leaves_a_degraded_run_out_of_tole
     )
     assert run.supervision.gone == ("node3",) and run.plant.ticks == 600
     [(node, start, end)] = run.plant.absences
-    assert node == 3 and end is None and run.plant.missed_by_node[3] == 600 - start
+    # executed at exactly its tick (a kill 100 ticks before the end used to miss the run
+    # now and then: the launcher polls every 50 ms, the lockstep plant ran on)
+    assert node == 3 and start == 500 and end is None and run.plant.missed_by_node[3] == 100
     assert (tmp_path / "r" / "plant_trace.npz").exists()
     assert any("node3 died and was not restarted" in v for v in tolerance_violations(run))
     _log_holds_every_frame(run)

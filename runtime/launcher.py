@@ -586,16 +586,7 @@ def _supervise(
     while plant.poll() is None:
         time.sleep(0.05)  # polling the children's exit status, not synchronising with them
         tick = watch.tick
-        if plan.mode == "lockstep":
-            if "plant" not in sup.stopped and _stopped(plant.pid):  # held itself before tick + 1
-                tick = watch.tick  # read again: it is not moving now
-                while actions and actions[0].tick <= tick + 1:
-                    _act(sup, plan, watch, actions.pop(0), log, at=tick + 1)
-                if "plant" not in sup.stopped:
-                    sup.signal("plant", signal.SIGCONT)
-        else:
-            while actions and actions[0].tick <= tick:
-                _act(sup, plan, watch, actions.pop(0), log)
+        _due_actions(sup, plan, watch, actions, log)
         injector.due(tick, log)
         sup.resume_due()
         for name, code in sup.dead(except_={"plant", *log.gone}):
@@ -631,6 +622,26 @@ def _release_after_boot(sup: Supervisor, watch: TickWatch) -> None:
     if not sup.booting and "plant" in sup.stopped and sup.stopped_for_boot:
         sup.stopped["plant"] = time.monotonic()
         sup.stopped_for_boot = False
+
+
+def _due_actions(
+    sup: Supervisor, plan: RunPlan, watch: TickWatch, actions: list[ProcessAction], log: SupervisionLog
+) -> None:
+    """Execute the process faults that are due (and drop them from ``actions``). In lockstep
+    the plant has stopped itself before the tick of the next one (``--hold-before``): it is
+    continued once they are done, unless one of them paused it."""
+    if plan.mode != "lockstep":
+        tick = watch.tick
+        while actions and actions[0].tick <= tick:
+            _act(sup, plan, watch, actions.pop(0), log)
+        return
+    if "plant" in sup.stopped or not _stopped(sup.procs["plant"].pid):
+        return
+    held = watch.tick + 1  # read while the plant stands still
+    while actions and actions[0].tick <= held:
+        _act(sup, plan, watch, actions.pop(0), log, at=held)
+    if "plant" not in sup.stopped:
+        sup.signal("plant", signal.SIGCONT)
 
 
 def _stopped(pid: int) -> bool:

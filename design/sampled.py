@@ -18,8 +18,8 @@ j = 0 … m. At the design point (T_s, T_c) the certificate is one P ≻ 0 with
 so it holds while the loads switch between corners and the frames are lost in any pattern
 of at most m in a row. P is taken from the discrete Lyapunov equation of one map when that
 already satisfies every inequality, else from the LMI, solved by the structured barrier
-method of :mod:`dcmg.design.storage_search` (built-in grid, 31 states: 3 s; a generated
-8-DG grid, 66 states: 41 s). Over the box of other (T_s, T_c) each map gets its own P (a
+method of :mod:`dcmg.design.storage_search` (built-in grid, 31 states: 1 s; a generated
+8-DG grid, 66 states: 13 s; 16 DGs, 129 states: minutes and 4 GB). Over the box of other (T_s, T_c) each map gets its own P (a
 frozen corner and a periodic loss pattern): a node runs at one fixed pair, whose lifted
 states do not describe the same instants as another pair's. The conserved Σξ (symmetric links) is
 projected out first. Every P is accepted only by the eigenvalue check here.

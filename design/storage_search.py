@@ -32,8 +32,9 @@ from scipy.linalg import LinAlgError, LinAlgWarning, cho_factor, cho_solve, solv
 
 from dcmg.physics.model import FloatArray
 
-MAX_STATES = 96
-"""Largest state searched: the Newton system's n⁴ numbers (96 states: 680 MB)."""
+MAX_STATES = 140
+"""Largest state searched: the Newton system keeps n⁴ numbers and its n(n+1)/2-square
+matrix (129 states, a generated 16-DG loop: 5.1 GB resident, ≈ 10 min)."""
 GROWTH = 8.0
 """Factor of t between centring steps."""
 MAX_CENTRINGS = 30
@@ -64,10 +65,8 @@ class _Svec:
         self.c = np.where(self.iu == self.ju, 1.0, np.sqrt(2.0))
         f = np.where(self.iu == self.ju, 0.5, np.sqrt(0.5))
         self.F = 2.0 * np.outer(f, f)
-        iu, ju = self.iu, self.ju
-        # the congruences' sum G[(i,k),(j,l)] = Σ ± Y_ik Y_jl, read at a = (i,j), b = (k,l)
-        self.first = (iu[:, None] * n + iu[None, :]) * (n * n) + (ju[:, None] * n + ju[None, :])
-        self.second = (iu[:, None] * n + ju[None, :]) * (n * n) + (ju[:, None] * n + iu[None, :])
+        self._G = np.empty((n * n, n * n))
+        """The congruences' sum G[(i,k),(j,l)] = Σ ± Y_ik Y_jl (kept: n⁴ numbers, made once)."""
 
     def vec(self, X: FloatArray) -> FloatArray:
         return self.c * X[self.iu, self.ju]
@@ -80,9 +79,15 @@ class _Svec:
     def congruences(self, Y: FloatArray, signs: FloatArray) -> FloatArray:
         """The matrix of D ↦ Σ_t sign_t Y_t D Y_tᵀ in svec coordinates (``Y``: T × n × n)."""
         V = Y.reshape(len(Y), -1)
-        G = (V.T * signs) @ V
-        flat = G.reshape(-1)
-        return self.F * (flat[self.first] + flat[self.second])
+        np.matmul(V.T * signs, V, out=self._G)
+        G = self._G.reshape(self.n, self.n, self.n, self.n)
+        i, j = self.iu[:, None], self.ju[:, None]
+        k, l = self.iu[None, :], self.ju[None, :]  # noqa: E741 - the index names of the formula
+        # at a = (i, j), b = (k, l): Y_ik Y_jl + Y_il Y_jk
+        H = G[i, k, j, l]
+        H += G[i, l, j, k]
+        H *= self.F
+        return H
 
 
 def _posdef(X: FloatArray) -> bool:

@@ -165,16 +165,13 @@ def test_default_grid_keeps_the_sampled_certificate_over_the_box(default_result)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="#16: every per-map case of the box holds (T_s × 0.5–1.25, T_c 5–20 ms, 3 lost frames; measured), "
-    "but the design point's common storage search is bounded at storage_search.MAX_STATES (its Newton "
-    "system holds n⁴ numbers) and the 16-DG loop has 129 states",
-)
 def test_generated_16_dg_grid_keeps_the_sampled_certificate_over_the_box() -> None:
+    """The 16-DG grid's whole box, its design point's common storage by the barrier search over
+    129 lifted states (≈ 5 GB and several minutes: opt-in)."""
     from dcmg.physics.generate import random_grid
 
-    assert_targets(run_design(random_grid(16, seed=1)))
+    cert = assert_targets(run_design(random_grid(16, seed=1)))
+    assert cert.cases[0].method == "barrier search"
 
 
 @pytest.mark.xdist_group("generated_8dg")

@@ -82,7 +82,7 @@ class _Svec:
         np.matmul(V.T * signs, V, out=self._G)
         G = self._G.reshape(self.n, self.n, self.n, self.n)
         i, j = self.iu[:, None], self.ju[:, None]
-        k, l = self.iu[None, :], self.ju[None, :]  # noqa: E741 - the index names of the formula
+        k, l = self.iu[None, :], self.ju[None, :]
         # at a = (i, j), b = (k, l): Y_ik Y_jl + Y_il Y_jk
         H = G[i, k, j, l]
         H += G[i, l, j, k]

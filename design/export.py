@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from dcmg import __version__
+from dcmg.design.sampled import LOST_FRAMES, stale_link_timeout_s
 from dcmg.contract.gainfile import (
     CertificateSummary,
     ControllerGains,
@@ -108,9 +109,6 @@ def gain_sets(
     return tuple(out)
 
 
-STALE_LINK_CONSENSUS_PERIODS = 3
-"""A neighbour not heard for this many consensus periods is stale: two lost frames in a
-row are tolerated, a third drops the link."""
 MEASUREMENT_TIMEOUT_PERIODS = 5
 """Real time: a node without a measurement for this many control periods goes to Fault."""
 
@@ -133,7 +131,7 @@ def node_limits(grid: Grid, dg: DG) -> Limits:
 def node_timeouts(grid: Grid) -> Timeouts:
     """The node's input timeouts, from the periods the design is certified for."""
     return Timeouts(
-        stale_link_s=STALE_LINK_CONSENSUS_PERIODS * grid.design.consensus_period_s,
+        stale_link_s=stale_link_timeout_s(LOST_FRAMES, grid.design.consensus_period_s),
         measurement_s=MEASUREMENT_TIMEOUT_PERIODS * grid.design.control_period_s,
     )
 

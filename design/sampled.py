@@ -58,7 +58,8 @@ class SampledCase:
     lost_frames: int
     passed: bool
     contraction: float
-    """max over maps of √λ_max(P⁻¹ Mᵀ P M): the worst per-block shrink of √(xᵀPx) (< 1 certifies)."""
+    """max over maps of √λ_max(P⁻¹ Mᵀ P M): the worst per-block shrink of √(xᵀPx) (≤ 1 − 1e-9
+    certifies, :data:`dcmg.design.storage_search.ACCEPT`)."""
     decay_per_s: float
     """log(largest spectral radius of the maps) / T_c: the slowest sampled mode [1/s]."""
     method: str
@@ -168,13 +169,13 @@ def common_storage(maps: list[FloatArray]) -> tuple[FloatArray | None, str]:
     hat = [Di @ M @ D for M in maps]
     for M in hat:
         P = _own_storage(M)
-        if P is not None and contraction(P, hat) < 1.0:
+        if P is not None and contraction(P, hat) <= 1.0 - storage_search.ACCEPT:
             return Di @ P @ Di, "lyapunov equation"
     n = hat[0].shape[0]
     if n > storage_search.MAX_STATES:
         return None, f"none (search not tried: {n} states > {storage_search.MAX_STATES})"
     found = storage_search.search(hat)
-    if found.P is not None and contraction(found.P, hat) < 1.0:
+    if found.P is not None and contraction(found.P, hat) <= 1.0 - storage_search.ACCEPT:
         return Di @ found.P @ Di, "barrier search"
     return None, f"none (largest margin ≤ {found.margin_bound:.3g})"
 
@@ -214,7 +215,7 @@ def certify_case(
         rho, how = per_map_contraction(maps), "per map"
     radius = max(float(max(abs(np.linalg.eigvals(M)))) for M in maps)
     decay = float(np.log(radius) / (n_c * T_s)) if radius > 0 else float("-inf")
-    return SampledCase(T_s, n_c * T_s, lost, bool(rho < 1.0), rho, decay, how)
+    return SampledCase(T_s, n_c * T_s, lost, bool(rho <= 1.0 - storage_search.ACCEPT), rho, decay, how)
 
 
 def _contiguous(values: tuple[float, ...], ok: list[bool], centre: float) -> tuple[float, float]:
@@ -255,8 +256,11 @@ def sampled_certificate(
 
 
 def stale_link_timeout_s(lost_frames: int, T_c: float) -> float:
-    """The node's stale-link timeout [s]: (m + 1) T_c (at least one period). A link without
-    a value of the round is left out of that period's tick at once (:func:`lost_period`);
-    the timeout is when its silence becomes a fault (NeighbourStale), beyond the certified
-    number of consecutive lost frames."""
-    return (max(lost_frames, 0) + 1) * T_c
+    """The node's stale-link timeout [s]: (m + 1.5) T_c for m certified consecutive lost
+    frames (at least 1.5 T_c). A link without a value of the round holds its last difference
+    (:func:`lost_period`) until its neighbour has been silent this long, then drops it
+    (NeighbourStale). With frames arriving at the consensus ticks, m lost rounds followed by a
+    fresh one leave the neighbour silent for at most (m + 1) T_c − T_s; the half period is
+    the frames' arrival jitter. (The exporter wrote a fixed 3 T_c before: the third of 3 lost
+    frames was held for one tick, then dropped.)"""
+    return (max(lost_frames, 0) + 1.5) * T_c

@@ -8,9 +8,9 @@ of :mod:`dcmg.design.sampled`). The search solves the max-margin problem
 by the path-following barrier method (Boyd & Vandenberghe, ch. 11): for t growing ×8,
 minimise −t s − log det P − Σᵢ log det(P − Mᵢᵀ P Mᵢ − s I) by Newton's method with the
 equality tr P = 1. Any strictly feasible P scales to tr P = 1, so s* > 0 exactly when a
-common storage exists; the search stops at the first iterate with s > 0 whose contraction
-(checked by the caller's eigenvalue test) is below 1, or when the barrier's gap ν/t
-(ν = (m + 1) n) proves s* < 0.
+common storage exists; the search stops at the first iterate with s ≥ :data:`ACCEPT` whose
+contraction is at most 1 − :data:`ACCEPT` (the caller checks it again), or when the
+barrier's gap ν/t (ν = (m + 1) n) at a centred point proves s* < 0.
 
 Why not cvxpy: the generic modelling layer expands each Mᵀ P M into n² rows of n(n+1)/2
 coefficients (66 states: > 15 min; 129 states: 10 GB). Here the Newton system is formed
@@ -34,13 +34,17 @@ from dcmg.physics.model import FloatArray
 
 MAX_STATES = 140
 """Largest state searched: the Newton system keeps n⁴ numbers and its n(n+1)/2-square
-matrix (129 states, a generated 16-DG loop: 5.1 GB resident, ≈ 10 min)."""
+matrix (129 states, a generated 16-DG loop: 4.1 GB resident, 406 s beside another design)."""
 GROWTH = 8.0
 """Factor of t between centring steps."""
 MAX_CENTRINGS = 30
 MAX_NEWTON = 60
 NEWTON_TOL = 1e-8
 """Centred when half the squared Newton decrement is below this."""
+ACCEPT = 1e-9
+"""A storage is returned only with s ≥ this and every map's contraction ≤ 1 − this: maps
+sharing an eigenvalue of exactly 1 (no strict storage) reached s = 6e-18 and a contraction
+of 1 − 2e-16."""
 
 
 @dataclass(frozen=True)
@@ -50,9 +54,11 @@ class StorageSearch:
     P: FloatArray | None
     """The storage (tr P = 1), or None."""
     margin: float
-    """s of the last iterate: min over maps of λ_min(P − Mᵀ P M) with tr P = 1."""
+    """s of the last iterate (P − Mᵀ P M ⪰ s I for every map, tr P = 1)."""
     margin_bound: float
-    """s + ν/t: no common storage has a larger margin (< 0: none exists)."""
+    """s + ν/t at the last centred point: when no P is returned, no common storage has a
+    larger margin (< 0: none exists). With a P it is not a bound: the search returns at the
+    first usable iterate, before that centring ends."""
     newton_steps: int
 
 
@@ -170,25 +176,35 @@ def search(maps: list[FloatArray]) -> StorageSearch:
     t = 1.0 / abs(s)
     nu = (b.m + 1) * n
     steps = 0
+    bound = float("inf")
     for _ in range(MAX_CENTRINGS):
+        centred = False
         for _ in range(MAX_NEWTON):
             dP, ds, lam2 = b.newton(P, s, t)
             steps += 1
             if lam2 / 2 < NEWTON_TOL:
+                centred = True
                 break
-            P, s = _line_search(b, P, s, t, dP, ds, lam2)
-            if s > 0 and _contraction(P, stack) < 1.0:
-                return StorageSearch(P, s, s + nu / t, steps)
-        if s + nu / t < 0 or nu / t < 1e-12 * max(abs(s), 1e-300):
+            moved = _line_search(b, P, s, t, dP, ds, lam2)
+            if moved is None:  # no step decreases the barrier: numerically as centred as it gets
+                break
+            P, s = moved
+            if s >= ACCEPT and _contraction(P, stack) <= 1.0 - ACCEPT:
+                return StorageSearch(P, s, bound, steps)
+        if not centred:
+            break  # the gap ν/t is a bound only at a centred point
+        bound = s + nu / t
+        if bound < 0 or nu / t < 1e-12 * max(abs(s), 1e-300):
             break
         t *= GROWTH
-    return StorageSearch(None, s, s + nu / t, steps)
+    return StorageSearch(None, s, bound, steps)
 
 
 def _line_search(
     b: _Barrier, P: FloatArray, s: float, t: float, dP: FloatArray, ds: float, lam2: float
-) -> tuple[FloatArray, float]:
-    """Backtracking (Armijo 1/4, halving) inside the feasible set."""
+) -> tuple[FloatArray, float] | None:
+    """Backtracking (Armijo 1/4, halving) inside the feasible set; None when no step of at
+    least 1e-12 decreases the barrier."""
     f0 = b.value(P, s, t)
     step = 1.0
     while step > 1e-12:
@@ -196,4 +212,4 @@ def _line_search(
         if b.feasible(Pn, sn) and b.value(Pn, sn, t) <= f0 - 0.25 * step * lam2:
             return Pn, sn
         step /= 2
-    return P, s
+    return None

@@ -18,11 +18,12 @@ A link whose value of the round did not come (a lost or late frame) keeps its la
 difference y_i − y_j in the proportional sum and adds nothing to the integral: the layer's
 output is held through a loss, as a PWM holds its last duty, and ξ does not integrate a stale
 error. The held difference is dropped when the neighbour goes stale (the node's stale-link
-timeout, set from the certified number of lost frames). Dropping the proportional term
-instead (the law before) stepped each reference by k_P e at every loss; with that law no
-common quadratic storage exists over the lost-frame blocks on a generated 8-DG grid (the
-margin of the storage LMI converges to 0 from below), with the held term one does
-(docs/theory.md §6.5).
+timeout, (m + 1.5) T_c for the m = 3 lost frames the sampled certificate covers) and when the
+node resumes RUNNING after a fault. Dropping the proportional term
+instead (the law before) stepped each reference by k_P e at every loss; with that law the
+storage search found no common quadratic storage over the lost-frame blocks of a generated
+8-DG grid (none with a margin above 5e-9), with the held term it finds one (docs/theory.md
+§6.5).
 
 The secondary layer shifts the voltage reference by a PI of the sharing error, computed
 from the snapshots of one consensus period ago (this node's own included, so both ends of

@@ -145,6 +145,9 @@ class NodeLogic:
     law_started: bool = False
     """False until the first control tick with the current gains: that tick starts the law
     at the operating point (:func:`start_state`)."""
+    law_ran_last_tick: bool = False
+    """The law ran at the last tick: a node that resumes RUNNING after a fault holds no
+    difference from before it."""
     output: LawOutput | None = None
     counters: NodeCounters = field(default_factory=NodeCounters)
     meas: Measurement | None = None
@@ -311,6 +314,9 @@ class NodeLogic:
             self._status_if_due(now_s)
             return
         running = self.state == NodeState.RUNNING and self.params is not None
+        if running and not self.law_ran_last_tick and self.law_state.held_pu:
+            self.law_state = self.law_state._replace(held_pu=())  # nothing held from before a stop
+        self.law_ran_last_tick = running
         command, saturated = self._control(meas, fresh, stale, c) if running else self._safe(meas)  # type: ignore[arg-type]
         if running and k % c.consensus_ticks == 0:  # type: ignore[union-attr]
             self._publish_consensus(now_s)

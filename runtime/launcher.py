@@ -628,19 +628,21 @@ def _due_actions(
     sup: Supervisor, plan: RunPlan, watch: TickWatch, actions: list[ProcessAction], log: SupervisionLog
 ) -> None:
     """Execute the process faults that are due (and drop them from ``actions``). In lockstep
-    the plant has stopped itself before the tick of the next one (``--hold-before``): it is
-    continued once they are done, unless one of them paused it."""
+    the plant stops itself before the tick of each (``--hold-before``): whenever it stands
+    still with the next one due — whoever stopped it last (a restart's boot hold may have
+    paused it while it was already holding) — they are executed at that tick, and the plant
+    is continued unless a pause of the launcher's own still runs."""
     if plan.mode != "lockstep":
         tick = watch.tick
         while actions and actions[0].tick <= tick:
             _act(sup, plan, watch, actions.pop(0), log)
         return
-    if "plant" in sup.stopped or not _stopped(sup.procs["plant"].pid):
+    if not _stopped(sup.procs["plant"].pid):
         return
     held = watch.tick + 1  # read while the plant stands still
     while actions and actions[0].tick <= held:
         _act(sup, plan, watch, actions.pop(0), log, at=held)
-    if "plant" not in sup.stopped:
+    if "plant" not in sup.stopped:  # held by itself (its action may have run under a boot hold)
         sup.signal("plant", signal.SIGCONT)
 
 

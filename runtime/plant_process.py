@@ -49,10 +49,10 @@ class PlantConfig:
     substeps: int = 4
     missing_policy: Literal["hold", "zero"] = "hold"
     lockstep_timeout_s: float = 5.0
+    """Lockstep: wall time to wait for a tick's commands before counting them missing."""
     hold_before_ticks: tuple[int, ...] = ()
     """Lockstep: ticks before which the plant stops itself (SIGSTOP) until its supervisor
     continues it, so a process fault of the scenario happens at exactly its tick."""
-    """Lockstep: wall time to wait for a tick's commands before counting them missing."""
     status_period_s: float = 0.1
     spin_s: float = 2e-4
     """Real time: the plant spins (zero-timeout polls) this long before each tick's start

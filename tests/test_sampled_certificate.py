@@ -106,9 +106,9 @@ def test_the_storage_search_is_not_tried_beyond_its_size_and_proves_when_none_ex
     n = storage_search.MAX_STATES + 1
     P, how = common_storage(pair(n))
     assert P is None and how == f"none (search not tried: {n} states > {n - 1})"
-    found = storage_search.search(pair(4))
+    found = storage_search.search(pair(2))  # (with more states s* = 0: P → singular)
     assert found.P is None and found.margin_bound < 0
-    P, how = common_storage(pair(4))
+    P, how = common_storage(pair(2))
     assert P is None and how.startswith("none (largest margin ≤ -")
     small = common_storage([0.5 * np.eye(3), 0.3 * np.eye(3)])
     assert small[0] is not None and small[1] == "lyapunov equation"
@@ -135,8 +135,60 @@ def test_the_storage_search_finds_what_no_own_storage_gives() -> None:
 
 
 def test_stale_link_timeout_follows_the_lost_frame_margin() -> None:
-    assert stale_link_timeout_s(3, 10e-3) == pytest.approx(40e-3)
-    assert stale_link_timeout_s(-1, 10e-3) == pytest.approx(10e-3)
+    assert stale_link_timeout_s(3, 10e-3) == pytest.approx(45e-3)
+    assert stale_link_timeout_s(-1, 10e-3) == pytest.approx(15e-3)
+
+
+def _held_through(lost_rounds: set[int]) -> list[tuple[int, bool, bool]]:
+    """(round used, difference held, neighbour stale) at every tick of a node listening to
+    one neighbour whose frames of ``lost_rounds`` never come, the gain file's stale-link
+    timeout the exporter's."""
+    import math
+
+    from dcmg.contract.faults import Fault
+    from dcmg.contract.gainfile import SecondaryLink, Timeouts
+    from dcmg.contract.wire import Wire
+    from dcmg.design.export import node_timeouts
+    from dcmg.firmware_sim.gain_store import LoadResult
+    from dcmg.firmware_sim.logic import NodeLogic
+    from dcmg.firmware_sim.node import wire_limits
+    from tests.firmware_sim.conftest import make_gains
+
+    g = make_gains(neighbours=())
+    link = SecondaryLink(node_id=2, gain_V_per_pu=0.5, gain_V_per_pu_s=5.0)
+    stale_s = node_timeouts(builtin_grid()).stale_link_s
+    assert stale_s == pytest.approx(stale_link_timeout_s(3, g.timing.consensus_period_s))
+    timeouts = Timeouts(stale_link_s=stale_s, measurement_s=g.timeouts.measurement_s)
+    g = g.model_copy(update={"secondary_neighbours": (link,), "timeouts": timeouts})
+    T_s, n_c = g.timing.control_period_s, round(g.timing.consensus_period_s / g.timing.control_period_s)
+    node = NodeLogic(1, wire_limits(Wire(), 1))
+    node.load(LoadResult(g, Fault.NONE, ""), 0.0)
+    node.on_plant_sync(True)
+    seen = []
+    for k in range(8 * n_c):
+        now = k * T_s
+        node.on_measurement(48.0, 12.8, k, now)
+        seq = node.consensus_round(k)
+        node.tick(now, k, node.inbox.round(seq) if seq is not None else None)
+        if k % n_c == 0 and k // n_c not in lost_rounds:
+            node.on_consensus(2, 0.7, k // n_c, now)
+        held = node.law_state.held_pu
+        seen.append(
+            (k // n_c - 1, bool(held) and not math.isnan(held[0]), bool(node.faults & Fault.NEIGHBOUR_STALE))
+        )
+    return seen
+
+
+def test_the_node_holds_a_lost_link_through_the_certified_lost_frames_and_no_longer() -> None:
+    """The sampled certificate's blocks hold the proportional term through LOST_FRAMES lost
+    rounds: the node does, with the exported stale-link timeout ((m + 1.5) T_c; with 3 T_c the
+    third lost round was held for one tick and then dropped), and drops it beyond."""
+    three = _held_through({1, 2, 3})
+    assert all(held and not stale for used, held, stale in three if used >= 1)
+    five = _held_through({1, 2, 3, 4, 5})
+    # silent for (5 + 1) T_c: dropped from 4.5 T_c after the last frame, in the third period
+    assert all(held and not stale for used, held, stale in five if 1 <= used <= 2)
+    assert [(h, s) for used, h, s in five if used == 3][-1] == (False, True)
 
 
 def test_envelope_back_off_halves_the_distance_from_nominal() -> None:
@@ -167,7 +219,7 @@ def test_default_grid_keeps_the_sampled_certificate_over_the_box(default_result)
 @pytest.mark.slow
 def test_generated_16_dg_grid_keeps_the_sampled_certificate_over_the_box() -> None:
     """The 16-DG grid's whole box, its design point's common storage by the barrier search over
-    129 lifted states (≈ 5 GB and several minutes: opt-in)."""
+    129 lifted states (≈ 4 GB and several minutes: opt-in)."""
     from dcmg.physics.generate import random_grid
 
     cert = assert_targets(run_design(random_grid(16, seed=1)))

@@ -9,7 +9,6 @@ from typing import Any
 import numpy as np
 
 from dcmg import __version__
-from dcmg.design.sampled import LOST_FRAMES, stale_link_timeout_s
 from dcmg.contract.gainfile import (
     CertificateSummary,
     ControllerGains,
@@ -25,6 +24,7 @@ from dcmg.contract.gainfile import (
 from dcmg.contract.plausibility import commandable_V, problems
 from dcmg.design.certificate import Certificate
 from dcmg.design.pipeline import DesignResult
+from dcmg.design.sampled import LOST_FRAMES, stale_link_timeout_s
 from dcmg.errors import CertificateError
 from dcmg.physics.grid import DG, Grid
 

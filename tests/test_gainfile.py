@@ -107,13 +107,15 @@ def test_a_file_of_the_previous_schema_is_refused_with_what_to_do(design_dir):
 
 def test_the_designer_writes_every_limit_and_timeout_the_node_uses(design_dir):
     """From the grid's band and periods: the reference shift keeps V_r inside the band, the
-    timeouts are whole periods, and the consensus ticks come from the two periods."""
+    stale-link timeout covers the sampled certificate's lost frames ((3 + 1.5) consensus
+    periods), the measurement timeout is whole periods, and the consensus ticks come from the
+    two periods."""
     grid = builtin_grid()
     gains = decode((design_dir / "node1.json").read_bytes())
     v, d = grid.voltage, grid.design
     assert gains.limits.secondary_limit_V == min(v.reference_V - v.min_V, v.max_V - v.reference_V)
     assert gains.limits.vsc_max_V == grid.dg[0].vsc_max_V
-    assert gains.timeouts.stale_link_s == pytest.approx(3 * d.consensus_period_s, rel=1e-12)
+    assert gains.timeouts.stale_link_s == pytest.approx(4.5 * d.consensus_period_s, rel=1e-12)
     assert gains.timeouts.measurement_s == pytest.approx(5 * d.control_period_s, rel=1e-12)
     assert gains.timing.consensus_ticks == round(d.consensus_period_s / d.control_period_s)
 

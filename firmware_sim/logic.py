@@ -85,6 +85,14 @@ class Outgoing(NamedTuple):
     """The full freshness value (tick, round) whose low bits the frame carries."""
 
 
+def held_rounds(stale_link_s: float, consensus_period_s: float) -> int:
+    """The m of the stale-link timeout (m + 1.5) T_c (``dcmg.design.sampled.stale_link_timeout_s``),
+    rounded up for other timeouts: a neighbour heard but missing from more rounds in a row is
+    stale. Rounded up, a silent neighbour still goes stale by its age first (the round rule
+    would drop it at (m + 2) T_c after its last frame)."""
+    return max(0, math.ceil(stale_link_s / consensus_period_s - 1.5 - 1e-9))
+
+
 @dataclass(frozen=True)
 class TickConstants:
     """What every tick reads from a gain set, read from it once (each is a chain of lookups,
@@ -93,6 +101,10 @@ class TickConstants:
     consensus_ticks: int
     stale_limit_s: float
     """A neighbour heard longer ago than this is stale: the stale-link timeout + EPS_S [s]."""
+    held_rounds: int
+    """Consecutive consensus rounds a link's value may miss (its difference held) before the
+    neighbour is stale even if heard (:func:`held_rounds`). A neighbour whose frames always
+    come just after the round's snapshot is heard all the time and would be held forever."""
     measurement_limit_s: float
     """A measurement older than this is missing: the measurement timeout + EPS_S [s]."""
     band_V: tuple[float, float]
@@ -107,6 +119,7 @@ class TickConstants:
         return cls(
             consensus_ticks=gains.timing.consensus_ticks,
             stale_limit_s=gains.timeouts.stale_link_s + EPS_S,
+            held_rounds=held_rounds(gains.timeouts.stale_link_s, gains.timing.consensus_period_s),
             measurement_limit_s=gains.timeouts.measurement_s + EPS_S,
             band_V=(lo, hi),
             command_region_V=gains.certificate.command_region_V,
@@ -155,6 +168,8 @@ class NodeLogic:
     inbox: ConsensusInbox = field(default_factory=ConsensusInbox)
     outbox: list[Outgoing] = field(default_factory=list)
     usable: dict[int, Received] = field(default_factory=dict)
+    missed_rounds: dict[int, int] = field(default_factory=dict)
+    """Per listened neighbour: consecutive consensus rounds whose snapshot lacked its value."""
     """The consensus values the law uses until the next consensus tick."""
     announced_grid: int | None = None
     plant_running: bool = True
@@ -303,6 +318,9 @@ class NodeLogic:
         self.counters.ticks += 1
         if snapshot is not None:
             self.usable = dict(snapshot)
+            missed, heard = self.missed_rounds, self.inbox.latest
+            for j in self.listen_ids:  # counted once heard (a silent one goes stale by its age)
+                missed[j] = 0 if j in snapshot or j not in heard else missed.get(j, 0) + 1
         c = self.tick_constants()
         fresh, stale = self._expire(now_s, c)
         if int(self.faults) & _AGEING_BITS:  # (nothing ages out of no flag)
@@ -343,18 +361,21 @@ class NodeLogic:
 
     def _expire(self, now_s: float, c: TickConstants | None) -> tuple[dict[int, float], list[int]]:
         """(the consensus values of the round, this node's own snapshot included; the
-        neighbours not heard for too long, whose held differences the law drops); flags
+        neighbours not heard for too long or missing from more rounds in a row than
+        :attr:`TickConstants.held_rounds`, whose held differences the law drops); flags
         NeighbourStale for the latter."""
         fresh: dict[int, float] = {}
         gone: list[int] = []
         if self.params and c is not None:
             usable, latest, since_s = self.usable, self.inbox.latest, self.inbox.since_s
+            missed, most = self.missed_rounds, c.held_rounds
             own = usable.get(self.node_id)
             if own is not None:
                 fresh[self.node_id] = own.value
             for j in self.listen_ids:
                 heard = latest.get(j)  # the age as ConsensusInbox.age_s, without its call
-                if now_s - (heard.received_s if heard else since_s) > c.stale_limit_s:
+                silent = now_s - (heard.received_s if heard else since_s) > c.stale_limit_s
+                if silent or missed.get(j, 0) > most:  # (or heard, never in time for its round)
                     gone.append(j)
                 elif j in usable:
                     fresh[j] = usable[j].value

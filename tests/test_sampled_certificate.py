@@ -139,9 +139,10 @@ def test_stale_link_timeout_follows_the_lost_frame_margin() -> None:
     assert stale_link_timeout_s(-1, 10e-3) == pytest.approx(15e-3)
 
 
-def _held_through(lost_rounds: set[int]) -> list[tuple[int, bool, bool]]:
+def _held_through(lost_rounds: set[int], late_from: int | None = None) -> list[tuple[int, bool, bool]]:
     """(round used, difference held, neighbour stale) at every tick of a node listening to
-    one neighbour whose frames of ``lost_rounds`` never come, the gain file's stale-link
+    one neighbour whose frames of ``lost_rounds`` never come (and, from round ``late_from``
+    on, come one tick after the snapshot that should use them), the gain file's stale-link
     timeout the exporter's."""
     import math
 
@@ -170,8 +171,9 @@ def _held_through(lost_rounds: set[int]) -> list[tuple[int, bool, bool]]:
         node.on_measurement(48.0, 12.8, k, now)
         seq = node.consensus_round(k)
         node.tick(now, k, node.inbox.round(seq) if seq is not None else None)
-        if k % n_c == 0 and k // n_c not in lost_rounds:
-            node.on_consensus(2, 0.7, k // n_c, now)
+        r = k // n_c if late_from is None or k // n_c < late_from else k // n_c - 1
+        if k % n_c == 0 and r not in lost_rounds and r >= 0:
+            node.on_consensus(2, 0.7, r, now)
         held = node.law_state.held_pu
         seen.append(
             (k // n_c - 1, bool(held) and not math.isnan(held[0]), bool(node.faults & Fault.NEIGHBOUR_STALE))
@@ -189,6 +191,11 @@ def test_the_node_holds_a_lost_link_through_the_certified_lost_frames_and_no_lon
     # silent for (5 + 1) T_c: dropped from 4.5 T_c after the last frame, in the third period
     assert all(held and not stale for used, held, stale in five if 1 <= used <= 2)
     assert [(h, s) for used, h, s in five if used == 3][-1] == (False, True)
+    # heard every period, but each frame one tick too late for its round: held 3 rounds, then
+    # dropped (the neighbour's age alone would have held the difference for good)
+    late = _held_through(set(), late_from=2)
+    assert all(held and not stale for used, held, stale in late if 2 <= used <= 4)
+    assert all(not held and stale for used, held, stale in late if used >= 5)
 
 
 def test_envelope_back_off_halves_the_distance_from_nominal() -> None:

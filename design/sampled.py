@@ -19,10 +19,10 @@ so it holds while the loads switch between corners and the frames are lost in an
 of at most m in a row. P is taken from the discrete Lyapunov equation of one map when that
 already satisfies every inequality, else from the LMI, solved by the structured barrier
 method of :mod:`dcmg.design.storage_search` (built-in grid, 31 states: 1 s; a generated
-8-DG grid, 66 states: 13 s; 16 DGs, 129 states: minutes and 4 GB). Over the box of other (T_s, T_c) each map gets its own P (a
-frozen corner and a periodic loss pattern): a node runs at one fixed pair, whose lifted
-states do not describe the same instants as another pair's. The conserved Σξ (symmetric links) is
-projected out first. Every P is accepted only by the eigenvalue check here.
+8-DG grid, 66 states: 13 s; 16 DGs, 129 states: minutes and 4 GB). Over the box of other
+(T_s, T_c) each map gets its own P (a frozen corner and a periodic loss pattern): a node
+runs at one fixed pair, whose lifted states do not describe the same instants as another
+pair's. The conserved Σξ (symmetric links) is projected out first. Every P is accepted only by the eigenvalue check here.
 """
 
 from __future__ import annotations
@@ -107,9 +107,9 @@ def lost_period(
     term (δ = ξ − k_P L y_old, held) and ξ does not integrate; the own snapshot is still
     taken and published for the next round. Two laws before this one: integrating the old
     snapshot's error through the loss was measured unstable at the design point with 3 lost
-    frames on the built-in grid; dropping the proportional term (the layer off) left no
-    common quadratic storage over the lost-frame blocks of a generated 8-DG grid (the
-    storage search's margin → 0 from below, :mod:`dcmg.design.storage_search`)."""
+    frames on the built-in grid; dropping the proportional term (the layer off) left the
+    lost-frame blocks of a generated 8-DG grid without a common quadratic storage of a margin
+    above 5e-9 (:mod:`dcmg.design.storage_search`)."""
     return sampled_monodromy(net, a, SecondaryGains(gains.k_P_V_per_pu, 0.0), T_s, n_c, delivered=False)
 
 

@@ -272,7 +272,7 @@ class RunPlan:
         if self.duration_s is not None:
             argv += ["--duration", str(self.duration_s)]
         if self.mode == "lockstep" and self.faults.actions:
-            argv += ["--hold-before", *sorted({str(a.tick) for a in self.faults.actions})]
+            argv += ["--hold-before", *(str(t) for t in sorted({a.tick for a in self.faults.actions}))]
         if self.recording_id:
             argv += ["--recording-id", self.recording_id, "--rrd", str(self.folder.rrd_parts / "plant.rrd")]
         return argv

@@ -31,6 +31,10 @@ class GridConfigError(DcmgError, ValueError):
         super().__init__(message)
 
 
+class EnvironmentSettingError(DcmgError, ValueError):
+    """An environment variable the project reads holds a value it cannot use."""
+
+
 class InfeasibleDesign(DcmgError, RuntimeError):
     """The designer found no design that satisfies the requested conditions."""
 

@@ -22,6 +22,7 @@ G L_l C_y with L_l the link's Laplacian, so the sum is G L(a) C_y (no n × n mat
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -378,6 +379,7 @@ def sampled_monodromy(
 
 
 _ZOH_MEMO: dict[tuple[bytes, float], tuple[FloatArray, FloatArray]] = {}
+_ZOH_LOCK = threading.Lock()
 ZOH_MEMO_SIZE = 16
 """Plant discretisations kept (a gain fit asks for the same few: one per load corner and
 control period, while the layer's gains and links change; 654 of them, 8 s, at 64 DGs)."""
@@ -391,13 +393,18 @@ def _plant_zoh(A: FloatArray, B: FloatArray, T_s: float) -> tuple[FloatArray, Fl
     digest.update(np.ascontiguousarray(B).tobytes())
     digest.update(repr((A.shape, B.shape)).encode())
     key = (digest.digest(), float(T_s))
-    if key not in _ZOH_MEMO:
-        if len(_ZOH_MEMO) >= ZOH_MEMO_SIZE:
-            del _ZOH_MEMO[next(iter(_ZOH_MEMO))]
-        Ad, Bd = zoh(A, B, T_s)
-        Ad.flags.writeable = Bd.flags.writeable = False
-        _ZOH_MEMO[key] = (Ad, Bd)
-    return _ZOH_MEMO[key]
+    with _ZOH_LOCK:  # the gain fit asks from several threads (:mod:`dcmg.design.parallel`)
+        found = _ZOH_MEMO.get(key)
+    if found is not None:
+        return found
+    Ad, Bd = zoh(A, B, T_s)
+    Ad.flags.writeable = Bd.flags.writeable = False
+    with _ZOH_LOCK:
+        if key not in _ZOH_MEMO:
+            if len(_ZOH_MEMO) >= ZOH_MEMO_SIZE:
+                del _ZOH_MEMO[next(iter(_ZOH_MEMO))]
+            _ZOH_MEMO[key] = (Ad, Bd)
+        return _ZOH_MEMO[key]
 
 
 def sampled_decay_per_s(
@@ -413,18 +420,33 @@ def sampled_decay_per_s(
     zeros are excluded. ``mesh_modes_per_s``: the continuous-time loop's mesh modes
     (:func:`classify_modes` of ``net.A_linear(a)``), when the caller has them already: they do
     not depend on the periods."""
+    w = sampled_eigenvalues(net, a, gains, T_s, n_c)
+    if mesh_modes_per_s is None:
+        mesh_modes_per_s = classify_modes(net, net.A_linear(np.asarray(a))).mesh_modes_per_s
+    return decays_per_s(w, mesh_modes_per_s, n_c * T_s)
+
+
+def sampled_eigenvalues(
+    net: ExtendedNetwork, a: FloatArray, gains: SecondaryGains, T_s: float, n_c: int
+) -> np.ndarray:
+    """The eigenvalues of the sampled loop over one consensus period
+    (:func:`sampled_monodromy`) that can decay: without the conserved Σξ (eigenvalue 1) and
+    the lifting's structural zeros."""
     Mono = sampled_monodromy(net, a, gains, T_s, n_c)
     # the snapshot usable at the start of a period is replaced before it is read: its columns
     # are exactly zero, so its eigenvalues are exact zeros and the rest are those of the others
     live = np.flatnonzero(np.any(Mono != 0.0, axis=0))
     # remove Σξ: it is conserved exactly (its row is the identity on the sum)
     w = np.linalg.eigvals(Mono[np.ix_(live, live)])
-    T_c = n_c * T_s
     one = np.argmin(np.abs(w - 1.0))
     w = np.delete(w, one)
-    w = w[np.abs(w) > 1e-12]
-    if mesh_modes_per_s is None:
-        mesh_modes_per_s = classify_modes(net, net.A_linear(np.asarray(a))).mesh_modes_per_s
+    return w[np.abs(w) > 1e-12]
+
+
+def decays_per_s(w: np.ndarray, mesh_modes_per_s: tuple[float, ...], T_c: float) -> tuple[float, float]:
+    """(decay of all modes, decay excluding mesh modes) [1/s] of the sampled eigenvalues
+    ``w`` (:func:`sampled_eigenvalues`) over a consensus period ``T_c`` [s]: each mesh mode
+    of the continuous-time loop takes the eigenvalue nearest its image e^{λ T_c}."""
     mesh = np.exp(np.array(mesh_modes_per_s) * T_c)
     keep = np.ones(w.size, dtype=bool)
     for m in mesh:

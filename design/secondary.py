@@ -32,11 +32,12 @@ certifies the chosen topology (docs/theory.md §6 says why not alternating LMI s
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 from functools import partial
 
 import numpy as np
-from scipy.linalg import schur, solve
+from scipy.linalg import schur, solve, solve_continuous_lyapunov
 from scipy.linalg.lapack import dtrsyl as trsyl
 
 from dcmg.contract.gainfile import Timing
@@ -47,10 +48,13 @@ from dcmg.design.extended import (
     SecondaryGains,
     build_extended,
     classify_modes,
+    decays_per_s,
     sampled_decay_per_s,
+    sampled_eigenvalues,
     with_gains,
 )
 from dcmg.design.local import DGPlant, LocalDesign
+from dcmg.design.parallel import ordered
 from dcmg.errors import InfeasibleDesign
 from dcmg.physics.model import FloatArray
 
@@ -244,7 +248,15 @@ def _riccati_candidate(net, a, lam, tau, g: float, theta: float, margin: float):
     if np.linalg.eigvalsh(P).min() <= 0.0:
         return None
     M = lmi_blocks(net, a, P, lam, tau, g, theta)
-    return P, M, unit_diagonal_max_eig(M)
+    top = unit_diagonal_max_eig(M)
+    if top >= -MARGINAL_SCALED:  # not negative: maybe the Schur form's rounding, not the multipliers
+        better = newton_refined(A, B, Q, r, S, P, margin)
+        if better is not None and np.linalg.eigvalsh(better).min() > 0.0:
+            M_better = lmi_blocks(net, a, better, lam, tau, g, theta)
+            top_better = unit_diagonal_max_eig(M_better)
+            if top_better < top:
+                return better, M_better, top_better
+    return P, M, top
 
 
 def unit_diagonal_max_eig(M: FloatArray) -> float:
@@ -283,6 +295,46 @@ def stabilising_riccati(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArr
     if not np.all(np.isfinite(P)):
         return None
     return (P + P.T) / 2
+
+
+def riccati_residual(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArray, S: FloatArray, P: FloatArray):
+    """(F, K): the residual F = AᵀP + PA + Q − (PB + S) R⁻¹ (PB + S)ᵀ of
+    :func:`stabilising_riccati`'s equation at ``P`` (R = diag(r)), and K = R⁻¹ (PB + S)ᵀ."""
+    K = ((P @ B + S) / r).T
+    F = A.T @ P + P @ A + Q - (P @ B + S) @ K
+    return (F + F.T) / 2, K
+
+
+def newton_refined(A, B, Q, r, S, P: FloatArray, margin: float) -> FloatArray | None:
+    """P after one Newton step on the Riccati equation, (A − BK)ᵀΔ + Δ(A − BK) = −F
+    (:func:`riccati_residual`), or None when the step is not needed (the residual is below a
+    tenth of the ``margin`` added to Q, so it cannot be what keeps the LMI from being
+    negative) or does not lower the residual.
+
+    The Schur form's rounding leaves a residual of the size of the Hamiltonian's entries
+    times the machine precision, and on a stiff loop that is more than the margin: on the
+    corpus's mesh/stiff 64-DG grid (399 states, poles from −0.05 to 1e5 in modulus) the
+    sharing layer's storages had residuals 1.6e-5 … 1.3e-4 against the margin 1e-6, and
+    their LMIs +2e-4 … +7e-4 at unit diagonal, every multiplier pair refused on every step
+    of the back-off ladder; one step brought the residuals to 1e-11 and the LMIs to −7e-9 …
+    −8e-10. The step is a candidate like any other: the caller keeps it only when its P is
+    positive definite and its assembled LMI lower."""
+    F, K = riccati_residual(A, B, Q, r, S, P)
+    size = float(np.max(np.abs(F)))
+    if size < 0.1 * margin:
+        return None
+    try:
+        with warnings.catch_warnings():  # λ_i + λ_j ≈ 0: the step is undefined, not a candidate
+            warnings.simplefilter("error", RuntimeWarning)
+            D = solve_continuous_lyapunov((A - B @ K).T, -F)
+    except (np.linalg.LinAlgError, ValueError, RuntimeWarning):
+        return None
+    better = P + (D + D.T) / 2
+    if not np.all(np.isfinite(better)):
+        return None
+    if np.max(np.abs(riccati_residual(A, B, Q, r, S, better)[0])) >= size:
+        return None
+    return better
 
 
 LOG10_LAMBDA = (-2.0, 6.0)
@@ -336,7 +388,7 @@ def feasible_multipliers(
     if slowest_corner_pole(net, a, theta) >= 0.0:  # no storage at all: the scan would find none
         return None
     if hint is not None and net.n > FULL_SCAN_STATES:  # a larger θ than one certified at ``hint``
-        return next((p for p in _neighbours(hint, 1.0) if _in_box(p) and feasible(p)), None)
+        return _first(feasible, [p for p in _neighbours(hint, 1.0) if _in_box(p)])
     return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,))
 
 
@@ -485,13 +537,28 @@ def _first_feasible(feasible, lam_range, tau_range, spacings: tuple[float, ...])
     """The first feasible (log10 λ, log10 τ) of a grid with 10^2 steps, then (spacing 1.0) of
     the 10× points between."""
     for spacing in spacings:
-        for log_tau in np.arange(tau_range[0], tau_range[1] + 1e-9, spacing):
-            for log_lam in np.arange(lam_range[0], lam_range[1] + 1e-9, spacing):
-                if (spacing == 1.0 and log_tau % 2 == 0 and log_lam % 2 == 0) or not feasible(
-                    (float(log_lam), float(log_tau))
-                ):
-                    continue
-                return float(log_lam), float(log_tau)
+        points = [
+            (float(log_lam), float(log_tau))
+            for log_tau in np.arange(tau_range[0], tau_range[1] + 1e-9, spacing)
+            for log_lam in np.arange(lam_range[0], lam_range[1] + 1e-9, spacing)
+            if not (spacing == 1.0 and log_tau % 2 == 0 and log_lam % 2 == 0)
+        ]
+        found = _first(feasible, points)
+        if found is not None:
+            return found
+    return None
+
+
+def _first(feasible, points: list[tuple[float, float]]) -> tuple[float, float] | None:
+    """The first of ``points`` that is ``feasible``, the points tried side by side in their
+    order (:func:`~dcmg.design.parallel.ordered`), or None."""
+    results = ordered(feasible, points)
+    try:
+        for point, ok in zip(points, results, strict=True):
+            if ok:
+                return point
+    finally:
+        results.close()
     return None
 
 
@@ -605,23 +672,43 @@ def envelope_decays_per_s(
     corners = load_corners(net)
     memo = {} if memo is None else memo
     key = (net.links, np.asarray(a, dtype=float).tobytes(), gains)
-    for corner, s in enumerate(corners):
-        at = replace(net, cpl_nominal_S=s)
-        here = (*key, s.tobytes())
-        if here not in memo:
-            memo[here] = classify_modes(at, at.A_linear(np.asarray(a)))
-        modes = memo[here]
-        if modes.slowest_per_s >= 0.0:  # no storage certifies it (:func:`_require_hurwitz_corners`)
-            worst = max(worst, modes.slowest_per_s)
-        for j, (t, k) in enumerate(((T_s, n_c), *periods)):
-            if (*here, t, k) not in memo:
-                memo[(*here, t, k)] = sampled_decay_per_s(at, a, gains, t, k, modes.mesh_modes_per_s)[1]
-            decay = memo[(*here, t, k)]
-            worst = max(worst, float("inf") if np.isnan(decay) else decay)
-            if worst > bound_per_s:
-                return float("nan"), worst
-            if corner == len(corners) - 1 and j == 0:
-                nominal = decay
+    pairs = ((T_s, n_c), *periods)
+    at = [replace(net, cpl_nominal_S=s) for s in corners]
+    here = [(*key, s.tobytes()) for s in corners]
+    # what the memo lacks, in the order read below: each corner's modes, then its periods'
+    # eigenvalues (independent LAPACK calls, computed side by side: :mod:`dcmg.design.parallel`)
+    tasks = [
+        (c, None) if j < 0 else (c, pairs[j])
+        for c in range(len(corners))
+        for j in range(-1, len(pairs))
+        if (here[c] if j < 0 else (*here[c], *pairs[j])) not in memo
+    ]
+
+    def solve(task):
+        c, pair = task
+        if pair is None:
+            return classify_modes(at[c], at[c].A_linear(np.asarray(a)))
+        return sampled_eigenvalues(at[c], a, gains, *pair)
+
+    results = ordered(solve, tasks)
+    try:
+        for c in range(len(corners)):
+            if here[c] not in memo:
+                memo[here[c]] = next(results)
+            modes = memo[here[c]]
+            if modes.slowest_per_s >= 0.0:  # no storage certifies it (:func:`_require_hurwitz_corners`)
+                worst = max(worst, modes.slowest_per_s)
+            for j, (t, k) in enumerate(pairs):
+                if (*here[c], t, k) not in memo:
+                    memo[(*here[c], t, k)] = decays_per_s(next(results), modes.mesh_modes_per_s, k * t)[1]
+                decay = memo[(*here[c], t, k)]
+                worst = max(worst, float("inf") if np.isnan(decay) else decay)
+                if worst > bound_per_s:
+                    return float("nan"), worst
+                if c == len(corners) - 1 and j == 0:
+                    nominal = decay
+    finally:
+        results.close()
     return nominal, worst
 
 

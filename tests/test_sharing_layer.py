@@ -251,6 +251,47 @@ def test_hamiltonian_riccati_matches_scipy():
     assert np.abs(residual).max() < 1e-8
 
 
+def _stiff_riccati_problem(n: int = 40, m: int = 6):
+    """A stable loop with poles from −0.05 to −1e5 1/s (a stiff grid's spread), a negative
+    R and a cross term: the data of :func:`stabilising_riccati`."""
+    rng = np.random.default_rng(7)
+    V = np.eye(n) + 0.3 * rng.standard_normal((n, n)) / np.sqrt(n)
+    A = V @ np.diag(-np.logspace(np.log10(0.05), 5, n)) @ np.linalg.inv(V)
+    B = rng.standard_normal((n, m))
+    C = rng.standard_normal((3, n))
+    return A, B, C.T @ C + 1e-6 * np.eye(n), -np.full(m, 1e6), 1e-2 * rng.standard_normal((n, m))
+
+
+def test_a_newton_step_removes_a_riccati_residual_above_the_margin():
+    """newton_refined: from a storage off the Riccati solution by more than the margin (what
+    the Schur form's rounding left on the 64-DG stiff mesh) one step brings the residual
+    down by orders of magnitude, back to the solution; below a tenth of the margin it
+    declines (None), and it never returns a step that raises the residual."""
+    from dcmg.design.secondary import newton_refined, riccati_residual, stabilising_riccati
+
+    A, B, Q, r, S = _stiff_riccati_problem()
+    P = stabilising_riccati(A, B, Q, r, S)
+    assert P is not None
+    margin = 1e-6
+    E = np.random.default_rng(8).standard_normal(P.shape) * 1e-5 * np.abs(P).max()
+    off = P + (E + E.T) / 2
+    before = np.abs(riccati_residual(A, B, Q, r, S, off)[0]).max()
+    assert before > margin
+    better = newton_refined(A, B, Q, r, S, off, margin)
+    assert better is not None
+    after = np.abs(riccati_residual(A, B, Q, r, S, better)[0]).max()
+    assert after < 1e-3 * before
+    np.testing.assert_allclose(better, P, rtol=0, atol=1e-3 * np.abs(E).max())
+    exact = np.abs(riccati_residual(A, B, Q, r, S, P)[0]).max()
+    assert exact < 0.1 * margin and newton_refined(A, B, Q, r, S, P, margin) is None
+    far = P + 1e3 * np.abs(P).max() * np.eye(P.shape[0])  # where one step overshoots
+    step = newton_refined(A, B, Q, r, S, far, margin)
+    if step is not None:
+        assert np.abs(riccati_residual(A, B, Q, r, S, step)[0]).max() < np.abs(
+            riccati_residual(A, B, Q, r, S, far)[0]
+        ).max()
+
+
 @pytest.mark.xdist_group("generated_8dg")
 def test_the_gain_fit_checks_every_envelope_corner_the_oracle_checks(generated_8dg):
     """The designer's load corners (:func:`load_corners`: the sector's ends, the envelope's

@@ -84,7 +84,9 @@ def workers() -> int:
         except ValueError:
             n = 0
         if n < 1:
-            raise EnvironmentSettingError(f"{ENV}: expected a whole number ≥ 1 of design workers, found {asked!r}")
+            raise EnvironmentSettingError(
+                f"{ENV}: expected a whole number ≥ 1 of design workers, found {asked!r}"
+            )
         return n
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(MAX_WORKERS, cores))

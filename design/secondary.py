@@ -297,7 +297,9 @@ def stabilising_riccati(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArr
     return (P + P.T) / 2
 
 
-def riccati_residual(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArray, S: FloatArray, P: FloatArray):
+def riccati_residual(
+    A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArray, S: FloatArray, P: FloatArray
+):
     """(F, K): the residual F = AᵀP + PA + Q − (PB + S) R⁻¹ (PB + S)ᵀ of
     :func:`stabilising_riccati`'s equation at ``P`` (R = diag(r)), and K = R⁻¹ (PB + S)ᵀ."""
     K = ((P @ B + S) / r).T

@@ -287,9 +287,10 @@ def test_a_newton_step_removes_a_riccati_residual_above_the_margin():
     far = P + 1e3 * np.abs(P).max() * np.eye(P.shape[0])  # where one step overshoots
     step = newton_refined(A, B, Q, r, S, far, margin)
     if step is not None:
-        assert np.abs(riccati_residual(A, B, Q, r, S, step)[0]).max() < np.abs(
-            riccati_residual(A, B, Q, r, S, far)[0]
-        ).max()
+        assert (
+            np.abs(riccati_residual(A, B, Q, r, S, step)[0]).max()
+            < np.abs(riccati_residual(A, B, Q, r, S, far)[0]).max()
+        )
 
 
 @pytest.mark.xdist_group("generated_8dg")

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.linalg import null_space
 
+from dcmg.design.lapack import eigenvalues
 from dcmg.design.linear import zoh
 from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.physics.blocks import FloatArray, Layout, assemble, closed_loop, local_controllers
@@ -437,7 +438,7 @@ def sampled_eigenvalues(
     # are exactly zero, so its eigenvalues are exact zeros and the rest are those of the others
     live = np.flatnonzero(np.any(Mono != 0.0, axis=0))
     # remove Σξ: it is conserved exactly (its row is the identity on the sum)
-    w = np.linalg.eigvals(Mono[np.ix_(live, live)])
+    w = eigenvalues(Mono[np.ix_(live, live)])  # GIL released: a gain fit runs several at once
     one = np.argmin(np.abs(w - 1.0))
     w = np.delete(w, one)
     return w[np.abs(w) > 1e-12]

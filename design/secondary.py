@@ -32,6 +32,7 @@ certifies the chosen topology (docs/theory.md §6 says why not alternating LMI s
 
 from __future__ import annotations
 
+import threading
 import warnings
 from dataclasses import dataclass, field, replace
 from functools import partial
@@ -53,6 +54,7 @@ from dcmg.design.extended import (
     sampled_eigenvalues,
     with_gains,
 )
+from dcmg.design.lapack import eigenvalues, schur_stable_first
 from dcmg.design.local import DGPlant, LocalDesign
 from dcmg.design.parallel import ordered
 from dcmg.errors import InfeasibleDesign
@@ -286,7 +288,7 @@ def stabilising_riccati(A: FloatArray, B: FloatArray, Q: FloatArray, r: FloatArr
     At = A - BR @ S.T
     H = np.block([[At, -BR @ B.T], [-(Q - SR @ S.T), -At.T]])
     try:
-        _, Z, stable = schur(H, sort="lhp")
+        _, Z, stable = schur_stable_first(H)  # GIL released: a multiplier scan runs several at once
         if stable != n:
             return None
         P = solve(Z[:n, :n].T, Z[n:, :n].T).T
@@ -339,6 +341,96 @@ def newton_refined(A, B, Q, r, S, P: FloatArray, margin: float) -> FloatArray | 
     return better
 
 
+SCREEN_FREQUENCIES = 24
+"""Frequencies of :class:`FrequencyScreen` besides ω = 0, log-spaced from 0.1 1/s to 3× the
+loop's fastest pole (its three parts per frequency and shape hold 3 (2N + m)² complex
+numbers: 38 MB at 64 DGs for the 25 frequencies)."""
+SCREEN_TOLERANCE = 1e-6
+"""F(ω) at unit diagonal in R must have an eigenvalue above this for the screen to refute a
+pair: the rounding of X(ω) and of the sum is far smaller, so no pair with a storage is
+refuted."""
+
+
+class FrequencyScreen:
+    """A necessary condition for :func:`riccati_storage` that costs no Riccati equation: the
+    dissipation inequality's frequency form at a few frequencies.
+
+    With ζ = [q, φ, w] and X(ω) = (jωI − A)⁻¹ [B_q B_φ B_w], the congruence of the LMI with
+    [X; I] removes P (AX = jωX − B cancels the PB terms):
+    F(ω) = X*QX + X*S + S*X + R ≺ 0 must hold at every real ω if any P (of either sign)
+    makes the LMI negative definite. F is affine in the multipliers' two factors
+    (λ = 10^x · shape.lam, τ = 10^y · shape.tau) and in γ², so its three parts are
+    computed once per loop and shape and a pair costs a sum and a Cholesky factorisation
+    per frequency. :meth:`refutes` says a pair has no storage only when F(ω), scaled to unit
+    diagonal in R, has an eigenvalue above :data:`SCREEN_TOLERANCE` at some frequency; every
+    other pair still gets its Riccati equation, so a design is the same with the screen or
+    without it.
+
+    Measured on the corpus's ring/lv 64-DG grid (seed 1, 383 states): every one of the 60
+    multiplier pairs of the first back-off step's scan violated F(ω) ≺ 0 (by 4e-3 … 2e4 at
+    unit diagonal) at one of 41 frequencies from 0 to 3× the loop's fastest pole, each
+    pair's Riccati equation costing ≈ 0.5 s; the scan that found no storage took 5.6 s
+    with the screen."""
+
+    def __init__(self, net: ExtendedNetwork, a: FloatArray, count: int = SCREEN_FREQUENCIES) -> None:
+        A, Ku = net.A(a), net.Ku(a)
+        self.N, self.m = net.N, net.B_w.shape[1]
+        B = np.hstack([net.B_q, net.B_phi, net.B_w])
+        fastest = float(np.max(np.abs(eigenvalues(A)))) if A.size else 1.0
+        omegas = np.concatenate([[0.0], np.logspace(-1.0, max(np.log10(3.0 * fastest), 0.0), count)])
+        self._lo_hi, self._mid = net.cpl_low_S * net.cpl_high_S, (net.cpl_low_S + net.cpl_high_S) / 2
+        self._responses: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        eye = np.eye(A.shape[0])
+        for w in omegas:
+            try:
+                X = np.linalg.solve(1j * w * eye - A, B)
+            except np.linalg.LinAlgError:  # a pole at jω: no condition there
+                continue
+            CzX = net.C_z @ X
+            self._responses.append((CzX.conj().T @ CzX, net.C_V @ X, Ku @ X))
+        self._parts: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        self._lock = threading.Lock()
+        self._first = 0
+        """The frequency that refuted last: tried first (neighbouring pairs fail alike)."""
+
+    def _shape_parts(self, shape: MultiplierShape) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per frequency (X*C_zᵀC_zX, the part ∝ 10^x, the part ∝ θ 10^y) for ``shape``."""
+        with self._lock:
+            if shape.name not in self._parts:
+                N, parts = self.N, []
+                for zz, CvX, KuX in self._responses:
+                    lam_part = -(CvX.conj().T @ ((shape.lam * self._lo_hi)[:, None] * CvX))
+                    cross = np.zeros_like(zz)
+                    cross[:, :N] = CvX.conj().T * (shape.lam * self._mid)[None, :]
+                    lam_part += cross + cross.conj().T
+                    cross = np.zeros_like(zz)
+                    cross[:, N : 2 * N] = -KuX.conj().T * shape.tau[None, :]
+                    parts.append((zz, lam_part, cross + cross.conj().T))
+                self._parts[shape.name] = parts
+            return self._parts[shape.name]
+
+    def refutes(self, shape: MultiplierShape, pair: tuple[float, float], g: float, theta: float) -> bool:
+        """Whether the multipliers ``shape.multipliers(pair)`` with γ² = ``g`` and θ certainly
+        have no storage."""
+        parts = self._shape_parts(shape)
+        lam, tau = shape.multipliers(pair)
+        r = np.concatenate([lam, 2 * tau, np.full(self.m, g)])
+        d = 1.0 / np.sqrt(r)
+        scale = np.outer(d, d)
+        ka, kt = 10.0 ** pair[0], theta * 10.0 ** pair[1]
+        first = self._first
+        for k in [first, *(k for k in range(len(parts)) if k != first)]:
+            zz, lam_part, tau_part = parts[k]
+            F = (zz + ka * lam_part + kt * tau_part) * scale
+            F[np.diag_indices_from(F)] -= 1.0 + SCREEN_TOLERANCE  # R at unit diagonal, and the tolerance
+            try:
+                np.linalg.cholesky(-F)
+            except np.linalg.LinAlgError:  # F has an eigenvalue above the tolerance
+                self._first = k
+                return True
+        return False
+
+
 LOG10_LAMBDA = (-2.0, 6.0)
 LOG10_TAU = (-4.0, 6.0)
 """Decades searched for the CPL (λ) and dead-zone (τ) multipliers' common factor (times a
@@ -371,6 +463,7 @@ def feasible_multipliers(
     gamma_sq_max: float = GAMMA_SQ_MAX,
     hint: tuple[float, float] | None = None,
     shape: MultiplierShape | None = None,
+    screen: FrequencyScreen | None = None,
 ) -> tuple[float, float] | None:
     """A (log10 λ, log10 τ) for which a storage exists at ``gamma_sq_max``, or None: ``hint``
     when it is feasible (one Riccati equation); else, on a loop of more than
@@ -379,11 +472,12 @@ def feasible_multipliers(
     grid over :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`, then (when ``fine``) of the 10×-step
     points between; None at once when :func:`slowest_corner_pole` shows that no storage
     exists at θ (generated 64-DG grid: +9.0 1/s at θ = 0.75, a scan of 30 saved). ``shape``:
-    the multipliers' per-DG shape (None: uniform)."""
+    the multipliers' per-DG shape (None: uniform); ``screen``: this loop's
+    :class:`FrequencyScreen`, which spares the Riccati equation of a pair it refutes."""
     shape = shape or uniform_shape(net.N)
 
     def feasible(pair: tuple[float, float]) -> bool:
-        return riccati_storage(net, a, *shape.multipliers(pair), gamma_sq_max, theta) is not None
+        return _has_storage(net, a, shape, pair, gamma_sq_max, theta, screen)
 
     if hint is not None and feasible(hint):
         return hint
@@ -394,13 +488,25 @@ def feasible_multipliers(
     return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,))
 
 
+def _has_storage(net, a, shape, pair, g: float, theta: float, screen: FrequencyScreen | None) -> bool:
+    """Whether :func:`riccati_storage` finds a storage for ``shape.multipliers(pair)``, asked
+    only when ``screen`` (if any) does not refute them."""
+    if screen is not None and screen.refutes(shape, pair, g, theta):
+        return False
+    return riccati_storage(net, a, *shape.multipliers(pair), g, theta) is not None
+
+
 def _in_box(pair: tuple[float, float]) -> bool:
     """Whether (log10 λ, log10 τ) lies in :data:`LOG10_LAMBDA` × :data:`LOG10_TAU`."""
     return LOG10_LAMBDA[0] <= pair[0] <= LOG10_LAMBDA[1] and LOG10_TAU[0] <= pair[1] <= LOG10_TAU[1]
 
 
 def largest_theta(
-    net: ExtendedNetwork, a: FloatArray, ladder: tuple[float, ...], shape: MultiplierShape | None = None
+    net: ExtendedNetwork,
+    a: FloatArray,
+    ladder: tuple[float, ...],
+    shape: MultiplierShape | None = None,
+    screen: FrequencyScreen | None = None,
 ) -> tuple[float, tuple[float, float]] | None:
     """(θ, feasible multipliers) for the largest θ of the descending ``ladder`` that has a
     storage, or None. Feasibility is monotone in θ (a smaller θ is a narrower dead-zone
@@ -412,13 +518,14 @@ def largest_theta(
     the ladder is refused only after it."""
     last = len(ladder) - 1
     # the coarse grid first, then (on a loop of up to FULL_SCAN_STATES states) the fine
-    found = feasible_multipliers(net, a, ladder[last], fine=net.n <= FULL_SCAN_STATES, shape=shape)
+    fine = net.n <= FULL_SCAN_STATES
+    found = feasible_multipliers(net, a, ladder[last], fine=fine, shape=shape, screen=screen)
     if found is None:
         return None
     lo, hi, best = -1, last, found  # ladder[hi] is feasible, ladder[lo] is not (or lo = −1)
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        pair = feasible_multipliers(net, a, ladder[mid], fine=False, hint=best, shape=shape)
+        pair = feasible_multipliers(net, a, ladder[mid], fine=False, hint=best, shape=shape, screen=screen)
         lo, hi, best = (lo, mid, pair) if pair is not None else (mid, hi, best)
     return ladder[hi], best
 
@@ -430,6 +537,7 @@ def certify_layer(
     start: tuple[float, float] | None = None,
     gamma_sq_max: float = GAMMA_SQ_MAX,
     shape: MultiplierShape | None = None,
+    screen: FrequencyScreen | None = None,
 ):
     """(P, λ, τ, γ²) with the smallest γ² found, or None.
 
@@ -459,7 +567,9 @@ def certify_layer(
             lo, hi = (mid, hi) if not feasible(*pair, mid) else (lo, mid)
         return hi
 
-    start = start or feasible_multipliers(net, a, theta, fine=True, gamma_sq_max=gamma_sq_max, shape=shape)
+    start = start or feasible_multipliers(
+        net, a, theta, fine=True, gamma_sq_max=gamma_sq_max, shape=shape, screen=screen
+    )  # the screen serves the scan; the pattern search's pairs are near the boundary
     if start is None:
         return None
     large = net.n > FULL_SCAN_STATES
@@ -484,9 +594,14 @@ def certify_storage(net: ExtendedNetwork, a: FloatArray, thetas: tuple[float, ..
     """((P, λ, τ, γ²), θ) with the first shape of :func:`multiplier_shapes` that has a
     storage at some θ of ``thetas``, at that shape's largest θ (a later shape is not tried
     for a larger θ), or None."""
+    screen = FrequencyScreen(net, a)
     for shape in multiplier_shapes(net):
-        found = largest_theta(net, a, thetas, shape)
-        sol = None if found is None else certify_layer(net, a, found[0], start=found[1], shape=shape)
+        found = largest_theta(net, a, thetas, shape, screen)
+        sol = (
+            None
+            if found is None
+            else certify_layer(net, a, found[0], start=found[1], shape=shape, screen=screen)
+        )
         if sol is not None and sol[0] is not None:
             return sol, found[0]
     return None

@@ -251,6 +251,28 @@ def test_hamiltonian_riccati_matches_scipy():
     assert np.abs(residual).max() < 1e-8
 
 
+def test_the_frequency_screen_refutes_only_multipliers_without_a_storage(result):
+    """FrequencyScreen on the default design's layer: over a grid of multiplier pairs, γ²
+    and θ, every pair it refutes has no Riccati storage (it is a necessary condition), and
+    it does refute some (the scan's clearly infeasible corners), so the scans skip their
+    Riccati equations."""
+    from dcmg.design.secondary import FrequencyScreen, multiplier_shapes, riccati_storage
+
+    sec = result.secondary
+    net, a = sec.network, sec.weights
+    screen = FrequencyScreen(net, a)
+    refuted = stored = 0
+    for shape in multiplier_shapes(net):
+        for pair in itertools.product((-2.0, 0.0, 2.0, 4.0), (-4.0, -2.0, 0.0, 2.0)):
+            for g, theta in ((1e6, sec.theta), (1.0, sec.theta), (1e6, 0.1)):
+                has = riccati_storage(net, a, *shape.multipliers(pair), g, theta) is not None
+                if screen.refutes(shape, pair, g, theta):
+                    refuted += 1
+                    assert not has, (shape.name, pair, g, theta)
+                stored += has
+    assert refuted > 0 and stored > 0
+
+
 def _stiff_riccati_problem(n: int = 40, m: int = 6):
     """A stable loop with poles from −0.05 to −1e5 1/s (a stiff grid's spread), a negative
     R and a cross term: the data of :func:`stabilising_riccati`."""

@@ -34,6 +34,12 @@ MAX_WORKERS = 4
 """Beyond this the early stops of the callers waste more than the workers give (a gain
 fit's evaluation stops at its first corner worse than the best)."""
 ENV = "DCMG_DESIGN_WORKERS"
+POOL_FROM_STATES = 40
+"""Loops of fewer states solve in the calling thread (``ordered(..., states=n)``): their
+LAPACK calls take well under a millisecond, and the Python around them (holding the GIL)
+costs the second thread more than it gives. Measured on the corpus's 4-DG grids (24
+states): mesh/stiff seed 1 designed in 0.58 s with one worker and 0.88 s with two; at 8 DGs
+(49 states) 2.14 s and 1.94 s, at 16 (99 states) 11.8 s and 10.1 s."""
 
 _lock = threading.Lock()
 _pool: _Workers | None = None
@@ -102,12 +108,14 @@ def _workers(n: int) -> _Workers:
         return _pool
 
 
-def ordered(fn: Callable[[T], R], items: Iterable[T]) -> Iterator[R]:
+def ordered(fn: Callable[[T], R], items: Iterable[T], states: int | None = None) -> Iterator[R]:
     """``fn(item)`` for each of ``items``, in their order, with up to :func:`workers` of them
-    computing at once. An exception of ``fn`` is raised where its result would be. Closing
-    the generator (``break`` out of the loop over it) cancels the tasks not yet started;
-    those already running finish and are dropped."""
-    n = 1 if getattr(_inside, "worker", False) else workers()
+    computing at once (one, in the calling thread, for a loop of fewer than
+    :data:`POOL_FROM_STATES` ``states``). An exception of ``fn`` is raised where its result
+    would be. Closing the generator (``break`` out of the loop over it) cancels the tasks
+    not yet started; those already running finish and are dropped."""
+    small = states is not None and states < POOL_FROM_STATES
+    n = 1 if small or getattr(_inside, "worker", False) else workers()
     if n == 1:
         for item in items:
             yield fn(item)

@@ -484,8 +484,8 @@ def feasible_multipliers(
     if slowest_corner_pole(net, a, theta) >= 0.0:  # no storage at all: the scan would find none
         return None
     if hint is not None and net.n > FULL_SCAN_STATES:  # a larger θ than one certified at ``hint``
-        return _first(feasible, [p for p in _neighbours(hint, 1.0) if _in_box(p)])
-    return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,))
+        return _first(feasible, [p for p in _neighbours(hint, 1.0) if _in_box(p)], net.n)
+    return _first_feasible(feasible, LOG10_LAMBDA, LOG10_TAU, (2.0, 1.0) if fine else (2.0,), net.n)
 
 
 def _has_storage(net, a, shape, pair, g: float, theta: float, screen: FrequencyScreen | None) -> bool:
@@ -650,7 +650,7 @@ def multiplier_shapes(net: ExtendedNetwork) -> tuple[MultiplierShape, ...]:
     return uniform_shape(net.N), shaped
 
 
-def _first_feasible(feasible, lam_range, tau_range, spacings: tuple[float, ...]):
+def _first_feasible(feasible, lam_range, tau_range, spacings: tuple[float, ...], states: int):
     """The first feasible (log10 λ, log10 τ) of a grid with 10^2 steps, then (spacing 1.0) of
     the 10× points between."""
     for spacing in spacings:
@@ -660,16 +660,16 @@ def _first_feasible(feasible, lam_range, tau_range, spacings: tuple[float, ...])
             for log_lam in np.arange(lam_range[0], lam_range[1] + 1e-9, spacing)
             if not (spacing == 1.0 and log_tau % 2 == 0 and log_lam % 2 == 0)
         ]
-        found = _first(feasible, points)
+        found = _first(feasible, points, states)
         if found is not None:
             return found
     return None
 
 
-def _first(feasible, points: list[tuple[float, float]]) -> tuple[float, float] | None:
+def _first(feasible, points: list[tuple[float, float]], states: int) -> tuple[float, float] | None:
     """The first of ``points`` that is ``feasible``, the points tried side by side in their
-    order (:func:`~dcmg.design.parallel.ordered`), or None."""
-    results = ordered(feasible, points)
+    order (:func:`~dcmg.design.parallel.ordered`, on a loop of ``states`` states), or None."""
+    results = ordered(feasible, points, states=states)
     try:
         for point, ok in zip(points, results, strict=True):
             if ok:
@@ -807,7 +807,7 @@ def envelope_decays_per_s(
             return classify_modes(at[c], at[c].A_linear(np.asarray(a)))
         return sampled_eigenvalues(at[c], a, gains, *pair)
 
-    results = ordered(solve, tasks)
+    results = ordered(solve, tasks, states=net.n)
     try:
         for c in range(len(corners)):
             if here[c] not in memo:

@@ -794,12 +794,13 @@ def envelope_decays_per_s(
     here = [(*key, s.tobytes()) for s in corners]
     # what the memo lacks, in the order read below: each corner's modes, then its periods'
     # eigenvalues (independent LAPACK calls, computed side by side: :mod:`dcmg.design.parallel`)
-    tasks = [
-        (c, None) if j < 0 else (c, pairs[j])
+    # (a pair may repeat: at T_c = 5 ms the design point is also the robust range's end)
+    keyed = {
+        here[c] if j < 0 else (*here[c], *pairs[j]): (c, None if j < 0 else pairs[j])
         for c in range(len(corners))
         for j in range(-1, len(pairs))
-        if (here[c] if j < 0 else (*here[c], *pairs[j])) not in memo
-    ]
+    }
+    tasks = [task for key, task in keyed.items() if key not in memo]
 
     def solve(task):
         c, pair = task

@@ -79,6 +79,7 @@ def test_the_gain_fit_decays_are_the_same_with_one_worker_or_two(generated_8dg, 
         r.plants, r.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, sec.gains, sec.performance
     )
     periods = robust_periods(T_s, r.grid.design.consensus_period_s)
+    periods = (*periods, (T_s, n_c), periods[0])  # repeated pairs (T_c = 5 ms repeats one)
     assert net.n >= parallel.POOL_FROM_STATES  # a loop the pool serves
     out = {}
     for n in ("1", "2"):

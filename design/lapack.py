@@ -89,8 +89,8 @@ def eigenvalues(M: FloatArray) -> np.ndarray:
 
 def schur_stable_first(H: FloatArray) -> tuple[FloatArray, FloatArray, int]:
     """(T, Z, k): the real Schur form H = Z T Zᵀ with the k eigenvalues of negative real
-    part first (``scipy.linalg.schur(H, sort="lhp")``: DGEES, then DTRSEN as DGEES does
-    when it sorts), GIL released."""
+    part first (``scipy.linalg.schur(H, sort="lhp")``: DGEES, then DTRSEN and the recount
+    DGEES does when it sorts), GIL released. Raises :class:`LapackError` where SciPy raises."""
     t = _square_finite(H, "Schur form")
     n = t.shape[0]
     if n == 0:
@@ -125,4 +125,13 @@ def schur_stable_first(H: FloatArray) -> tuple[FloatArray, FloatArray, int]:
     trsen(np.empty(lwork.value))
     if info.value != 0:
         raise LapackError(f"DTRSEN: INFO = {info.value} (expected 0) reordering a {n} × {n} Schur form")
-    return np.ascontiguousarray(t), np.ascontiguousarray(z), int(m.value)
+    # as DGEES does after DTRSEN: the reordered eigenvalues, selected again, must lead
+    # (rounding can move one across the imaginary axis; DGEES's INFO = N + 2, where SciPy raises)
+    again = wr < 0.0
+    k = int(np.count_nonzero(again))
+    if not np.all(again[:k]):
+        raise LapackError(
+            f"DGEES: the reordered Schur form of a {n} × {n} matrix does not lead with its {k} "
+            "eigenvalues of negative real part (rounding moved one across the imaginary axis)"
+        )
+    return np.ascontiguousarray(t), np.ascontiguousarray(z), k

@@ -114,8 +114,9 @@ def ordered(fn: Callable[[T], R], items: Iterable[T], states: int | None = None)
     :data:`POOL_FROM_STATES` ``states``). An exception of ``fn`` is raised where its result
     would be. Closing the generator (``break`` out of the loop over it) cancels the tasks
     not yet started; those already running finish and are dropped."""
-    small = states is not None and states < POOL_FROM_STATES
-    n = 1 if small or getattr(_inside, "worker", False) else workers()
+    n = workers()  # read (and checked) whatever the size
+    if (states is not None and states < POOL_FROM_STATES) or getattr(_inside, "worker", False):
+        n = 1
     if n == 1:
         for item in items:
             yield fn(item)

@@ -33,12 +33,11 @@ certifies the chosen topology (docs/theory.md §6 says why not alternating LMI s
 from __future__ import annotations
 
 import threading
-import warnings
 from dataclasses import dataclass, field, replace
 from functools import partial
 
 import numpy as np
-from scipy.linalg import schur, solve, solve_continuous_lyapunov
+from scipy.linalg import schur, solve
 from scipy.linalg.lapack import dtrsyl as trsyl
 
 from dcmg.contract.gainfile import Timing
@@ -327,11 +326,8 @@ def newton_refined(A, B, Q, r, S, P: FloatArray, margin: float) -> FloatArray | 
     size = float(np.max(np.abs(F)))
     if size < 0.1 * margin:
         return None
-    try:
-        with warnings.catch_warnings():  # λ_i + λ_j ≈ 0: the step is undefined, not a candidate
-            warnings.simplefilter("error", RuntimeWarning)
-            D = solve_continuous_lyapunov((A - B @ K).T, -F)
-    except (np.linalg.LinAlgError, ValueError, RuntimeWarning):
+    D = _lyapunov(A - B @ K, -F)
+    if D is None:
         return None
     better = P + (D + D.T) / 2
     if not np.all(np.isfinite(better)):
@@ -346,9 +342,12 @@ SCREEN_FREQUENCIES = 24
 loop's fastest pole (its three parts per frequency and shape hold 3 (2N + m)² complex
 numbers: 38 MB at 64 DGs for the 25 frequencies)."""
 SCREEN_TOLERANCE = 1e-6
-"""F(ω) at unit diagonal in R must have an eigenvalue above this for the screen to refute a
-pair: the rounding of X(ω) and of the sum is far smaller, so no pair with a storage is
-refuted."""
+"""F(ω) at unit diagonal in R must have an eigenvalue above this times the largest entry of
+its X-terms (at least 1) for the screen to refute a pair. An accepted storage has its
+assembled LMI below −1e-9 at unit diagonal, so F(ω) ≼ −1e-9·I there; the rounding of X(ω)
+and of the sum is of the order of the condition of jωI − A times the machine precision
+times those entries (2e-12 of them on the generated 8-DG grid, whose pairs with a storage
+sit at −0.08)."""
 
 
 class FrequencyScreen:
@@ -376,10 +375,16 @@ class FrequencyScreen:
         A, Ku = net.A(a), net.Ku(a)
         self.N, self.m = net.N, net.B_w.shape[1]
         B = np.hstack([net.B_q, net.B_phi, net.B_w])
+        self._parts: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        self._lock = threading.Lock()
+        self._first = 0
+        """The frequency that refuted last: tried first (neighbouring pairs fail alike)."""
+        self._responses: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+            return  # no condition: the Riccati equations decide (and fail) as before
         fastest = float(np.max(np.abs(eigenvalues(A)))) if A.size else 1.0
         omegas = np.concatenate([[0.0], np.logspace(-1.0, max(np.log10(3.0 * fastest), 0.0), count)])
         self._lo_hi, self._mid = net.cpl_low_S * net.cpl_high_S, (net.cpl_low_S + net.cpl_high_S) / 2
-        self._responses: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         eye = np.eye(A.shape[0])
         for w in omegas:
             try:
@@ -388,10 +393,6 @@ class FrequencyScreen:
                 continue
             CzX = net.C_z @ X
             self._responses.append((CzX.conj().T @ CzX, net.C_V @ X, Ku @ X))
-        self._parts: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-        self._lock = threading.Lock()
-        self._first = 0
-        """The frequency that refuted last: tried first (neighbouring pairs fail alike)."""
 
     def _shape_parts(self, shape: MultiplierShape) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per frequency (X*C_zᵀC_zX, the part ∝ 10^x, the part ∝ θ 10^y) for ``shape``."""
@@ -413,6 +414,8 @@ class FrequencyScreen:
         """Whether the multipliers ``shape.multipliers(pair)`` with γ² = ``g`` and θ certainly
         have no storage."""
         parts = self._shape_parts(shape)
+        if not parts:
+            return False
         lam, tau = shape.multipliers(pair)
         r = np.concatenate([lam, 2 * tau, np.full(self.m, g)])
         d = 1.0 / np.sqrt(r)
@@ -422,13 +425,29 @@ class FrequencyScreen:
         for k in [first, *(k for k in range(len(parts)) if k != first)]:
             zz, lam_part, tau_part = parts[k]
             F = (zz + ka * lam_part + kt * tau_part) * scale
-            F[np.diag_indices_from(F)] -= 1.0 + SCREEN_TOLERANCE  # R at unit diagonal, and the tolerance
+            tolerance = SCREEN_TOLERANCE * max(1.0, float(np.max(np.abs(F))))
+            F[np.diag_indices_from(F)] -= 1.0 + tolerance  # R at unit diagonal, and the tolerance
             try:
                 np.linalg.cholesky(-F)
             except np.linalg.LinAlgError:  # F has an eigenvalue above the tolerance
                 self._first = k
                 return True
         return False
+
+
+def _lyapunov(Ac: FloatArray, C: FloatArray) -> FloatArray | None:
+    """D with Acᵀ D + D Ac = C, or None when Ac has eigenvalues λ_i + λ_j ≈ 0 (DTRSYL
+    perturbed them: INFO = 1) or the Schur form fails. From Ac = U T Uᵀ, D = U Y Uᵀ with
+    Tᵀ Y + Y T = Uᵀ C U (no warnings machinery: this runs in the pool's threads, and
+    ``warnings.catch_warnings`` swaps the filters of the whole process)."""
+    try:
+        T, U = schur(Ac)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    Y, scale, info = trsyl(T, T, U.T @ C @ U, trana="T")
+    if info != 0 or not scale > 0.0:
+        return None
+    return U @ (Y / scale) @ U.T
 
 
 LOG10_LAMBDA = (-2.0, 6.0)

@@ -91,3 +91,37 @@ def test_the_gain_fit_decays_are_the_same_with_one_worker_or_two(generated_8dg, 
     for key, value in out["1"][1].items():
         other = out["2"][1][key]
         assert (value == other) if isinstance(value, float) else value.slowest_per_s == other.slowest_per_s
+
+
+@pytest.mark.xdist_group("generated_8dg")
+def test_the_layer_certificate_is_the_same_with_one_worker_or_two_and_without_the_screen(
+    generated_8dg, monkeypatch
+):
+    """certify_storage on the 8-DG design's layer (a loop the pool serves): the storage,
+    multipliers, γ² and θ come out identical with one worker, with two, and with the
+    frequency screen switched off; and the pooled scans leave the process's warning
+    filters as they were (``warnings.catch_warnings`` in a task would not)."""
+    import warnings
+
+    from dcmg.design import secondary
+
+    _, r = generated_8dg
+    sec = r.secondary
+    net, a = sec.network, sec.weights
+    thetas = (0.75, *secondary.THETA_LADDER)
+    assert net.n >= parallel.POOL_FROM_STATES
+    filters = list(warnings.filters)
+    runs = {}
+    for name, workers, screened in (("one", "1", True), ("two", "2", True), ("unscreened", "2", False)):
+        monkeypatch.setenv(parallel.ENV, workers)
+        if not screened:
+            monkeypatch.setattr(secondary.FrequencyScreen, "refutes", lambda self, *args: False)  # noqa: ARG005
+        runs[name] = secondary.certify_storage(net, a, thetas)
+    assert warnings.filters == filters
+    (P, lam, tau, g), theta = runs["one"]
+    for other in ("two", "unscreened"):
+        (P2, lam2, tau2, g2), theta2 = runs[other]
+        assert theta2 == theta and g2 == g
+        np.testing.assert_array_equal(P2, P)
+        np.testing.assert_array_equal(lam2, lam)
+        np.testing.assert_array_equal(tau2, tau)

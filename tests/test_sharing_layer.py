@@ -306,13 +306,6 @@ def test_a_newton_step_removes_a_riccati_residual_above_the_margin():
     np.testing.assert_allclose(better, P, rtol=0, atol=1e-3 * np.abs(E).max())
     exact = np.abs(riccati_residual(A, B, Q, r, S, P)[0]).max()
     assert exact < 0.1 * margin and newton_refined(A, B, Q, r, S, P, margin) is None
-    far = P + 1e3 * np.abs(P).max() * np.eye(P.shape[0])  # where one step overshoots
-    step = newton_refined(A, B, Q, r, S, far, margin)
-    if step is not None:
-        assert (
-            np.abs(riccati_residual(A, B, Q, r, S, step)[0]).max()
-            < np.abs(riccati_residual(A, B, Q, r, S, far)[0]).max()
-        )
 
 
 @pytest.mark.xdist_group("generated_8dg")

@@ -60,6 +60,22 @@ def generated_8dg():
 
 
 @pytest.fixture(scope="session")
+def generated_8dg_layer(generated_8dg):
+    """(design, layer network, T_s [s], consensus ticks) of :func:`generated_8dg`: its
+    sharing layer's loop in physical units, as the gain fit builds it."""
+    from dcmg.design.extended import build_extended
+
+    _, r = generated_8dg
+    sec, a = r.secondary, r.arrays
+    T_s = r.grid.design.control_period_s
+    n_c = round(r.grid.design.consensus_period_s / T_s)
+    net = build_extended(
+        r.plants, r.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, sec.gains, sec.performance
+    )
+    return r, net, T_s, n_c
+
+
+@pytest.fixture(scope="session")
 def default_gain_sets(default_design):
     """The default design's certified gain sets (``SHARED_SAMPLES`` samples), once per session."""
     from dcmg.design.export import gain_sets

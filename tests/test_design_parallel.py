@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from dcmg.design import parallel
-from dcmg.design.extended import build_extended
 from dcmg.design.secondary import envelope_decays_per_s, robust_periods
 from dcmg.errors import EnvironmentSettingError
 
@@ -68,16 +67,11 @@ def test_a_bad_worker_count_names_the_variable(monkeypatch):
 
 
 @pytest.mark.xdist_group("generated_8dg")
-def test_the_gain_fit_decays_are_the_same_with_one_worker_or_two(generated_8dg, monkeypatch):
+def test_the_gain_fit_decays_are_the_same_with_one_worker_or_two(generated_8dg_layer, monkeypatch):
     """envelope_decays_per_s over every load corner and the robust periods: one worker and
     two give the same floats (each task is pure; only the order of computing differs)."""
-    _, r = generated_8dg
-    sec, a = r.secondary, r.arrays
-    T_s = r.grid.design.control_period_s
-    n_c = round(r.grid.design.consensus_period_s / T_s)
-    net = build_extended(
-        r.plants, r.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, sec.gains, sec.performance
-    )
+    r, net, T_s, n_c = generated_8dg_layer
+    sec = r.secondary
     periods = robust_periods(T_s, r.grid.design.consensus_period_s)
     periods = (*periods, (T_s, n_c), periods[0])  # repeated pairs (T_c = 5 ms repeats one)
     assert net.n >= parallel.POOL_FROM_STATES  # a loop the pool serves

@@ -309,20 +309,15 @@ def test_a_newton_step_removes_a_riccati_residual_above_the_margin():
 
 
 @pytest.mark.xdist_group("generated_8dg")
-def test_the_gain_fit_checks_every_envelope_corner_the_oracle_checks(generated_8dg):
+def test_the_gain_fit_checks_every_envelope_corner_the_oracle_checks(generated_8dg_layer):
     """The designer's load corners (:func:`load_corners`: the sector's ends, the envelope's
     inner corners, the nominal loads) give the oracle's sampled decay at each of the
     oracle's corners: at impedance ×0 and CPL ×0 the 64-DG design was unstable
     (ρ = 1.0115) while the fit, which saw only the sector's ends, found it stable."""
     from dcmg.simulation.oracle import oracle_report
 
-    _, r = generated_8dg
-    sec, a = r.secondary, r.arrays
-    T_s = r.grid.design.control_period_s
-    n_c = round(r.grid.design.consensus_period_s / T_s)
-    net = build_extended(
-        r.plants, r.local, a.incidence, a.R_line_ohm, a.L_line_H, sec.links, sec.gains, sec.performance
-    )
+    r, net, T_s, n_c = generated_8dg_layer
+    sec = r.secondary
     corners = load_corners(net)
     assert len(corners) == 5  # the sector's two ends, two inner corners, the nominal loads
     designer = [

@@ -339,8 +339,9 @@ def newton_refined(A, B, Q, r, S, P: FloatArray, margin: float) -> FloatArray | 
 
 SCREEN_FREQUENCIES = 24
 """Frequencies of :class:`FrequencyScreen` besides ω = 0, log-spaced from 0.1 1/s to 3× the
-loop's fastest pole (its three parts per frequency and shape hold 3 (2N + m)² complex
-numbers: 38 MB at 64 DGs for the 25 frequencies)."""
+loop's fastest pole. Each frequency keeps one (2N + m)² complex matrix for the loop and two
+per multiplier shape: at 64 DGs (2N + m = 272, 1.2 MB each) about 30 MB for the loop and
+60 MB per shape over the 25 frequencies."""
 SCREEN_TOLERANCE = 1e-6
 """F(ω) at unit diagonal in R must have an eigenvalue above this times the largest entry of
 its X-terms (at least 1) for the screen to refute a pair. An accepted storage has its
@@ -368,8 +369,8 @@ class FrequencyScreen:
     Measured on the corpus's ring/lv 64-DG grid (seed 1, 383 states): every one of the 60
     multiplier pairs of the first back-off step's scan violated F(ω) ≺ 0 (by 4e-3 … 2e4 at
     unit diagonal) at one of 41 frequencies from 0 to 3× the loop's fastest pole, each
-    pair's Riccati equation costing ≈ 0.5 s; the scan that found no storage took 5.6 s
-    with the screen."""
+    pair's Riccati equation costing ≈ 0.5 s; with the screen at its 25 frequencies the
+    certificate search that found no storage took 4.8 s."""
 
     def __init__(self, net: ExtendedNetwork, a: FloatArray, count: int = SCREEN_FREQUENCIES) -> None:
         A, Ku = net.A(a), net.Ku(a)

@@ -8,15 +8,19 @@ run's CPU per tick by process (the plant's tick loop, the nodes, the hub threads
 per-tick CPU breakdown (:mod:`tick_cost`) and the load average before and after are
 printed too: on a shared machine every figure is pessimistic. With ``--rt-priority N``
 every real-time run is made twice, under the ordinary scheduler and with the tick loops at
-SCHED_FIFO N (``dcmg up --rt-priority``), one row each (column ``sched``).
+SCHED_FIFO N (``dcmg up --rt-priority``), one row each (column ``sched``). Real-time runs
+hold the CPU latency request of their default (0 µs where the OS takes it,
+:mod:`dcmg.runtime.cpu_latency`); with ``--cpu-latency-us N`` the floor and the lockstep
+runs hold N too, so they compare under the same idle states.
 
 Run: python benchmarks/runtime.py [--dgs 4,8,16] [--scales 1.0,0.5,0.2] [--seconds 2]
-     [--realtime-seconds 10] [--floor-ticks 3000] [--rt-priority N]
+     [--realtime-seconds 10] [--floor-ticks 3000] [--rt-priority N] [--cpu-latency-us N]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -29,6 +33,7 @@ import tick_cost
 import transport_floor
 
 from dcmg.cli import main as dcmg
+from dcmg.runtime.cpu_latency import CpuLatencyRequest
 
 
 def load() -> str:
@@ -47,11 +52,19 @@ def design(folder: Path, n: int) -> tuple[str, Path]:
 
 
 def up(
-    grid: str, gains: Path, out: Path, seconds: str, mode: str, scale: float, priority: int | None = None
+    grid: str,
+    gains: Path,
+    out: Path,
+    seconds: str,
+    mode: str,
+    scale: float,
+    priority: int | None = None,
+    cpu_latency_us: int | None = None,
 ) -> dict:
     argv = ["up", grid, "--gains", str(gains), "--duration", seconds, "--out", str(out)]
     argv += ["--mode", mode, "--time-scale", str(scale), "--max-missed-pct", "100", "--no-plot"]
     argv += [] if priority is None else ["--rt-priority", str(priority)]
+    argv += [] if cpu_latency_us is None else ["--cpu-latency-us", str(cpu_latency_us)]
     dcmg(argv)
     return json.loads((out / "summary.json").read_text())
 
@@ -86,7 +99,11 @@ def main() -> None:
     p.add_argument("--realtime-seconds", default="10", help="simulated seconds per real-time run")
     p.add_argument("--floor-ticks", type=int, default=3000)
     p.add_argument("--rt-priority", type=int, help="also run each real-time case at this SCHED_FIFO priority")
+    p.add_argument(
+        "--cpu-latency-us", type=int, help="hold this CPU latency request in every run and the floor"
+    )
     args = p.parse_args()
+    held = args.cpu_latency_us
     priorities = [None] if args.rt_priority is None else [None, args.rt_priority]
     sizes = [int(x) for x in args.dgs.split(",")]
     scales = [float(x) for x in args.scales.split(",")]
@@ -98,13 +115,14 @@ def main() -> None:
             grid, gains = design(folder, n)
             if n == sizes[0]:
                 tick_cost.print_costs(gains, 2000)
-            floor = transport_floor.run(n, args.floor_ticks, False)
-            s = up(grid, gains, folder / f"lockstep{n}", args.seconds, "lockstep", 1.0)
+            with CpuLatencyRequest(held) if held is not None else contextlib.nullcontext():
+                floor = transport_floor.run(n, args.floor_ticks, False)
+            s = up(grid, gains, folder / f"lockstep{n}", args.seconds, "lockstep", 1.0, None, held)
             lockstep.append((n, s["node_steps_per_s"], floor, s.get("cpu_per_tick_us") or {}))
             for scale in scales:
                 for prio in priorities:
                     out = folder / f"rt{n}_{scale}_{prio}"
-                    s = up(grid, gains, out, args.realtime_seconds, "realtime", scale, prio)
+                    s = up(grid, gains, out, args.realtime_seconds, "realtime", scale, prio, held)
                     realtime.append((n, scale, prio, s))
     print(f"\nlockstep, {args.seconds} s simulated, next to the transport floor of the same invocation")
     print(
@@ -112,7 +130,11 @@ def main() -> None:
     )
     for n, steps, floor, cpu in lockstep:
         print(f"{n:>4} {steps:>13.0f} {floor:>8.0f} {100 * steps / floor:>6.1f}%   {cpu_row(cpu)}")
+    said = {s.get("cpu_latency_request", "") for *_, s in realtime}
     print(f"\nreal time, {args.realtime_seconds} s simulated (missed/late: share of the commands owed)")
+    print(
+        f"CPU latency request: {', '.join(sorted(said))}; floor and lockstep: {held if held is not None else 'none'}"
+    )
     print(
         f"{'DGs':>4} {'scale':>6} {'sched':>6} {'missed':>9} {'late':>8} {'dup':>5} {'skipped':>8} "
         f"{'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'worst mV':>9} {'spread':>8}  CPU/tick µs: plant, node, hubs"

@@ -74,6 +74,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help=RT_PRIORITY_HELP.replace("the tick loop", "the tick loops"),
     )
+    parser.add_argument(
+        "--cpu-latency-us",
+        type=int,
+        metavar="US",
+        help="hold the kernel's CPU latency QoS request at US µs while the run goes (idle CPUs then "
+        "poll instead of sleeping, so a wake-up is not late by an idle state's exit; needs root "
+        "or write access to /dev/cpu_dma_latency; refused without it). Default: 0 in real time "
+        "where the OS takes it, none in lockstep",
+    )
+    parser.add_argument(
+        "--no-cpu-latency-request",
+        action="store_true",
+        help="hold no CPU latency request (not even real time's default)",
+    )
     parser.add_argument("--viewer", action="store_true", help="open the rerun viewer on the run's recording")
     parser.add_argument(
         "--no-recording",
@@ -139,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
             on_buses=progress.after(announce_buses),
             keep_rrd_parts=args.keep_rrd_parts,
             rt_priority=getattr(args, "rt_priority", None),
+            cpu_latency_us=getattr(args, "cpu_latency_us", None),
+            cpu_latency_request=not getattr(args, "no_cpu_latency_request", False),
         )
     with step("metrics"):
         metrics = compute_metrics(result)
@@ -183,6 +199,7 @@ def summary_data(result: RunResult, metrics, mode: str) -> dict:
         "command_latency_s": dict(plant.command_latency_s or {}),
         "cpu_per_tick_us": cpu_per_tick_us(result),
         "scheduling": plant.scheduling,
+        "cpu_latency_request": result.supervision.cpu_latency if result.supervision else "",
         "node_deadline_misses": sum(n.counters.get("deadline_misses", 0) for n in result.nodes),
         "nodes": [dataclasses.asdict(n) for n in result.nodes],
         "rejected_frames": sum(n.rejected_frames for n in result.nodes),
@@ -226,7 +243,9 @@ def _cpu_line(result: RunResult) -> str:
     parts += [f"hub {label} {v:.0f}" for label, v in cpu["hub"].items() if v is not None]
     parts += [f"launcher {cpu['launcher']:.0f}"] if cpu["launcher"] is not None else []
     line = f"CPU per tick [µs]: {', '.join(parts)}" if parts else "CPU per tick: not reported"
-    return line + (f"; plant loop at {result.plant.scheduling}" if "FIFO" in result.plant.scheduling else "")
+    line += f"; plant loop at {result.plant.scheduling}" if "FIFO" in result.plant.scheduling else ""
+    held = result.supervision.cpu_latency if result.supervision else ""
+    return line + (f"; CPU latency request {held}" if held and held != "not requested" else "")
 
 
 def fault_counts(result: RunResult) -> list[dict]:

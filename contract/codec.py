@@ -131,6 +131,11 @@ class MessageCodec:
     def _encode(self):
         return _build_encode(self.signals, self._packer, self._order, self.length, self.name)
 
+    def prepare(self) -> None:
+        """Generate the decode and encode functions now (at start-up: a real-time process's
+        first frame of a message then does not wait for Python's compiler, ≈ 0.3 ms each)."""
+        _ = self.decode, self.decode_dict, self._encode
+
     def encode(self, values: Mapping[str, Any]) -> bytes:
         """The payload of these physical values (exactly the message's signals)."""
         if len(values) != len(self.names) or not self._names.issuperset(values):

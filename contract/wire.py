@@ -21,7 +21,7 @@ import os
 import pickle
 import sys
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -147,6 +147,14 @@ class Wire:
         if encode is None:
             encode = self._payloaders[name] = self.payloader(name)
         return encode(signals)
+
+    def prepare(self, frame_ids: Iterable[int]) -> None:
+        """Generate the compiled codecs of ``frame_ids`` now (ids without one are skipped):
+        what a process calls at start-up for the frames it will send and read."""
+        for fid in frame_ids:
+            codec = self.codecs.get(fid)
+            if codec is not None:
+                codec.prepare()
 
     def payloader(self, name: str) -> Callable[[dict[str, Any]], tuple[int, bytes]]:
         """:meth:`payload` for message ``name``, its lookups made once (a sender's per-tick

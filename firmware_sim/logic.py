@@ -7,7 +7,7 @@ time (the wall clock). What the node sends goes into :attr:`NodeLogic.outbox` as
 
 One control tick (:meth:`NodeLogic.tick`) runs in a fixed order: expire stale consensus
 inputs → safety checks and watchdog → state machine → control law with its limits (or the
-safe command) → publish (the consensus frame before the command, then the status when due).
+safe command) → publish (the command, then the consensus frame, then the status when due).
 """
 
 from __future__ import annotations
@@ -336,16 +336,18 @@ class NodeLogic:
             self.law_state = self.law_state._replace(held_pu=())  # nothing held from before a stop
         self.law_ran_last_tick = running
         command, saturated = self._control(meas, fresh, stale, c) if running else self._safe(meas)  # type: ignore[arg-type]
-        if running and k % c.consensus_ticks == 0:  # type: ignore[union-attr]
-            self._publish_consensus(now_s)
         signals = {
             "Command": command,
             "Tick": meas.tick,
             "Saturated": int(saturated),
             "Safe": int(not running),
         }
+        # the converter's command goes out first: a consensus frame sent before it would wake
+        # the neighbours (and the other bus) while this tick's commands are still owed
         self.outbox.append(Outgoing("hil", self._names[0], signals, meas.tick))
         self.counters.commands_sent += 1
+        if running and k % c.consensus_ticks == 0:  # type: ignore[union-attr]
+            self._publish_consensus(now_s)
         self._status_if_due(now_s)
         if self.telemetry is not None:
             self.telemetry(self.plant_tick.value, self._telemetry_row(now_s))

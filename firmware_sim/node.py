@@ -39,6 +39,8 @@ __all__ = ["Node", "NodeConfig", "NodeCounters", "wire_limits"]
 TICK_WINDOW = 1000
 """How many ticks ahead of the node's time an authentic PlantSync may be (the plant's tick
 never jumps; a node that starts late takes its first PlantSync whatever its tick)."""
+_SENT_KINDS = ("Command", "Consensus", "Status", "StatusAuth")
+"""The per-DG messages a node sends (its codecs are generated at boot)."""
 _WAITING = Frame(name="", signals={}, timestamp=0.0)
 """Stands for a frame held until its authenticator arrives: neither used nor refused."""
 
@@ -250,7 +252,15 @@ class Node:
         result, self.boot_note = self.bank.boot(self.config.node_id, self.config.trust)
         self.logic.load(result, self.clock.now())
         self._configure_acceptance()
+        self._prepare_codecs()
         self._flush()
+
+    def _prepare_codecs(self) -> None:
+        """Generate the codecs of every frame this node reads or sends now, at boot, not at
+        its first frame (a real-time node's first consensus tick waited ≈ 1 ms for them)."""
+        w, ids = self.wire, self.accepted_ids()
+        sent = [w.frame_id(w.dg_message(kind, self.config.node_id)) for kind in _SENT_KINDS]
+        w.prepare([*ids["hil"], *ids["net"], *sent])
 
     def activate(self, request: Activation) -> str:
         """Take a verified gain set (from the diagnostic server): refuse while running unless

@@ -132,11 +132,18 @@ class LockstepPlant:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Load the compiled kernels now (a pure call, result discarded), so the first tick of
-        a real-time run is not late by the compiler's start-up."""
+        """Load the compiled kernels now (pure calls, results discarded) and compute the
+        sub-step discretisation of every load and topology the scenario's events bring, so
+        no tick of a real-time run is late by the compiler's start-up or by a matrix
+        exponential (an event of the 4-DG grid took 4.5 ms at its tick)."""
         self.plant.advance(self.state, self.pending, self.loads, self.topology)
         if self.quantiser is not None:
             self.quantiser.voltage(self.state.V_V)
+            self.quantiser.current(self.state.I_t_A)
+        loads, topology, nominal = self.loads, self.topology, self.plant.nominal_loads()
+        for k in self._order:
+            loads, topology = self._after(self.scenario.event[k], loads, topology, nominal)
+            self.plant.discretisation(loads, topology)
 
     @property
     def time_s(self) -> float:
@@ -162,28 +169,37 @@ class LockstepPlant:
             self._next_event += 1
         return done
 
-    def _apply_event(self, ev: Event, nominal: Loads, t: float) -> None:
-        """Apply one event to the loads, the topology, the line currents and the disturbances."""
-        sel = np.ones(self.arrays.n_dg, dtype=bool) if ev.dgs == "all" else np.isin(self.grid.dg_ids, ev.dgs)
-        Y, I, P = self.loads.Y_S.copy(), self.loads.I_A.copy(), self.loads.P_W.copy()
+    def _selected(self, ev: Event) -> np.ndarray:
+        """The DGs an event acts on, as a mask over the grid's DG order."""
+        return np.ones(self.arrays.n_dg, dtype=bool) if ev.dgs == "all" else np.isin(self.grid.dg_ids, ev.dgs)
+
+    def _after(self, ev: Event, loads: Loads, topology: Topology, nominal: Loads) -> tuple[Loads, Topology]:
+        """The loads and the topology once ``ev`` has acted on ``loads`` and ``topology``."""
+        sel = self._selected(ev)
+        Y, I, P = loads.Y_S.copy(), loads.I_A.copy(), loads.P_W.copy()
         if ev.Z is not None:
             Y[sel] = nominal.Y_S[sel] * ev.Z
         if ev.I is not None:
             I[sel] = nominal.I_A[sel] * ev.I
         if ev.P is not None:
             P[sel] = nominal.P_W[sel] * ev.P
-        self.loads = Loads(Y, I, P)
         if ev.converter is not None:
-            service = list(self.topology.dg_in_service)
+            service = list(topology.dg_in_service)
             for i in np.flatnonzero(sel):
                 service[i] = ev.converter == "restart"
-            self.topology = Topology(self.topology.line_in_service, tuple(service))
+            topology = Topology(topology.line_in_service, tuple(service))
         if ev.line is not None:
-            service = list(self.topology.line_in_service)
+            service = list(topology.line_in_service)
             service[ev.line - 1] = ev.line_action == "restore"
-            self.topology = Topology(tuple(service), self.topology.dg_in_service)
-            if ev.line_action == "trip":
-                self.state.I_line_A[ev.line - 1] = 0.0
+            topology = Topology(tuple(service), topology.dg_in_service)
+        return Loads(Y, I, P), topology
+
+    def _apply_event(self, ev: Event, nominal: Loads, t: float) -> None:
+        """Apply one event to the loads, the topology, the line currents and the disturbances."""
+        self.loads, self.topology = self._after(ev, self.loads, self.topology, nominal)
+        sel = self._selected(ev)
+        if ev.line is not None and ev.line_action == "trip":
+            self.state.I_line_A[ev.line - 1] = 0.0
         if ev.disturbance_A is not None:
             self._disturbance_A[sel] = ev.disturbance_A
             self._disturbance_until[sel] = t + ev.disturbance_s

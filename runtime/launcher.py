@@ -47,6 +47,7 @@ from dcmg.runtime.can_log import (
     export_vector_logs,
     vector_channels,
 )
+from dcmg.runtime.cpu_latency import CpuLatencyRequest, request_for_run
 from dcmg.runtime.fault_injection import FaultPlan, ProcessAction, fault_plan
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.injector import Injector, TickWatch
@@ -308,6 +309,8 @@ def run_microgrid(
     secret_file: Path | None = None,
     keep_rrd_parts: bool = False,
     rt_priority: int | None = None,
+    cpu_latency_us: int | None = None,
+    cpu_latency_request: bool = True,
 ) -> RunResult:
     """Run one virtual microgrid to completion; returns what every process reported.
 
@@ -319,14 +322,15 @@ def run_microgrid(
     any node starts). ``secret_file`` is the installation secret; without one the run makes
     its own, fresh, in the run folder (``secret``, mode 0600). With a recording the
     processes' parts are merged into ``run.rrd`` and removed, unless ``keep_rrd_parts``;
-    ``rt_priority``: the tick loops at SCHED_FIFO (:mod:`dcmg.runtime.priority`).
+    ``rt_priority``: the tick loops at SCHED_FIFO (:mod:`dcmg.runtime.priority`); the CPU
+    latency request held meanwhile: :func:`dcmg.runtime.cpu_latency.request_for_run`'s.
 
     Raises
     ------
     RunFailed
         The plant died (what could be written is in the run folder), or a bus would not open.
-    PriorityRefused
-        ``rt_priority`` in lockstep, or beyond what the OS allows.
+    PriorityRefused, CpuLatencyRefused
+        ``rt_priority`` in lockstep or beyond what the OS allows; a latency it does not take.
     """
     _check_priority(rt_priority, mode)  # refused before anything starts
     grid = resolve_grid(grid_spec)
@@ -344,10 +348,8 @@ def run_microgrid(
         *(mode, time_scale, duration_s, recording_id, secret_file or folder.secret, faults),
         rt_priority=rt_priority,
     )
-    try:
-        supervision = _launch(plan, restart_nodes, on_buses)
-    finally:
-        _remove_sockets(sock_dir)
+    request = request_for_run(mode, cpu_latency_us, cpu_latency_request)
+    supervision = _launch_holding(request, plan, restart_nodes, on_buses, sock_dir)
     write_atomic(folder.supervision, (json.dumps(dataclasses.asdict(supervision), indent=2) + "\n").encode())
     try:
         result = read_run(
@@ -370,6 +372,25 @@ def run_microgrid(
     if plan.recording_id and not keep_rrd_parts:
         _remove_merged_parts(folder)
     return result
+
+
+def _launch_holding(
+    request: tuple[CpuLatencyRequest | None, str],
+    plan: RunPlan,
+    restart_nodes: int,
+    on_buses: Callable[[BusSetup], None] | None,
+    sock_dir: Path | None,
+) -> SupervisionReport:
+    """:func:`_launch` while the CPU latency ``request`` is held (ended with the run, and
+    said in the report); the loopback's sockets are removed after."""
+    held, said = request
+    try:
+        supervision = _launch(plan, restart_nodes, on_buses)
+    finally:
+        if held is not None:
+            held.close()
+        _remove_sockets(sock_dir)
+    return dataclasses.replace(supervision, cpu_latency=said)
 
 
 def _remove_sockets(sock_dir: Path | None) -> None:

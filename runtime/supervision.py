@@ -61,6 +61,9 @@ class SupervisionReport:
     """The launcher's CPU time while the run's processes ran [s]: its supervision and tick
     watch, and on other interfaces than the loopback its logger client (on the loopback the
     hub captures the buses; the CAN log is written from that afterwards, not counted here)."""
+    cpu_latency: str = ""
+    """The CPU latency QoS request the launcher held while the processes ran
+    (:mod:`dcmg.runtime.cpu_latency`): ``"0 µs held …"``, ``"not requested"``, ``"not held: …"``."""
 
     @classmethod
     def from_dict(cls, data: dict) -> SupervisionReport:
@@ -74,6 +77,7 @@ class SupervisionReport:
             plant_code=data["plant_code"],
             problems=tuple(str(p) for p in data["problems"]),
             cpu_s=None if data.get("cpu_s") is None else float(data["cpu_s"]),
+            cpu_latency=str(data.get("cpu_latency", "")),
         )
 
 

@@ -48,7 +48,12 @@ def test_commands_equal_the_control_law(make_node, tester, gains_bytes):
     assert node.law_state.integrator_Vs == pytest.approx(state.integrator_Vs, rel=1e-12)
 
 
-def test_consensus_frame_precedes_the_command_every_consensus_period(make_node, tester, gains_bytes):
+def test_the_command_goes_out_before_the_consensus_frame_every_consensus_period(
+    make_node, tester, gains_bytes
+):
+    """The converter's command first: a consensus frame sent before it wakes the neighbours
+    while this tick's commands are still owed (real time at 1 kHz: the consensus ticks'
+    commands were the latest of all)."""
     node = make_node(gains_bytes)
     tester.collect()
     order = []
@@ -60,7 +65,7 @@ def test_consensus_frame_precedes_the_command_every_consensus_period(make_node, 
         order += [f.name for f in tester.collect() if f.name in ("DG1_Consensus", "DG1_Command")]
     cons = [i for i, n in enumerate(order) if n == "DG1_Consensus"]
     assert len(cons) == 2  # ticks 10 and 20 with T_c = 10 T_s
-    assert all(order[i + 1] == "DG1_Command" for i in cons)
+    assert all(order[i - 1] == "DG1_Command" for i in cons)
     value = next(f for f in tester.seen if f.name == "DG1_Consensus").signals["PerUnitCurrent"]
     assert value == pytest.approx(12.8 / 16.0, abs=1e-4)
 

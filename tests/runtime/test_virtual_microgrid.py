@@ -229,6 +229,11 @@ def test_realtime_mode_paces_by_the_wall_clock(gains_dir, tmp_path, capsys):
     # The plant waits for each tick's deadline: 200 ticks of 1 ms at a fifth of real time
     # cannot end before 1 s (a lower bound by construction; no upper bound on a loaded host).
     assert summary["run_wall_s"] >= 0.2 / 0.2
+    # the CPU latency request of real time's default: held where the OS takes it, else the reason
+    from tests.runtime.test_cpu_latency import held_by_default
+
+    assert summary["cpu_latency_request"].startswith(held_by_default())
+    assert summary["supervision"]["cpu_latency"] == summary["cpu_latency_request"]
     assert "realtime" in capsys.readouterr().out
 
 

@@ -4,7 +4,8 @@ For each grid size: the transport floor (:mod:`transport_floor`: hub, filters, p
 and node-like clients, no codec, law or plant), the lockstep run's node-steps/s and its
 share of that floor, then real-time runs at each time scale with missed / late /
 duplicate command shares, skipped ticks and the command latency p50 / p99 / max, and each
-run's CPU per tick by process (the plant's tick loop, the nodes, the hub threads). The
+run's CPU per tick by process (the plant's tick loop, the nodes, the hub threads) and the
+CPU time the host took from this virtual machine meanwhile (steal: it stalls the run). The
 per-tick CPU breakdown (:mod:`tick_cost`) and the load average before and after are
 printed too: on a shared machine every figure is pessimistic. With ``--rt-priority N``
 every real-time run is made twice, under the ordinary scheduler and with the tick loops at
@@ -36,6 +37,17 @@ from dcmg.cli import main as dcmg
 from dcmg.runtime.cpu_latency import CpuLatencyRequest
 
 
+def steal_ms() -> float:
+    """The time the host has taken this virtual machine's CPUs from it so far, summed over
+    them [ms] (``/proc/stat``'s steal column; 0 where there is none): a stall it causes is no
+    run's doing."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return 0.0
+    return 1000 * int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 def load() -> str:
     one, five, fifteen = os.getloadavg()
     return f"load average {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} CPUs"
@@ -65,8 +77,11 @@ def up(
     argv += ["--mode", mode, "--time-scale", str(scale), "--max-missed-pct", "100", "--no-plot"]
     argv += [] if priority is None else ["--rt-priority", str(priority)]
     argv += [] if cpu_latency_us is None else ["--cpu-latency-us", str(cpu_latency_us)]
+    stolen = steal_ms()
     dcmg(argv)
-    return json.loads((out / "summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    summary["steal_ms"] = steal_ms() - stolen
+    return summary
 
 
 def realtime_row(n: int, scale: float, priority: int | None, s: dict) -> str:
@@ -78,7 +93,7 @@ def realtime_row(n: int, scale: float, priority: int | None, s: dict) -> str:
         f"{n:>4} {scale:>6g} {sched:>6} {100 * s['missed_commands'] / owed:>8.2f}% {100 * s['late_commands'] / owed:>7.2f}% "
         f"{s.get('duplicate_commands', 0):>5} {s.get('skipped_ticks', 0):>8} {ms[0]:>8.3f} {ms[1]:>8.3f} {ms[2]:>8.3f} "
         f"{1e3 * s['worst_steady_voltage_error_V']:>9.1f} {100 * s['final_sharing_spread_pu']:>7.2f}%  "
-        f"{cpu_row(s.get('cpu_per_tick_us') or {})}"
+        f"{cpu_row(s.get('cpu_per_tick_us') or {})}   {s['steal_ms']:6.0f}"
     )
 
 
@@ -138,6 +153,7 @@ def main() -> None:
     print(
         f"{'DGs':>4} {'scale':>6} {'sched':>6} {'missed':>9} {'late':>8} {'dup':>5} {'skipped':>8} "
         f"{'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'worst mV':>9} {'spread':>8}  CPU/tick µs: plant, node, hubs"
+        "   stolen ms"
     )
     for n, scale, prio, s in realtime:
         print(realtime_row(n, scale, prio, s))

@@ -24,7 +24,7 @@ from __future__ import annotations
 import struct
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
 import can
@@ -196,6 +196,13 @@ class SecOC:
         if seal is None:
             seal = self._seals[name] = self.sealer(name)
         return seal(signals, freshness)
+
+    def prepare(self, names: Iterable[str]) -> None:
+        """Make the sealers (encoder, layout, key) of messages ``names`` now: what a process
+        calls at start-up for the frames it sends, so its first tick does not make them."""
+        for name in names:
+            if name not in self._seals:
+                self._seals[name] = self.sealer(name)
 
     def sealer(self, name: str) -> Callable[[dict, int | None], list[tuple[int, bytes]]]:
         """:meth:`payloads` for message ``name``, its encoder, layout and key found once:

@@ -43,6 +43,10 @@ after its measurement arrived is a deadline miss."""
 
 
 class Driver(Protocol):
+    answers_first: bool
+    """A poll hands the node's measurements over first and ticks right after them, before
+    the batch's other frames (real time: the command before the mailbox)."""
+
     def on_measurement(self) -> None:
         """The logic has just taken a new measurement."""
         ...
@@ -64,6 +68,8 @@ class Driver(Protocol):
 
 class LockstepDriver:
     """Ticks on measurement frames, consensus inputs by round."""
+
+    answers_first = False  # a tick may wait for a consensus frame of the same batch
 
     def __init__(
         self, node: Node, consensus_wait_s: float, wall_clock: Callable[[], float] = time.monotonic
@@ -135,8 +141,11 @@ class RealtimeDriver:
     The consensus inputs follow the lockstep rule (the previous round, by Seq) without
     waiting for late ones. Without measurements a watchdog tick runs every measurement
     timeout: faults, state and status go on, no command (a command would repeat a tick
-    already answered).
+    already answered). A poll's frames wait until the measurement's command is out, as an
+    interrupt's work comes before the mailbox's (:attr:`answers_first`).
     """
+
+    answers_first = True
 
     def __init__(self, node: Node) -> None:
         self.node = node

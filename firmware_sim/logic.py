@@ -7,7 +7,8 @@ time (the wall clock). What the node sends goes into :attr:`NodeLogic.outbox` as
 
 One control tick (:meth:`NodeLogic.tick`) runs in a fixed order: expire stale consensus
 inputs → safety checks and watchdog → state machine → control law with its limits (or the
-safe command) → publish (the command, then the consensus frame, then the status when due).
+safe command) → publish (the command, then the consensus frame, then the status: on a change
+of state or when due).
 """
 
 from __future__ import annotations
@@ -326,11 +327,14 @@ class NodeLogic:
         if int(self.faults) & _AGEING_BITS:  # (nothing ages out of no flag)
             self.faults &= ~self.fault_memory.aged(self.faults & _AGEING, now_s)
         self._watchdog(now_s, c)
+        mark = len(self.outbox)
         self.update_state(now_s)
         meas = self.meas
         if meas is None:
             self._status_if_due(now_s)
             return
+        transition = self.outbox[mark:]  # a change of state's status: after the command
+        del self.outbox[mark:]
         running = self.state == NodeState.RUNNING and self.params is not None
         if running and not self.law_ran_last_tick and self.law_state.held_pu:
             self.law_state = self.law_state._replace(held_pu=())  # nothing held from before a stop
@@ -342,12 +346,13 @@ class NodeLogic:
             "Saturated": int(saturated),
             "Safe": int(not running),
         }
-        # the converter's command goes out first: a consensus frame sent before it would wake
-        # the neighbours (and the other bus) while this tick's commands are still owed
+        # the converter's command goes out first: a consensus or status frame sent before it
+        # would wake the neighbours, the plant and the other bus while commands are owed
         self.outbox.append(Outgoing("hil", self._names[0], signals, meas.tick))
         self.counters.commands_sent += 1
         if running and k % c.consensus_ticks == 0:  # type: ignore[union-attr]
             self._publish_consensus(now_s)
+        self.outbox += transition
         self._status_if_due(now_s)
         if self.telemetry is not None:
             self.telemetry(self.plant_tick.value, self._telemetry_row(now_s))

@@ -39,8 +39,8 @@ __all__ = ["Node", "NodeConfig", "NodeCounters", "wire_limits"]
 TICK_WINDOW = 1000
 """How many ticks ahead of the node's time an authentic PlantSync may be (the plant's tick
 never jumps; a node that starts late takes its first PlantSync whatever its tick)."""
-_SENT_KINDS = ("Command", "Consensus", "Status", "StatusAuth")
-"""The per-DG messages a node sends (its codecs are generated at boot)."""
+_SENT_KINDS = ("Command", "Consensus", "Status")
+"""The per-DG messages a node sends (their codecs and sealers are made at boot)."""
 _WAITING = Frame(name="", signals={}, timestamp=0.0)
 """Stands for a frame held until its authenticator arrives: neither used nor refused."""
 
@@ -256,11 +256,15 @@ class Node:
         self._flush()
 
     def _prepare_codecs(self) -> None:
-        """Generate the codecs of every frame this node reads or sends now, at boot, not at
-        its first frame (a real-time node's first consensus tick waited ≈ 1 ms for them)."""
+        """Generate the codecs of every frame this node reads or sends, and the sealers of
+        those it sends, now, at boot, not at its first frame (a real-time node's first
+        consensus tick waited ≈ 1 ms for them)."""
         w, ids = self.wire, self.accepted_ids()
-        sent = [w.frame_id(w.dg_message(kind, self.config.node_id)) for kind in _SENT_KINDS]
-        w.prepare([*ids["hil"], *ids["net"], *sent])
+        sent = [w.dg_message(kind, self.config.node_id) for kind in _SENT_KINDS]
+        fids = [w.frame_id(name) for name in sent]
+        auths = [self.secoc.auth_of[f] for f in fids if f in self.secoc.auth_of]
+        w.prepare([*ids["hil"], *ids["net"], *fids, *auths])
+        self.secoc.prepare(sent)
 
     def activate(self, request: Activation) -> str:
         """Take a verified gain set (from the diagnostic server): refuse while running unless
@@ -473,11 +477,21 @@ class Node:
 
     def poll(self, timeout: float) -> int:
         """Receive and handle every frame available within ``timeout`` seconds; returns the
-        number handled. Reads both buses (once if they are the same object)."""
-        handled = 0
-        for record in self._receive.records(self.driver.poll_timeout(timeout)):
+        number handled. Reads both buses (once if they are the same object). A driver that
+        :attr:`~dcmg.firmware_sim.drivers.Driver.answers_first` gets this node's measurements
+        first and ticks before the other frames are handled (PlantSync, consensus, status:
+        in real time they had delayed the command by tens of µs each)."""
+        records = self._receive.records(self.driver.poll_timeout(timeout))
+        answer_at = -1
+        if self.driver.answers_first and len(records) > 1:
+            mine = [r for r in records if r[0] == self._meas_id]
+            records = mine + [r for r in records if r[0] != self._meas_id]
+            answer_at = len(mine) - 1
+        for handled, record in enumerate(records):
             self.on_record(record)
-            handled += 1
+            if handled == answer_at:
+                self.driver.after_poll()
+        handled = len(records)
         self.driver.after_poll()
         if self.diag is not None:
             if self._diag_busy:

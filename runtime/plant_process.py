@@ -334,14 +334,17 @@ class PlantProcess:
     def send_tick(self, k: int) -> float:
         """Sample tick ``k`` and send its frames; returns when they went out [s, perf_counter]."""
         V, I = self._sample(k)
-        if k % max(1, round(self.config.status_period_s / self.config.control_period_s)) == 0:
-            self._announce()
         self.counter.set(k)
         frames = self._seal_sync({"Tick": k, "Mode": self._mode, "Running": 1}, k)
         for seal, v, i in zip(self._seal_meas, V.tolist(), I.tolist(), strict=True):
             frames += seal({"Voltage": v, "Current": i, "Tick": k}, k)
         self._send_hil(frames)
-        return time.perf_counter()
+        sent_s = time.perf_counter()
+        # PlantStatus after the tick's frames: before them, it woke every node (and had it
+        # authenticate the announcement) just ahead of its measurement
+        if k % max(1, round(self.config.status_period_s / self.config.control_period_s)) == 0:
+            self._announce()
+        return sent_s
 
     def _sample(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         V, I, events = self.lockstep.sample()

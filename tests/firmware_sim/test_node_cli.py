@@ -71,8 +71,11 @@ def test_lockstep_node_takes_its_period_from_the_gain_file_and_reports_at_exit(t
             mark = len(seen)
             _wait_for(tester, wire, "DG1_Command", seen, 30.0, Tick=tick)
             statuses = [f for f in seen[mark:] if f.name == "DG1_Status"]
-            if statuses:
-                status_at[tick] = statuses[-1].signals
+            if statuses:  # a tick's status follows its command: the previous tick's
+                status_at[tick - 1] = statuses[-1].signals
+        status_at[stale_tick] = _wait_for(
+            tester, wire, "DG1_Status", seen, 30.0, State=NodeState.RUNNING
+        ).signals
         before, after = status_at[stale_tick - 1], status_at[stale_tick]
         assert before["State"] == NodeState.READY and before["FaultNeighbourStale"] == 0
         assert after["State"] == NodeState.RUNNING and after["FaultNeighbourStale"] == 1

@@ -146,7 +146,8 @@ class Node:
         """Frame id → the node that sends it, built once from the DBC."""
         self._send = {"hil": _sender(hil_bus), "net": _sender(net_bus)}
         self._fast = self._fast_paths()
-        """Frame id → its handler, for the frames of every tick (the measurement, PlantSync)."""
+        """Frame id → its handler, for the frames of every tick and round (the measurement,
+        PlantSync, the neighbours' consensus frames)."""
         self.diag: DiagServer | None = None
         self._diag_busy = False
         """A diagnostic request was fed and the server has not been idle since (only feeding
@@ -394,10 +395,10 @@ class Node:
         return checked
 
     def _fast_paths(self) -> dict[int, Callable[[Record], None]]:
-        """The handlers of the measurement and PlantSync frames, which decode into a tuple and
-        authenticate without a ``Frame`` (:meth:`Wire.decoder`, :meth:`SecOC.checker`: the
-        same checks and counts as :meth:`on_record`'s general path), for the DBC's layouts
-        that have them: compiled codecs and their own MAC."""
+        """The handlers of the measurement, PlantSync and other nodes' consensus frames, which
+        decode into a tuple and authenticate without a ``Frame`` (:meth:`Wire.decoder`,
+        :meth:`SecOC.checker`: the same checks and counts as :meth:`on_record`'s general
+        path), for the DBC's layouts that have them: compiled codecs and their own MAC."""
         w, out = self.wire, {}
         meas, sync = self.secoc.carries_own_mac(self._meas_id), self.secoc.carries_own_mac(self._sync_id)
         if meas is not None and self._meas_id in w.codecs:
@@ -410,6 +411,14 @@ class Node:
             self._sync_at = (w.decoder(self._sync_id), self.secoc.checker(sync))
             self._sync_at += (names.index("Tick"), names.index("Running"))
             out[self._sync_id] = self._sync_record
+        self._consensus_at = {}
+        for fid, sender in self._consensus_sender.items():
+            lay = self.secoc.carries_own_mac(fid)
+            if sender == self.config.node_id or lay is None or fid not in w.codecs:
+                continue
+            at = w.codecs[fid].names.index("PerUnitCurrent")
+            self._consensus_at[fid] = (w.decoder(fid), self.secoc.checker(lay), at, sender)
+            out[fid] = self._consensus_record
         return out
 
     def _measurement_record(self, record: Record) -> None:
@@ -441,6 +450,21 @@ class Node:
             return
         ticks.sync(int(values[at_tick]))
         self.logic.on_plant_sync(bool(values[at_running]))
+
+    def _consensus_record(self, record: Record) -> None:
+        """A neighbour's consensus frame: checked, authenticated against the current round."""
+        decode, check, at_value, sender = self._consensus_at[record[0]]
+        values = decode(record)
+        fv = None if values is None else check(record[3], self.logic.current_round(), None)
+        if fv is None:
+            if values is None:
+                self.logic.counters.wire_refused += 1
+            else:
+                self._count_refusals()
+            if sender in self.logic.listen_ids:
+                self.logic.on_rejected(Fault.NEIGHBOUR_REJECTED, self.clock.now())
+            return
+        self.logic.on_consensus(sender, values[at_value], fv, self.clock.now())  # type: ignore[index]
 
     def _count_refusals(self) -> None:
         """Carry what authentication refused since the last call into the node's counters."""

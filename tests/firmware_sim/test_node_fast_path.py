@@ -1,5 +1,6 @@
-"""A node's fast path for its measurement and PlantSync frames (a tuple decode and SecOC's
-checker, no Frame) behaves exactly as the general path every other frame takes: fed the
+"""A node's fast path for its measurement, PlantSync and neighbours' consensus frames (a
+tuple decode and SecOC's checker, no Frame) behaves exactly as the general path every other
+frame takes: fed the
 same genuine, replayed, forged, malformed and random frames, two nodes — one with the fast
 path, one without — end in the same state, count the same refusals and send the same frames."""
 
@@ -56,7 +57,9 @@ def _frames(steps) -> list:
                 "DG1_Measurement", {"Voltage": 48.0 + number % 7, "Current": 12.0, "Tick": tick}, tick
             )[0]
         )
-        fid, flags, dlc, data = meas if number % 2 else sync
+        seq = tick // 10
+        cons = record_of(dg2.protect("DG2_Consensus", {"PerUnitCurrent": 0.5, "Seq": seq}, seq)[0])
+        fid, flags, dlc, data = (sync, meas, cons)[number % 3]  # the frame a spoiling kind spoils
         if kind == "replay" and seen:
             out.append(seen[number % len(seen)])
         elif kind == "random":
@@ -73,7 +76,6 @@ def _frames(steps) -> list:
                 record_of(plant.protect("PlantSync", {"Tick": far, "Mode": 0, "Running": byte % 2}, far)[0])
             )
         elif kind == "neighbour":
-            seq = tick // 10
             value = {"PerUnitCurrent": (number % 200) / 200, "Seq": seq}
             out.append(record_of(dg2.protect("DG2_Consensus", value, seq)[0]))
         out += [sync, meas]

@@ -101,20 +101,27 @@ class Receiver:
             return recv_any(self.buses, timeout)
         return self._read(self._readers, timeout)
 
-    def records(self, timeout: float) -> list[Record]:
+    def records(self, timeout: float, wake_on_first: bool = False) -> list[Record]:
         """The same frames as records (:data:`Record`), each bus's in its order: a bus that
         hands over records (``read_ready_records``, ``recv_batch_records``: the loopback
-        transport) builds no ``can.Message``; any other's messages are converted."""
+        transport) builds no ``can.Message``; any other's messages are converted.
+        ``wake_on_first``: wait for the first bus only; what the others hold by then is
+        read too, without a wait (a real-time node between its measurements: the microgrid
+        bus's frames wait for the next one instead of waking it)."""
         if self._select:
-            return self._read(self._record_readers, timeout)
+            return self._read(self._record_readers, timeout, wake_on_first)
         batch = getattr(self.buses[0], "recv_batch_records", None)
         if len(self.buses) == 1 and batch is not None:
             return batch(timeout)
         return _records(recv_any(self.buses, timeout))
 
-    def _read(self, readers: list, timeout: float) -> list:
+    def _read(self, readers: list, timeout: float, wake_on_first: bool = False) -> list:
         held = [h() for h in self._held]
-        ready = select.select(self._fds, [], [], 0.0 if any(held) else timeout)[0]
+        wait = 0.0 if any(held) else timeout
+        if wake_on_first and wait > 0.0:
+            select.select(self._fds[:1], [], [], wait)
+            wait = 0.0
+        ready = select.select(self._fds, [], [], wait)[0]
         out: list = []
         for (fd, read), holds in zip(readers, held, strict=True):
             if holds or fd in ready:

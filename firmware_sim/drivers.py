@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 from dcmg.contract.faults import Fault
+from dcmg.contract.states import NodeState
 
 if TYPE_CHECKING:
     from dcmg.firmware_sim.node import Node
@@ -35,6 +36,8 @@ HEARTBEAT_S = 0.1
 then on status frames are paced by ticks (the logic's status period)."""
 REALTIME_POLL_S = 0.01
 """Real time: the longest single wait on the buses [s, wall clock]."""
+FLOWING_PERIODS = 2
+"""Real time: measurements flow while the last one is younger than this many periods."""
 BOOT_WATCHDOG_PERIODS = 5
 """Real time without gains: a watchdog tick every this many control periods."""
 DEADLINE_SHARE = 0.5
@@ -56,6 +59,10 @@ class Driver(Protocol):
         ...
 
     def after_poll(self) -> None: ...
+
+    def wakes_on_hil_only(self) -> bool:
+        """A poll now waits for the HIL link only (the other bus is read when it wakes)."""
+        ...
 
     def tick(self) -> None:
         """Run one control tick now."""
@@ -87,6 +94,9 @@ class LockstepDriver:
 
     def poll_timeout(self, timeout: float) -> float:
         return timeout if self.pending_since is None else min(timeout, PENDING_POLL_S)
+
+    def wakes_on_hil_only(self) -> bool:
+        return False  # a consensus tick may wait for a frame of the microgrid bus
 
     def after_poll(self) -> None:
         self.try_tick()
@@ -163,6 +173,18 @@ class RealtimeDriver:
 
     def poll_timeout(self, timeout: float) -> float:
         return timeout
+
+    def wakes_on_hil_only(self) -> bool:
+        """While measurements come (the last one within :data:`FLOWING_PERIODS` periods, the
+        node running), only the next one wakes the node: the microgrid bus's frames
+        (consensus, status, diagnostics) are read with it, not each in a wake-up of its own
+        while the tick's commands are owed. They are needed at the next consensus tick at the
+        earliest; a diagnostic request waits one period more."""
+        logic = self.node.logic
+        meas = logic.meas
+        if meas is None or logic.state != NodeState.RUNNING:
+            return False
+        return self.node.clock.now() - meas.received_s < FLOWING_PERIODS * self.node.period_s
 
     def after_poll(self) -> None:
         """Answer the newest measurement of the poll (one tick for the whole batch)."""

@@ -505,7 +505,8 @@ class Node:
         :attr:`~dcmg.firmware_sim.drivers.Driver.answers_first` gets this node's measurements
         first and ticks before the other frames are handled (PlantSync, consensus, status:
         in real time they had delayed the command by tens of µs each)."""
-        records = self._receive.records(self.driver.poll_timeout(timeout))
+        driver = self.driver
+        records = self._receive.records(driver.poll_timeout(timeout), driver.wakes_on_hil_only())
         answer_at = -1
         if self.driver.answers_first and len(records) > 1:
             mine = [r for r in records if r[0] == self._meas_id]

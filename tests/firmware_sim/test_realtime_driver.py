@@ -49,3 +49,23 @@ def test_a_late_tick_is_a_deadline_miss(make_node, tester, gains_bytes):
     node.driver.after_poll()
     assert node.counters.deadline_misses == 1 and node.faults & Fault.DEADLINE_MISSED
     assert _command_ticks(tester) == [1, 2]
+
+
+def test_while_measurements_flow_only_the_hil_link_wakes_a_running_node(make_node, tester, gains_bytes):
+    """Real time, running, the last measurement younger than two periods: a poll waits for
+    the HIL link only (the microgrid bus is read when it wakes); before the first
+    measurement, once they stop, and always in lockstep, both buses wake it."""
+    clock = ManualClock()
+    node = make_node(gains_bytes, mode="realtime", clock=clock)
+    assert not node.driver.wakes_on_hil_only()
+    _measure(tester, 1)
+    node.poll(0.0)
+    assert node.state.name == "RUNNING" and node.driver.wakes_on_hil_only()
+    clock.t = 1.9 * node.period_s
+    assert node.driver.wakes_on_hil_only()
+    clock.t = 2.0 * node.period_s
+    assert not node.driver.wakes_on_hil_only()
+    lockstep = make_node(gains_bytes)
+    _measure(tester, 1)
+    lockstep.poll(0.0)
+    assert lockstep.counters.ticks == 1 and not lockstep.driver.wakes_on_hil_only()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import select
 import signal
 import subprocess
 import sys
@@ -297,6 +298,39 @@ def test_a_receiver_on_two_buses_reads_what_each_holds_in_order_and_through_its_
             b.shutdown()
         hubs[1].stop()
         threads[1].join(timeout=RECV_S)
+
+
+def test_a_receiver_woken_by_its_first_bus_only_reads_the_others_too(tmp_path):
+    """``records(timeout, wake_on_first=True)`` waits for the first bus; what the second one
+    holds by then comes with it, each bus's frames in order, and a wait that ends without the
+    first bus still hands over the second's (nothing waits for a next wake-up)."""
+    from dcmg.contract.bus import Receiver
+
+    hubs = [Hub(str(tmp_path / f"{name}.sock")) for name in ("hil", "can")]
+    threads = [threading.Thread(target=h.serve, daemon=True) for h in hubs]
+    for t in threads:
+        t.start()
+    senders, mine = [_bus(h) for h in hubs], [_bus(h) for h in hubs]
+    try:
+        receive = Receiver(mine)
+        senders[1].send(_msg(0x20, b"\x03"))
+        readable = lambda: bool(select.select([mine[1].fileno()], [], [], 0)[0])  # noqa: E731
+        wait_for(readable, "the second bus's frame in its socket", RECV_S)
+        senders[0].send(_msg(0x10, b"\x01"))
+        got: list = []
+        wait_for(
+            lambda: got.extend(receive.records(RECV_S, wake_on_first=True)) or len(got) >= 2, "both", RECV_S
+        )
+        assert [(r[0], r[3]) for r in got] == [(0x10, b"\x01"), (0x20, b"\x03")]
+        senders[1].send(_msg(0x21, b"\x04"))
+        wait_for(readable, "the second bus's next frame", RECV_S)
+        assert [r[0] for r in receive.records(0.01, wake_on_first=True)] == [0x21]
+    finally:
+        for b in senders + mine:
+            b.shutdown()
+        for h, t in zip(hubs, threads, strict=True):
+            h.stop()
+            t.join(timeout=RECV_S)
 
 
 def test_a_receiver_hands_over_frames_the_bus_read_ahead_without_waiting_for_the_socket(hub):

@@ -4,7 +4,7 @@ latency request held (:mod:`dcmg.runtime.cpu_latency`).
 Two processes pass 16 bytes back and forth over a socket pair, each waiting in ``select``
 as the run's processes do, with a 0.5 ms pause between round trips (so the CPUs go idle as
 between ticks). Printed: the round trip's p50 / p99 / max in µs, the OS placing the two
-processes (normally on different CPUs), then both pinned to CPU 0, then with the request
+processes (normally on different CPUs), then both pinned to one CPU, then with the request
 of 0 µs held (where the OS takes it: root, or write access to /dev/cpu_dma_latency). A tick
 of a run is four such wake-ups in a row (plant → hub → node → hub → plant).
 
@@ -25,6 +25,7 @@ from dcmg.runtime.cpu_latency import CpuLatencyRefused, CpuLatencyRequest
 def round_trips_us(n: int, cpu: int | None = None) -> list[float]:
     """``n`` round trips [µs], sorted; both processes on ``cpu`` if given."""
     a, b = socket.socketpair()
+    allowed = os.sched_getaffinity(0)
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
     pid = os.fork()
@@ -43,7 +44,7 @@ def round_trips_us(n: int, cpu: int | None = None) -> list[float]:
         time.sleep(0.0005)
     os.waitpid(pid, 0)
     if cpu is not None:
-        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+        os.sched_setaffinity(0, allowed)
     a.close()
     b.close()
     return sorted(out)
@@ -59,7 +60,8 @@ def main() -> None:
     one, five, _ = os.getloadavg()
     print(f"round trip between two processes, {n} times [µs]; load average {one:.2f} {five:.2f}")
     print(row("placed by the OS, idle CPUs sleeping", round_trips_us(n)))
-    print(row("both on CPU 0", round_trips_us(n, cpu=0)))
+    first = min(os.sched_getaffinity(0))
+    print(row(f"both on CPU {first}", round_trips_us(n, cpu=first)))
     try:
         with CpuLatencyRequest(0):
             print(row("placed by the OS, CPU latency request 0 µs", round_trips_us(n)))

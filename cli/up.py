@@ -132,6 +132,11 @@ def run(args: argparse.Namespace) -> int:
         raise DcmgError(f"--restart-nodes: expected 0 … {MAX_RESTARTS}, found {restart_nodes}")
     if not 0.0 <= max_missed_pct <= 100.0:  # also refuses NaN
         raise DcmgError(f"--max-missed-pct: expected 0 … 100, found {max_missed_pct}")
+    latency_us = getattr(args, "cpu_latency_us", None)
+    if latency_us is not None and getattr(args, "no_cpu_latency_request", False):
+        raise DcmgError(
+            f"--cpu-latency-us {latency_us}: expected no --no-cpu-latency-request with it, found both"
+        )
     no_recording = getattr(args, "no_recording", False)
     if no_recording and args.viewer:
         raise DcmgError("--viewer: expected a recording to show, found --no-recording")

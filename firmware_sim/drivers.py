@@ -46,9 +46,10 @@ after its measurement arrived is a deadline miss."""
 
 
 class Driver(Protocol):
-    answers_first: bool
-    """A poll hands the node's measurements over first and ticks right after them, before
-    the batch's other frames (real time: the command before the mailbox)."""
+    def answers_first(self) -> bool:
+        """A poll hands the node's PlantSync and measurements over first and ticks right after
+        them, before the batch's other frames (real time: the command before the mailbox)."""
+        ...
 
     def on_measurement(self) -> None:
         """The logic has just taken a new measurement."""
@@ -76,7 +77,8 @@ class Driver(Protocol):
 class LockstepDriver:
     """Ticks on measurement frames, consensus inputs by round."""
 
-    answers_first = False  # a tick may wait for a consensus frame of the same batch
+    def answers_first(self) -> bool:
+        return False  # a tick may wait for a consensus frame of the same batch
 
     def __init__(
         self, node: Node, consensus_wait_s: float, wall_clock: Callable[[], float] = time.monotonic
@@ -151,11 +153,9 @@ class RealtimeDriver:
     The consensus inputs follow the lockstep rule (the previous round, by Seq) without
     waiting for late ones. Without measurements a watchdog tick runs every measurement
     timeout: faults, state and status go on, no command (a command would repeat a tick
-    already answered). A poll's frames wait until the measurement's command is out, as an
-    interrupt's work comes before the mailbox's (:attr:`answers_first`).
+    already answered). A poll's other frames wait until the measurement's command is out, as
+    an interrupt's work comes before the mailbox's (:meth:`answers_first`).
     """
-
-    answers_first = True
 
     def __init__(self, node: Node) -> None:
         self.node = node
@@ -174,15 +174,22 @@ class RealtimeDriver:
     def poll_timeout(self, timeout: float) -> float:
         return timeout
 
+    def answers_first(self) -> bool:
+        """Unless a consensus round lasts one tick: then a neighbour's frame of the round the
+        next tick uses may come in the same batch as that tick's measurement."""
+        c = self.node.logic.tick_constants()
+        return c is None or c.consensus_ticks > 1
+
     def wakes_on_hil_only(self) -> bool:
         """While measurements come (the last one within :data:`FLOWING_PERIODS` periods, the
-        node running), only the next one wakes the node: the microgrid bus's frames
-        (consensus, status, diagnostics) are read with it, not each in a wake-up of its own
-        while the tick's commands are owed. They are needed at the next consensus tick at the
-        earliest; a diagnostic request waits one period more."""
+        node running, rounds of two ticks or more), only the next one wakes the node: the
+        microgrid bus's frames (consensus, status, diagnostics) are read with it, not each
+        in a wake-up of its own while the tick's commands are owed. A neighbour's frame of
+        round r comes after its command of tick r·n_c, so it is in by tick r·n_c + 2 ≤
+        (r + 1)·n_c, where it is used; a diagnostic request waits one period more."""
         logic = self.node.logic
-        meas = logic.meas
-        if meas is None or logic.state != NodeState.RUNNING:
+        meas, c = logic.meas, logic.tick_constants()
+        if meas is None or c is None or c.consensus_ticks < 2 or logic.state != NodeState.RUNNING:
             return False
         return self.node.clock.now() - meas.received_s < FLOWING_PERIODS * self.node.period_s
 

@@ -502,16 +502,19 @@ class Node:
     def poll(self, timeout: float) -> int:
         """Receive and handle every frame available within ``timeout`` seconds; returns the
         number handled. Reads both buses (once if they are the same object). A driver that
-        :attr:`~dcmg.firmware_sim.drivers.Driver.answers_first` gets this node's measurements
-        first and ticks before the other frames are handled (PlantSync, consensus, status:
-        in real time they had delayed the command by tens of µs each)."""
+        :meth:`~dcmg.firmware_sim.drivers.Driver.answers_first` gets this node's PlantSync
+        and measurements first (in their order: PlantSync carries the full tick a
+        measurement's freshness is checked against) and ticks before the other frames are
+        handled (consensus, status, diagnostics: in real time they had delayed the command
+        by tens of µs each)."""
         driver = self.driver
         records = self._receive.records(driver.poll_timeout(timeout), driver.wakes_on_hil_only())
         answer_at = -1
-        if self.driver.answers_first and len(records) > 1:
-            mine = [r for r in records if r[0] == self._meas_id]
-            records = mine + [r for r in records if r[0] != self._meas_id]
-            answer_at = len(mine) - 1
+        if len(records) > 1 and driver.answers_first():
+            first = (self._meas_id, self._sync_id)  # PlantSync with them: its full tick comes first
+            mine = [r for r in records if r[0] in first]
+            records = mine + [r for r in records if r[0] not in first]
+            answer_at = max((k for k, r in enumerate(mine) if r[0] == self._meas_id), default=-1)
         for handled, record in enumerate(records):
             self.on_record(record)
             if handled == answer_at:

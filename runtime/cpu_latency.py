@@ -51,15 +51,15 @@ class CpuLatencyRequest:
             self._fd: int | None = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
         except OSError as exc:
             raise CpuLatencyRefused(
-                f"--cpu-latency-us {latency_us}: cannot open {device} ({exc.strerror}); it needs Linux "
-                "and root, or a udev rule giving this user write access"
+                f"CPU latency request of {latency_us} µs: cannot open {device} ({exc.strerror}); it "
+                "needs Linux and root, or a udev rule giving this user write access"
             ) from None
         try:
             os.write(self._fd, struct.pack("=i", latency_us))
         except OSError as exc:
             self.close()
             raise CpuLatencyRefused(
-                f"--cpu-latency-us {latency_us}: {device} refused it ({exc.strerror})"
+                f"CPU latency request of {latency_us} µs: {device} refused it ({exc.strerror})"
             ) from None
 
     @property
@@ -79,6 +79,14 @@ class CpuLatencyRequest:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+def check_request(latency_us: int | None, device: Path = DEVICE) -> None:
+    """Raise what :class:`CpuLatencyRequest` would for ``latency_us`` (None: nothing asked
+    for, nothing to check): a run refuses an explicit request it cannot hold before anything
+    starts (the request is taken and released at once)."""
+    if latency_us is not None:
+        CpuLatencyRequest(latency_us, device).close()
 
 
 def request_for_run(

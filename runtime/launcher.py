@@ -47,7 +47,7 @@ from dcmg.runtime.can_log import (
     export_vector_logs,
     vector_channels,
 )
-from dcmg.runtime.cpu_latency import CpuLatencyRequest, request_for_run
+from dcmg.runtime.cpu_latency import check_request, request_for_run
 from dcmg.runtime.fault_injection import FaultPlan, ProcessAction, fault_plan
 from dcmg.runtime.gain_files import control_period_s, load_gain_dir
 from dcmg.runtime.injector import Injector, TickWatch
@@ -332,7 +332,7 @@ def run_microgrid(
     PriorityRefused, CpuLatencyRefused
         ``rt_priority`` in lockstep or beyond what the OS allows; a latency it does not take.
     """
-    _check_priority(rt_priority, mode)  # refused before anything starts
+    _check_scheduling(rt_priority, mode, cpu_latency_us)  # refused before anything starts
     grid = resolve_grid(grid_spec)
     gains = load_gain_dir(grid, gains_dir)
     period_s = control_period_s(grid, gains)  # refuse a mismatch before anything starts
@@ -348,8 +348,8 @@ def run_microgrid(
         *(mode, time_scale, duration_s, recording_id, secret_file or folder.secret, faults),
         rt_priority=rt_priority,
     )
-    request = request_for_run(mode, cpu_latency_us, cpu_latency_request)
-    supervision = _launch_holding(request, plan, restart_nodes, on_buses, sock_dir)
+    latency = (cpu_latency_us, cpu_latency_request)
+    supervision = _launch_holding(latency, plan, restart_nodes, on_buses, sock_dir)
     write_atomic(folder.supervision, (json.dumps(dataclasses.asdict(supervision), indent=2) + "\n").encode())
     try:
         result = read_run(
@@ -375,20 +375,23 @@ def run_microgrid(
 
 
 def _launch_holding(
-    request: tuple[CpuLatencyRequest | None, str],
+    latency: tuple[int | None, bool],
     plan: RunPlan,
     restart_nodes: int,
     on_buses: Callable[[BusSetup], None] | None,
     sock_dir: Path | None,
 ) -> SupervisionReport:
-    """:func:`_launch` while the CPU latency ``request`` is held (ended with the run, and
-    said in the report); the loopback's sockets are removed after."""
-    held, said = request
+    """:func:`_launch` while the CPU latency request ``latency`` asks for (µs or None, and
+    whether any) is held: ended with the run, said in the report. The loopback's sockets
+    are removed after, whatever happened."""
     try:
-        supervision = _launch(plan, restart_nodes, on_buses)
+        held, said = request_for_run(plan.mode, *latency)
+        try:
+            supervision = _launch(plan, restart_nodes, on_buses)
+        finally:
+            if held is not None:
+                held.close()
     finally:
-        if held is not None:
-            held.close()
         _remove_sockets(sock_dir)
     return dataclasses.replace(supervision, cpu_latency=said)
 
@@ -409,6 +412,13 @@ def _remove_merged_parts(folder: RunFolder) -> None:
         part.unlink()
     with contextlib.suppress(OSError):
         folder.rrd_parts.rmdir()
+
+
+def _check_scheduling(rt_priority: int | None, mode: str, cpu_latency_us: int | None) -> None:
+    """Raise :class:`PriorityRefused` or :class:`CpuLatencyRefused` unless the OS grants the
+    priority and the CPU latency request the run asks for (None: not asked for)."""
+    check_request(cpu_latency_us)
+    _check_priority(rt_priority, mode)
 
 
 def _check_priority(rt_priority: int | None, mode: str) -> None:

@@ -69,3 +69,32 @@ def test_while_measurements_flow_only_the_hil_link_wakes_a_running_node(make_nod
     _measure(tester, 1)
     lockstep.poll(0.0)
     assert lockstep.counters.ticks == 1 and not lockstep.driver.wakes_on_hil_only()
+
+
+def test_a_node_started_mid_run_takes_the_measurement_that_comes_with_its_first_plant_sync(
+    make_node, tester, gains_bytes
+):
+    """A real-time node answers its measurement before the rest of a poll, but PlantSync goes
+    with it, first: its full tick is what the measurement's short freshness is rebuilt
+    against (a node restarted at tick 5000 refused it as a bad MAC when it went second)."""
+    clock = ManualClock()
+    node = make_node(gains_bytes, mode="realtime", clock=clock)
+    tester.send("PlantSync", {"Tick": 5000, "Mode": 1, "Running": 1})
+    _measure(tester, 5000)
+    node.poll(0.0)
+    assert node.counters.meas_rejected == 0 and node.counters.mac_refused == 0
+    assert _command_ticks(tester) == [5000]
+
+
+def test_rounds_of_one_tick_keep_the_order_and_wake_on_every_bus(make_node, tester):
+    """With T_c = T_s a neighbour's frame of the round the next tick uses can come with that
+    tick's measurement: the node neither answers first nor waits on the HIL link alone."""
+    from dcmg.contract.gainfile import encode
+    from tests.firmware_sim.conftest import make_gains
+
+    clock = ManualClock()
+    node = make_node(encode(make_gains(consensus_period_s=0.001)), mode="realtime", clock=clock)
+    _measure(tester, 1)
+    node.poll(0.0)
+    assert node.logic.tick_constants().consensus_ticks == 1 and node.state.name == "RUNNING"
+    assert not node.driver.answers_first() and not node.driver.wakes_on_hil_only()

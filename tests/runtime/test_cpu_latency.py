@@ -8,7 +8,7 @@ import struct
 import pytest
 
 from dcmg.errors import DcmgError
-from dcmg.runtime.cpu_latency import CpuLatencyRefused, CpuLatencyRequest, request_for_run
+from dcmg.runtime.cpu_latency import CpuLatencyRefused, CpuLatencyRequest, check_request, request_for_run
 
 
 def test_the_request_writes_the_latency_as_the_kernel_reads_it_and_ends_when_closed(tmp_path):
@@ -50,9 +50,25 @@ def test_a_run_holds_zero_in_real_time_by_default_and_nothing_in_lockstep(tmp_pa
 def test_without_the_interface_the_default_goes_on_and_says_why_but_a_request_asked_for_fails(tmp_path):
     missing = tmp_path / "cpu_dma_latency"
     req, said = request_for_run("realtime", None, device=missing)
-    assert req is None and said.startswith(f"not held: --cpu-latency-us 0: cannot open {missing}")
+    assert req is None and said.startswith(f"not held: CPU latency request of 0 µs: cannot open {missing}")
     with pytest.raises(CpuLatencyRefused):
         request_for_run("realtime", 0, device=missing)
+    with pytest.raises(CpuLatencyRefused):  # what a run checks before anything starts
+        check_request(0, device=missing)
+    check_request(None, device=missing)  # nothing asked for: nothing to refuse
+
+
+def test_up_refuses_a_request_it_cannot_hold_or_contradicting_flags_before_anything_starts(tmp_path, capsys):
+    from dcmg.cli import main
+
+    out = tmp_path / "run"
+    argv = ["up", "--gains", str(tmp_path), "--out", str(out), "--cpu-latency-us", "5"]
+    assert main([*argv, "--no-cpu-latency-request"]) == 2
+    err = capsys.readouterr().err
+    assert "--cpu-latency-us 5: expected no --no-cpu-latency-request with it, found both" in err
+    assert main(["up", "--gains", str(tmp_path), "--out", str(out), "--cpu-latency-us", "-1"]) == 2
+    assert "--cpu-latency-us: expected 0 … 2000000000, found -1" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def held_by_default() -> str:

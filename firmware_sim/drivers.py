@@ -77,9 +77,6 @@ class Driver(Protocol):
 class LockstepDriver:
     """Ticks on measurement frames, consensus inputs by round."""
 
-    def answers_first(self) -> bool:
-        return False  # a tick may wait for a consensus frame of the same batch
-
     def __init__(
         self, node: Node, consensus_wait_s: float, wall_clock: Callable[[], float] = time.monotonic
     ) -> None:
@@ -96,6 +93,9 @@ class LockstepDriver:
 
     def poll_timeout(self, timeout: float) -> float:
         return timeout if self.pending_since is None else min(timeout, PENDING_POLL_S)
+
+    def answers_first(self) -> bool:
+        return False  # a tick may wait for a consensus frame of the same batch
 
     def wakes_on_hil_only(self) -> bool:
         return False  # a consensus tick may wait for a frame of the microgrid bus

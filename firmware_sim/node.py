@@ -515,19 +515,18 @@ class Node:
             mine = [r for r in records if r[0] in first]
             records = mine + [r for r in records if r[0] not in first]
             answer_at = max((k for k, r in enumerate(mine) if r[0] == self._meas_id), default=-1)
-        for handled, record in enumerate(records):
+        for k, record in enumerate(records):
             self.on_record(record)
-            if handled == answer_at:
-                self.driver.after_poll()
-        handled = len(records)
-        self.driver.after_poll()
+            if k == answer_at:
+                driver.after_poll()
+        driver.after_poll()
         if self.diag is not None:
             if self._diag_busy:
                 if not self.diag.idle:
                     self.diag.process()
                 self._diag_busy = not self.diag.idle
             self.diag.check_timers()
-        return handled
+        return len(records)
 
     # --- ticks and outputs ---------------------------------------------------------------------
     def run_tick(self, k: int, snapshot: dict[int, Received] | None, status_only: bool = False) -> None:

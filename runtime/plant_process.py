@@ -197,21 +197,22 @@ class PlantProcess:
         self._command_paths = self._fast_commands()
         self._configure_acceptance()
         sent = ["PlantSync", "PlantStatus", *self.meas_names]
-        self.wire.prepare([*self._accepted_ids(), *(wire.frame_id(n) for n in sent)])
+        cmd, status = self._accepted_ids()
+        self.wire.prepare([*cmd, *status, *(wire.frame_id(n) for n in sent)])
         self.record = PlantRecord(PlantTrace(trace_path, len(self.ids), len(grid.line)))
         self._tick = 0
 
-    def _accepted_ids(self, split: bool = False):
-        """The ids the plant reads: the commands, then the status frames and their
-        authenticators (as two lists with ``split``)."""
+    def _accepted_ids(self) -> tuple[list[int], list[int]]:
+        """The ids the plant reads: the commands (HIL link), the status frames and their
+        authenticators (microgrid bus)."""
         cmd = [self.wire.frame_id(n) for n in self.cmd_names]
         status = [self.wire.frame_id(n) for n in self.status_names]
         status += [self.wire.frame_id(f"{n}Auth") for n in self.status_names]
-        return (cmd, status) if split else cmd + status
+        return cmd, status
 
     def _configure_acceptance(self) -> None:
         """The plant reads the nodes' commands (HIL link) and status frames (microgrid bus)."""
-        cmd, status = self._accepted_ids(split=True)
+        cmd, status = self._accepted_ids()
         if self.hil is self.net:
             accept_only(self.hil, cmd + status)
         else:
